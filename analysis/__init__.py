@@ -1,0 +1,10 @@
+"""Pure numerics on arrays: PIV, strain, order, intermittency, events, stress model, statistics.
+
+Nothing here does I/O or imports another gelstream subpackage (only the leaf
+`gelstream.errors`).
+"""
+
+from .piv import piv
+from .vectorfield import VectorField
+
+__all__ = ["VectorField", "piv"]

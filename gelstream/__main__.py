@@ -1,0 +1,5 @@
+import sys
+
+from gelstream.cli import main
+
+sys.exit(main())

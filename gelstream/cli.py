@@ -1,0 +1,61 @@
+"""The ``gelstream`` command line: one entry point, one module per subcommand.
+
+Each module in `gelstream.commands` provides ``add_parser(subparsers)`` and
+``run(args) -> int``. Errors exit non-zero with one line on stderr; ``--debug``
+shows the traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from gelstream import __version__
+from gelstream.errors import GelstreamError
+
+COMMANDS = ["demo", "run", "replay", "sim", "report", "source", "worker", "aggregator"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every available subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="gelstream", description="Real-time streaming analysis of contracting active gels."
+    )
+    parser.add_argument("--version", action="version", version=f"gelstream {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"gelstream.commands.{name}")
+        except ModuleNotFoundError as err:
+            if err.name == f"gelstream.commands.{name}":
+                continue
+            raise
+        module.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("gelstream: interrupted", file=sys.stderr)
+        return 130
+    except GelstreamError as err:
+        if args.debug:
+            raise
+        print(f"gelstream: error: {err}", file=sys.stderr)
+        return 2
+    except Exception as err:
+        if args.debug:
+            raise
+        print(f"gelstream: internal error: {type(err).__name__}: {err} (rerun with --debug)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

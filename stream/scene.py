@@ -1,0 +1,272 @@
+"""The scene: a validated description of one experiment and how to analyse it.
+
+A scene is loaded from TOML (`load_scene`) and drives the whole pipeline: the
+source, the PIV preset, which metrics and event detectors run, the outputs.
+Unknown keys are rejected with the key named. Units are in field names.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from gelstream.errors import ConfigError
+
+SCENE_SCHEMA_VERSION = 1
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class TiffSourceConfig(_Strict):
+    """Replay of a recorded TIFF: multi-page, ImageJ hyperstack, OME-TIFF or a folder."""
+
+    kind: Literal["tiff"] = Field(description="Source kind.")
+    path: Path = Field(description="A TIFF file or a folder of TIFFs (natural order).")
+    pacing: Literal["realtime", "speed", "max"] = Field(
+        "max",
+        description="realtime: one frame per interval; speed: interval/speed_factor; "
+        "max: as fast as consumers take them (backpressure, nothing dropped).",
+    )
+    speed_factor: float = Field(1.0, gt=0, description="Replay speed multiplier for pacing='speed'.")
+
+
+class FolderWatchSourceConfig(_Strict):
+    """Live mode: pick up TIFFs as the microscope writes them into a folder."""
+
+    kind: Literal["folder_watch"] = Field(description="Source kind.")
+    path: Path = Field(description="Folder the microscope writes into.")
+    pattern: str = Field("*.tif*", description="Glob of files to pick up.")
+    stop_file: str = Field("STOP", description="Name of a file whose appearance ends the run.")
+    timeout_s: float = Field(60.0, gt=0, description="End the run when no new file arrives for this long.")
+    settle_s: float = Field(0.5, ge=0, description="A file counts as complete once its size is stable this long.")
+    poll_s: float = Field(0.1, gt=0, description="Polling period of the folder.")
+
+
+class SyntheticSourceConfig(_Strict):
+    """Simulated camera: a fluorescence-like texture moved by a known displacement sequence."""
+
+    kind: Literal["synthetic"] = Field(description="Source kind.")
+    motion: Literal["still", "free", "pinned-detach"] = Field(
+        "pinned-detach", description="Known displacement sequence (see acquisition.synthetic)."
+    )
+    n_frames: int = Field(60, ge=2, le=100_000, description="Number of frames to produce.")
+    height_px: int = Field(256, ge=16, description="Frame height in px.")
+    width_px: int = Field(256, ge=16, description="Frame width in px.")
+    seed: int = Field(0, description="Seed of the texture and noise (no global RNG).")
+    strain_rate_per_frame: float = Field(
+        0.004, ge=0, le=0.1, description="Peak areal contraction rate per frame (dimensionless)."
+    )
+    detach_frame: int = Field(30, ge=1, description="Frame at which the gel lets go (pinned-detach).")
+    noise_rel: float = Field(0.02, ge=0, le=1, description="Camera noise relative to the signal range.")
+    pacing: Literal["realtime", "max"] = Field("max", description="Pace at the interval or as fast as consumed.")
+
+
+class LatticeSourceConfig(_Strict):
+    """The lattice active-gel simulation rendered to frames (sim/)."""
+
+    kind: Literal["lattice"] = Field(description="Source kind.")
+    scene: Literal["free", "pinned", "pinned-detach"] = Field("pinned-detach", description="Named sim scene.")
+    size: int = Field(10, ge=4, le=200, description="Lattice side length in nodes.")
+    duration_s: float = Field(600.0, gt=0, description="Simulated duration (s of experiment).")
+    frames_every_s: float = Field(10.0, gt=0, description="Simulated time between rendered frames.")
+    render_px: int = Field(256, ge=32, le=4096, description="Rendered frame side in px.")
+    seed: int = Field(0, description="Seed of lattice, motors and camera noise.")
+    integrator: str = Field("backward_euler", description="Integrator name (sim registry).")
+
+
+SourceConfig = Annotated[
+    TiffSourceConfig | FolderWatchSourceConfig | SyntheticSourceConfig | LatticeSourceConfig,
+    Field(discriminator="kind"),
+]
+
+
+class BoundaryConfig(_Strict):
+    """How the gel is held: between two walls (pinned) or not at all (free)."""
+
+    kind: Literal["pinned", "free"] = Field("free", description="Boundary condition.")
+    left_wall_px: float | None = Field(None, description="Column of the left wall (pinned), px.")
+    right_wall_px: float | None = Field(None, description="Column of the right wall (pinned), px.")
+
+    @model_validator(mode="after")
+    def _walls(self) -> BoundaryConfig:
+        if self.kind == "pinned":
+            if self.left_wall_px is None or self.right_wall_px is None:
+                raise ValueError("boundary.kind='pinned' needs left_wall_px and right_wall_px")
+            if not self.left_wall_px < self.right_wall_px:
+                raise ValueError(
+                    f"boundary.left_wall_px={self.left_wall_px} must be < right_wall_px={self.right_wall_px}"
+                )
+        return self
+
+
+class RoiConfig(_Strict):
+    """Rectangular region of interest, px, half-open [x0, x1) x [y0, y1)."""
+
+    x0_px: int = Field(0, ge=0, description="First column.")
+    y0_px: int = Field(0, ge=0, description="First row.")
+    x1_px: int | None = Field(None, description="One past the last column (None: image width).")
+    y1_px: int | None = Field(None, description="One past the last row (None: image height).")
+
+
+class PivConfig(_Strict):
+    """PIV engine and preset; overrides are passed to `gelstream.analysis.piv`."""
+
+    preset: Literal["fast", "balanced", "accurate"] = Field("balanced", description="Speed/accuracy preset.")
+    engine: Literal["piv", "dis", "farneback"] | None = Field(
+        None, description="Engine override (None: the preset's engine)."
+    )
+    window_px: int | None = Field(None, ge=8, description="Final interrogation window override, px.")
+    use_predictor: bool = Field(True, description="Seed each pair with the previous pair's field.")
+
+
+class StressModelConfig(_Strict):
+    """Parameters of sigma = G eps + eta d(eps)/dt + zeta exp(-beta t) eps (paper defaults)."""
+
+    G: float = Field(1.0, description="Elastic modulus (model units).")
+    eta: float = Field(250.0, description="Viscosity (model units x s).")
+    zeta: float = Field(10.0, description="Active modulus amplitude (model units).")
+    beta_per_s: float = Field(0.01, description="Decay rate of activity, 1/s.")
+
+
+class MetricsConfig(_Strict):
+    """Which metrics run and their numerical parameters."""
+
+    strain_fit_k: int = Field(3, ge=2, le=15, description="Neighbourhood (k x k) of the gradient plane fit.")
+    j_min: float = Field(0.05, gt=0, lt=1, description="det F at or below this is invalid (counted).")
+    order: bool = Field(True, description="Compute q_abs and cos2theta.")
+    anisotropy_floor: float = Field(
+        1e-4, ge=0, description="Windows with strain anisotropy below this have no direction."
+    )
+    intermittency: bool = Field(True, description="Compute the correlation-matrix kurtosis.")
+    intermittency_history_frames: int = Field(500, ge=2, description="Bounded history of strain fields.")
+    boundary_strain: bool = Field(True, description="Segment the gel and compute boundary_hencky_cum.")
+    stress_model: StressModelConfig = Field(default_factory=StressModelConfig, description="Stress model.")
+    stall_k_sd: float = Field(3.0, gt=0, description="Stall detection threshold in baseline SDs.")
+    stall_m_frames: int = Field(3, ge=1, description="Consecutive frames above threshold to end the stall.")
+    baseline_frames: int = Field(5, ge=2, description="Baseline frames when none precede uncaging.")
+    events: list[Literal["stall_end", "detachment", "hourglass", "local_rupture", "global_rupture"]] | None = (
+        Field(None, description="Event detectors to run (None: those the boundary allows).")
+    )
+
+
+class OutputsConfig(_Strict):
+    """What the run writes."""
+
+    hdf5: bool = Field(True, description="Write run.h5.")
+    rerun: bool = Field(True, description="Write run.rrd.")
+    rerun_image_downsample: int = Field(4, ge=1, le=64, description="Integer downsampling of logged frames.")
+    rerun_serve: bool = Field(False, description="Also serve a live viewer (gRPC, 127.0.0.1 only).")
+    rerun_serve_port: int = Field(9876, ge=1024, le=65535, description="Port of the live viewer server.")
+    keep_frames: bool = Field(True, description="Store raw frames in run.h5 (/frames/image) so a run can be re-analysed.")
+
+
+class StreamConfig(_Strict):
+    """Sockets and processes of the pipeline."""
+
+    transport: Literal["ipc", "tcp"] = Field("ipc", description="ipc (default) or tcp on 127.0.0.1.")
+    host: str = Field("127.0.0.1", description="Bind host for tcp; other than loopback must be explicit.")
+    n_workers: int = Field(1, ge=1, le=64, description="PIV worker processes.")
+    hwm_messages: int = Field(4, ge=1, le=1000, description="High-water mark in messages (a frame may be MiBs).")
+    heartbeat_s: float = Field(1.0, gt=0, description="Heartbeat period.")
+    peer_timeout_s: float = Field(10.0, gt=0, description="A peer silent this long is considered dead.")
+
+
+class Scene(_Strict):
+    """One experiment and how to analyse it."""
+
+    schema_version: Literal[1] = Field(SCENE_SCHEMA_VERSION, description="Scene schema version.")
+    name: str = Field("scene", description="Human-readable scene name.")
+    description: str = Field("", description="Free text.")
+    source: SourceConfig = Field(description="Where frames come from.")
+    pixel_size_um: float = Field(1.0, gt=0, description="Pixel size in micrometres.")
+    interval_s: float | None = Field(
+        None, gt=0, description="Frame interval, s (None: from the file's metadata, else an error)."
+    )
+    uncaging_time_s: float = Field(0.0, description="Acquisition time of the UV flash, s from the first frame.")
+    boundary: BoundaryConfig = Field(default_factory=BoundaryConfig, description="Boundary condition.")
+    roi: RoiConfig | None = Field(None, description="Region analysed (None: the whole frame).")
+    piv: PivConfig = Field(default_factory=PivConfig, description="PIV settings.")
+    metrics: MetricsConfig = Field(default_factory=MetricsConfig, description="Metrics settings.")
+    outputs: OutputsConfig = Field(default_factory=OutputsConfig, description="Outputs.")
+    stream: StreamConfig = Field(default_factory=StreamConfig, description="Sockets and processes.")
+
+    def enabled_events(self) -> list[str]:
+        """Event detectors this scene runs: a free scene runs no wall detector."""
+        if self.metrics.events is not None:
+            return list(self.metrics.events)
+        events = ["stall_end", "local_rupture", "global_rupture"]
+        if self.boundary.kind == "pinned":
+            events += ["detachment", "hourglass"]
+        return events
+
+
+def _format_validation_error(err: ValidationError, origin: str) -> str:
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"])
+    if first["type"] == "extra_forbidden":
+        return f"{origin}: unknown key '{loc}': remove it or check its spelling (see gelstream/scenes/*.toml)"
+    return f"{origin}: {loc}: {first['msg']} (got {first.get('input')!r})"
+
+
+def scene_from_dict(data: dict[str, Any], *, origin: str = "scene") -> Scene:
+    """Validate a scene from a mapping.
+
+    Parameters
+    ----------
+    data : dict
+        The parsed TOML or JSON.
+    origin : str
+        Where it came from, for the error message.
+
+    Returns
+    -------
+    Scene
+
+    Raises
+    ------
+    ConfigError
+        Naming the first bad key, its value and the fix.
+    """
+    try:
+        return Scene.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_validation_error(err, origin)) from None
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Load and validate a scene TOML file.
+
+    Relative source paths are resolved against the TOML file's folder.
+
+    Raises
+    ------
+    ConfigError
+        If the file is missing, not TOML, or not a valid scene.
+    """
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"scene file {path} does not exist: give the path of a .toml scene") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"scene file {path} is not valid TOML: {err}") from None
+    src = data.get("source")
+    if isinstance(src, dict) and "path" in src and not Path(src["path"]).is_absolute():
+        src["path"] = str((path.parent / src["path"]).resolve())
+    return scene_from_dict(data, origin=str(path))
+
+
+def builtin_scene_path(name: str) -> Path:
+    """Path of a scene shipped in ``gelstream/scenes`` (e.g. ``'demo'``)."""
+    from importlib.resources import files
+
+    p = Path(str(files("gelstream") / "scenes" / f"{name}.toml"))
+    if not p.exists():
+        available = sorted(q.stem for q in p.parent.glob("*.toml"))
+        raise ConfigError(f"scene name={name!r} is not built in: choose one of {available}")
+    return p
