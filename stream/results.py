@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from gelstream.analysis.events import Event
 from gelstream.analysis.vectorfield import VectorField
 
 
@@ -40,12 +41,4 @@ class PairResult:
     truth: dict[str, Any] = field(default_factory=dict)
 
 
-@dataclass(frozen=True)
-class Event:
-    """A detected event (stall_end, detachment, hourglass, local_rupture, global_rupture)."""
-
-    kind: str
-    frame: int
-    time_s: float
-    confidence: float
-    detail: str = ""
+__all__ = ["Event", "PairResult"]
