@@ -162,7 +162,9 @@ class OutputsConfig(_Strict):
     rerun_image_downsample: int = Field(4, ge=1, le=64, description="Integer downsampling of logged frames.")
     rerun_serve: bool = Field(False, description="Also serve a live viewer (gRPC, 127.0.0.1 only).")
     rerun_serve_port: int = Field(9876, ge=1024, le=65535, description="Port of the live viewer server.")
-    keep_frames: bool = Field(True, description="Store raw frames in run.h5 (/frames/image) so a run can be re-analysed.")
+    keep_frames: bool = Field(
+        True, description="Store raw frames in run.h5 (/frames/image) so a run can be re-analysed."
+    )
 
 
 class StreamConfig(_Strict):
