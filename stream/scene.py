@@ -33,6 +33,13 @@ class TiffSourceConfig(_Strict):
         "max: as fast as consumers take them (backpressure, nothing dropped).",
     )
     speed_factor: float = Field(1.0, gt=0, description="Replay speed multiplier for pacing='speed'.")
+    time_axis: str | None = Field(
+        None,
+        description="Axis letter holding the time points of a hyperstack (None: T, or the page axis of a "
+        "plain multi-page TIFF).",
+    )
+    channel: int | None = Field(None, ge=0, description="Channel (C index) to replay from a multi-channel file.")
+    z_index: int | None = Field(None, ge=0, description="Z slice to replay from a file with several slices.")
 
 
 class FolderWatchSourceConfig(_Strict):

@@ -1,0 +1,103 @@
+"""Checks every source applies to its frames: dtype, shape, NaN/inf, blank.
+
+Frames with NaN/inf pixels or no contrast (blank, constant, saturated) are
+*yielded*, not refused: a stream must survive them. The source counts them in
+its ``counts`` mapping (``nonfinite_frames``, ``blank_frames``) and logs one
+line per frame; the analysis downstream decides what such a pair is worth.
+A dtype or shape that cannot be analysed at all is an `InputError`.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+
+import numpy as np
+
+from gelstream.errors import InputError
+
+log = logging.getLogger(__name__)
+
+SUPPORTED_DTYPES = tuple(
+    np.dtype(t) for t in ("uint8", "uint16", "uint32", "int8", "int16", "int32", "float32", "float64")
+)
+
+
+def natural_key(name: str) -> list[object]:
+    """Sort key that orders ``frame2`` before ``frame10`` (case-insensitive)."""
+    return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", name)]
+
+
+def check_dtype(dtype: np.dtype, *, origin: str) -> np.dtype:
+    """Return ``dtype`` if frames of it can be analysed, else raise `InputError`.
+
+    Parameters
+    ----------
+    dtype : numpy.dtype
+        Pixel dtype.
+    origin : str
+        File (or source) named in the error.
+    """
+    dtype = np.dtype(dtype)
+    if dtype not in SUPPORTED_DTYPES:
+        raise InputError(
+            f"{origin}: pixel dtype {dtype} is not supported: convert to one of "
+            f"{', '.join(str(d) for d in SUPPORTED_DTYPES)} (mono, real-valued)"
+        )
+    return dtype
+
+
+def check_mono_shape(shape: tuple[int, ...], *, origin: str, axes: str = "") -> tuple[int, int]:
+    """Return ``(rows, cols)`` of a single-channel frame shape, else raise `InputError`."""
+    if len(shape) == 3 and shape[-1] in (3, 4) and (not axes or axes.endswith("S")):
+        kind = "RGB" if shape[-1] == 3 else "RGBA"
+        raise InputError(
+            f"{origin}: frames are {kind} (shape {shape}) but a mono image is expected: "
+            "save a single channel (e.g. the fluorescence channel) as grayscale"
+        )
+    if len(shape) != 2:
+        raise InputError(f"{origin}: a frame has shape {shape}, expected 2-D (rows, cols)")
+    if min(shape) < 1:
+        raise InputError(f"{origin}: a frame has empty shape {shape}")
+    return (int(shape[0]), int(shape[1]))
+
+
+def frame_flags(image: np.ndarray) -> tuple[str, ...]:
+    """Problems of one frame that do not stop the stream.
+
+    Returns
+    -------
+    tuple of str
+        ``'nonfinite'`` if any pixel is NaN or inf, ``'blank'`` if the finite
+        pixels have no contrast (all equal, or none finite); empty if fine.
+    """
+    flags: list[str] = []
+    if image.dtype.kind == "f":
+        finite = np.isfinite(image)
+        if not finite.all():
+            flags.append("nonfinite")
+            vals = image[finite]
+            if vals.size == 0 or vals.min() == vals.max():
+                flags.append("blank")
+            return tuple(flags)
+    if image.size == 0 or image.min() == image.max():
+        flags.append("blank")
+    return tuple(flags)
+
+
+class FrameCounter:
+    """Counts flagged frames of one source and logs one line per flagged frame."""
+
+    def __init__(self, origin: str) -> None:
+        self.origin = origin
+        self.counts: dict[str, int] = {"frames": 0, "nonfinite_frames": 0, "blank_frames": 0}
+
+    def see(self, index: int, image: np.ndarray, *, where: str = "") -> tuple[str, ...]:
+        """Count ``image`` (frame ``index``) and return its flags."""
+        self.counts["frames"] += 1
+        flags = frame_flags(image)
+        for flag in flags:
+            self.counts[f"{flag}_frames"] += 1
+        if flags:
+            log.warning("%s: frame %d%s is %s (yielded, counted)", self.origin, index, where, " and ".join(flags))
+        return flags

@@ -1,0 +1,213 @@
+"""Live mode: pick up TIFFs as the microscope writes them into a folder.
+
+A file is taken once it is complete: its size and mtime have not changed for
+``settle_s`` *and* tifffile can open it and decode its frames. Files are
+taken in natural order (``frame2`` before ``frame10``) among those complete
+at each poll, each exactly once. A file that cannot be used (unreadable
+after settling, wrong shape or dtype) is skipped, logged and counted in
+``counts['bad_files']``: a live stream survives it. The run ends when the
+stop file appears (after every complete file has been taken) or when no new
+file has arrived for ``timeout_s``.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import logging
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from gelstream.acquisition.checks import FrameCounter, natural_key
+from gelstream.acquisition.tiff_layout import TiffFrameReader, TiffLayout, inspect_tiff_file
+from gelstream.stream.frame import Frame
+
+from gelstream.errors import InputError
+
+log = logging.getLogger(__name__)
+
+
+class FolderWatchSource:
+    """Frames from TIFF files appearing in a folder.
+
+    Parameters
+    ----------
+    folder : str or Path
+        The folder the microscope writes into (must exist).
+    interval_s : float, optional
+        Frame interval; None takes it from the first file's metadata, else 1 s
+        is an error (a live run needs its interval).
+    uncaging_time_s : float
+        ``Frame.time_s = index * interval_s - uncaging_time_s``.
+    pattern : str
+        Glob of the file names to take.
+    stop_file : str
+        Name of the file whose appearance ends the run.
+    timeout_s : float
+        End the run when no new file arrived for this long.
+    settle_s : float
+        A file is complete once unchanged this long (and readable).
+    poll_s : float
+        Polling period.
+
+    Notes
+    -----
+    ``shape`` and ``dtype`` are those of the first complete file, so reading
+    them waits for it (up to ``timeout_s``).
+    """
+
+    def __init__(
+        self,
+        folder: str | Path,
+        *,
+        interval_s: float | None = None,
+        uncaging_time_s: float = 0.0,
+        pattern: str = "*.tif*",
+        stop_file: str = "STOP",
+        timeout_s: float = 60.0,
+        settle_s: float = 0.5,
+        poll_s: float = 0.1,
+    ) -> None:
+        self.folder = Path(folder)
+        if not self.folder.is_dir():
+            raise InputError(f"{self.folder}: watch folder does not exist: create it or fix source.path")
+        self.pattern, self.stop_file = pattern, stop_file
+        self.timeout_s, self.settle_s, self.poll_s = float(timeout_s), float(settle_s), float(poll_s)
+        self.uncaging_time_s = float(uncaging_time_s)
+        self._interval = interval_s
+        self.n_frames: int | None = None
+        self.truth_meta: dict[str, Any] = {}
+        self._counter = FrameCounter(str(self.folder))
+        self._bad_files = 0
+        self._taken: set[str] = set()
+        self._seen: dict[str, tuple[int, int, float]] = {}  # name -> (size, mtime_ns, stable since)
+        self._ready: list[TiffLayout] = []
+        self._first: TiffLayout | None = None
+        self._last_new = time.monotonic()
+        self._stopped = False
+
+    # -- first file: shape, dtype, interval -------------------------------------------------
+    def _wait_first(self) -> TiffLayout:
+        while self._first is None:
+            if self._poll() or self._first is not None:
+                break
+            if time.monotonic() - self._last_new > self.timeout_s:
+                break
+            time.sleep(self.poll_s)
+        if self._first is None:
+            raise InputError(f"{self.folder}: no complete TIFF arrived within timeout_s={self.timeout_s:g}")
+        return self._first
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Frame shape of the first complete file (waits for it)."""
+        return self._wait_first().shape
+
+    @property
+    def dtype(self) -> np.dtype:
+        """Pixel dtype of the first complete file (waits for it)."""
+        return self._wait_first().dtype
+
+    @property
+    def interval_s(self) -> float:
+        """The scene's interval, else the first file's metadata interval."""
+        if self._interval is not None:
+            return float(self._interval)
+        first = self._wait_first()
+        if first.interval_s is None:
+            raise InputError(f"{first.path}: the file gives no frame interval: set interval_s in the scene")
+        return float(first.interval_s)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Frames yielded and flagged, files skipped as unusable."""
+        return {**self._counter.counts, "bad_files": self._bad_files}
+
+    # -- polling ----------------------------------------------------------------------------
+    def _complete(self, path: Path) -> TiffLayout | None:
+        try:
+            lay = inspect_tiff_file(path)
+            with TiffFrameReader(lay) as reader:
+                reader.read(lay.n_frames - 1)  # decodes: a half-written page fails here
+        except InputError as err:
+            return _Unusable(str(err))  # type: ignore[return-value]
+        return lay
+
+    def _poll(self) -> bool:
+        """Move files that became complete to the ready queue; True when the stop file is there."""
+        now = time.monotonic()
+        stop = (self.folder / self.stop_file).exists()
+        try:
+            entries = sorted(self.folder.iterdir(), key=lambda p: natural_key(p.name))
+        except OSError as err:
+            raise InputError(f"{self.folder}: cannot list the watch folder ({err})") from None
+        for p in entries:
+            name = p.name
+            if name in self._taken or name == self.stop_file or not fnmatch.fnmatch(name, self.pattern):
+                continue
+            try:
+                st = p.stat()
+            except OSError:
+                continue
+            sig = (st.st_size, st.st_mtime_ns)
+            prev = self._seen.get(name)
+            if prev is None or prev[:2] != sig:
+                self._seen[name] = (*sig, now)
+                self._last_new = now
+                continue
+            if now - prev[2] < self.settle_s or st.st_size == 0:
+                continue
+            lay = self._complete(p)
+            if isinstance(lay, _Unusable):
+                # the writer is done, or the file has not changed for long: it will stay unreadable
+                if stop or now - prev[2] > 4 * self.settle_s + 1.0:
+                    self._skip(name, lay.reason)
+                continue
+            if self._first is not None and (lay.shape != self._first.shape or lay.dtype != self._first.dtype):
+                self._skip(name, f"{p}: frames {lay.shape} {lay.dtype} differ from the first file's "
+                           f"{self._first.shape} {self._first.dtype}")  # fmt: skip
+                continue
+            self._taken.add(name)
+            self._seen.pop(name, None)
+            self._first = self._first or lay
+            self._ready.append(lay)
+        return stop
+
+    def _skip(self, name: str, reason: str) -> None:
+        self._taken.add(name)
+        self._bad_files += 1
+        log.warning("skipped (counted in bad_files): %s", reason)
+
+    def __iter__(self) -> Iterator[Frame]:
+        index = 0
+        interval = self.interval_s  # waits for the first file
+        while True:
+            stop = self._poll()
+            while self._ready:
+                lay = self._ready.pop(0)
+                with TiffFrameReader(lay) as reader:
+                    for k in range(lay.n_frames):
+                        image = np.array(reader.read(k))  # own copy: the file may be moved away
+                        self._counter.see(index, image, where=f" ({lay.path.name})")
+                        yield Frame(index=index, time_s=index * interval - self.uncaging_time_s,
+                                    image=image, wall_time=time.time())  # fmt: skip
+                        index += 1
+            if stop:
+                # a file that is still settling when STOP appears is waited for, bounded by settle_s
+                if not any(n not in self._taken for n in self._seen):
+                    log.info("%s: stop file %s seen, %d frames", self.folder, self.stop_file, index)
+                    return
+            if time.monotonic() - self._last_new > self.timeout_s:
+                log.info("%s: no new file for %.3g s, %d frames", self.folder, self.timeout_s, index)
+                return
+            time.sleep(self.poll_s)
+
+    def close(self) -> None:
+        """Nothing held between frames (idempotent)."""
+
+
+class _Unusable:
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
