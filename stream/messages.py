@@ -1,0 +1,340 @@
+"""The wire contract: pydantic headers and multipart encode/decode.
+
+Every message is multipart ``[topic, header-json, buffer...]``. The header is
+one of the models below (``extra="forbid"``, every field described, a
+``schema_version``); it lists the raw buffers that follow (name, dtype,
+shape), which travel as numpy memory sent with ``copy=False``. Nothing is
+pickled. A run is a document stream in the manner of Bluesky's event-model:
+``run_start`` -> ``descriptor`` -> ``frame``/``pair``/``result`` (with ``seq``)
+-> ``run_stop``; ``heartbeat`` and ``ready`` are control messages.
+
+`decode` raises `ProtocolError` for anything that breaks the contract:
+too few parts, a topic that is not a known document kind, malformed JSON,
+an unknown ``schema_version``, a header the model rejects, a buffer count or
+a buffer size that disagrees with the declared dtype and shape.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
+
+from gelstream.errors import ProtocolError
+
+SCHEMA_VERSION = 1
+"""Version of the wire contract; bumped whenever a header or a name changes."""
+
+ALLOWED_DTYPES = (
+    "uint8", "uint16", "uint32", "uint64", "int8", "int16", "int32", "int64",
+    "float32", "float64", "bool",
+)  # fmt: skip
+"""Buffer dtypes accepted on the wire (little-endian numeric only; no objects)."""
+
+MAX_HEADER_BYTES = 1 << 22
+
+
+class _Header(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    schema_version: Literal[1] = Field(SCHEMA_VERSION, description="Wire contract version.")
+    run_id: str = Field(description="Identifier of the run this message belongs to.")
+
+
+class BufferSpec(BaseModel):
+    """One raw buffer following the header."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: str = Field(description="What the buffer holds (e.g. 'image', 'prev_image', 'u', 'truth.u_px').")
+    dtype: Literal[ALLOWED_DTYPES] = Field(description="numpy dtype name (little-endian).")  # type: ignore[valid-type]
+    shape: list[Annotated[int, Field(ge=0)]] = Field(description="Array shape (C order).")
+    units: str = Field("", description="Units of the values ('' if dimensionless or counts).")
+
+
+class DataKey(BaseModel):
+    """One key a descriptor declares (event-model style)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    dtype: str = Field(description="numpy dtype name, or 'number' / 'string' for scalars.")
+    shape: list[int | None] = Field(description="Shape; None for an axis known only at run time; [] for scalars.")
+    units: str = Field("", description="Units ('' if dimensionless or counts).")
+    description: str = Field("", description="What the key holds.")
+
+
+class RunStart(_Header):
+    """First document of a run: the full scene and where the software came from."""
+
+    kind: Literal["run_start"] = Field("run_start", description="Document kind.")
+    scene: dict[str, Any] = Field(description="The full scene config (Scene.model_dump(mode='json')).")
+    versions: dict[str, str] = Field(description="Package versions (gelstream, numpy, pyzmq, libzmq, ...).")
+    wall_time: float = Field(description="Unix time the run started, s.")
+    shape: list[int] = Field(description="Frame shape (rows, cols), px.")
+    dtype: str = Field(description="Frame dtype (numpy name).")
+    interval_s: float = Field(description="Frame interval, s.")
+    n_frames: int | None = Field(description="Number of frames the source will produce (None: live).")
+    has_truth: bool = Field(description="Frames carry ground truth (simulated source).")
+    truth_meta: dict[str, Any] = Field(default_factory=dict, description="Run-level ground truth (JSON scalars).")
+
+
+class Descriptor(_Header):
+    """Declares every key of a stream of documents: dtype, shape, units."""
+
+    kind: Literal["descriptor"] = Field("descriptor", description="Document kind.")
+    stream: str = Field(description="Name of the stream described ('frames', 'results').")
+    keys: dict[str, DataKey] = Field(description="Every key with its dtype, shape and units.")
+
+
+class FrameHeader(_Header):
+    """One raw frame (the first frame of a run, or a frame no worker could analyse)."""
+
+    kind: Literal["frame"] = Field("frame", description="Document kind.")
+    seq: int = Field(ge=0, description="Sequence number in the run (0-based, no gaps unless reported).")
+    index: int = Field(description="The source's frame index.")
+    time_s: float = Field(description="Acquisition time since uncaging, s.")
+    wall_time: float = Field(description="Unix time the source produced the frame, s.")
+    truth: dict[str, Any] = Field(default_factory=dict, description="Scalar ground truth (arrays travel as buffers).")
+    reason: str = Field("", description="Why the frame travels alone ('first', 'worker_lost', ...).")
+    buffers: list[BufferSpec] = Field(description="The buffers that follow: 'image', then 'truth.<key>' arrays.")
+
+
+class PairHeader(FrameHeader):
+    """A unit of work: frames (index_prev, index), sent from the source to one worker."""
+
+    kind: Literal["pair"] = Field("pair", description="Document kind.")  # type: ignore[assignment]
+    prev_index: int = Field(description="The source's index of the earlier frame.")
+    prev_time_s: float = Field(description="Acquisition time of the earlier frame, s.")
+
+
+class ResultHeader(_Header):
+    """The displacement field of one pair, with the later frame's image (worker -> aggregator)."""
+
+    kind: Literal["result"] = Field("result", description="Document kind.")
+    seq: int = Field(ge=0, description="Sequence number of the later frame.")
+    index: int = Field(description="Source index of the later frame.")
+    time_s: float = Field(description="Acquisition time of the later frame since uncaging, s.")
+    wall_time: float = Field(description="Unix time the source produced the later frame, s.")
+    worker: str = Field(description="Identity of the worker that computed it.")
+    settings: dict[str, Any] = Field(default_factory=dict, description="PIV settings used (VectorField.settings).")
+    timings_s: dict[str, float] = Field(default_factory=dict, description="Per-stage wall times, s.")
+    nonfinite_px: int = Field(0, ge=0, description="Non-finite pixels in the two frames (zeroed for PIV).")
+    blank: bool = Field(False, description="One of the two frames is constant (no texture to correlate).")
+    truth: dict[str, Any] = Field(default_factory=dict, description="Scalar ground truth of the later frame.")
+    buffers: list[BufferSpec] = Field(
+        description="'image', 'x', 'y', 'u', 'v', 'valid', 'quality', then 'truth.<key>' arrays."
+    )
+
+
+class RunStop(_Header):
+    """Last document of a run: why it ended and what was counted."""
+
+    kind: Literal["run_stop"] = Field("run_stop", description="Document kind.")
+    reason: str = Field(
+        description="'completed', 'interrupted', 'worker_lost', 'source_lost', 'source_error: ...' or similar."
+    )
+    wall_time: float = Field(description="Unix time the run stopped, s.")
+    counts: dict[str, int] = Field(
+        default_factory=dict,
+        description="Counters: frames_sent, pairs_dispatched, results, resent_pairs, and bad_* per reason.",
+    )
+    gaps: list[list[int]] = Field(
+        default_factory=list, description="Missing sequence ranges [first, last] (inclusive); empty if none."
+    )
+    expected_seqs: int | None = Field(None, ge=0, description="Messages the aggregator should have: seq 0..n-1.")
+
+
+class Heartbeat(_Header):
+    """Sent every ``heartbeat_s`` so peers notice a dead one."""
+
+    kind: Literal["heartbeat"] = Field("heartbeat", description="Document kind.")
+    sender: str = Field(description="'source', 'aggregator' or the worker's identity.")
+    wall_time: float = Field(description="Unix time of sending, s.")
+
+
+class Ready(_Header):
+    """Worker -> source: credit for more pairs, and the acknowledgement of a finished one."""
+
+    kind: Literal["ready"] = Field("ready", description="Document kind.")
+    worker: str = Field(description="The worker's identity.")
+    credit: int = Field(ge=0, description="How many more pairs the worker can take.")
+    done_seq: int | None = Field(None, description="Sequence number of the pair it just finished (ack).")
+
+
+Header = Annotated[
+    RunStart | Descriptor | FrameHeader | PairHeader | ResultHeader | RunStop | Heartbeat | Ready,
+    Field(discriminator="kind"),
+]
+HEADER_MODELS: tuple[type[_Header], ...] = (
+    RunStart, Descriptor, FrameHeader, PairHeader, ResultHeader, RunStop, Heartbeat, Ready,
+)  # fmt: skip
+KINDS = tuple(m.model_fields["kind"].default for m in HEADER_MODELS)
+_ADAPTER: TypeAdapter[Any] = TypeAdapter(Header)
+
+
+@dataclass
+class Message:
+    """A decoded message: its header and its buffers by name (views into the received frames)."""
+
+    header: Any
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def kind(self) -> str:
+        """The document kind (also the topic)."""
+        return self.header.kind
+
+
+def buffer_specs(arrays: Sequence[tuple[str, np.ndarray]], *, units: dict[str, str] | None = None) -> list[BufferSpec]:
+    """Describe named arrays as `BufferSpec` entries for a header."""
+    units = units or {}
+    out = []
+    for name, arr in arrays:
+        dt = np.dtype(arr.dtype)
+        if dt.name not in ALLOWED_DTYPES:
+            raise ProtocolError(f"buffer '{name}' has dtype {dt} the wire does not carry: use one of {ALLOWED_DTYPES}")
+        out.append(BufferSpec(name=name, dtype=dt.name, shape=list(arr.shape), units=units.get(name, "")))
+    return out
+
+
+def _wire_array(arr: np.ndarray) -> np.ndarray:
+    arr = np.asarray(arr)
+    if arr.dtype.byteorder == ">" or not arr.flags.c_contiguous:
+        arr = np.ascontiguousarray(arr, dtype=arr.dtype.newbyteorder("<"))
+    return arr
+
+
+def encode(header: _Header, arrays: Sequence[np.ndarray] = ()) -> list[Any]:
+    """Encode a header and its buffers as the parts of one multipart message.
+
+    Parameters
+    ----------
+    header : pydantic model
+        One of the header models; if it has ``buffers``, they must describe ``arrays`` in order.
+    arrays : sequence of numpy.ndarray
+        The raw buffers; sent without copying when they are C-contiguous little-endian.
+
+    Returns
+    -------
+    list
+        ``[topic, header_json, buffer, ...]`` for ``socket.send_multipart(parts, copy=False)``.
+    """
+    specs = getattr(header, "buffers", [])
+    if len(specs) != len(arrays):
+        raise ProtocolError(f"{header.kind}: header lists {len(specs)} buffers but {len(arrays)} were given")
+    parts: list[Any] = [header.kind.encode(), header.model_dump_json().encode()]
+    for spec, arr in zip(specs, arrays, strict=True):
+        arr = _wire_array(arr)
+        if list(arr.shape) != spec.shape or arr.dtype.name != spec.dtype:
+            raise ProtocolError(f"buffer '{spec.name}': array {arr.dtype}{arr.shape} disagrees with its spec")
+        parts.append(arr.reshape(-1).view(np.uint8) if arr.size else b"")
+    return parts
+
+
+def _as_buffer(part: Any) -> memoryview:
+    if hasattr(part, "buffer"):  # zmq.Frame
+        return part.buffer
+    return memoryview(part)
+
+
+def decode(parts: Sequence[Any]) -> Message:
+    """Decode and check one multipart message.
+
+    Parameters
+    ----------
+    parts : sequence of bytes or zmq.Frame
+        As received with ``recv_multipart(copy=False)`` (or ``copy=True``).
+
+    Returns
+    -------
+    Message
+        The validated header and read-only array views on the buffers.
+
+    Raises
+    ------
+    ProtocolError
+        Naming what is wrong: parts, topic, JSON, schema_version, fields, buffers.
+    """
+    if len(parts) < 2:
+        raise ProtocolError(f"message has {len(parts)} part(s), expected [topic, header, buffers...]")
+    topic = bytes(_as_buffer(parts[0]))
+    try:
+        kind = topic.decode("ascii")
+    except UnicodeDecodeError:
+        raise ProtocolError(f"topic {topic[:32]!r} is not ASCII") from None
+    if kind not in KINDS:
+        raise ProtocolError(f"unknown topic {topic[:32]!r}: expected one of {KINDS}")
+    raw = _as_buffer(parts[1])
+    if raw.nbytes > MAX_HEADER_BYTES:
+        raise ProtocolError(f"{kind} header is {raw.nbytes} bytes, more than {MAX_HEADER_BYTES}")
+    try:
+        doc = json.loads(bytes(raw))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ProtocolError(f"{kind} header is not valid JSON: {err}") from None
+    if not isinstance(doc, dict):
+        raise ProtocolError(f"{kind} header is a JSON {type(doc).__name__}, expected an object")
+    version = doc.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise ProtocolError(f"{kind} header has unknown schema_version={version!r}: this build speaks {SCHEMA_VERSION}")
+    if doc.get("kind") != kind:
+        raise ProtocolError(f"topic {kind!r} disagrees with header kind={doc.get('kind')!r}")
+    try:
+        header = _ADAPTER.validate_python(doc)
+    except ValidationError as err:
+        first = err.errors()[0]
+        loc = ".".join(str(p) for p in first["loc"][1:]) or "header"
+        raise ProtocolError(f"{kind} header field '{loc}': {first['msg']}") from None
+    specs = getattr(header, "buffers", [])
+    if len(specs) != len(parts) - 2:
+        raise ProtocolError(f"{kind} header lists {len(specs)} buffers but {len(parts) - 2} followed")
+    arrays: dict[str, np.ndarray] = {}
+    for spec, part in zip(specs, parts[2:], strict=True):
+        buf = _as_buffer(part)
+        dt = np.dtype(spec.dtype).newbyteorder("<")
+        expected = int(np.prod(spec.shape, dtype=np.int64)) * dt.itemsize
+        if buf.nbytes != expected:
+            raise ProtocolError(
+                f"{kind} buffer '{spec.name}' has {buf.nbytes} bytes but dtype {spec.dtype} shape {spec.shape} "
+                f"needs {expected}"
+            )
+        arr = np.frombuffer(buf, dtype=dt).reshape(spec.shape) if expected else np.zeros(spec.shape, dt)
+        arrays[spec.name] = arr
+    return Message(header=header, arrays=arrays)
+
+
+def json_scalars(d: dict[str, Any]) -> tuple[dict[str, Any], list[tuple[str, np.ndarray]]]:
+    """Split a truth dict into JSON scalars and arrays (which travel as buffers).
+
+    Numpy scalars become Python numbers; arrays (and lists of numbers) become
+    ``('truth.<key>', array)`` pairs.
+    """
+    scalars: dict[str, Any] = {}
+    arrays: list[tuple[str, np.ndarray]] = []
+    for key, value in d.items():
+        if isinstance(value, np.ndarray) and value.ndim > 0:
+            arrays.append((f"truth.{key}", value))
+        elif isinstance(value, np.generic):
+            scalars[key] = value.item()
+        elif isinstance(value, (bool, int, float, str)) or value is None:
+            scalars[key] = value
+        else:
+            arrays.append((f"truth.{key}", np.asarray(value)))
+    return scalars, arrays
+
+
+def truth_from(message: Message) -> dict[str, Any]:
+    """Reassemble the truth dict of a decoded frame, pair or result."""
+    truth = dict(message.header.truth)
+    for name, arr in message.arrays.items():
+        if name.startswith("truth."):
+            truth[name[len("truth."):]] = arr
+    return truth
+
+
+def json_schemas() -> dict[str, dict[str, Any]]:
+    """The JSON Schema of every header model, by document kind."""
+    return {m.model_fields["kind"].default: m.model_json_schema() for m in HEADER_MODELS}

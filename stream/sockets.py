@@ -1,0 +1,268 @@
+"""ZeroMQ sockets of the pipeline: endpoints, factories, liveness, sequence gaps.
+
+Topology (all lossless except the viewer PUB):
+
+```
+source  ROUTER (bind "work")  <-- DEALER  worker(s)   pairs out, READY/heartbeats in (credit)
+source  PUSH  (connect "collect") --+
+worker  PUSH  (connect "collect") --+--> PULL (bind "collect")  aggregator
+                                         PUB  (bind "events")   aggregator -> viewers (lossy)
+```
+
+The handshake is credit based: a worker sends ``ready`` with a credit, and the
+source sends a pair only to a worker holding credit, so a worker that joins
+late loses nothing (the source waits for one). Every socket has a small
+explicit high-water mark and linger 0; every peer sends heartbeats and is
+declared dead after ``peer_timeout_s`` of silence.
+"""
+
+from __future__ import annotations
+
+import os
+import socket as pysocket
+import tempfile
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import zmq
+
+from gelstream.errors import ConfigError, bad_value
+
+ENDPOINT_NAMES = ("work", "collect", "events")
+
+
+@dataclass(frozen=True)
+class Endpoints:
+    """The three endpoints of a pipeline.
+
+    Attributes
+    ----------
+    work : str
+        Bound by the source's ROUTER; workers connect their DEALER.
+    collect : str
+        Bound by the aggregator's PULL; source and workers connect their PUSH.
+    events : str
+        Bound by the aggregator's PUB for viewers.
+    """
+
+    work: str
+    collect: str
+    events: str
+
+    def as_arg(self) -> str:
+        """Command-line form ``work=...,collect=...,events=...``."""
+        return ",".join(f"{n}={getattr(self, n)}" for n in ENDPOINT_NAMES)
+
+    @classmethod
+    def parse(cls, text: str) -> Endpoints:
+        """Parse the ``--endpoints`` command-line form.
+
+        Raises
+        ------
+        ConfigError
+            When a name is missing or unknown or an endpoint is not ipc:// or tcp://.
+        """
+        found: dict[str, str] = {}
+        for item in filter(None, (p.strip() for p in text.split(","))):
+            name, sep, ep = item.partition("=")
+            if not sep or name not in ENDPOINT_NAMES:
+                raise bad_value("--endpoints", text, f"give {','.join(n + '=URL' for n in ENDPOINT_NAMES)}")
+            check_endpoint(ep, name=f"--endpoints {name}")
+            found[name] = ep
+        missing = [n for n in ENDPOINT_NAMES if n not in found]
+        if missing:
+            raise bad_value("--endpoints", text, f"add {', '.join(m + '=URL' for m in missing)}")
+        return cls(**found)
+
+
+def check_endpoint(endpoint: str, *, name: str = "endpoint", allow_remote: bool = True) -> str:
+    """Check an endpoint is ``ipc://PATH`` or ``tcp://HOST:PORT`` and return it."""
+    if endpoint.startswith("ipc://") and len(endpoint) > len("ipc://"):
+        return endpoint
+    if endpoint.startswith("tcp://"):
+        host, _, port = endpoint[len("tcp://"):].rpartition(":")
+        if host and port.isdigit():
+            if not allow_remote and host not in ("127.0.0.1", "localhost"):
+                raise bad_value(name, endpoint, "bind 127.0.0.1 unless another interface is explicitly wanted")
+            return endpoint
+    raise bad_value(name, endpoint, "use ipc://PATH or tcp://HOST:PORT")
+
+
+def free_tcp_port(host: str = "127.0.0.1") -> int:
+    """A port on ``host`` that is free right now (for endpoints chosen before the binders start)."""
+    with pysocket.socket(pysocket.AF_INET, pysocket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def default_endpoints(
+    *, transport: str = "ipc", run_dir: str | Path | None = None, host: str = "127.0.0.1"
+) -> Endpoints:
+    """Endpoints for a pipeline on this machine.
+
+    Parameters
+    ----------
+    transport : {'ipc', 'tcp'}
+        ipc sockets in ``run_dir`` (a fresh temporary folder if None), or tcp on ``host``.
+    run_dir : path, optional
+        Folder for the ipc socket files (kept short: ipc paths are limited to ~100 bytes).
+    host : str
+        tcp bind host, loopback by default.
+    """
+    if transport == "ipc":
+        folder = Path(run_dir) if run_dir is not None else Path(tempfile.mkdtemp(prefix="gs-"))
+        folder.mkdir(parents=True, exist_ok=True)
+        eps = {n: f"ipc://{folder / n}.sock" for n in ENDPOINT_NAMES}
+        if any(len(e) > 100 for e in eps.values()):
+            folder = Path(tempfile.mkdtemp(prefix="gs-"))
+            eps = {n: f"ipc://{folder / n}.sock" for n in ENDPOINT_NAMES}
+        return Endpoints(**eps)
+    if transport == "tcp":
+        return Endpoints(**{n: f"tcp://{host}:{free_tcp_port(host)}" for n in ENDPOINT_NAMES})
+    raise bad_value("stream.transport", transport, "use 'ipc' or 'tcp'")
+
+
+def make_socket(
+    ctx: zmq.Context,
+    kind: int,
+    *,
+    hwm: int,
+    bind: str | None = None,
+    connect: str | None = None,
+    identity: bytes | None = None,
+) -> zmq.Socket:
+    """A socket with explicit small high-water marks and linger 0, bound or connected.
+
+    Parameters
+    ----------
+    ctx : zmq.Context
+    kind : int
+        ``zmq.PUSH``, ``zmq.PULL``, ``zmq.ROUTER``, ``zmq.DEALER``, ``zmq.PUB``...
+    hwm : int
+        Send and receive high-water mark in messages (a frame may be several MiB).
+    bind, connect : str, optional
+        Exactly one endpoint to bind or connect.
+    identity : bytes, optional
+        Routing id (DEALER workers).
+    """
+    if (bind is None) == (connect is None):
+        raise ConfigError("make_socket needs exactly one of bind= or connect=")
+    sock = ctx.socket(kind)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.setsockopt(zmq.SNDHWM, hwm)
+    sock.setsockopt(zmq.RCVHWM, hwm)
+    if identity is not None:
+        sock.setsockopt(zmq.IDENTITY, identity)
+    if kind == zmq.ROUTER:
+        sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
+    if bind is not None:
+        if bind.startswith("ipc://"):
+            path = bind[len("ipc://"):]
+            if os.path.exists(path):
+                os.unlink(path)  # a stale socket file from a killed run
+        try:
+            sock.bind(bind)
+        except zmq.ZMQError as err:
+            sock.close(0)
+            raise ConfigError(f"cannot bind {bind}: {err}: choose another endpoint or stop its user") from None
+    else:
+        sock.connect(connect)
+    return sock
+
+
+class HandshakeMonitor:
+    """Counts connections whose ZMTP handshake failed (random bytes sent to a port).
+
+    zmq drops such a connection itself; this monitor makes it visible and
+    counted. Call `poll` from the owner's loop.
+    """
+
+    _FAILED = zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+
+    def __init__(self, sock: zmq.Socket) -> None:
+        self._mon = sock.get_monitor_socket(self._FAILED | zmq.EVENT_DISCONNECTED)
+        self.failed = 0
+        self.disconnects = 0
+
+    def poll(self) -> list[str]:
+        """Drain pending events; returns a one-line description per failed handshake."""
+        from zmq.utils.monitor import recv_monitor_message
+
+        lines = []
+        while self._mon.poll(0):
+            ev = recv_monitor_message(self._mon)
+            if ev["event"] & self._FAILED:
+                self.failed += 1
+                lines.append(f"handshake failed on {ev['endpoint'].decode(errors='replace')} (not a ZMTP peer)")
+            elif ev["event"] == zmq.EVENT_DISCONNECTED:
+                self.disconnects += 1
+        return lines
+
+    def close(self) -> None:
+        """Close the monitor socket."""
+        self._mon.close(0)
+
+
+class Liveness:
+    """Last-seen times of peers; a peer silent for ``timeout_s`` is dead."""
+
+    def __init__(self, timeout_s: float) -> None:
+        self.timeout_s = float(timeout_s)
+        self._seen: dict[str, float] = {}
+
+    def saw(self, peer: str, now: float | None = None) -> None:
+        """Record that ``peer`` spoke."""
+        self._seen[peer] = time.monotonic() if now is None else now
+
+    def forget(self, peer: str) -> None:
+        """Stop tracking ``peer``."""
+        self._seen.pop(peer, None)
+
+    def dead(self, now: float | None = None) -> list[str]:
+        """Peers silent for longer than the timeout."""
+        now = time.monotonic() if now is None else now
+        return [p for p, t in self._seen.items() if now - t > self.timeout_s]
+
+    def alive(self, now: float | None = None) -> list[str]:
+        """Peers heard from within the timeout."""
+        now = time.monotonic() if now is None else now
+        return [p for p, t in self._seen.items() if now - t <= self.timeout_s]
+
+
+class Ticker:
+    """True once every ``period_s`` (for heartbeats in a poll loop)."""
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = float(period_s)
+        self._next = 0.0
+
+    def due(self) -> bool:
+        """Whether the period has passed since the last time this returned True."""
+        now = time.monotonic()
+        if now >= self._next:
+            self._next = now + self.period_s
+            return True
+        return False
+
+
+def gaps(seen: Iterable[int], expected: int | None = None) -> list[list[int]]:
+    """Missing sequence ranges ``[first, last]`` (inclusive) in ``0..expected-1``.
+
+    Parameters
+    ----------
+    seen : iterable of int
+        Sequence numbers received.
+    expected : int, optional
+        How many there should be (``max(seen)+1`` if None).
+    """
+    got = sorted(set(seen))
+    n = expected if expected is not None else (got[-1] + 1 if got else 0)
+    out: list[list[int]] = []
+    prev = -1
+    for s in [*(g for g in got if g < n), n]:
+        if s > prev + 1:
+            out.append([prev + 1, s - 1])
+        prev = s
+    return out

@@ -1,0 +1,329 @@
+"""The source stage: reads frames, hands out pairs to workers with credit, tells the aggregator.
+
+Work unit: the source sends each pair (i-1, i) whole — both images — to one
+worker, so workers are stateless and any number of them can share a run
+(each frame travels twice; measured in ``tools/bench_stream.py``). The first
+frame has no pair: it goes straight to the aggregator as a ``frame`` document.
+
+Handshake and losslessness: a worker announces itself with ``ready`` and a
+credit; a pair goes only to a worker holding credit, so a late worker loses
+nothing (the source waits ``worker_wait_s`` for the first one) and nothing
+waits in a socket queue beyond the credit. A worker returns one credit per
+finished pair with ``done_seq`` (the acknowledgement). A worker silent for
+``peer_timeout_s`` is dead: its unacknowledged pairs go to another worker; if
+none is left the run ends, reason ``worker_lost``, and those frames go to the
+aggregator alone so that every frame read so far is recorded.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections import Counter, deque
+from typing import Any
+
+import numpy as np
+import zmq
+
+from gelstream.errors import GelstreamError
+
+from .frame import Frame
+from .messages import (
+    DataKey,
+    Descriptor,
+    FrameHeader,
+    Heartbeat,
+    PairHeader,
+    Ready,
+    RunStart,
+    RunStop,
+    buffer_specs,
+    encode,
+    json_scalars,
+)
+from .scene import Scene
+from .sockets import Endpoints, Liveness, Ticker, make_socket
+from .stage import StopFlag, decode_counted, package_versions, send_or_stop, stage_logger
+
+log = stage_logger("source")
+_END = object()
+
+
+def _reader(source: Any, out: queue.Queue, stop: threading.Event) -> None:
+    """Iterate the frame source in a thread (it may block on pacing or a watched folder)."""
+    try:
+        for frame in source:
+            while not stop.is_set():
+                try:
+                    out.put(frame, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+            if stop.is_set():
+                return
+        out.put(_END)
+    except Exception as err:  # reported as the run's stop reason, never lost
+        out.put(err)
+
+
+def _frame_parts(run_id: str, seq: int, frame: Frame, *, reason: str) -> list[Any]:
+    scalars, truth_arrays = json_scalars(frame.truth)
+    named = [("image", frame.image), *truth_arrays]
+    header = FrameHeader(
+        run_id=run_id, seq=seq, index=frame.index, time_s=frame.time_s, wall_time=frame.wall_time or time.time(),
+        truth=scalars, reason=reason, buffers=buffer_specs(named),
+    )
+    return encode(header, [a for _, a in named])
+
+
+def _pair_parts(run_id: str, seq: int, prev: Frame, cur: Frame) -> list[Any]:
+    scalars, truth_arrays = json_scalars(cur.truth)
+    named = [("image", cur.image), ("prev_image", prev.image), *truth_arrays]
+    header = PairHeader(
+        run_id=run_id, seq=seq, index=cur.index, time_s=cur.time_s, wall_time=cur.wall_time or time.time(),
+        truth=scalars, buffers=buffer_specs(named), prev_index=prev.index, prev_time_s=prev.time_s,
+    )
+    return encode(header, [a for _, a in named])
+
+
+def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
+    scalars, _ = json_scalars(d)
+    return scalars
+
+
+def run_source(
+    scene: Scene,
+    endpoints: Endpoints,
+    *,
+    run_id: str,
+    source: Any = None,
+    stop: StopFlag | None = None,
+    worker_wait_s: float = 60.0,
+) -> dict[str, Any]:
+    """Run the source stage until the frames end, the workers are lost, or ``stop`` is set.
+
+    Parameters
+    ----------
+    scene : Scene
+        The run's scene (its source, stream settings).
+    endpoints : Endpoints
+        ``work`` is bound here; ``collect`` is connected.
+    run_id : str
+        Identifier written into every document.
+    source : FrameSource, optional
+        Frames to send (default: ``open_source(scene)``).
+    stop : StopFlag, optional
+        Set on SIGINT/SIGTERM.
+    worker_wait_s : float
+        How long to wait for the first worker, s.
+
+    Returns
+    -------
+    dict
+        The run-stop document sent to the aggregator.
+    """
+    stop = stop if stop is not None else StopFlag()
+    cfg = scene.stream
+    if source is None:
+        from gelstream.acquisition import open_source
+
+        source = open_source(scene)
+    ctx = zmq.Context()
+    router = make_socket(ctx, zmq.ROUTER, hwm=max(cfg.hwm_messages, 8), bind=endpoints.work)
+    push = make_socket(ctx, zmq.PUSH, hwm=cfg.hwm_messages, connect=endpoints.collect)
+    counts: Counter = Counter()
+    frames_q: queue.Queue = queue.Queue(maxsize=2)
+    reader_stop = threading.Event()
+    reader = threading.Thread(target=_reader, args=(source, frames_q, reader_stop), daemon=True, name="frames")
+    credit: dict[bytes, int] = {}
+    outstanding: dict[bytes, dict[int, tuple[Frame, Frame]]] = {}
+    names: dict[bytes, str] = {}
+    requeue: deque[tuple[int, Frame, Frame]] = deque()
+    liveness = Liveness(cfg.peer_timeout_s)
+    heartbeat = Ticker(cfg.heartbeat_s)
+    shape, dtype = tuple(source.shape), np.dtype(source.dtype)
+    reason = "completed"
+    seq = 0
+    prev: Frame | None = None
+    try:
+        has_truth = bool(source.truth_meta) or scene.source.kind in ("synthetic", "lattice")
+        start = RunStart(
+            run_id=run_id, scene=scene.model_dump(mode="json"), versions=package_versions(), wall_time=time.time(),
+            shape=list(shape), dtype=dtype.name, interval_s=float(source.interval_s), n_frames=source.n_frames,
+            has_truth=has_truth, truth_meta=_jsonable(dict(source.truth_meta)),
+        )
+        desc = Descriptor(
+            run_id=run_id, stream="frames",
+            keys={
+                "image": DataKey(dtype=dtype.name, shape=list(shape), units="counts", description="Raw frame."),
+                "time_s": DataKey(dtype="number", shape=[], units="s", description="Time since uncaging."),
+                "index": DataKey(dtype="number", shape=[], description="Source frame index."),
+            },
+        )
+        for doc in (start, desc):
+            if not send_or_stop(push, encode(doc), stop):
+                raise _Stopped
+        reader.start()
+        exhausted = False
+        started = time.monotonic()
+        ever_had_worker = False
+        while True:
+            if stop:
+                reason = stop.reason or "interrupted"
+                break
+            now = time.monotonic()
+            # incoming: credit, acks, heartbeats
+            while router.poll(0):
+                ident, *parts = router.recv_multipart(copy=False)
+                ident = bytes(ident.buffer)
+                msg = decode_counted(parts, counts, log, where="work socket")
+                if msg is None:
+                    continue
+                h = msg.header
+                if isinstance(h, Ready):
+                    worker = ident
+                    names[worker] = h.worker
+                    credit[worker] = credit.get(worker, 0) + h.credit
+                    outstanding.setdefault(worker, {})
+                    if h.done_seq is not None:
+                        if outstanding[worker].pop(h.done_seq, None) is not None:
+                            counts["pairs_acked"] += 1
+                    liveness.saw(h.worker, now)
+                    if not ever_had_worker:
+                        log.info("first worker %s ready after %.2f s", h.worker, now - started)
+                    ever_had_worker = True
+                elif isinstance(h, Heartbeat):
+                    liveness.saw(h.sender, now)
+                else:
+                    counts["bad_unexpected_kind"] += 1
+                    log.warning("unexpected %s message from a worker dropped", h.kind)
+            # dead workers: re-send their pairs
+            for name in liveness.dead(now):
+                liveness.forget(name)
+                for ident in [i for i, n in names.items() if n == name]:
+                    lost = outstanding.pop(ident, {})
+                    credit.pop(ident, None)
+                    names.pop(ident, None)
+                    for s, (a, b) in sorted(lost.items()):
+                        requeue.append((s, a, b))
+                    counts["workers_lost"] += 1
+                    log.warning("worker %s silent for %.1f s: declared dead, %d pair(s) to re-send",
+                                name, cfg.peer_timeout_s, len(lost))
+            if ever_had_worker and not credit and not any(outstanding.values()) and not names:
+                reason = "worker_lost"
+                break
+            if not ever_had_worker and now - started > worker_wait_s:
+                reason = "no_worker"
+                break
+            # hand out work to workers holding credit
+            sent_any = False
+            for ident in sorted(credit, key=lambda i: -credit[i]):
+                while credit.get(ident, 0) > 0:
+                    if requeue:
+                        s, a, b = requeue.popleft()
+                        counts["resent_pairs"] += 1
+                    else:
+                        if exhausted:
+                            break
+                        try:
+                            item = frames_q.get_nowait()
+                        except queue.Empty:
+                            break
+                        if item is _END:
+                            exhausted = True
+                            break
+                        if isinstance(item, Exception):
+                            exhausted = True
+                            counts["source_errors"] += 1
+                            reason = f"source_error: {item}"
+                            log.error("source failed at frame %d: %s", seq, item)
+                            break
+                        frame: Frame = item
+                        if tuple(frame.image.shape) != shape or frame.image.dtype != dtype:
+                            counts["bad_frame_shape"] += 1
+                            log.warning("frame %d has %s%s, expected %s%s: skipped", frame.index,
+                                        frame.image.dtype, frame.image.shape, dtype, shape)
+                            continue
+                        if prev is None:
+                            if not send_or_stop(push, _frame_parts(run_id, seq, frame, reason="first"), stop):
+                                raise _Stopped
+                            counts["frames_sent"] += 1
+                            prev, seq = frame, seq + 1
+                            continue
+                        s, a, b = seq, prev, frame
+                        prev, seq = frame, seq + 1
+                        counts["frames_sent"] += 1
+                        counts["pairs_dispatched"] += 1
+                    try:
+                        router.send_multipart([ident, *_pair_parts(run_id, s, a, b)], copy=False)
+                    except zmq.ZMQError:  # EHOSTUNREACH: the worker is gone
+                        requeue.appendleft((s, a, b))
+                        credit[ident] = 0
+                        break
+                    credit[ident] -= 1
+                    outstanding[ident][s] = (a, b)
+                    sent_any = True
+            if exhausted and not requeue and not any(outstanding.values()):
+                break
+            if heartbeat.due():
+                hb = encode(Heartbeat(run_id=run_id, sender="source", wall_time=time.time()))
+                for ident in list(names):
+                    try:
+                        router.send_multipart([ident, *hb], copy=False, flags=zmq.NOBLOCK)
+                    except zmq.ZMQError:
+                        pass
+                try:
+                    push.send_multipart(hb, copy=False, flags=zmq.NOBLOCK)
+                except zmq.Again:
+                    pass
+            if not sent_any:
+                router.poll(20)
+    except _Stopped:
+        reason = stop.reason or "interrupted"
+    finally:
+        reader_stop.set()
+    # frames read but not analysed travel alone, so they are recorded
+    leftovers = sorted([*requeue, *((s, a, b) for d in outstanding.values() for s, (a, b) in d.items())],
+                       key=lambda t: t[0])
+    unsent = [b for _s, _a, b in leftovers]
+    seqs = [s for s, _a, _b in leftovers]
+    while True:  # frames already read from the source but not yet handed out
+        try:
+            item = frames_q.get_nowait()
+        except queue.Empty:
+            break
+        if isinstance(item, Frame) and tuple(item.image.shape) == shape and item.image.dtype == dtype:
+            unsent.append(item)
+            seqs.append(seq)
+            seq += 1
+            counts["frames_sent"] += 1
+    for s, b in zip(seqs, unsent, strict=True):
+        if send_or_stop(push, _frame_parts(run_id, s, b, reason=reason), StopFlag(), timeout_s=2.0):
+            counts["frames_unanalysed"] += 1
+    stop_doc = RunStop(
+        run_id=run_id, reason=reason, wall_time=time.time(), counts=dict(counts), expected_seqs=seq,
+    )
+    send_or_stop(push, encode(stop_doc), StopFlag(), timeout_s=2.0)
+    bye = encode(stop_doc)
+    for ident in list(names):
+        try:
+            router.send_multipart([ident, *bye], copy=False, flags=zmq.NOBLOCK)
+        except zmq.ZMQError:
+            pass
+    try:
+        source.close()
+    except Exception as err:  # closing a source must not lose the run-stop
+        log.warning("closing the source failed: %s", err)
+    push.close(linger=2000)  # deliver the run-stop
+    router.close(linger=500)
+    ctx.term()
+    log.info("run %s stopped: %s (%s)", run_id, reason, dict(counts))
+    return stop_doc.model_dump(mode="json")
+
+
+class _Stopped(GelstreamError):
+    """Internal: a stop request interrupted a blocking send."""
+
+
+__all__ = ["run_source"]
