@@ -1,21 +1,44 @@
 """Incremental (per frame pair) analysis driven by the aggregator.
 
-`OnlineAnalysis` keeps the state the metrics need (accumulated strain,
-correlation history, baselines) and returns, per update, the scalar metrics,
-the maps and any events detected. First version: areal Hencky strain only;
-the full metrics chain replaces the internals, keeping this interface.
+`OnlineAnalysis` keeps the state the metrics need (accumulations, correlation
+history, baselines, detectors) and returns, per update, the scalar metrics,
+the maps and any events detected. A scene runs only what it asks for: a free
+scene has no wall detector; with ``order``, ``intermittency`` or
+``boundary_strain`` off those metrics are NaN and nothing is computed for them.
+
+Times passed to `OnlineAnalysis.update` are seconds since uncaging (negative
+before the flash), as ``/frames/time_s`` in run.h5.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .events import Event
-from .strain import hencky_areal_mean
+from gelstream.errors import bad_value
+
+from .accumulate import LagrangianAccumulator, PaperAccumulator
+from .boundary_strain import BoundaryStrain
+from .events import EVENT_KINDS, Event
+from .intermittency import CorrelationHistory
+from .order import nematic_order
+from .pathways import MASK_EVENTS, WALL_EVENTS, PathwayDetector
+from .segmentation import Segmentation, segment_gel
+from .strain import nanmean_or_nan, strain_field
+from .stress import activity, decay_rates_around, moments, stress, t_relax
+from .timing import PHASES, StallDetector, rise_time, stall_time
 from .vectorfield import VectorField
+
+METRIC_NAMES = (
+    "hencky_areal", "hencky_areal_cum", "hencky_paper", "hencky_paper_cum", "boundary_hencky_cum",
+    "boundary_hencky_paper_cum", "gel_area_um2", "q_abs", "q_abs_weighted", "q_abs_noise_floor", "cos2theta",
+    "n_no_direction", "kurtosis", "activity", "valid_fraction", "n_no_gradient", "n_invalid_j", "n_lost_points",
+    "phase",
+)
+"""Every per-pair metric `OnlineAnalysis.update` returns (NaN when not computed)."""
 
 
 @dataclass(frozen=True)
@@ -25,9 +48,11 @@ class OnlineUpdate:
     Attributes
     ----------
     metrics : dict[str, float]
-        Scalars for ``/metrics/<name>`` (NaN where undefined).
+        Scalars for ``/metrics/<name>`` (NaN where undefined); the keys are `METRIC_NAMES`.
     maps : dict[str, numpy.ndarray]
-        Per-pair maps (strain fields on the PIV grid, the gel mask on the image grid).
+        Per-pair maps: ``exx``, ``eyy``, ``exy``, ``hencky_areal`` (step), ``hencky_areal_cum_field``
+        (Lagrangian, on the first frame's grid), float32 on the PIV grid; ``gel_mask`` (uint8 on
+        the image grid) when segmentation runs.
     events : list[Event]
         Events detected at this update.
     """
@@ -49,11 +74,34 @@ class OnlineAnalysis:
     walls_px : tuple of float or None
         Left and right wall columns, px (pinned only).
     events : sequence of str
-        Event detectors to run.
-    **options
-        Numerical options (strain_fit_k, j_min, anisotropy_floor, order,
-        intermittency, history_frames, boundary_strain, G, eta, zeta, beta_per_s,
-        stall_k_sd, stall_m_frames, baseline_frames).
+        Event detectors to run (of `EVENT_KINDS`).
+    pixel_size_um : float
+        Pixel size, µm (for ``gel_area_um2``).
+    uncaging_time_s : float
+        Time of the flash from the first frame, s; when positive, frames with
+        ``time_s < 0`` form the stall baseline (else the first ``baseline_frames``).
+    strain_fit_k : int
+        Odd side of the gradient plane fit.
+    j_min : float
+        ``det F`` at or below this is invalid (counted in ``n_invalid_j``).
+    anisotropy_floor : float
+        Windows with strain anisotropy below this have no direction.
+    order : bool
+        Compute ``q_abs``, ``cos2theta``.
+    intermittency : bool
+        Compute ``kurtosis`` (live row of the correlation matrix).
+    history_frames : int
+        Bounded history of the correlation matrix.
+    boundary_strain : bool
+        Segment the gel and compute ``boundary_hencky_cum``.
+    G, eta, zeta, beta_per_s : float
+        Stress-model parameters.
+    stall_k_sd : float
+        Stall threshold in baseline SDs.
+    stall_m_frames : int
+        Consecutive frames beyond the threshold.
+    baseline_frames : int
+        Baseline frames when none precede uncaging.
     """
 
     def __init__(
@@ -63,24 +111,224 @@ class OnlineAnalysis:
         boundary: str = "free",
         walls_px: tuple[float, float] | None = None,
         events: Sequence[str] = (),
-        **options: float | int | bool,
+        pixel_size_um: float = 1.0,
+        uncaging_time_s: float = 0.0,
+        strain_fit_k: int = 3,
+        j_min: float = 0.05,
+        anisotropy_floor: float = 1e-4,
+        order: bool = True,
+        intermittency: bool = True,
+        history_frames: int = 500,
+        boundary_strain: bool = True,
+        G: float = 1.0,
+        eta: float = 250.0,
+        zeta: float = 10.0,
+        beta_per_s: float = 0.01,
+        stall_k_sd: float = 3.0,
+        stall_m_frames: int = 3,
+        baseline_frames: int = 5,
     ) -> None:
+        if not (isinstance(interval_s, (int, float)) and math.isfinite(interval_s) and interval_s > 0):
+            raise bad_value("interval_s", interval_s, "give the frame interval in seconds (> 0)")
+        if boundary not in ("pinned", "free"):
+            raise bad_value("boundary", boundary, "choose 'pinned' or 'free'")
+        if boundary == "pinned":
+            if walls_px is None or len(walls_px) != 2 or not walls_px[0] < walls_px[1]:
+                raise bad_value("walls_px", walls_px, "give (left, right) wall columns in px with left < right")
+            walls_px = (float(walls_px[0]), float(walls_px[1]))
+        else:
+            walls_px = None
+        events = tuple(events)
+        unknown = [e for e in events if e not in EVENT_KINDS]
+        if unknown:
+            raise bad_value("events", unknown, f"choose from {EVENT_KINDS}")
+        if boundary == "free" and any(e in WALL_EVENTS for e in events):
+            raise bad_value("events", [e for e in events if e in WALL_EVENTS],
+                            "a free scene has no walls: drop detachment/hourglass or use boundary='pinned'")
+        if not pixel_size_um > 0:
+            raise bad_value("pixel_size_um", pixel_size_um, "give a positive pixel size in µm")
+        _validate_k_jmin(strain_fit_k, j_min)
         self.interval_s = float(interval_s)
         self.boundary = boundary
         self.walls_px = walls_px
-        self.events = tuple(events)
-        self.options = dict(options)
-        self._cum = 0.0
+        self.events = events
+        self.pixel_size_um = float(pixel_size_um)
+        self.uncaging_time_s = float(uncaging_time_s)
+        self.k, self.j_min = int(strain_fit_k), float(j_min)
+        self.anisotropy_floor = float(anisotropy_floor)
+        self.do_order, self.do_intermittency, self.do_boundary = bool(order), bool(intermittency), bool(boundary_strain)
+        self.stress_params = {"G": float(G), "eta": float(eta), "zeta": float(zeta), "beta_per_s": float(beta_per_s)}
+        self.stall_params = {"k_sd": float(stall_k_sd), "m_frames": int(stall_m_frames),
+                             "baseline_frames": int(baseline_frames)}
+        self._paper = PaperAccumulator()
+        self._lag = LagrangianAccumulator()
+        self._corr = CorrelationHistory(history_frames=history_frames) if self.do_intermittency else None
+        self._bnd = BoundaryStrain()
+        mask_events = tuple(e for e in events if e in MASK_EVENTS)
+        self._pathways = PathwayDetector(enabled=mask_events, walls_px=walls_px) if mask_events else None
+        self._segment = self.do_boundary or bool(mask_events)
+        self._stall = (StallDetector(**self.stall_params, use_pre_uncaging=self.uncaging_time_s > 0)
+                       if "stall_end" in events else None)
+        self._prev_seg: Segmentation | None = None
+        self._phase = PHASES["lag"]
+        self._rate_hist: list[float] = []
+        self._rate_peak = 0.0
+        self._series: dict[str, list[float]] = {k: [] for k in ("time_s", "hencky_areal_cum", "activity",
+                                                                 "m_ee", "m_ed", "m_dd")}
+        self._fired: list[Event] = []
 
+    # ------------------------------------------------------------------ update
     def update(self, field: VectorField, image: np.ndarray | None, *, index: int, time_s: float) -> OnlineUpdate:
-        """Add the pair ending at frame ``index`` and return its metrics."""
-        h = hencky_areal_mean(field)
-        if np.isfinite(h):
-            self._cum += h
-        return OnlineUpdate(
-            metrics={"hencky_areal": h, "hencky_areal_cum": self._cum, "valid_fraction": field.valid_fraction}
-        )
+        """Add the pair ending at frame ``index`` (time since uncaging ``time_s``) and return its metrics.
 
+        Parameters
+        ----------
+        field : VectorField
+            Displacements of the pair (index-1, index); one grid per run.
+        image : numpy.ndarray or None
+            The later frame (for segmentation); None skips the mask metrics for this pair.
+        index : int
+            Later frame's index.
+        time_s : float
+            Later frame's time since uncaging, s.
+
+        Returns
+        -------
+        OnlineUpdate
+        """
+        nan = float("nan")
+        m: dict[str, float] = dict.fromkeys(METRIC_NAMES, nan)
+        events: list[Event] = []
+        maps: dict[str, np.ndarray] = {}
+        st = strain_field(field, k=self.k, j_min=self.j_min)
+
+        seg = None
+        if self._segment and image is not None:
+            seg = segment_gel(image, walls_px=self.walls_px)
+            maps["gel_mask"] = seg.upsampled(np.shape(image)).astype(np.uint8)
+        # windows inside the gel: the mask of the earlier frame (the field's reference), sampled at the nodes
+        ref_seg = self._prev_seg if self._prev_seg is not None else seg
+        gx, gy = np.meshgrid(field.x, field.y)
+        in_gel = _sample_mask(ref_seg, gx, gy) if ref_seg is not None and ref_seg.area_px > 0 else None
+
+        m["hencky_areal"] = nanmean_or_nan(st.hencky_areal, in_gel)
+        m["hencky_paper"] = nanmean_or_nan(st.hencky_paper, in_gel)
+        m["hencky_paper_cum"] = self._paper.add(m["hencky_paper"])
+        lag_mask = None
+        if ref_seg is not None and ref_seg.area_px > 0 and self._lag.shape is not None:
+            lag_mask = _sample_mask(ref_seg, self._lag.px, self._lag.py)
+        m["hencky_areal_cum"] = self._lag.add(field, st, point_mask=lag_mask)
+        m["n_lost_points"] = float(self._lag.n_lost)
+        m["valid_fraction"] = field.valid_fraction
+        m["n_no_gradient"] = float(st.n_no_gradient)
+        m["n_invalid_j"] = float(st.n_invalid_j)
+
+        if self.do_order:
+            o = nematic_order(st.exx, st.eyy, st.exy, anisotropy_floor=self.anisotropy_floor, mask=in_gel)
+            m.update(q_abs=o.q_abs, q_abs_weighted=o.q_abs_weighted, cos2theta=o.cos2theta,
+                     n_no_direction=float(o.n_no_direction), q_abs_noise_floor=o.q_abs_noise_floor)
+        if self._corr is not None:
+            m["kurtosis"] = self._corr.add(st.hencky_areal, frame=index)
+
+        eps = self._lag.cum_field
+        rate = self._lag.last_step / self.interval_s
+        sig = stress(eps, rate, time_s, **self.stress_params)
+        if lag_mask is not None:
+            sig = np.where(lag_mask, sig, np.nan)
+        m["activity"] = activity(sig)
+        mo = moments(np.where(np.isfinite(sig), eps, np.nan), rate)
+
+        if seg is not None:
+            if self.do_boundary:
+                m["boundary_hencky_cum"] = self._bnd.add(seg.area_px)
+                m["boundary_hencky_paper_cum"] = self._bnd.cum_paper
+                m["gel_area_um2"] = seg.area_px * self.pixel_size_um**2
+            if self._pathways is not None:
+                events += self._pathways.update(seg, index=index, time_s=time_s)
+            self._prev_seg = seg
+
+        if self._stall is not None:
+            hit = self._stall.update(index, time_s, m["hencky_areal_cum"])
+            if hit is not None:
+                i, t, conf = hit
+                events.append(Event("stall_end", int(i), float(t), conf,
+                                    f"|strain - baseline| > {self.stall_params['k_sd']} sd "
+                                    f"for {self.stall_params['m_frames']} frames"))
+        m["phase"] = float(self._update_phase(m["hencky_areal"], events))
+
+        for k, v in (("time_s", time_s), ("hencky_areal_cum", m["hencky_areal_cum"]), ("activity", m["activity"]),
+                     ("m_ee", mo.ee), ("m_ed", mo.ed), ("m_dd", mo.dd)):
+            self._series[k].append(float(v))
+        self._fired += events
+        maps.update(
+            exx=st.exx.astype(np.float32), eyy=st.eyy.astype(np.float32), exy=st.exy.astype(np.float32),
+            hencky_areal=st.hencky_areal.astype(np.float32),
+            hencky_areal_cum_field=eps.astype(np.float32),
+        )
+        return OnlineUpdate(metrics=m, maps=maps, events=events)
+
+    def _update_phase(self, step: float, events: list[Event]) -> int:
+        if any(e.kind == "stall_end" for e in events) and self._phase == PHASES["lag"]:
+            self._phase = PHASES["contraction"]
+        if self._phase == PHASES["contraction"] and np.isfinite(step):
+            n = self.stall_params["m_frames"]
+            self._rate_hist.append(abs(step))
+            recent = float(np.mean(self._rate_hist[-n:]))
+            self._rate_peak = max(self._rate_peak, recent)
+            if len(self._rate_hist) >= 2 * n and recent < 0.1 * self._rate_peak:
+                self._phase = PHASES["stationary"]
+        return self._phase if (self._stall is not None or self._phase != PHASES["lag"]) else -1
+
+    # ------------------------------------------------------------------ end of run
     def finish(self) -> list[Event]:
-        """Events that need the whole run (called once at the end)."""
+        """Events that need the whole run (called once at the end).
+
+        Every event is detected live; this returns none beyond them (see `summary` for
+        the whole-run numbers).
+        """
         return []
+
+    def series(self) -> dict[str, np.ndarray]:
+        """Per-pair series kept for whole-run fits: time_s, hencky_areal_cum, activity and the stress moments."""
+        return {k: np.asarray(v) for k, v in self._series.items()}
+
+    def summary(self) -> dict[str, float]:
+        """Whole-run numbers: offline stall and rise times, activity decay rates around detachment, t_relax."""
+        s = self.series()
+        out: dict[str, float] = {"t_relax": t_relax(**self.stress_params)}
+        if len(s["time_s"]) >= 2:
+            stl = stall_time(s["time_s"], s["hencky_areal_cum"], **self.stall_params)
+            i0 = max(stl.index, 0)
+            rt = rise_time(s["time_s"], s["hencky_areal_cum"], start_index=i0)
+            out.update(stall_time_s=stl.time_s, rise_time_s=rt.rise_time_s, t10_s=rt.t10_s, t90_s=rt.t90_s)
+        det = [e for e in self._fired if e.kind == "detachment"]
+        if det and len(s["time_s"]) >= 2:
+            before, after = decay_rates_around(s["time_s"], s["activity"], det[0].time_s)
+            out.update(decay_rate_before_per_s=before.rate_per_s, decay_rate_after_per_s=after.rate_per_s)
+        if self._corr is not None:
+            out["n_zero_variance_rows"] = float(self._corr.n_zero_variance)
+        return out
+
+    def correlation(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Offline correlation matrix of the frames in the history and their frame indices (None if off)."""
+        return None if self._corr is None else self._corr.matrix()
+
+
+def _validate_k_jmin(k: int, j_min: float) -> None:
+    from .gradients import _check
+
+    _check(k, None)
+    if not 0 < j_min < 1:
+        raise bad_value("j_min", j_min, "use a value in (0, 1), e.g. 0.05")
+
+
+def _sample_mask(seg: Segmentation, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    """The segmentation mask at frame-px positions (nearest; False outside)."""
+    f = seg.factor
+    r = np.floor(np.asarray(py) / f).astype(np.intp)
+    c = np.floor(np.asarray(px) / f).astype(np.intp)
+    h, w = seg.mask.shape
+    ok = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+    out = np.zeros(np.shape(px), bool)
+    out[ok] = seg.mask[r[ok], c[ok]]
+    return out

@@ -1,0 +1,155 @@
+"""Segmentation of the gel in a fluorescence frame (scikit-image).
+
+The frame is block-averaged to at most ``max_side_px`` (speed), smoothed by a
+Gaussian wider than the filament texture, and thresholded adaptively: a pixel
+is gel if it is above the global Otsu level of the smoothed frame, or above its
+local (Gaussian-weighted) mean by half the gap between the Otsu level and the
+background. Morphological opening and closing clean the result; it is then
+restricted to the columns between the walls (pinned scenes), small objects are
+dropped, and the largest component, with its holes filled, is the gel.
+
+The paper used SAM, which we cannot ship; this is the scikit-image route its
+Methods also name (local adaptive thresholding).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from skimage import filters, measure, morphology
+
+from gelstream.errors import InputError, bad_value
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """The gel found in one frame.
+
+    Attributes
+    ----------
+    mask : numpy.ndarray
+        Bool, the largest component with holes filled, on the working grid.
+    raw : numpy.ndarray
+        Bool, the largest component before filling (holes open).
+    factor : int
+        Block-averaging factor from the frame to the working grid.
+    area_px : float
+        Gel area in frame px (``mask.sum() * factor**2``).
+    component_areas_px : tuple of float
+        Areas of every component above ``min_object_frac`` of the frame, largest first, frame px.
+    hole_area_px : float
+        Area of the holes inside the gel (``mask & ~raw``), frame px.
+    n_holes : int
+        Holes inside the gel larger than the small-object size.
+    """
+
+    mask: np.ndarray
+    raw: np.ndarray
+    factor: int
+    area_px: float
+    component_areas_px: tuple[float, ...]
+    hole_area_px: float
+    n_holes: int
+
+    def upsampled(self, shape: tuple[int, int]) -> np.ndarray:
+        """The mask on the frame grid ``shape`` (nearest; the uncovered margin is False)."""
+        f = self.factor
+        up = np.zeros(shape, bool)
+        big = np.repeat(np.repeat(self.mask, f, axis=0), f, axis=1) if f > 1 else self.mask
+        h, w = min(shape[0], big.shape[0]), min(shape[1], big.shape[1])
+        up[:h, :w] = big[:h, :w]
+        return up
+
+
+def block_mean(image: np.ndarray, factor: int) -> np.ndarray:
+    """Mean over ``factor x factor`` blocks (the ragged margin is dropped), float32, NaN-safe."""
+    a = np.asarray(image, dtype=np.float32)
+    if factor == 1:
+        return np.nan_to_num(a, nan=0.0, posinf=0.0, neginf=0.0)
+    h, w = (a.shape[0] // factor) * factor, (a.shape[1] // factor) * factor
+    a = np.nan_to_num(a[:h, :w], nan=0.0, posinf=0.0, neginf=0.0)
+    return a.reshape(h // factor, factor, w // factor, factor).mean(axis=(1, 3))
+
+
+def segment_gel(
+    image: np.ndarray,
+    *,
+    walls_px: tuple[float, float] | None = None,
+    max_side_px: int = 512,
+    smooth_px: float = 8.0,
+    block_frac: float = 0.25,
+    open_px: float = 4.0,
+    close_px: float = 8.0,
+    min_object_frac: float = 0.002,
+) -> Segmentation:
+    """Segment the gel in one frame.
+
+    Parameters
+    ----------
+    image : numpy.ndarray
+        2-D frame, any numeric dtype (NaN/inf read as 0).
+    walls_px : (float, float), optional
+        Left and right wall columns, frame px; the gel is kept between them.
+    max_side_px : int
+        Block-average the frame until its larger side is at most this.
+    smooth_px, open_px, close_px : float
+        Gaussian sigma, opening and closing radii, in frame px.
+    block_frac : float
+        Local-threshold block side as a fraction of the working frame's smaller side.
+    min_object_frac : float
+        Components and holes smaller than this fraction of the frame are ignored.
+
+    Returns
+    -------
+    Segmentation
+        An all-False mask (area 0) for a blank or constant frame.
+    """
+    img = np.asarray(image)
+    if img.ndim != 2 or min(img.shape) < 4:
+        raise InputError(f"frame shape {img.shape}: segmentation needs a 2-D frame of at least 4x4 px")
+    if max_side_px < 16:
+        raise bad_value("max_side_px", max_side_px, "use at least 16")
+    factor = max(1, int(np.ceil(max(img.shape) / max_side_px)))
+    a = block_mean(img, factor)
+    s = lambda px: max(px / factor, 0.5)  # noqa: E731  (frame px -> working px)
+    sm = filters.gaussian(a, sigma=s(smooth_px), preserve_range=True)
+    empty = np.zeros(sm.shape, bool)
+    min_px = max(4, int(min_object_frac * sm.size))
+
+    def result(mask: np.ndarray, raw: np.ndarray, comps: tuple[float, ...]) -> Segmentation:
+        holes = mask & ~raw
+        lab, n = ndimage.label(holes)
+        sizes = np.bincount(lab.ravel())[1:] if n else np.zeros(0)
+        n_holes = int((sizes >= min_px).sum())
+        return Segmentation(mask, raw, factor, float(mask.sum()) * factor**2, comps,
+                            float(holes.sum()) * factor**2, n_holes)
+
+    if not np.isfinite(sm).all() or np.ptp(sm) <= 1e-6 * max(1.0, float(np.abs(sm).max())):
+        return result(empty, empty, ())
+    otsu = filters.threshold_otsu(sm)
+    bg = float(sm[sm <= otsu].mean())
+    block = int(block_frac * min(sm.shape)) | 1
+    block = max(block, 3)
+    local = filters.threshold_local(sm, block_size=block, method="gaussian")
+    fg = (sm > otsu) | (sm > local + 0.5 * (otsu - bg))
+    fg = morphology.binary_opening(fg, morphology.disk(max(1, round(s(open_px)))))
+    fg = morphology.binary_closing(fg, morphology.disk(max(1, round(s(close_px)))))
+    if walls_px is not None:
+        lo = int(np.floor(walls_px[0] / factor))
+        hi = int(np.ceil(walls_px[1] / factor))
+        fg[:, : max(lo, 0)] = False
+        fg[:, max(hi + 1, 0) :] = False
+    lab = measure.label(fg, connectivity=1)
+    if lab.max() == 0:
+        return result(empty, empty, ())
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    order = np.argsort(sizes)[::-1]
+    comps = tuple(float(sizes[i]) * factor**2 for i in order if sizes[i] >= min_px)
+    if not comps:
+        return result(empty, empty, ())
+    raw = lab == order[0]
+    mask = ndimage.binary_fill_holes(raw)
+    return result(mask, raw, comps)
