@@ -274,7 +274,8 @@ class TiffFrameReader:
         lead = lay.leading_index(k)
         if self._mm is not None:
             return self._mm[lead] if lead else self._mm
-        assert self._tif is not None
+        if self._tif is None:
+            raise InputError(f"{lay.path}: reader is closed")
         page_no = int(np.ravel_multi_index(lead, lay.series_shape[:-2])) if lead else 0
         try:
             data = self._tif.series[lay.series_index].pages[page_no].asarray()

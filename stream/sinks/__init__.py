@@ -1,0 +1,78 @@
+"""Output sinks of a run: ``run.h5`` (the archive) and ``run.rrd`` (for the rerun viewer).
+
+`open_sinks` builds the sinks a scene asks for. Only ``rerun_sink`` imports
+rerun, and it is imported only when the scene wants a recording.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from gelstream.stream.scene import Scene
+from gelstream.stream.sinks.base import Sink, claim_output
+from gelstream.stream.sinks.hdf5_sink import HDF5_SCHEMA_VERSION, Hdf5Sink
+
+__all__ = ["HDF5_SCHEMA_VERSION", "Hdf5Sink", "Sink", "claim_output", "open_sinks"]
+
+HDF5_NAME = "run.h5"
+RERUN_NAME = "run.rrd"
+
+
+def open_sinks(
+    out_dir: Path, scene: Scene, *, run_id: str, versions: dict[str, str], overwrite: bool, has_truth: bool
+) -> list[Sink]:
+    """Create the sinks of a run in ``out_dir`` per ``scene.outputs``.
+
+    Parameters
+    ----------
+    out_dir : Path
+        Output folder (created if missing); files ``run.h5`` and ``run.rrd``.
+    scene : Scene
+        ``outputs.hdf5`` / ``outputs.rerun`` choose the sinks.
+    run_id : str
+        The run's id, stored in both.
+    versions : dict[str, str]
+        Package versions, stored in ``run.h5``.
+    overwrite : bool
+        Replace existing files (``--overwrite``).
+    has_truth : bool
+        The source carries ground truth: ``run.h5`` gets ``/truth``.
+
+    Returns
+    -------
+    list[Sink]
+        In the order HDF5, rerun.
+
+    Raises
+    ------
+    OutputExistsError
+        An output exists and ``overwrite`` is False (checked for every file
+        before any is created, so nothing is touched).
+    """
+    out_dir = Path(out_dir)
+    wanted = [name for name, on in ((HDF5_NAME, scene.outputs.hdf5), (RERUN_NAME, scene.outputs.rerun)) if on]
+    if not overwrite:
+        for name in wanted:
+            claim_output(out_dir / name, overwrite=False)
+    sinks: list[Sink] = []
+    try:
+        if scene.outputs.hdf5:
+            sinks.append(
+                Hdf5Sink(
+                    out_dir / HDF5_NAME,
+                    scene,
+                    run_id=run_id,
+                    versions=versions,
+                    overwrite=overwrite,
+                    has_truth=has_truth,
+                )  # fmt: skip
+            )
+        if scene.outputs.rerun:
+            from gelstream.stream.sinks.rerun_sink import RerunSink
+
+            sinks.append(RerunSink(out_dir / RERUN_NAME, scene, run_id=run_id, overwrite=overwrite))
+    except BaseException:
+        for sink in sinks:
+            sink.close({"reason": "error", "detail": "a sink could not be opened"})
+        raise
+    return sinks

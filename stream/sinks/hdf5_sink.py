@@ -1,0 +1,327 @@
+"""``run.h5``: the archive of a run, written incrementally and readable while it runs (SWMR).
+
+Layout (DESIGN §7; names are a contract, changed only with `HDF5_SCHEMA_VERSION`):
+
+- ``/frames/index``, ``/frames/time_s``: one entry per analysed pair (i-1, i),
+  keyed by the later frame ``i``.
+- ``/frames/image`` (N x rows x cols, the raw frames, one chunk per frame, lzf),
+  ``/frames/image_index``, ``/frames/image_time_s``: when ``outputs.keep_frames``.
+- ``/piv/x``, ``/piv/y`` (grid centres, px), ``/piv/u``, ``/piv/v`` (T x ny x nx,
+  px per pair), ``/piv/valid`` (bool), ``/piv/quality``.
+- ``/metrics/<name>`` (length T, float64, NaN where a pair has no value).
+- ``/maps/<name>`` (T x ...), per-pair maps from `PairResult.maps`.
+- ``/events``: table ``kind``, ``frame``, ``time_s``, ``confidence``, ``detail``
+  (``kind`` up to 32 bytes, ``detail`` up to 256 bytes UTF-8, longer text is cut).
+- ``/truth/u``, ``/truth/v`` (true displacement at the PIV grid, T x ny x nx),
+  ``/truth/mean_areal_hencky``, ``/truth/detached``; attribute ``detach_frame``
+  (-1: none) and ``truth_meta`` (JSON). Only for simulated sources.
+- Attributes on ``/``: ``scene``, ``versions`` (JSON), ``schema_version``,
+  ``run_id``; at close ``run_stop`` (JSON) and ``sink_counts`` (JSON).
+
+SWMR: every dataset a reader needs is created at the first result (the
+frame datasets at the first frame), then SWMR mode starts and each write is
+flushed, so a reader opening with ``swmr=True`` sees every finished pair. A
+metric or map whose name first appears after SWMR started is kept in memory
+and written at close (NaN-padded to length T): readers see it once the run
+ends. Data problems (a map of another shape, a frame of another shape, a
+changed PIV grid) are logged and counted in ``sink_counts``, never raised.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+from gelstream.analysis.events import Event
+from gelstream.stream.frame import Frame
+from gelstream.stream.results import PairResult
+from gelstream.stream.scene import Scene
+from gelstream.stream.sinks.base import claim_output
+from scipy.ndimage import map_coordinates
+
+log = logging.getLogger(__name__)
+
+HDF5_SCHEMA_VERSION = 1
+KNOWN_METRICS = (
+    "hencky_areal", "hencky_areal_cum", "hencky_paper", "hencky_paper_cum", "boundary_hencky_cum",
+    "q_abs", "cos2theta", "kurtosis", "activity", "valid_fraction",
+)  # fmt: skip
+EVENT_DTYPE = np.dtype(
+    [("kind", "S32"), ("frame", "<i8"), ("time_s", "<f8"), ("confidence", "<f8"), ("detail", "S256")]
+)
+
+
+def _utf8(text: str, n: int) -> bytes:
+    raw = text.encode("utf-8")
+    return raw[:n].decode("utf-8", "ignore").encode("utf-8")
+
+
+def truth_on_grid(truth: dict[str, Any], key: str, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Sample a truth field (``u_px``/``v_px``) at PIV grid centres, bilinear, float32.
+
+    The field is on the frame's pixel grid (pixel centres at integer px), or on
+    ``truth_x_px``/``truth_y_px`` when the truth gives them.
+    """
+    field = np.asarray(truth[key], dtype=np.float64)
+    yy, xx = np.meshgrid(np.asarray(y, np.float64), np.asarray(x, np.float64), indexing="ij")
+    if "truth_x_px" in truth and "truth_y_px" in truth:
+        tx, ty = np.asarray(truth["truth_x_px"], np.float64), np.asarray(truth["truth_y_px"], np.float64)
+        xx = np.interp(xx, tx, np.arange(tx.size))
+        yy = np.interp(yy, ty, np.arange(ty.size))
+    return map_coordinates(field, [yy, xx], order=1, mode="nearest").astype(np.float32)
+
+
+class Hdf5Sink:
+    """Writes ``run.h5`` (see the module docstring for the layout).
+
+    Parameters
+    ----------
+    path : Path
+        The file to create.
+    scene : Scene
+        Stored as JSON; ``outputs.keep_frames`` decides ``/frames/image``.
+    run_id : str
+        Stored as an attribute.
+    versions : dict[str, str]
+        Package versions, stored as JSON.
+    overwrite : bool
+        Replace an existing file.
+    has_truth : bool
+        Create ``/truth`` (simulated sources).
+    """
+
+    def __init__(
+        self, path: Path, scene: Scene, *, run_id: str, versions: dict[str, str], overwrite: bool, has_truth: bool
+    ) -> None:
+        self.path = claim_output(Path(path), overwrite=overwrite)
+        self.keep_frames = scene.outputs.keep_frames
+        self.has_truth = has_truth
+        self.counts: dict[str, int] = {"frames": 0, "results": 0, "events": 0, "skipped_frames": 0,
+                                       "skipped_maps": 0, "piv_grid_changes": 0, "late_metrics": 0}  # fmt: skip
+        self._truth_meta: dict[str, Any] = {}
+        src = scene.source
+        if src.kind == "synthetic" and src.motion == "pinned-detach" and src.detach_frame < src.n_frames:
+            self._truth_meta["detach_frame"] = int(src.detach_frame)
+        self._late: dict[str, dict[int, Any]] = {}
+        self._grid: tuple[np.ndarray, np.ndarray] | None = None
+        self._closed = False
+        f = h5py.File(self.path, "w", libver="latest")
+        self._f = f
+        f.attrs["scene"] = scene.model_dump_json()
+        f.attrs["versions"] = json.dumps(versions, sort_keys=True)
+        f.attrs["schema_version"] = HDF5_SCHEMA_VERSION
+        f.attrs["run_id"] = run_id
+        for g in ("frames", "piv", "metrics", "maps"):
+            f.create_group(g)
+        f.create_dataset("frames/index", (0,), maxshape=(None,), chunks=(256,), dtype="<i8")
+        f.create_dataset("frames/time_s", (0,), maxshape=(None,), chunks=(256,), dtype="<f8", fillvalue=np.nan)
+        f.create_dataset("events", (0,), maxshape=(None,), chunks=(64,), dtype=EVENT_DTYPE)
+        if has_truth:
+            f.create_group("truth")
+        f.flush()
+
+    # -- helpers ------------------------------------------------------------------------
+    @property
+    def swmr(self) -> bool:
+        """True once SWMR mode has started."""
+        return bool(self._f.swmr_mode) if not self._closed else False
+
+    def _start_swmr(self) -> None:
+        if self._f.swmr_mode:
+            return
+        if self.keep_frames and "frames/image" not in self._f:
+            return  # wait for the first frame so /frames/image exists before SWMR starts
+        if "piv/u" not in self._f:
+            return
+        self._f.swmr_mode = True
+        log.debug("%s: SWMR mode on", self.path)
+
+    def _series(self, name: str, shape: tuple[int, ...], dtype: Any, fill: Any, length: int) -> h5py.Dataset:
+        return self._f.create_dataset(
+            name, (length, *shape), maxshape=(None, *shape), chunks=(1, *shape) if shape else (256,),
+            dtype=dtype, fillvalue=fill,
+        )  # fmt: skip
+
+    @staticmethod
+    def _map_kind(arr: np.ndarray) -> tuple[Any, Any]:
+        return (np.bool_, False) if arr.dtype == np.bool_ else (np.float32, np.nan)
+
+    def _create_pair_datasets(self, r: PairResult) -> None:
+        f, fld = self._f, r.field
+        ny, nx = fld.shape
+        f.create_dataset("piv/x", data=np.asarray(fld.x, np.float64))
+        f.create_dataset("piv/y", data=np.asarray(fld.y, np.float64))
+        for name in ("u", "v", "quality"):
+            self._series(f"piv/{name}", (ny, nx), np.float32, np.nan, 0)
+        self._series("piv/valid", (ny, nx), np.bool_, False, 0)
+        for name in dict.fromkeys((*KNOWN_METRICS, *r.metrics)):
+            self._series(f"metrics/{name}", (), np.float64, np.nan, 0)
+        for name, arr in r.maps.items():
+            arr = np.asarray(arr)
+            self._series(f"maps/{name}", arr.shape, *self._map_kind(arr), 0)
+        if self.has_truth:
+            for name in ("u", "v"):
+                self._series(f"truth/{name}", (ny, nx), np.float32, np.nan, 0)
+            self._series("truth/mean_areal_hencky", (), np.float64, np.nan, 0)
+            self._series("truth/detached", (), np.int8, -1, 0)
+        self._grid = (np.asarray(fld.x), np.asarray(fld.y))
+
+    def _grow(self, group: str, length: int) -> None:
+        def visit(_name: str, obj: Any) -> None:
+            if isinstance(obj, h5py.Dataset) and obj.maxshape[0] is None:
+                obj.resize(length, axis=0)
+
+        self._f[group].visititems(visit)
+
+    # -- Sink API -----------------------------------------------------------------------
+    def write_frame(self, frame: Frame) -> None:
+        """Store the raw frame in ``/frames/image`` (when ``keep_frames``) and flush."""
+        if self._closed or not self.keep_frames:
+            return
+        img = np.asarray(frame.image)
+        f = self._f
+        if "frames/image" not in f:
+            if f.swmr_mode:
+                self.counts["skipped_frames"] += 1
+                return
+            f.create_dataset("frames/image", (0, *img.shape), maxshape=(None, *img.shape),
+                             chunks=(1, *img.shape), dtype=img.dtype, compression="lzf")  # fmt: skip
+            f.create_dataset("frames/image_index", (0,), maxshape=(None,), chunks=(256,), dtype="<i8")
+            f.create_dataset("frames/image_time_s", (0,), maxshape=(None,), chunks=(256,), dtype="<f8")
+        ds = f["frames/image"]
+        if img.shape != ds.shape[1:] or img.dtype != ds.dtype:
+            self.counts["skipped_frames"] += 1
+            log.warning("%s: frame %d of %s %s not stored: /frames/image holds %s %s", self.path, frame.index,
+                        img.shape, img.dtype, ds.shape[1:], ds.dtype)  # fmt: skip
+            return
+        n = ds.shape[0]
+        for name in ("frames/image", "frames/image_index", "frames/image_time_s"):
+            f[name].resize(n + 1, axis=0)
+        ds[n] = img
+        f["frames/image_index"][n] = frame.index
+        f["frames/image_time_s"][n] = frame.time_s
+        self.counts["frames"] += 1
+        self._start_swmr()
+        f.flush()
+
+    def write_result(self, result: PairResult) -> None:
+        """Append one pair: index, time, PIV field, metrics, maps, truth; flush."""
+        if self._closed:
+            return
+        f, r = self._f, result
+        if "piv/u" not in f:
+            self._create_pair_datasets(r)
+        t = f["frames/index"].shape[0]
+        for group in ("frames", "piv", "metrics", "maps", *(("truth",) if self.has_truth else ())):
+            if group == "frames":
+                f["frames/index"].resize(t + 1, axis=0)
+                f["frames/time_s"].resize(t + 1, axis=0)
+            else:
+                self._grow(group, t + 1)
+        f["frames/index"][t] = r.index
+        f["frames/time_s"][t] = r.time_s
+        fld = r.field
+        gx, gy = self._grid if self._grid is not None else (f["piv/x"][()], f["piv/y"][()])
+        same = fld.shape == f["piv/u"].shape[1:] and np.allclose(fld.x, gx) and np.allclose(fld.y, gy)
+        if same:
+            f["piv/u"][t] = fld.u
+            f["piv/v"][t] = fld.v
+            f["piv/valid"][t] = fld.valid
+            f["piv/quality"][t] = fld.quality
+        else:
+            self.counts["piv_grid_changes"] += 1
+            log.warning("%s: pair %d has PIV grid %s, the file holds %s: stored as NaN", self.path, r.index,
+                        fld.shape, f["piv/u"].shape[1:])  # fmt: skip
+        for name, value in r.metrics.items():
+            key = f"metrics/{name}"
+            if key in f:
+                f[key][t] = float(value)
+            elif not f.swmr_mode:
+                self._series(key, (), np.float64, np.nan, t + 1)[t] = float(value)
+            else:
+                self._late_value(key, t, float(value))
+        for name, arr in r.maps.items():
+            self._write_map(name, np.asarray(arr), t, r.index)
+        if self.has_truth and r.truth:
+            self._write_truth(r, t)
+        self.counts["results"] += 1
+        self._start_swmr()
+        f.flush()
+
+    def _late_value(self, key: str, t: int, value: Any) -> None:
+        if key not in self._late:
+            self.counts["late_metrics"] += 1
+            log.info("%s: %s first appears at row %d after SWMR start: written at close", self.path, key, t)
+        self._late.setdefault(key, {})[t] = value
+
+    def _write_map(self, name: str, arr: np.ndarray, t: int, index: int) -> None:
+        f, key = self._f, f"maps/{name}"
+        if key not in f:
+            if f.swmr_mode:
+                self._late_value(key, t, arr.copy())
+                return
+            self._series(key, arr.shape, *self._map_kind(arr), t + 1)
+        ds = f[key]
+        if arr.shape != ds.shape[1:]:
+            self.counts["skipped_maps"] += 1
+            log.warning("%s: map %s of pair %d has shape %s, expected %s: not stored", self.path, name, index,
+                        arr.shape, ds.shape[1:])  # fmt: skip
+            return
+        ds[t] = arr
+
+    def _write_truth(self, r: PairResult, t: int) -> None:
+        f, truth = self._f, r.truth
+        if "u_px" in truth and "v_px" in truth:
+            f["truth/u"][t] = truth_on_grid(truth, "u_px", r.field.x, r.field.y)
+            f["truth/v"][t] = truth_on_grid(truth, "v_px", r.field.x, r.field.y)
+        if "mean_areal_hencky" in truth:
+            f["truth/mean_areal_hencky"][t] = float(truth["mean_areal_hencky"])
+        if "detached" in truth:
+            f["truth/detached"][t] = int(bool(truth["detached"]))
+        if truth.get("detach_frame") is not None:
+            self._truth_meta.setdefault("detach_frame", int(truth["detach_frame"]))
+
+    def write_event(self, event: Event) -> None:
+        """Append one row to ``/events``; flush."""
+        if self._closed:
+            return
+        ds = self._f["events"]
+        n = ds.shape[0]
+        ds.resize(n + 1, axis=0)
+        row = np.zeros((), EVENT_DTYPE)
+        row["kind"], row["frame"], row["time_s"] = _utf8(event.kind, 32), event.frame, event.time_s
+        row["confidence"], row["detail"] = event.confidence, _utf8(event.detail, 256)
+        ds[n] = row
+        self.counts["events"] += 1
+        self._f.flush()
+
+    def close(self, run_stop: dict[str, Any]) -> None:
+        """Write late metrics and maps, ``run_stop`` and counts, then close (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
+        f = self._f
+        try:
+            t = f["frames/index"].shape[0]
+            for key, rows in self._late.items():  # the run is over: readers see these after reopening
+                first = next(iter(rows.values()))
+                shape = np.shape(first)
+                dtype, fill = self._map_kind(np.asarray(first)) if shape else (np.float64, np.nan)
+                ds = self._series(key, shape, dtype, fill, t)
+                for row, value in rows.items():
+                    ds[row] = value
+            meta = {**self._truth_meta, **dict(run_stop.get("truth_meta") or {})}
+            if self.has_truth:
+                f["truth"].attrs["detach_frame"] = (
+                    int(meta["detach_frame"]) if meta.get("detach_frame") is not None else -1
+                )
+                f["truth"].attrs["truth_meta"] = json.dumps(meta, default=str)
+            f.attrs["run_stop"] = json.dumps(run_stop, default=str)
+            f.attrs["sink_counts"] = json.dumps(self.counts)
+            f.flush()
+        finally:
+            f.close()
