@@ -166,8 +166,11 @@ class FolderWatchSource:
                     self._skip(name, lay.reason)
                 continue
             if self._first is not None and (lay.shape != self._first.shape or lay.dtype != self._first.dtype):
-                self._skip(name, f"{p}: frames {lay.shape} {lay.dtype} differ from the first file's "
-                           f"{self._first.shape} {self._first.dtype}")  # fmt: skip
+                self._skip(
+                    name,
+                    f"{p}: frames {lay.shape} {lay.dtype} differ from the first file's "
+                    f"{self._first.shape} {self._first.dtype}",
+                )
                 continue
             self._taken.add(name)
             self._seen.pop(name, None)
@@ -191,8 +194,12 @@ class FolderWatchSource:
                     for k in range(lay.n_frames):
                         image = np.array(reader.read(k))  # own copy: the file may be moved away
                         self._counter.see(index, image, where=f" ({lay.path.name})")
-                        yield Frame(index=index, time_s=index * interval - self.uncaging_time_s,
-                                    image=image, wall_time=time.time())  # fmt: skip
+                        yield Frame(
+                            index=index,
+                            time_s=index * interval - self.uncaging_time_s,
+                            image=image,
+                            wall_time=time.time(),
+                        )
                         index += 1
             if stop:
                 # a file that is still settling when STOP appears is waited for, bounded by settle_s

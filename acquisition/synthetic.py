@@ -118,9 +118,11 @@ class SyntheticCamera:
         self.shape = (config.height_px, config.width_px)
         self.n_frames = config.n_frames
         self.h = step_hencky(
-            config.motion, n_frames=config.n_frames, rate=config.strain_rate_per_frame,
+            config.motion,
+            n_frames=config.n_frames,
+            rate=config.strain_rate_per_frame,
             detach_frame=config.detach_frame,
-        )  # fmt: skip
+        )
         self.scale = np.exp(0.5 * np.cumsum(self.h))  # s_i, linear scale of frame i vs frame 0
         self.centre = ((self.shape[1] - 1) / 2.0, (self.shape[0] - 1) / 2.0)  # (x, y)
         reach = 0.5 * max(self.shape) * (1.0 / float(self.scale.min()) - 1.0)

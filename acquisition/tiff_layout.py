@@ -19,12 +19,25 @@ from gelstream.acquisition.checks import check_dtype, check_mono_shape
 from gelstream.errors import InputError
 
 _TIME_UNITS_S = {
-    "s": 1.0, "sec": 1.0, "second": 1.0, "seconds": 1.0,
-    "ms": 1e-3, "msec": 1e-3, "millisecond": 1e-3, "milliseconds": 1e-3,
-    "us": 1e-6, "µs": 1e-6, "microsecond": 1e-6,
-    "min": 60.0, "minute": 60.0, "minutes": 60.0,
-    "h": 3600.0, "hr": 3600.0, "hour": 3600.0, "hours": 3600.0,
-}  # fmt: skip
+    "s": 1.0,
+    "sec": 1.0,
+    "second": 1.0,
+    "seconds": 1.0,
+    "ms": 1e-3,
+    "msec": 1e-3,
+    "millisecond": 1e-3,
+    "milliseconds": 1e-3,
+    "us": 1e-6,
+    "µs": 1e-6,
+    "microsecond": 1e-6,
+    "min": 60.0,
+    "minute": 60.0,
+    "minutes": 60.0,
+    "h": 3600.0,
+    "hr": 3600.0,
+    "hour": 3600.0,
+    "hours": 3600.0,
+}
 _GENERIC_AXES = "IQ"  # tifffile's names for "pages" when a file says nothing about them
 
 
@@ -243,9 +256,18 @@ def inspect_tiff_file(
             if ends and max(ends) > size:
                 raise InputError(f"{path}: truncated TIFF: the last page ends at byte {max(ends)}, file has {size}")
     return TiffLayout(
-        path=path, shape=frame_shape, dtype=dtype, n_frames=int(n_frames), interval_s=interval, axes=axes,
-        contiguous=contiguous, series_index=0, series_shape=shape, time_pos=t_pos, fixed=fixed,
-    )  # fmt: skip
+        path=path,
+        shape=frame_shape,
+        dtype=dtype,
+        n_frames=int(n_frames),
+        interval_s=interval,
+        axes=axes,
+        contiguous=contiguous,
+        series_index=0,
+        series_shape=shape,
+        time_pos=t_pos,
+        fixed=fixed,
+    )
 
 
 class TiffFrameReader:

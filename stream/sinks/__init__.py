@@ -65,7 +65,7 @@ def open_sinks(
                     versions=versions,
                     overwrite=overwrite,
                     has_truth=has_truth,
-                )  # fmt: skip
+                )
             )
         if scene.outputs.rerun:
             from gelstream.stream.sinks.rerun_sink import RerunSink

@@ -47,9 +47,17 @@ log = logging.getLogger(__name__)
 
 HDF5_SCHEMA_VERSION = 1
 KNOWN_METRICS = (
-    "hencky_areal", "hencky_areal_cum", "hencky_paper", "hencky_paper_cum", "boundary_hencky_cum",
-    "q_abs", "cos2theta", "kurtosis", "activity", "valid_fraction",
-)  # fmt: skip
+    "hencky_areal",
+    "hencky_areal_cum",
+    "hencky_paper",
+    "hencky_paper_cum",
+    "boundary_hencky_cum",
+    "q_abs",
+    "cos2theta",
+    "kurtosis",
+    "activity",
+    "valid_fraction",
+)
 EVENT_DTYPE = np.dtype(
     [("kind", "S32"), ("frame", "<i8"), ("time_s", "<f8"), ("confidence", "<f8"), ("detail", "S256")]
 )
@@ -100,8 +108,15 @@ class Hdf5Sink:
         self.path = claim_output(Path(path), overwrite=overwrite)
         self.keep_frames = scene.outputs.keep_frames
         self.has_truth = has_truth
-        self.counts: dict[str, int] = {"frames": 0, "results": 0, "events": 0, "skipped_frames": 0,
-                                       "skipped_maps": 0, "piv_grid_changes": 0, "late_metrics": 0}  # fmt: skip
+        self.counts: dict[str, int] = {
+            "frames": 0,
+            "results": 0,
+            "events": 0,
+            "skipped_frames": 0,
+            "skipped_maps": 0,
+            "piv_grid_changes": 0,
+            "late_metrics": 0,
+        }
         self._truth_meta: dict[str, Any] = {}
         src = scene.source
         if src.kind == "synthetic" and src.motion == "pinned-detach" and src.detach_frame < src.n_frames:
@@ -142,9 +157,13 @@ class Hdf5Sink:
 
     def _series(self, name: str, shape: tuple[int, ...], dtype: Any, fill: Any, length: int) -> h5py.Dataset:
         return self._f.create_dataset(
-            name, (length, *shape), maxshape=(None, *shape), chunks=(1, *shape) if shape else (256,),
-            dtype=dtype, fillvalue=fill,
-        )  # fmt: skip
+            name,
+            (length, *shape),
+            maxshape=(None, *shape),
+            chunks=(1, *shape) if shape else (256,),
+            dtype=dtype,
+            fillvalue=fill,
+        )
 
     @staticmethod
     def _map_kind(arr: np.ndarray) -> tuple[Any, Any]:
@@ -188,15 +207,28 @@ class Hdf5Sink:
             if f.swmr_mode:
                 self.counts["skipped_frames"] += 1
                 return
-            f.create_dataset("frames/image", (0, *img.shape), maxshape=(None, *img.shape),
-                             chunks=(1, *img.shape), dtype=img.dtype, compression="lzf")  # fmt: skip
+            f.create_dataset(
+                "frames/image",
+                (0, *img.shape),
+                maxshape=(None, *img.shape),
+                chunks=(1, *img.shape),
+                dtype=img.dtype,
+                compression="lzf",
+            )
             f.create_dataset("frames/image_index", (0,), maxshape=(None,), chunks=(256,), dtype="<i8")
             f.create_dataset("frames/image_time_s", (0,), maxshape=(None,), chunks=(256,), dtype="<f8")
         ds = f["frames/image"]
         if img.shape != ds.shape[1:] or img.dtype != ds.dtype:
             self.counts["skipped_frames"] += 1
-            log.warning("%s: frame %d of %s %s not stored: /frames/image holds %s %s", self.path, frame.index,
-                        img.shape, img.dtype, ds.shape[1:], ds.dtype)  # fmt: skip
+            log.warning(
+                "%s: frame %d of %s %s not stored: /frames/image holds %s %s",
+                self.path,
+                frame.index,
+                img.shape,
+                img.dtype,
+                ds.shape[1:],
+                ds.dtype,
+            )
             return
         n = ds.shape[0]
         for name in ("frames/image", "frames/image_index", "frames/image_time_s"):
@@ -234,8 +266,13 @@ class Hdf5Sink:
             f["piv/quality"][t] = fld.quality
         else:
             self.counts["piv_grid_changes"] += 1
-            log.warning("%s: pair %d has PIV grid %s, the file holds %s: stored as NaN", self.path, r.index,
-                        fld.shape, f["piv/u"].shape[1:])  # fmt: skip
+            log.warning(
+                "%s: pair %d has PIV grid %s, the file holds %s: stored as NaN",
+                self.path,
+                r.index,
+                fld.shape,
+                f["piv/u"].shape[1:],
+            )
         for name, value in r.metrics.items():
             key = f"metrics/{name}"
             if key in f:
@@ -268,8 +305,14 @@ class Hdf5Sink:
         ds = f[key]
         if arr.shape != ds.shape[1:]:
             self.counts["skipped_maps"] += 1
-            log.warning("%s: map %s of pair %d has shape %s, expected %s: not stored", self.path, name, index,
-                        arr.shape, ds.shape[1:])  # fmt: skip
+            log.warning(
+                "%s: map %s of pair %d has shape %s, expected %s: not stored",
+                self.path,
+                name,
+                index,
+                arr.shape,
+                ds.shape[1:],
+            )
             return
         ds[t] = arr
 

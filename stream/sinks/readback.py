@@ -81,8 +81,9 @@ def read_rrd(path: str | Path) -> dict[str, Any]:
             for fr, val in zip(frames, values, strict=True):
                 scalars[path_][int(fr)] = float(val[0]) if val else float("nan")
         if "TextLog:text" in names:
-            text[path_].extend(str(t[0]) if isinstance(t, list) else str(t)
-                               for t in batch.column("TextLog:text").to_pylist())  # fmt: skip
+            text[path_].extend(
+                str(t[0]) if isinstance(t, list) else str(t) for t in batch.column("TextLog:text").to_pylist()
+            )
     return {
         "recording_id": recs[0].recording_id if recs else None,
         "rows": dict(rows),

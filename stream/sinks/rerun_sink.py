@@ -129,8 +129,10 @@ class RerunSink:
         self.rec.log("camera/image/piv", rr.Arrows2D(origins=origins, vectors=vectors, colors=colors))
         for name, arr in r.maps.items():
             arr = np.asarray(arr)
-            self.rec.log(f"strain/{name}", rr.Image(arr.astype(np.uint8) * 255 if arr.dtype == np.bool_ else
-                                                    arr.astype(np.float32)))  # fmt: skip
+            self.rec.log(
+                f"strain/{name}",
+                rr.Image(arr.astype(np.uint8) * 255 if arr.dtype == np.bool_ else arr.astype(np.float32)),
+            )
         for name, value in r.metrics.items():
             self.rec.log(f"metrics/{name}", rr.Scalars(float(value)))
         if "mean_areal_hencky" in r.truth:
