@@ -165,12 +165,24 @@ class Ready(_Header):
     done_seq: int | None = Field(None, description="Sequence number of the pair it just finished (ack).")
 
 
+class Update(_Header):
+    """Aggregator -> viewers (PUB, lossy): the metrics and events of one analysed pair."""
+
+    kind: Literal["update"] = Field("update", description="Document kind.")
+    seq: int = Field(ge=0, description="Sequence number of the pair's later frame.")
+    index: int = Field(description="Source index of the later frame.")
+    time_s: float = Field(description="Acquisition time since uncaging, s.")
+    n_frames: int | None = Field(None, description="Frames the source announced (None: live).")
+    metrics: dict[str, float | None] = Field(description="Scalar metrics of the pair (None where not finite).")
+    events: list[str] = Field(default_factory=list, description="Kinds of the events detected at this pair.")
+
+
 Header = Annotated[
-    RunStart | Descriptor | FrameHeader | PairHeader | ResultHeader | RunStop | Heartbeat | Ready,
+    RunStart | Descriptor | FrameHeader | PairHeader | ResultHeader | RunStop | Heartbeat | Ready | Update,
     Field(discriminator="kind"),
 ]
 HEADER_MODELS: tuple[type[_Header], ...] = (
-    RunStart, Descriptor, FrameHeader, PairHeader, ResultHeader, RunStop, Heartbeat, Ready,
+    RunStart, Descriptor, FrameHeader, PairHeader, ResultHeader, RunStop, Heartbeat, Ready, Update,
 )  # fmt: skip
 KINDS = tuple(m.model_fields["kind"].default for m in HEADER_MODELS)
 _ADAPTER: TypeAdapter[Any] = TypeAdapter(Header)

@@ -301,6 +301,8 @@ def run_source(
     for s, b in zip(seqs, unsent, strict=True):
         if send_or_stop(push, _frame_parts(run_id, s, b, reason=reason), StopFlag(), timeout_s=2.0):
             counts["frames_unanalysed"] += 1
+    for key, value in dict(getattr(source, "counts", None) or {}).items():
+        counts[f"source_{key}"] += int(value)
     stop_doc = RunStop(
         run_id=run_id, reason=reason, wall_time=time.time(), counts=dict(counts), expected_seqs=seq,
     )

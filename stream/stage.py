@@ -64,15 +64,18 @@ class StopFlag:
 
 
 def stage_logger(name: str) -> logging.Logger:
-    """The logger of a stage; one line per record on stderr."""
-    logger = logging.getLogger(f"gelstream.{name}")
-    if not logging.getLogger().handlers and not logger.handlers:
-        h = logging.StreamHandler(sys.stderr)
-        h.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
-        logger.addHandler(h)
-        logger.setLevel(logging.INFO)
-        logger.propagate = False
-    return logger
+    """The logger of a stage (configured by `configure_logging` in stage processes)."""
+    return logging.getLogger(f"gelstream.{name}")
+
+
+def configure_logging(*, prefix: str = "", debug: bool = False) -> None:
+    """One line per record on stderr, each starting with ``prefix`` (the stage's name in run.log)."""
+    logging.basicConfig(
+        level=logging.DEBUG if debug else logging.INFO,
+        format=f"{prefix}%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+        force=True,
+    )
 
 
 def send_or_stop(sock: zmq.Socket, parts: list[Any], stop: StopFlag, *, timeout_s: float | None = None) -> bool:

@@ -1,0 +1,54 @@
+"""Options and error handling shared by the stage commands (source, worker, aggregator)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from gelstream.errors import ConfigError, GelstreamError
+
+
+def load_any_scene(path: str | Path) -> Any:
+    """A scene from a ``.toml`` file or from the ``.json`` a pipeline writes for its stages."""
+    from gelstream.stream.scene import load_scene, scene_from_dict
+
+    path = Path(path)
+    if path.suffix == ".json":
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise ConfigError(f"--scene {path} does not exist: give a .toml or .json scene") from None
+        except json.JSONDecodeError as err:
+            raise ConfigError(f"--scene {path} is not valid JSON: {err}") from None
+        return scene_from_dict(data, origin=str(path))
+    return load_scene(path)
+
+
+def add_stage_options(p: argparse.ArgumentParser, *, scene_required: bool = True) -> None:
+    """``--scene``, ``--endpoints``, ``--parent-pid``, ``--log-prefix``."""
+    p.add_argument("--scene", required=scene_required, help="scene file (.toml, or .json written by a pipeline)")
+    p.add_argument(
+        "--endpoints", required=True,
+        help="work=URL,collect=URL,events=URL (ipc://PATH or tcp://HOST:PORT; source binds work, "
+        "aggregator binds collect and events)",
+    )
+    p.add_argument("--parent-pid", type=int, default=None, help="shut down when this process is gone")
+    p.add_argument("--log-prefix", default="", help="text in front of every log line (e.g. '[worker-0] ')")
+
+
+def guarded(args: argparse.Namespace, body: Callable[[], int]) -> int:
+    """Configure logging, run ``body``; a `GelstreamError` becomes one prefixed line and status 2."""
+    from gelstream.stream.stage import configure_logging
+
+    configure_logging(prefix=args.log_prefix, debug=args.debug)
+    try:
+        return body()
+    except GelstreamError as err:
+        if args.debug:
+            raise
+        print(f"{args.log_prefix}gelstream: error: {err}", file=sys.stderr, flush=True)
+        return 2

@@ -1,0 +1,48 @@
+"""The short summary printed at the end of ``run``, ``demo`` and ``replay``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+EXIT_EARLY = 3
+"""Exit status of a run that ended for another reason than 'completed' (the files are still valid)."""
+
+
+def print_summary(summary: dict[str, Any], *, title: str) -> None:
+    """Frames, mean strain, events, timings and file paths, a few lines on stdout."""
+    stop = summary.get("run_stop", {})
+    counts = stop.get("counts", {})
+    bad = {k: v for k, v in counts.items() if k.startswith("bad_") and v}
+    mean = summary.get("mean_hencky_areal")
+    cum = summary.get("final_metrics", {}).get("hencky_areal_cum")
+    lines = [
+        f"{title}: run {stop.get('run_id', '?')} {stop.get('reason', '?')}",
+        f"  frames recorded {summary.get('frames', 0)}, pairs analysed {summary.get('results', 0)}",
+        "  mean areal Hencky strain per step "
+        + (f"{mean:+.5f}" if mean is not None else "n/a")
+        + (f", accumulated {cum:+.4f}" if cum is not None else ""),
+    ]
+    events = summary.get("events", [])
+    if events:
+        lines.append("  events: " + ", ".join(f"{e['kind']} @ frame {e['frame']}" for e in events))
+    else:
+        lines.append("  events: none")
+    tim = summary.get("timings", {})
+    if tim:
+        lines.append("  timings (median): " + ", ".join(f"{k.replace('_median_s', '')} {v * 1e3:.1f} ms"
+                                                      for k, v in tim.items()))
+    if bad:
+        lines.append("  bad input counted: " + ", ".join(f"{k} {v}" for k, v in sorted(bad.items())))
+    if stop.get("gaps"):
+        lines.append(f"  gaps (seq): {stop['gaps']}")
+    for f in summary.get("files", []):
+        lines.append(f"  wrote {f}")
+    print("\n".join(lines), flush=True)
+
+
+def exit_status(summary: dict[str, Any]) -> int:
+    """0 for a completed run, 130 when interrupted, `EXIT_EARLY` otherwise."""
+    reason = summary.get("run_stop", {}).get("reason", "")
+    if reason == "completed":
+        return 0
+    return 130 if reason == "interrupted" else EXIT_EARLY

@@ -1,0 +1,41 @@
+"""``gelstream aggregator``: the aggregator stage alone (binds collect and events, writes the outputs)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from gelstream.commands._stage import add_stage_options, guarded, load_any_scene
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Register ``gelstream aggregator``."""
+    p = subparsers.add_parser("aggregator", help="run the aggregator stage alone (results -> run.h5, run.rrd)")
+    add_stage_options(p, scene_required=False)
+    p.add_argument("--out", required=True, type=Path, help="output folder (run.h5, run.rrd)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    p.add_argument("--run-id", default=None, help="accept only this run")
+    p.add_argument("--summary", type=Path, default=None, help="write the run summary (JSON) here")
+    p.add_argument("--first-contact-s", type=float, default=120.0, help="give up when no run starts, s")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the aggregator until the run ends."""
+
+    def body() -> int:
+        from gelstream.stream.aggregator import run_aggregator
+        from gelstream.stream.pipeline import check_outputs
+        from gelstream.stream.sockets import Endpoints
+        from gelstream.stream.stage import StopFlag
+
+        stop = StopFlag(parent_pid=args.parent_pid)
+        stop.install()
+        timeout = load_any_scene(args.scene).stream.peer_timeout_s if args.scene else None
+        check_outputs(args.out, overwrite=args.overwrite)
+        run_aggregator(Endpoints.parse(args.endpoints), out_dir=args.out, overwrite=args.overwrite, stop=stop,
+                       peer_timeout_s=timeout, first_contact_s=args.first_contact_s, summary_path=args.summary,
+                       run_id=args.run_id)
+        return 0
+
+    return guarded(args, body)

@@ -1,0 +1,38 @@
+"""``gelstream worker``: one PIV worker (connects to the source and the aggregator; may run on another host)."""
+
+from __future__ import annotations
+
+import argparse
+
+from gelstream.commands._stage import add_stage_options, guarded, load_any_scene
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Register ``gelstream worker``."""
+    p = subparsers.add_parser("worker", help="run one PIV worker (pairs in, fields out)")
+    add_stage_options(p)
+    p.add_argument("--worker-id", default=None, help="identity (default: worker-HOST-PID)")
+    p.add_argument("--credit", type=int, default=2, help="pairs the worker may hold at once (prefetch)")
+    p.add_argument("--first-contact-s", type=float, default=120.0, help="give up when no source answers, s")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run one worker until the source stops."""
+
+    def body() -> int:
+        from gelstream.errors import bad_value
+        from gelstream.stream.sockets import Endpoints
+        from gelstream.stream.stage import StopFlag
+        from gelstream.stream.worker import run_worker
+
+        if args.credit < 1:
+            raise bad_value("--credit", args.credit, "give at least 1")
+        stop = StopFlag(parent_pid=args.parent_pid)
+        stop.install()
+        scene = load_any_scene(args.scene)
+        run_worker(scene, Endpoints.parse(args.endpoints), worker_id=args.worker_id, credit=args.credit,
+                   stop=stop, first_contact_s=args.first_contact_s)
+        return 0
+
+    return guarded(args, body)

@@ -1,0 +1,393 @@
+"""The aggregator stage: reorders results by seq, runs the online metrics, writes the sinks.
+
+It binds a PULL (``collect``) that the source and the workers push into, and a
+PUB (``events``) with one ``update`` document per analysed pair for viewers
+and progress bars (lossy by design). Per sequence number it expects exactly
+one message: ``frame`` (the first frame, or a frame no worker analysed) or
+``result``. It releases them in order: the frame goes to every sink, the
+result through `OnlineAnalysis.update` and then to every sink; events go to
+the sinks and the PUB. The run ends on the source's run-stop once every
+announced seq is in (or ``peer_timeout_s`` later, the rest reported as gaps),
+when the source is silent for ``peer_timeout_s``, or on SIGINT/SIGTERM.
+Bad messages are logged in one line, counted in the run-stop, and dropped.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zmq
+from gelstream.analysis.online import OnlineAnalysis
+from gelstream.analysis.vectorfield import VectorField
+
+from .frame import Frame
+from .messages import (
+    Descriptor,
+    FrameHeader,
+    Heartbeat,
+    Message,
+    ResultHeader,
+    RunStart,
+    RunStop,
+    Update,
+    encode,
+    truth_from,
+)
+from .results import PairResult
+from .scene import Scene, scene_from_dict
+from .sockets import Endpoints, HandshakeMonitor, Liveness, gaps, make_socket
+from .stage import StopFlag, decode_counted, stage_logger
+
+log = stage_logger("aggregator")
+
+MAX_PENDING = 256
+"""Out-of-order messages held before the aggregator skips a missing seq (reported as a gap)."""
+
+
+def online_from_scene(scene: Scene, *, interval_s: float) -> OnlineAnalysis:
+    """The `OnlineAnalysis` a scene asks for, every option passed by keyword."""
+    m, b = scene.metrics, scene.boundary
+    walls = (b.left_wall_px, b.right_wall_px) if b.kind == "pinned" else None
+    return OnlineAnalysis(
+        interval_s=interval_s, boundary=b.kind, walls_px=walls, events=scene.enabled_events(),
+        strain_fit_k=m.strain_fit_k, j_min=m.j_min, anisotropy_floor=m.anisotropy_floor, order=m.order,
+        intermittency=m.intermittency, history_frames=m.intermittency_history_frames,
+        boundary_strain=m.boundary_strain, G=m.stress_model.G, eta=m.stress_model.eta, zeta=m.stress_model.zeta,
+        beta_per_s=m.stress_model.beta_per_s, stall_k_sd=m.stall_k_sd, stall_m_frames=m.stall_m_frames,
+        baseline_frames=m.baseline_frames, pixel_size_um=scene.pixel_size_um,
+        uncaging_time_s=scene.uncaging_time_s,
+    )
+
+
+def _finite_or_none(d: dict[str, Any]) -> dict[str, float | None]:
+    out: dict[str, float | None] = {}
+    for k, v in d.items():
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            continue
+        out[k] = f if np.isfinite(f) else None
+    return out
+
+
+class Aggregator:
+    """State of one run at the aggregator (sinks, reorder buffer, counters)."""
+
+    def __init__(self, *, out_dir: Path, overwrite: bool, expected_run_id: str | None = None) -> None:
+        self.out_dir = Path(out_dir)
+        self.overwrite = overwrite
+        self.expected_run_id = expected_run_id
+        self.start: RunStart | None = None
+        self.scene: Scene | None = None
+        self.sinks: list[Any] = []
+        self.online: OnlineAnalysis | None = None
+        self.pending: dict[int, Message] = {}
+        self.early: list[Message] = []
+        self.next_seq = 0
+        self.seen: set[int] = set()
+        self.counts: Counter = Counter()
+        self.stop_doc: RunStop | None = None
+        self.events: list[dict[str, Any]] = []
+        self.metrics_log: list[dict[str, float | None]] = []
+        self.timings: list[dict[str, float]] = []
+        self.pub: zmq.Socket | None = None
+
+    # --- intake -------------------------------------------------------------------------------------
+    def accept(self, msg: Message) -> None:
+        """Take one decoded message (any order)."""
+        h = msg.header
+        if isinstance(h, Heartbeat):
+            return
+        if isinstance(h, RunStart):
+            if self.start is not None:
+                self._bad("bad_duplicate_run_start", f"second run_start (run_id={h.run_id}) dropped")
+                return
+            if self.expected_run_id and h.run_id != self.expected_run_id:
+                self._bad("bad_run_id", f"run_start for run_id={h.run_id}, expected {self.expected_run_id}")
+                return
+            self._open(h)
+            for m in self.early:
+                self.accept(m)
+            self.early.clear()
+            return
+        if self.start is None:
+            if len(self.early) < MAX_PENDING:
+                self.early.append(msg)  # a worker's result may overtake the source's run_start
+            else:
+                self._bad("bad_before_run_start", f"{h.kind} before any run_start dropped")
+            return
+        if h.run_id != self.start.run_id:
+            self._bad("bad_run_id", f"{h.kind} of run_id={h.run_id!r} in run {self.start.run_id} dropped")
+            return
+        if isinstance(h, Descriptor):
+            return
+        if isinstance(h, RunStop):
+            if self.stop_doc is None:
+                self.stop_doc = h
+            return
+        if isinstance(h, (FrameHeader, ResultHeader)) and h.kind in ("frame", "result"):
+            if not self._check_shapes(msg):
+                return
+            if h.seq < self.next_seq or (h.seq in self.pending and not self._better(msg, self.pending[h.seq])):
+                self.counts["duplicate_seq"] += 1
+                return
+            self.pending[h.seq] = msg
+            return
+        self._bad("bad_unexpected_kind", f"{h.kind} message on the collect socket dropped")
+
+    @staticmethod
+    def _better(new: Message, old: Message) -> bool:
+        return new.kind == "result" and old.kind == "frame"
+
+    def _check_shapes(self, msg: Message) -> bool:
+        h = msg.header
+        img = msg.arrays.get("image")
+        shape, dtype = tuple(self.start.shape), np.dtype(self.start.dtype)
+        if img is None or img.shape != shape or img.dtype != dtype:
+            got = "none" if img is None else f"{img.dtype}{img.shape}"
+            self._bad("bad_frame_shape", f"{h.kind} seq={h.seq} frame {h.index}: image {got}, expected {dtype}{shape}")
+            return False
+        if h.kind == "result":
+            need = ("x", "y", "u", "v", "valid", "quality")
+            if any(k not in msg.arrays for k in need):
+                self._bad("bad_result_buffers", f"result seq={h.seq} lacks one of {need}")
+                return False
+            grid = (msg.arrays["y"].size, msg.arrays["x"].size)
+            if any(msg.arrays[k].shape != grid for k in ("u", "v", "valid", "quality")):
+                self._bad("bad_result_buffers", f"result seq={h.seq}: field arrays disagree with grid {grid}")
+                return False
+        return True
+
+    def _bad(self, key: str, text: str) -> None:
+        self.counts[key] += 1
+        self.counts["bad_messages"] += 1
+        log.warning("%s (%s)", text, key)
+
+    def _open(self, start: RunStart) -> None:
+        from gelstream.stream.sinks import open_sinks
+
+        self.start = start
+        self.scene = scene_from_dict(start.scene, origin=f"run_start {start.run_id}")
+        self.sinks = open_sinks(self.out_dir, self.scene, run_id=start.run_id, versions=start.versions,
+                                overwrite=self.overwrite, has_truth=start.has_truth)
+        self.online = online_from_scene(self.scene, interval_s=start.interval_s)
+        log.info("run %s: %s %s frames of %s %s -> %s", start.run_id, start.n_frames, self.scene.source.kind,
+                 start.dtype, tuple(start.shape), self.out_dir)
+
+    # --- release in order ---------------------------------------------------------------------------
+    def release(self, *, force: bool = False) -> int:
+        """Process pending messages in seq order; ``force`` skips over missing seqs. Returns how many."""
+        n = 0
+        while self.pending:
+            if self.next_seq not in self.pending:
+                if not (force or len(self.pending) > MAX_PENDING):
+                    break
+                self.next_seq = min(self.pending)
+            msg = self.pending.pop(self.next_seq)
+            self.next_seq += 1
+            self._process(msg)
+            n += 1
+        return n
+
+    def _process(self, msg: Message) -> None:
+        h = msg.header
+        t0 = time.perf_counter()
+        image = np.asarray(msg.arrays["image"])
+        truth = truth_from(msg)
+        frame = Frame(index=h.index, time_s=h.time_s, image=image, wall_time=h.wall_time, truth=truth)
+        self.seen.add(h.seq)
+        for sink in self.sinks:
+            sink.write_frame(frame)
+        self.counts["frames_recorded"] += 1
+        if h.kind == "frame":
+            if h.reason not in ("", "first"):
+                self.counts["frames_unanalysed"] += 1
+            return
+        if h.nonfinite_px:
+            self.counts["nonfinite_pairs"] += 1
+            log.warning("frame %d: %d non-finite pixel(s) in the pair (zeroed for PIV)", h.index, h.nonfinite_px)
+        if h.blank:
+            self.counts["blank_pairs"] += 1
+            log.warning("frame %d: a frame of the pair is blank (no texture): field invalid", h.index)
+        a = msg.arrays
+        field = VectorField(x=np.array(a["x"]), y=np.array(a["y"]), u=np.array(a["u"]), v=np.array(a["v"]),
+                            valid=np.array(a["valid"]), quality=np.array(a["quality"]), settings=dict(h.settings))
+        t1 = time.perf_counter()
+        upd = self.online.update(field, image, index=h.index, time_s=h.time_s)
+        t2 = time.perf_counter()
+        timings = {**h.timings_s, "analysis_s": t2 - t1}
+        result = PairResult(index=h.index, time_s=h.time_s, field=field, metrics=dict(upd.metrics),
+                            maps=dict(upd.maps), timings_s=timings, truth=truth)
+        for sink in self.sinks:
+            sink.write_result(result)
+        for ev in upd.events:
+            self._event(ev)
+        timings["sinks_s"] = time.perf_counter() - t2 - 0.0
+        timings["aggregator_s"] = time.perf_counter() - t0
+        timings["latency_s"] = time.time() - h.wall_time
+        self.timings.append(timings)
+        self.counts["results"] += 1
+        metrics = _finite_or_none(upd.metrics)
+        self.metrics_log.append(metrics)
+        self._publish(Update(run_id=self.start.run_id, seq=h.seq, index=h.index, time_s=h.time_s, metrics=metrics,
+                             events=[e.kind for e in upd.events], n_frames=self.start.n_frames))
+
+    def _event(self, ev: Any) -> None:
+        for sink in self.sinks:
+            sink.write_event(ev)
+        doc = {"kind": ev.kind, "frame": int(ev.frame), "time_s": float(ev.time_s),
+               "confidence": float(ev.confidence), "detail": ev.detail}
+        self.events.append(doc)
+        log.info("event %s at frame %d (t=%.1f s, confidence %.2f)", ev.kind, ev.frame, ev.time_s, ev.confidence)
+
+    def _publish(self, doc: Update) -> None:
+        if self.pub is not None:
+            try:
+                self.pub.send_multipart(encode(doc), flags=zmq.NOBLOCK)
+            except zmq.Again:
+                pass
+
+    # --- end ----------------------------------------------------------------------------------------
+    def finish(self, reason: str) -> dict[str, Any]:
+        """Run the end-of-run analysis, close every sink with the run-stop document, return it."""
+        self.release(force=True)
+        if self.online is not None:
+            for ev in self.online.finish():
+                self._event(ev)
+        src = self.stop_doc
+        counts = Counter(src.counts if src is not None else {})
+        for k, v in self.counts.items():
+            counts[k if k not in counts else f"aggregator_{k}"] += v
+        expected = src.expected_seqs if src is not None and src.expected_seqs is not None else None
+        final_reason = src.reason if src is not None and reason == "completed" else reason
+        doc = {
+            "schema_version": 1, "run_id": self.start.run_id if self.start else "", "kind": "run_stop",
+            "reason": final_reason, "wall_time": time.time(), "counts": dict(counts),
+            "gaps": gaps(self.seen, expected), "expected_seqs": expected,
+        }
+        for sink in self.sinks:
+            try:
+                sink.close(doc)
+            except Exception as err:  # one failing sink must not keep the others open
+                log.error("closing %s failed: %s", getattr(sink, "path", sink), err)
+        return doc
+
+    def summary(self, doc: dict[str, Any]) -> dict[str, Any]:
+        """A short summary of the run (printed by ``gelstream demo``)."""
+        h = [m.get("hencky_areal") for m in self.metrics_log]
+        h = [x for x in h if x is not None]
+        tim: dict[str, float] = {}
+        for key in ("piv_s", "analysis_s", "latency_s"):
+            vals = [t[key] for t in self.timings if key in t]
+            if vals:
+                tim[f"{key[:-2]}_median_s"] = float(np.median(vals))
+        return {
+            "run_stop": doc, "frames": self.counts["frames_recorded"], "results": self.counts["results"],
+            "mean_hencky_areal": float(np.mean(h)) if h else None,
+            "final_metrics": self.metrics_log[-1] if self.metrics_log else {},
+            "events": self.events, "timings": tim,
+            "files": [str(getattr(s, "path", "")) for s in self.sinks],
+        }
+
+
+def run_aggregator(
+    endpoints: Endpoints,
+    *,
+    out_dir: Path,
+    overwrite: bool = False,
+    stop: StopFlag | None = None,
+    peer_timeout_s: float | None = None,
+    first_contact_s: float = 120.0,
+    summary_path: Path | None = None,
+    run_id: str | None = None,
+) -> dict[str, Any]:
+    """Run the aggregator until the run ends; returns the summary (and writes it to ``summary_path``).
+
+    Parameters
+    ----------
+    endpoints : Endpoints
+        ``collect`` and ``events`` are bound here.
+    out_dir : Path
+        Folder of ``run.h5`` and ``run.rrd``.
+    overwrite : bool
+        Replace existing outputs.
+    peer_timeout_s : float, optional
+        Silence of the source after which the run is closed (default: the scene's).
+    first_contact_s : float
+        How long to wait for a run_start, s.
+    run_id : str, optional
+        Accept only this run.
+    """
+    stop = stop if stop is not None else StopFlag()
+    ctx = zmq.Context()
+    pull = make_socket(ctx, zmq.PULL, hwm=8, bind=endpoints.collect)
+    pub = make_socket(ctx, zmq.PUB, hwm=64, bind=endpoints.events)
+    monitor = HandshakeMonitor(pull)
+    agg = Aggregator(out_dir=out_dir, overwrite=overwrite, expected_run_id=run_id)
+    agg.pub = pub
+    liveness = Liveness(peer_timeout_s or 10.0)
+    started = time.monotonic()
+    reason = "completed"
+    stop_seen_at: float | None = None
+    try:
+        while True:
+            if stop:
+                reason = stop.reason or "interrupted"
+                # take what has already arrived, briefly
+                t_end = time.monotonic() + 0.5
+                while pull.poll(0) and time.monotonic() < t_end:
+                    m = decode_counted(pull.recv_multipart(copy=False), agg.counts, log, where="collect")
+                    if m is not None:
+                        agg.accept(m)
+                break
+            for line in monitor.poll():
+                agg.counts["bad_handshakes"] += 1
+                agg.counts["bad_messages"] += 1
+                log.warning("%s: connection dropped (bad_handshakes)", line)
+            n = 0
+            while n < 32 and pull.poll(0 if n else 100):
+                m = decode_counted(pull.recv_multipart(copy=False), agg.counts, log, where="collect")
+                n += 1
+                if m is None:
+                    continue
+                if m.kind in ("run_start", "heartbeat", "run_stop", "frame", "descriptor"):
+                    liveness.saw("source")
+                if m.kind == "run_start" and peer_timeout_s is None:
+                    liveness.timeout_s = float(m.header.scene.get("stream", {}).get("peer_timeout_s", 10.0))
+                agg.accept(m)
+            agg.release()
+            now = time.monotonic()
+            if agg.stop_doc is not None:
+                if stop_seen_at is None:
+                    stop_seen_at = now
+                expected = agg.stop_doc.expected_seqs or 0
+                if agg.next_seq >= expected and not agg.pending:
+                    break
+                if now - stop_seen_at > liveness.timeout_s:
+                    log.warning("run_stop seen but seq %d.. missing after %.1f s: closing", agg.next_seq,
+                                liveness.timeout_s)
+                    break
+            elif agg.start is not None and liveness.dead(now):
+                reason = "source_lost"
+                log.warning("source silent for %.1f s: closing the run", liveness.timeout_s)
+                break
+            elif agg.start is None and now - started > first_contact_s:
+                reason = "no_source"
+                break
+        doc = agg.finish(reason)
+    finally:
+        monitor.close()
+        pull.close(0)
+        pub.close(0)
+        ctx.term()
+    summary = agg.summary(doc)
+    if summary_path is not None:
+        Path(summary_path).write_text(json.dumps(summary, indent=1))
+    log.info("run %s closed: %s; %d frames, %d results; counts %s", doc["run_id"], doc["reason"],
+             summary["frames"], summary["results"], doc["counts"])
+    return summary

@@ -1,0 +1,293 @@
+"""Start and supervise a whole pipeline: source, worker(s) and aggregator as separate OS processes.
+
+Each stage runs ``python -m gelstream <stage> --scene … --endpoints …`` in its
+own session (so a terminal's Ctrl-C reaches only the supervisor, which then
+stops the stages in order), with its stderr appended to ``OUT/run.log``. The
+supervisor follows progress on the aggregator's PUB topic and, on SIGINT or
+SIGTERM, stops source and workers first (the source sends the run-stop with
+reason ``interrupted`` and the frames still in flight), then the aggregator,
+which closes its files; anything still alive after 4.5 s is killed. Every
+stage also watches its parent pid and shuts down alone if the supervisor dies.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import zmq
+
+from gelstream.errors import GelstreamError, OutputExistsError
+
+from .messages import decode
+from .scene import Scene
+from .sockets import Endpoints, default_endpoints
+from .stage import new_run_id
+
+OUTPUT_NAMES = ("run.h5", "run.rrd")
+SHUTDOWN_S = 4.5
+
+
+def check_outputs(out_dir: Path, *, overwrite: bool) -> None:
+    """Refuse to start when an output exists and ``overwrite`` is not set."""
+    for name in OUTPUT_NAMES:
+        p = Path(out_dir) / name
+        if p.exists() and not overwrite:
+            raise OutputExistsError(f"{p} already exists: choose another --out folder or pass --overwrite")
+
+
+def _last_error(log_path: Path, stage: str) -> str | None:
+    try:
+        lines = log_path.read_text(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        if line.startswith(f"[{stage}] gelstream: "):
+            return line.split("gelstream: ", 1)[1]
+    return None
+
+
+class Progress:
+    """A tqdm bar on a terminal, else a line every 10 % (or 10 s) on stderr."""
+
+    def __init__(self, *, enabled: bool, label: str) -> None:
+        self.enabled = enabled
+        self.label = label
+        self.bar: Any = None
+        self.done = 0
+        self._last_line = 0.0
+        self._last_pct = -10
+
+    def update(self, index: int, total: int | None) -> None:
+        """The aggregator has analysed up to frame ``index`` (of ``total``)."""
+        if not self.enabled:
+            return
+        self.done = max(self.done, index + 1)
+        if sys.stderr.isatty():
+            if self.bar is None:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=total, desc=self.label, unit="frame", file=sys.stderr)
+            self.bar.update(self.done - self.bar.n)
+            return
+        pct = int(100 * self.done / total) if total else -1
+        now = time.monotonic()
+        if (total and pct >= self._last_pct + 10) or now - self._last_line > 10:
+            self._last_pct, self._last_line = pct - pct % 10, now
+            of = f"/{total} ({pct}%)" if total else ""
+            print(f"{self.label}: {self.done}{of} frames", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        """Close the bar."""
+        if self.bar is not None:
+            self.bar.close()
+
+
+class Pipeline:
+    """One run of a scene as separate processes.
+
+    Parameters
+    ----------
+    scene : Scene
+        What to run.
+    out_dir : Path
+        Output folder (``run.h5``, ``run.rrd``, ``run.log``).
+    overwrite : bool
+        Replace existing outputs.
+    n_workers : int, optional
+        Worker processes (default: ``scene.stream.n_workers``).
+    transport : {'ipc', 'tcp'}, optional
+        Default: ``scene.stream.transport``.
+    pacing, speed : optional
+        Source pacing overrides (see `gelstream.acquisition.open_source`).
+    progress : bool
+        Show progress on stderr.
+    worker_delay_s : float
+        Start the workers this long after the source (tests of late joining).
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        out_dir: Path,
+        *,
+        overwrite: bool = False,
+        n_workers: int | None = None,
+        transport: str | None = None,
+        pacing: str | None = None,
+        speed: float | None = None,
+        progress: bool = False,
+        label: str = "run",
+        worker_delay_s: float = 0.0,
+        debug: bool = False,
+    ) -> None:
+        self.scene = scene
+        self.out_dir = Path(out_dir)
+        self.overwrite = overwrite
+        self.n_workers = int(n_workers or scene.stream.n_workers)
+        self.transport = transport or scene.stream.transport
+        self.pacing, self.speed = pacing, speed
+        self.progress = Progress(enabled=progress, label=label)
+        self.worker_delay_s = worker_delay_s
+        self.debug = debug
+        self.run_id = new_run_id()
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.run_dir: Path | None = None
+        self.endpoints: Endpoints | None = None
+        self.log_path = self.out_dir / "run.log"
+        self._stop_reason: str | None = None
+
+    # --- processes ----------------------------------------------------------------------------------
+    def _spawn(self, stage: str, name: str, extra: list[str]) -> None:
+        cmd = [sys.executable, "-u", "-m", "gelstream", *(["--debug"] if self.debug else []), stage,
+               "--scene", str(self.run_dir / "scene.json"), "--endpoints", self.endpoints.as_arg(),
+               "--parent-pid", str(_getpid()), "--log-prefix", f"[{name}] ", *extra]
+        log = open(self.log_path, "a")
+        self.procs[name] = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
+                                            start_new_session=True)
+        log.close()
+        with open(self.log_path, "a") as f:
+            f.write(f"[pipeline] started {name} pid {self.procs[name].pid}\n")
+
+    def start(self) -> None:
+        """Check outputs, choose endpoints, start aggregator, source and workers."""
+        check_outputs(self.out_dir, overwrite=self.overwrite)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        if self.overwrite and self.log_path.exists():
+            self.log_path.unlink()
+        self.run_dir = Path(tempfile.mkdtemp(prefix="gs-"))
+        (self.run_dir / "scene.json").write_text(self.scene.model_dump_json())
+        self.endpoints = default_endpoints(transport=self.transport, run_dir=self.run_dir,
+                                           host=self.scene.stream.host)
+        agg_extra = ["--out", str(self.out_dir), "--run-id", self.run_id,
+                     "--summary", str(self.run_dir / "summary.json")]
+        if self.overwrite:
+            agg_extra.append("--overwrite")
+        self._spawn("aggregator", "aggregator", agg_extra)
+        src_extra = ["--run-id", self.run_id]
+        if self.pacing:
+            src_extra += ["--pacing", self.pacing]
+        if self.speed:
+            src_extra += ["--speed", str(self.speed)]
+        self._spawn("source", "source", src_extra)
+        if self.worker_delay_s:
+            time.sleep(self.worker_delay_s)
+        for i in range(self.n_workers):
+            self._spawn("worker", f"worker-{i}", ["--worker-id", f"worker-{i}-{self.run_id[-8:]}"])
+
+    def request_stop(self, reason: str = "interrupted") -> None:
+        """Ask for an orderly shutdown (safe from a signal handler)."""
+        self._stop_reason = reason
+
+    def _signal_all(self, names: list[str], sig: int) -> None:
+        for n in names:
+            p = self.procs.get(n)
+            if p is not None and p.poll() is None:
+                try:
+                    p.send_signal(sig)
+                except ProcessLookupError:
+                    pass
+
+    def _shutdown(self) -> None:
+        t0 = time.monotonic()
+        upstream = [n for n in self.procs if n != "aggregator"]
+        self._signal_all(upstream, signal.SIGTERM)
+        while time.monotonic() - t0 < 2.0 and any(self.procs[n].poll() is None for n in upstream):
+            time.sleep(0.05)
+        time.sleep(0.2)  # let the source's run-stop and leftover frames reach the aggregator
+        self._signal_all(["aggregator"], signal.SIGTERM)
+        self._reap(deadline=t0 + SHUTDOWN_S)
+
+    def _reap(self, *, deadline: float) -> None:
+        while time.monotonic() < deadline and any(p.poll() is None for p in self.procs.values()):
+            time.sleep(0.05)
+        for name, p in self.procs.items():
+            if p.poll() is None:
+                with open(self.log_path, "a") as f:
+                    f.write(f"[pipeline] {name} pid {p.pid} did not stop in time: killed\n")
+                p.kill()
+                p.wait(timeout=5)
+
+    def wait(self) -> dict[str, Any]:
+        """Supervise until the run ends; returns the aggregator's summary.
+
+        Raises
+        ------
+        GelstreamError
+            When a stage fails before the run could start (its own one-line message).
+        """
+        ctx = zmq.Context()
+        sub = ctx.socket(zmq.SUB)
+        sub.setsockopt(zmq.LINGER, 0)
+        sub.setsockopt(zmq.RCVHWM, 64)
+        sub.setsockopt(zmq.SUBSCRIBE, b"update")
+        sub.connect(self.endpoints.events)
+        try:
+            while True:
+                if self._stop_reason is not None:
+                    self._shutdown()
+                    break
+                while sub.poll(0 if self.progress.done else 100):
+                    try:
+                        msg = decode(sub.recv_multipart(copy=False))
+                        self.progress.update(msg.header.index, msg.header.n_frames)
+                    except GelstreamError:
+                        pass
+                if not self.progress.enabled:
+                    time.sleep(0.05)
+                agg = self.procs["aggregator"].poll()
+                src = self.procs["source"].poll()
+                if agg is not None:
+                    self._reap(deadline=time.monotonic() + SHUTDOWN_S)
+                    if agg != 0:
+                        msg = _last_error(self.log_path, "aggregator") or f"exited with status {agg}"
+                        raise GelstreamError(f"aggregator: {msg} (see {self.log_path})")
+                    break
+                if src is not None and src != 0:
+                    self._signal_all(list(self.procs), signal.SIGTERM)
+                    self._reap(deadline=time.monotonic() + SHUTDOWN_S)
+                    msg = _last_error(self.log_path, "source") or f"exited with status {src}"
+                    raise GelstreamError(f"source: {msg} (see {self.log_path})")
+        finally:
+            self.progress.close()
+            sub.close(0)
+            ctx.term()
+            self._reap(deadline=time.monotonic() + SHUTDOWN_S)
+        summary_path = self.run_dir / "summary.json"
+        summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+        shutil.rmtree(self.run_dir, ignore_errors=True)
+        return summary
+
+    def run(self, *, handle_signals: bool = True) -> dict[str, Any]:
+        """`start` then `wait`, turning SIGINT/SIGTERM into an orderly stop."""
+        old = {}
+        if handle_signals:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                old[sig] = signal.signal(sig, lambda *_: self.request_stop("interrupted"))
+        try:
+            self.start()
+            return self.wait()
+        finally:
+            for sig, h in old.items():
+                signal.signal(sig, h)
+            for p in self.procs.values():
+                if p.poll() is None:
+                    p.kill()
+
+
+def _getpid() -> int:
+    import os
+
+    return os.getpid()
+
+
+def run_pipeline(scene: Scene, out_dir: Path, **options: Any) -> dict[str, Any]:
+    """Run a scene end to end (see `Pipeline` for the options); returns the summary."""
+    return Pipeline(scene, out_dir, **options).run()
