@@ -1,0 +1,277 @@
+"""TIFF replay: layouts, metadata intervals, natural order, memory mapping, pacing, bad input."""
+
+from __future__ import annotations
+
+import io
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tifffile
+from gelstream.acquisition import open_source, probe_tiff
+from gelstream.acquisition.tiff import TiffSource
+from gelstream.stream.scene import scene_from_dict
+
+from gelstream.errors import InputError
+
+
+def _stack(n: int = 6, shape: tuple[int, int] = (12, 16), seed: int = 0) -> np.ndarray:
+    return np.random.default_rng(seed).integers(100, 4000, (n, *shape), dtype=np.uint16)
+
+
+def _imwrite(path: Path, data: np.ndarray, **kwargs: object) -> None:
+    """tifffile.imwrite, mono unless told: 3- or 4-frame stacks would otherwise be stored as RGB."""
+    kwargs.setdefault("photometric", "minisblack")
+    tifffile.imwrite(path, data, **kwargs)
+
+
+def _frames(src: TiffSource) -> np.ndarray:
+    return np.stack([np.array(f.image) for f in src])
+
+
+def _one_line_error(excinfo: pytest.ExceptionInfo[InputError], path: Path, *words: str) -> None:
+    msg = str(excinfo.value)
+    assert "\n" not in msg
+    assert str(path) in msg
+    for w in words:
+        assert w in msg, msg
+
+
+def test_multipage_tiff_is_memory_mapped_and_timed_from_scene(tmp_path):
+    data = _stack(8)
+    p = tmp_path / "stack.tif"
+    _imwrite(p, data)
+    src = TiffSource(p, interval_s=0.5, uncaging_time_s=1.0)
+    assert (src.shape, src.dtype, src.n_frames, src.interval_s) == ((12, 16), np.uint16, 8, 0.5)
+    frames = list(src)
+    assert isinstance(frames[0].image, np.memmap)  # not loaded into memory
+    np.testing.assert_array_equal(np.stack(frames_img := [f.image for f in frames]), data)
+    assert len(frames_img) == 8
+    assert [f.index for f in frames] == list(range(8))
+    np.testing.assert_allclose([f.time_s for f in frames], np.arange(8) * 0.5 - 1.0)
+
+
+def test_no_interval_anywhere_is_an_error_naming_the_fix(tmp_path):
+    p = tmp_path / "stack.tif"
+    _imwrite(p, _stack(3))
+    with pytest.raises(InputError) as ei:
+        TiffSource(p)
+    _one_line_error(ei, p, "interval_s")
+
+
+@pytest.mark.parametrize(("finterval", "tunit", "expected_s"), [(2.5, None, 2.5), (0.5, "min", 30.0)])
+def test_imagej_interval_from_metadata_wins(tmp_path, finterval, tunit, expected_s):
+    data = _stack(5)
+    p = tmp_path / "ij.tif"
+    meta = {"axes": "TYX", "finterval": finterval}
+    if tunit:
+        meta["tunit"] = tunit
+    _imwrite(p, data, imagej=True, metadata=meta)
+    assert probe_tiff(p).interval_s == pytest.approx(expected_s)
+    src = TiffSource(p, interval_s=99.0)  # the file's own interval is used
+    assert src.interval_s == pytest.approx(expected_s)
+    np.testing.assert_array_equal(_frames(src), data)
+
+
+def test_imagej_hyperstack_channels_need_a_choice(tmp_path):
+    data = np.random.default_rng(1).integers(0, 1000, (4, 3, 10, 11), dtype=np.uint16)
+    p = tmp_path / "hyper.tif"
+    _imwrite(p, data, imagej=True, metadata={"axes": "TCYX", "finterval": 1.0})
+    with pytest.raises(InputError) as ei:
+        TiffSource(p)
+    _one_line_error(ei, p, "C=3", "source.channel")
+    src = TiffSource(p, channel=2)
+    np.testing.assert_array_equal(_frames(src), data[:, 2])
+    with pytest.raises(InputError) as ei:
+        TiffSource(p, channel=3)
+    _one_line_error(ei, p, "out of range")
+
+
+def test_imagej_z_stack_over_time_needs_a_slice(tmp_path):
+    data = np.random.default_rng(2).integers(0, 1000, (3, 2, 8, 9), dtype=np.uint16)
+    p = tmp_path / "tz.tif"
+    _imwrite(p, data, imagej=True, metadata={"axes": "TZYX", "finterval": 1.0})
+    with pytest.raises(InputError) as ei:
+        TiffSource(p)
+    _one_line_error(ei, p, "Z=2", "source.z_index")
+    np.testing.assert_array_equal(_frames(TiffSource(p, z_index=1)), data[:, 1])
+
+
+def test_stack_without_time_axis_names_time_axis_option(tmp_path):
+    data = _stack(5)
+    p = tmp_path / "slices.tif"
+    _imwrite(p, data, imagej=True, metadata={"axes": "ZYX"})
+    with pytest.raises(InputError) as ei:
+        TiffSource(p, interval_s=1.0)
+    _one_line_error(ei, p, "time_axis")
+    np.testing.assert_array_equal(_frames(TiffSource(p, interval_s=1.0, time_axis="Z")), data)
+
+
+def test_ome_tiff_compressed_pages_and_time_increment(tmp_path):
+    data = _stack(6, seed=3)
+    p = tmp_path / "movie.ome.tif"
+    _imwrite(
+        p, data, ome=True, compression="zlib", metadata={"axes": "TYX", "TimeIncrement": 3.0, "TimeIncrementUnit": "s"}
+    )
+    info = probe_tiff(p)
+    assert (info.shape, info.n_frames, info.interval_s) == ((12, 16), 6, 3.0)
+    src = TiffSource(p)
+    assert src._layouts[0].contiguous is False  # compressed: read page by page
+    np.testing.assert_array_equal(_frames(src), data)
+
+
+def test_ome_tiff_interval_from_plane_delta_t(tmp_path):
+    data = _stack(4, seed=4)
+    p = tmp_path / "dt.ome.tif"
+    planes = {"DeltaT": [0.0, 0.25, 0.5, 0.75], "DeltaTUnit": ["s"] * 4, "TheT": [0, 1, 2, 3]}
+    _imwrite(p, data, ome=True, metadata={"axes": "TYX", "Plane": planes})
+    assert probe_tiff(p).interval_s == pytest.approx(0.25)
+
+
+def test_folder_in_natural_order(tmp_path):
+    for i in (10, 2, 1, 11, 3, 9):
+        _imwrite(tmp_path / f"frame{i}.tif", np.full((5, 7), i, np.uint16))
+    (tmp_path / "notes.txt").write_text("not a frame")
+    src = TiffSource(tmp_path, interval_s=1.0)
+    assert src.n_frames == 6
+    assert [int(f.image[0, 0]) for f in src] == [1, 2, 3, 9, 10, 11]
+
+
+def test_folder_with_mixed_shapes_names_the_odd_file(tmp_path):
+    _imwrite(tmp_path / "a1.tif", np.zeros((5, 7), np.uint16))
+    _imwrite(tmp_path / "a2.tif", np.zeros((5, 8), np.uint16))
+    with pytest.raises(InputError) as ei:
+        TiffSource(tmp_path, interval_s=1.0)
+    _one_line_error(ei, tmp_path / "a2.tif", "(5, 8)", "one shape")
+
+
+def test_pages_with_mixed_shapes(tmp_path):
+    p = tmp_path / "mixed.tif"
+    with tifffile.TiffWriter(p) as w:
+        w.write(np.zeros((4, 6), np.uint16))
+        w.write(np.zeros((4, 7), np.uint16))
+    with pytest.raises(InputError) as ei:
+        probe_tiff(p)
+    _one_line_error(ei, p, "mixed shapes")
+
+
+def test_missing_and_empty_folder(tmp_path):
+    with pytest.raises(InputError) as ei:
+        probe_tiff(tmp_path / "nope.tif")
+    _one_line_error(ei, tmp_path / "nope.tif", "does not exist")
+    with pytest.raises(InputError) as ei:
+        probe_tiff(tmp_path)
+    _one_line_error(ei, tmp_path, "no .tif")
+
+
+def test_unreadable_file(tmp_path):
+    p = tmp_path / "garbage.tif"
+    p.write_bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    with pytest.raises(InputError) as ei:
+        probe_tiff(p)
+    _one_line_error(ei, p, "not a readable TIFF")
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root reads files without permission")
+def test_file_without_read_permission(tmp_path):
+    p = tmp_path / "locked.tif"
+    _imwrite(p, _stack(2))
+    p.chmod(0)
+    with pytest.raises(InputError) as ei:
+        probe_tiff(p)
+    _one_line_error(ei, p, "permission")
+
+
+def test_truncated_uncompressed_tiff(tmp_path):
+    p = tmp_path / "cut.tif"
+    _imwrite(p, _stack(10, shape=(64, 64)))
+    raw = p.read_bytes()
+    p.write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(InputError) as ei:
+        TiffSource(p, interval_s=1.0)
+    _one_line_error(ei, p, "truncated")
+
+
+def test_truncated_compressed_tiff(tmp_path):
+    p = tmp_path / "cutz.tif"
+    data = np.random.default_rng(5).integers(0, 65535, (6, 64, 64), dtype=np.uint16)
+    buf = io.BytesIO()
+    with tifffile.TiffWriter(buf) as w:  # IFDs first, so the cut removes pixel data, not the page list
+        for frame in data:
+            w.write(frame, compression="zlib", contiguous=False)
+    raw = buf.getvalue()
+    p.write_bytes(raw[: int(len(raw) * 0.6)])
+    with pytest.raises(InputError) as ei:
+        list(TiffSource(p, interval_s=1.0))
+    msg = str(ei.value)
+    assert str(p) in msg and "\n" not in msg
+    assert "truncated" in msg or "cannot be decoded" in msg
+
+
+def test_unsupported_dtype_and_rgb(tmp_path):
+    pc = tmp_path / "complex.tif"
+    _imwrite(pc, np.ones((3, 8, 8), np.complex64))
+    with pytest.raises(InputError) as ei:
+        probe_tiff(pc)
+    _one_line_error(ei, pc, "complex64", "not supported")
+    prgb = tmp_path / "rgb.tif"
+    _imwrite(prgb, np.zeros((3, 8, 9, 3), np.uint8), photometric="rgb")
+    with pytest.raises(InputError) as ei:
+        probe_tiff(prgb)
+    _one_line_error(ei, prgb, "RGB", "mono")
+
+
+def test_nan_inf_and_blank_frames_are_yielded_and_counted(tmp_path):
+    data = np.random.default_rng(6).random((5, 8, 8)).astype(np.float32)
+    data[1, 2, 3] = np.nan
+    data[2, 0, 0] = np.inf
+    data[3] = 7.0  # constant: no contrast
+    p = tmp_path / "bad_pixels.tif"
+    _imwrite(p, data)
+    src = TiffSource(p, interval_s=1.0)
+    frames = list(src)
+    assert len(frames) == 5
+    assert np.isnan(frames[1].image[2, 3]) and np.isinf(frames[2].image[0, 0])
+    assert src.counts == {"frames": 5, "nonfinite_frames": 2, "blank_frames": 1}
+
+
+def test_max_pacing_reads_only_what_is_consumed(tmp_path):
+    p = tmp_path / "s.tif"
+    _imwrite(p, _stack(50))
+    src = TiffSource(p, interval_s=10.0, pacing="max")
+    it = iter(src)
+    t0 = time.monotonic()
+    next(it)
+    next(it)
+    assert src.counts["frames"] == 2  # the generator waits for the consumer: backpressure, nothing dropped
+    assert time.monotonic() - t0 < 5.0  # and never waits for the 10 s interval
+
+
+def test_realtime_and_speed_pacing(tmp_path):
+    p = tmp_path / "s.tif"
+    _imwrite(p, _stack(5))
+    t0 = time.monotonic()
+    assert len(list(TiffSource(p, interval_s=0.08, pacing="realtime"))) == 5
+    realtime = time.monotonic() - t0
+    t0 = time.monotonic()
+    assert len(list(TiffSource(p, interval_s=0.08, pacing="speed", speed=8.0))) == 5
+    fast = time.monotonic() - t0
+    assert realtime >= 4 * 0.08 * 0.95
+    assert fast >= 4 * 0.01 * 0.95
+    assert fast < realtime
+
+
+def test_open_source_from_scene_and_speed_override(tmp_path):
+    data = _stack(4)
+    p = tmp_path / "s.tif"
+    _imwrite(p, data, imagej=True, metadata={"axes": "TYX", "finterval": 2.0})
+    scene = scene_from_dict({"source": {"kind": "tiff", "path": str(p)}, "uncaging_time_s": 2.0})
+    src = open_source(scene, speed=1000.0)
+    assert src._pacer.mode == "speed" and src._pacer.period_s == pytest.approx(0.002)
+    frames = list(src)
+    np.testing.assert_array_equal(np.stack([f.image for f in frames]), data)
+    assert [f.time_s for f in frames] == [-2.0, 0.0, 2.0, 4.0]
+    with pytest.raises(InputError):
+        open_source(scene_from_dict({"source": {"kind": "tiff", "path": str(tmp_path / "missing.tif")}}))
