@@ -5,7 +5,8 @@ A file is taken once it is complete: its size and mtime have not changed for
 taken in natural order (``frame2`` before ``frame10``) among those complete
 at each poll, each exactly once. A file that cannot be used (unreadable
 after settling, wrong shape or dtype) is skipped, logged and counted in
-``counts['bad_files']``: a live stream survives it. The run ends when the
+``counts['bad_files']`` (looked at again if it changes later): a live
+stream survives it. The run ends when the
 stop file appears (after every complete file has been taken) or when no new
 file has arrived for ``timeout_s``.
 """
@@ -80,7 +81,7 @@ class FolderWatchSource:
         self.n_frames: int | None = None
         self.truth_meta: dict[str, Any] = {}
         self._counter = FrameCounter(str(self.folder))
-        self._bad_files = 0
+        self._bad: dict[str, tuple[int, int]] = {}  # skipped file -> (size, mtime_ns) when skipped
         self._taken: set[str] = set()
         self._seen: dict[str, tuple[int, int, float]] = {}  # name -> (size, mtime_ns, stable since)
         self._ready: list[TiffLayout] = []
@@ -123,7 +124,7 @@ class FolderWatchSource:
     @property
     def counts(self) -> dict[str, int]:
         """Frames yielded and flagged, files skipped as unusable."""
-        return {**self._counter.counts, "bad_files": self._bad_files}
+        return {**self._counter.counts, "bad_files": len(self._bad)}
 
     # -- polling ----------------------------------------------------------------------------
     def _complete(self, path: Path) -> TiffLayout | None:
@@ -145,13 +146,21 @@ class FolderWatchSource:
             raise InputError(f"{self.folder}: cannot list the watch folder ({err})") from None
         for p in entries:
             name = p.name
-            if name in self._taken or name == self.stop_file or not fnmatch.fnmatch(name, self.pattern):
+            if name == self.stop_file or not fnmatch.fnmatch(name, self.pattern):
+                continue
+            if name in self._taken and name not in self._bad:
                 continue
             try:
                 st = p.stat()
             except OSError:
                 continue
             sig = (st.st_size, st.st_mtime_ns)
+            if name in self._bad:
+                if self._bad[name] == sig:
+                    continue
+                del self._bad[name]  # written to again after we gave up: look again
+                self._taken.discard(name)
+                log.info("%s changed after being skipped: looking at it again", p)
             prev = self._seen.get(name)
             if prev is None or prev[:2] != sig:
                 self._seen[name] = (*sig, now)
@@ -161,13 +170,14 @@ class FolderWatchSource:
                 continue
             lay = self._complete(p)
             if isinstance(lay, _Unusable):
-                # the writer is done, or the file has not changed for long: it will stay unreadable
+                # the writer is done, or the file has not changed for long: skip it until it changes
                 if stop or now - prev[2] > 4 * self.settle_s + 1.0:
-                    self._skip(name, lay.reason)
+                    self._skip(name, sig, lay.reason)
                 continue
             if self._first is not None and (lay.shape != self._first.shape or lay.dtype != self._first.dtype):
                 self._skip(
                     name,
+                    sig,
                     f"{p}: frames {lay.shape} {lay.dtype} differ from the first file's "
                     f"{self._first.shape} {self._first.dtype}",
                 )
@@ -178,9 +188,9 @@ class FolderWatchSource:
             self._ready.append(lay)
         return stop
 
-    def _skip(self, name: str, reason: str) -> None:
+    def _skip(self, name: str, sig: tuple[int, int], reason: str) -> None:
         self._taken.add(name)
-        self._bad_files += 1
+        self._bad[name] = sig
         log.warning("skipped (counted in bad_files): %s", reason)
 
     def __iter__(self) -> Iterator[Frame]:
