@@ -123,7 +123,7 @@ class SyntheticCamera:
             rate=config.strain_rate_per_frame,
             detach_frame=config.detach_frame,
         )
-        self.scale = np.exp(0.5 * np.cumsum(self.h))  # s_i, linear scale of frame i vs frame 0
+        self.scale = np.exp(np.cumsum(self.h))  # s_i: linear scale of frame i vs 0; 0.5 ln J = ln(s_i/s_{i-1})
         self.centre = ((self.shape[1] - 1) / 2.0, (self.shape[0] - 1) / 2.0)  # (x, y)
         reach = 0.5 * max(self.shape) * (1.0 / float(self.scale.min()) - 1.0)
         self.pad_px = int(np.ceil(reach)) + 8
