@@ -1,34 +1,108 @@
-"""PIV: displacement between two frames on a window grid.
+"""PIV: the displacement between two frames on a window grid.
 
-This first version is single-pass FFT cross-correlation, vectorised over all
-windows, with a 3-point Gaussian sub-pixel fit. The full engine (multi-pass,
-deformation, validation, predictor, optical-flow engines, presets) replaces it.
+Multi-pass FFT cross-correlation with window deformation and refinement
+(e.g. 64 -> 32 -> 32 px), sub-pixel peak fits, validation (normalised median
+test, peak ratio, correlation coefficient) and replacement of rejected
+vectors; an optional predictor field (the previous pair's) seeds the
+deformation so that fewer passes reach the same accuracy; the OpenCV
+dense optical flows (DIS, Farneback) are engines with the same output.
+
+Convention: ``u(x, y)`` is the displacement, px, of the material at column
+``x``, row ``y`` of ``frame_a`` (frame ``b`` is warped onto frame ``a``).
 """
 
 from __future__ import annotations
 
-import numpy as np
-import scipy.fft
+from typing import Any
 
+import numpy as np
+
+from gelstream.errors import InputError
+
+from .kernels import piv_window_zncc
+from .piv_correlation import Grid, correlate_windows, extract_windows, make_grid
+from .piv_deform import bspline_coefficients, resample_field, warp_frame
+from .piv_presets import PivSettings, resolve_settings
+from .piv_subpixel import find_peaks
+from .piv_validation import normalized_median_outliers, replace_invalid
 from .vectorfield import VectorField
 
-
-def _windows(img: np.ndarray, window: int, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    ny = (img.shape[0] - window) // step + 1
-    nx = (img.shape[1] - window) // step + 1
-    view = np.lib.stride_tricks.sliding_window_view(img, (window, window))[::step, ::step]
-    view = view[:ny, :nx]
-    y = np.arange(ny) * step + (window - 1) / 2.0
-    x = np.arange(nx) * step + (window - 1) / 2.0
-    return view, x, y
+_PEAK_RATIO_CAP = 1000.0
 
 
-def _gauss3(cm: np.ndarray, c0: np.ndarray, cp: np.ndarray) -> np.ndarray:
-    lm, l0, lp = (np.log(np.maximum(c, 1e-12)) for c in (cm, c0, cp))
-    den = lm - 2 * l0 + lp
+def _as_frame(name: str, frame: Any) -> np.ndarray:
+    arr = np.asarray(frame)
+    if arr.ndim != 2:
+        raise InputError(f"{name} has shape {arr.shape}: give a 2-D frame (rows, cols)")
+    if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool) or np.iscomplexobj(arr):
+        raise InputError(f"{name} has dtype {arr.dtype}: give an integer or real float frame")
+    return arr.astype(np.float32, copy=False)
+
+
+def _prepare(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Finite copies of the frames and the 0/1 weight of usable pixels (None when all are usable)."""
+    fa, fb = np.isfinite(a), np.isfinite(b)
+    ok = fa & fb
+    if mask is not None:
+        ok &= mask
+    if not fa.all():
+        a = np.where(fa, a, np.float32(np.mean(a, where=fa)) if fa.any() else np.float32(0))
+    if not fb.all():
+        b = np.where(fb, b, np.float32(np.mean(b, where=fb)) if fb.any() else np.float32(0))
+    weight = None if ok.all() else ok.astype(np.float32)
+    return a, b, weight
+
+
+def _coverage(weight: np.ndarray | None, grid: Grid) -> np.ndarray:
+    if weight is None:
+        return np.ones((grid.ny, grid.nx), np.float32)
+    return extract_windows(weight, grid).mean(axis=(-2, -1), dtype=np.float32)
+
+
+def _empty(settings: dict[str, Any], reason: str) -> VectorField:
+    z = np.zeros((0, 0), np.float32)
+    return VectorField(
+        x=np.zeros(0, np.float32), y=np.zeros(0, np.float32), u=z, v=z.copy(), valid=np.zeros((0, 0), bool),
+        quality=z.copy(), settings={**settings, "empty_reason": reason},
+    )
+
+
+def _one_pass(a, b, weight, grid, field, s: PivSettings, *, final: bool, coef=None):
+    """Correlate on ``grid`` after warping ``b`` by ``field`` (x, y, u, v) or None."""
+    ny, nx = grid.ny, grid.nx
+    if field is None:
+        bw, pu, pv = b, np.zeros((ny, nx)), np.zeros((ny, nx))
+    else:
+        fx, fy, fu, fv = field
+        bw = warp_frame(b, fx, fy, fu, fv, interp=s.interp, coefficients=coef)
+        pu, pv = resample_field(fx, fy, fu, fv, grid.x, grid.y, window=grid.window)
+    corr, norm = correlate_windows(a, bw, grid, weight=weight, workers=s.workers)
+    pk = find_peaks(corr, subpixel=s.subpixel)
     with np.errstate(invalid="ignore", divide="ignore"):
-        d = np.where(den < 0, (lm - lp) / (2 * den), 0.0)
-    return np.clip(d, -0.5, 0.5)
+        rho = np.where(norm > 0, pk.height / norm, np.nan)
+        ratio = np.where(pk.second > 0, pk.height / pk.second, _PEAK_RATIO_CAP)
+    ratio = np.where(norm > 0, np.minimum(ratio, _PEAK_RATIO_CAP), np.nan)
+    if field is None and final and weight is None:
+        # no deformation: the circular correlation cannot tell a displacement above half a window
+        # from its wrapped image, so check the match directly at the integer displacement.
+        jy, jx = np.meshgrid(grid.oy + np.arange(ny) * grid.step, grid.ox + np.arange(nx) * grid.step, indexing="ij")
+        di = np.nan_to_num(np.rint(pk.dy), nan=0).astype(np.int64)
+        dj = np.nan_to_num(np.rint(pk.dx), nan=0).astype(np.int64)
+        rho = piv_window_zncc(a, b, jy.ravel(), jx.ravel(), di, dj, grid.window)
+    u = (pu + pk.dx.reshape(ny, nx)).astype(np.float32)
+    v = (pv + pk.dy.reshape(ny, nx)).astype(np.float32)
+    cov = _coverage(weight, grid)
+    inside = cov >= max(s.min_coverage, 1e-6)
+    valid = (
+        inside
+        & np.isfinite(u) & np.isfinite(v)
+        & ~pk.at_edge.reshape(ny, nx)
+        & (np.nan_to_num(rho.reshape(ny, nx), nan=-1.0) >= s.min_correlation)
+        & (np.nan_to_num(ratio.reshape(ny, nx), nan=0.0) >= s.min_peak_ratio)
+    )
+    if s.median_threshold > 0:
+        valid &= ~normalized_median_outliers(u, v, valid, threshold=s.median_threshold, eps_px=s.median_eps_px)
+    return u, v, valid, inside, ratio.reshape(ny, nx).astype(np.float32)
 
 
 def piv(
@@ -36,59 +110,110 @@ def piv(
     frame_b: np.ndarray,
     *,
     preset: str = "balanced",
-    window_px: int = 32,
-    overlap: float = 0.5,
     mask: np.ndarray | None = None,
     predictor: VectorField | None = None,
+    engine: str | None = None,
+    window_px: int | None = None,
+    windows: tuple[int, ...] | None = None,
+    overlap: float | None = None,
+    predictor_windows: tuple[int, ...] | None = None,
+    subpixel: str | None = None,
+    interp: str | None = None,
+    median_threshold: float | None = None,
+    min_peak_ratio: float | None = None,
+    min_correlation: float | None = None,
+    replace: bool | None = None,
+    **overrides: Any,
 ) -> VectorField:
-    """Single-pass FFT cross-correlation PIV (placeholder for the full engine).
+    """Displacement field from ``frame_a`` to ``frame_b``.
 
     Parameters
     ----------
     frame_a, frame_b : numpy.ndarray
-        2-D frames of equal shape, any numeric dtype.
-    window_px : int
-        Interrogation window side, px.
-    overlap : float
-        Window overlap fraction in [0, 1).
+        2-D frames of equal shape, any integer or float dtype, any size.
+        NaN/inf pixels are excluded from the correlation (their windows lose coverage).
+    preset : str
+        ``"fast"``, ``"balanced"`` or ``"accurate"`` (`piv_presets.PRESETS`, measured in ``docs/piv.md``).
+    mask : numpy.ndarray, optional
+        Bool, True where the gel is (region of interest). Windows with less than
+        ``min_coverage`` of their pixels inside give NaN, ``valid=False`` (never replaced).
+    predictor : VectorField, optional
+        A field expected to be close to the answer (the previous pair's): the
+        first pass deforms by it and only ``predictor_windows`` passes run.
+    engine, window_px, windows, overlap, predictor_windows, subpixel, interp, median_threshold, \
+min_peak_ratio, min_correlation, replace :
+        Override the preset (see `piv_presets.PivSettings`); ``window_px`` scales every pass so the last
+        is ``window_px``. ``None`` keeps the preset's value.
+    **overrides
+        Further `PivSettings` fields (``median_eps_px``, ``min_coverage``, ``workers``); any other key
+        raises `ConfigError` naming it and the valid options.
 
     Returns
     -------
     VectorField
+        On the grid of the last pass (window centres). ``valid`` False marks rejected
+        vectors (replaced by neighbours' means where possible, so finite) and masked
+        ones (NaN). A frame smaller than the last window gives an empty (0 x 0) field
+        with ``settings["empty_reason"]``.
+
+    Raises
+    ------
+    InputError
+        Frames that are not 2-D numeric arrays of the same shape, or a mask of another shape.
+    ConfigError
+        An unknown preset or option, or a value out of range.
     """
-    a = np.nan_to_num(np.asarray(frame_a, dtype=np.float32))
-    b = np.nan_to_num(np.asarray(frame_b, dtype=np.float32))
-    step = max(1, round(window_px * (1 - overlap)))
-    wa, x, y = _windows(a, window_px, step)
-    wb, _, _ = _windows(b, window_px, step)
-    wa = wa - wa.mean(axis=(-2, -1), keepdims=True)
-    wb = wb - wb.mean(axis=(-2, -1), keepdims=True)
-    fa = scipy.fft.rfft2(wa, workers=-1)
-    fb = scipy.fft.rfft2(wb, workers=-1)
-    corr = scipy.fft.irfft2(np.conj(fa) * fb, s=(window_px, window_px), workers=-1)
-    corr = scipy.fft.fftshift(corr, axes=(-2, -1))
-    ny, nx = corr.shape[:2]
-    flat = corr.reshape(ny, nx, -1)
-    k = flat.argmax(axis=-1)
-    iy, ix = np.divmod(k, window_px)
-    iy = np.clip(iy, 1, window_px - 2)
-    ix = np.clip(ix, 1, window_px - 2)
-    jj, ii = np.meshgrid(np.arange(nx), np.arange(ny))
-    peak = corr[ii, jj, iy, ix]
-    norm = np.sqrt((wa**2).sum(axis=(-2, -1)) * (wb**2).sum(axis=(-2, -1)))
-    cmin = corr.min(axis=(-2, -1))
-    shift = lambda c: c - cmin  # noqa: E731
-    dy = _gauss3(shift(corr[ii, jj, iy - 1, ix]), shift(peak), shift(corr[ii, jj, iy + 1, ix]))
-    dx = _gauss3(shift(corr[ii, jj, iy, ix - 1]), shift(peak), shift(corr[ii, jj, iy, ix + 1]))
-    half = window_px // 2
-    u = (ix - half + dx).astype(np.float32)
-    v = (iy - half + dy).astype(np.float32)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        q = (peak / norm).astype(np.float32)
-    valid = np.isfinite(q) & (norm > 0)
-    u[~valid] = np.nan
-    v[~valid] = np.nan
-    return VectorField(
-        x=x.astype(np.float32), y=y.astype(np.float32), u=u, v=v, valid=valid, quality=q,
-        settings={"engine": "piv", "preset": preset, "passes": 1, "window_px": window_px, "step_px": step},
+    s = resolve_settings(
+        preset, window_px=window_px, engine=engine, windows=windows, overlap=overlap,
+        predictor_windows=predictor_windows, subpixel=subpixel, interp=interp, median_threshold=median_threshold,
+        min_peak_ratio=min_peak_ratio, min_correlation=min_correlation, replace=replace, **overrides,
     )
+    a = _as_frame("frame_a", frame_a)
+    b = _as_frame("frame_b", frame_b)
+    if a.shape != b.shape:
+        raise InputError(f"frame_b has shape {b.shape}, frame_a {a.shape}: give two frames of the same shape")
+    if mask is not None:
+        mask = np.asarray(mask, bool)
+        if mask.shape != a.shape:
+            raise InputError(f"mask has shape {mask.shape}: give a bool array of the frame shape {a.shape}")
+    settings = {**s.as_dict(), "preset": preset, "predictor_used": False}
+    a, b, weight = _prepare(a, b, mask)
+    if s.engine != "piv":
+        from .optical_flow import optical_flow
+
+        return optical_flow(a, b, engine=s.engine, window_px=s.windows[-1], overlap=s.overlap, weight=weight,
+                            min_coverage=s.min_coverage, min_correlation=s.min_correlation,
+                            median_threshold=s.median_threshold, settings=settings)
+
+    field = None
+    passes = s.windows
+    if predictor is not None and predictor.u.size:
+        pu, pv = replace_invalid(predictor.u, predictor.v, np.isfinite(predictor.u) & np.isfinite(predictor.v),
+                                 np.ones(predictor.u.shape, bool))
+        if np.isfinite(pu).all():
+            field = (predictor.x, predictor.y, pu, pv)
+            passes = s.predictor_windows
+            settings["predictor_used"] = True
+    final_w = passes[-1]
+    if make_grid(a.shape, final_w, max(1, round(final_w * (1 - s.overlap)))).ny == 0 or min(a.shape) < final_w:
+        return _empty(settings, f"frame {a.shape} is smaller than the final window {final_w} px")
+    passes = (*(w for w in passes[:-1] if w <= min(a.shape)), final_w)
+    settings["passes_run"] = list(passes)
+    coef = bspline_coefficients(b) if s.interp == "bspline" and (field is not None or len(passes) > 1) else None
+    for k, w in enumerate(passes):
+        grid = make_grid(a.shape, w, max(1, round(w * (1 - s.overlap))))
+        final = k == len(passes) - 1
+        u, v, valid, inside, ratio = _one_pass(a, b, weight, grid, field, s, final=final, coef=coef)
+        if final:
+            break
+        fu, fv = replace_invalid(u, v, valid, np.ones(u.shape, bool))
+        field = (grid.x, grid.y, fu, fv) if np.isfinite(fu).all() else None
+    if s.replace:
+        ru, rv = replace_invalid(u, v, valid, inside)
+    else:
+        ru, rv = np.where(valid, u, np.nan), np.where(valid, v, np.nan)
+    ru = np.where(inside, ru, np.nan).astype(np.float32)
+    rv = np.where(inside, rv, np.nan).astype(np.float32)
+    settings.update(window_px=grid.window, step_px=grid.step)
+    quality = np.where(inside, ratio, np.nan).astype(np.float32)
+    return VectorField(x=grid.x, y=grid.y, u=ru, v=rv, valid=valid, quality=quality, settings=settings)

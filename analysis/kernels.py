@@ -1,0 +1,420 @@
+"""The numba kernels of `gelstream.analysis` (the only module here that imports numba).
+
+Each kernel does a job that numpy cannot vectorise without a large memory
+blow-up or a sequential dependency, and each has a plain-numpy reference
+(``*_reference``) that the tests compare it with.
+
+PIV kernels carry the prefix ``piv_``; synthetic-image kernels ``synth_``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+# ----------------------------------------------------------------------------- synthetic images
+
+
+@numba.njit(cache=True, nogil=True)
+def _synth_splat(h, w, x, y, amp, sigma, radius, out):
+    s2 = math.sqrt(2.0) * sigma
+    k = 2 * radius + 1
+    ex = np.empty(k)
+    ey = np.empty(k)
+    for i in range(x.size):
+        cx = int(math.floor(x[i] + 0.5)) - radius  # noqa: RUF046 (numba typing)
+        cy = int(math.floor(y[i] + 0.5)) - radius  # noqa: RUF046 (numba typing)
+        if cx + k <= 0 or cy + k <= 0 or cx >= w or cy >= h:
+            continue
+        for j in range(k):
+            px = cx + j
+            ex[j] = 0.5 * (math.erf((px + 0.5 - x[i]) / s2) - math.erf((px - 0.5 - x[i]) / s2))
+            py = cy + j
+            ey[j] = 0.5 * (math.erf((py + 0.5 - y[i]) / s2) - math.erf((py - 0.5 - y[i]) / s2))
+        for jy in range(k):
+            py = cy + jy
+            if py < 0 or py >= h:
+                continue
+            a = amp[i] * ey[jy]
+            for jx in range(k):
+                px = cx + jx
+                if 0 <= px < w:
+                    out[py, px] += a * ex[jx]
+
+
+def synth_splat_gaussians(
+    shape: tuple[int, int], x: np.ndarray, y: np.ndarray, amp: np.ndarray, sigma_px: float
+) -> np.ndarray:
+    """Add pixel-integrated Gaussian spots into a zero float64 image.
+
+    Parameters
+    ----------
+    shape : tuple of int
+        ``(rows, cols)``.
+    x, y, amp : numpy.ndarray
+        Spot centres (px; pixel ``j`` covers ``[j-0.5, j+0.5)``) and integrated brightness.
+    sigma_px : float
+        Gaussian sigma, px.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64 image of ``shape``.
+    """
+    out = np.zeros(shape, np.float64)
+    radius = int(np.ceil(3.5 * sigma_px))
+    _synth_splat(
+        int(shape[0]), int(shape[1]), np.ascontiguousarray(x, np.float64), np.ascontiguousarray(y, np.float64),
+        np.ascontiguousarray(amp, np.float64), float(sigma_px), radius, out,
+    )
+    return out
+
+
+def synth_splat_gaussians_reference(
+    shape: tuple[int, int], x: np.ndarray, y: np.ndarray, amp: np.ndarray, sigma_px: float
+) -> np.ndarray:
+    """Plain-numpy reference of `synth_splat_gaussians` (bincount of every spot's patch)."""
+    from scipy.special import erf
+
+    h, w = shape
+    r = int(np.ceil(3.5 * sigma_px))
+    offs = np.arange(-r, r + 1)
+    s2 = np.sqrt(2.0) * sigma_px
+    x, y, amp = (np.asarray(t, float).ravel() for t in (x, y, amp))
+    cx = np.floor(x + 0.5).astype(np.int64)[:, None] + offs
+    cy = np.floor(y + 0.5).astype(np.int64)[:, None] + offs
+    ex = 0.5 * (erf((cx + 0.5 - x[:, None]) / s2) - erf((cx - 0.5 - x[:, None]) / s2))
+    ey = 0.5 * (erf((cy + 0.5 - y[:, None]) / s2) - erf((cy - 0.5 - y[:, None]) / s2))
+    wgt = ey[:, :, None] * ex[:, None, :] * amp[:, None, None]
+    yy = np.broadcast_to(cy[:, :, None], wgt.shape)
+    xx = np.broadcast_to(cx[:, None, :], wgt.shape)
+    ok = (yy >= 0) & (yy < h) & (xx >= 0) & (xx < w)
+    return np.bincount(yy[ok] * w + xx[ok], weights=wgt[ok], minlength=h * w).reshape(h, w)
+
+
+# ----------------------------------------------------------------------------- PIV
+
+
+@numba.njit(cache=True, nogil=True)
+def _piv_zncc(a, b, y0, x0, dy, dx, window, out):
+    h, w = a.shape
+    for i in range(y0.size):
+        ya, xa = y0[i], x0[i]
+        yb, xb = ya + dy[i], xa + dx[i]
+        if yb < 0 or xb < 0 or yb + window > h or xb + window > w:
+            out[i] = np.nan
+            continue
+        sa = 0.0
+        sb = 0.0
+        for r in range(window):
+            for c in range(window):
+                sa += a[ya + r, xa + c]
+                sb += b[yb + r, xb + c]
+        n = window * window
+        ma = sa / n
+        mb = sb / n
+        sab = 0.0
+        saa = 0.0
+        sbb = 0.0
+        for r in range(window):
+            for c in range(window):
+                pa = a[ya + r, xa + c] - ma
+                pb = b[yb + r, xb + c] - mb
+                sab += pa * pb
+                saa += pa * pa
+                sbb += pb * pb
+        den = math.sqrt(saa * sbb)
+        out[i] = sab / den if den > 0 else np.nan
+
+
+def piv_window_zncc(
+    a: np.ndarray, b: np.ndarray, y0: np.ndarray, x0: np.ndarray, dy: np.ndarray, dx: np.ndarray, window: int
+) -> np.ndarray:
+    """Zero-normalised cross-correlation of windows of ``a`` with windows of ``b`` at integer offsets.
+
+    Window ``i`` of ``a`` has its top-left corner at ``(y0[i], x0[i])``; it is
+    compared with the window of ``b`` whose corner is ``(y0+dy, x0+dx)``.
+
+    Parameters
+    ----------
+    a, b : numpy.ndarray
+        2-D float32 images of equal shape (finite).
+    y0, x0, dy, dx : numpy.ndarray
+        int64 arrays of equal length.
+    window : int
+        Window side, px.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64, one value per window in [-1, 1]; NaN where the shifted
+        window leaves ``b`` or a window has no contrast.
+    """
+    out = np.empty(len(y0), np.float64)
+    _piv_zncc(
+        np.ascontiguousarray(a, np.float32), np.ascontiguousarray(b, np.float32),
+        *(np.ascontiguousarray(t, np.int64) for t in (y0, x0, dy, dx)), int(window), out,
+    )
+    return out
+
+
+def piv_window_zncc_reference(a, b, y0, x0, dy, dx, window) -> np.ndarray:
+    """Plain-numpy reference of `piv_window_zncc` (gathers every window)."""
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    h, w = a.shape
+    out = np.full(len(y0), np.nan)
+    r = np.arange(window)
+    yb, xb = np.asarray(y0) + dy, np.asarray(x0) + dx
+    inside = (yb >= 0) & (xb >= 0) & (yb + window <= h) & (xb + window <= w)
+    idx = np.flatnonzero(inside)
+    if idx.size == 0:
+        return out
+    wa = a[(y0[idx, None] + r)[:, :, None], (x0[idx, None] + r)[:, None, :]]
+    wb = b[(yb[idx, None] + r)[:, :, None], (xb[idx, None] + r)[:, None, :]]
+    wa = wa - wa.mean(axis=(1, 2), keepdims=True)
+    wb = wb - wb.mean(axis=(1, 2), keepdims=True)
+    den = np.sqrt((wa**2).sum(axis=(1, 2)) * (wb**2).sum(axis=(1, 2)))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out[idx] = np.where(den > 0, (wa * wb).sum(axis=(1, 2)) / den, np.nan)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _piv_fill(u, v, known, fillable, max_sweeps):
+    ny, nx = u.shape
+    new_known = known.copy()
+    for _ in range(max_sweeps):
+        changed = 0
+        for i in range(ny):
+            for j in range(nx):
+                if known[i, j] or not fillable[i, j]:
+                    continue
+                su = 0.0
+                sv = 0.0
+                n = 0
+                for di in range(-1, 2):
+                    for dj in range(-1, 2):
+                        ii = i + di
+                        jj = j + dj
+                        if (di != 0 or dj != 0) and 0 <= ii < ny and 0 <= jj < nx and known[ii, jj]:
+                            su += u[ii, jj]
+                            sv += v[ii, jj]
+                            n += 1
+                if n > 0:
+                    u[i, j] = su / n
+                    v[i, j] = sv / n
+                    new_known[i, j] = True
+                    changed += 1
+        known[:, :] = new_known
+        if changed == 0:
+            break
+
+
+def piv_fill_invalid(
+    u: np.ndarray, v: np.ndarray, known: np.ndarray, fillable: np.ndarray, *, max_sweeps: int = 1000
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fill unknown vectors by the mean of their known 8-neighbours, sweep after sweep.
+
+    Each sweep fills every unknown, fillable cell that has at least one known
+    neighbour (values from the previous sweep only, so the result does not
+    depend on the scan order); it stops when nothing changes.
+
+    Parameters
+    ----------
+    u, v : numpy.ndarray
+        2-D fields (values where ``known`` is False are ignored).
+    known : numpy.ndarray
+        Bool, True where the vector is trusted.
+    fillable : numpy.ndarray
+        Bool, True where an unknown vector may be filled (e.g. inside the mask).
+    max_sweeps : int
+        Upper bound on sweeps.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        Filled float32 ``(u, v)``; cells that could not be reached stay NaN.
+    """
+    uu = np.where(known, u, np.nan).astype(np.float64)
+    vv = np.where(known, v, np.nan).astype(np.float64)
+    _piv_fill(uu, vv, np.array(known, dtype=np.bool_), np.ascontiguousarray(fillable, np.bool_), int(max_sweeps))
+    return uu.astype(np.float32), vv.astype(np.float32)
+
+
+def piv_fill_invalid_reference(u, v, known, fillable, *, max_sweeps: int = 1000):
+    """Plain-numpy reference of `piv_fill_invalid` (the same sweeps, vectorised)."""
+    known = np.array(known, bool)
+    uu = np.where(known, u, 0.0).astype(np.float64)
+    vv = np.where(known, v, 0.0).astype(np.float64)
+    for _ in range(max_sweeps):
+        k = np.pad(known, 1).astype(np.float64)
+        pu = np.pad(uu * known, 1)
+        pv = np.pad(vv * known, 1)
+        ny, nx = known.shape
+        n = sum(k[1 + di : 1 + di + ny, 1 + dj : 1 + dj + nx] for di in (-1, 0, 1) for dj in (-1, 0, 1)) - known
+        su = sum(pu[1 + di : 1 + di + ny, 1 + dj : 1 + dj + nx] for di in (-1, 0, 1) for dj in (-1, 0, 1)) - uu * known
+        sv = sum(pv[1 + di : 1 + di + ny, 1 + dj : 1 + dj + nx] for di in (-1, 0, 1) for dj in (-1, 0, 1)) - vv * known
+        new = ~known & np.asarray(fillable, bool) & (n > 0)
+        if not new.any():
+            break
+        uu = np.where(new, su / np.maximum(n, 1), uu)
+        vv = np.where(new, sv / np.maximum(n, 1), vv)
+        known = known | new
+    uu[~known] = np.nan
+    vv[~known] = np.nan
+    return uu.astype(np.float32), vv.astype(np.float32)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _cr_weights(t):
+    # Catmull-Rom (Keys a = -0.5) weights for taps at -1, 0, 1, 2
+    t2 = t * t
+    t3 = t2 * t
+    return (
+        -0.5 * t3 + t2 - 0.5 * t,
+        1.5 * t3 - 2.5 * t2 + 1.0,
+        -1.5 * t3 + 2.0 * t2 + 0.5 * t,
+        0.5 * t3 - 0.5 * t2,
+    )
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _bs_weights(t):
+    # cubic B-spline weights for taps at -1, 0, 1, 2 (applied to prefiltered coefficients)
+    s = 1.0 - t
+    t2 = t * t
+    return (
+        s * s * s / 6.0,
+        (3.0 * t2 * t - 6.0 * t2 + 4.0) / 6.0,
+        (-3.0 * t2 * t + 3.0 * t2 + 3.0 * t + 1.0) / 6.0,
+        t2 * t / 6.0,
+    )
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _piv_warp(img, gu, gv, gx0, gy0, sx, sy, bspline, out):
+    h, w = img.shape
+    gny, gnx = gu.shape
+    for r in numba.prange(h):
+        fy = (r - gy0) / sy
+        iy = min(max(int(math.floor(fy)), 0), gny - 2)  # noqa: RUF046 (numba typing)
+        ty = fy - iy
+        for c in range(w):
+            fx = (c - gx0) / sx
+            ix = min(max(int(math.floor(fx)), 0), gnx - 2)  # noqa: RUF046 (numba typing)
+            tx = fx - ix
+            du = (1 - ty) * ((1 - tx) * gu[iy, ix] + tx * gu[iy, ix + 1]) + ty * (
+                (1 - tx) * gu[iy + 1, ix] + tx * gu[iy + 1, ix + 1]
+            )
+            dv = (1 - ty) * ((1 - tx) * gv[iy, ix] + tx * gv[iy, ix + 1]) + ty * (
+                (1 - tx) * gv[iy + 1, ix] + tx * gv[iy + 1, ix + 1]
+            )
+            px = c + du
+            py = r + dv
+            jx = int(math.floor(px))  # noqa: RUF046 (numba typing)
+            jy = int(math.floor(py))  # noqa: RUF046 (numba typing)
+            if bspline:
+                wx0, wx1, wx2, wx3 = _bs_weights(px - jx)
+                wy0, wy1, wy2, wy3 = _bs_weights(py - jy)
+            else:
+                wx0, wx1, wx2, wx3 = _cr_weights(px - jx)
+                wy0, wy1, wy2, wy3 = _cr_weights(py - jy)
+            acc = 0.0
+            for k in range(4):
+                yy = min(max(jy - 1 + k, 0), h - 1)
+                wy = wy0 if k == 0 else (wy1 if k == 1 else (wy2 if k == 2 else wy3))
+                x0 = min(max(jx - 1, 0), w - 1)
+                x1 = min(max(jx, 0), w - 1)
+                x2 = min(max(jx + 1, 0), w - 1)
+                x3 = min(max(jx + 2, 0), w - 1)
+                acc += wy * (wx0 * img[yy, x0] + wx1 * img[yy, x1] + wx2 * img[yy, x2] + wx3 * img[yy, x3])
+            out[r, c] = acc
+
+
+def piv_warp_cubic(
+    img: np.ndarray,
+    gu: np.ndarray,
+    gv: np.ndarray,
+    *,
+    x0: float,
+    y0: float,
+    step_x: float,
+    step_y: float,
+    bspline: bool = False,
+) -> np.ndarray:
+    """Warp ``img`` backwards by a grid field: ``out(r, c) = img(r + v(r, c), c + u(r, c))``.
+
+    The field is interpolated bilinearly from the grid ``gu``, ``gv`` (node
+    ``(i, j)`` at column ``x0 + j*step_x``, row ``y0 + i*step_y``; linear
+    extrapolation beyond the outer nodes), and the image is sampled with
+    Catmull-Rom cubic convolution (it reproduces linear and quadratic
+    intensity exactly, unlike OpenCV's a = -0.75 cubic), replicating the edge.
+    With ``bspline=True`` the taps are cubic B-spline weights and ``img`` must
+    hold B-spline coefficients (``scipy.ndimage.spline_filter(img, order=3)``).
+
+    Parameters
+    ----------
+    img : numpy.ndarray
+        2-D float32 image (finite).
+    gu, gv : numpy.ndarray
+        Grid displacement, px, at least 2 x 2 nodes.
+    x0, y0, step_x, step_y : float
+        Grid geometry, px.
+
+    Returns
+    -------
+    numpy.ndarray
+        float32 image of the same shape.
+    """
+    out = np.empty(img.shape, np.float32)
+    _piv_warp(
+        np.ascontiguousarray(img, np.float32), np.ascontiguousarray(gu, np.float64),
+        np.ascontiguousarray(gv, np.float64), float(x0), float(y0), float(step_x), float(step_y), bool(bspline), out,
+    )
+    return out
+
+
+def _cr_weights_np(t: np.ndarray) -> list[np.ndarray]:
+    t2, t3 = t * t, t * t * t
+    return [-0.5 * t3 + t2 - 0.5 * t, 1.5 * t3 - 2.5 * t2 + 1.0, -1.5 * t3 + 2.0 * t2 + 0.5 * t, 0.5 * t3 - 0.5 * t2]
+
+
+def _bs_weights_np(t: np.ndarray) -> list[np.ndarray]:
+    s, t2 = 1.0 - t, t * t
+    return [s**3 / 6.0, (3 * t2 * t - 6 * t2 + 4) / 6.0, (-3 * t2 * t + 3 * t2 + 3 * t + 1) / 6.0, t2 * t / 6.0]
+
+
+def piv_warp_cubic_reference(img, gu, gv, *, x0, y0, step_x, step_y, bspline=False) -> np.ndarray:
+    """Plain-numpy reference of `piv_warp_cubic`."""
+    img = np.asarray(img, np.float64)
+    h, w = img.shape
+    gny, gnx = gu.shape
+    fy = (np.arange(h) - y0) / step_y
+    fx = (np.arange(w) - x0) / step_x
+    iy = np.clip(np.floor(fy).astype(int), 0, gny - 2)
+    ix = np.clip(np.floor(fx).astype(int), 0, gnx - 2)
+    ty = (fy - iy)[:, None]
+    tx = (fx - ix)[None, :]
+    iy, ix = iy[:, None], ix[None, :]
+
+    def bil(g):
+        g = np.asarray(g, np.float64)
+        return (1 - ty) * ((1 - tx) * g[iy, ix] + tx * g[iy, ix + 1]) + ty * (
+            (1 - tx) * g[iy + 1, ix] + tx * g[iy + 1, ix + 1]
+        )
+
+    py = np.arange(h)[:, None] + bil(gv)
+    px = np.arange(w)[None, :] + bil(gu)
+    jy, jx = np.floor(py).astype(int), np.floor(px).astype(int)
+    weights = _bs_weights_np if bspline else _cr_weights_np
+    wy, wx = weights(py - jy), weights(px - jx)
+    out = np.zeros((h, w))
+    for ky in range(4):
+        yy = np.clip(jy - 1 + ky, 0, h - 1)
+        for kx in range(4):
+            xx = np.clip(jx - 1 + kx, 0, w - 1)
+            out += wy[ky] * wx[kx] * img[yy, xx]
+    return out.astype(np.float32)

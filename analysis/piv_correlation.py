@@ -1,0 +1,139 @@
+"""Windowed FFT cross-correlation, vectorised over all interrogation windows.
+
+One batched real FFT (``scipy.fft.rfft2`` with ``workers``) transforms every
+window at once. Measured here (2048² frame, 2 cores, W32 step 16, forward and
+inverse): scipy.fft 0.13 s for all 16 129 windows; a Python loop of
+``cv2.dft`` needs ~0.1 s for the forward transforms of 4 096 windows alone, so
+scipy's batched transform is the one used (``tools/bench_piv.py --fft``
+repeats that measurement).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.fft
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A regular grid of square windows on a frame.
+
+    Attributes
+    ----------
+    window : int
+        Window side, px.
+    step : int
+        Distance between window corners, px.
+    oy, ox : int
+        Top-left corner of the first window, px.
+    ny, nx : int
+        Number of windows along rows and columns (0 if the frame is smaller than a window).
+    """
+
+    window: int
+    step: int
+    oy: int
+    ox: int
+    ny: int
+    nx: int
+
+    @property
+    def x(self) -> np.ndarray:
+        """Window centres along columns, px (pixel ``j`` is centred on ``j``)."""
+        return (self.ox + np.arange(self.nx) * self.step + (self.window - 1) / 2.0).astype(np.float32)
+
+    @property
+    def y(self) -> np.ndarray:
+        """Window centres along rows, px."""
+        return (self.oy + np.arange(self.ny) * self.step + (self.window - 1) / 2.0).astype(np.float32)
+
+
+def make_grid(shape: tuple[int, int], window: int, step: int) -> Grid:
+    """The grid of windows of side ``window`` every ``step`` px, centred on the frame.
+
+    Parameters
+    ----------
+    shape : tuple of int
+        Frame ``(rows, cols)``.
+    window, step : int
+        Window side and spacing, px.
+
+    Returns
+    -------
+    Grid
+        ``ny`` or ``nx`` is 0 when the frame is smaller than one window.
+    """
+    h, w = shape
+    ny = max(0, (h - window) // step + 1)
+    nx = max(0, (w - window) // step + 1)
+    oy = (h - window - (ny - 1) * step) // 2 if ny else 0
+    ox = (w - window - (nx - 1) * step) // 2 if nx else 0
+    return Grid(window, step, oy, ox, ny, nx)
+
+
+def extract_windows(img: np.ndarray, grid: Grid) -> np.ndarray:
+    """A strided view ``(ny, nx, window, window)`` of the windows of ``img`` (no copy)."""
+    w = grid.window
+    sub = img[grid.oy : grid.oy + (grid.ny - 1) * grid.step + w, grid.ox : grid.ox + (grid.nx - 1) * grid.step + w]
+    return np.lib.stride_tricks.sliding_window_view(sub, (w, w))[:: grid.step, :: grid.step]
+
+
+def _centred(win: np.ndarray, weight: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    if weight is None:
+        c = win - win.mean(axis=(-2, -1), keepdims=True, dtype=np.float32)
+    else:
+        n = weight.sum(axis=(-2, -1), keepdims=True, dtype=np.float32)
+        mean = (win * weight).sum(axis=(-2, -1), keepdims=True, dtype=np.float32) / np.maximum(n, 1)
+        c = (win - mean) * weight
+    energy = np.einsum("...ij,...ij->...", c, c, dtype=np.float32)
+    return c, energy
+
+
+def correlate_windows(
+    img_a: np.ndarray,
+    img_b: np.ndarray,
+    grid: Grid,
+    *,
+    weight: np.ndarray | None = None,
+    workers: int = 2,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Circular cross-correlation of every window of ``img_a`` with the same window of ``img_b``.
+
+    Each window has its mean removed (over the pixels where ``weight`` is
+    non-zero, which are the only ones that contribute).
+
+    Parameters
+    ----------
+    img_a, img_b : numpy.ndarray
+        float32 frames (finite) of equal shape.
+    grid : Grid
+        The windows.
+    weight : numpy.ndarray, optional
+        float32 0/1 image: pixels that count (mask and finite pixels).
+    workers : int
+        Threads of ``scipy.fft``.
+
+    Returns
+    -------
+    corr : numpy.ndarray
+        float32 ``(ny*nx, window, window)``; zero lag at index ``window // 2``;
+        entry ``[k, window//2 + dy, window//2 + dx]`` is ``sum a(p) b(p + (dy, dx))``.
+    norm : numpy.ndarray
+        float32 ``(ny*nx,)``: ``sqrt(sum a² sum b²)`` of the centred windows,
+        so ``corr / norm`` is a correlation coefficient.
+    """
+    w = grid.window
+    n = grid.ny * grid.nx
+    wa = extract_windows(img_a, grid).reshape(n, w, w)
+    wb = extract_windows(img_b, grid).reshape(n, w, w)
+    wt = None if weight is None else extract_windows(weight, grid).reshape(n, w, w)
+    ca, ea = _centred(wa, wt)
+    cb, eb = _centred(wb, wt)
+    fa = scipy.fft.rfft2(ca, workers=workers)
+    fb = scipy.fft.rfft2(cb, workers=workers)
+    fb *= np.conj(fa)
+    corr = scipy.fft.irfft2(fb, s=(w, w), workers=workers)
+    corr = np.roll(corr, (w // 2, w // 2), axis=(1, 2))
+    return corr.astype(np.float32, copy=False), np.sqrt(ea * eb)

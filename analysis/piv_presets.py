@@ -1,0 +1,147 @@
+"""PIV presets: named settings chosen from the measurements of ``tools/bench_piv.py``.
+
+See ``docs/piv.md`` for the measured cost and error of each preset.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+from gelstream.errors import ConfigError, bad_value
+
+from .piv_deform import INTERPOLATIONS
+from .piv_subpixel import SUBPIXEL_METHODS
+
+ENGINES = ("piv", "dis", "farneback")
+
+
+@dataclass(frozen=True)
+class PivSettings:
+    """Every setting of the PIV / optical-flow engines.
+
+    Attributes
+    ----------
+    engine : str
+        ``"piv"`` (FFT cross-correlation), ``"dis"`` or ``"farneback"`` (OpenCV dense optical flow).
+    windows : tuple of int
+        Window side of each pass, px (largest first); the last one sets the output grid.
+    overlap : float
+        Window overlap fraction in [0, 1): step = round(window * (1 - overlap)).
+    predictor_windows : tuple of int
+        Passes used when a predictor field (the previous pair's) is given.
+    subpixel : str
+        Peak fit, one of `SUBPIXEL_METHODS`.
+    interp : str
+        Image interpolation of the deformation, one of `INTERPOLATIONS`.
+    median_threshold : float
+        Normalised median test threshold (0 disables the test).
+    median_eps_px : float
+        Noise level of the median test, px.
+    min_peak_ratio : float
+        Smallest accepted first/second peak ratio.
+    min_correlation : float
+        Smallest accepted correlation coefficient at the peak (catches wrapped displacements).
+    min_coverage : float
+        Smallest fraction of a window's pixels that must be inside the mask and finite.
+    replace : bool
+        Replace rejected vectors by their neighbours' mean (they stay ``valid=False``).
+    workers : int
+        Threads for scipy.fft.
+    """
+
+    engine: str = "piv"
+    windows: tuple[int, ...] = (64, 32, 32)
+    overlap: float = 0.5
+    predictor_windows: tuple[int, ...] = (32,)
+    subpixel: str = "gauss3"
+    interp: str = "bspline"
+    median_threshold: float = 2.0
+    median_eps_px: float = 0.1
+    min_peak_ratio: float = 1.1
+    min_correlation: float = 0.3
+    min_coverage: float = 0.5
+    replace: bool = True
+    workers: int = 2
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain ``dict`` (tuples as lists) for the VectorField settings and HDF5 attributes."""
+        d = asdict(self)
+        d["windows"] = list(self.windows)
+        d["predictor_windows"] = list(self.predictor_windows)
+        return d
+
+
+PRESETS: dict[str, PivSettings] = {
+    "fast": PivSettings(windows=(32,), overlap=0.0, predictor_windows=(32,)),
+    "balanced": PivSettings(windows=(64, 32, 32), overlap=0.5, predictor_windows=(32,)),
+    "accurate": PivSettings(windows=(64, 32, 16, 16), overlap=0.5, predictor_windows=(16, 16), subpixel="gauss3"),
+}
+
+SETTING_NAMES = tuple(f.name for f in fields(PivSettings))
+
+
+def _windows(name: str, value: Any) -> tuple[int, ...]:
+    try:
+        t = tuple(int(w) for w in value)
+    except TypeError as exc:
+        raise bad_value(name, value, "give a sequence of window sides in px, e.g. (64, 32)") from exc
+    if not t or any(w < 4 for w in t):
+        raise bad_value(name, value, "give at least one window, each >= 4 px")
+    return t
+
+
+def resolve_settings(preset: str, window_px: int | None = None, **changes: Any) -> PivSettings:
+    """Settings of ``preset`` with ``changes`` applied and checked.
+
+    Parameters
+    ----------
+    preset : str
+        One of ``PRESETS``.
+    window_px : int, optional
+        Final window side, px: every pass of the preset is scaled by ``window_px / last window``.
+    **changes
+        Any `PivSettings` field; ``None`` values are ignored.
+
+    Returns
+    -------
+    PivSettings
+
+    Raises
+    ------
+    ConfigError
+        Unknown preset or key, or a value out of range (the message names it and the fix).
+    """
+    if preset not in PRESETS:
+        raise bad_value("preset", preset, f"use one of {tuple(PRESETS)}")
+    unknown = sorted(set(changes) - set(SETTING_NAMES))
+    if unknown:
+        raise ConfigError(
+            f"unknown PIV option {unknown[0]!r}: valid options are {', '.join(('window_px', *SETTING_NAMES))}"
+        )
+    s = replace(PRESETS[preset], **{k: v for k, v in changes.items() if v is not None})
+    s = replace(
+        s, windows=_windows("windows", s.windows), predictor_windows=_windows("predictor_windows", s.predictor_windows)
+    )
+    if window_px is not None:
+        if int(window_px) < 4:
+            raise bad_value("window_px", window_px, "use a window of at least 4 px")
+        last = s.windows[-1]
+        s = replace(
+            s,
+            windows=tuple(max(4, round(w * int(window_px) / last)) for w in s.windows),
+            predictor_windows=tuple(max(4, round(w * int(window_px) / last)) for w in s.predictor_windows),
+        )
+    if s.engine not in ENGINES:
+        raise bad_value("engine", s.engine, f"use one of {ENGINES}")
+    if s.subpixel not in SUBPIXEL_METHODS:
+        raise bad_value("subpixel", s.subpixel, f"use one of {SUBPIXEL_METHODS}")
+    if s.interp not in INTERPOLATIONS:
+        raise bad_value("interp", s.interp, f"use one of {INTERPOLATIONS}")
+    if not 0.0 <= s.overlap < 1.0:
+        raise bad_value("overlap", s.overlap, "use a fraction in [0, 1)")
+    if not 0.0 <= s.min_coverage <= 1.0:
+        raise bad_value("min_coverage", s.min_coverage, "use a fraction in [0, 1]")
+    if s.workers < 1:
+        raise bad_value("workers", s.workers, "use at least 1 thread")
+    return s
