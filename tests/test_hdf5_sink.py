@@ -1,0 +1,237 @@
+"""run.h5: the DESIGN §7 layout, values round-trip, SWMR readers during a run, crash safety, overwrite."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import h5py
+import numpy as np
+import pytest
+from gelstream.acquisition import open_source
+from gelstream.analysis.events import Event
+from gelstream.stream.scene import scene_from_dict
+from gelstream.stream.sinks import HDF5_SCHEMA_VERSION, open_sinks
+from gelstream.stream.sinks.hdf5_sink import KNOWN_METRICS
+from gelstream.stream.sinks.readback import read_h5
+from gelstream.tests.sink_helpers import GRID_X, GRID_Y, expected_u, make_frame, make_result, make_scene
+
+from gelstream.errors import OutputExistsError
+
+N_PAIRS = 6
+
+
+def _open(tmp_path, scene=None, **kw):
+    scene = scene or make_scene(rerun=False)
+    (sink,) = open_sinks(tmp_path, scene, run_id=kw.pop("run_id", "run-1"), versions={"gelstream": "0.1.0"},
+                         overwrite=kw.pop("overwrite", False), has_truth=kw.pop("has_truth", False))  # fmt: skip
+    return sink
+
+
+def test_layout_names_and_values_round_trip(tmp_path):
+    scene = make_scene(rerun=False)
+    sink = _open(tmp_path, scene)
+    for i in range(N_PAIRS + 1):
+        sink.write_frame(make_frame(i))
+        if i:
+            sink.write_result(make_result(i))
+    sink.write_event(Event("detachment", 5, 6.0, 0.75, "both walls"))
+    sink.close({"reason": "completed", "counts": {"frames": N_PAIRS + 1}})
+    with h5py.File(tmp_path / "run.h5", "r") as f:
+        names = set()
+        f.visit(names.add)
+        must = {"frames/index", "frames/time_s", "frames/image", "piv/x", "piv/y", "piv/u", "piv/v", "piv/valid",
+                "events", *(f"metrics/{m}" for m in KNOWN_METRICS), "maps/strain_xx", "maps/mask"}  # fmt: skip
+        assert must <= names
+        assert f["frames/image"].chunks == (1, 48, 64) and f["frames/image"].compression == "lzf"
+        assert set(f["events"].dtype.names) == {"kind", "frame", "time_s", "confidence", "detail"}
+    h = read_h5(tmp_path / "run.h5")
+    assert h["attrs"]["schema_version"] == HDF5_SCHEMA_VERSION and h["attrs"]["run_id"] == "run-1"
+    assert scene_from_dict(h["attrs"]["scene"]) == scene
+    assert h["attrs"]["versions"] == {"gelstream": "0.1.0"}
+    assert h["attrs"]["run_stop"]["reason"] == "completed"
+    assert h["attrs"]["sink_counts"]["results"] == N_PAIRS
+    np.testing.assert_array_equal(h["frames"]["index"], np.arange(1, N_PAIRS + 1))
+    np.testing.assert_allclose(h["frames"]["time_s"], 2.0 * np.arange(1, N_PAIRS + 1) - 4.0)
+    assert h["frames"]["n_images"] == N_PAIRS + 1
+    with h5py.File(tmp_path / "run.h5", "r") as f:
+        np.testing.assert_array_equal(f["frames/image"][3], make_frame(3).image)
+        np.testing.assert_array_equal(f["frames/image_index"][()], np.arange(N_PAIRS + 1))
+    np.testing.assert_array_equal(h["piv"]["x"], GRID_X)
+    np.testing.assert_array_equal(h["piv"]["y"], GRID_Y)
+    for t, i in enumerate(range(1, N_PAIRS + 1)):
+        np.testing.assert_array_equal(h["piv"]["u"][t], expected_u(i))
+        np.testing.assert_array_equal(h["piv"]["v"][t], -expected_u(i))
+        assert h["piv"]["valid"][t].sum() == len(GRID_X) * len(GRID_Y) - 1
+        assert h["maps"]["strain_xx"][t][0, 0] == pytest.approx(0.5 * i)
+    np.testing.assert_allclose(h["metrics"]["hencky_areal"], -0.001 * np.arange(1, N_PAIRS + 1))
+    np.testing.assert_allclose(h["metrics"]["q_abs"], 0.1 * np.arange(1, N_PAIRS + 1))
+    assert all(len(v) == N_PAIRS for v in h["metrics"].values())
+    assert np.isnan(h["metrics"]["kurtosis"]).all()  # never computed: NaN, with the same length
+    assert h["events"] == [{"kind": "detachment", "frame": 5, "time_s": 6.0, "confidence": 0.75,
+                            "detail": "both walls"}]  # fmt: skip
+
+
+def test_missing_and_late_metrics_keep_length_t(tmp_path):
+    sink = _open(tmp_path)
+    sink.write_frame(make_frame(0))
+    for i in range(1, N_PAIRS + 1):
+        metrics = {"hencky_areal": -0.001 * i}
+        if i != 3:
+            metrics["activity"] = float(i)
+        if i >= 4:
+            metrics["late_metric"] = 10.0 * i  # first seen after SWMR started
+        maps = {"late_map": np.full((3, 4), float(i), np.float32)} if i >= 5 else {}
+        sink.write_frame(make_frame(i))
+        sink.write_result(make_result(i, metrics=metrics, maps=maps))
+    assert sink.swmr
+    sink.close({"reason": "completed"})
+    h = read_h5(tmp_path / "run.h5")
+    np.testing.assert_array_equal(h["metrics"]["activity"], [1, 2, np.nan, 4, 5, 6])
+    np.testing.assert_array_equal(h["metrics"]["late_metric"], [np.nan] * 3 + [40.0, 50.0, 60.0])
+    assert h["maps"]["late_map"].shape == (N_PAIRS, 3, 4)
+    assert np.isnan(h["maps"]["late_map"][:4]).all() and h["maps"]["late_map"][5, 0, 0] == 6.0
+    assert h["attrs"]["sink_counts"]["late_metrics"] == 2
+
+
+def test_truth_of_the_synthetic_source_on_the_piv_grid(tmp_path):
+    scene = make_scene(rerun=False, n_frames=8, detach_frame=5)
+    src = open_source(scene)
+    sink = _open(tmp_path, scene, has_truth=True)
+    hs = []
+    for frame in src:
+        sink.write_frame(frame)
+        if frame.index:
+            sink.write_result(make_result(frame.index, truth=frame.truth))
+            hs.append(frame.truth["mean_areal_hencky"])
+    sink.close({"reason": "completed"})
+    h = read_h5(tmp_path / "run.h5")
+    assert h["truth_attrs"]["detach_frame"] == 5
+    np.testing.assert_array_equal(h["truth"]["detached"], [int(i >= 5) for i in range(1, 8)])
+    np.testing.assert_allclose(h["truth"]["mean_areal_hencky"], hs)
+    cx, cy = (64 - 1) / 2, (48 - 1) / 2
+    yy, xx = np.meshgrid(GRID_Y, GRID_X, indexing="ij")
+    for t, hk in enumerate(hs):
+        ratio = np.exp(hk)  # isotropic step: 0.5 ln J = ln(linear ratio)
+        np.testing.assert_allclose(h["truth"]["u"][t], (ratio - 1) * (xx - cx), rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(h["truth"]["v"][t], (ratio - 1) * (yy - cy), rtol=1e-5, atol=1e-7)
+
+
+def test_swmr_reader_in_another_process_sees_the_run_grow(tmp_path):
+    n = 15
+    ready = tmp_path / "reader_ready"
+    cmd = [sys.executable, "-m", "gelstream.tests.sink_helpers", str(tmp_path), str(n), "0.05", str(ready)]
+    writer = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    reader_code = f"""
+import json, time, h5py, numpy as np
+from gelstream.tests.sink_helpers import expected_u
+seen, ok = [], True
+with h5py.File({str(tmp_path / "run.h5")!r}, "r", libver="latest", swmr=True) as f:
+    idx, u = f["frames/index"], f["piv/u"]
+    open({str(ready)!r}, "w").close()
+    t_end = time.monotonic() + 30
+    while time.monotonic() < t_end:
+        idx.refresh(); u.refresh()
+        k = idx.shape[0]
+        if not seen or seen[-1] != k:
+            seen.append(k)
+            if k:
+                ok &= bool(np.array_equal(u[k - 1], expected_u(int(idx[k - 1]))))
+        if k >= {n}:
+            break
+        time.sleep(0.02)
+print(json.dumps({{"seen": seen, "ok": ok}}))
+"""
+    reader = None
+    try:
+        assert writer.stdout.readline().strip() == "pair 1"  # SWMR is on once the first pair is written
+        reader = subprocess.Popen([sys.executable, "-c", reader_code], stdout=subprocess.PIPE, text=True)
+        out, _ = reader.communicate(timeout=60)
+        writer.wait(timeout=60)
+    finally:
+        for proc in (writer, reader):
+            if proc is not None and proc.poll() is None:
+                os.kill(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=10)
+            if proc is not None and proc.stdout is not None:
+                proc.stdout.close()
+    result = json.loads(out)
+    assert result["ok"]
+    assert result["seen"][-1] == n
+    assert len([k for k in result["seen"] if 0 < k < n]) >= 3  # read while it was being written
+    assert writer.returncode == 0
+
+
+def test_killed_writer_loses_nothing_flushed(tmp_path):
+    writer = subprocess.Popen([sys.executable, "-m", "gelstream.tests.sink_helpers", str(tmp_path), "50", "0.05"],
+                              stdout=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        for _ in range(8):
+            line = writer.stdout.readline().strip()
+        assert line == "pair 8"
+    finally:
+        os.kill(writer.pid, signal.SIGKILL)
+        writer.wait(timeout=10)
+        writer.stdout.close()
+    h = read_h5(tmp_path / "run.h5", swmr=True)
+    t = len(h["frames"]["index"])
+    assert t >= 8
+    np.testing.assert_array_equal(h["frames"]["index"], np.arange(1, t + 1))
+    for row in range(t):
+        np.testing.assert_array_equal(h["piv"]["u"][row], expected_u(row + 1))
+    assert h["events"][0]["kind"] == "stall_end"
+    assert "run_stop" not in h["attrs"]
+
+
+def test_overwrite_is_refused_unless_asked(tmp_path):
+    _open(tmp_path).close({"reason": "completed"})
+    before = (tmp_path / "run.h5").read_bytes()
+    with pytest.raises(OutputExistsError) as ei:
+        _open(tmp_path)
+    assert str(tmp_path / "run.h5") in str(ei.value) and "--overwrite" in str(ei.value)
+    assert (tmp_path / "run.h5").read_bytes() == before
+    sink = _open(tmp_path, overwrite=True, run_id="run-2")
+    sink.close({"reason": "completed"})
+    assert read_h5(tmp_path / "run.h5")["attrs"]["run_id"] == "run-2"
+
+
+def test_nothing_is_created_when_one_output_exists(tmp_path):
+    (tmp_path / "run.rrd").write_bytes(b"precious")
+    with pytest.raises(OutputExistsError, match=r"run\.rrd"):
+        open_sinks(tmp_path, make_scene(), run_id="r", versions={}, overwrite=False, has_truth=False)
+    assert not (tmp_path / "run.h5").exists()
+    assert (tmp_path / "run.rrd").read_bytes() == b"precious"
+
+
+def test_close_is_idempotent_and_bad_data_is_counted_not_raised(tmp_path):
+    sink = _open(tmp_path)
+    sink.write_frame(make_frame(0))
+    sink.write_frame(make_frame(1))
+    wrong = make_frame(2)
+    sink.write_frame(type(wrong)(index=2, time_s=0.0, image=np.zeros((10, 10), np.uint16)))
+    sink.write_result(make_result(1))
+    sink.write_result(make_result(2, maps={"strain_xx": np.zeros((2, 2), np.float32)}))
+    sink.write_event(Event("local_rupture", 2, 0.0, 1.0, "é" * 300))  # over 256 bytes: cut on a character
+    sink.close({"reason": "completed"})
+    sink.close({"reason": "again"})
+    sink.write_result(make_result(3))  # after close: ignored
+    h = read_h5(tmp_path / "run.h5")
+    counts = h["attrs"]["sink_counts"]
+    assert counts["skipped_frames"] == 1 and counts["skipped_maps"] == 1 and counts["results"] == 2
+    assert h["attrs"]["run_stop"]["reason"] == "completed"
+    assert len(h["frames"]["index"]) == 2
+    assert h["events"][0]["detail"] == "é" * 128
+
+
+def test_keep_frames_off_stores_no_images(tmp_path):
+    sink = _open(tmp_path, make_scene(rerun=False, keep_frames=False))
+    sink.write_frame(make_frame(0))
+    sink.write_result(make_result(1))
+    assert sink.swmr  # nothing to wait for
+    sink.close({"reason": "completed"})
+    with h5py.File(tmp_path / "run.h5", "r") as f:
+        assert "frames/image" not in f
+        assert f["frames/index"].shape == (1,)
