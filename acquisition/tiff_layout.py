@@ -71,7 +71,7 @@ class TiffLayout:
     interval_s: float | None
     axes: str
     contiguous: bool
-    series_index: int
+    series_index: int  # -1: one 2-D series per frame
     series_shape: tuple[int, ...]
     time_pos: int | None  # position of the time axis among the leading (non-YX) axes
     fixed: dict[int, int]  # leading-axis position -> selected index (channel, z)
@@ -219,12 +219,15 @@ def inspect_tiff_file(
                 f"{path}: pages have mixed shapes {sorted(set(shapes))}: all frames must have one shape "
                 "(re-export the stack, or split it into one file per shape)"
             )
-        if len(tif.series) > 1:
+        per_series = len(tif.series) > 1
+        if per_series and not all(s.axes == "YX" and s.dtype == tif.series[0].dtype for s in tif.series):
             raise InputError(
                 f"{path}: file holds {len(tif.series)} image series (e.g. positions): export one series per file"
             )
         series = tif.series[0]
         axes, shape = series.axes, tuple(series.shape)
+        if per_series:  # one 2-D series per frame, as a page-by-page writer leaves it
+            axes, shape = "I" + axes, (len(tif.series), *shape)
         if "S" in axes:
             check_mono_shape(shape[-3:] if axes.endswith("S") else shape, origin=str(path), axes="YXS")
             raise InputError(f"{path}: frames have colour samples (axes {axes}): save a mono (grayscale) image")
@@ -238,7 +241,7 @@ def inspect_tiff_file(
         if interval is None and tif.is_ome:
             interval = _ome_interval(tif, 0)
         size = path.stat().st_size
-        offset = series.dataoffset
+        offset = None if per_series else series.dataoffset
         contiguous = offset is not None
         if contiguous:
             need = offset + int(np.prod(shape)) * dtype.itemsize
@@ -247,7 +250,7 @@ def inspect_tiff_file(
                     f"{path}: truncated TIFF: its {n_frames} frames need {need} bytes, the file has {size}"
                 )
         else:
-            pages = series.pages
+            pages = [s.pages[0] for s in tif.series] if per_series else series.pages
             expected = int(np.prod(shape[:-2])) if len(shape) > 2 else 1
             if len(pages) < expected or any(p is None for p in pages):
                 raise InputError(f"{path}: truncated TIFF: {len(pages)} of {expected} pages are readable")
@@ -263,7 +266,7 @@ def inspect_tiff_file(
         interval_s=interval,
         axes=axes,
         contiguous=contiguous,
-        series_index=0,
+        series_index=-1 if per_series else 0,
         series_shape=shape,
         time_pos=t_pos,
         fixed=fixed,
@@ -300,7 +303,10 @@ class TiffFrameReader:
             raise InputError(f"{lay.path}: reader is closed")
         page_no = int(np.ravel_multi_index(lead, lay.series_shape[:-2])) if lead else 0
         try:
-            data = self._tif.series[lay.series_index].pages[page_no].asarray()
+            if lay.series_index < 0:
+                data = self._tif.series[page_no].pages[0].asarray()
+            else:
+                data = self._tif.series[lay.series_index].pages[page_no].asarray()
         except Exception as err:
             raise InputError(
                 f"{lay.path}: frame {k} (page {page_no}) cannot be decoded ({err}): file damaged?"

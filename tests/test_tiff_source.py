@@ -157,6 +157,28 @@ def test_pages_with_mixed_shapes(tmp_path):
     _one_line_error(ei, p, "mixed shapes")
 
 
+def test_page_by_page_writer_one_series_per_frame(tmp_path):
+    data = _stack(5, seed=8)
+    p = tmp_path / "live.tif"
+    with tifffile.TiffWriter(p) as w:  # what an acquisition loop calling write() per frame leaves
+        for frame in data:
+            w.write(frame, photometric="minisblack")
+    with tifffile.TiffFile(p) as tif:
+        assert len(tif.series) == 5
+    info = probe_tiff(p)
+    assert (info.n_frames, info.shape) == (5, (12, 16))
+    np.testing.assert_array_equal(_frames(TiffSource(p, interval_s=1.0)), data)
+
+
+def test_folder_of_stacks_is_concatenated(tmp_path):
+    data = _stack(6, seed=9)
+    _imwrite(tmp_path / "part2.tif", data[3:])
+    _imwrite(tmp_path / "part1.tif", data[:3])
+    src = TiffSource(tmp_path, interval_s=1.0)
+    assert src.n_frames == 6
+    np.testing.assert_array_equal(_frames(src), data)
+
+
 def test_missing_and_empty_folder(tmp_path):
     with pytest.raises(InputError) as ei:
         probe_tiff(tmp_path / "nope.tif")
