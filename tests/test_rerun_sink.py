@@ -54,7 +54,10 @@ def test_downsample_is_a_block_mean():
     img = np.random.default_rng(0).integers(0, 60000, (13, 10), dtype=np.uint16)
     ref = np.array([[img[3 * r : 3 * r + 3, 3 * c : 3 * c + 3].astype(np.float64).mean() for c in range(3)]
                     for r in range(4)])  # fmt: skip
-    np.testing.assert_allclose(downsample(img, 3), ref, rtol=1e-6)
+    out = downsample(img, 3)
+    assert out.dtype == np.uint16
+    np.testing.assert_array_equal(out, np.rint(ref))
+    np.testing.assert_allclose(downsample(img.astype(np.float64), 3), ref, rtol=1e-6)
     assert downsample(img, 1).shape == img.shape
     nan_img = np.ones((4, 4), np.float32)
     nan_img[0, 0] = np.nan

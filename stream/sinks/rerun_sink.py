@@ -41,15 +41,20 @@ APPLICATION_ID = "gelstream"
 
 
 def downsample(image: np.ndarray, factor: int) -> np.ndarray:
-    """Block mean over ``factor x factor`` pixels (edges cropped), float32; NaN-safe."""
-    img = np.asarray(image, dtype=np.float32)
+    """Block mean over ``factor x factor`` pixels (ragged edges cropped); NaN stays NaN.
+
+    Integer images come back in their own dtype (rounded mean, half the bytes of
+    float32 in the recording), float images as float32.
+    """
+    img = np.asarray(image)
     if factor <= 1:
         return img
     h, w = (img.shape[0] // factor) * factor, (img.shape[1] // factor) * factor
     if h == 0 or w == 0:
         return img[::factor, ::factor]
-    blocks = img[:h, :w].reshape(h // factor, factor, w // factor, factor)
-    return blocks.mean(axis=(1, 3))
+    blocks = img[:h, :w].astype(np.float32).reshape(h // factor, factor, w // factor, factor)
+    mean = blocks.mean(axis=(1, 3))
+    return np.rint(mean).astype(img.dtype) if img.dtype.kind in "ui" else mean
 
 
 def blueprint() -> rrb.Blueprint:
