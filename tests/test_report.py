@@ -85,5 +85,5 @@ def test_report_cli_refuses_to_overwrite_and_names_bad_input(tmp_path, capsys):
     with pytest.raises(OutputExistsError):
         make_report([run_h5], tmp_path / "rep")
     (tmp_path / "junk.h5").write_bytes(b"not hdf5 at all")
-    with pytest.raises(InputError, match="junk.h5"):
+    with pytest.raises(InputError, match=r"junk\.h5"):
         make_report([tmp_path / "junk.h5"], tmp_path / "rep2")
