@@ -29,7 +29,10 @@ def paper_step(area_prev: float, area_next: float) -> float:
 
 
 def cumulative(areas: np.ndarray, *, form: str = "log") -> np.ndarray:
-    """Cumulative boundary strain of an area series (0 at the first area; NaN steps add nothing).
+    """Cumulative boundary strain of an area series (0 at the first good area).
+
+    A frame without a gel (area 0 or NaN) adds nothing; the next step is taken
+    from the last good area, as `BoundaryStrain` does live.
 
     Parameters
     ----------
@@ -38,12 +41,11 @@ def cumulative(areas: np.ndarray, *, form: str = "log") -> np.ndarray:
     form : {'log', 'paper'}
         ``0.5 ln`` ratio steps or the paper's sqrt steps.
     """
-    step = hencky_step if form == "log" else paper_step
-    a = np.asarray(areas, dtype=np.float64)
-    out = np.zeros(len(a))
-    for i in range(1, len(a)):
-        s = step(a[i - 1], a[i])
-        out[i] = out[i - 1] + (s if np.isfinite(s) else 0.0)
+    b = BoundaryStrain()
+    out = np.zeros(len(areas))
+    for i, a in enumerate(np.asarray(areas, dtype=np.float64)):
+        b.add(a)
+        out[i] = b.cum if form == "log" else b.cum_paper
     return out
 
 

@@ -87,7 +87,7 @@ class PathwayDetector:
 
     def _features(self, seg: Segmentation) -> dict[str, float]:
         f = seg.factor
-        mask = seg.mask
+        mask = seg.pieces if seg.pieces is not None else seg.mask
         feats = {"area": seg.area_px}
         if self.walls_px is not None:
             lw, rw = (round(w / f) for w in self.walls_px)
@@ -109,7 +109,8 @@ class PathwayDetector:
             return worst if worst >= self.contact_drop else None
         if kind == "hourglass":
             holds = all(ft[c] >= self.contact_drop * b[c] for c in ("contact_l", "contact_r"))
-            if not holds or b["h_mid"] <= 0:
+            one_piece = sum(a >= self.min_piece_frac * b["area"] for a in seg.component_areas_px) == 1
+            if not holds or not one_piece or b["h_mid"] <= 0 or ft["h_mid"] <= 0:
                 return None
             r_base = ft["h_mid"] / b["h_mid"]
             r_sides = ft["h_mid"] / max(min(ft["h_l"], ft["h_r"]), 1e-9)

@@ -43,6 +43,8 @@ class Segmentation:
         Area of the holes inside the gel (``mask & ~raw``), frame px.
     n_holes : int
         Holes inside the gel larger than the small-object size.
+    pieces : numpy.ndarray or None
+        Bool, every component above the small-object size, holes filled (None when empty).
     """
 
     mask: np.ndarray
@@ -52,6 +54,7 @@ class Segmentation:
     component_areas_px: tuple[float, ...]
     hole_area_px: float
     n_holes: int
+    pieces: np.ndarray | None = None
 
     def upsampled(self, shape: tuple[int, int]) -> np.ndarray:
         """The mask on the frame grid ``shape`` (nearest; the uncovered margin is False)."""
@@ -83,6 +86,7 @@ def segment_gel(
     open_px: float = 4.0,
     close_px: float = 8.0,
     min_object_frac: float = 0.002,
+    min_contrast: float = 1.0,
 ) -> Segmentation:
     """Segment the gel in one frame.
 
@@ -100,11 +104,14 @@ def segment_gel(
         Local-threshold block side as a fraction of the working frame's smaller side.
     min_object_frac : float
         Components and holes smaller than this fraction of the frame are ignored.
+    min_contrast : float
+        The gel/background step of the smoothed frame must exceed this many SDs of the
+        unsmoothed residual (texture + noise); else the frame has no gel (pure noise).
 
     Returns
     -------
     Segmentation
-        An all-False mask (area 0) for a blank or constant frame.
+        An all-False mask (area 0) for a blank, constant or pure-noise frame.
     """
     img = np.asarray(image)
     if img.ndim != 2 or min(img.shape) < 4:
@@ -118,24 +125,30 @@ def segment_gel(
     empty = np.zeros(sm.shape, bool)
     min_px = max(4, int(min_object_frac * sm.size))
 
-    def result(mask: np.ndarray, raw: np.ndarray, comps: tuple[float, ...]) -> Segmentation:
+    def result(mask: np.ndarray, raw: np.ndarray, comps: tuple[float, ...],
+               pieces: np.ndarray | None = None) -> Segmentation:
         holes = mask & ~raw
         lab, n = ndimage.label(holes)
         sizes = np.bincount(lab.ravel())[1:] if n else np.zeros(0)
         n_holes = int((sizes >= min_px).sum())
         return Segmentation(mask, raw, factor, float(mask.sum()) * factor**2, comps,
-                            float(holes.sum()) * factor**2, n_holes)
+                            float(holes.sum()) * factor**2, n_holes, pieces)
 
     if not np.isfinite(sm).all() or np.ptp(sm) <= 1e-6 * max(1.0, float(np.abs(sm).max())):
         return result(empty, empty, ())
     otsu = filters.threshold_otsu(sm)
     bg = float(sm[sm <= otsu].mean())
+    fg_level = float(sm[sm > otsu].mean()) if (sm > otsu).any() else bg
+    if not fg_level - bg > min_contrast * float(np.std(a - sm)):
+        return result(empty, empty, ())
     block = int(block_frac * min(sm.shape)) | 1
     block = max(block, 3)
     local = filters.threshold_local(sm, block_size=block, method="gaussian")
     fg = (sm > otsu) | (sm > local + 0.5 * (otsu - bg))
-    fg = morphology.binary_opening(fg, morphology.disk(max(1, round(s(open_px)))))
-    fg = morphology.binary_closing(fg, morphology.disk(max(1, round(s(close_px)))))
+    fg = ndimage.binary_opening(fg, structure=morphology.disk(max(1, round(s(open_px)))))
+    # closing without shrinking at the frame edge: pad, close, crop
+    r = max(1, round(s(close_px)))
+    fg = ndimage.binary_closing(np.pad(fg, r, mode="edge"), structure=morphology.disk(r))[r:-r, r:-r]
     if walls_px is not None:
         lo = int(np.floor(walls_px[0] / factor))
         hi = int(np.ceil(walls_px[1] / factor))
@@ -152,4 +165,5 @@ def segment_gel(
         return result(empty, empty, ())
     raw = lab == order[0]
     mask = ndimage.binary_fill_holes(raw)
-    return result(mask, raw, comps)
+    pieces = ndimage.binary_fill_holes(np.isin(lab, order[: len(comps)])) if len(comps) > 1 else mask
+    return result(mask, raw, comps, pieces)

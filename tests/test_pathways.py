@@ -1,0 +1,61 @@
+"""Relaxation pathways from masks: detachment, hourglass, local and global rupture, each once, on time."""
+
+import numpy as np
+import pytest
+from gelstream.analysis.pathways import MASK_EVENTS, PathwayDetector
+from gelstream.analysis.segmentation import segment_gel
+from gelstream.tests.gel_images import WALLS, hourglass, render, slab, split, with_hole
+
+from gelstream.errors import ConfigError
+
+
+def _run(shapes, enabled=MASK_EVENTS, walls=WALLS):
+    det = PathwayDetector(enabled=tuple(enabled), walls_px=walls)
+    events = []
+    for i, m in enumerate(shapes):
+        seg = segment_gel(render(m, seed=i), walls_px=walls)
+        events += det.update(seg, index=i, time_s=10.0 * i)
+    return events
+
+
+BASE = [slab()] * 4
+
+
+@pytest.mark.parametrize(
+    ("kind", "shape"),
+    [
+        ("detachment", slab(x1=170)),
+        ("hourglass", hourglass()),
+        ("local_rupture", with_hole()),
+        ("global_rupture", split()),
+    ],
+)
+def test_each_pathway_fires_once_at_its_first_frame(kind, shape):
+    events = _run([*BASE, shape, shape, shape])
+    kinds = [e.kind for e in events]
+    assert kinds == [kind], kinds
+    e = events[0]
+    assert e.frame == 4 and e.time_s == 40.0 and 0.5 <= e.confidence <= 1.0
+
+
+def test_a_steady_gel_fires_nothing():
+    assert _run([slab()] * 8) == []
+
+
+def test_a_one_frame_blip_does_not_fire():
+    assert _run([*BASE, with_hole(), slab(), slab()]) == []
+
+
+def test_empty_masks_read_as_detachment_on_pinned_and_nothing_on_free():
+    blank = np.zeros_like(slab())
+    ev = _run([*BASE, blank, blank])
+    assert [e.kind for e in ev] == ["detachment"]
+    free = _run([*BASE, blank, blank], enabled=("local_rupture", "global_rupture"), walls=None)
+    assert free == []
+
+
+def test_wall_events_need_walls():
+    with pytest.raises(ConfigError, match="walls_px"):
+        PathwayDetector(enabled=("detachment",), walls_px=None)
+    with pytest.raises(ConfigError, match="events"):
+        PathwayDetector(enabled=("stall_end",), walls_px=WALLS)
