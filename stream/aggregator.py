@@ -45,6 +45,9 @@ from .stage import StopFlag, decode_counted, stage_logger
 
 log = stage_logger("aggregator")
 
+INTERRUPT_DRAIN_S = 1.5
+"""After SIGINT/SIGTERM, how long the aggregator still takes messages in flight before closing, s."""
+
 MAX_PENDING = 256
 """Out-of-order messages held before the aggregator skips a missing seq (reported as a gap)."""
 
@@ -334,16 +337,14 @@ def run_aggregator(
     started = time.monotonic()
     reason = "completed"
     stop_seen_at: float | None = None
+    stopped_at: float | None = None
     try:
         while True:
-            if stop:
+            if stop and stopped_at is None:
+                stopped_at = time.monotonic()  # keep taking what is in flight, briefly
+            if stopped_at is not None and (time.monotonic() - stopped_at > INTERRUPT_DRAIN_S or (
+                    agg.stop_doc is not None and agg.next_seq >= (agg.stop_doc.expected_seqs or 0))):
                 reason = stop.reason or "interrupted"
-                # take what has already arrived, briefly
-                t_end = time.monotonic() + 0.5
-                while pull.poll(0) and time.monotonic() < t_end:
-                    m = decode_counted(pull.recv_multipart(copy=False), agg.counts, log, where="collect")
-                    if m is not None:
-                        agg.accept(m)
                 break
             for line in monitor.poll():
                 agg.counts["bad_handshakes"] += 1
@@ -366,7 +367,7 @@ def run_aggregator(
                 if stop_seen_at is None:
                     stop_seen_at = now
                 expected = agg.stop_doc.expected_seqs or 0
-                if agg.next_seq >= expected and not agg.pending:
+                if agg.next_seq >= expected and not agg.pending and stopped_at is None:
                     break
                 if now - stop_seen_at > liveness.timeout_s:
                     log.warning("run_stop seen but seq %d.. missing after %.1f s: closing", agg.next_seq,

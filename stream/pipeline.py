@@ -33,6 +33,7 @@ from .stage import new_run_id
 
 OUTPUT_NAMES = ("run.h5", "run.rrd")
 SHUTDOWN_S = 4.5
+WORKER_GRACE_S = 3.0
 
 
 def check_outputs(out_dir: Path, *, overwrite: bool) -> None:
@@ -196,19 +197,21 @@ class Pipeline:
                     pass
 
     def _shutdown(self) -> None:
+        # all at once: the source sends its run-stop and frames in flight, the aggregator takes them
+        # for up to INTERRUPT_DRAIN_S and closes its files
         t0 = time.monotonic()
-        upstream = [n for n in self.procs if n != "aggregator"]
-        self._signal_all(upstream, signal.SIGTERM)
-        while time.monotonic() - t0 < 2.0 and any(self.procs[n].poll() is None for n in upstream):
-            time.sleep(0.05)
-        time.sleep(0.2)  # let the source's run-stop and leftover frames reach the aggregator
-        self._signal_all(["aggregator"], signal.SIGTERM)
+        self._signal_all(list(self.procs), signal.SIGTERM)
+        # a worker inside a long native call (a JIT compile, a huge FFT) cannot run its handler;
+        # it holds no output and the source has already sent its pairs' frames on, so it may be killed
+        workers = [n for n in self.procs if n.startswith("worker")]
+        self._reap(deadline=t0 + WORKER_GRACE_S, names=workers)
         self._reap(deadline=t0 + SHUTDOWN_S)
 
-    def _reap(self, *, deadline: float) -> None:
-        while time.monotonic() < deadline and any(p.poll() is None for p in self.procs.values()):
+    def _reap(self, *, deadline: float, names: list[str] | None = None) -> None:
+        procs = {n: p for n, p in self.procs.items() if names is None or n in names}
+        while time.monotonic() < deadline and any(p.poll() is None for p in procs.values()):
             time.sleep(0.05)
-        for name, p in self.procs.items():
+        for name, p in procs.items():
             if p.poll() is None:
                 with open(self.log_path, "a") as f:
                     f.write(f"[pipeline] {name} pid {p.pid} did not stop in time: killed\n")

@@ -50,7 +50,7 @@ log = stage_logger("source")
 _END = object()
 
 
-def _reader(source: Any, out: queue.Queue, stop: threading.Event) -> None:
+def _reader(source: Any, out: queue.Queue, stop: threading.Event, spill: list) -> None:
     """Iterate the frame source in a thread (it may block on pacing or a watched folder)."""
     try:
         for frame in source:
@@ -61,6 +61,7 @@ def _reader(source: Any, out: queue.Queue, stop: threading.Event) -> None:
                 except queue.Full:
                     continue
             if stop.is_set():
+                spill.append(frame)  # read but not queued: still recorded
                 return
         out.put(_END)
     except Exception as err:  # reported as the run's stop reason, never lost
@@ -135,7 +136,9 @@ def run_source(
     counts: Counter = Counter()
     frames_q: queue.Queue = queue.Queue(maxsize=2)
     reader_stop = threading.Event()
-    reader = threading.Thread(target=_reader, args=(source, frames_q, reader_stop), daemon=True, name="frames")
+    spill: list[Frame] = []
+    reader = threading.Thread(target=_reader, args=(source, frames_q, reader_stop, spill), daemon=True,
+                              name="frames")
     credit: dict[bytes, int] = {}
     outstanding: dict[bytes, dict[int, tuple[Frame, Frame]]] = {}
     names: dict[bytes, str] = {}
@@ -283,6 +286,8 @@ def run_source(
         reason = stop.reason or "interrupted"
     finally:
         reader_stop.set()
+        if reader.is_alive():
+            reader.join(timeout=0.3)
     # frames read but not analysed travel alone, so they are recorded
     leftovers = sorted([*requeue, *((s, a, b) for d in outstanding.values() for s, (a, b) in d.items())],
                        key=lambda t: t[0])
@@ -292,7 +297,9 @@ def run_source(
         try:
             item = frames_q.get_nowait()
         except queue.Empty:
-            break
+            if not spill:
+                break
+            item = spill.pop(0)
         if isinstance(item, Frame) and tuple(item.image.shape) == shape and item.image.dtype == dtype:
             unsent.append(item)
             seqs.append(seq)

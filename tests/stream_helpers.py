@@ -1,0 +1,103 @@
+"""Helpers of the stream tests: tiny scenes, stage processes started and stopped by pid."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+TINY_SCENE = """\
+schema_version = 1
+name = "tiny"
+interval_s = {interval_s}
+uncaging_time_s = 0.0
+
+[source]
+kind = "synthetic"
+motion = "{motion}"
+n_frames = {n_frames}
+height_px = {height}
+width_px = {width}
+seed = 3
+detach_frame = {detach}
+pacing = "{pacing}"
+
+[boundary]
+kind = "free"
+
+[metrics]
+boundary_strain = false
+intermittency = false
+
+[outputs]
+rerun = {rerun}
+rerun_image_downsample = 2
+
+[stream]
+transport = "{transport}"
+heartbeat_s = 0.2
+peer_timeout_s = {peer_timeout_s}
+"""
+
+
+def write_scene(folder: Path, *, n_frames: int = 10, height: int = 96, width: int = 128, pacing: str = "max",
+                interval_s: float = 1.0, motion: str = "free", rerun: bool = True, transport: str = "ipc",
+                peer_timeout_s: float = 2.0, name: str = "scene.toml") -> Path:
+    """A small synthetic scene TOML in ``folder``."""
+    text = TINY_SCENE.format(n_frames=n_frames, height=height, width=width, pacing=pacing, interval_s=interval_s,
+                             motion=motion, detach=max(1, n_frames // 2), rerun=str(rerun).lower(),
+                             transport=transport, peer_timeout_s=peer_timeout_s)
+    path = Path(folder) / name
+    path.write_text(text)
+    return path
+
+
+def gelstream(*args: str, log: Path | None = None) -> subprocess.Popen:
+    """Start ``python -m gelstream ARGS`` (stdout/stderr to ``log`` or pipes)."""
+    out = open(log, "a") if log else subprocess.PIPE
+    proc = subprocess.Popen([sys.executable, "-m", "gelstream", *args], stdout=out, stderr=subprocess.STDOUT
+                            if log else subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+    if log:
+        out.close()
+    return proc
+
+
+def stop(*procs: subprocess.Popen, timeout_s: float = 5.0) -> None:
+    """Stop processes by their own pid: SIGTERM, then SIGKILL after ``timeout_s``."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    t_end = time.monotonic() + timeout_s
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.1, t_end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=5)
+
+
+def wait_for(cond: Callable[[], bool], *, timeout_s: float, what: str) -> None:
+    """Poll ``cond`` every 50 ms until true; fail after ``timeout_s``."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if cond():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this pid exists and is not a zombie."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False

@@ -1,0 +1,132 @@
+"""End to end over real processes and real ZeroMQ sockets: late worker, killed worker, SIGINT, demo."""
+
+from __future__ import annotations
+
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from gelstream.stream.pipeline import Pipeline
+from gelstream.stream.scene import load_scene
+from gelstream.stream.sinks.readback import read_h5, read_rrd
+from gelstream.stream.sockets import default_endpoints
+from gelstream.tests.stream_helpers import gelstream, pid_alive, stop, wait_for, write_scene
+
+
+def test_late_joining_worker_loses_no_frame(tmp_path):
+    """The worker starts 2 s after the source has frames ready: still every frame arrives, in order."""
+    scene = load_scene(write_scene(tmp_path, n_frames=12))
+    out = tmp_path / "out"
+    summary = Pipeline(scene, out, worker_delay_s=2.0).run(handle_signals=False)
+    stop_doc = summary["run_stop"]
+    assert stop_doc["reason"] == "completed"
+    assert stop_doc["gaps"] == []
+    assert stop_doc["counts"]["frames_sent"] == 12
+    h5 = read_h5(out / "run.h5")
+    assert h5["frames"]["n_images"] == 12  # every raw frame, the first included
+    np.testing.assert_array_equal(h5["frames"]["index"], np.arange(1, 12))  # one entry per pair, keyed by later frame
+    assert len(h5["metrics"]["hencky_areal"]) == 11
+    assert h5["attrs"]["run_stop"]["reason"] == "completed"
+    rrd = read_rrd(out / "run.rrd")
+    assert sorted(rrd["scalars"]["/metrics/hencky_areal"]) == list(range(1, 12))
+    np.testing.assert_allclose([rrd["scalars"]["/metrics/hencky_areal"][i] for i in range(1, 12)],
+                               h5["metrics"]["hencky_areal"], rtol=1e-5, equal_nan=True)
+    log = (out / "run.log").read_text()
+    assert "first worker" in log
+
+
+def test_killed_worker_ends_the_run_cleanly_with_every_frame_recorded(tmp_path):
+    """SIGKILL the only worker mid-run: run-stop says worker_lost, every frame the source read is in run.h5."""
+    path = write_scene(tmp_path, n_frames=400, pacing="realtime", interval_s=0.05, rerun=False, peer_timeout_s=1.0)
+    eps = default_endpoints(transport="ipc", run_dir=tmp_path / "s").as_arg()
+    out = tmp_path / "out"
+    log = tmp_path / "stages.log"
+    agg = gelstream("aggregator", "--scene", str(path), "--endpoints", eps, "--out", str(out), log=log)
+    src = gelstream("source", "--scene", str(path), "--endpoints", eps, log=log)
+    wrk = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w1", log=log)
+    try:
+        wait_for(lambda: (out / "run.h5").exists(), timeout_s=30, what="run.h5")
+        time.sleep(2.5)  # ~50 frames at 20 frames/s
+        wrk.kill()
+        wrk.wait(timeout=5)
+        agg.wait(timeout=20)
+        src.wait(timeout=10)
+    finally:
+        stop(agg, src, wrk)
+    assert agg.returncode == 0 and src.returncode == 0
+    h5 = read_h5(out / "run.h5")
+    doc = h5["attrs"]["run_stop"]
+    assert doc["reason"] == "worker_lost"
+    counts = doc["counts"]
+    assert counts["workers_lost"] == 1
+    assert 20 < counts["frames_sent"] < 400
+    assert doc["gaps"] == []
+    assert h5["frames"]["n_images"] == counts["frames_sent"] == counts["frames_recorded"]
+    assert len(h5["frames"]["index"]) == counts["results"]
+    assert counts["results"] + counts.get("frames_unanalysed", 0) + 1 == counts["frames_sent"]
+
+
+def test_sigint_stops_every_stage_within_5s_with_closed_files(tmp_path):
+    """Ctrl-C on ``gelstream run``: all stages exit in < 5 s; run.h5 and run.rrd are valid and closed."""
+    path = write_scene(tmp_path, n_frames=2000, pacing="realtime", interval_s=0.05)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "gelstream", "run", str(path), "--out", str(out),
+                             "--no-progress", "--workers", "2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: (out / "run.log").exists() and "first worker" in (out / "run.log").read_text(),
+                 timeout_s=40, what="a worker at work")
+        time.sleep(1.5)
+        pids = [int(p) for p in re.findall(r"started \S+ pid (\d+)", (out / "run.log").read_text())]
+        assert len(pids) == 4
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=10)
+        elapsed = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert elapsed < 5.0, f"shutdown took {elapsed:.2f} s"
+    assert not [p for p in pids if pid_alive(p)]
+    assert proc.returncode == 130
+    h5 = read_h5(out / "run.h5")
+    assert h5["attrs"]["run_stop"]["reason"] == "interrupted"
+    counts = h5["attrs"]["run_stop"]["counts"]
+    assert h5["frames"]["n_images"] == counts["frames_recorded"] >= 3
+    assert counts["frames_recorded"] == counts["frames_sent"]
+    assert read_rrd(out / "run.rrd")["rows"]["/camera/image"] == counts["frames_recorded"]
+    log = (out / "run.log").read_text()
+    assert not re.search(r"(aggregator|source) pid \d+ did not stop in time", log)
+
+
+@pytest.mark.slow
+def test_demo_end_to_end_follows_the_truth(tmp_path):
+    """``gelstream demo``: 60 frames in run.h5 and run.rrd; the measured strain follows the synthetic truth."""
+    out = tmp_path / "demo"
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "gelstream", "demo", "--out", str(out)], capture_output=True,
+                          text=True, timeout=240)
+    elapsed = time.monotonic() - t0
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert elapsed < 120
+    assert "frames recorded 60" in proc.stdout and str(out / "run.h5") in proc.stdout
+    h5 = read_h5(out / "run.h5")
+    assert h5["frames"]["n_images"] == 60
+    measured = h5["metrics"]["hencky_areal"]
+    truth = h5["truth"]["mean_areal_hencky"]
+    assert measured.shape == truth.shape == (59,)
+    # the truth contracts slowly while pinned and fast after detachment (frame 30): the measurement must follow
+    assert np.corrcoef(measured, truth)[0, 1] > 0.9
+    assert 0.3 < measured.sum() / truth.sum() < 1.5
+    before, after = measured[h5["frames"]["index"] < 30], measured[h5["frames"]["index"] >= 30]
+    assert after.mean() < 3 * before.mean() < 0  # contraction is negative strain; faster once detached
+    rrd = read_rrd(out / "run.rrd")
+    assert rrd["rows"]["/camera/image"] == 60
+    series = rrd["scalars"]["/metrics/hencky_areal"]
+    np.testing.assert_allclose([series[i] for i in h5["frames"]["index"]], measured, rtol=1e-5)
+    assert {"frame"} <= set(rrd["timelines"]["/metrics/hencky_areal"])
