@@ -1,0 +1,151 @@
+"""OnlineAnalysis: the per-pair metrics chain, its options, events and extremes."""
+
+import numpy as np
+import pytest
+from gelstream.analysis.online import METRIC_NAMES, OnlineAnalysis
+from gelstream.analysis.vectorfield import VectorField
+from gelstream.tests.gel_images import WALLS, render, slab
+from gelstream.tests.strain_truth import CASES, affine_field, green_lagrange
+
+from gelstream.errors import ConfigError
+
+CONTRACT = ("hencky_areal", "hencky_areal_cum", "hencky_paper", "hencky_paper_cum", "boundary_hencky_cum",
+            "q_abs", "cos2theta", "kurtosis", "activity", "valid_fraction")
+
+
+def test_contract_metric_names_are_all_returned():
+    assert set(CONTRACT) <= set(METRIC_NAMES)
+    oa = OnlineAnalysis(interval_s=1.0)
+    up = oa.update(affine_field(CASES["uniaxial"]), None, index=1, time_s=0.0)
+    assert set(up.metrics) == set(METRIC_NAMES)
+    assert {"exx", "eyy", "exy", "hencky_areal", "hencky_areal_cum_field"} <= set(up.maps)
+    assert "gel_mask" not in up.maps  # no image
+    assert up.maps["exx"].dtype == np.float32 and up.maps["exx"].shape == (24, 24)
+
+
+def test_exact_isotropic_contraction_run():
+    F = CASES["isotropic"]
+    oa = OnlineAnalysis(interval_s=2.0, events=("stall_end",))
+    n = 15
+    for i in range(1, n + 1):
+        up = oa.update(affine_field(F, n=32), None, index=i, time_s=2.0 * i)
+    m = up.metrics
+    E = green_lagrange(F)
+    assert m["hencky_areal_cum"] == pytest.approx(n * np.log(0.99), rel=0.02)
+    assert m["hencky_paper"] == pytest.approx(0.5 * np.log(1 + E[0, 0] + E[1, 1]), rel=1e-5)
+    assert m["hencky_paper_cum"] == pytest.approx(n * m["hencky_paper"], rel=1e-5)
+    assert np.isnan(m["q_abs"]) and m["n_no_direction"] == 32 * 32  # isotropic: no direction
+    assert m["valid_fraction"] == 1.0 and m["n_invalid_j"] == 0
+    assert np.isfinite(m["activity"]) and m["activity"] > 0
+
+
+def test_exact_uniaxial_gives_q_one_and_rotation_zero_strain():
+    oa = OnlineAnalysis(interval_s=1.0)
+    for i in range(1, 6):
+        m = oa.update(affine_field(CASES["uniaxial"]), None, index=i, time_s=float(i)).metrics
+    assert m["q_abs"] == pytest.approx(1.0) and m["cos2theta"] == pytest.approx(1.0)
+    rot = OnlineAnalysis(interval_s=1.0)
+    for i in range(1, 6):
+        m = rot.update(affine_field(CASES["rotation"]), None, index=i, time_s=float(i)).metrics
+    assert abs(m["hencky_areal_cum"]) < 1e-6 and abs(m["hencky_paper_cum"]) < 1e-6
+    assert np.isnan(m["q_abs"])
+
+
+def test_switched_off_metrics_are_nan_and_not_computed():
+    oa = OnlineAnalysis(interval_s=1.0, order=False, intermittency=False, boundary_strain=False)
+    assert oa._corr is None and not oa._segment
+    up = oa.update(affine_field(CASES["uniaxial"]), render(slab()), index=1, time_s=0.0)
+    for k in ("q_abs", "cos2theta", "kurtosis", "boundary_hencky_cum"):
+        assert np.isnan(up.metrics[k])
+    assert "gel_mask" not in up.maps
+    assert oa.correlation() is None
+
+
+def test_a_single_frame_and_finish():
+    oa = OnlineAnalysis(interval_s=1.0, events=("stall_end",))
+    up = oa.update(affine_field(CASES["uniaxial"]), None, index=1, time_s=0.0)
+    assert np.isnan(up.metrics["kurtosis"]) and up.events == []
+    assert oa.finish() == []
+    s = oa.summary()
+    assert s["t_relax"] == pytest.approx(2.5 / (1 - 10))
+
+
+def test_all_nan_fields_are_survived():
+    f = affine_field(np.eye(2))
+    nanf = VectorField(x=f.x, y=f.y, u=np.full(f.shape, np.nan, np.float32), v=np.full(f.shape, np.nan, np.float32),
+                       valid=np.zeros(f.shape, bool), quality=np.full(f.shape, np.nan, np.float32))
+    oa = OnlineAnalysis(interval_s=1.0, events=("stall_end",))
+    for i in range(1, 4):
+        m = oa.update(nanf, None, index=i, time_s=float(i)).metrics
+    assert np.isnan(m["hencky_areal"]) and np.isnan(m["q_abs"]) and np.isnan(m["kurtosis"])
+    assert m["hencky_areal_cum"] == 0.0 and m["valid_fraction"] == 0.0
+    assert m["n_no_gradient"] == f.u.size
+
+
+def test_det_f_nonpositive_run_counts_invalid():
+    oa = OnlineAnalysis(interval_s=1.0)
+    m = oa.update(affine_field(np.diag([-0.5, 1.0])), None, index=1, time_s=0.0).metrics
+    assert m["n_invalid_j"] == 24 * 24 and np.isnan(m["hencky_areal"])
+
+
+def test_stall_end_fires_once_after_the_pre_uncaging_baseline():
+    rng = np.random.default_rng(0)
+    oa = OnlineAnalysis(interval_s=1.0, uncaging_time_s=10.0, events=("stall_end",), stall_m_frames=3)
+    events, phases = [], []
+    for i in range(1, 60):
+        t = i - 10.0
+        s = 1.0 if t < 20 else 0.995
+        f = affine_field(np.diag([s, s]), n=16, noise_px=0.002, rng=rng)
+        up = oa.update(f, None, index=i, time_s=t)
+        events += up.events
+        phases.append(up.metrics["phase"])
+    assert [e.kind for e in events] == ["stall_end"]
+    assert 20 <= events[0].time_s <= 23
+    assert phases[0] == 0 and phases[-1] == 1
+    s = oa.summary()
+    assert 20 <= s["stall_time_s"] <= 23
+
+
+def test_pinned_run_with_images_detects_detachment_and_boundary_strain():
+    oa = OnlineAnalysis(interval_s=5.0, boundary="pinned", walls_px=WALLS, events=("detachment", "hourglass"))
+    f = affine_field(np.eye(2), n=15, spacing=16.0)
+    shapes = [slab()] * 5 + [slab(x1=170)] * 3
+    events = []
+    for i, sh in enumerate(shapes, start=1):
+        up = oa.update(f, render(sh, seed=i), index=i, time_s=5.0 * i)
+        events += up.events
+        assert up.maps["gel_mask"].shape == (256, 256) and up.maps["gel_mask"].dtype == np.uint8
+    assert [e.kind for e in events] == ["detachment"] and events[0].frame == 6
+    a0, a1 = slab().sum(), slab(x1=170).sum()
+    assert up.metrics["boundary_hencky_cum"] == pytest.approx(0.5 * np.log(a1 / a0), abs=0.02)
+    assert up.metrics["gel_area_um2"] == pytest.approx(a1, rel=0.05)
+
+
+def test_free_scene_runs_no_wall_detector():
+    oa = OnlineAnalysis(interval_s=1.0, boundary="free", events=("local_rupture", "global_rupture"))
+    assert oa.walls_px is None and not any(e in oa._pathways.enabled for e in ("detachment", "hourglass"))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"interval_s": 0.0}, "interval_s"),
+        ({"interval_s": 1.0, "boundary": "glued"}, "boundary"),
+        ({"interval_s": 1.0, "boundary": "pinned"}, "walls_px"),
+        ({"interval_s": 1.0, "boundary": "pinned", "walls_px": (200.0, 100.0)}, "walls_px"),
+        ({"interval_s": 1.0, "events": ("detachment",)}, "free scene"),
+        ({"interval_s": 1.0, "events": ("explosion",)}, "events"),
+        ({"interval_s": 1.0, "strain_fit_k": 4}, "strain_fit_k"),
+        ({"interval_s": 1.0, "j_min": 1.5}, "j_min"),
+        ({"interval_s": 1.0, "history_frames": 1}, "history_frames"),
+        ({"interval_s": 1.0, "stall_k_sd": 0.0}, "stall_k_sd"),
+    ],
+)
+def test_bad_options_are_rejected_with_their_name(kwargs, match):
+    with pytest.raises(ConfigError, match=match):
+        OnlineAnalysis(**{**kwargs, "events": kwargs.get("events", ("stall_end",))})
+
+
+def test_unknown_options_are_rejected():
+    with pytest.raises(TypeError, match="strain_fit_kk"):
+        OnlineAnalysis(interval_s=1.0, strain_fit_kk=3)
