@@ -1,0 +1,224 @@
+"""Implicit integrators: backward Euler and BDF2, sparse Newton with a reused factorisation.
+
+Each step solves, on the free dofs, ``y - b - c v(y) = 0`` (backward Euler:
+``b = x_n``, ``c = h``; BDF2: the two-step combination) by a simplified
+(chord) Newton iteration: the matrix ``A = I + c hess V`` on the fixed sparse
+pattern is factorised once with SuperLU and reused across iterations and
+steps while the iteration contracts fast enough. It is refactorised at the
+current iterate when the contraction rate exceeds ``slow_rate``, when the
+step coefficient ``c`` changes, and after any wall lets go (the free set
+changed). A singular factorisation (compressive buckling can make A
+indefinite and singular) or a Newton failure with a fresh factorisation
+halves the step, down to ``dt_min``. The initial guess is a linear
+extrapolation of the last step (``predictor=True``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from gelstream.sim.integrators.base import IntegrationError, Integrator
+from gelstream.sim.system import System
+from scipy.sparse.linalg import splu
+
+from gelstream.errors import bad_value
+
+
+class _Implicit(Integrator):
+    """Shared Newton machinery; subclasses define `_step_coefficients`."""
+
+    implicit = True
+
+    def __init__(
+        self,
+        system: System,
+        *,
+        dt: float,
+        newton_tol: float = 1e-5,
+        max_iter: int = 20,
+        slow_rate: float = 0.8,
+        dt_min: float = 1e-6,
+        predictor: bool = True,
+    ) -> None:
+        super().__init__(system, dt=dt)
+        if not newton_tol > 0:
+            raise bad_value("newton_tol", newton_tol, "give a tolerance > 0 (lattice units)")
+        if not dt_min > 0:
+            raise bad_value("dt_min", dt_min, "give a smallest step > 0")
+        self.newton_tol = float(newton_tol)
+        self.max_iter = int(max_iter)
+        self.slow_rate = float(slow_rate)
+        self.dt_min = float(dt_min)
+        self.predictor = bool(predictor)
+        self.stats.update(factorisations=0, solves=0, halvings=0, newton_failures=0, singular=0)
+        self._lu = None
+        self._lu_c = None
+        self._sub = None
+        self._lu_cache: dict = {}
+        self._rest_seen = None
+        self._free = None
+        self._released_seen = -1
+        self._x_prev = None  # previous accepted state (history) and its step
+        self._h_prev = None
+
+    # -- linear algebra -------------------------------------------------
+    def _refresh_free(self) -> None:
+        if self._released_seen != self.system.n_released_total or self._free is None:
+            self._free = self.system.free_dofs()
+            self._released_seen = self.system.n_released_total
+            self._lu = None
+            self._lu_cache.clear()
+            self._sub = None
+            self._x_prev = None  # the trajectory has a kink where a node let go
+
+    def _factorise(self, y: np.ndarray, c: float) -> bool:
+        if self._sub is None:
+            # map the free-dof submatrix of the fixed pattern once per free set
+            h = self.system.hessian(y)
+            probe = sp.csr_matrix((np.arange(1, h.nnz + 1, dtype=np.float64), h.indices, h.indptr), shape=h.shape)
+            sub = probe[self._free][:, self._free].tocsr()
+            sub.sort_indices()
+            self._sub = (sub.data.astype(np.int64) - 1, sub.indices, sub.indptr, sub.shape)
+            rows = np.repeat(np.arange(sub.shape[0]), np.diff(sub.indptr))
+            self._diag_pos = np.flatnonzero(rows == sub.indices)
+        h = self.system.hessian(y)
+        take, indices, indptr, shape = self._sub
+        data = c * h.data[take]
+        data[self._diag_pos] += 1.0
+        # A = I + c hess V is symmetric, so its CSR arrays are also its CSC arrays
+        a = sp.csc_matrix((data, indices, indptr), shape=shape)
+        self.stats["factorisations"] += 1
+        try:
+            self._lu = splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        except RuntimeError:  # "Factor is exactly singular"
+            self.stats["singular"] += 1
+            self._lu = None
+            return False
+        self._lu_c = c
+        if len(self._lu_cache) >= 2:  # BDF2 alternates two step coefficients
+            self._lu_cache.pop(next(iter(self._lu_cache)))
+        self._lu_cache[round(c, 12)] = self._lu
+        return True
+
+    def _newton(self, b: np.ndarray, c: float, y: np.ndarray) -> np.ndarray | None:
+        """Solve y - b - c v(y) = 0 on the free dofs from guess y; None on failure.
+
+        Converged when the residual's largest component is below ``newton_tol``
+        (conservative: the position error is A^-1 times it, never larger for
+        this symmetric positive A).
+        """
+        s = self.system
+        free = self._free
+        if free.size == 0:
+            return b.copy()
+        fresh = False
+        if self._lu is None or abs(self._lu_c - c) > 1e-9 * c:
+            cached = self._lu_cache.get(round(c, 12))
+            if cached is not None:
+                self._lu, self._lu_c = cached, c
+            elif not self._factorise(y, c):
+                return None
+            else:
+                fresh = True
+        y = y.copy()
+        yf = y.reshape(-1)
+        bf = b.reshape(-1)
+        prev = None
+        rises = 0
+        for _ in range(self.max_iter + 1):
+            v = s.rhs(y)
+            self.stats["rhs_evals"] += 1
+            g = (yf - bf - c * v.reshape(-1))[free]
+            norm = float(np.max(np.abs(g)))
+            if not np.isfinite(norm):
+                return None
+            if norm < self.newton_tol:
+                return y
+            if prev is not None and norm > self.slow_rate * prev:
+                if fresh and norm > prev:
+                    rises += 1
+                    if rises >= 3:
+                        return None  # diverging even with a fresh Jacobian
+                if not fresh:
+                    if not self._factorise(y, c):
+                        return None
+                    fresh = True
+            prev = norm
+            yf[free] -= self._lu.solve(g)
+            self.stats["solves"] += 1
+        return None
+
+    # -- stepping -------------------------------------------------------
+    def _step_coefficients(self, x: np.ndarray, h: float):
+        """(b, c, guess) of the nonlinear equation y - b - c v(y) = 0 for a step h from x."""
+        raise NotImplementedError
+
+    def advance(self, x0: np.ndarray, t0: float, t1: float) -> np.ndarray:
+        s = self.system
+        x = np.array(x0, dtype=np.float64, copy=True)
+        t = float(t0)
+        h_try = self.dt
+        if self._rest_seen is None or not np.array_equal(self._rest_seen, s.rest):
+            # motor events since the last call: the trajectory has a kink, drop the history
+            self._rest_seen = s.rest.copy()
+            self._x_prev = None
+        while t1 - t > 1e-12 * max(1.0, abs(t1)):
+            self._refresh_free()
+            h = min(h_try, t1 - t)
+            b, c, guess = self._step_coefficients(x, h)
+            y = self._newton(b, c, guess)
+            if y is None:
+                self.stats["newton_failures"] += 1
+                self._lu = None
+                self._lu_cache.clear()
+                self._x_prev = None
+                h_try = h / 2
+                self.stats["halvings"] += 1
+                if h_try < self.dt_min:
+                    raise IntegrationError(
+                        f"{self.name}: Newton failed and the step was halved below dt_min={self.dt_min:g} "
+                        f"at t={t:.6g}: the network may be singular (check for loose pieces; prune=True)"
+                    )
+                continue
+            self._x_prev, self._h_prev = x, h
+            x = y
+            t = t + h if t1 - (t + h) > 1e-12 * max(1.0, abs(t1)) else t1
+            self.stats["steps"] += 1
+            s.release_walls(x, t)
+            h_try = min(self.dt, 2 * h_try)
+        self._check_finite(x, t1)
+        return x
+
+
+class BackwardEuler(_Implicit):
+    """Backward (implicit) Euler, first order, L-stable: y = x + h v(y)."""
+
+    name = "backward_euler"
+    order = 1
+
+    def _step_coefficients(self, x, h):
+        guess = x
+        if self.predictor and self._x_prev is not None:
+            guess = x + (h / self._h_prev) * (x - self._x_prev)
+            guess[self.system.pinned] = x[self.system.pinned]
+        return x, h, guess
+
+
+class BDF2(_Implicit):
+    """Variable-step BDF2, second order (first step, and after a release, backward Euler).
+
+    With w = h_n / h_{n-1}: y - (1+w)^2/(1+2w) x_n + w^2/(1+2w) x_{n-1} = h (1+w)/(1+2w) v(y).
+    """
+
+    name = "bdf2"
+    order = 2
+
+    def _step_coefficients(self, x, h):
+        if self._x_prev is None:
+            return x, h, x
+        w = h / self._h_prev
+        b = ((1 + w) ** 2 * x - w**2 * self._x_prev) / (1 + 2 * w)
+        c = h * (1 + w) / (1 + 2 * w)
+        guess = x + w * (x - self._x_prev) if self.predictor else x
+        guess[self.system.pinned] = x[self.system.pinned]
+        return b, c, guess
