@@ -173,18 +173,21 @@ def make_socket(
 
 
 class HandshakeMonitor:
-    """Counts connections whose ZMTP handshake failed (random bytes sent to a port).
+    """Counts connections that ended without a ZMTP handshake (random bytes sent to a port).
 
     zmq drops such a connection itself; this monitor makes it visible and
-    counted. Call `poll` from the owner's loop.
+    counted. A connection is accepted (event value: its fd), then either
+    completes its handshake or is disconnected; a disconnect of an fd that
+    never completed one is a failed handshake. Call `poll` from the owner's loop.
     """
 
-    _FAILED = zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+    _EVENTS = (zmq.EVENT_ACCEPTED | zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_DISCONNECTED
+               | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
 
     def __init__(self, sock: zmq.Socket) -> None:
-        self._mon = sock.get_monitor_socket(self._FAILED | zmq.EVENT_DISCONNECTED)
+        self._mon = sock.get_monitor_socket(self._EVENTS)
+        self._waiting: list[int] = []  # accepted fds, oldest first, not yet through the handshake
         self.failed = 0
-        self.disconnects = 0
 
     def poll(self) -> list[str]:
         """Drain pending events; returns a one-line description per failed handshake."""
@@ -193,11 +196,15 @@ class HandshakeMonitor:
         lines = []
         while self._mon.poll(0):
             ev = recv_monitor_message(self._mon)
-            if ev["event"] & self._FAILED:
+            kind, value = ev["event"], int(ev["value"])
+            if kind == zmq.EVENT_ACCEPTED:
+                self._waiting.append(value)
+            elif kind == zmq.EVENT_HANDSHAKE_SUCCEEDED and self._waiting:
+                self._waiting.pop(0)
+            elif kind == zmq.EVENT_DISCONNECTED and value in self._waiting:
+                self._waiting.remove(value)
                 self.failed += 1
                 lines.append(f"handshake failed on {ev['endpoint'].decode(errors='replace')} (not a ZMTP peer)")
-            elif ev["event"] == zmq.EVENT_DISCONNECTED:
-                self.disconnects += 1
         return lines
 
     def close(self) -> None:
