@@ -89,6 +89,7 @@ def simulate(
             on_snapshot(s)
         return s
 
+    system.release_walls(x, t)
     yield snap()
     while t < t_end:
         j = i_ev

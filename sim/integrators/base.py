@@ -14,7 +14,8 @@ and then only ever asked ``x1 = integrator.advance(x0, t0, t1)``:
   shrunk and the method must take that into account before the next step
   (implicit methods refactorise).
 - It lands exactly on ``t1`` (the last step is shortened) and takes steps no
-  longer than ``dt``. The driver that wants a fixed step grid calls ``advance``
+  longer than ``dt`` (adaptive methods: ``dt_max``, and they return to ``dt``
+  after any motor event or release). The driver that wants a fixed step grid calls ``advance``
   with ``t1 - t0 == dt`` (motor events are then applied on the step grid).
 - It raises `IntegrationError` when it cannot go on (explicit Euler above its
   stability limit; implicit methods whose step halving reached ``dt_min``),

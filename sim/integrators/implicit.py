@@ -39,8 +39,15 @@ class _Implicit(Integrator):
         slow_rate: float = 0.8,
         dt_min: float = 1e-6,
         predictor: bool = True,
+        dt_max: float | None = None,
+        lte_tol: float = 2e-6,
     ) -> None:
         super().__init__(system, dt=dt)
+        self.dt_max = float(dt if dt_max is None else dt_max)
+        if not self.dt_max >= self.dt:
+            raise bad_value("dt_max", dt_max, f"give a largest step >= dt={dt}")
+        self.lte_tol = float(lte_tol)
+        self._h_next = self.dt
         if not newton_tol > 0:
             raise bad_value("newton_tol", newton_tol, "give a tolerance > 0 (lattice units)")
         if not dt_min > 0:
@@ -157,11 +164,12 @@ class _Implicit(Integrator):
         s = self.system
         x = np.array(x0, dtype=np.float64, copy=True)
         t = float(t0)
-        h_try = self.dt
         if self._rest_seen is None or not np.array_equal(self._rest_seen, s.rest):
             # motor events since the last call: the trajectory has a kink, drop the history
             self._rest_seen = s.rest.copy()
             self._x_prev = None
+            self._h_next = self.dt
+        h_try = self._h_next
         while t1 - t > 1e-12 * max(1.0, abs(t1)):
             self._refresh_free()
             h = min(h_try, t1 - t)
@@ -180,12 +188,23 @@ class _Implicit(Integrator):
                         f"at t={t:.6g}: the network may be singular (check for loose pieces; prune=True)"
                     )
                 continue
+            had_history = self._x_prev is not None and self.predictor
             self._x_prev, self._h_prev = x, h
             x = y
             t = t + h if t1 - (t + h) > 1e-12 * max(1.0, abs(t1)) else t1
             self.stats["steps"] += 1
-            s.release_walls(x, t)
-            h_try = min(self.dt, 2 * h_try)
+            if s.release_walls(x, t):
+                h_try = self.dt
+            elif h_try < self.dt:  # recovering from a halving
+                h_try = min(self.dt, 2 * h_try)
+            elif had_history and self.dt_max > self.dt:
+                # Milne-type estimate: the linear predictor and the corrector differ by ~2 LTE
+                lte = 0.5 * float(np.max(np.abs(y - guess)))
+                if lte < 0.25 * self.lte_tol and h >= h_try * (1 - 1e-9):
+                    h_try = min(self.dt_max, 2 * h_try)
+                elif lte > self.lte_tol:
+                    h_try = max(self.dt, 0.5 * h_try)
+        self._h_next = h_try
         self._check_finite(x, t1)
         return x
 
