@@ -205,7 +205,7 @@ class OnlineAnalysis:
         seg = None
         if self._segment and image is not None:
             seg = segment_gel(image, walls_px=self.walls_px)
-            maps["gel_mask"] = seg.upsampled(np.shape(image)).astype(np.uint8)
+            maps["gel_mask"] = seg.upsampled(np.shape(image))
         # windows inside the gel: the mask of the earlier frame (the field's reference), sampled at the nodes
         ref_seg = self._prev_seg if self._prev_seg is not None else seg
         gx, gy = np.meshgrid(field.x, field.y)

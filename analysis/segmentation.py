@@ -1,12 +1,14 @@
-"""Segmentation of the gel in a fluorescence frame (scikit-image).
+"""Segmentation of the gel in a fluorescence frame (scikit-image, OpenCV filters).
 
 The frame is block-averaged to at most ``max_side_px`` (speed), smoothed by a
 Gaussian wider than the filament texture, and thresholded adaptively: a pixel
-is gel if it is above the global Otsu level of the smoothed frame, or above its
-local (Gaussian-weighted) mean by half the gap between the Otsu level and the
-background. Morphological opening and closing clean the result; it is then
-restricted to the columns between the walls (pinned scenes), small objects are
-dropped, and the largest component, with its holes filled, is the gel.
+is gel if it is above the global Otsu level of the smoothed frame
+(`skimage.filters.threshold_otsu`), or above its local Gaussian-weighted mean
+(the `skimage.filters.threshold_local` 'gaussian' rule, computed with OpenCV's
+faster Gaussian) by half the gap between the Otsu level and the background.
+Morphological opening and closing clean the result; it is then restricted to
+the columns between the walls (pinned scenes), small objects are dropped, and
+the largest component, with its holes filled, is the gel.
 
 The paper used SAM, which we cannot ship; this is the scikit-image route its
 Methods also name (local adaptive thresholding).
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from scipy import ndimage
 from skimage import filters, measure, morphology
@@ -57,23 +60,49 @@ class Segmentation:
     pieces: np.ndarray | None = None
 
     def upsampled(self, shape: tuple[int, int]) -> np.ndarray:
-        """The mask on the frame grid ``shape`` (nearest; the uncovered margin is False)."""
+        """The mask on the frame grid ``shape`` as uint8 0/1 (nearest; the uncovered margin is 0)."""
         f = self.factor
-        up = np.zeros(shape, bool)
-        big = np.repeat(np.repeat(self.mask, f, axis=0), f, axis=1) if f > 1 else self.mask
+        m = self.mask.astype(np.uint8)
+        if f == 1:
+            big = m
+        else:
+            big = cv2.resize(m, (m.shape[1] * f, m.shape[0] * f), interpolation=cv2.INTER_NEAREST)
+        if big.shape == tuple(shape):
+            return big
+        up = np.zeros(shape, np.uint8)
         h, w = min(shape[0], big.shape[0]), min(shape[1], big.shape[1])
         up[:h, :w] = big[:h, :w]
         return up
 
 
 def block_mean(image: np.ndarray, factor: int) -> np.ndarray:
-    """Mean over ``factor x factor`` blocks (the ragged margin is dropped), float32, NaN-safe."""
-    a = np.asarray(image, dtype=np.float32)
+    """Mean over ``factor x factor`` blocks (the ragged margin is dropped), float32, NaN/inf read as 0."""
+    a = np.asarray(image)
+    if a.dtype.kind == "f":
+        a = np.nan_to_num(a.astype(np.float32, copy=False), nan=0.0, posinf=0.0, neginf=0.0)
+    elif a.dtype not in (np.uint8, np.uint16, np.int16):
+        a = a.astype(np.float32)
     if factor == 1:
-        return np.nan_to_num(a, nan=0.0, posinf=0.0, neginf=0.0)
+        return a.astype(np.float32)
     h, w = (a.shape[0] // factor) * factor, (a.shape[1] // factor) * factor
-    a = np.nan_to_num(a[:h, :w], nan=0.0, posinf=0.0, neginf=0.0)
-    return a.reshape(h // factor, factor, w // factor, factor).mean(axis=(1, 3))
+    # INTER_AREA at an integer factor is exactly the block mean
+    return cv2.resize(np.ascontiguousarray(a[:h, :w]), (w // factor, h // factor),
+                      interpolation=cv2.INTER_AREA).astype(np.float32)
+
+
+def _gauss(a: np.ndarray, sigma: float) -> np.ndarray:
+    return cv2.GaussianBlur(a, (0, 0), sigmaX=sigma, sigmaY=sigma, borderType=cv2.BORDER_REFLECT)
+
+
+def _fill_holes(mask: np.ndarray) -> np.ndarray:
+    """Holes filled: everything not reachable from the border through background (4-connected)."""
+    pad = np.pad(mask.astype(np.uint8), 1)
+    cv2.floodFill(pad, None, (0, 0), 2, flags=4)
+    return (pad != 2)[1:-1, 1:-1]
+
+
+def _disk(r: int) -> np.ndarray:
+    return morphology.disk(r).astype(np.uint8)
 
 
 def segment_gel(
@@ -121,7 +150,7 @@ def segment_gel(
     factor = max(1, int(np.ceil(max(img.shape) / max_side_px)))
     a = block_mean(img, factor)
     s = lambda px: max(px / factor, 0.5)  # noqa: E731  (frame px -> working px)
-    sm = filters.gaussian(a, sigma=s(smooth_px), preserve_range=True)
+    sm = _gauss(a, s(smooth_px))
     empty = np.zeros(sm.shape, bool)
     min_px = max(4, int(min_object_frac * sm.size))
 
@@ -136,19 +165,27 @@ def segment_gel(
 
     if not np.isfinite(sm).all() or np.ptp(sm) <= 1e-6 * max(1.0, float(np.abs(sm).max())):
         return result(empty, empty, ())
-    otsu = filters.threshold_otsu(sm)
-    bg = float(sm[sm <= otsu].mean())
-    fg_level = float(sm[sm > otsu].mean()) if (sm > otsu).any() else bg
-    if not fg_level - bg > min_contrast * float(np.std(a - sm)):
+    sub = (slice(None, None, 2),) * 2 if sm.size > 65536 else (slice(None),) * 2  # statistics on a subsample
+    sms = sm[sub]
+    otsu = filters.threshold_otsu(sms)
+    bg = float(sms[sms <= otsu].mean())
+    fg_level = float(sms[sms > otsu].mean()) if (sms > otsu).any() else bg
+    if not fg_level - bg > min_contrast * float(np.std(a[sub] - sms)):
         return result(empty, empty, ())
-    block = int(block_frac * min(sm.shape)) | 1
-    block = max(block, 3)
-    local = filters.threshold_local(sm, block_size=block, method="gaussian")
-    fg = (sm > otsu) | (sm > local + 0.5 * (otsu - bg))
-    fg = ndimage.binary_opening(fg, structure=morphology.disk(max(1, round(s(open_px)))))
-    # closing without shrinking at the frame edge: pad, close, crop
-    r = max(1, round(s(close_px)))
-    fg = ndimage.binary_closing(np.pad(fg, r, mode="edge"), structure=morphology.disk(r))[r:-r, r:-r]
+    block = max(int(block_frac * min(sm.shape)) | 1, 3)
+    # skimage.filters.threshold_local(method='gaussian') is a Gaussian of sigma (block - 1) / 6; that wide
+    # blur is computed at a quarter of the resolution and interpolated back (it is smooth on that scale)
+    sig = (block - 1) / 6.0
+    if sig > 8 and min(sm.shape) >= 64:
+        q = 4
+        small = cv2.resize(sm, (sm.shape[1] // q, sm.shape[0] // q), interpolation=cv2.INTER_AREA)
+        local = cv2.resize(_gauss(small, sig / q), (sm.shape[1], sm.shape[0]), interpolation=cv2.INTER_LINEAR)
+    else:
+        local = _gauss(sm, sig)
+    fg = ((sm > otsu) | (sm > local + 0.5 * (otsu - bg))).astype(np.uint8)
+    fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, _disk(max(1, round(s(open_px)))), borderType=cv2.BORDER_REPLICATE)
+    fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, _disk(max(1, round(s(close_px)))),
+                          borderType=cv2.BORDER_REPLICATE).astype(bool)
     if walls_px is not None:
         lo = int(np.floor(walls_px[0] / factor))
         hi = int(np.ceil(walls_px[1] / factor))
@@ -164,6 +201,6 @@ def segment_gel(
     if not comps:
         return result(empty, empty, ())
     raw = lab == order[0]
-    mask = ndimage.binary_fill_holes(raw)
-    pieces = ndimage.binary_fill_holes(np.isin(lab, order[: len(comps)])) if len(comps) > 1 else mask
+    mask = _fill_holes(raw)
+    pieces = _fill_holes(np.isin(lab, order[: len(comps)])) if len(comps) > 1 else mask
     return result(mask, raw, comps, pieces)
