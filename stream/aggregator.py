@@ -221,7 +221,13 @@ class Aggregator:
         field = VectorField(x=np.array(a["x"]), y=np.array(a["y"]), u=np.array(a["u"]), v=np.array(a["v"]),
                             valid=np.array(a["valid"]), quality=np.array(a["quality"]), settings=dict(h.settings))
         t1 = time.perf_counter()
-        upd = self.online.update(field, image, index=h.index, time_s=h.time_s)
+        try:
+            upd = self.online.update(field, image, index=h.index, time_s=h.time_s)
+        except Exception as err:  # one pair the metrics cannot digest must not end the run
+            self.counts["analysis_errors"] += 1
+            log.error("frame %d: metrics failed (%s: %s): frame recorded, pair skipped", h.index,
+                      type(err).__name__, err)
+            return
         t2 = time.perf_counter()
         timings = {**h.timings_s, "analysis_s": t2 - t1}
         result = PairResult(index=h.index, time_s=h.time_s, field=field, metrics=dict(upd.metrics),
@@ -331,6 +337,7 @@ def run_aggregator(
     pull = make_socket(ctx, zmq.PULL, hwm=8, bind=endpoints.collect)
     pub = make_socket(ctx, zmq.PUB, hwm=64, bind=endpoints.events)
     monitor = HandshakeMonitor(pull)
+    log.info("listening: collect=%s events=%s -> %s", endpoints.collect, endpoints.events, out_dir)
     agg = Aggregator(out_dir=out_dir, overwrite=overwrite, expected_run_id=run_id)
     agg.pub = pub
     liveness = Liveness(peer_timeout_s or 10.0)

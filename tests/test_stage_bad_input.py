@@ -1,0 +1,162 @@
+"""Bad input at the stream: each stage process logs one line, counts it, and keeps running."""
+
+from __future__ import annotations
+
+import json
+import socket as pysocket
+import time
+
+import numpy as np
+import zmq
+from gelstream.stream import messages as m
+from gelstream.stream.scene import load_scene
+from gelstream.stream.sinks.readback import read_h5
+from gelstream.stream.sockets import Endpoints, default_endpoints
+from gelstream.tests.stream_helpers import gelstream, stop, wait_for, write_scene
+
+SHAPE = (32, 40)
+
+
+def _frame(run_id: str, seq: int, image: np.ndarray, *, reason: str = "") -> list:
+    h = m.FrameHeader(run_id=run_id, seq=seq, index=seq, time_s=float(seq), wall_time=time.time(), reason=reason,
+                      buffers=m.buffer_specs([("image", image)]))
+    return m.encode(h, [image])
+
+
+def _result(run_id: str, seq: int, image: np.ndarray, *, grid=(3, 4), u_shape=None, **flags) -> list:
+    ny, nx = grid
+    x, y = np.arange(nx, dtype=np.float32) * 8 + 8, np.arange(ny, dtype=np.float32) * 8 + 8
+    u = np.zeros(u_shape or grid, np.float32)
+    named = [("image", image), ("x", x), ("y", y), ("u", u), ("v", np.zeros(grid, np.float32)),
+             ("valid", np.ones(grid, bool)), ("quality", np.ones(grid, np.float32))]
+    h = m.ResultHeader(run_id=run_id, seq=seq, index=seq, time_s=float(seq), wall_time=time.time(), worker="t",
+                       buffers=m.buffer_specs(named), **flags)
+    return m.encode(h, [a for _, a in named])
+
+
+def test_aggregator_survives_and_counts_every_kind_of_bad_message(tmp_path):
+    scene_path = write_scene(tmp_path, rerun=False, peer_timeout_s=5.0)
+    scene = load_scene(scene_path)
+    eps = default_endpoints(transport="tcp")
+    out = tmp_path / "out"
+    log = tmp_path / "agg.log"
+    agg = gelstream("aggregator", "--scene", str(scene_path), "--endpoints", eps.as_arg(), "--out", str(out),
+                    log=log)
+    wait_for(lambda: "listening" in log.read_text(), timeout_s=30, what="the aggregator to bind")
+    ctx = zmq.Context()
+    push = ctx.socket(zmq.PUSH)
+    push.setsockopt(zmq.LINGER, 0)
+    push.connect(eps.collect)
+    rng = np.random.default_rng(5)
+    img = rng.integers(100, 4000, SHAPE, dtype=np.uint16)
+    try:
+        start = m.RunStart(run_id="R", scene=scene.model_dump(mode="json"), versions={"x": "1"}, wall_time=0.0,
+                           shape=list(SHAPE), dtype="uint16", interval_s=1.0, n_frames=4, has_truth=False)
+        push.send_multipart(m.encode(start))
+        good0 = _frame("R", 0, img)
+        bad = [
+            [bytes(rng.integers(0, 256, 64, dtype=np.uint8))],  # random bytes, one part
+            [bytes(rng.integers(128, 256, 16, dtype=np.uint8)), b"x", b"y"],  # random bytes, three parts
+            [b"frame", b"{not json"],  # malformed header
+            [b"frame", json.dumps({**json.loads(bytes(good0[1])), "schema_version": 7}).encode(), img],
+            [good0[0], good0[1], img.tobytes()[:-2]],  # header shape disagrees with the buffer
+            _frame("R", 1, np.zeros((16, 16), np.uint16)),  # frame of another shape
+            _result("R", 1, img, u_shape=(2, 4)),  # field arrays disagree with the grid
+            _frame("OTHER", 1, img),  # another run
+        ]
+        for parts in bad:
+            push.send_multipart(parts, copy=False)
+        port = int(eps.collect.rsplit(":", 1)[1])
+        with pysocket.create_connection(("127.0.0.1", port), timeout=2) as raw:
+            raw.sendall(b"\x00\x01garbage" * 50)
+            time.sleep(0.3)
+        nan_img = img.copy()
+        for parts in (good0, _result("R", 1, img, nonfinite_px=5), _result("R", 2, nan_img, blank=True),
+                      _frame("R", 3, img, reason="worker_lost")):
+            push.send_multipart(parts, copy=False)
+        push.send_multipart(m.encode(m.RunStop(run_id="R", reason="completed", wall_time=0.0, expected_seqs=4,
+                                               counts={"frames_sent": 4})))
+        agg.wait(timeout=30)
+    finally:
+        push.close(0)
+        ctx.term()
+        stop(agg)
+    assert agg.returncode == 0
+    h5 = read_h5(out / "run.h5")
+    doc = h5["attrs"]["run_stop"]
+    c = doc["counts"]
+    expected = {"bad_parts": 1, "bad_topic": 1, "bad_json": 1, "bad_schema_version": 1, "bad_buffer_size": 1,
+                "bad_frame_shape": 1, "bad_result_buffers": 1, "bad_run_id": 1, "bad_handshakes": 1}
+    assert {k: c.get(k, 0) for k in expected} == expected
+    assert c["bad_messages"] == sum(expected.values())
+    assert c["nonfinite_pairs"] == 1 and c["blank_pairs"] == 1
+    assert c["frames_recorded"] == 4 and c["results"] == 2 and c["frames_unanalysed"] == 1
+    assert doc["reason"] == "completed" and doc["gaps"] == []
+    assert h5["frames"]["n_images"] == 4
+    np.testing.assert_array_equal(h5["frames"]["index"], [1, 2])
+    text = log.read_text()
+    for key in expected:
+        if key != "bad_handshakes":
+            assert len([ln for ln in text.splitlines() if f"({key})" in ln]) == 1, key
+    assert "Traceback" not in text
+
+
+def test_worker_survives_bad_messages_and_counts_nan_and_blank_frames(tmp_path):
+    scene_path = write_scene(tmp_path, peer_timeout_s=5.0)
+    eps = default_endpoints(transport="ipc", run_dir=tmp_path / "s")
+    ctx = zmq.Context()
+    router = ctx.socket(zmq.ROUTER)
+    pull = ctx.socket(zmq.PULL)
+    for s in (router, pull):
+        s.setsockopt(zmq.LINGER, 0)
+    router.bind(eps.work)
+    pull.bind(eps.collect)
+    log = tmp_path / "worker.log"
+    wrk = gelstream("worker", "--scene", str(scene_path), "--endpoints",
+                    Endpoints(work=eps.work, collect=eps.collect, events=eps.events).as_arg(), "--worker-id", "w9",
+                    log=log)
+
+    def recv_ready() -> tuple[bytes, m.Ready]:
+        t_end = time.monotonic() + 30
+        while time.monotonic() < t_end:
+            if router.poll(200):
+                ident, *parts = router.recv_multipart()
+                msg = m.decode(parts)
+                if isinstance(msg.header, m.Ready):
+                    return ident, msg.header
+        raise AssertionError("no ready from the worker")
+
+    try:
+        ident, ready = recv_ready()
+        assert ready.worker == "w9" and ready.credit == 2
+        rng = np.random.default_rng(0)
+        a = rng.random((64, 80)).astype(np.float32)
+        b = np.roll(a, 1, axis=1)
+        b[5, 7] = np.nan
+        router.send_multipart([ident, b"junk"])
+        router.send_multipart([ident, b"pair", b'{"schema_version": 1, "kind": "pair"'])
+        for seq, (prev, cur) in enumerate([(a, b), (np.zeros_like(a), a)], start=1):
+            named = [("image", cur), ("prev_image", prev)]
+            h = m.PairHeader(run_id="R", seq=seq, index=seq, time_s=0.0, wall_time=time.time(),
+                             buffers=m.buffer_specs(named), prev_index=seq - 1, prev_time_s=0.0)
+            router.send_multipart([ident, *m.encode(h, [cur, prev])])
+        results = []
+        while len(results) < 2 and pull.poll(30000):
+            results.append(m.decode(pull.recv_multipart()))
+        acks = [recv_ready()[1] for _ in range(2)]
+        router.send_multipart([ident, *m.encode(m.RunStop(run_id="R", reason="completed", wall_time=0.0))])
+        wrk.wait(timeout=10)
+    finally:
+        stop(wrk)
+        router.close(0)
+        pull.close(0)
+        ctx.term()
+    assert wrk.returncode == 0
+    r1, r2 = (r.header for r in results)
+    assert (r1.seq, r1.nonfinite_px, r1.blank) == (1, 1, False)
+    assert (r2.seq, r2.nonfinite_px, r2.blank) == (2, 0, True)
+    assert not results[1].arrays["valid"].any() or np.isfinite(results[0].arrays["u"]).any()
+    assert sorted(ack.done_seq for ack in acks) == [1, 2] and all(ack.credit == 1 for ack in acks)
+    text = log.read_text()
+    assert text.count("bad message on w9 work socket dropped") == 2
+    assert "Traceback" not in text
