@@ -172,6 +172,11 @@ class OutputsConfig(_Strict):
     keep_frames: bool = Field(
         True, description="Store raw frames in run.h5 (/frames/image) so a run can be re-analysed."
     )
+    frames_compression: Literal["lzf", "gzip", "none"] = Field(
+        "lzf",
+        description="Compression of /frames/image (with byte shuffle): lzf is fast, gzip (level 1) smaller, "
+        "none fastest (see tools/bench_sinks.py).",
+    )
 
 
 class StreamConfig(_Strict):

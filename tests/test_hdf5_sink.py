@@ -47,6 +47,7 @@ def test_layout_names_and_values_round_trip(tmp_path):
                 "events", *(f"metrics/{m}" for m in KNOWN_METRICS), "maps/strain_xx", "maps/mask"}  # fmt: skip
         assert must <= names
         assert f["frames/image"].chunks == (1, 48, 64) and f["frames/image"].compression == "lzf"
+        assert f["frames/image"].shuffle
         assert set(f["events"].dtype.names) == {"kind", "frame", "time_s", "confidence", "detail"}
     h = read_h5(tmp_path / "run.h5")
     assert h["attrs"]["schema_version"] == HDF5_SCHEMA_VERSION and h["attrs"]["run_id"] == "run-1"
@@ -224,6 +225,16 @@ def test_close_is_idempotent_and_bad_data_is_counted_not_raised(tmp_path):
     assert h["attrs"]["run_stop"]["reason"] == "completed"
     assert len(h["frames"]["index"]) == 2
     assert h["events"][0]["detail"] == "é" * 128
+
+
+@pytest.mark.parametrize("compression", ["gzip", "none"])
+def test_frame_compression_choices_round_trip(tmp_path, compression):
+    sink = _open(tmp_path, make_scene(rerun=False, frames_compression=compression))
+    sink.write_frame(make_frame(0))
+    sink.close({"reason": "completed"})
+    with h5py.File(tmp_path / "run.h5", "r") as f:
+        assert f["frames/image"].compression == (None if compression == "none" else compression)
+        np.testing.assert_array_equal(f["frames/image"][0], make_frame(0).image)
 
 
 def test_keep_frames_off_stores_no_images(tmp_path):

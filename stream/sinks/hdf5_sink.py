@@ -4,7 +4,8 @@ Layout (DESIGN §7; names are a contract, changed only with `HDF5_SCHEMA_VERSION
 
 - ``/frames/index``, ``/frames/time_s``: one entry per analysed pair (i-1, i),
   keyed by the later frame ``i``.
-- ``/frames/image`` (N x rows x cols, the raw frames, one chunk per frame, lzf),
+- ``/frames/image`` (N x rows x cols, the raw frames, one chunk per frame,
+  ``outputs.frames_compression``: lzf (default), gzip or none, with byte shuffle),
   ``/frames/image_index``, ``/frames/image_time_s``: when ``outputs.keep_frames``.
 - ``/piv/x``, ``/piv/y`` (grid centres, px), ``/piv/u``, ``/piv/v`` (T x ny x nx,
   px per pair), ``/piv/valid`` (bool), ``/piv/quality``.
@@ -58,6 +59,11 @@ KNOWN_METRICS = (
     "activity",
     "valid_fraction",
 )
+_COMPRESSION: dict[str, dict[str, Any]] = {
+    "lzf": {"compression": "lzf", "shuffle": True},
+    "gzip": {"compression": "gzip", "compression_opts": 1, "shuffle": True},
+    "none": {},
+}
 EVENT_DTYPE = np.dtype(
     [("kind", "S32"), ("frame", "<i8"), ("time_s", "<f8"), ("confidence", "<f8"), ("detail", "S256")]
 )
@@ -107,6 +113,7 @@ class Hdf5Sink:
     ) -> None:
         self.path = claim_output(Path(path), overwrite=overwrite)
         self.keep_frames = scene.outputs.keep_frames
+        self.frames_compression = scene.outputs.frames_compression
         self.has_truth = has_truth
         self.counts: dict[str, int] = {
             "frames": 0,
@@ -132,8 +139,10 @@ class Hdf5Sink:
         f.attrs["run_id"] = run_id
         for g in ("frames", "piv", "metrics", "maps"):
             f.create_group(g)
-        f.create_dataset("frames/index", (0,), maxshape=(None,), chunks=(256,), dtype="<i8")
-        f.create_dataset("frames/time_s", (0,), maxshape=(None,), chunks=(256,), dtype="<f8", fillvalue=np.nan)
+        self._ds: dict[str, h5py.Dataset] = {}  # open handles: looking names up costs more than writing
+        self._pair: list[h5py.Dataset] = []  # datasets with one row per pair
+        self._series("frames/index", (), "<i8", 0, 0)
+        self._series("frames/time_s", (), "<f8", np.nan, 0)
         f.create_dataset("events", (0,), maxshape=(None,), chunks=(64,), dtype=EVENT_DTYPE)
         if has_truth:
             f.create_group("truth")
@@ -150,13 +159,20 @@ class Hdf5Sink:
             return
         if self.keep_frames and "frames/image" not in self._f:
             return  # wait for the first frame so /frames/image exists before SWMR starts
-        if "piv/u" not in self._f:
+        if "piv/u" not in self._ds:
             return
         self._f.swmr_mode = True
         log.debug("%s: SWMR mode on", self.path)
 
+    def _d(self, key: str) -> h5py.Dataset:
+        ds = self._ds.get(key)
+        if ds is None:
+            ds = self._ds[key] = self._f[key]
+        return ds
+
     def _series(self, name: str, shape: tuple[int, ...], dtype: Any, fill: Any, length: int) -> h5py.Dataset:
-        return self._f.create_dataset(
+        """Create a per-pair dataset (rows grow with the pairs) and register its handle."""
+        ds = self._ds[name] = self._f.create_dataset(
             name,
             (length, *shape),
             maxshape=(None, *shape),
@@ -164,6 +180,8 @@ class Hdf5Sink:
             dtype=dtype,
             fillvalue=fill,
         )
+        self._pair.append(ds)
+        return ds
 
     @staticmethod
     def _map_kind(arr: np.ndarray) -> tuple[Any, Any]:
@@ -189,13 +207,6 @@ class Hdf5Sink:
             self._series("truth/detached", (), np.int8, -1, 0)
         self._grid = (np.asarray(fld.x), np.asarray(fld.y))
 
-    def _grow(self, group: str, length: int) -> None:
-        def visit(_name: str, obj: Any) -> None:
-            if isinstance(obj, h5py.Dataset) and obj.maxshape[0] is None:
-                obj.resize(length, axis=0)
-
-        self._f[group].visititems(visit)
-
     # -- Sink API -----------------------------------------------------------------------
     def write_frame(self, frame: Frame) -> None:
         """Store the raw frame in ``/frames/image`` (when ``keep_frames``) and flush."""
@@ -213,7 +224,7 @@ class Hdf5Sink:
                 maxshape=(None, *img.shape),
                 chunks=(1, *img.shape),
                 dtype=img.dtype,
-                compression="lzf",
+                **_COMPRESSION[self.frames_compression],
             )
             f.create_dataset("frames/image_index", (0,), maxshape=(None,), chunks=(256,), dtype="<i8")
             f.create_dataset("frames/image_time_s", (0,), maxshape=(None,), chunks=(256,), dtype="<f8")
@@ -245,25 +256,21 @@ class Hdf5Sink:
         if self._closed:
             return
         f, r = self._f, result
-        if "piv/u" not in f:
+        if "piv/u" not in self._ds:
             self._create_pair_datasets(r)
-        t = f["frames/index"].shape[0]
-        for group in ("frames", "piv", "metrics", "maps", *(("truth",) if self.has_truth else ())):
-            if group == "frames":
-                f["frames/index"].resize(t + 1, axis=0)
-                f["frames/time_s"].resize(t + 1, axis=0)
-            else:
-                self._grow(group, t + 1)
-        f["frames/index"][t] = r.index
-        f["frames/time_s"][t] = r.time_s
+        t = self._d("frames/index").shape[0]
+        for ds in self._pair:
+            ds.resize(t + 1, axis=0)
+        self._d("frames/index")[t] = r.index
+        self._d("frames/time_s")[t] = r.time_s
         fld = r.field
-        gx, gy = self._grid if self._grid is not None else (f["piv/x"][()], f["piv/y"][()])
-        same = fld.shape == f["piv/u"].shape[1:] and np.allclose(fld.x, gx) and np.allclose(fld.y, gy)
+        gx, gy = self._grid if self._grid is not None else (self._d("piv/x")[()], self._d("piv/y")[()])
+        same = fld.shape == self._d("piv/u").shape[1:] and np.allclose(fld.x, gx) and np.allclose(fld.y, gy)
         if same:
-            f["piv/u"][t] = fld.u
-            f["piv/v"][t] = fld.v
-            f["piv/valid"][t] = fld.valid
-            f["piv/quality"][t] = fld.quality
+            self._d("piv/u")[t] = fld.u
+            self._d("piv/v")[t] = fld.v
+            self._d("piv/valid")[t] = fld.valid
+            self._d("piv/quality")[t] = fld.quality
         else:
             self.counts["piv_grid_changes"] += 1
             log.warning(
@@ -271,12 +278,12 @@ class Hdf5Sink:
                 self.path,
                 r.index,
                 fld.shape,
-                f["piv/u"].shape[1:],
+                self._d("piv/u").shape[1:],
             )
         for name, value in r.metrics.items():
             key = f"metrics/{name}"
-            if key in f:
-                f[key][t] = float(value)
+            if key in self._ds:
+                self._ds[key][t] = float(value)
             elif not f.swmr_mode:
                 self._series(key, (), np.float64, np.nan, t + 1)[t] = float(value)
             else:
@@ -297,12 +304,12 @@ class Hdf5Sink:
 
     def _write_map(self, name: str, arr: np.ndarray, t: int, index: int) -> None:
         f, key = self._f, f"maps/{name}"
-        if key not in f:
+        if key not in self._ds:
             if f.swmr_mode:
                 self._late_value(key, t, arr.copy())
                 return
             self._series(key, arr.shape, *self._map_kind(arr), t + 1)
-        ds = f[key]
+        ds = self._ds[key]
         if arr.shape != ds.shape[1:]:
             self.counts["skipped_maps"] += 1
             log.warning(
@@ -317,14 +324,14 @@ class Hdf5Sink:
         ds[t] = arr
 
     def _write_truth(self, r: PairResult, t: int) -> None:
-        f, truth = self._f, r.truth
+        truth = r.truth
         if "u_px" in truth and "v_px" in truth:
-            f["truth/u"][t] = truth_on_grid(truth, "u_px", r.field.x, r.field.y)
-            f["truth/v"][t] = truth_on_grid(truth, "v_px", r.field.x, r.field.y)
+            self._d("truth/u")[t] = truth_on_grid(truth, "u_px", r.field.x, r.field.y)
+            self._d("truth/v")[t] = truth_on_grid(truth, "v_px", r.field.x, r.field.y)
         if "mean_areal_hencky" in truth:
-            f["truth/mean_areal_hencky"][t] = float(truth["mean_areal_hencky"])
+            self._d("truth/mean_areal_hencky")[t] = float(truth["mean_areal_hencky"])
         if "detached" in truth:
-            f["truth/detached"][t] = int(bool(truth["detached"]))
+            self._d("truth/detached")[t] = int(bool(truth["detached"]))
         if truth.get("detach_frame") is not None:
             self._truth_meta.setdefault("detach_frame", int(truth["detach_frame"]))
 
@@ -349,7 +356,7 @@ class Hdf5Sink:
         self._closed = True
         f = self._f
         try:
-            t = f["frames/index"].shape[0]
+            t = self._d("frames/index").shape[0]
             for key, rows in self._late.items():  # the run is over: readers see these after reopening
                 first = next(iter(rows.values()))
                 shape = np.shape(first)

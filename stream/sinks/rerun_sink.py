@@ -14,9 +14,9 @@ Timelines: ``frame`` (sequence, the frame index) and ``time_since_uncaging``
 (duration, s). The blueprint (image with arrows, metric time series, event
 log) is built in code (`blueprint`). ``outputs.rerun_serve`` also serves the
 recording to a live viewer over gRPC, bound to 127.0.0.1 only
-(``rerun+http://127.0.0.1:PORT/proxy``). The SDK logging path sends no usage
-analytics; the ``rerun`` viewer application does unless ``rerun analytics
-disable`` has been run.
+(``rerun+http://127.0.0.1:PORT/proxy``). This sink never spawns the viewer;
+the ``rerun`` viewer application records usage analytics unless ``rerun
+analytics disable`` has been run (DESIGN §7).
 """
 
 from __future__ import annotations
