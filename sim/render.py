@@ -166,7 +166,7 @@ def true_displacement(
     sel = slice(None) if nodes is None else nodes
     a = renderer.to_px(x_prev[sel])
     d = renderer.scale * (x_next[sel] - x_prev[sel])
-    interp = LinearNDInterpolator(a, d, fill=np.nan)
+    interp = LinearNDInterpolator(a, d, fill_value=np.nan)
     xx, yy = np.meshgrid(gx, gy)
     uv = interp(xx, yy)
     return gx, gy, uv[..., 0].astype(np.float32), uv[..., 1].astype(np.float32)

@@ -1,0 +1,145 @@
+"""The simulated camera: the lattice active-gel simulation rendered to frames, with ground truth.
+
+The integrator runs in its own thread (its numba kernels release the GIL)
+and hands snapshots through a bounded queue; rendering and truth happen in
+the consumer's thread, so rendering does not slow the integrator and a slow
+consumer applies backpressure (nothing is dropped).
+
+Each `Frame.truth` holds:
+
+- ``u_px``, ``v_px`` (float32, ny x nx): the true displacement from the
+  previous frame (px, +u along columns, +v along rows) on the coarse grid
+  ``truth_x_px`` x ``truth_y_px`` (every 16 px; node displacements
+  interpolated linearly at the previous frame's positions; NaN outside the
+  gel); zeros on the first frame.
+- ``mean_areal_hencky``: the true per-step area-weighted mean of 0.5 ln J.
+- ``detached``: whether any wall node has let go (False for free scenes).
+- ``energy``: E_sim = U_stretch + U_bend; ``n_pinned``: wall nodes still held.
+
+``truth_meta`` holds ``depin_time_s`` (the time each wall node that let go
+did so, s, sorted; grows during the run), ``time_unit_s``, ``px_per_unit``
+and ``wall_columns_px`` (initial left/right wall x in px; None if free).
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+from gelstream.sim.integrators import make_integrator
+from gelstream.sim.render import Renderer, mean_areal_hencky, true_displacement
+from gelstream.sim.scenes import TIME_UNIT_S, get_scene
+from gelstream.sim.simulate import simulate
+from gelstream.stream.frame import Frame
+from gelstream.stream.scene import LatticeSourceConfig, Scene
+
+from gelstream.errors import ConfigError
+
+_DONE = object()
+
+
+class LatticeSource:
+    """`FrameSource` for ``scene.source.kind == "lattice"``.
+
+    Parameters
+    ----------
+    scene : Scene
+        Its ``source`` must be a `LatticeSourceConfig`.
+    truth_step_px : int
+        Spacing of the truth displacement grid.
+    """
+
+    def __init__(self, scene: Scene, *, truth_step_px: int = 16) -> None:
+        cfg = scene.source
+        if not isinstance(cfg, LatticeSourceConfig):
+            raise ConfigError(f"source.kind={getattr(cfg, 'kind', None)!r}: LatticeSource needs kind='lattice'")
+        self.config = cfg
+        self.sim_scene = get_scene(cfg.scene, size=cfg.size, duration=cfg.duration_s / TIME_UNIT_S, seed=cfg.seed,
+                                   integrator=cfg.integrator)
+        self.shape = (cfg.render_px, cfg.render_px)
+        self.dtype = np.dtype(np.uint16)
+        self.interval_s = float(cfg.frames_every_s)
+        self.n_frames = int(np.floor(cfg.duration_s / cfg.frames_every_s + 1e-9)) + 1
+        self._system, self._x0, self._sched = self.sim_scene.build()
+        self.renderer = Renderer(self._system.net, shape=self.shape, seed=cfg.seed + 1)
+        self._nodes = np.flatnonzero(~self._system.net.is_phantom)
+        self.truth_step_px = int(truth_step_px)
+        left, right = self._system.net.wall_nodes()
+        walls = None
+        if self._system.pinned.any():
+            px = self.renderer.to_px(self._x0)
+            walls = [float(px[left, 0].mean()), float(px[right, 0].mean())]
+        self.truth_meta: dict[str, Any] = {
+            "depin_time_s": [], "time_unit_s": TIME_UNIT_S, "px_per_unit": self.renderer.scale,
+            "wall_columns_px": walls, "scene": self.sim_scene.name,
+        }
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+
+    def _produce(self, q: queue.Queue) -> None:
+        s = self._system
+        try:
+            integ = make_integrator(self.sim_scene.integrator, s, dt=self.sim_scene.dt,
+                                    **self.sim_scene.integrator_options())
+            for snap in simulate(s, self._x0, self._sched, t_end=self.sim_scene.duration,
+                                 record_every=self.interval_s / TIME_UNIT_S, integrator=integ,
+                                 motors=self.sim_scene.motors):
+                item = (snap, s.depin_time.copy())
+                while not self._stop.is_set():
+                    try:
+                        q.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if self._stop.is_set():
+                    return
+        except BaseException as err:  # re-raised in the consumer
+            self._error = err
+        finally:
+            try:
+                q.put(_DONE, timeout=1.0)
+            except queue.Full:
+                pass
+
+    def __iter__(self) -> Iterator[Frame]:
+        q: queue.Queue = queue.Queue(maxsize=4)
+        self._thread = threading.Thread(target=self._produce, args=(q,), name="lattice-sim", daemon=True)
+        self._thread.start()
+        prev = None
+        index = 0
+        while True:
+            item = q.get()
+            if item is _DONE:
+                break
+            snap, depin = item
+            image = self.renderer.render(snap.x)
+            if prev is None:
+                gx = np.arange(self.truth_step_px / 2, self.shape[1], self.truth_step_px)
+                gy = np.arange(self.truth_step_px / 2, self.shape[0], self.truth_step_px)
+                u = v = np.zeros((gy.size, gx.size), np.float32)
+                hencky = 0.0
+            else:
+                gx, gy, u, v = true_displacement(prev, snap.x, self.renderer, step_px=self.truth_step_px,
+                                                 nodes=self._nodes)
+                hencky = mean_areal_hencky(prev, snap.x, nodes=self._nodes)
+            gone = np.isfinite(depin)
+            self.truth_meta["depin_time_s"] = sorted((depin[gone] * TIME_UNIT_S).tolist())
+            truth = {"u_px": u, "v_px": v, "truth_x_px": gx, "truth_y_px": gy, "mean_areal_hencky": hencky,
+                     "detached": bool(gone.any()), "energy": snap.energy_stretch + snap.energy_bend,
+                     "n_pinned": snap.n_pinned}
+            yield Frame(index=index, time_s=snap.t * TIME_UNIT_S, image=image, wall_time=time.time(), truth=truth)
+            prev = snap.x
+            index += 1
+        if self._error is not None:
+            raise self._error
+
+    def close(self) -> None:
+        """Stop the simulation thread (bounded wait)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)

@@ -1,0 +1,123 @@
+"""Named simulation scenes: the paper's table read literally, and the calibrated one.
+
+- ``free``: the table's mechanics and motors, no walls (the control).
+- ``pinned``: the same between two walls with the table's thresholds
+  (f_depin_h = 148, f_depin_v = 74 per node). It never depins: see below.
+- ``pinned-detach``: ``pinned`` with both thresholds scaled by
+  ``DETACH_SCALE`` so the gel lets go inside the 30-minute window.
+- ``ci-free``, ``ci-pinned``, ``ci-pinned-detach``: the same on an 8 x 8
+  lattice over a short span, with motors 20x faster and thresholds scaled
+  to match, for tests (seconds).
+
+Why the table never depins. The thresholds are written f = k_s n delta with
+n = 10-20 (h) and m = 5 (v): the force of a wall filament each of whose
+edges has been shortened n times. But the motor budget of the same table
+is far smaller: events arrive at k_on N_m0 e^{-t/tau_d} with
+N_m0 = 0.1 N_crosslinkers, so over all time there are
+k_on 0.1 N_xl tau_d = 2.4 N_xl events, about one per edge (40 x 40:
+~3700 events on ~3650 edges; 99.99 % of them inside 30 min). A tension of
+k_s delta per accumulated step, shared over the wall node's filaments, gives
+wall forces of tens, not hundreds: measured on 40 x 40 (seed 1), the largest
+|F_x| on a wall node is 29 at t = 500, 43 at 2000 and saturates at 45; the
+largest |F_y| is 38 at t = 500 and saturates at 51 (thresholds 148 and 74).
+The paper itself notes depinning only "where the boundary adhesion strength
+was weak enough". We keep every mechanical and motor constant and lower
+the adhesion: both thresholds times DETACH_SCALE = 0.6 (f_h = 88.8,
+f_v = 44.4, the table's 2:1 ratio kept), which the largest wall force
+crosses at t ~ 10^3 (about 2 min), while motors are still active, so the
+stall, the release and the rapid contraction after it all fall inside
+30 minutes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from gelstream.sim.mechanics import MechanicsParams
+from gelstream.sim.motors import MotorParams, draw_schedule
+from gelstream.sim.network import build_network
+from gelstream.sim.system import System
+from gelstream.sim.walls import WallParams
+
+from gelstream.errors import bad_value
+
+TIME_UNIT_S = 0.12  # one simulation time unit in seconds of experiment (paper table)
+DETACH_SCALE = 0.6
+
+
+@dataclass(frozen=True)
+class SimScene:
+    """Everything that defines one simulated experiment.
+
+    Attributes
+    ----------
+    name : str
+    size : int
+        Lattice sites per side.
+    duration : float
+        Simulated span, time units (1 unit = TIME_UNIT_S s).
+    dt, dt_max : float
+        Integrator step and largest adaptive step, time units.
+    """
+
+    name: str
+    size: int = 40
+    p_occ: float = 0.8
+    duration: float = 15000.0
+    mech: MechanicsParams = field(default_factory=MechanicsParams)
+    motors: MotorParams = field(default_factory=MotorParams)
+    walls: WallParams = field(default_factory=WallParams)
+    integrator: str = "backward_euler"
+    dt: float = 0.25
+    dt_max: float = 4.0
+    event_grid: float = 0.5
+    seed: int = 0
+
+    def build(self) -> tuple[System, np.ndarray, object]:
+        """(system, initial positions, motor schedule) for this scene's seed.
+
+        The network, the motor schedule and (elsewhere) the camera noise use
+        independent streams spawned from ``seed``.
+        """
+        ss = np.random.SeedSequence(self.seed)
+        s_net, s_mot, _ = ss.spawn(3)
+        net = build_network(self.size, p_occ=self.p_occ, seed=np.random.default_rng(s_net))
+        sched = draw_schedule(net.n_crosslinkers, net.n_edges, self.duration, self.motors,
+                              seed=np.random.default_rng(s_mot), grid=self.event_grid)
+        return System(net, mech=self.mech, walls=self.walls), net.positions.copy(), sched
+
+    def integrator_options(self) -> dict:
+        return {"dt_max": self.dt_max} if self.integrator != "explicit_euler" else {}
+
+
+_TABLE_WALLS = WallParams(f_depin_h=148.0, f_depin_v=74.0)
+_CI_MOTORS = MotorParams(k_on=0.024 * 20, tau_d=50.0)
+
+SCENES: dict[str, SimScene] = {
+    "free": SimScene("free", walls=WallParams(pinned=False)),
+    "pinned": SimScene("pinned", walls=_TABLE_WALLS),
+    "pinned-detach": SimScene(
+        "pinned-detach", walls=WallParams(f_depin_h=148.0 * DETACH_SCALE, f_depin_v=74.0 * DETACH_SCALE)
+    ),
+    "ci-free": SimScene("ci-free", size=8, duration=300.0, motors=_CI_MOTORS, walls=WallParams(pinned=False)),
+    "ci-pinned": SimScene("ci-pinned", size=8, duration=300.0, motors=_CI_MOTORS, walls=_TABLE_WALLS),
+    "ci-pinned-detach": SimScene(
+        "ci-pinned-detach", size=8, duration=300.0, motors=_CI_MOTORS,
+        walls=WallParams(f_depin_h=148.0 * 0.35, f_depin_v=74.0 * 0.35),
+    ),
+}
+
+
+def get_scene(name: str, *, size: int | None = None, duration: float | None = None, seed: int | None = None,
+              **overrides) -> SimScene:
+    """A named scene, optionally with another size, duration (time units), seed or field."""
+    if name not in SCENES:
+        raise bad_value("scene", name, f"choose one of {sorted(SCENES)}")
+    sc = SCENES[name]
+    changes = {k: v for k, v in (("size", size), ("duration", duration), ("seed", seed)) if v is not None}
+    changes.update(overrides)
+    try:
+        return replace(sc, **changes)
+    except TypeError as err:
+        raise bad_value("override", sorted(overrides), f"use fields of SimScene ({err})") from None

@@ -1,0 +1,92 @@
+"""Renderer (kernel vs reference, truth fields), the simulated-camera source and `gelstream sim`."""
+
+import h5py
+import numpy as np
+import pytest
+from gelstream.sim import kernels
+from gelstream.sim.network import build_network
+from gelstream.sim.render import Renderer, mean_areal_hencky, splat_segments_reference, true_displacement
+
+from gelstream.cli import main
+
+
+def test_splat_kernel_matches_reference_and_conserves_mass():
+    rng = np.random.default_rng(0)
+    p0 = rng.uniform(2, 30, (20, 2))
+    p1 = rng.uniform(2, 30, (20, 2))
+    w = rng.uniform(0.5, 2, 20)
+    img = np.zeros((32, 32))
+    kernels.splat_segments(p0, p1, w, img, 0.7)
+    ref = splat_segments_reference(p0, p1, w, (32, 32), 0.7)
+    np.testing.assert_allclose(img, ref, atol=1e-12)
+    assert img.sum() == pytest.approx(np.sum(w * np.hypot(*(p1 - p0).T)))
+    pts = np.array([[3.25, 4.5], [np.nan, 1.0]])
+    im2 = np.zeros((8, 8))
+    kernels.splat_points(pts, np.array([2.0, 5.0]), im2)
+    assert im2.sum() == pytest.approx(2.0) and im2[4, 3] == pytest.approx(2 * 0.75 * 0.5)
+
+
+def test_render_is_uint16_and_brighter_on_filaments():
+    net = build_network(8, seed=0)
+    r = Renderer(net, shape=(96, 128), seed=1)
+    img = r.render(net.positions)
+    assert img.dtype == np.uint16 and img.shape == (96, 128)
+    lam = r.expected_electrons(net.positions)
+    on = lam > np.percentile(lam, 90)
+    assert img[on].mean() > img[~on].mean() + 20
+    # noise has the camera's variance: signal + read noise^2
+    resid = img.astype(float) - (lam + r.camera.offset_adu)
+    assert np.var(resid / np.sqrt(lam + r.camera.read_noise_e**2)) == pytest.approx(1.0, rel=0.05)
+    assert r.last_saturated == 0
+
+
+def test_true_displacement_and_hencky_of_affine_motions():
+    net = build_network(8, seed=0)
+    r = Renderer(net, shape=(128, 128), seed=0)
+    x = net.positions
+    _gx, _gy, u, v = true_displacement(x, [*x, 0.1, -0.05], r, step_px=8)
+    inside = np.isfinite(u)
+    assert inside.mean() > 0.4
+    np.testing.assert_allclose(u[inside], 0.1 * r.scale, rtol=1e-5)
+    np.testing.assert_allclose(v[inside], -0.05 * r.scale, rtol=1e-5)
+    c = x.mean(0)
+    scaled = c + 0.9 * (x - c)
+    assert mean_areal_hencky(x, scaled) == pytest.approx(np.log(0.9), rel=1e-9)  # 0.5 ln(0.81)
+
+
+def test_lattice_source_yields_frames_with_truth():
+    from gelstream.acquisition.base import FrameSource
+    from gelstream.acquisition.lattice import LatticeSource
+    from gelstream.stream.scene import scene_from_dict
+
+    sc = scene_from_dict({"source": {"kind": "lattice", "scene": "pinned", "size": 6, "duration_s": 6.0,
+                                     "frames_every_s": 2.0, "render_px": 64}})
+    src = LatticeSource(sc)
+    assert isinstance(src, FrameSource)
+    frames = list(src)
+    src.close()
+    assert len(frames) == src.n_frames == 4
+    assert [f.time_s for f in frames] == pytest.approx([0, 2, 4, 6])
+    for f in frames:
+        assert f.image.shape == src.shape and f.image.dtype == np.uint16
+        assert f.truth["u_px"].shape == (f.truth["truth_y_px"].size, f.truth["truth_x_px"].size)
+        assert np.isfinite(f.truth["energy"]) and f.truth["detached"] is False
+    assert frames[-1].truth["energy"] > 0  # motors loaded the pinned network
+    assert src.truth_meta["wall_columns_px"][0] < src.truth_meta["wall_columns_px"][1]
+
+
+def test_cli_sim_writes_h5_and_refuses_to_overwrite(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["sim", "ci-pinned-detach", "--out", str(out), "--render-px", "32", "--no-progress",
+            "--duration-s", "12", "--frames-every-s", "3"]
+    assert main(args) == 0
+    with h5py.File(out / "sim.h5") as f:
+        n = f["sim/time_s"].shape[0]
+        assert n == 5 and f["sim/positions"].shape[0] == n and f["frames/image"].shape == (n, 32, 32)
+        assert f["sim/energy_stretch"].shape == (n,) and f["sim/energy_bend"].shape == (n,)
+        dt = f["truth/depin_time_s"][:]
+        assert np.all((dt >= 0) & (dt <= 12.0))
+        assert dt.size == f["truth/depin_node"].shape[0]
+    assert main(args) == 2
+    assert "exists" in capsys.readouterr().err
+    assert main(["sim", "ci-free", "--out", str(out), "--frames-every-s", "0"]) == 2
