@@ -44,7 +44,7 @@ def test_true_displacement_and_hencky_of_affine_motions():
     net = build_network(8, seed=0)
     r = Renderer(net, shape=(128, 128), seed=0)
     x = net.positions
-    _gx, _gy, u, v = true_displacement(x, [*x, 0.1, -0.05], r, step_px=8)
+    _gx, _gy, u, v = true_displacement(x, x + np.array([0.1, -0.05]), r, step_px=8)
     inside = np.isfinite(u)
     assert inside.mean() > 0.4
     np.testing.assert_allclose(u[inside], 0.1 * r.scale, rtol=1e-5)
