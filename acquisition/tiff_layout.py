@@ -298,7 +298,9 @@ class TiffFrameReader:
             raise IndexError(f"{lay.path}: frame {k} out of range 0..{lay.n_frames - 1}")
         lead = lay.leading_index(k)
         if self._mm is not None:
-            return self._mm[lead] if lead else self._mm
+            view = self._mm[lead] if lead else self._mm
+            # a big-endian file maps as '>u2': hand out native order, as a page read would
+            return view if view.dtype.isnative else view.astype(view.dtype.newbyteorder("="))
         if self._tif is None:
             raise InputError(f"{lay.path}: reader is closed")
         page_no = int(np.ravel_multi_index(lead, lay.series_shape[:-2])) if lead else 0

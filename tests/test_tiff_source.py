@@ -53,6 +53,17 @@ def test_multipage_tiff_is_memory_mapped_and_timed_from_scene(tmp_path):
     np.testing.assert_allclose([f.time_s for f in frames], np.arange(8) * 0.5 - 1.0)
 
 
+def test_big_endian_file_yields_native_frames(tmp_path):
+    data = _stack(4, seed=7)
+    p = tmp_path / "be.tif"
+    _imwrite(p, data, byteorder=">")
+    src = TiffSource(p, interval_s=1.0)
+    frames = [f.image for f in src]
+    assert all(img.dtype == np.dtype("uint16") and img.dtype.isnative for img in frames)
+    assert src.dtype == np.uint16
+    np.testing.assert_array_equal(np.stack(frames), data)
+
+
 def test_no_interval_anywhere_is_an_error_naming_the_fix(tmp_path):
     p = tmp_path / "stack.tif"
     _imwrite(p, _stack(3))
