@@ -103,23 +103,28 @@ def _piv_zncc(a, b, y0, x0, dy, dx, window, out):
     for i in range(y0.size):
         ya, xa = y0[i], x0[i]
         yb, xb = ya + dy[i], xa + dx[i]
-        if yb < 0 or xb < 0 or yb + window > h or xb + window > w:
+        # the part of the window whose shifted pixels stay inside b
+        r0 = max(0, -yb)
+        r1 = min(window, h - yb)
+        c0 = max(0, -xb)
+        c1 = min(window, w - xb)
+        n = (r1 - r0) * (c1 - c0)
+        if r1 <= r0 or c1 <= c0 or 2 * n < window * window:
             out[i] = np.nan
             continue
         sa = 0.0
         sb = 0.0
-        for r in range(window):
-            for c in range(window):
+        for r in range(r0, r1):
+            for c in range(c0, c1):
                 sa += a[ya + r, xa + c]
                 sb += b[yb + r, xb + c]
-        n = window * window
         ma = sa / n
         mb = sb / n
         sab = 0.0
         saa = 0.0
         sbb = 0.0
-        for r in range(window):
-            for c in range(window):
+        for r in range(r0, r1):
+            for c in range(c0, c1):
                 pa = a[ya + r, xa + c] - ma
                 pb = b[yb + r, xb + c] - mb
                 sab += pa * pb
@@ -135,7 +140,8 @@ def piv_window_zncc(
     """Zero-normalised cross-correlation of windows of ``a`` with windows of ``b`` at integer offsets.
 
     Window ``i`` of ``a`` has its top-left corner at ``(y0[i], x0[i])``; it is
-    compared with the window of ``b`` whose corner is ``(y0+dy, x0+dx)``.
+    compared with the window of ``b`` whose corner is ``(y0+dy, x0+dx)``, over
+    the pixels whose shifted position stays inside ``b``.
 
     Parameters
     ----------
@@ -149,8 +155,8 @@ def piv_window_zncc(
     Returns
     -------
     numpy.ndarray
-        float64, one value per window in [-1, 1]; NaN where the shifted
-        window leaves ``b`` or a window has no contrast.
+        float64, one value per window in [-1, 1]; NaN where less than half
+        of the shifted window is inside ``b`` or a window has no contrast.
     """
     out = np.empty(len(y0), np.float64)
     _piv_zncc(
@@ -161,24 +167,23 @@ def piv_window_zncc(
 
 
 def piv_window_zncc_reference(a, b, y0, x0, dy, dx, window) -> np.ndarray:
-    """Plain-numpy reference of `piv_window_zncc` (gathers every window)."""
+    """Plain-numpy reference of `piv_window_zncc` (one window at a time, by slicing)."""
     a = np.asarray(a, np.float64)
     b = np.asarray(b, np.float64)
     h, w = a.shape
     out = np.full(len(y0), np.nan)
-    r = np.arange(window)
-    yb, xb = np.asarray(y0) + dy, np.asarray(x0) + dx
-    inside = (yb >= 0) & (xb >= 0) & (yb + window <= h) & (xb + window <= w)
-    idx = np.flatnonzero(inside)
-    if idx.size == 0:
-        return out
-    wa = a[(y0[idx, None] + r)[:, :, None], (x0[idx, None] + r)[:, None, :]]
-    wb = b[(yb[idx, None] + r)[:, :, None], (xb[idx, None] + r)[:, None, :]]
-    wa = wa - wa.mean(axis=(1, 2), keepdims=True)
-    wb = wb - wb.mean(axis=(1, 2), keepdims=True)
-    den = np.sqrt((wa**2).sum(axis=(1, 2)) * (wb**2).sum(axis=(1, 2)))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        out[idx] = np.where(den > 0, (wa * wb).sum(axis=(1, 2)) / den, np.nan)
+    for i in range(len(y0)):
+        ya, xa, yb, xb = y0[i], x0[i], y0[i] + dy[i], x0[i] + dx[i]
+        r0, r1 = max(0, -yb), min(window, h - yb)
+        c0, c1 = max(0, -xb), min(window, w - xb)
+        if r1 <= r0 or c1 <= c0 or 2 * (r1 - r0) * (c1 - c0) < window * window:
+            continue
+        pa = a[ya + r0 : ya + r1, xa + c0 : xa + c1]
+        pb = b[yb + r0 : yb + r1, xb + c0 : xb + c1]
+        pa, pb = pa - pa.mean(), pb - pb.mean()
+        den = np.sqrt((pa**2).sum() * (pb**2).sum())
+        if den > 0:
+            out[i] = (pa * pb).sum() / den
     return out
 
 
@@ -294,8 +299,18 @@ def _bs_weights(t):
     )
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _mirror(i, n):
+    # reflect-101 index (the boundary of the B-spline prefilter): -1 -> 1, n -> n - 2
+    if i < 0:
+        i = -i
+    if i > n - 1:
+        i = 2 * (n - 1) - i
+    return min(max(i, 0), n - 1)
+
+
 @numba.njit(cache=True, nogil=True, parallel=True)
-def _piv_warp(img, gu, gv, gx0, gy0, sx, sy, bspline, out):
+def _piv_warp(img, gu, gv, gx0, gy0, sx, sy, bspline, fill, out):
     h, w = img.shape
     gny, gnx = gu.shape
     for r in numba.prange(h):
@@ -314,6 +329,9 @@ def _piv_warp(img, gu, gv, gx0, gy0, sx, sy, bspline, out):
             )
             px = c + du
             py = r + dv
+            if px < -0.5 or py < -0.5 or px > w - 0.5 or py > h - 0.5:
+                out[r, c] = fill
+                continue
             jx = int(math.floor(px))  # noqa: RUF046 (numba typing)
             jy = int(math.floor(py))  # noqa: RUF046 (numba typing)
             if bspline:
@@ -324,12 +342,12 @@ def _piv_warp(img, gu, gv, gx0, gy0, sx, sy, bspline, out):
                 wy0, wy1, wy2, wy3 = _cr_weights(py - jy)
             acc = 0.0
             for k in range(4):
-                yy = min(max(jy - 1 + k, 0), h - 1)
+                yy = _mirror(jy - 1 + k, h)
                 wy = wy0 if k == 0 else (wy1 if k == 1 else (wy2 if k == 2 else wy3))
-                x0 = min(max(jx - 1, 0), w - 1)
-                x1 = min(max(jx, 0), w - 1)
-                x2 = min(max(jx + 1, 0), w - 1)
-                x3 = min(max(jx + 2, 0), w - 1)
+                x0 = _mirror(jx - 1, w)
+                x1 = _mirror(jx, w)
+                x2 = _mirror(jx + 1, w)
+                x3 = _mirror(jx + 2, w)
                 acc += wy * (wx0 * img[yy, x0] + wx1 * img[yy, x1] + wx2 * img[yy, x2] + wx3 * img[yy, x3])
             out[r, c] = acc
 
@@ -344,6 +362,7 @@ def piv_warp_cubic(
     step_x: float,
     step_y: float,
     bspline: bool = False,
+    fill: float = 0.0,
 ) -> np.ndarray:
     """Warp ``img`` backwards by a grid field: ``out(r, c) = img(r + v(r, c), c + u(r, c))``.
 
@@ -351,7 +370,9 @@ def piv_warp_cubic(
     ``(i, j)`` at column ``x0 + j*step_x``, row ``y0 + i*step_y``; linear
     extrapolation beyond the outer nodes), and the image is sampled with
     Catmull-Rom cubic convolution (it reproduces linear and quadratic
-    intensity exactly, unlike OpenCV's a = -0.75 cubic), replicating the edge.
+    intensity exactly, unlike OpenCV's a = -0.75 cubic). Samples that fall
+    outside the frame (beyond half a pixel) get ``fill``; the taps of samples
+    near the edge mirror the frame (reflect-101, as the B-spline prefilter).
     With ``bspline=True`` the taps are cubic B-spline weights and ``img`` must
     hold B-spline coefficients (``scipy.ndimage.spline_filter(img, order=3)``).
 
@@ -372,7 +393,8 @@ def piv_warp_cubic(
     out = np.empty(img.shape, np.float32)
     _piv_warp(
         np.ascontiguousarray(img, np.float32), np.ascontiguousarray(gu, np.float64),
-        np.ascontiguousarray(gv, np.float64), float(x0), float(y0), float(step_x), float(step_y), bool(bspline), out,
+        np.ascontiguousarray(gv, np.float64), float(x0), float(y0), float(step_x), float(step_y), bool(bspline),
+        float(fill), out,
     )
     return out
 
@@ -387,7 +409,7 @@ def _bs_weights_np(t: np.ndarray) -> list[np.ndarray]:
     return [s**3 / 6.0, (3 * t2 * t - 6 * t2 + 4) / 6.0, (-3 * t2 * t + 3 * t2 + 3 * t + 1) / 6.0, t2 * t / 6.0]
 
 
-def piv_warp_cubic_reference(img, gu, gv, *, x0, y0, step_x, step_y, bspline=False) -> np.ndarray:
+def piv_warp_cubic_reference(img, gu, gv, *, x0, y0, step_x, step_y, bspline=False, fill=0.0) -> np.ndarray:
     """Plain-numpy reference of `piv_warp_cubic`."""
     img = np.asarray(img, np.float64)
     h, w = img.shape
@@ -412,9 +434,15 @@ def piv_warp_cubic_reference(img, gu, gv, *, x0, y0, step_x, step_y, bspline=Fal
     weights = _bs_weights_np if bspline else _cr_weights_np
     wy, wx = weights(py - jy), weights(px - jx)
     out = np.zeros((h, w))
+    def mirror(i, n):
+        i = np.abs(i)
+        return np.clip(np.where(i > n - 1, 2 * (n - 1) - i, i), 0, n - 1)
+
     for ky in range(4):
-        yy = np.clip(jy - 1 + ky, 0, h - 1)
+        yy = mirror(jy - 1 + ky, h)
         for kx in range(4):
-            xx = np.clip(jx - 1 + kx, 0, w - 1)
+            xx = mirror(jx - 1 + kx, w)
             out += wy[ky] * wx[kx] * img[yy, xx]
+    outside = (px < -0.5) | (py < -0.5) | (px > w - 0.5) | (py > h - 0.5)
+    out[outside] = fill
     return out.astype(np.float32)

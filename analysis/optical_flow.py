@@ -3,7 +3,8 @@
 Both flows follow our convention: ``a(x) ~ b(x + flow(x))``. The dense flow is
 averaged over each window of the grid (the same grid PIV uses for the same
 window and overlap), and checked like a PIV vector: the correlation
-coefficient of the window of ``a`` with ``b`` warped by the flow must reach
+coefficient of the window of ``a`` with ``b`` warped by the window-averaged
+flow (interpolated between window centres, as PIV deforms) must reach
 ``min_correlation``, and the normalised median test must pass. ``quality``
 is that correlation coefficient (in [-1, 1]).
 
@@ -23,6 +24,7 @@ import numpy as np
 from gelstream.errors import bad_value
 
 from .piv_correlation import extract_windows, make_grid
+from .piv_deform import warp_frame
 from .piv_validation import normalized_median_outliers, replace_invalid
 from .vectorfield import VectorField
 
@@ -84,7 +86,7 @@ def optical_flow(
     overlap: float = 0.5,
     weight: np.ndarray | None = None,
     min_coverage: float = 0.5,
-    min_correlation: float = 0.3,
+    min_correlation: float = 0.4,
     median_threshold: float = 2.0,
     dis_preset: str = "medium",
     settings: dict[str, Any] | None = None,
@@ -126,10 +128,9 @@ def optical_flow(
     flow = dense_flow(a, b, engine=engine, dis_preset=dis_preset)
     u = extract_windows(flow[..., 0], grid).mean(axis=(-2, -1), dtype=np.float32)
     v = extract_windows(flow[..., 1], grid).mean(axis=(-2, -1), dtype=np.float32)
-    h, w = a.shape
-    mx = flow[..., 0] + np.arange(w, dtype=np.float32)[None, :]
-    my = flow[..., 1] + np.arange(h, dtype=np.float32)[:, None]
-    bw = cv2.remap(b, mx, my, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    finite = np.isfinite(u) & np.isfinite(v)
+    # check the grid field itself (not the dense flow, which can match locally while its window mean is wrong)
+    bw = warp_frame(b, grid.x, grid.y, np.where(finite, u, 0), np.where(finite, v, 0), interp="bspline")
     rho = _window_zncc(a, bw, grid).astype(np.float32)
     cov = np.ones(u.shape, np.float32) if weight is None else extract_windows(weight, grid).mean(axis=(-2, -1))
     inside = cov >= max(min_coverage, 1e-6)

@@ -20,7 +20,7 @@ import numpy as np
 from gelstream.errors import InputError
 
 from .kernels import piv_window_zncc
-from .piv_correlation import Grid, correlate_windows, extract_windows, make_grid
+from .piv_correlation import Grid, correlate_windows, extract_windows, make_grid, offset_windows
 from .piv_deform import bspline_coefficients, resample_field, warp_frame
 from .piv_presets import PivSettings, resolve_settings
 from .piv_subpixel import find_peaks
@@ -67,27 +67,33 @@ def _empty(settings: dict[str, Any], reason: str) -> VectorField:
     )
 
 
-def _one_pass(a, b, weight, grid, field, s: PivSettings, *, final: bool, coef=None):
+def _one_pass(a, b, weight, grid, field, s: PivSettings, *, final: bool, coef=None, cache=None):
     """Correlate on ``grid`` after warping ``b`` by ``field`` (x, y, u, v) or None."""
     ny, nx = grid.ny, grid.nx
+    wb = None
     if field is None:
         bw, pu, pv = b, np.zeros((ny, nx)), np.zeros((ny, nx))
-    else:
+    elif s.deform:
         fx, fy, fu, fv = field
         bw = warp_frame(b, fx, fy, fu, fv, interp=s.interp, coefficients=coef)
         pu, pv = resample_field(fx, fy, fu, fv, grid.x, grid.y, window=grid.window)
-    corr, norm = correlate_windows(a, bw, grid, weight=weight, workers=s.workers)
+    else:  # discrete window offset: b's windows moved by the rounded predictor, no interpolation
+        fx, fy, fu, fv = field
+        pu, pv = resample_field(fx, fy, fu, fv, grid.x, grid.y)
+        wb, oy, ox = offset_windows(b, grid, np.rint(pv).astype(np.int64), np.rint(pu).astype(np.int64))
+        bw, pu, pv = b, ox.astype(np.float64), oy.astype(np.float64)
+    corr, norm = correlate_windows(a, bw, grid, weight=weight, workers=s.workers, cache=cache, windows_b=wb)
     pk = find_peaks(corr, subpixel=s.subpixel)
     with np.errstate(invalid="ignore", divide="ignore"):
         rho = np.where(norm > 0, pk.height / norm, np.nan)
         ratio = np.where(pk.second > 0, pk.height / pk.second, _PEAK_RATIO_CAP)
     ratio = np.where(norm > 0, np.minimum(ratio, _PEAK_RATIO_CAP), np.nan)
-    if field is None and final and weight is None:
+    if (field is None or not s.deform) and final and weight is None:
         # no deformation: the circular correlation cannot tell a displacement above half a window
         # from its wrapped image, so check the match directly at the integer displacement.
         jy, jx = np.meshgrid(grid.oy + np.arange(ny) * grid.step, grid.ox + np.arange(nx) * grid.step, indexing="ij")
-        di = np.nan_to_num(np.rint(pk.dy), nan=0).astype(np.int64)
-        dj = np.nan_to_num(np.rint(pk.dx), nan=0).astype(np.int64)
+        di = (pv.ravel() + np.nan_to_num(np.rint(pk.dy), nan=0)).astype(np.int64)
+        dj = (pu.ravel() + np.nan_to_num(np.rint(pk.dx), nan=0)).astype(np.int64)
         rho = piv_window_zncc(a, b, jy.ravel(), jx.ravel(), di, dj, grid.window)
     u = (pu + pk.dx.reshape(ny, nx)).astype(np.float32)
     v = (pv + pk.dy.reshape(ny, nx)).astype(np.float32)
@@ -183,7 +189,13 @@ min_peak_ratio, min_correlation, replace :
 
         return optical_flow(a, b, engine=s.engine, window_px=s.windows[-1], overlap=s.overlap, weight=weight,
                             min_coverage=s.min_coverage, min_correlation=s.min_correlation,
-                            median_threshold=s.median_threshold, settings=settings)
+                            median_threshold=s.median_threshold, dis_preset=s.dis_preset, settings=settings)
+    if predictor is None and s.seed == "dis" and min(a.shape) >= 2 * s.windows[-1]:
+        from .optical_flow import optical_flow
+
+        predictor = optical_flow(a, b, engine="dis", window_px=2 * s.windows[-1], overlap=0.0, weight=weight,
+                                 min_coverage=s.min_coverage, dis_preset=s.dis_preset)
+        settings["seeded_by"] = "dis"
 
     field = None
     passes = s.windows
@@ -199,11 +211,14 @@ min_peak_ratio, min_correlation, replace :
         return _empty(settings, f"frame {a.shape} is smaller than the final window {final_w} px")
     passes = (*(w for w in passes[:-1] if w <= min(a.shape)), final_w)
     settings["passes_run"] = list(passes)
-    coef = bspline_coefficients(b) if s.interp == "bspline" and (field is not None or len(passes) > 1) else None
+    deforms = s.deform and (field is not None or len(passes) > 1)
+    coef = bspline_coefficients(b) if s.interp == "bspline" and deforms else None
+    cache: dict = {}
     for k, w in enumerate(passes):
-        grid = make_grid(a.shape, w, max(1, round(w * (1 - s.overlap))))
         final = k == len(passes) - 1
-        u, v, valid, inside, ratio = _one_pass(a, b, weight, grid, field, s, final=final, coef=coef)
+        ov = s.overlap if final or w == final_w else s.coarse_overlap
+        grid = make_grid(a.shape, w, max(1, round(w * (1 - ov))))
+        u, v, valid, inside, ratio = _one_pass(a, b, weight, grid, field, s, final=final, coef=coef, cache=cache)
         if final:
             break
         fu, fv = replace_invalid(u, v, valid, np.ones(u.shape, bool))

@@ -73,6 +73,26 @@ def make_grid(shape: tuple[int, int], window: int, step: int) -> Grid:
     return Grid(window, step, oy, ox, ny, nx)
 
 
+def offset_windows(img: np.ndarray, grid: Grid, dy: np.ndarray, dx: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Windows of ``img`` shifted by integer offsets ``(dy, dx)`` (each ``(ny, nx)``), kept inside the frame.
+
+    Returns
+    -------
+    windows : numpy.ndarray
+        ``(ny, nx, window, window)`` copy.
+    dy, dx : numpy.ndarray
+        The offsets actually applied (clipped so that every window stays inside).
+    """
+    w = grid.window
+    h, wd = img.shape
+    view = np.lib.stride_tricks.sliding_window_view(img, (w, w))
+    r0 = (grid.oy + np.arange(grid.ny) * grid.step)[:, None]
+    c0 = (grid.ox + np.arange(grid.nx) * grid.step)[None, :]
+    r = np.clip(r0 + dy, 0, h - w)
+    c = np.clip(c0 + dx, 0, wd - w)
+    return view[r, c], r - r0, c - c0
+
+
 def extract_windows(img: np.ndarray, grid: Grid) -> np.ndarray:
     """A strided view ``(ny, nx, window, window)`` of the windows of ``img`` (no copy)."""
     w = grid.window
@@ -98,6 +118,8 @@ def correlate_windows(
     *,
     weight: np.ndarray | None = None,
     workers: int = 2,
+    cache: dict | None = None,
+    windows_b: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Circular cross-correlation of every window of ``img_a`` with the same window of ``img_b``.
 
@@ -114,6 +136,12 @@ def correlate_windows(
         float32 0/1 image: pixels that count (mask and finite pixels).
     workers : int
         Threads of ``scipy.fft``.
+    cache : dict, optional
+        Keeps the transform of ``img_a``'s windows between calls with the same grid
+        (frame ``a`` is never warped, so repeated passes on one grid reuse it).
+    windows_b : numpy.ndarray, optional
+        ``(ny, nx, window, window)`` windows to use for ``b`` instead of the grid's
+        (e.g. windows shifted by an integer offset).
 
     Returns
     -------
@@ -126,14 +154,35 @@ def correlate_windows(
     """
     w = grid.window
     n = grid.ny * grid.nx
-    wa = extract_windows(img_a, grid).reshape(n, w, w)
-    wb = extract_windows(img_b, grid).reshape(n, w, w)
-    wt = None if weight is None else extract_windows(weight, grid).reshape(n, w, w)
-    ca, ea = _centred(wa, wt)
-    cb, eb = _centred(wb, wt)
-    fa = scipy.fft.rfft2(ca, workers=workers)
+    wt = None if weight is None else extract_windows(weight, grid)
+    if cache is not None and cache.get("grid") == grid and cache.get("weight") is weight:
+        fa, ea = cache["fa"].copy(), cache["ea"]
+    else:
+        ca, ea = _centred(extract_windows(img_a, grid), wt)
+        fa = scipy.fft.rfft2(ca, workers=workers)
+        del ca
+        if cache is not None:
+            cache.update(grid=grid, weight=weight, fa=fa.copy(), ea=ea)
+    cb, eb = _centred(extract_windows(img_b, grid) if windows_b is None else windows_b, wt)
     fb = scipy.fft.rfft2(cb, workers=workers)
-    fb *= np.conj(fa)
-    corr = scipy.fft.irfft2(fb, s=(w, w), workers=workers)
-    corr = np.roll(corr, (w // 2, w // 2), axis=(1, 2))
-    return corr.astype(np.float32, copy=False), np.sqrt(ea * eb)
+    del cb
+    np.conjugate(fa, out=fa)
+    fb *= fa
+    del fa
+    if w % 2 == 0:  # put zero lag at index w//2: a shift by half the period is a sign flip of odd frequencies
+        fb *= _checker(w)
+        corr = scipy.fft.irfft2(fb, s=(w, w), workers=workers)
+    else:
+        corr = np.roll(scipy.fft.irfft2(fb, s=(w, w), workers=workers), (w // 2, w // 2), axis=(-2, -1))
+    return corr.reshape(n, w, w).astype(np.float32, copy=False), np.sqrt(ea * eb).reshape(n)
+
+
+_CHECKERS: dict[int, np.ndarray] = {}
+
+
+def _checker(w: int) -> np.ndarray:
+    if w not in _CHECKERS:
+        i = np.arange(w)[:, None]
+        j = np.arange(w // 2 + 1)[None, :]
+        _CHECKERS[w] = np.where((i + j) % 2 == 0, 1.0, -1.0).astype(np.float32)
+    return _CHECKERS[w]

@@ -153,16 +153,18 @@ def warp_frame(
     Returns
     -------
     numpy.ndarray
-        float32 frame of the same shape (edges replicated where the sample leaves the frame).
+        float32 frame of the same shape; samples outside the frame get the frame's mean
+        (``cv2_*``: the edge is replicated).
     """
     if interp not in INTERPOLATIONS:
         raise bad_value("interp", interp, f"use one of {INTERPOLATIONS}")
     x0, y0, sx, sy, gu, gv = padded_grid(x, y, u, v)
+    fill = float(np.mean(img[:: max(1, img.shape[0] // 64), :: max(1, img.shape[1] // 64)]))
     if interp == "bspline":
         coef = bspline_coefficients(img) if coefficients is None else coefficients
-        return piv_warp_cubic(coef, gu, gv, x0=x0, y0=y0, step_x=sx, step_y=sy, bspline=True)
+        return piv_warp_cubic(coef, gu, gv, x0=x0, y0=y0, step_x=sx, step_y=sy, bspline=True, fill=fill)
     if interp == "cubic":
-        return piv_warp_cubic(img, gu, gv, x0=x0, y0=y0, step_x=sx, step_y=sy)
+        return piv_warp_cubic(img, gu, gv, x0=x0, y0=y0, step_x=sx, step_y=sy, fill=fill)
     h, w = img.shape
     du, dv = resample_field(x, y, u, v, np.arange(w), np.arange(h))
     mx = (du + np.arange(w)[None, :]).astype(np.float32)

@@ -27,11 +27,24 @@ class PivSettings:
     windows : tuple of int
         Window side of each pass, px (largest first); the last one sets the output grid.
     overlap : float
-        Window overlap fraction in [0, 1): step = round(window * (1 - overlap)).
+        Window overlap fraction in [0, 1) of the passes at the final window size:
+        step = round(window * (1 - overlap)).
+    coarse_overlap : float
+        Overlap of the passes with larger windows (they only seed the deformation).
     predictor_windows : tuple of int
-        Passes used when a predictor field (the previous pair's) is given.
+        Passes used when a predictor field (the previous pair's, or the seed) is given.
+    seed : str or None
+        ``"dis"``: without a predictor, seed the passes with OpenCV DIS optical flow
+        (pyramidal, so it follows displacements and gradients far beyond a window)
+        and run ``predictor_windows``; None: run ``windows``.
+    dis_preset : str
+        DIS preset of the ``"dis"`` engine and seed (``ultrafast``, ``fast``, ``medium``).
     subpixel : str
         Peak fit, one of `SUBPIXEL_METHODS`.
+    deform : bool
+        True: passes after the first warp frame ``b`` by the current field (window
+        deformation); False: they only shift ``b``'s windows by the rounded field
+        (discrete window offset: no interpolation, cheaper, blind to gradients).
     interp : str
         Image interpolation of the deformation, one of `INTERPOLATIONS`.
     median_threshold : float
@@ -53,13 +66,17 @@ class PivSettings:
     engine: str = "piv"
     windows: tuple[int, ...] = (64, 32, 32)
     overlap: float = 0.5
+    coarse_overlap: float = 0.0
     predictor_windows: tuple[int, ...] = (32,)
+    seed: str | None = None
+    dis_preset: str = "medium"
     subpixel: str = "gauss3"
+    deform: bool = True
     interp: str = "bspline"
     median_threshold: float = 2.0
     median_eps_px: float = 0.1
     min_peak_ratio: float = 1.1
-    min_correlation: float = 0.3
+    min_correlation: float = 0.4
     min_coverage: float = 0.5
     replace: bool = True
     workers: int = 2
@@ -73,9 +90,11 @@ class PivSettings:
 
 
 PRESETS: dict[str, PivSettings] = {
-    "fast": PivSettings(windows=(32,), overlap=0.0, predictor_windows=(32,)),
+    "fast": PivSettings(windows=(32, 32), overlap=0.0, predictor_windows=(32,), deform=False),
     "balanced": PivSettings(windows=(64, 32, 32), overlap=0.5, predictor_windows=(32,)),
-    "accurate": PivSettings(windows=(64, 32, 16, 16), overlap=0.5, predictor_windows=(16, 16), subpixel="gauss3"),
+    "accurate": PivSettings(
+        windows=(64, 32, 32, 32), overlap=0.5, predictor_windows=(32, 32, 32), seed="dis", dis_preset="fast"
+    ),
 }
 
 SETTING_NAMES = tuple(f.name for f in fields(PivSettings))
@@ -140,8 +159,14 @@ def resolve_settings(preset: str, window_px: int | None = None, **changes: Any) 
         raise bad_value("interp", s.interp, f"use one of {INTERPOLATIONS}")
     if not 0.0 <= s.overlap < 1.0:
         raise bad_value("overlap", s.overlap, "use a fraction in [0, 1)")
+    if not 0.0 <= s.coarse_overlap < 1.0:
+        raise bad_value("coarse_overlap", s.coarse_overlap, "use a fraction in [0, 1)")
     if not 0.0 <= s.min_coverage <= 1.0:
         raise bad_value("min_coverage", s.min_coverage, "use a fraction in [0, 1]")
+    if s.seed not in (None, "dis"):
+        raise bad_value("seed", s.seed, "use 'dis' or None")
+    if s.dis_preset not in ("ultrafast", "fast", "medium"):
+        raise bad_value("dis_preset", s.dis_preset, "use 'ultrafast', 'fast' or 'medium'")
     if s.workers < 1:
         raise bad_value("workers", s.workers, "use at least 1 thread")
     return s

@@ -91,7 +91,7 @@ def _quadric(stencil: np.ndarray, gaussian: bool) -> tuple[np.ndarray, np.ndarra
     return dy, dx
 
 
-def find_peaks(corr: np.ndarray, *, subpixel: str = "gauss3", exclude_px: int = 2) -> Peaks:
+def find_peaks(corr: np.ndarray, *, subpixel: str = "gauss3", exclude_px: int = 2, unbias: bool = True) -> Peaks:
     """Locate the highest peak of each plane, fit it to sub-pixel precision, and find the second peak.
 
     Parameters
@@ -103,6 +103,9 @@ def find_peaks(corr: np.ndarray, *, subpixel: str = "gauss3", exclude_px: int = 
         One of ``SUBPIXEL_METHODS``.
     exclude_px : int
         Half-width of the neighbourhood excluded around the first peak when looking for the second.
+    unbias : bool
+        Divide the 3 x 3 stencil by the window overlap ``(1 - |dy|/w)(1 - |dx|/w)`` before the fit
+        (removes the bias towards zero of displacements that are not compensated by a window shift).
 
     Returns
     -------
@@ -120,6 +123,13 @@ def find_peaks(corr: np.ndarray, *, subpixel: str = "gauss3", exclude_px: int = 
     xx = (ix[:, None] + offs) % w
     stencil = corr[rows[:, :, None], yy[:, :, None], xx[:, None, :]]  # (n, 3, 3)
     height = stencil[:, 1, 1].copy()
+    if unbias:
+        # the circular correlation of non-periodic windows carries signal only where they overlap:
+        # (w - |dy|)(w - |dx|) / w², a slope that pulls the fit towards zero lag; divide it out
+        half = w // 2
+        ly = np.abs(iy[:, None] - half + offs) / w
+        lx = np.abs(ix[:, None] - half + offs) / w
+        stencil = stencil / np.maximum((1 - ly)[:, :, None] * (1 - lx)[:, None, :], 1.0 / w)
     finite = np.isfinite(stencil).all(axis=(1, 2))
     stencil = np.where(finite[:, None, None], stencil, 0.0)
     if subpixel in ("gauss3", "parabolic"):

@@ -1,0 +1,85 @@
+"""Every numba kernel of analysis/kernels.py (PIV and synthetic images) against its plain-numpy reference."""
+
+import numpy as np
+import pytest
+
+from gelstream.analysis import kernels
+
+
+def test_splat_matches_reference_and_conserves_brightness():
+    rng = np.random.default_rng(1)
+    x = rng.uniform(-5, 45, 300)
+    y = rng.uniform(-5, 35, 300)
+    amp = rng.uniform(0.5, 2.0, 300)
+    got = kernels.synth_splat_gaussians((30, 40), x, y, amp, 1.1)
+    ref = kernels.synth_splat_gaussians_reference((30, 40), x, y, amp, 1.1)
+    np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-12)
+    inner = (x > 6) & (x < 33) & (y > 6) & (y < 23)
+    only_inner = kernels.synth_splat_gaussians((30, 40), x[inner], y[inner], amp[inner], 1.1)
+    assert only_inner.sum() == pytest.approx(amp[inner].sum(), rel=1e-3)  # flux conserved (3.5 sigma cut)
+
+
+def test_zncc_matches_reference_including_windows_that_leave_the_frame():
+    rng = np.random.default_rng(2)
+    a = rng.random((64, 80), dtype=np.float32)
+    b = np.roll(a, (2, -3), axis=(0, 1))
+    y0 = np.array([0, 16, 32, 40, 5])
+    x0 = np.array([0, 16, 40, 60, 7])
+    dy = np.array([2, 2, 2, 30, -9])
+    dx = np.array([-3, -3, -3, 0, -3])
+    got = kernels.piv_window_zncc(a, b, y0, x0, dy, dx, 16)
+    ref = kernels.piv_window_zncc_reference(a, b, y0, x0, dy, dx, 16)
+    np.testing.assert_allclose(got, ref, rtol=1e-5, equal_nan=True)
+    assert np.isnan(got[3])  # shifted window more than half outside b
+    assert np.isfinite(got[4])  # partly outside: its inside part counts
+    assert got[1] == pytest.approx(1.0, abs=1e-5)  # the true displacement matches exactly
+
+
+def test_zncc_of_a_constant_window_is_nan():
+    a = np.ones((32, 32), np.float32)
+    out = kernels.piv_window_zncc(a, a, np.array([0]), np.array([0]), np.array([0]), np.array([0]), 16)
+    assert np.isnan(out[0])
+
+
+def test_fill_invalid_matches_reference():
+    rng = np.random.default_rng(3)
+    u = rng.normal(size=(9, 11)).astype(np.float32)
+    v = rng.normal(size=(9, 11)).astype(np.float32)
+    known = rng.random((9, 11)) > 0.6
+    fillable = np.ones((9, 11), bool)
+    fillable[0, :3] = False
+    gu, gv = kernels.piv_fill_invalid(u, v, known, fillable)
+    ru, rv = kernels.piv_fill_invalid_reference(u, v, known, fillable)
+    np.testing.assert_allclose(gu, ru, rtol=1e-6, equal_nan=True)
+    np.testing.assert_allclose(gv, rv, rtol=1e-6, equal_nan=True)
+    assert np.array_equal(gu[known], u[known])  # known vectors untouched
+    unknown_blocked = ~known & ~fillable
+    assert np.isnan(gu[unknown_blocked]).all()
+
+
+def test_fill_invalid_reproduces_a_linear_field_in_the_interior():
+    yy, xx = np.mgrid[0:12, 0:12].astype(np.float32)
+    u = 0.1 * xx
+    known = np.ones((12, 12), bool)
+    known[5, 6] = False  # one hole: the mean of its 8 neighbours of a linear field is exact
+    gu, _ = kernels.piv_fill_invalid(u, u, known, np.ones_like(known))
+    assert gu[5, 6] == pytest.approx(u[5, 6], abs=1e-6)
+
+
+@pytest.mark.parametrize("bspline", [False, True])
+def test_warp_matches_reference(bspline):
+    rng = np.random.default_rng(4)
+    img = rng.random((50, 70), dtype=np.float32)
+    gu = rng.uniform(-3, 3, (5, 6))
+    gv = rng.uniform(-3, 3, (5, 6))
+    kw = dict(x0=-4.0, y0=3.0, step_x=14.0, step_y=11.0, bspline=bspline, fill=0.25)
+    got = kernels.piv_warp_cubic(img, gu, gv, **kw)
+    ref = kernels.piv_warp_cubic_reference(img, gu, gv, **kw)
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-5)
+    assert (got == np.float32(0.25)).any()  # some samples leave the frame and get the fill value
+
+
+def test_catmull_rom_warp_reproduces_a_ramp_exactly():
+    x = np.tile(np.arange(64, dtype=np.float32), (64, 1))
+    out = kernels.piv_warp_cubic(x, np.full((3, 3), 0.3), np.zeros((3, 3)), x0=0, y0=0, step_x=30, step_y=30)
+    np.testing.assert_allclose(out[5:-5, 5:-5], x[5:-5, 5:-5] + 0.3, atol=1e-4)
