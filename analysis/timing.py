@@ -145,6 +145,7 @@ class StallDetector:
         self.k_sd, self.m_frames, self.baseline_frames = float(k_sd), int(m_frames), int(baseline_frames)
         self.use_pre = use_pre_uncaging
         self._base: list[float] = []
+        self._n_pre = 0
         self.baseline: Baseline | None = None
         self._run: list[tuple[int, float, float]] = []
         self.result: tuple[int, float, float] | None = None
@@ -161,8 +162,9 @@ class StallDetector:
         if self.baseline is None:
             if self.use_pre and time_s < 0:
                 self._base.append(x)
+                self._n_pre += 1
                 return None
-            if not (self.use_pre and len(self._base) >= 2):
+            if not (self.use_pre and self._n_pre >= 2 and len(self._base) == self._n_pre):
                 self._base.append(x)
                 if len(self._base) >= self.baseline_frames:
                     self._freeze()

@@ -57,6 +57,18 @@ def test_live_detector_matches_offline():
         assert 0.5 <= hits[0][2] <= 1.0
 
 
+def test_one_pre_uncaging_sample_falls_back_to_the_first_frames():
+    t = np.arange(-1.0, 40.0)
+    rng = np.random.default_rng(7)
+    x = rng.normal(0, 1e-3, t.size)
+    x[20:] -= 0.05
+    off = stall_time(t, x, k_sd=3, m_frames=2, baseline_frames=6)
+    assert off.baseline.n == 6
+    det = StallDetector(k_sd=3, m_frames=2, baseline_frames=6, use_pre_uncaging=True)
+    hits = [h for i in range(t.size) if (h := det.update(i, t[i], x[i])) is not None]
+    assert det.baseline.n == 6 and hits[0][0] == off.index == 20
+
+
 def test_stall_nan_samples_break_runs_and_bad_params():
     t = np.arange(0, 20, 1.0)
     x = np.zeros(20)
