@@ -1,8 +1,10 @@
 """Simulated camera: a fluorescence-like texture moved by a known displacement sequence.
 
 The texture (blurred blobs and short filaments, deterministic from the seed)
-lives on a finer grid than the camera, over a domain padded so that every
-frame samples inside it. Frame ``i`` is the texture seen through the exact
+lives on a finer grid than the camera (2 samples per px, 1 for frames over
+1024 px), over a gel that extends past the frame far enough for the whole
+contraction, capped at half a frame on each side: beyond the gel's edge
+the image is dark background, as at a real gel's edge. Frame ``i`` is the texture seen through the exact
 inverse of the cumulative deformation ``x = c + s_i (X - c)`` (isotropic
 contraction about the frame centre ``c``), sampled with ``cv2.remap``.
 
@@ -40,7 +42,8 @@ from gelstream.errors import bad_value
 
 log = logging.getLogger(__name__)
 
-OVERSAMPLE = 2  # texture samples per camera pixel
+OVERSAMPLE = 2  # texture samples per camera pixel (1 for frames over LARGE_FRAME_PX)
+LARGE_FRAME_PX = 1024
 BACKGROUND_COUNTS = 1500.0
 SIGNAL_COUNTS = 8000.0
 MOTIONS = ("still", "free", "pinned-detach")
@@ -125,10 +128,12 @@ class SyntheticCamera:
         )
         self.scale = np.exp(np.cumsum(self.h))  # s_i: linear scale of frame i vs 0; 0.5 ln J = ln(s_i/s_{i-1})
         self.centre = ((self.shape[1] - 1) / 2.0, (self.shape[0] - 1) / 2.0)  # (x, y)
+        self.oversample = OVERSAMPLE if max(self.shape) <= LARGE_FRAME_PX else 1
         reach = 0.5 * max(self.shape) * (1.0 / float(self.scale.min()) - 1.0)
-        self.pad_px = int(np.ceil(reach)) + 8
+        # the gel extends past the frame by at most half a frame: a stronger contraction shows its edge
+        self.pad_px = int(min(np.ceil(reach) + 8, max(8, max(self.shape) // 2)))
         padded = (self.shape[0] + 2 * self.pad_px, self.shape[1] + 2 * self.pad_px)
-        self.texture = make_texture(padded, seed=config.seed)
+        self.texture = make_texture(padded, seed=config.seed, oversample=self.oversample)
         yy, xx = np.mgrid[0 : self.shape[0], 0 : self.shape[1]].astype(np.float64)
         self._dx, self._dy = xx - self.centre[0], yy - self.centre[1]
 
@@ -146,10 +151,10 @@ class SyntheticCamera:
     def clean(self, i: int) -> np.ndarray:
         """Noise-free frame ``i`` in [0, 1], float32."""
         X, Y = self.reference_coords(i)
-        k = OVERSAMPLE
+        k = self.oversample
         map_x = ((X + self.pad_px) * k + (k - 1) / 2.0).astype(np.float32)
         map_y = ((Y + self.pad_px) * k + (k - 1) / 2.0).astype(np.float32)
-        return cv2.remap(self.texture, map_x, map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+        return cv2.remap(self.texture, map_x, map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
     def image(self, i: int) -> tuple[np.ndarray, int]:
         """Camera frame ``i`` (uint16) and the number of pixels clipped to the uint16 range."""

@@ -227,6 +227,18 @@ def test_close_is_idempotent_and_bad_data_is_counted_not_raised(tmp_path):
     assert h["events"][0]["detail"] == "é" * 128
 
 
+def test_none_metric_is_nan_and_a_non_number_is_counted(tmp_path):
+    sink = _open(tmp_path, make_scene(rerun=False, keep_frames=False))
+    sink.write_result(make_result(1, metrics={"hencky_areal": None, "q_abs": np.float32(0.25), "phase": "stall"}))
+    sink.write_result(make_result(2, metrics={"hencky_areal": -0.5, "q_abs": 0.5}))
+    sink.close({"reason": "completed"})
+    h = read_h5(tmp_path / "run.h5")
+    np.testing.assert_array_equal(h["metrics"]["hencky_areal"], [np.nan, -0.5])
+    np.testing.assert_array_equal(h["metrics"]["q_abs"], [0.25, 0.5])
+    assert np.isnan(h["metrics"]["phase"]).all()  # named at the first pair, never a number
+    assert h["attrs"]["sink_counts"]["skipped_metrics"] == 1
+
+
 @pytest.mark.parametrize("compression", ["gzip", "none"])
 def test_frame_compression_choices_round_trip(tmp_path, compression):
     sink = _open(tmp_path, make_scene(rerun=False, frames_compression=compression))

@@ -135,3 +135,19 @@ def test_open_source_times_and_no_clipping_at_defaults():
     assert [f.time_s for f in frames] == [-4.0, -2.0, 0.0, 2.0, 4.0]
     assert src.counts["clipped_pixels"] == 0 and src.counts["frames"] == 5
     assert src.interval_s == 2.0 and src.n_frames == 5
+
+
+def test_extreme_contraction_keeps_the_texture_bounded_and_shows_the_gel_edge():
+    cam = SyntheticCamera(_cfg(motion="free", strain_rate_per_frame=0.1, n_frames=400))
+    assert cam.texture.shape == ((96 + 2 * 64) * 2, (128 + 2 * 64) * 2)  # padding capped at half a frame
+    last = cam.clean(cam.n_frames - 1)  # linear scale exp(-2.5): the gel is now smaller than the frame
+    assert float(cam.scale[-1]) < 0.1
+    assert last[0, 0] == 0.0 and last[48, 64] > 0.0  # dark outside the gel, texture at the centre
+    truth = cam.truth(cam.n_frames - 1)
+    assert np.isfinite(truth["u_px"]).all()
+
+
+def test_tiny_frames_and_two_frames():
+    frames = list(SyntheticSource(_cfg(height_px=16, width_px=16, n_frames=2, motion="free")))
+    assert [f.image.shape for f in frames] == [(16, 16), (16, 16)]
+    assert frames[1].truth["mean_areal_hencky"] < 0

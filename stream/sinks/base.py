@@ -41,6 +41,21 @@ class Sink(Protocol):
         ...
 
 
+def metric_value(value: object) -> float:
+    """A metric as float; None (not computed) is NaN.
+
+    Raises
+    ------
+    TypeError
+        The value is not a number (the sink counts it and moves on).
+    """
+    if value is None:
+        return float("nan")
+    if isinstance(value, bool | int | float) or (hasattr(value, "dtype") and getattr(value, "ndim", 1) == 0):
+        return float(value)  # type: ignore[arg-type]
+    raise TypeError(f"metric value {value!r} is not a number")
+
+
 def claim_output(path: Path, *, overwrite: bool) -> Path:
     """Refuse to replace an existing output unless asked; create its folder.
 

@@ -41,7 +41,7 @@ from gelstream.analysis.events import Event
 from gelstream.stream.frame import Frame
 from gelstream.stream.results import PairResult
 from gelstream.stream.scene import Scene
-from gelstream.stream.sinks.base import claim_output
+from gelstream.stream.sinks.base import claim_output, metric_value
 from scipy.ndimage import map_coordinates
 
 log = logging.getLogger(__name__)
@@ -121,6 +121,7 @@ class Hdf5Sink:
             "events": 0,
             "skipped_frames": 0,
             "skipped_maps": 0,
+            "skipped_metrics": 0,
             "piv_grid_changes": 0,
             "late_metrics": 0,
         }
@@ -280,14 +281,20 @@ class Hdf5Sink:
                 fld.shape,
                 self._d("piv/u").shape[1:],
             )
-        for name, value in r.metrics.items():
+        for name, raw in r.metrics.items():
             key = f"metrics/{name}"
+            try:
+                value = metric_value(raw)
+            except TypeError:
+                self.counts["skipped_metrics"] += 1
+                log.warning("%s: metric %s of pair %d is %r, not a number: not stored", self.path, name, r.index, raw)
+                continue
             if key in self._ds:
-                self._ds[key][t] = float(value)
+                self._ds[key][t] = value
             elif not f.swmr_mode:
-                self._series(key, (), np.float64, np.nan, t + 1)[t] = float(value)
+                self._series(key, (), np.float64, np.nan, t + 1)[t] = value
             else:
-                self._late_value(key, t, float(value))
+                self._late_value(key, t, value)
         for name, arr in r.maps.items():
             self._write_map(name, np.asarray(arr), t, r.index)
         if self.has_truth and r.truth:

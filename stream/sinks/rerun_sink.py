@@ -32,7 +32,7 @@ from gelstream.analysis.events import Event
 from gelstream.stream.frame import Frame
 from gelstream.stream.results import PairResult
 from gelstream.stream.scene import Scene
-from gelstream.stream.sinks.base import claim_output
+from gelstream.stream.sinks.base import claim_output, metric_value
 
 log = logging.getLogger(__name__)
 
@@ -138,8 +138,12 @@ class RerunSink:
                 f"strain/{name}",
                 rr.Image(arr.astype(np.uint8) * 255 if arr.dtype == np.bool_ else arr.astype(np.float32)),
             )
-        for name, value in r.metrics.items():
-            self.rec.log(f"metrics/{name}", rr.Scalars(float(value)))
+        for name, raw in r.metrics.items():
+            try:
+                value = metric_value(raw)
+            except TypeError:
+                continue  # counted by the HDF5 sink, the archive
+            self.rec.log(f"metrics/{name}", rr.Scalars(value))
         if "mean_areal_hencky" in r.truth:
             self.rec.log("metrics/truth_mean_areal_hencky", rr.Scalars(float(r.truth["mean_areal_hencky"])))
         self.counts["results"] += 1
