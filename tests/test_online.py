@@ -149,3 +149,26 @@ def test_bad_options_are_rejected_with_their_name(kwargs, match):
 def test_unknown_options_are_rejected():
     with pytest.raises(TypeError, match="strain_fit_kk"):
         OnlineAnalysis(interval_s=1.0, strain_fit_kk=3)
+
+
+def test_zero_displacement_gives_zero_strain_and_nan_order_and_kurtosis():
+    oa = OnlineAnalysis(interval_s=1.0, events=("stall_end",))
+    for i in range(1, 5):
+        m = oa.update(affine_field(np.eye(2)), None, index=i, time_s=float(i)).metrics
+    assert m["hencky_areal"] == 0.0 and m["hencky_areal_cum"] == 0.0 and m["hencky_paper_cum"] == 0.0
+    assert np.isnan(m["q_abs"]) and np.isnan(m["kurtosis"])  # no direction; zero-variance rows
+    assert m["activity"] == 0.0
+
+
+def test_warped_images_through_piv_and_the_whole_chain():
+    # tolerant: the PIV engine is being upgraded concurrently (see tests/test_strain.py)
+    from gelstream.analysis.piv import piv
+    from gelstream.tests.strain_truth import warped_sequence
+
+    F = np.diag([0.99, 0.99])
+    frames = warped_sequence(F, 6, size=384, seed=2)
+    oa = OnlineAnalysis(interval_s=1.0, boundary_strain=False)
+    for i in range(1, 6):
+        m = oa.update(piv(frames[i - 1], frames[i], preset="balanced"), frames[i], index=i, time_s=float(i)).metrics
+    assert m["hencky_areal_cum"] == pytest.approx(5 * np.log(0.99), rel=0.02)
+    assert m["q_abs"] < 3 * m["q_abs_noise_floor"]

@@ -59,3 +59,9 @@ def test_wall_events_need_walls():
         PathwayDetector(enabled=("detachment",), walls_px=None)
     with pytest.raises(ConfigError, match="events"):
         PathwayDetector(enabled=("stall_end",), walls_px=WALLS)
+
+
+def test_all_walls_letting_go_at_once_is_one_detachment():
+    events = _run([*BASE, slab(x0=70, x1=190), slab(x0=72, x1=188), slab(x0=74, x1=186)])
+    assert [e.kind for e in events] == ["detachment"] and events[0].frame == 4
+    assert events[0].confidence == pytest.approx(1.0)
