@@ -22,11 +22,12 @@ def _neighbour_median(f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
     """Median of the finite 8-neighbours, the residuals' median, and the neighbour count."""
     ny, nx = f.shape
     p = np.pad(f.astype(np.float64), 1, constant_values=np.nan)
-    # edge neighbours by linear extrapolation, so a gradient does not fail the test at the frame edge
-    if ny > 1:
-        p[0, 1:-1], p[-1, 1:-1] = 2 * f[0] - f[1], 2 * f[-1] - f[-2]
-    if nx > 1:
-        p[1:-1, 0], p[1:-1, -1] = 2 * f[:, 0] - f[:, 1], 2 * f[:, -1] - f[:, -2]
+    # neighbours beyond the edge by linear extrapolation from the next two rows/columns (not from the
+    # tested vector itself), so a gradient does not fail the test at the frame edge
+    if ny > 2:
+        p[0, 1:-1], p[-1, 1:-1] = 3 * f[1] - 2 * f[2], 3 * f[-2] - 2 * f[-3]
+    if nx > 2:
+        p[1:-1, 0], p[1:-1, -1] = 3 * f[:, 1] - 2 * f[:, 2], 3 * f[:, -2] - 2 * f[:, -3]
     nb = np.stack(
         [p[1 + di : 1 + di + ny, 1 + dj : 1 + dj + nx] for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj], axis=-1
     )

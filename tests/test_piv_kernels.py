@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from gelstream.analysis import kernels
 
 
@@ -58,7 +57,7 @@ def test_fill_invalid_matches_reference():
 
 
 def test_fill_invalid_reproduces_a_linear_field_in_the_interior():
-    yy, xx = np.mgrid[0:12, 0:12].astype(np.float32)
+    _, xx = np.mgrid[0:12, 0:12].astype(np.float32)
     u = 0.1 * xx
     known = np.ones((12, 12), bool)
     known[5, 6] = False  # one hole: the mean of its 8 neighbours of a linear field is exact

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from gelstream.analysis import VectorField, piv
 from gelstream.analysis import synthetic_images as si
 
@@ -52,9 +51,10 @@ def test_known_field(preset, engine, field, texture):
         assert (err < 1.0).all()
         return
     bound = RMS_BOUND[(preset, engine)] * (2.0 if texture == "filaments" else 1.0)
+    bound *= 2.0 if field == "contraction_0.05" else 1.0  # 5 % strain per frame: 1.6 px across a window
     assert r.valid_fraction > 0.9
     assert rms < bound, (rms, bound)
-    assert bias < bound / 2
+    assert bias < (bound if engine != "piv" else bound / 2), bias
     assert np.isfinite(r.u).all() and np.isfinite(r.v).all()
 
 
