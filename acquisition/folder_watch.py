@@ -81,6 +81,7 @@ class FolderWatchSource:
         self.n_frames: int | None = None
         self.truth_meta: dict[str, Any] = {}
         self._counter = FrameCounter(str(self.folder))
+        self._unreadable = 0  # complete files that could not be read when their turn came
         self._bad: dict[str, tuple[int, int]] = {}  # skipped file -> (size, mtime_ns) when skipped
         self._taken: set[str] = set()
         self._seen: dict[str, tuple[int, int, float]] = {}  # name -> (size, mtime_ns, stable since)
@@ -124,7 +125,7 @@ class FolderWatchSource:
     @property
     def counts(self) -> dict[str, int]:
         """Frames yielded and flagged, files skipped as unusable."""
-        return {**self._counter.counts, "bad_files": len(self._bad)}
+        return {**self._counter.counts, "bad_files": len(self._bad), "unreadable_files": self._unreadable}
 
     # -- polling ----------------------------------------------------------------------------
     def _complete(self, path: Path) -> TiffLayout | None:
@@ -200,17 +201,22 @@ class FolderWatchSource:
             stop = self._poll()
             while self._ready:
                 lay = self._ready.pop(0)
-                with TiffFrameReader(lay) as reader:
-                    for k in range(lay.n_frames):
-                        image = np.array(reader.read(k))  # own copy: the file may be moved away
-                        self._counter.see(index, image, where=f" ({lay.path.name})")
-                        yield Frame(
-                            index=index,
-                            time_s=index * interval - self.uncaging_time_s,
-                            image=image,
-                            wall_time=time.time(),
-                        )
-                        index += 1
+                try:  # read the whole file first: it may be moved away or damaged meanwhile
+                    with TiffFrameReader(lay) as reader:
+                        images = [np.array(reader.read(k)) for k in range(lay.n_frames)]
+                except (InputError, OSError) as err:
+                    self._unreadable += 1
+                    log.warning("skipped (counted in unreadable_files): %s: %s", lay.path, err)
+                    continue
+                for image in images:
+                    self._counter.see(index, image, where=f" ({lay.path.name})")
+                    yield Frame(
+                        index=index,
+                        time_s=index * interval - self.uncaging_time_s,
+                        image=image,
+                        wall_time=time.time(),
+                    )
+                    index += 1
             if stop:
                 # a file that is still settling when STOP appears is waited for, bounded by settle_s
                 if not any(n not in self._taken for n in self._seen):

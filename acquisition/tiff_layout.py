@@ -219,6 +219,9 @@ def inspect_tiff_file(
                 f"{path}: pages have mixed shapes {sorted(set(shapes))}: all frames must have one shape "
                 "(re-export the stack, or split it into one file per shape)"
             )
+        dtypes = {str(s.dtype) for s in tif.series}
+        if len(dtypes) > 1:
+            raise InputError(f"{path}: pages have mixed dtypes {sorted(dtypes)}: all frames must have one dtype")
         per_series = len(tif.series) > 1
         if per_series and not all(s.axes == "YX" and s.dtype == tif.series[0].dtype for s in tif.series):
             raise InputError(

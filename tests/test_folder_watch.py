@@ -135,3 +135,18 @@ def test_a_skipped_file_that_is_finished_later_is_taken(tmp_path):
     frames = list(src)
     assert [int(f.image[0, 0]) for f in frames] == [7]
     assert src.counts["bad_files"] == 0
+
+
+def test_a_file_removed_after_it_was_taken_is_counted_not_fatal(tmp_path):
+    for i in (1, 2):
+        (tmp_path / f"frame{i}.tif").write_bytes(_tiff_bytes(_image(i)))
+    src = FolderWatchSource(tmp_path, interval_s=1.0, settle_s=0.02, poll_s=0.01, timeout_s=5.0)
+    deadline = time.monotonic() + 5.0
+    while len(src._ready) < 2 and time.monotonic() < deadline:
+        src._poll()
+        time.sleep(0.01)
+    assert src.shape == (24, 32)
+    (tmp_path / "frame1.tif").unlink()  # moved away by the microscope software before we read it
+    (tmp_path / "STOP").write_text("")
+    assert [int(f.image[0, 0]) for f in src] == [2]
+    assert src.counts["unreadable_files"] == 1

@@ -190,6 +190,16 @@ def test_folder_of_stacks_is_concatenated(tmp_path):
     np.testing.assert_array_equal(_frames(src), data)
 
 
+def test_pages_with_mixed_dtypes(tmp_path):
+    p = tmp_path / "mixed_dtype.tif"
+    with tifffile.TiffWriter(p) as w:
+        w.write(np.zeros((4, 6), np.uint16), photometric="minisblack")
+        w.write(np.zeros((4, 6), np.float32), photometric="minisblack")
+    with pytest.raises(InputError) as ei:
+        probe_tiff(p)
+    _one_line_error(ei, p, "mixed dtypes")
+
+
 def test_missing_and_empty_folder(tmp_path):
     with pytest.raises(InputError) as ei:
         probe_tiff(tmp_path / "nope.tif")
