@@ -121,6 +121,23 @@ def test_truth_of_the_synthetic_source_on_the_piv_grid(tmp_path):
         np.testing.assert_allclose(h["truth"]["v"][t], (ratio - 1) * (yy - cy), rtol=1e-5, atol=1e-7)
 
 
+def test_extra_scalar_truth_and_truth_meta_from_run_stop(tmp_path):
+    scene = scene_from_dict({"source": {"kind": "tiff", "path": str(tmp_path)}, "outputs": {"rerun": False}})
+    sink = _open(tmp_path, scene, has_truth=True)
+    for i in (1, 2, 3):
+        truth = {"mean_areal_hencky": -0.01 * i, "detached": i >= 3, "n_pinned": 10 - i, "label": "x"}
+        if i == 3:
+            truth["late_force"] = 1.5
+        sink.write_result(make_result(i, truth=truth))
+    sink.close({"reason": "completed", "truth_meta": {"detach_frame": 3, "walls": [2, 3]}})
+    h = read_h5(tmp_path / "run.h5")
+    np.testing.assert_array_equal(h["truth"]["n_pinned"], [9, 8, 7])
+    np.testing.assert_array_equal(h["truth"]["late_force"], [np.nan, np.nan, 1.5])
+    assert "label" not in h["truth"] and "u" in h["truth"] and np.isnan(h["truth"]["u"]).all()
+    assert h["truth_attrs"]["detach_frame"] == 3
+    assert json.loads(h["truth_attrs"]["truth_meta"])["walls"] == [2, 3]
+
+
 def test_swmr_reader_in_another_process_sees_the_run_grow(tmp_path):
     n = 15
     ready = tmp_path / "reader_ready"

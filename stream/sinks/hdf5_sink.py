@@ -14,7 +14,8 @@ Layout (DESIGN §7; names are a contract, changed only with `HDF5_SCHEMA_VERSION
 - ``/events``: table ``kind``, ``frame``, ``time_s``, ``confidence``, ``detail``
   (``kind`` up to 32 bytes, ``detail`` up to 256 bytes UTF-8, longer text is cut).
 - ``/truth/u``, ``/truth/v`` (true displacement at the PIV grid, T x ny x nx),
-  ``/truth/mean_areal_hencky``, ``/truth/detached``; attribute ``detach_frame``
+  ``/truth/mean_areal_hencky``, ``/truth/detached``, ``/truth/<key>`` for any
+  other scalar in the frames' truth; attribute ``detach_frame``
   (-1: none) and ``truth_meta`` (JSON). Only for simulated sources.
 - Attributes on ``/``: ``scene``, ``versions`` (JSON), ``schema_version``,
   ``run_id``; at close ``run_stop`` (JSON) and ``sink_counts`` (JSON).
@@ -72,6 +73,20 @@ EVENT_DTYPE = np.dtype(
 def _utf8(text: str, n: int) -> bytes:
     raw = text.encode("utf-8")
     return raw[:n].decode("utf-8", "ignore").encode("utf-8")
+
+
+_TRUTH_KEYS = {"u_px", "v_px", "truth_x_px", "truth_y_px", "mean_areal_hencky", "detached", "detach_frame"}
+
+
+def _extra_truth_scalars(truth: dict[str, Any]) -> dict[str, float]:
+    """Scalar numbers in a frame's truth beyond the known keys (e.g. a simulator's wall forces)."""
+    out = {}
+    for key, value in truth.items():
+        if key in _TRUTH_KEYS or isinstance(value, str):
+            continue
+        if isinstance(value, bool | int | float) or (isinstance(value, np.generic) and value.ndim == 0):
+            out[key] = float(value)
+    return out
 
 
 def truth_on_grid(truth: dict[str, Any], key: str, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -206,6 +221,8 @@ class Hdf5Sink:
                 self._series(f"truth/{name}", (ny, nx), np.float32, np.nan, 0)
             self._series("truth/mean_areal_hencky", (), np.float64, np.nan, 0)
             self._series("truth/detached", (), np.int8, -1, 0)
+            for key in _extra_truth_scalars(r.truth):
+                self._series(f"truth/{key}", (), np.float64, np.nan, 0)
         self._grid = (np.asarray(fld.x), np.asarray(fld.y))
 
     # -- Sink API -----------------------------------------------------------------------
@@ -341,6 +358,14 @@ class Hdf5Sink:
             self._d("truth/detached")[t] = int(bool(truth["detached"]))
         if truth.get("detach_frame") is not None:
             self._truth_meta.setdefault("detach_frame", int(truth["detach_frame"]))
+        for key, value in _extra_truth_scalars(truth).items():
+            name = f"truth/{key}"
+            if name in self._ds:
+                self._ds[name][t] = value
+            elif not self._f.swmr_mode:
+                self._series(name, (), np.float64, np.nan, t + 1)[t] = value
+            else:
+                self._late_value(name, t, value)
 
     def write_event(self, event: Event) -> None:
         """Append one row to ``/events``; flush."""
