@@ -19,7 +19,7 @@ from gelstream.stream.sinks.hdf5_sink import KNOWN_METRICS
 from gelstream.stream.sinks.readback import read_h5
 from gelstream.tests.sink_helpers import GRID_X, GRID_Y, expected_u, make_frame, make_result, make_scene
 
-from gelstream.errors import OutputExistsError
+from gelstream.errors import ConfigError, OutputExistsError
 
 N_PAIRS = 6
 
@@ -214,6 +214,12 @@ def test_overwrite_is_refused_unless_asked(tmp_path):
     sink = _open(tmp_path, overwrite=True, run_id="run-2")
     sink.close({"reason": "completed"})
     assert read_h5(tmp_path / "run.h5")["attrs"]["run_id"] == "run-2"
+
+
+def test_out_dir_that_is_a_file_is_a_config_error(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(ConfigError, match="--out"):
+        open_sinks(tmp_path / "afile", make_scene(), run_id="r", versions={}, overwrite=False, has_truth=False)
 
 
 def test_nothing_is_created_when_one_output_exists(tmp_path):

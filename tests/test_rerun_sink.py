@@ -50,6 +50,19 @@ def test_recording_reads_back_with_counts_series_events_and_timelines(tmp_path):
     assert rrd["n_blueprints"] == 1
 
 
+def test_full_resolution_maps_are_downsampled_like_the_frame(tmp_path):
+    (sink,) = open_sinks(tmp_path, make_scene(hdf5=False, rerun_image_downsample=4), run_id="m", versions={},
+                         overwrite=False, has_truth=False)  # fmt: skip
+    sink.write_frame(make_frame(0))
+    sink.write_frame(make_frame(1))
+    full = {"gel_mask": np.ones((48, 64), bool), "strain_xx": np.zeros((3, 4), np.float32)}
+    sink.write_result(make_result(1, maps=full))
+    sink.close({"reason": "completed"})
+    shapes = read_rrd(tmp_path / "run.rrd")["image_shapes"]
+    assert shapes["/strain/gel_mask"] == [(12, 16)]  # on the logged frame's grid
+    assert shapes["/strain/strain_xx"] == [(3, 4)]  # PIV-grid maps as they are
+
+
 def test_downsample_is_a_block_mean():
     img = np.random.default_rng(0).integers(0, 60000, (13, 10), dtype=np.uint16)
     ref = np.array([[img[3 * r : 3 * r + 3, 3 * c : 3 * c + 3].astype(np.float64).mean() for c in range(3)]

@@ -12,6 +12,8 @@ from gelstream.stream.scene import Scene
 from gelstream.stream.sinks.base import Sink, claim_output
 from gelstream.stream.sinks.hdf5_sink import HDF5_SCHEMA_VERSION, Hdf5Sink
 
+from gelstream.errors import bad_value
+
 __all__ = ["HDF5_SCHEMA_VERSION", "Hdf5Sink", "Sink", "claim_output", "open_sinks"]
 
 HDF5_NAME = "run.h5"
@@ -48,8 +50,12 @@ def open_sinks(
     OutputExistsError
         An output exists and ``overwrite`` is False (checked for every file
         before any is created, so nothing is touched).
+    ConfigError
+        ``out_dir`` is a file.
     """
     out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise bad_value("--out", str(out_dir), "give a folder for run.h5 and run.rrd, not a file")
     wanted = [name for name, on in ((HDF5_NAME, scene.outputs.hdf5), (RERUN_NAME, scene.outputs.rerun)) if on]
     if not overwrite:
         for name in wanted:

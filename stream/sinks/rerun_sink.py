@@ -6,7 +6,8 @@ Entity paths mirror the pipeline:
   (its pixel grid is the downsampled one);
 - ``camera/image/piv``: the PIV vectors as ``Arrows2D`` in that grid, lengths
   multiplied by `ARROW_SCALE` so that sub-pixel motion is visible;
-- ``strain/<name>``: per-pair maps (``PairResult.maps``) as images;
+- ``strain/<name>``: per-pair maps (``PairResult.maps``) as images (maps of
+  the frame's shape downsampled like the frame; masks as 0/255);
 - ``metrics/<name>``: every scalar metric as ``Scalars``;
 - ``events``: detected events as ``TextLog``.
 
@@ -96,6 +97,7 @@ class RerunSink:
         self.downsample = scene.outputs.rerun_image_downsample
         self.counts: dict[str, int] = {"frames": 0, "results": 0, "events": 0}
         self._closed = False
+        self._frame_shape: tuple[int, ...] | None = None
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
         sinks: list[Any] = [rr.FileSink(str(self.path))]
         self.server_uri: str | None = None
@@ -116,6 +118,7 @@ class RerunSink:
         if self._closed:
             return
         self._time(frame.index, frame.time_s)
+        self._frame_shape = tuple(np.shape(frame.image))
         self.rec.log("camera/image", rr.Image(downsample(frame.image, self.downsample)))
         self.counts["frames"] += 1
 
@@ -134,10 +137,11 @@ class RerunSink:
         self.rec.log("camera/image/piv", rr.Arrows2D(origins=origins, vectors=vectors, colors=colors))
         for name, arr in r.maps.items():
             arr = np.asarray(arr)
-            self.rec.log(
-                f"strain/{name}",
-                rr.Image(arr.astype(np.uint8) * 255 if arr.dtype == np.bool_ else arr.astype(np.float32)),
-            )
+            if arr.dtype == np.bool_:
+                arr = arr.astype(np.uint8) * 255
+            if arr.shape == self._frame_shape:  # a full-resolution map: onto the logged image's grid
+                arr = downsample(arr, self.downsample)
+            self.rec.log(f"strain/{name}", rr.Image(arr if arr.dtype == np.uint8 else arr.astype(np.float32)))
         for name, raw in r.metrics.items():
             try:
                 value = metric_value(raw)
