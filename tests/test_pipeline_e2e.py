@@ -40,9 +40,12 @@ def test_late_joining_worker_loses_no_frame(tmp_path):
 
 
 def test_killed_worker_ends_the_run_cleanly_with_every_frame_recorded(tmp_path):
-    """SIGKILL the only worker mid-run: run-stop says worker_lost, every frame the source read is in run.h5."""
+    """SIGKILL the only worker mid-run: run-stop says worker_lost, every frame the source read is in run.h5.
+
+    The stages are started alone with explicit tcp endpoints, as for a worker on another host.
+    """
     path = write_scene(tmp_path, n_frames=400, pacing="realtime", interval_s=0.05, rerun=False, peer_timeout_s=1.0)
-    eps = default_endpoints(transport="ipc", run_dir=tmp_path / "s").as_arg()
+    eps = default_endpoints(transport="tcp").as_arg()
     out = tmp_path / "out"
     log = tmp_path / "stages.log"
     agg = gelstream("aggregator", "--scene", str(path), "--endpoints", eps, "--out", str(out), log=log)
