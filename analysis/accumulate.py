@@ -102,8 +102,9 @@ class LagrangianAccumulator:
     current positions, adds ``0.5 ln J`` to each point, composes
     ``F_total <- F_step(x_p) F_total`` and moves the points by the displacement.
 
-    A point whose displacement cannot be interpolated (NaN or outside the grid)
-    is lost; a point whose step strain is NaN stops having a complete
+    Steps on a grid smaller than 2 x 2 before the first usable one are skipped
+    (counted in ``n_skipped``). A point whose displacement cannot be
+    interpolated (NaN or outside the grid) is lost; a point whose step strain is NaN stops having a complete
     accumulated value (its field entry becomes NaN) but keeps moving. The scalar
     `mean_cum` is the sum over steps of the mean step strain over the points
     that had one, which stays defined when some points miss a step.
@@ -111,7 +112,10 @@ class LagrangianAccumulator:
 
     def __init__(self) -> None:
         self.n_steps = 0
+        self.n_skipped = 0
         self.mean_cum = 0.0
+        self.last_step = np.zeros((0, 0))
+        """The latest step's ``0.5 ln J`` per material point (reference grid; NaN where undefined)."""
         self._x: np.ndarray | None = None
         self._y: np.ndarray | None = None
 
@@ -152,8 +156,9 @@ class LagrangianAccumulator:
             If the field's grid differs from the first field's grid.
         """
         if self._x is None:
-            if min(field.shape) < 2:
-                raise InputError(f"vector field shape {field.shape}: accumulation needs a grid of at least 2x2 nodes")
+            if min(field.shape) < 2:  # no gradients on such a grid: nothing to accumulate (counted)
+                self.n_skipped += 1
+                return self.mean_cum
             self._start(field)
         elif field.shape != self.shape or not (
             np.allclose(field.x, self._x) and np.allclose(field.y, self._y)

@@ -172,3 +172,11 @@ def test_warped_images_through_piv_and_the_whole_chain():
         m = oa.update(piv(frames[i - 1], frames[i], preset="balanced"), frames[i], index=i, time_s=float(i)).metrics
     assert m["hencky_areal_cum"] == pytest.approx(5 * np.log(0.99), rel=0.02)
     assert m["q_abs"] < 3 * m["q_abs_noise_floor"]
+
+
+def test_a_degenerate_one_row_grid_gives_nan_metrics_not_an_error():
+    f = VectorField(x=np.arange(5, dtype=np.float32) * 16, y=np.zeros(1, np.float32), u=np.zeros((1, 5), np.float32),
+                    v=np.zeros((1, 5), np.float32), valid=np.ones((1, 5), bool), quality=np.ones((1, 5), np.float32))
+    oa = OnlineAnalysis(interval_s=1.0)
+    m = oa.update(f, None, index=1, time_s=0.0).metrics
+    assert np.isnan(m["hencky_areal"]) and m["hencky_areal_cum"] == 0.0 and np.isnan(m["q_abs"])
