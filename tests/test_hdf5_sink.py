@@ -17,6 +17,7 @@ from gelstream.stream.scene import scene_from_dict
 from gelstream.stream.sinks import HDF5_SCHEMA_VERSION, open_sinks
 from gelstream.stream.sinks.hdf5_sink import KNOWN_METRICS
 from gelstream.stream.sinks.readback import read_h5
+from gelstream.stream.sinks.truth_grid import truth_on_grid
 from gelstream.tests.sink_helpers import GRID_X, GRID_Y, expected_u, make_frame, make_result, make_scene
 
 from gelstream.errors import ConfigError, OutputExistsError
@@ -119,6 +120,18 @@ def test_truth_of_the_synthetic_source_on_the_piv_grid(tmp_path):
         ratio = np.exp(hk)  # isotropic step: 0.5 ln J = ln(linear ratio)
         np.testing.assert_allclose(h["truth"]["u"][t], (ratio - 1) * (xx - cx), rtol=1e-5, atol=1e-7)
         np.testing.assert_allclose(h["truth"]["v"][t], (ratio - 1) * (yy - cy), rtol=1e-5, atol=1e-7)
+
+
+def test_truth_on_grid_from_pixel_grid_and_from_its_own_grid():
+    yy, xx = np.mgrid[0:40, 0:50].astype(np.float64)
+    linear = 0.02 * xx - 0.03 * yy + 1.0  # bilinear interpolation reproduces a linear field exactly
+    gx, gy = np.array([4.5, 20.0, 33.25]), np.array([3.0, 17.5])
+    expect = 0.02 * gx[None, :] - 0.03 * gy[:, None] + 1.0
+    np.testing.assert_allclose(truth_on_grid({"u_px": linear}, "u_px", gx, gy), expect, rtol=1e-6)
+    tx, ty = np.arange(0.0, 50.0, 5.0), np.arange(0.0, 40.0, 4.0)  # a coarse truth grid (e.g. lattice nodes)
+    coarse = 0.02 * tx[None, :] - 0.03 * ty[:, None] + 1.0
+    truth = {"u_px": coarse, "truth_x_px": tx, "truth_y_px": ty}
+    np.testing.assert_allclose(truth_on_grid(truth, "u_px", gx, gy), expect, rtol=1e-6)
 
 
 def test_extra_scalar_truth_and_truth_meta_from_run_stop(tmp_path):

@@ -43,7 +43,7 @@ from gelstream.stream.frame import Frame
 from gelstream.stream.results import PairResult
 from gelstream.stream.scene import Scene
 from gelstream.stream.sinks.base import claim_output, metric_value
-from scipy.ndimage import map_coordinates
+from gelstream.stream.sinks.truth_grid import extra_truth_scalars, truth_on_grid
 
 log = logging.getLogger(__name__)
 
@@ -73,35 +73,6 @@ EVENT_DTYPE = np.dtype(
 def _utf8(text: str, n: int) -> bytes:
     raw = text.encode("utf-8")
     return raw[:n].decode("utf-8", "ignore").encode("utf-8")
-
-
-_TRUTH_KEYS = {"u_px", "v_px", "truth_x_px", "truth_y_px", "mean_areal_hencky", "detached", "detach_frame"}
-
-
-def _extra_truth_scalars(truth: dict[str, Any]) -> dict[str, float]:
-    """Scalar numbers in a frame's truth beyond the known keys (e.g. a simulator's wall forces)."""
-    out = {}
-    for key, value in truth.items():
-        if key in _TRUTH_KEYS or isinstance(value, str):
-            continue
-        if isinstance(value, bool | int | float) or (isinstance(value, np.generic) and value.ndim == 0):
-            out[key] = float(value)
-    return out
-
-
-def truth_on_grid(truth: dict[str, Any], key: str, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Sample a truth field (``u_px``/``v_px``) at PIV grid centres, bilinear, float32.
-
-    The field is on the frame's pixel grid (pixel centres at integer px), or on
-    ``truth_x_px``/``truth_y_px`` when the truth gives them.
-    """
-    field = np.asarray(truth[key], dtype=np.float64)
-    yy, xx = np.meshgrid(np.asarray(y, np.float64), np.asarray(x, np.float64), indexing="ij")
-    if "truth_x_px" in truth and "truth_y_px" in truth:
-        tx, ty = np.asarray(truth["truth_x_px"], np.float64), np.asarray(truth["truth_y_px"], np.float64)
-        xx = np.interp(xx, tx, np.arange(tx.size))
-        yy = np.interp(yy, ty, np.arange(ty.size))
-    return map_coordinates(field, [yy, xx], order=1, mode="nearest").astype(np.float32)
 
 
 class Hdf5Sink:
@@ -221,7 +192,7 @@ class Hdf5Sink:
                 self._series(f"truth/{name}", (ny, nx), np.float32, np.nan, 0)
             self._series("truth/mean_areal_hencky", (), np.float64, np.nan, 0)
             self._series("truth/detached", (), np.int8, -1, 0)
-            for key in _extra_truth_scalars(r.truth):
+            for key in extra_truth_scalars(r.truth):
                 self._series(f"truth/{key}", (), np.float64, np.nan, 0)
         self._grid = (np.asarray(fld.x), np.asarray(fld.y))
 
@@ -358,7 +329,7 @@ class Hdf5Sink:
             self._d("truth/detached")[t] = int(bool(truth["detached"]))
         if truth.get("detach_frame") is not None:
             self._truth_meta.setdefault("detach_frame", int(truth["detach_frame"]))
-        for key, value in _extra_truth_scalars(truth).items():
+        for key, value in extra_truth_scalars(truth).items():
             name = f"truth/{key}"
             if name in self._ds:
                 self._ds[name][t] = value

@@ -1,0 +1,36 @@
+"""Ground truth of simulated sources brought onto the PIV grid for ``/truth`` in run.h5."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from scipy.ndimage import map_coordinates
+
+_TRUTH_KEYS = {"u_px", "v_px", "truth_x_px", "truth_y_px", "mean_areal_hencky", "detached", "detach_frame"}
+
+
+def extra_truth_scalars(truth: dict[str, Any]) -> dict[str, float]:
+    """Scalar numbers in a frame's truth beyond the known keys (e.g. a simulator's wall forces)."""
+    out = {}
+    for key, value in truth.items():
+        if key in _TRUTH_KEYS or isinstance(value, str):
+            continue
+        if isinstance(value, bool | int | float) or (isinstance(value, np.generic) and value.ndim == 0):
+            out[key] = float(value)
+    return out
+
+
+def truth_on_grid(truth: dict[str, Any], key: str, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Sample a truth field (``u_px``/``v_px``) at PIV grid centres, bilinear, float32.
+
+    The field is on the frame's pixel grid (pixel centres at integer px), or on
+    ``truth_x_px``/``truth_y_px`` when the truth gives them.
+    """
+    field = np.asarray(truth[key], dtype=np.float64)
+    yy, xx = np.meshgrid(np.asarray(y, np.float64), np.asarray(x, np.float64), indexing="ij")
+    if "truth_x_px" in truth and "truth_y_px" in truth:
+        tx, ty = np.asarray(truth["truth_x_px"], np.float64), np.asarray(truth["truth_y_px"], np.float64)
+        xx = np.interp(xx, tx, np.arange(tx.size))
+        yy = np.interp(yy, ty, np.arange(ty.size))
+    return map_coordinates(field, [yy, xx], order=1, mode="nearest").astype(np.float32)
