@@ -318,3 +318,14 @@ def test_open_source_from_scene_and_speed_override(tmp_path):
     assert [f.time_s for f in frames] == [-2.0, 0.0, 2.0, 4.0]
     with pytest.raises(InputError):
         open_source(scene_from_dict({"source": {"kind": "tiff", "path": str(tmp_path / "missing.tif")}}))
+
+
+def test_scene_axis_choices_reach_the_source(tmp_path):
+    data = np.random.default_rng(10).integers(0, 1000, (3, 2, 6, 7), dtype=np.uint16)
+    p = tmp_path / "tc.tif"
+    _imwrite(p, data, imagej=True, metadata={"axes": "TCYX", "finterval": 1.0})
+    scene = scene_from_dict({"source": {"kind": "tiff", "path": str(p), "channel": 1}})
+    np.testing.assert_array_equal(np.stack([f.image for f in open_source(scene)]), data[:, 1])
+    scene = scene_from_dict({"source": {"kind": "tiff", "path": str(p), "time_axis": "C"}})
+    with pytest.raises(InputError, match="T=3 besides time C"):
+        open_source(scene)
