@@ -1,8 +1,10 @@
 """The aggregator stage: reorders results by seq, runs the online metrics, writes the sinks.
 
-It binds a PULL (``collect``) that the source and the workers push into, and a
-PUB (``events``) with one ``update`` document per analysed pair for viewers
-and progress bars (lossy by design). Per sequence number it expects exactly
+It binds a PULL (``collect``) that the source and the workers push into, and an
+XPUB (``events``) with one ``update`` document per analysed pair for viewers
+and progress bars (lossy by design; a new subscriber is welcomed at once with
+the ``run_start`` and the latest ``update``, so a late viewer starts with the
+current state). Per sequence number it expects exactly
 one message: ``frame`` (the first frame, or a frame no worker analysed) or
 ``result``. It releases them in order: the frame goes to every sink, the
 result through `OnlineAnalysis.update` and then to every sink; events go to
@@ -99,6 +101,7 @@ class Aggregator:
         self.metrics_log: list[dict[str, float | None]] = []
         self.timings: list[dict[str, float]] = []
         self.pub: zmq.Socket | None = None
+        self.last_update: Update | None = None
 
     # --- intake -------------------------------------------------------------------------------------
     def accept(self, msg: Message) -> None:
@@ -243,8 +246,9 @@ class Aggregator:
         self.counts["results"] += 1
         metrics = _finite_or_none(upd.metrics)
         self.metrics_log.append(metrics)
-        self._publish(Update(run_id=self.start.run_id, seq=h.seq, index=h.index, time_s=h.time_s, metrics=metrics,
-                             events=[e.kind for e in upd.events], n_frames=self.start.n_frames))
+        self.last_update = Update(run_id=self.start.run_id, seq=h.seq, index=h.index, time_s=h.time_s,
+                                  metrics=metrics, events=[e.kind for e in upd.events], n_frames=self.start.n_frames)
+        self._publish(self.last_update)
 
     def _event(self, ev: Any) -> None:
         for sink in self.sinks:
@@ -254,7 +258,14 @@ class Aggregator:
         self.events.append(doc)
         log.info("event %s at frame %d (t=%.1f s, confidence %.2f)", ev.kind, ev.frame, ev.time_s, ev.confidence)
 
-    def _publish(self, doc: Update) -> None:
+    def welcome(self) -> None:
+        """Send a new subscriber the run_start and the latest update (a late viewer starts with the state)."""
+        if self.start is not None:
+            self._publish(self.start)
+        if self.last_update is not None:
+            self._publish(self.last_update)
+
+    def _publish(self, doc: Any) -> None:
         if self.pub is not None:
             try:
                 self.pub.send_multipart(encode(doc), flags=zmq.NOBLOCK)
@@ -335,7 +346,8 @@ def run_aggregator(
     stop = stop if stop is not None else StopFlag()
     ctx = zmq.Context()
     pull = make_socket(ctx, zmq.PULL, hwm=8, bind=endpoints.collect)
-    pub = make_socket(ctx, zmq.PUB, hwm=64, bind=endpoints.events)
+    pub = make_socket(ctx, zmq.XPUB, hwm=64, bind=endpoints.events)
+    pub.setsockopt(zmq.XPUB_VERBOSE, 1)
     monitor = HandshakeMonitor(pull)
     log.info("listening: collect=%s events=%s -> %s", endpoints.collect, endpoints.events, out_dir)
     agg = Aggregator(out_dir=out_dir, overwrite=overwrite, expected_run_id=run_id)
@@ -353,6 +365,9 @@ def run_aggregator(
                     agg.stop_doc is not None and agg.next_seq >= (agg.stop_doc.expected_seqs or 0))):
                 reason = stop.reason or "interrupted"
                 break
+            while pub.poll(0):
+                if pub.recv()[:1] == b"\x01":  # a viewer subscribed: welcome it with the current state
+                    agg.welcome()
             for line in monitor.poll():
                 agg.counts["bad_handshakes"] += 1
                 agg.counts["bad_messages"] += 1
@@ -388,6 +403,13 @@ def run_aggregator(
                 reason = "no_source"
                 break
         doc = agg.finish(reason)
+    except BaseException as err:  # a failing sink or metric: close what was written, then report
+        log.error("aggregator failed: %s: %s: closing the outputs", type(err).__name__, err)
+        try:
+            agg.finish(f"aggregator_error: {type(err).__name__}: {err}")
+        except Exception as err2:
+            log.error("closing after the failure failed too: %s", err2)
+        raise
     finally:
         monitor.close()
         pull.close(0)

@@ -248,7 +248,10 @@ class Pipeline:
                 agg = self.procs["aggregator"].poll()
                 src = self.procs["source"].poll()
                 if agg is not None:
-                    self._reap(deadline=time.monotonic() + SHUTDOWN_S)
+                    t0 = time.monotonic()
+                    self._reap(deadline=t0 + 2.0)  # source and workers end on the run-stop
+                    self._signal_all(list(self.procs), signal.SIGTERM)
+                    self._reap(deadline=t0 + SHUTDOWN_S)
                     if agg != 0:
                         msg = _last_error(self.log_path, "aggregator") or f"exited with status {agg}"
                         raise GelstreamError(f"aggregator: {msg} (see {self.log_path})")

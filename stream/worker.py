@@ -213,7 +213,10 @@ def run_worker(
             last_field = (h.seq, field)
             parts = _result_parts(msg, field, worker=worker, nonfinite=nonfinite, blank=blank,
                                   timings={"piv_s": t_piv, "queue_s": max(0.0, time.time() - h.wall_time - t_piv)})
-            if not send_or_stop(push, parts, stop):
+            if not send_or_stop(push, parts, stop, timeout_s=max(30.0, 3 * cfg.peer_timeout_s)):
+                if not stop:
+                    log.error("%s: the aggregator took no result for %.0f s: exiting", worker,
+                              max(30.0, 3 * cfg.peer_timeout_s))
                 break
             counts["pairs_done"] += 1
             dealer.send_multipart(encode(Ready(run_id=h.run_id, worker=worker, credit=1, done_seq=h.seq)))

@@ -74,6 +74,20 @@ def test_aggregator_survives_and_counts_every_kind_of_bad_message(tmp_path):
         for parts in (good0, _result("R", 1, img, nonfinite_px=5), _result("R", 2, nan_img, blank=True),
                       _frame("R", 3, img, reason="worker_lost")):
             push.send_multipart(parts, copy=False)
+        # a late viewer is welcomed with the run_start and the latest update, with nothing new produced
+        time.sleep(1.0)  # the aggregator has published updates 1 and 2 to nobody
+        sub = ctx.socket(zmq.SUB)
+        sub.setsockopt(zmq.LINGER, 0)
+        sub.setsockopt(zmq.SUBSCRIBE, b"")
+        sub.connect(eps.events)
+        welcome = []
+        t_end = time.monotonic() + 10
+        while len(welcome) < 2 and time.monotonic() < t_end:
+            if sub.poll(200):
+                welcome.append(m.decode(sub.recv_multipart()).header)
+        sub.close(0)
+        assert [w.kind for w in welcome] == ["run_start", "update"]
+        assert welcome[0].run_id == "R" and welcome[1].index == 2
         push.send_multipart(m.encode(m.RunStop(run_id="R", reason="completed", wall_time=0.0, expected_seqs=4,
                                                counts={"frames_sent": 4})))
         agg.wait(timeout=30)
