@@ -25,7 +25,7 @@ from .boundary_strain import BoundaryStrain
 from .events import EVENT_KINDS, Event
 from .intermittency import CorrelationHistory
 from .order import nematic_order
-from .pathways import MASK_EVENTS, WALL_EVENTS, PathwayDetector
+from .pathways import MASK_EVENTS, WALL_EVENTS, PathwayDetector, WallMotionDetector
 from .segmentation import Segmentation, segment_gel
 from .strain import nanmean_or_nan, strain_field
 from .stress import activity, decay_rates_around, moments, stress, t_relax
@@ -70,7 +70,9 @@ class OnlineAnalysis:
     interval_s : float
         Frame interval, s.
     boundary : {'pinned', 'free'}
-        Boundary kind; a free scene runs no wall detector.
+        Boundary kind; a free scene runs no wall detector. Detachment is detected from
+        the masks (the gel edge leaves a wall) and from the flow (the windows at a wall
+        start to move), whichever comes first; it is reported once.
     walls_px : tuple of float or None
         Left and right wall columns, px (pinned only).
     events : sequence of str
@@ -167,6 +169,8 @@ class OnlineAnalysis:
         mask_events = tuple(e for e in events if e in MASK_EVENTS)
         self._pathways = PathwayDetector(enabled=mask_events, walls_px=walls_px) if mask_events else None
         self._segment = self.do_boundary or bool(mask_events)
+        self._wall_motion = (WallMotionDetector(walls_px=walls_px, baseline_frames=int(baseline_frames))
+                             if "detachment" in events else None)
         self._stall = (StallDetector(**self.stall_params, use_pre_uncaging=self.uncaging_time_s > 0)
                        if "stall_end" in events else None)
         self._prev_seg: Segmentation | None = None
@@ -246,6 +250,12 @@ class OnlineAnalysis:
             if self._pathways is not None:
                 events += self._pathways.update(seg, index=index, time_s=time_s)
             self._prev_seg = seg
+        if self._wall_motion is not None:
+            flow = self._wall_motion.update(field.x, field.u, field.v, index=index, time_s=time_s)
+            if flow and not self._detached():
+                events += flow
+            if any(e.kind == "detachment" for e in events) and self._pathways is not None:
+                self._pathways.fired.setdefault("detachment", next(e for e in events if e.kind == "detachment"))
 
         if self._stall is not None:
             hit = self._stall.update(index, time_s, m["hencky_areal_cum"])
@@ -266,6 +276,10 @@ class OnlineAnalysis:
             hencky_areal_cum_field=eps.astype(np.float32),
         )
         return OnlineUpdate(metrics=m, maps=maps, events=events)
+
+    def _detached(self) -> bool:
+        return any(e.kind == "detachment" for e in self._fired) or (
+            self._pathways is not None and "detachment" in self._pathways.fired)
 
     def _update_phase(self, step: float, events: list[Event]) -> int:
         if any(e.kind == "stall_end" for e in events) and self._phase == PHASES["lag"]:

@@ -15,6 +15,9 @@ From each `Segmentation` (the gel between the walls):
 Each must hold for ``m_frames`` consecutive frames, fires once, at the first
 frame of the run, with a confidence in [0.5, 1] that grows with the margin.
 The baseline is the first ``baseline_frames`` frames with a gel.
+
+`WallMotionDetector` detects detachment from the flow instead (the windows at
+a wall start to move), for frames whose gel has no visible outline.
 """
 
 from __future__ import annotations
@@ -157,3 +160,78 @@ class PathwayDetector:
                 self.fired[kind] = ev
                 out.append(ev)
         return out
+
+
+class WallMotionDetector:
+    """Live detachment from the flow: the windows at a wall start to move.
+
+    While the gel is pinned, the PIV windows next to a wall barely move; when it
+    lets go they follow the contracting gel. Per wall, the speed is the median
+    displacement magnitude of the grid columns within one grid spacing of the
+    wall. After ``baseline_frames`` frames, detachment holds when a wall's speed
+    exceeds ``max(ratio * median, median + k_sd * sd, floor_px)`` of its baseline
+    for ``m_frames`` consecutive frames. Fires once, at the first frame of the run.
+
+    Parameters
+    ----------
+    walls_px : (float, float)
+        Wall columns, px.
+    baseline_frames, m_frames : int
+        Baseline length and consecutive frames.
+    ratio, k_sd, floor_px : float
+        Threshold terms (see above).
+    """
+
+    def __init__(self, *, walls_px: tuple[float, float], baseline_frames: int = 5, m_frames: int = 2,
+                 ratio: float = 3.0, k_sd: float = 6.0, floor_px: float = 0.02) -> None:
+        if baseline_frames < 2:
+            raise bad_value("baseline_frames", baseline_frames, "use at least 2 frames")
+        self.walls_px = walls_px
+        self.baseline_frames, self.m_frames = int(baseline_frames), int(m_frames)
+        self.ratio, self.k_sd, self.floor_px = float(ratio), float(k_sd), float(floor_px)
+        self._base: list[tuple[float, float]] = []
+        self.threshold: tuple[float, float] | None = None
+        self._run: list[tuple[int, float, float]] = []
+        self.fired: Event | None = None
+
+    def wall_speeds(self, x: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[float, float]:
+        """Median displacement magnitude next to the left and right wall (NaN if no column is near)."""
+        x = np.asarray(x, dtype=np.float64)
+        dx = float(x[1] - x[0]) if len(x) > 1 else np.inf
+        sp = np.hypot(np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64))
+        out = []
+        for w in self.walls_px:
+            cols = np.abs(x - w) <= dx
+            vals = sp[:, cols]
+            vals = vals[np.isfinite(vals)]
+            out.append(float(np.median(vals)) if vals.size else float("nan"))
+        return out[0], out[1]
+
+    def update(self, x: np.ndarray, u: np.ndarray, v: np.ndarray, *, index: int, time_s: float) -> list[Event]:
+        """Feed one pair's displacement field (grid ``x``, ``u``, ``v``); return the detachment once."""
+        if self.fired is not None:
+            return []
+        s = self.wall_speeds(x, u, v)
+        if self.threshold is None:
+            if all(np.isfinite(s)):
+                self._base.append(s)
+            if len(self._base) >= self.baseline_frames:
+                b = np.array(self._base)
+                med, sd = np.median(b, axis=0), b.std(axis=0, ddof=1)
+                thr = np.maximum.reduce([self.ratio * med, med + self.k_sd * sd, np.full(2, self.floor_px)])
+                self.threshold = (float(thr[0]), float(thr[1]))
+            return []
+        excess = [s[i] / self.threshold[i] for i in (0, 1) if np.isfinite(s[i])]
+        worst = max(excess, default=0.0)
+        if worst > 1.0:
+            self._run.append((index, time_s, worst))
+        else:
+            self._run = []
+        if len(self._run) >= self.m_frames:
+            i, t, _ = self._run[0]
+            m = min(r[2] for r in self._run)
+            conf = float(np.clip(0.5 + 0.5 * (1 - 1 / m), 0.5, 1.0))
+            self.fired = Event("detachment", int(i), float(t), conf,
+                               f"wall windows moving {m:.1f}x their pinned baseline for {self.m_frames} frames")
+            return [self.fired]
+        return []

@@ -180,3 +180,20 @@ def test_a_degenerate_one_row_grid_gives_nan_metrics_not_an_error():
     oa = OnlineAnalysis(interval_s=1.0)
     m = oa.update(f, None, index=1, time_s=0.0).metrics
     assert np.isnan(m["hencky_areal"]) and m["hencky_areal_cum"] == 0.0 and np.isnan(m["q_abs"])
+
+
+def test_detachment_from_the_flow_is_reported_once():
+    rng = np.random.default_rng(0)
+    walls = (8.0, 376.0)  # the 24 x 16 px grid spans 8 ... 376
+    oa = OnlineAnalysis(interval_s=2.0, boundary="pinned", walls_px=walls, events=("detachment", "stall_end"))
+    events = []
+    for i in range(1, 25):
+        s = 1.0 if i < 15 else 0.99
+        up = oa.update(affine_field(np.diag([s, s]), noise_px=0.01, rng=rng), None, index=i, time_s=2.0 * i)
+        events += up.events
+    det = [e for e in events if e.kind == "detachment"]
+    assert len(det) == 1 and det[0].frame == 15 and "wall windows" in det[0].detail
+    s = oa.summary()
+    # steady contraction after the event: activity grows to the last frame, so there is no decay after
+    # its peak to fit (NaN), while the pinned part before it has a rate
+    assert np.isfinite(s["decay_rate_before_per_s"]) and np.isnan(s["decay_rate_after_per_s"])

@@ -65,3 +65,35 @@ def test_all_walls_letting_go_at_once_is_one_detachment():
     events = _run([*BASE, slab(x0=70, x1=190), slab(x0=72, x1=188), slab(x0=74, x1=186)])
     assert [e.kind for e in events] == ["detachment"] and events[0].frame == 4
     assert events[0].confidence == pytest.approx(1.0)
+
+
+def _contracting(s, n=20, spacing=16.0, rng=None):
+    from gelstream.tests.strain_truth import affine_field
+
+    return affine_field(np.diag([s, s]), n=n, spacing=spacing, noise_px=0.01, rng=rng)
+
+
+def test_wall_motion_detector_fires_when_the_wall_windows_move():
+    from gelstream.analysis.pathways import WallMotionDetector
+
+    rng = np.random.default_rng(0)
+    walls = (8.0, 312.0)  # grid 20 x 16 px: columns 8 ... 312
+    det = WallMotionDetector(walls_px=walls, baseline_frames=5, m_frames=2)
+    events = []
+    for i in range(1, 20):
+        f = _contracting(1.0 if i < 12 else 0.99, rng=rng)
+        events += det.update(f.x, f.u, f.v, index=i, time_s=float(i))
+    assert [e.kind for e in events] == ["detachment"] and events[0].frame == 12
+    assert events[0].confidence > 0.9
+    left, right = det.wall_speeds(f.x, f.u, f.v)
+    assert left == pytest.approx(0.01 * 152, rel=0.1) and right == pytest.approx(0.01 * 152, rel=0.1)
+
+
+def test_wall_motion_detector_ignores_noise_and_slow_uniform_creep():
+    from gelstream.analysis.pathways import WallMotionDetector
+
+    rng = np.random.default_rng(1)
+    det = WallMotionDetector(walls_px=(8.0, 312.0))
+    for i in range(1, 40):
+        f = _contracting(0.9999, rng=rng)
+        assert det.update(f.x, f.u, f.v, index=i, time_s=float(i)) == []
