@@ -138,8 +138,8 @@ class OnlineAnalysis:
             if walls_px is None or len(walls_px) != 2 or not walls_px[0] < walls_px[1]:
                 raise bad_value("walls_px", walls_px, "give (left, right) wall columns in px with left < right")
             walls_px = (float(walls_px[0]), float(walls_px[1]))
-        else:
-            walls_px = None
+        elif walls_px is not None:
+            raise bad_value("walls_px", walls_px, "a free scene has no walls: drop walls_px or use boundary='pinned'")
         events = tuple(events)
         unknown = [e for e in events if e not in EVENT_KINDS]
         if unknown:

@@ -134,6 +134,7 @@ def test_free_scene_runs_no_wall_detector():
         ({"interval_s": 1.0, "boundary": "pinned"}, "walls_px"),
         ({"interval_s": 1.0, "boundary": "pinned", "walls_px": (200.0, 100.0)}, "walls_px"),
         ({"interval_s": 1.0, "events": ("detachment",)}, "free scene"),
+        ({"interval_s": 1.0, "walls_px": (10.0, 100.0)}, "walls_px"),
         ({"interval_s": 1.0, "events": ("explosion",)}, "events"),
         ({"interval_s": 1.0, "strain_fit_k": 4}, "strain_fit_k"),
         ({"interval_s": 1.0, "j_min": 1.5}, "j_min"),
