@@ -43,7 +43,7 @@ class FolderWatchSource:
     uncaging_time_s : float
         ``Frame.time_s = index * interval_s - uncaging_time_s``.
     pattern : str
-        Glob of the file names to take.
+        Glob of the file names to take (case-insensitive: ``*.tif*`` takes ``IMG_001.TIF``).
     stop_file : str
         Name of the file whose appearance ends the run.
     timeout_s : float
@@ -147,7 +147,7 @@ class FolderWatchSource:
             raise InputError(f"{self.folder}: cannot list the watch folder ({err})") from None
         for p in entries:
             name = p.name
-            if name == self.stop_file or not fnmatch.fnmatch(name, self.pattern):
+            if name == self.stop_file or not fnmatch.fnmatch(name.lower(), self.pattern.lower()):
                 continue
             if name in self._taken and name not in self._bad:
                 continue

@@ -76,7 +76,8 @@ def test_picks_up_complete_files_in_natural_order_once(tmp_path):
 
 def test_files_already_there_sort_naturally(tmp_path):
     for i in (10, 2, 1):
-        (tmp_path / f"frame{i}.tif").write_bytes(_tiff_bytes(_image(i)))
+        (tmp_path / f"frame{i}.{'TIF' if i == 2 else 'tif'}").write_bytes(_tiff_bytes(_image(i)))
+    (tmp_path / "frame3.txt").write_text("not a frame")
     (tmp_path / "STOP").write_text("")
     src = FolderWatchSource(tmp_path, interval_s=1.0, settle_s=0.05, poll_s=0.01, timeout_s=5.0)
     assert [int(f.image[0, 0]) for f in src] == [1, 2, 10]
