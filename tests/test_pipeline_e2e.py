@@ -17,11 +17,11 @@ from gelstream.stream.sockets import default_endpoints
 from gelstream.tests.stream_helpers import gelstream, pid_alive, stop, wait_for, write_scene
 
 
-def test_late_joining_worker_loses_no_frame(tmp_path):
-    """The worker starts 2 s after the source has frames ready: still every frame arrives, in order."""
+def test_late_joining_workers_lose_no_frame(tmp_path):
+    """Two workers start 2 s after the source has frames ready: still every frame arrives, reordered by seq."""
     scene = load_scene(write_scene(tmp_path, n_frames=12))
     out = tmp_path / "out"
-    summary = Pipeline(scene, out, worker_delay_s=2.0).run(handle_signals=False)
+    summary = Pipeline(scene, out, worker_delay_s=2.0, n_workers=2).run(handle_signals=False)
     stop_doc = summary["run_stop"]
     assert stop_doc["reason"] == "completed"
     assert stop_doc["gaps"] == []
@@ -37,6 +37,40 @@ def test_late_joining_worker_loses_no_frame(tmp_path):
                                h5["metrics"]["hencky_areal"], rtol=1e-5, equal_nan=True)
     log = (out / "run.log").read_text()
     assert "first worker" in log
+    done = [int(n) for n in re.findall(r"'pairs_done': (\d+)", log)]
+    assert len(done) == 2 and sum(done) == 11
+
+
+def test_a_dead_workers_pairs_are_resent_to_the_other(tmp_path):
+    """Kill one of two workers mid-run: its unacknowledged pairs go to the other; the run completes."""
+    # as fast as consumed: each worker always holds its credit's worth of unacknowledged pairs
+    path = write_scene(tmp_path, n_frames=120, pacing="max", rerun=False, peer_timeout_s=1.0)
+    eps = default_endpoints(transport="ipc", run_dir=tmp_path / "s").as_arg()
+    out = tmp_path / "out"
+    log = tmp_path / "stages.log"
+    agg = gelstream("aggregator", "--scene", str(path), "--endpoints", eps, "--out", str(out), log=log)
+    src = gelstream("source", "--scene", str(path), "--endpoints", eps, log=log)
+    w1 = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w1", log=log)
+    w2 = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w2", log=log)
+    try:
+        wait_for(lambda: (out / "run.h5").exists(), timeout_s=30, what="run.h5")
+        time.sleep(0.5)
+        w1.kill()
+        w1.wait(timeout=5)
+        agg.wait(timeout=40)
+        src.wait(timeout=10)
+        w2.wait(timeout=10)
+    finally:
+        stop(agg, src, w1, w2)
+    h5 = read_h5(out / "run.h5")
+    doc = h5["attrs"]["run_stop"]
+    c = doc["counts"]
+    assert doc["reason"] == "completed" and doc["gaps"] == []
+    assert c["workers_lost"] == 1 and c["resent_pairs"] >= 1
+    assert c["frames_sent"] == c["frames_recorded"] == h5["frames"]["n_images"] == 120
+    assert c.get("frames_unanalysed", 0) == 0
+    assert c["results"] == 119  # every pair analysed, the dead worker's by the other one
+    np.testing.assert_array_equal(h5["frames"]["index"], np.arange(1, 120))
 
 
 def test_killed_worker_ends_the_run_cleanly_with_every_frame_recorded(tmp_path):
