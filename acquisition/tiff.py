@@ -141,7 +141,9 @@ class TiffSource:
         Interval used when the metadata give none.
     uncaging_time_s : float
         Acquisition time of the UV flash since the first frame; ``Frame.time_s``
-        is ``index * interval_s - uncaging_time_s``.
+        is ``index * interval_s - uncaging_time_s``, or the OME-TIFF's own
+        per-plane ``DeltaT`` (since the first frame) minus ``uncaging_time_s``
+        when the file records every frame's time.
     pacing : {'realtime', 'speed', 'max'}
         See `Pacer`; ``'max'`` yields only when the consumer asks (backpressure).
     speed : float
@@ -195,9 +197,14 @@ class TiffSource:
                     where = f" ({lay.path.name} #{k})" if len(self._layouts) > 1 else ""
                     self._counter.see(index, image, where=where)
                     self._pacer.wait(index)
+                    t = (
+                        lay.plane_times_s[k]
+                        if lay.plane_times_s and len(self._layouts) == 1
+                        else index * self.interval_s
+                    )
                     yield Frame(
                         index=index,
-                        time_s=index * self.interval_s - self.uncaging_time_s,
+                        time_s=t - self.uncaging_time_s,
                         image=image,
                         wall_time=time.time(),
                     )

@@ -62,6 +62,9 @@ class TiffLayout:
         The series' axes as tifffile names them (e.g. ``'TCYX'``).
     contiguous : bool
         True when the frames are memory-mapped, False when read page by page.
+    plane_times_s : tuple of float or None
+        Acquisition time of each frame since the first (OME ``DeltaT``, when
+        every frame has one and they increase), else None.
     """
 
     path: Path
@@ -75,6 +78,7 @@ class TiffLayout:
     series_shape: tuple[int, ...]
     time_pos: int | None  # position of the time axis among the leading (non-YX) axes
     fixed: dict[int, int]  # leading-axis position -> selected index (channel, z)
+    plane_times_s: tuple[float, ...] | None = None  # OME DeltaT of each frame since the first, s
 
     def leading_index(self, k: int) -> tuple[int, ...]:
         """Index tuple over the leading (non-YX) axes of time point ``k``."""
@@ -109,33 +113,36 @@ def _imagej_interval(tif: tifffile.TiffFile) -> float | None:
     return value if math.isfinite(value) and value > 0 else None
 
 
-def _ome_interval(tif: tifffile.TiffFile, series_index: int) -> float | None:
+def _ome_times(tif: tifffile.TiffFile) -> tuple[float | None, dict[int, float]]:
+    """OME frame interval (``TimeIncrement``, else the median ``DeltaT`` step) and per-T ``DeltaT`` in s."""
     xml = tif.ome_metadata
     if not xml:
-        return None
+        return None, {}
     try:
         root = ET.fromstring(xml)
     except ET.ParseError:
-        return None
+        return None, {}
     pixels = [el for el in root.iter() if el.tag.endswith("}Pixels") or el.tag == "Pixels"]
     if not pixels:
-        return None
-    px = pixels[min(series_index, len(pixels) - 1)]
-    inc = px.get("TimeIncrement")
-    if inc is not None:
-        scale = _TIME_UNITS_S.get(px.get("TimeIncrementUnit", "s").strip().lower())
-        if scale is not None and float(inc) > 0:
-            return float(inc) * scale
+        return None, {}
+    px = pixels[0]
     times: dict[int, float] = {}
     for plane in px:
         if plane.tag.endswith("Plane") and plane.get("DeltaT") is not None:
             scale = _TIME_UNITS_S.get(plane.get("DeltaTUnit", "s").strip().lower(), float("nan"))
-            times.setdefault(int(plane.get("TheT", 0)), float(plane.get("DeltaT")) * scale)
+            value = float(plane.get("DeltaT")) * scale
+            if math.isfinite(value):
+                times.setdefault(int(plane.get("TheT", 0)), value)
+    inc = px.get("TimeIncrement")
+    if inc is not None:
+        scale = _TIME_UNITS_S.get(px.get("TimeIncrementUnit", "s").strip().lower())
+        if scale is not None and float(inc) > 0:
+            return float(inc) * scale, times
     if len(times) >= 2:
         ts = np.array([times[k] for k in sorted(times)])
         step = float(np.median(np.diff(ts)) / np.median(np.diff(sorted(times))))
-        return step if math.isfinite(step) and step > 0 else None
-    return None
+        return (step if math.isfinite(step) and step > 0 else None), times
+    return None, times
 
 
 def _choose_axes(
@@ -241,8 +248,15 @@ def inspect_tiff_file(
         t_pos, fixed = _choose_axes(path, axes, shape[:-2], time_axis=time_axis, channel=channel, z_index=z_index)
         n_frames = shape[t_pos] if t_pos is not None else 1
         interval = _imagej_interval(tif) if tif.is_imagej else None
-        if interval is None and tif.is_ome:
-            interval = _ome_interval(tif, 0)
+        plane_times: tuple[float, ...] | None = None
+        if tif.is_ome:
+            ome_interval, times = _ome_times(tif)
+            interval = interval if interval is not None else ome_interval
+            t_ax = axes[t_pos] if t_pos is not None else None
+            if t_ax == "T" and all(k in times for k in range(n_frames)) and n_frames > 1:
+                ts = np.array([times[k] for k in range(n_frames)])
+                if np.all(np.diff(ts) > 0):
+                    plane_times = tuple(float(t - ts[0]) for t in ts)
         size = path.stat().st_size
         offset = None if per_series else series.dataoffset
         contiguous = offset is not None
@@ -273,6 +287,7 @@ def inspect_tiff_file(
         series_shape=shape,
         time_pos=t_pos,
         fixed=fixed,
+        plane_times_s=plane_times,
     )
 
 

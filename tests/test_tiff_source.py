@@ -141,6 +141,15 @@ def test_ome_tiff_interval_from_plane_delta_t(tmp_path):
     assert probe_tiff(p).interval_s == pytest.approx(0.25)
 
 
+def test_ome_tiff_irregular_plane_times_are_the_frame_times(tmp_path):
+    data = _stack(4, seed=11)
+    p = tmp_path / "irregular.ome.tif"
+    planes = {"DeltaT": [10.0, 12.0, 15.0, 16.0], "DeltaTUnit": ["s"] * 4, "TheT": [0, 1, 2, 3]}
+    tifffile.imwrite(p, data, ome=True, photometric="minisblack", metadata={"axes": "TYX", "Plane": planes})
+    frames = list(TiffSource(p, uncaging_time_s=3.0))
+    assert [f.time_s for f in frames] == [-3.0, -1.0, 2.0, 3.0]
+
+
 def test_folder_in_natural_order(tmp_path):
     for i in (10, 2, 1, 11, 3, 9):
         _imwrite(tmp_path / f"frame{i}.tif", np.full((5, 7), i, np.uint16))
