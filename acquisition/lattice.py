@@ -58,8 +58,9 @@ class LatticeSource:
         if not isinstance(cfg, LatticeSourceConfig):
             raise ConfigError(f"source.kind={getattr(cfg, 'kind', None)!r}: LatticeSource needs kind='lattice'")
         self.config = cfg
-        self.sim_scene = get_scene(cfg.scene, size=cfg.size, duration=cfg.duration_s / TIME_UNIT_S, seed=cfg.seed,
-                                   integrator=cfg.integrator)
+        self.sim_scene = get_scene(
+            cfg.scene, size=cfg.size, duration=cfg.duration_s / TIME_UNIT_S, seed=cfg.seed, integrator=cfg.integrator
+        )
         self.shape = (cfg.render_px, cfg.render_px)
         self.dtype = np.dtype(np.uint16)
         self.interval_s = float(cfg.frames_every_s)
@@ -74,8 +75,11 @@ class LatticeSource:
             px = self.renderer.to_px(self._x0)
             walls = [float(px[left, 0].mean()), float(px[right, 0].mean())]
         self.truth_meta: dict[str, Any] = {
-            "depin_time_s": [], "time_unit_s": TIME_UNIT_S, "px_per_unit": self.renderer.scale,
-            "wall_columns_px": walls, "scene": self.sim_scene.name,
+            "depin_time_s": [],
+            "time_unit_s": TIME_UNIT_S,
+            "px_per_unit": self.renderer.scale,
+            "wall_columns_px": walls,
+            "scene": self.sim_scene.name,
         }
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -84,11 +88,18 @@ class LatticeSource:
     def _produce(self, q: queue.Queue) -> None:
         s = self._system
         try:
-            integ = make_integrator(self.sim_scene.integrator, s, dt=self.sim_scene.dt,
-                                    **self.sim_scene.integrator_options())
-            for snap in simulate(s, self._x0, self._sched, t_end=self.sim_scene.duration,
-                                 record_every=self.interval_s / TIME_UNIT_S, integrator=integ,
-                                 motors=self.sim_scene.motors):
+            integ = make_integrator(
+                self.sim_scene.integrator, s, dt=self.sim_scene.dt, **self.sim_scene.integrator_options()
+            )
+            for snap in simulate(
+                s,
+                self._x0,
+                self._sched,
+                t_end=self.sim_scene.duration,
+                record_every=self.interval_s / TIME_UNIT_S,
+                integrator=integ,
+                motors=self.sim_scene.motors,
+            ):
                 item = (snap, s.depin_time.copy())
                 while not self._stop.is_set():
                     try:
@@ -124,14 +135,22 @@ class LatticeSource:
                 u = v = np.zeros((gy.size, gx.size), np.float32)
                 hencky = 0.0
             else:
-                gx, gy, u, v = true_displacement(prev, snap.x, self.renderer, step_px=self.truth_step_px,
-                                                 nodes=self._nodes)
+                gx, gy, u, v = true_displacement(
+                    prev, snap.x, self.renderer, step_px=self.truth_step_px, nodes=self._nodes
+                )
                 hencky = mean_areal_hencky(prev, snap.x, nodes=self._nodes)
             gone = np.isfinite(depin)
             self.truth_meta["depin_time_s"] = sorted((depin[gone] * TIME_UNIT_S).tolist())
-            truth = {"u_px": u, "v_px": v, "truth_x_px": gx, "truth_y_px": gy, "mean_areal_hencky": hencky,
-                     "detached": bool(gone.any()), "energy": snap.energy_stretch + snap.energy_bend,
-                     "n_pinned": snap.n_pinned}
+            truth = {
+                "u_px": u,
+                "v_px": v,
+                "truth_x_px": gx,
+                "truth_y_px": gy,
+                "mean_areal_hencky": hencky,
+                "detached": bool(gone.any()),
+                "energy": snap.energy_stretch + snap.energy_bend,
+                "n_pinned": snap.n_pinned,
+            }
             yield Frame(index=index, time_s=snap.t * TIME_UNIT_S, image=image, wall_time=time.time(), truth=truth)
             prev = snap.x
             index += 1

@@ -108,9 +108,7 @@ def bend_forces(x: np.ndarray, hinges: np.ndarray, p: MechanicsParams) -> np.nda
     return f
 
 
-def velocity(
-    x: np.ndarray, edges: np.ndarray, rest: np.ndarray, hinges: np.ndarray, p: MechanicsParams
-) -> np.ndarray:
+def velocity(x: np.ndarray, edges: np.ndarray, rest: np.ndarray, hinges: np.ndarray, p: MechanicsParams) -> np.ndarray:
     """The paper's right-hand side F_s / gamma_par + F_b / gamma_perp (= -grad V)."""
     return stretch_forces(x, edges, rest, p) / p.gamma_par + bend_forces(x, hinges, p) / p.gamma_perp
 

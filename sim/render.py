@@ -56,8 +56,14 @@ class Renderer:
         Seed of dye brightness, puncta and camera noise.
     """
 
-    def __init__(self, net: Network, *, shape: tuple[int, int] = (512, 512), camera: CameraParams | None = None,
-                 seed: int | None = 0) -> None:
+    def __init__(
+        self,
+        net: Network,
+        *,
+        shape: tuple[int, int] = (512, 512),
+        camera: CameraParams | None = None,
+        seed: int | None = 0,
+    ) -> None:
         h, w = (int(shape[0]), int(shape[1]))
         if h < 8 or w < 8:
             raise bad_value("shape", shape, "give at least 8 x 8 px")

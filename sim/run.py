@@ -32,8 +32,15 @@ def scene_json(scene: SimScene) -> str:
     return json.dumps(dataclasses.asdict(scene), default=float)
 
 
-def run_to_h5(scene: SimScene, out_dir: str | Path, *, frames_every: float = 83.0, render_px: int = 512,
-              overwrite: bool = False, progress: bool = True) -> Path:
+def run_to_h5(
+    scene: SimScene,
+    out_dir: str | Path,
+    *,
+    frames_every: float = 83.0,
+    render_px: int = 512,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Path:
     """Simulate ``scene`` and write ``out_dir/sim.h5``; returns its path.
 
     Parameters
@@ -69,21 +76,42 @@ def run_to_h5(scene: SimScene, out_dir: str | Path, *, frames_every: float = 83.
         g["was_pinned"] = system.was_pinned
         s = f.create_group("sim")
         pos = s.create_dataset("positions", (0, net.n_nodes, 2), maxshape=(n_snap, net.n_nodes, 2), dtype="f4")
-        series = {k: s.create_dataset(k, (0,), maxshape=(n_snap,), dtype=dt)
-                  for k, dt in (("time_s", "f8"), ("energy_stretch", "f8"), ("energy_bend", "f8"), ("n_pinned", "i4"))}
+        series = {
+            k: s.create_dataset(k, (0,), maxshape=(n_snap,), dtype=dt)
+            for k, dt in (("time_s", "f8"), ("energy_stretch", "f8"), ("energy_bend", "f8"), ("n_pinned", "i4"))
+        }
         img = None
         if renderer is not None:
             fr = f.create_group("frames")
-            img = fr.create_dataset("image", (0, render_px, render_px), maxshape=(n_snap, render_px, render_px),
-                                    dtype="u2", chunks=(1, render_px, render_px), compression="lzf")
+            img = fr.create_dataset(
+                "image",
+                (0, render_px, render_px),
+                maxshape=(n_snap, render_px, render_px),
+                dtype="u2",
+                chunks=(1, render_px, render_px),
+                compression="lzf",
+            )
             fr["time_s"] = h5py.SoftLink("/sim/time_s")
         t_last = 0.0
-        for i, snap in enumerate(simulate(system, x0, sched, t_end=scene.duration, record_every=frames_every,
-                                          integrator=integ, motors=scene.motors)):
+        for i, snap in enumerate(
+            simulate(
+                system,
+                x0,
+                sched,
+                t_end=scene.duration,
+                record_every=frames_every,
+                integrator=integ,
+                motors=scene.motors,
+            )
+        ):
             pos.resize(i + 1, axis=0)
             pos[i] = snap.x
-            for k, v in (("time_s", snap.t * TIME_UNIT_S), ("energy_stretch", snap.energy_stretch),
-                         ("energy_bend", snap.energy_bend), ("n_pinned", snap.n_pinned)):
+            for k, v in (
+                ("time_s", snap.t * TIME_UNIT_S),
+                ("energy_stretch", snap.energy_stretch),
+                ("energy_bend", snap.energy_bend),
+                ("n_pinned", snap.n_pinned),
+            ):
                 series[k].resize(i + 1, axis=0)
                 series[k][i] = v
             if img is not None:

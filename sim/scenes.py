@@ -83,8 +83,14 @@ class SimScene:
         ss = np.random.SeedSequence(self.seed)
         s_net, s_mot, _ = ss.spawn(3)
         net = build_network(self.size, p_occ=self.p_occ, seed=np.random.default_rng(s_net))
-        sched = draw_schedule(net.n_crosslinkers, net.n_edges, self.duration, self.motors,
-                              seed=np.random.default_rng(s_mot), grid=self.event_grid)
+        sched = draw_schedule(
+            net.n_crosslinkers,
+            net.n_edges,
+            self.duration,
+            self.motors,
+            seed=np.random.default_rng(s_mot),
+            grid=self.event_grid,
+        )
         return System(net, mech=self.mech, walls=self.walls), net.positions.copy(), sched
 
     def integrator_options(self) -> dict:
@@ -103,14 +109,18 @@ SCENES: dict[str, SimScene] = {
     "ci-free": SimScene("ci-free", size=8, duration=300.0, motors=_CI_MOTORS, walls=WallParams(pinned=False)),
     "ci-pinned": SimScene("ci-pinned", size=8, duration=300.0, motors=_CI_MOTORS, walls=_TABLE_WALLS),
     "ci-pinned-detach": SimScene(
-        "ci-pinned-detach", size=8, duration=300.0, motors=_CI_MOTORS,
+        "ci-pinned-detach",
+        size=8,
+        duration=300.0,
+        motors=_CI_MOTORS,
         walls=WallParams(f_depin_h=148.0 * 0.35, f_depin_v=74.0 * 0.35),
     ),
 }
 
 
-def get_scene(name: str, *, size: int | None = None, duration: float | None = None, seed: int | None = None,
-              **overrides) -> SimScene:
+def get_scene(
+    name: str, *, size: int | None = None, duration: float | None = None, seed: int | None = None, **overrides
+) -> SimScene:
     """A named scene, optionally with another size, duration (time units), seed or field."""
     if name not in SCENES:
         raise bad_value("scene", name, f"choose one of {sorted(SCENES)}")

@@ -68,8 +68,10 @@ def simulate(
     if not (np.isfinite(record_every) and record_every > 0):
         raise bad_value("record_every", record_every, "give a snapshot interval > 0")
     motors = motors or motors_mod.MotorParams()
-    integ = integrator if isinstance(integrator, Integrator) else make_integrator(
-        integrator, system, dt=dt, **integrator_options
+    integ = (
+        integrator
+        if isinstance(integrator, Integrator)
+        else make_integrator(integrator, system, dt=dt, **integrator_options)
     )
     t_end = float(t_end)
     keep = schedule.times < t_end

@@ -107,7 +107,12 @@ class System:
     def copy(self) -> System:
         """An independent copy of the mutable state (rest lengths, pinned set, depin times)."""
         return System(
-            self.net, self.mech, self.walls, self.rest.copy(), self.pinned.copy(), self.depin_time.copy(),
+            self.net,
+            self.mech,
+            self.walls,
+            self.rest.copy(),
+            self.pinned.copy(),
+            self.depin_time.copy(),
             self.n_released_total,
         )
 

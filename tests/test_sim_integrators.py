@@ -45,11 +45,14 @@ def _error(method, dt, reference, **kw):
     return float(np.sqrt(np.mean((x - xr) ** 2)))
 
 
-@pytest.mark.parametrize(("method", "dts"), [
-    ("backward_euler", (0.2, 0.1)),
-    ("bdf2", (0.2, 0.1)),
-    ("explicit_euler", (4e-4, 2e-4)),
-])
+@pytest.mark.parametrize(
+    ("method", "dts"),
+    [
+        ("backward_euler", (0.2, 0.1)),
+        ("bdf2", (0.2, 0.1)),
+        ("explicit_euler", (4e-4, 2e-4)),
+    ],
+)
 def test_halving_the_step_cuts_the_error_as_the_order_says(method, dts, reference):
     kw = {} if method == "explicit_euler" else {"newton_tol": 1e-11}
     e1, e2 = (_error(method, dt, reference, **kw) for dt in dts)

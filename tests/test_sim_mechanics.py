@@ -100,16 +100,15 @@ def test_numba_kernels_match_numpy(deformed):
     net, x, rest = deformed
     s = System(net, rest=rest.copy())
     v, f = np.empty_like(x), np.empty_like(x)
-    kernels.velocity_and_force(x, s.edges, rest, s.hinges, P.k_stretch, P.alpha, P.k_bend, P.gamma_par,
-                               P.gamma_perp, v, f)
+    kernels.velocity_and_force(
+        x, s.edges, rest, s.hinges, P.k_stretch, P.alpha, P.k_bend, P.gamma_par, P.gamma_perp, v, f
+    )
     np.testing.assert_allclose(v, M.velocity(x, net.edges, rest, net.hinges, P), atol=1e-10)
-    np.testing.assert_allclose(f, M.stretch_forces(x, net.edges, rest, P) + M.bend_forces(x, net.hinges, P),
-                               atol=1e-10)
+    np.testing.assert_allclose(f, M.stretch_forces(x, net.edges, rest, P) + M.bend_forces(x, net.hinges, P), atol=1e-10)
     us, ub = s.energies(x)
     assert us == pytest.approx(M.stretch_energy(x, net.edges, rest, P), rel=1e-12)
     assert ub == pytest.approx(M.bend_energy(x, net.hinges, P), rel=1e-12)
-    np.testing.assert_allclose(s.hessian(x).toarray(), M.hessian_dense(x, net.edges, rest, net.hinges, P),
-                               atol=1e-9)
+    np.testing.assert_allclose(s.hessian(x).toarray(), M.hessian_dense(x, net.edges, rest, net.hinges, P), atol=1e-9)
 
 
 def test_signed_angle_is_smooth_at_straight():
@@ -139,8 +138,7 @@ def test_zero_length_edge_is_finite():
     h = M.hessian_dense(x, **net_like, p=P)
     assert np.all(np.isfinite(h))
     v, ff = np.empty_like(x), np.empty_like(x)
-    kernels.velocity_and_force(x, edges, rest, hinges, P.k_stretch, P.alpha, P.k_bend, P.gamma_par, P.gamma_perp,
-                               v, ff)
+    kernels.velocity_and_force(x, edges, rest, hinges, P.k_stretch, P.alpha, P.k_bend, P.gamma_par, P.gamma_perp, v, ff)
     assert np.all(np.isfinite(v)) and np.all(np.isfinite(ff))
     us_k, ub_k = kernels.energies(x, edges, rest, hinges, P.k_stretch, P.alpha, P.k_bend)
     assert us_k == pytest.approx(us) and ub_k == 0.0

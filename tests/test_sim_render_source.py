@@ -59,8 +59,18 @@ def test_lattice_source_yields_frames_with_truth():
     from gelstream.acquisition.lattice import LatticeSource
     from gelstream.stream.scene import scene_from_dict
 
-    sc = scene_from_dict({"source": {"kind": "lattice", "scene": "pinned", "size": 6, "duration_s": 6.0,
-                                     "frames_every_s": 2.0, "render_px": 64}})
+    sc = scene_from_dict(
+        {
+            "source": {
+                "kind": "lattice",
+                "scene": "pinned",
+                "size": 6,
+                "duration_s": 6.0,
+                "frames_every_s": 2.0,
+                "render_px": 64,
+            }
+        }
+    )
     src = LatticeSource(sc)
     assert isinstance(src, FrameSource)
     frames = list(src)
@@ -77,8 +87,19 @@ def test_lattice_source_yields_frames_with_truth():
 
 def test_cli_sim_writes_h5_and_refuses_to_overwrite(tmp_path, capsys):
     out = tmp_path / "run"
-    args = ["sim", "ci-pinned-detach", "--out", str(out), "--render-px", "32", "--no-progress",
-            "--duration-s", "12", "--frames-every-s", "3"]
+    args = [
+        "sim",
+        "ci-pinned-detach",
+        "--out",
+        str(out),
+        "--render-px",
+        "32",
+        "--no-progress",
+        "--duration-s",
+        "12",
+        "--frames-every-s",
+        "3",
+    ]
     assert main(args) == 0
     with h5py.File(out / "sim.h5") as f:
         n = f["sim/time_s"].shape[0]

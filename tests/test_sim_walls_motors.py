@@ -13,8 +13,9 @@ from gelstream.sim.walls import WallParams
 
 def test_force_exactly_at_threshold_holds_and_just_above_releases():
     wp = WallParams(f_depin_h=148.0, f_depin_v=74.0)
-    f = np.array([[148.0, 0.0], [np.nextafter(148.0, np.inf), 0.0], [-148.0, 74.0], [0.0, -np.nextafter(74.0, 99)],
-                  [1e6, 1e6]])
+    f = np.array(
+        [[148.0, 0.0], [np.nextafter(148.0, np.inf), 0.0], [-148.0, 74.0], [0.0, -np.nextafter(74.0, 99)], [1e6, 1e6]]
+    )
     pinned = np.array([True, True, True, True, False])
     expect = walls.release_reference(f, pinned, wp)
     times = np.full(5, np.nan)
@@ -60,8 +61,18 @@ def test_walls_are_checked_right_after_a_motor_event():
     s = System(net, walls=WallParams(f_depin_h=5.0, f_depin_v=5.0))
     wall_edge = int(np.flatnonzero(s.pinned[net.edges[:, 0]] | s.pinned[net.edges[:, 1]])[0])
     sched = MotorSchedule(np.array([1.25]), np.array([wall_edge]))
-    list(simulate(s, net.positions, sched, t_end=2.0, record_every=1.0, integrator="backward_euler", dt=0.5,
-                  motors=MotorParams(delta=0.5)))
+    list(
+        simulate(
+            s,
+            net.positions,
+            sched,
+            t_end=2.0,
+            record_every=1.0,
+            integrator="backward_euler",
+            dt=0.5,
+            motors=MotorParams(delta=0.5),
+        )
+    )
     assert np.nanmin(s.depin_time) == 1.25
 
 

@@ -62,22 +62,29 @@ def integrator_table(size: int, warm: float, span: float, seed: int) -> list[dic
         if xr is None:
             xr, er, ref_cost = x, e, wall / span
         disp = np.sqrt(np.mean(np.sum((xr[-1] - xw) ** 2, 1)))
-        rows.append({
-            "method": method, "dt": dt, **({"dt_max": opts["dt_max"]} if "dt_max" in opts else {}),
-            "cost_s_per_unit": wall / span,
-            "pos_err": float(np.sqrt(np.mean(np.sum((x - xr) ** 2, 2))) / disp),
-            "energy_err": float(np.sqrt(np.mean((e - er) ** 2)) / np.sqrt(np.mean((er - er[0]) ** 2))),
-            "speed_vs_ref": ref_cost / (wall / span),
-            "steps": integ.stats["steps"], "factorisations": integ.stats.get("factorisations", 0),
-        })
+        rows.append(
+            {
+                "method": method,
+                "dt": dt,
+                **({"dt_max": opts["dt_max"]} if "dt_max" in opts else {}),
+                "cost_s_per_unit": wall / span,
+                "pos_err": float(np.sqrt(np.mean(np.sum((x - xr) ** 2, 2))) / disp),
+                "energy_err": float(np.sqrt(np.mean((e - er) ** 2)) / np.sqrt(np.mean((er - er[0]) ** 2))),
+                "speed_vs_ref": ref_cost / (wall / span),
+                "steps": integ.stats["steps"],
+                "factorisations": integ.stats.get("factorisations", 0),
+            }
+        )
         print(_fmt(rows[-1]), flush=True)
     return rows
 
 
 def _fmt(r: dict) -> str:
     name = r["method"] + (f" (dt_max {r['dt_max']:g})" if "dt_max" in r else "")
-    return (f"{name:30s} {r['dt']:>8g} {r['cost_s_per_unit']:>12.4f} {r['pos_err']:>9.4f} {r['energy_err']:>9.4f}"
-            f" {r['speed_vs_ref']:>9.1f} {r['steps']:>7d} {r['factorisations']:>6d}")
+    return (
+        f"{name:30s} {r['dt']:>8g} {r['cost_s_per_unit']:>12.4f} {r['pos_err']:>9.4f} {r['energy_err']:>9.4f}"
+        f" {r['speed_vs_ref']:>9.1f} {r['steps']:>7d} {r['factorisations']:>6d}"
+    )
 
 
 def long_run(size: int, duration: float, seed: int, scene: str) -> dict:
@@ -85,13 +92,25 @@ def long_run(size: int, duration: float, seed: int, scene: str) -> dict:
     system, x0, sched = sc.build()
     integ = make_integrator(sc.integrator, system, dt=sc.dt, **sc.integrator_options())
     t = time.perf_counter()
-    last = deque(simulate(system, x0, sched, t_end=duration, record_every=duration / 30, integrator=integ,
-                          motors=sc.motors), maxlen=1)[0]
+    last = deque(
+        simulate(system, x0, sched, t_end=duration, record_every=duration / 30, integrator=integ, motors=sc.motors),
+        maxlen=1,
+    )[0]
     wall = time.perf_counter() - t
     gone = np.isfinite(system.depin_time)
-    return {"scene": scene, "size": size, "duration": duration, "wall_s": wall, "dt": sc.dt, "dt_max": sc.dt_max,
-            "n_nodes": system.n_nodes, "events": last.n_events, "released": int(gone.sum()),
-            "first_release_t": float(np.nanmin(system.depin_time)) if gone.any() else None, **integ.stats}
+    return {
+        "scene": scene,
+        "size": size,
+        "duration": duration,
+        "wall_s": wall,
+        "dt": sc.dt,
+        "dt_max": sc.dt_max,
+        "n_nodes": system.n_nodes,
+        "events": last.n_events,
+        "released": int(gone.sum()),
+        "first_release_t": float(np.nanmin(system.depin_time)) if gone.any() else None,
+        **integ.stats,
+    }
 
 
 def render_fps(size: int, px: int, n: int = 30) -> dict:
@@ -117,10 +136,14 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="write the results here")
     a = ap.parse_args(argv)
     out = {}
-    print(f"integrators, {a.size}x{a.size} pinned, span {a.span:g} after {a.warm:g} units "
-          "(reference: explicit_euler dt=1e-4)")
-    print(f"{'method':30s} {'dt':>8s} {'s/unit':>12s} {'pos_err':>9s} {'E_err':>9s} {'speed':>9s} {'steps':>7s}"
-          f" {'facts':>6s}")
+    print(
+        f"integrators, {a.size}x{a.size} pinned, span {a.span:g} after {a.warm:g} units "
+        "(reference: explicit_euler dt=1e-4)"
+    )
+    print(
+        f"{'method':30s} {'dt':>8s} {'s/unit':>12s} {'pos_err':>9s} {'E_err':>9s} {'speed':>9s} {'steps':>7s}"
+        f" {'facts':>6s}"
+    )
     out["integrators"] = integrator_table(a.size, a.warm, a.span, a.seed)
     fps = render_fps(a.size, 1024)
     out["render"] = fps
@@ -129,9 +152,12 @@ def main(argv=None) -> int:
         for scene in ("pinned", "pinned-detach"):
             lr = long_run(a.size, a.long_duration, a.seed, scene)
             out.setdefault("long", []).append(lr)
-            print(f"long run {scene} {a.size}x{a.size}, {a.long_duration:g} units: {lr['wall_s']:.1f} s wall "
-                  f"({lr['steps']} steps, {lr['factorisations']} factorisations, {lr['events']} motor events, "
-                  f"{lr['released']} wall nodes released, first at t={lr['first_release_t']})", flush=True)
+            print(
+                f"long run {scene} {a.size}x{a.size}, {a.long_duration:g} units: {lr['wall_s']:.1f} s wall "
+                f"({lr['steps']} steps, {lr['factorisations']} factorisations, {lr['events']} motor events, "
+                f"{lr['released']} wall nodes released, first at t={lr['first_release_t']})",
+                flush=True,
+            )
     if a.json:
         with open(a.json, "w") as f:
             json.dump(out, f, indent=2)

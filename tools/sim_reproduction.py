@@ -40,9 +40,15 @@ def one_run(scene: str, size: int, seed: int, duration: float, every: float) -> 
         energy.append(snap.energy_stretch + snap.energy_bend)
         pinned.append(snap.n_pinned)
     gone = np.isfinite(system.depin_time)
-    return {"t_s": t, "strain": strain, "energy": energy, "n_pinned": pinned,
-            "first_release_s": float(np.nanmin(system.depin_time) * TIME_UNIT_S) if gone.any() else None,
-            "released": int(gone.sum()), "wall_nodes": int(system.was_pinned.sum())}
+    return {
+        "t_s": t,
+        "strain": strain,
+        "energy": energy,
+        "n_pinned": pinned,
+        "first_release_s": float(np.nanmin(system.depin_time) * TIME_UNIT_S) if gone.any() else None,
+        "released": int(gone.sum()),
+        "wall_nodes": int(system.was_pinned.sum()),
+    }
 
 
 def checks(scene: str, r: dict) -> dict:
@@ -51,10 +57,13 @@ def checks(scene: str, r: dict) -> dict:
     if scene == "free":
         from scipy.optimize import curve_fit
 
-        (a, tau), _ = curve_fit(lambda tt, a, tau: a * (1 - np.exp(-tt / tau)), t, s, p0=(s[-1], 120.0),
-                                maxfev=10000)
-        out.update(plateau=float(a), tau_s=float(tau), first_step_strain=float(s[1]),
-                   fit_rms=float(np.sqrt(np.mean((a * (1 - np.exp(-t / tau)) - s) ** 2))))
+        (a, tau), _ = curve_fit(lambda tt, a, tau: a * (1 - np.exp(-tt / tau)), t, s, p0=(s[-1], 120.0), maxfev=10000)
+        out.update(
+            plateau=float(a),
+            tau_s=float(tau),
+            first_step_strain=float(s[1]),
+            fit_rms=float(np.sqrt(np.mean((a * (1 - np.exp(-t / tau)) - s) ** 2))),
+        )
     else:
         tr = r["first_release_s"]
         out.update(first_release_s=tr, released=r["released"], energy_peak_s=float(t[np.argmax(e)]))

@@ -11,9 +11,12 @@ def add_parser(sub) -> argparse.ArgumentParser:
     """Register the ``sim`` subcommand."""
     from gelstream.sim.scenes import SCENES
 
-    p = sub.add_parser("sim", help="run a lattice active-gel simulation (writes DIR/sim.h5)",
-                       description="Run a named lattice simulation scene and write DIR/sim.h5 "
-                       "(positions, energies, depinning truth, rendered frames).")
+    p = sub.add_parser(
+        "sim",
+        help="run a lattice active-gel simulation (writes DIR/sim.h5)",
+        description="Run a named lattice simulation scene and write DIR/sim.h5 "
+        "(positions, energies, depinning truth, rendered frames).",
+    )
     p.add_argument("scene", choices=sorted(SCENES), metavar="SCENE", help=f"one of {sorted(SCENES)}")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--size", type=int, default=None, help="lattice sites per side (default: the scene's)")
@@ -44,8 +47,14 @@ def run(args: argparse.Namespace) -> int:
         raise bad_value("--render-px", args.render_px, "give 0 (no frames) or at least 8 px")
     duration = None if args.duration_s is None else args.duration_s / TIME_UNIT_S
     scene = get_scene(args.scene, size=args.size, duration=duration, seed=args.seed)
-    path = run_to_h5(scene, args.out, frames_every=args.frames_every_s / TIME_UNIT_S, render_px=args.render_px,
-                     overwrite=args.overwrite, progress=not args.no_progress)
+    path = run_to_h5(
+        scene,
+        args.out,
+        frames_every=args.frames_every_s / TIME_UNIT_S,
+        render_px=args.render_px,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+    )
     with h5py.File(path, "r") as f:
         t = f["truth/depin_time_s"][:]
         n = f["sim/time_s"].shape[0]

@@ -65,8 +65,19 @@ class ExplicitEuler(Integrator):
         n_full = int(np.floor(span / self.dt * (1 + 1e-12)))
         rest_dt = span - n_full * self.dt
         m = s.mech
-        args = (s.edges, s.rest, s.hinges, m.k_stretch, m.alpha, m.k_bend, m.gamma_par, m.gamma_perp, s.pinned,
-                s.walls.f_depin_h, s.walls.f_depin_v)
+        args = (
+            s.edges,
+            s.rest,
+            s.hinges,
+            m.k_stretch,
+            m.alpha,
+            m.k_bend,
+            m.gamma_par,
+            m.gamma_perp,
+            s.pinned,
+            s.walls.f_depin_h,
+            s.walls.f_depin_v,
+        )
         done, released, unstable = kernels.explicit_euler_steps(
             x, *args, float(t0), self.dt, n_full, s.depin_time, self.patience
         )

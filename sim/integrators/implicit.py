@@ -110,9 +110,11 @@ class _Implicit(Integrator):
     def _newton(self, b: np.ndarray, c: float, y: np.ndarray) -> np.ndarray | None:
         """Solve y - b - c v(y) = 0 on the free dofs from guess y; None on failure.
 
-        Converged when the residual's largest component is below ``newton_tol``
-        (conservative: the position error is A^-1 times it, never larger for
-        this symmetric positive A).
+        Converged when the estimated distance to the solution, rho / (1 - rho)
+        times the last correction (rho: the observed contraction rate of the
+        corrections), is below ``newton_tol`` lattice units (Hairer & Wanner's
+        criterion), or when the first correction is already below
+        ``newton_tol / 10``.
         """
         s = self.system
         free = self._free
@@ -131,28 +133,33 @@ class _Implicit(Integrator):
         yf = y.reshape(-1)
         bf = b.reshape(-1)
         prev = None
-        rises = 0
-        for _ in range(self.max_iter + 1):
+        for _ in range(self.max_iter):
             v = s.rhs(y)
             self.stats["rhs_evals"] += 1
             g = (yf - bf - c * v.reshape(-1))[free]
-            norm = float(np.max(np.abs(g)))
+            delta = self._lu.solve(g)
+            self.stats["solves"] += 1
+            norm = float(np.max(np.abs(delta)))
             if not np.isfinite(norm):
                 return None
-            if norm < self.newton_tol:
-                return y
             if prev is not None and norm > self.slow_rate * prev:
-                if fresh and norm > prev:
-                    rises += 1
-                    if rises >= 3:
-                        return None  # diverging even with a fresh Jacobian
-                if not fresh:
+                if fresh and norm > 2.0 * prev:
+                    return None  # diverging even with a fresh Jacobian (buckling): halve the step
+                if not fresh:  # a stale factorisation: refactorise here and redo this correction
                     if not self._factorise(y, c):
                         return None
                     fresh = True
+                    prev = None
+                    continue
+            yf[free] -= delta
+            if prev is None:
+                if norm < 0.1 * self.newton_tol:
+                    return y
+            else:
+                rho = norm / prev
+                if rho < 1.0 and rho / (1.0 - rho) * norm < self.newton_tol:
+                    return y
             prev = norm
-            yf[free] -= self._lu.solve(g)
-            self.stats["solves"] += 1
         return None
 
     # -- stepping -------------------------------------------------------
