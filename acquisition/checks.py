@@ -3,7 +3,7 @@
 Frames with NaN/inf pixels or no contrast (blank, constant, saturated) are
 *yielded*, not refused: a stream must survive them. The source counts them in
 its ``counts`` mapping (``nonfinite_frames``, ``blank_frames``) and logs one
-line per frame; the analysis downstream decides what such a pair is worth.
+line per frame for the first ten; the analysis downstream decides what such a pair is worth.
 A dtype or shape that cannot be analysed at all is an `InputError`.
 """
 
@@ -85,12 +85,16 @@ def frame_flags(image: np.ndarray) -> tuple[str, ...]:
     return tuple(flags)
 
 
+LOG_FIRST = 10  # flagged frames logged one by one; later ones are only counted
+
+
 class FrameCounter:
-    """Counts flagged frames of one source and logs one line per flagged frame."""
+    """Counts flagged frames of one source; logs the first `LOG_FIRST` of them one line each."""
 
     def __init__(self, origin: str) -> None:
         self.origin = origin
         self.counts: dict[str, int] = {"frames": 0, "nonfinite_frames": 0, "blank_frames": 0}
+        self._logged = 0
 
     def see(self, index: int, image: np.ndarray, *, where: str = "") -> tuple[str, ...]:
         """Count ``image`` (frame ``index``) and return its flags."""
@@ -99,5 +103,9 @@ class FrameCounter:
         for flag in flags:
             self.counts[f"{flag}_frames"] += 1
         if flags:
-            log.warning("%s: frame %d%s is %s (yielded, counted)", self.origin, index, where, " and ".join(flags))
+            self._logged += 1
+            if self._logged <= LOG_FIRST:
+                log.warning("%s: frame %d%s is %s (yielded, counted)", self.origin, index, where, " and ".join(flags))
+            if self._logged == LOG_FIRST:
+                log.warning("%s: further flagged frames are counted, not logged", self.origin)
         return flags
