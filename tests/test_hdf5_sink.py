@@ -207,7 +207,9 @@ def test_killed_writer_loses_nothing_flushed(tmp_path):
         os.kill(writer.pid, signal.SIGKILL)
         writer.wait(timeout=10)
         writer.stdout.close()
-    h = read_h5(tmp_path / "run.h5", swmr=True)
+    with pytest.raises(OSError, match="already open for write"):
+        h5py.File(tmp_path / "run.h5", "r")  # the dead writer's flag: read_h5 falls back to SWMR mode
+    h = read_h5(tmp_path / "run.h5")
     t = len(h["frames"]["index"])
     assert t >= 8
     np.testing.assert_array_equal(h["frames"]["index"], np.arange(1, t + 1))

@@ -27,6 +27,11 @@ metric or map whose name first appears after SWMR started is kept in memory
 and written at close (NaN-padded to length T): readers see it once the run
 ends. Data problems (a map of another shape, a frame of another shape, a
 changed PIV grid) are logged and counted in ``sink_counts``, never raised.
+
+A run whose writer was killed leaves every flushed pair readable, but the file
+is still flagged open for writing: open it with ``h5py.File(path, "r",
+libver="latest", swmr=True)`` (as `readback.read_h5` does) or clear the flag
+with ``h5clear -s run.h5``.
 """
 
 from __future__ import annotations

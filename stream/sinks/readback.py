@@ -14,6 +14,9 @@ import numpy as np
 def read_h5(path: str | Path, *, swmr: bool = False) -> dict[str, Any]:
     """Everything in ``run.h5`` except the raw frames, as plain arrays and dicts.
 
+    A file whose writer was killed (still flagged open for writing) is opened
+    in SWMR read mode, which HDF5 allows; everything flushed is there.
+
     Returns
     -------
     dict
@@ -22,7 +25,13 @@ def read_h5(path: str | Path, *, swmr: bool = False) -> dict[str, Any]:
         ``truth_attrs``), ``events`` (list of dicts).
     """
     out: dict[str, Any] = {}
-    with h5py.File(path, "r", libver="latest", swmr=swmr) as f:
+    try:
+        f = h5py.File(path, "r", libver="latest", swmr=swmr)
+    except OSError as err:
+        if swmr or "already open for write" not in str(err):
+            raise
+        f = h5py.File(path, "r", libver="latest", swmr=True)  # the writer died: its consistency flag is still set
+    with f:
         attrs: dict[str, Any] = {}
         for key, value in f.attrs.items():
             if isinstance(value, str) and key in ("scene", "versions", "run_stop", "sink_counts"):
