@@ -58,21 +58,20 @@ def bilinear_nan(
     ty = fy - j0
     corners = ((j0, i0, (1 - tx) * (1 - ty)), (j0, i0 + 1, tx * (1 - ty)),
                (j0 + 1, i0, (1 - tx) * ty), (j0 + 1, i0 + 1, tx * ty))
-    out = []
-    for f in fields:
-        num = np.zeros(px.shape)
-        den = np.zeros(px.shape)
-        for jj, ii, w in corners:
-            val = f[jj, ii]
-            ok = np.isfinite(val)
-            wk = np.where(ok, w, 0.0)
-            num += wk * np.where(ok, val, 0.0)
-            den += wk
-        with np.errstate(invalid="ignore", divide="ignore"):
-            res = num / den
-        res[~inside | (den <= 1e-12)] = np.nan
-        out.append(res)
-    return out
+    stack = np.stack([np.asarray(f, dtype=np.float64) for f in fields])  # (F, ny, nx): one gather per corner
+    num = np.zeros((len(fields), *px.shape))
+    den = np.zeros_like(num)
+    for jj, ii, w in corners:
+        val = stack[:, jj, ii]
+        ok = np.isfinite(val)
+        wk = np.where(ok, w, 0.0)
+        num += wk * np.where(ok, val, 0.0)
+        den += wk
+    with np.errstate(invalid="ignore", divide="ignore"):
+        res = num / den
+    res[:, ~inside] = np.nan
+    res[den <= 1e-12] = np.nan
+    return list(res)
 
 
 class PaperAccumulator:
