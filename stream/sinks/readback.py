@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -61,57 +60,7 @@ def read_h5(path: str | Path, *, swmr: bool = False) -> dict[str, Any]:
 
 
 def read_rrd(path: str | Path) -> dict[str, Any]:
-    """Summarise ``run.rrd``: rows per entity, the scalar series, the text log.
+    """Summarise ``run.rrd`` (see `gelstream.stream.sinks.rerun_sink.read_rrd`; rerun is imported only there)."""
+    from gelstream.stream.sinks.rerun_sink import read_rrd as _read_rrd
 
-    Returns
-    -------
-    dict
-        ``recording_id``, ``rows`` (entity path -> number of rows),
-        ``scalars`` (entity path -> {frame: value}), ``text`` (entity path ->
-        list of texts), ``timelines`` (entity path -> timeline names).
-    """
-    from rerun.chunk import RrdReader
-
-    reader = RrdReader(str(path))
-    recs = reader.recordings()
-    rows: dict[str, int] = defaultdict(int)
-    scalars: dict[str, dict[int, float]] = defaultdict(dict)
-    text: dict[str, list[str]] = defaultdict(list)
-    timelines: dict[str, set[str]] = defaultdict(set)
-    image_shapes: dict[str, list[tuple[int, int]]] = defaultdict(list)
-    durations: dict[str, dict[int, float]] = defaultdict(dict)
-    for chunk in reader.stream():
-        path_ = chunk.entity_path
-        rows[path_] += chunk.num_rows
-        timelines[path_].update(chunk.timeline_names)
-        batch = chunk.to_record_batch()
-        names = batch.schema.names
-        if "Scalars:scalars" in names and "frame" in names:
-            frames = batch.column("frame").to_pylist()
-            values = batch.column("Scalars:scalars").to_pylist()
-            for fr, val in zip(frames, values, strict=True):
-                scalars[path_][int(fr)] = float(val[0]) if val else float("nan")
-        if "Image:format" in names:
-            for fmt in batch.column("Image:format").to_pylist():
-                if fmt:
-                    image_shapes[path_].append((int(fmt[0]["height"]), int(fmt[0]["width"])))
-        if "time_since_uncaging" in names and "frame" in names:
-            for fr, dt in zip(
-                batch.column("frame").to_pylist(), batch.column("time_since_uncaging").to_pylist(), strict=True
-            ):
-                if fr is not None and dt is not None:
-                    durations[path_][int(fr)] = dt.total_seconds()
-        if "TextLog:text" in names:
-            text[path_].extend(
-                str(t[0]) if isinstance(t, list) else str(t) for t in batch.column("TextLog:text").to_pylist()
-            )
-    return {
-        "recording_id": recs[0].recording_id if recs else None,
-        "rows": dict(rows),
-        "scalars": {k: dict(sorted(v.items())) for k, v in scalars.items()},
-        "text": dict(text),
-        "timelines": {k: sorted(v) for k, v in timelines.items()},
-        "image_shapes": dict(image_shapes),
-        "time_since_uncaging_s": {k: dict(sorted(v.items())) for k, v in durations.items()},
-        "n_blueprints": len(reader.blueprints()),
-    }
+    return _read_rrd(path)
