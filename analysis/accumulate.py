@@ -58,15 +58,17 @@ def bilinear_nan(
     ty = fy - j0
     corners = ((j0, i0, (1 - tx) * (1 - ty)), (j0, i0 + 1, tx * (1 - ty)),
                (j0 + 1, i0, (1 - tx) * ty), (j0 + 1, i0 + 1, tx * ty))
-    stack = np.stack([np.asarray(f, dtype=np.float64) for f in fields])  # (F, ny, nx): one gather per corner
+    stack = np.stack([np.asarray(f, dtype=np.float64) for f in fields]).reshape(len(fields), -1)
+    fin = np.isfinite(stack)
+    vals0 = np.where(fin, stack, 0.0)
+    wfin = fin.astype(np.float64)
     num = np.zeros((len(fields), *px.shape))
     den = np.zeros_like(num)
     for jj, ii, w in corners:
-        val = stack[:, jj, ii]
-        ok = np.isfinite(val)
-        wk = np.where(ok, w, 0.0)
-        num += wk * np.where(ok, val, 0.0)
-        den += wk
+        flat = jj * nx + ii  # one flat gather per corner for all fields
+        wf = np.take(wfin, flat, axis=1) * w
+        num += np.take(vals0, flat, axis=1) * wf
+        den += wf
     with np.errstate(invalid="ignore", divide="ignore"):
         res = num / den
     res[:, ~inside] = np.nan
