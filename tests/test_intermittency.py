@@ -102,3 +102,12 @@ def test_bad_arguments():
     h.add(np.zeros((3, 3)) + np.arange(3))
     with pytest.raises(InputError, match="shape"):
         h.add(np.zeros((4, 4)))
+
+
+def test_an_empty_common_mask_gives_nan_rows():
+    h = CorrelationHistory(history_frames=3, mask=np.zeros((4, 4), bool))
+    f = _fields(2, shape=(4, 4))
+    assert np.isnan(h.add(f[0])) and np.isnan(h.add(f[1]))
+    C, _ = h.matrix()
+    assert np.isnan(C).all() and h.n_zero_variance == 2
+    assert correlation_matrix([]).shape == (0, 0)
