@@ -315,6 +315,13 @@ class Aggregator:
         }
 
 
+def _count_handshakes(monitor: HandshakeMonitor, agg: Aggregator) -> None:
+    for line in monitor.poll():
+        agg.counts["bad_handshakes"] += 1
+        agg.counts["bad_messages"] += 1
+        log.warning("%s: connection dropped (bad_handshakes)", line)
+
+
 def run_aggregator(
     endpoints: Endpoints,
     *,
@@ -368,10 +375,7 @@ def run_aggregator(
             while pub.poll(0):
                 if pub.recv()[:1] == b"\x01":  # a viewer subscribed: welcome it with the current state
                     agg.welcome()
-            for line in monitor.poll():
-                agg.counts["bad_handshakes"] += 1
-                agg.counts["bad_messages"] += 1
-                log.warning("%s: connection dropped (bad_handshakes)", line)
+            _count_handshakes(monitor, agg)
             n = 0
             while n < 32 and pull.poll(0 if n else 100):
                 m = decode_counted(pull.recv_multipart(copy=False), agg.counts, log, where="collect")
@@ -402,6 +406,8 @@ def run_aggregator(
             elif agg.start is None and now - started > first_contact_s:
                 reason = "no_source"
                 break
+        time.sleep(0.05)
+        _count_handshakes(monitor, agg)
         doc = agg.finish(reason)
     except BaseException as err:  # a failing sink or metric: close what was written, then report
         log.error("aggregator failed: %s: %s: closing the outputs", type(err).__name__, err)

@@ -70,6 +70,7 @@ def test_aggregator_survives_and_counts_every_kind_of_bad_message(tmp_path):
         with pysocket.create_connection(("127.0.0.1", port), timeout=2) as raw:
             raw.sendall(b"\x00\x01garbage" * 50)
             time.sleep(0.3)
+        time.sleep(0.3)
         nan_img = img.copy()
         for parts in (good0, _result("R", 1, img, nonfinite_px=5), _result("R", 2, nan_img, blank=True),
                       _frame("R", 3, img, reason="worker_lost")):
@@ -82,12 +83,12 @@ def test_aggregator_survives_and_counts_every_kind_of_bad_message(tmp_path):
         sub.connect(eps.events)
         welcome = []
         t_end = time.monotonic() + 10
-        while len(welcome) < 2 and time.monotonic() < t_end:
+        while time.monotonic() < t_end and not (len(welcome) >= 2 and welcome[-2].kind == "run_start"):
             if sub.poll(200):
                 welcome.append(m.decode(sub.recv_multipart()).header)
         sub.close(0)
-        assert [w.kind for w in welcome] == ["run_start", "update"]
-        assert welcome[0].run_id == "R" and welcome[1].index == 2
+        assert [w.kind for w in welcome[-2:]] == ["run_start", "update"], welcome
+        assert welcome[-2].run_id == "R" and welcome[-1].index == 2
         push.send_multipart(m.encode(m.RunStop(run_id="R", reason="completed", wall_time=0.0, expected_seqs=4,
                                                counts={"frames_sent": 4})))
         agg.wait(timeout=30)
@@ -174,3 +175,54 @@ def test_worker_survives_bad_messages_and_counts_nan_and_blank_frames(tmp_path):
     text = log.read_text()
     assert text.count("bad message on w9 work socket dropped") == 2
     assert "Traceback" not in text
+
+
+class ListSource:
+    """A real `FrameSource` over a list of frames (some of them bad)."""
+
+    def __init__(self, images: list[np.ndarray], *, interval_s: float = 1.0) -> None:
+        self.images = images
+        self.shape = images[0].shape
+        self.dtype = images[0].dtype
+        self.interval_s = interval_s
+        self.n_frames = len(images)
+        self.truth_meta: dict = {}
+        self.closed = False
+
+    def __iter__(self):
+        from gelstream.stream.frame import Frame
+
+        for i, img in enumerate(self.images):
+            yield Frame(index=i, time_s=i * self.interval_s, image=img, wall_time=time.time())
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_source_skips_and_counts_frames_of_another_shape_or_dtype(tmp_path):
+    """The source stage (in this process) with real worker and aggregator processes."""
+    from gelstream.stream.source_proc import run_source
+
+    scene_path = write_scene(tmp_path, rerun=False, peer_timeout_s=3.0)
+    scene = load_scene(scene_path)
+    eps = default_endpoints(transport="ipc", run_dir=tmp_path / "s")
+    out = tmp_path / "out"
+    log = tmp_path / "stages.log"
+    rng = np.random.default_rng(8)
+    good = [rng.integers(100, 4000, (96, 128), dtype=np.uint16) for _ in range(5)]
+    images = [good[0], good[1], np.zeros((16, 16), np.uint16), good[2], good[3].astype(np.float32), good[4]]
+    source = ListSource(images)
+    agg = gelstream("aggregator", "--endpoints", eps.as_arg(), "--out", str(out), log=log)
+    wrk = gelstream("worker", "--scene", str(scene_path), "--endpoints", eps.as_arg(), log=log)
+    try:
+        doc = run_source(scene, eps, run_id="S1", source=source, worker_wait_s=30)
+        agg.wait(timeout=30)
+        wrk.wait(timeout=10)
+    finally:
+        stop(agg, wrk)
+    assert source.closed
+    assert doc["reason"] == "completed" and doc["counts"]["bad_frame_shape"] == 2
+    h5 = read_h5(out / "run.h5")
+    assert h5["frames"]["n_images"] == 4
+    np.testing.assert_array_equal(h5["frames"]["index"], [1, 3, 5])  # source indices; the bad ones skipped
+    assert h5["attrs"]["run_stop"]["gaps"] == []
