@@ -2,11 +2,13 @@
 
 The texture (blurred blobs and short filaments, deterministic from the seed)
 lives on a finer grid than the camera (2 samples per px, 1 for frames over
-1024 px), over a gel that extends past the frame far enough for the whole
-contraction, capped at half a frame on each side: beyond the gel's edge
-the image is dark background, as at a real gel's edge. Frame ``i`` is the texture seen through the exact
-inverse of the cumulative deformation ``x = c + s_i (X - c)`` (isotropic
-contraction about the frame centre ``c``), sampled with ``cv2.remap``.
+1024 px). By default the gel extends past the frame far enough for the whole
+contraction, capped at half a frame on each side; with ``gel_width_px`` /
+``gel_height_px`` it is a finite rectangular body (centred, with a soft edge
+and a uniform base fluorescence) on a dark background, so that segmentation
+sees its edges and its area. Frame ``i`` is the texture seen through the exact
+inverse of the cumulative deformation ``x = c + S_i (X - c)`` with
+``S_i = diag(sx_i, sy_i)`` about the frame centre ``c``, sampled with ``cv2.remap``.
 
 Motions (``motion``), with peak areal rate ``r = strain_rate_per_frame`` and
 time constant ``tau = clip(n_frames / 4, 3, 25)`` frames; ``h_i`` is the true
@@ -14,9 +16,11 @@ areal Hencky strain ``0.5 ln J`` of the step ``i-1 -> i``:
 
 - ``still``: ``h_i = 0`` (only the camera noise changes);
 - ``free``: ``h_i = -r exp(-(i-1)/tau)``, an exponential rise of the
-  contraction to a plateau;
-- ``pinned-detach``: the walls hold the gel, ``h_i = -r/10`` for
-  ``i < detach_frame``; then it lets go: ``h_i = -r exp(-(i-detach_frame)/tau)``.
+  contraction to a plateau, isotropic (``ln sx`` and ``ln sy`` both step by ``h_i``);
+- ``pinned-detach``: the walls (left and right) hold the gel, ``h_i = -r/10``
+  for ``i < detach_frame``, all of it along the rows' normal (``ln sy`` steps by
+  ``2 h_i``, ``sx`` stays 1: the edges stay on the walls); then it lets go,
+  ``h_i = -r exp(-(i-detach_frame)/tau)`` isotropically, and the edges leave the walls.
 
 Each frame carries ``truth``: ``u_px``, ``v_px`` (float32, the exact
 displacement from frame ``i-1`` at every pixel centre of frame ``i-1``,
@@ -82,6 +86,17 @@ def step_hencky(motion: str, *, n_frames: int, rate: float, detach_frame: int) -
     return h
 
 
+def step_log_scales(motion: str, h: np.ndarray, *, detach_frame: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-step ``(ln sx_i/sx_{i-1}, ln sy_i/sy_{i-1})`` whose sum over the axes is ``2 h_i``.
+
+    Isotropic except the pinned phase of ``pinned-detach``, where the walls hold ``x``.
+    """
+    if motion == "pinned-detach":
+        pinned = np.arange(len(h)) < detach_frame
+        return np.where(pinned, 0.0, h), np.where(pinned, 2.0 * h, h)
+    return h.copy(), h.copy()
+
+
 def make_texture(shape: tuple[int, int], *, seed: int, oversample: int = OVERSAMPLE) -> np.ndarray:
     """A fluorescence-like texture in [0, 1] (float32): blurred blobs and short filaments.
 
@@ -126,16 +141,35 @@ class SyntheticCamera:
             rate=config.strain_rate_per_frame,
             detach_frame=config.detach_frame,
         )
-        self.scale = np.exp(np.cumsum(self.h))  # s_i: linear scale of frame i vs 0; 0.5 ln J = ln(s_i/s_{i-1})
+        lx, ly = step_log_scales(config.motion, self.h, detach_frame=config.detach_frame)
+        self.scale_x, self.scale_y = np.exp(np.cumsum(lx)), np.exp(np.cumsum(ly))  # of frame i vs frame 0
+        self.scale = np.sqrt(self.scale_x * self.scale_y)  # linear scale of the area; 0.5 ln J = ln(s_i/s_{i-1})
         self.centre = ((self.shape[1] - 1) / 2.0, (self.shape[0] - 1) / 2.0)  # (x, y)
         self.oversample = OVERSAMPLE if max(self.shape) <= LARGE_FRAME_PX else 1
-        reach = 0.5 * max(self.shape) * (1.0 / float(self.scale.min()) - 1.0)
+        smin = float(min(self.scale_x.min(), self.scale_y.min()))
+        reach = 0.5 * max(self.shape) * (1.0 / smin - 1.0)
         # the gel extends past the frame by at most half a frame: a stronger contraction shows its edge
         self.pad_px = int(min(np.ceil(reach) + 8, max(8, max(self.shape) // 2)))
         padded = (self.shape[0] + 2 * self.pad_px, self.shape[1] + 2 * self.pad_px)
         self.texture = make_texture(padded, seed=config.seed, oversample=self.oversample)
+        if config.gel_width_px is not None or config.gel_height_px is not None:
+            self.texture = self._gel_body(self.texture, config.gel_width_px, config.gel_height_px)
         yy, xx = np.mgrid[0 : self.shape[0], 0 : self.shape[1]].astype(np.float64)
         self._dx, self._dy = xx - self.centre[0], yy - self.centre[1]
+
+    def _gel_body(self, tex: np.ndarray, width_px: int | None, height_px: int | None) -> np.ndarray:
+        """The texture inside a centred rectangle of the reference frame, dark outside, soft-edged."""
+        k = self.oversample
+        yy, xx = np.mgrid[0 : tex.shape[0], 0 : tex.shape[1]].astype(np.float64)
+        X = (xx - (k - 1) / 2.0) / k - self.pad_px - self.centre[0]
+        Y = (yy - (k - 1) / 2.0) / k - self.pad_px - self.centre[1]
+        inside = np.ones(tex.shape, bool)
+        if width_px is not None:
+            inside &= np.abs(X) <= width_px / 2.0
+        if height_px is not None:
+            inside &= np.abs(Y) <= height_px / 2.0
+        body = cv2.GaussianBlur(inside.astype(np.float32), (0, 0), 1.0 * k)
+        return (body * (0.3 + 0.7 * tex)).astype(np.float32)
 
     @property
     def detach_frame(self) -> int | None:
@@ -145,8 +179,7 @@ class SyntheticCamera:
 
     def reference_coords(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Frame-0 coordinates ``(X, Y)`` of every pixel centre of frame ``i`` (exact inverse map)."""
-        s = float(self.scale[i])
-        return self.centre[0] + self._dx / s, self.centre[1] + self._dy / s
+        return self.centre[0] + self._dx / float(self.scale_x[i]), self.centre[1] + self._dy / float(self.scale_y[i])
 
     def clean(self, i: int) -> np.ndarray:
         """Noise-free frame ``i`` in [0, 1], float32."""
@@ -168,11 +201,13 @@ class SyntheticCamera:
 
     def truth(self, i: int) -> dict[str, Any]:
         """Ground truth of frame ``i`` (displacement from frame ``i-1`` on its pixel grid)."""
-        ratio = float(self.scale[i] / self.scale[i - 1]) if i > 0 else 1.0
+        rx = float(self.scale_x[i] / self.scale_x[i - 1]) if i > 0 else 1.0
+        ry = float(self.scale_y[i] / self.scale_y[i - 1]) if i > 0 else 1.0
         d = self.detach_frame
+        # the pixel centres of frame i-1 sit at c + d; they move by (r - 1) d
         return {
-            "u_px": ((ratio - 1.0) * self._dx).astype(np.float32),
-            "v_px": ((ratio - 1.0) * self._dy).astype(np.float32),
+            "u_px": ((rx - 1.0) * self._dx).astype(np.float32),
+            "v_px": ((ry - 1.0) * self._dy).astype(np.float32),
             "mean_areal_hencky": float(self.h[i]),
             "detached": bool(d is not None and i >= d),
         }

@@ -69,6 +69,12 @@ class SyntheticSourceConfig(_Strict):
         0.004, ge=0, le=0.1, description="Peak areal contraction rate per frame (dimensionless)."
     )
     detach_frame: int = Field(30, ge=1, description="Frame at which the gel lets go (pinned-detach).")
+    gel_width_px: int | None = Field(
+        None, ge=4, description="Width of a finite gel body in frame 0, px (None: the gel extends past the frame)."
+    )
+    gel_height_px: int | None = Field(
+        None, ge=4, description="Height of a finite gel body in frame 0, px (None: the gel extends past the frame)."
+    )
     noise_rel: float = Field(0.02, ge=0, le=1, description="Camera noise relative to the signal range.")
     pacing: Literal["realtime", "max"] = Field("max", description="Pace at the interval or as fast as consumed.")
 

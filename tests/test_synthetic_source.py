@@ -151,3 +151,25 @@ def test_tiny_frames_and_two_frames():
     frames = list(SyntheticSource(_cfg(height_px=16, width_px=16, n_frames=2, motion="free")))
     assert [f.image.shape for f in frames] == [(16, 16), (16, 16)]
     assert frames[1].truth["mean_areal_hencky"] < 0
+
+
+def test_finite_gel_body_stays_on_the_walls_until_it_detaches():
+    cam = SyntheticCamera(
+        _cfg(motion="pinned-detach", strain_rate_per_frame=0.02, detach_frame=6, n_frames=14, height_px=96,
+             width_px=128, gel_width_px=112, gel_height_px=60)
+    )
+    def extent(img: np.ndarray, axis: int) -> float:
+        profile = img.mean(axis=axis)
+        return float(np.count_nonzero(profile > 0.5 * profile.max()))
+
+    w = [extent(cam.clean(i), 0) for i in range(14)]
+    hgt = [extent(cam.clean(i), 1) for i in range(14)]
+    assert cam.clean(0)[2, 2] < 0.01 and cam.clean(0)[48, 64] > 0.2  # dark background, bright gel
+    assert w[0] == pytest.approx(112, abs=2) and hgt[0] == pytest.approx(60, abs=2)
+    assert w[5] == pytest.approx(w[0], abs=1)  # pinned: the edges stay on the walls
+    assert hgt[5] < hgt[0] - 1  # ... while the gel contracts between them
+    assert w[13] < w[5] - 5  # detached: the edges leave the walls
+    # the area seen in the image follows the true accumulated areal strain
+    area_ratio = w[13] * hgt[13] / (w[0] * hgt[0])
+    true_ratio = np.exp(2 * sum(cam.truth(i)["mean_areal_hencky"] for i in range(1, 14)))
+    assert area_ratio == pytest.approx(true_ratio, rel=0.05)
