@@ -93,6 +93,12 @@ class System:
         if self.depin_time is None:
             self.depin_time = np.full(self.net.n_nodes, np.nan)
         self.was_pinned = self.pinned.copy()
+        # the force on a wall node needs only the elements touching wall nodes
+        wall = self.was_pinned
+        self._wall_e = np.flatnonzero(wall[self.edges].any(1)) if self.edges.size else np.zeros(0, np.int64)
+        self._wall_edges = np.ascontiguousarray(self.edges[self._wall_e])
+        hw = wall[self.hinges].any(1) if self.hinges.size else np.zeros(0, bool)
+        self._wall_hinges = np.ascontiguousarray(self.hinges[hw])
         self._indptr, self._indices, self._slot = hessian_pattern(self.net.n_nodes, self.edges, self.hinges)
         self._data = np.zeros(self._indices.size)
         self._v = np.empty((self.net.n_nodes, 2))
@@ -154,11 +160,16 @@ class System:
         return np.stack([2 * free, 2 * free + 1], 1).reshape(-1)
 
     def release_walls(self, x: np.ndarray, t: float) -> int:
-        """Release pinned nodes whose force exceeds a threshold at time t; returns how many."""
+        """Release pinned nodes whose force exceeds a threshold at time t; returns how many.
+
+        Only the edges and hinges touching wall nodes are evaluated: the force
+        on a wall node is exact, the others are not needed.
+        """
         if not self.pinned.any():
             return 0
         ks, al, kb, gp, gq = self._k
-        kernels.velocity_and_force(x, self.edges, self.rest, self.hinges, ks, al, kb, gp, gq, self._v, self._f)
+        rest = np.ascontiguousarray(self.rest[self._wall_e])
+        kernels.velocity_and_force(x, self._wall_edges, rest, self._wall_hinges, ks, al, kb, gp, gq, self._v, self._f)
         n = walls.release(self._f, self.pinned, self.walls, t, self.depin_time)
         self.n_released_total += n
         return n

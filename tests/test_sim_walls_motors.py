@@ -105,3 +105,13 @@ def test_rest_lengths_are_clamped_and_counted():
     n = mot.apply_events(rest, np.array([0, 1, 1, 2]), mp)
     np.testing.assert_allclose(rest, [0.9, 0.2, 0.4])
     assert n == 1
+
+
+def test_wall_force_from_the_wall_elements_equals_the_full_force():
+    net, rest = _prestressed(size=7, seed=3)
+    rng = np.random.default_rng(1)
+    x = net.positions + 0.02 * rng.standard_normal(net.positions.shape)
+    s = System(net, walls=WallParams(f_depin_h=np.inf, f_depin_v=np.inf), rest=rest)
+    full = s.force(x)[s.pinned]
+    s.release_walls(x, 0.0)
+    np.testing.assert_allclose(s._f[s.pinned], full, atol=1e-12)
