@@ -237,14 +237,15 @@ class Pipeline:
                 if self._stop_reason is not None:
                     self._shutdown()
                     break
-                while sub.poll(0 if self.progress.done else 100):
+                for i in range(64):  # bounded: updates may come faster than this loop turns
+                    if not sub.poll(100 if i == 0 else 0):
+                        break
                     try:
                         msg = decode(sub.recv_multipart(copy=False))
-                        self.progress.update(msg.header.index, msg.header.n_frames)
                     except GelstreamError:
-                        pass
-                if not self.progress.enabled:
-                    time.sleep(0.05)
+                        continue
+                    if msg.kind == "update":
+                        self.progress.update(msg.header.index, msg.header.n_frames)
                 agg = self.procs["aggregator"].poll()
                 src = self.procs["source"].poll()
                 if agg is not None:
