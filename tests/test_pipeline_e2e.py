@@ -9,7 +9,6 @@ import sys
 import time
 
 import numpy as np
-import pytest
 from gelstream.stream.pipeline import Pipeline
 from gelstream.stream.scene import load_scene
 from gelstream.stream.sinks.readback import read_h5, read_rrd
@@ -141,7 +140,6 @@ def test_sigint_stops_every_stage_within_5s_with_closed_files(tmp_path):
     assert not re.search(r"(aggregator|source) pid \d+ did not stop in time", log)
 
 
-@pytest.mark.slow
 def test_demo_end_to_end_follows_the_truth(tmp_path):
     """``gelstream demo``: 60 frames in run.h5 and run.rrd; the measured strain follows the synthetic truth."""
     out = tmp_path / "demo"
@@ -159,7 +157,7 @@ def test_demo_end_to_end_follows_the_truth(tmp_path):
     assert measured.shape == truth.shape == (59,)
     # the truth contracts slowly while pinned and fast after detachment (frame 30): the measurement must follow
     assert np.corrcoef(measured, truth)[0, 1] > 0.9
-    assert 0.3 < measured.sum() / truth.sum() < 1.5
+    assert 0.6 < measured.sum() / truth.sum() < 1.4
     before, after = measured[h5["frames"]["index"] < 30], measured[h5["frames"]["index"] >= 30]
     assert after.mean() < 3 * before.mean() < 0  # contraction is negative strain; faster once detached
     rrd = read_rrd(out / "run.rrd")
