@@ -18,7 +18,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="scene TOML (its source is replaced by PATH); default: a free scene over the whole frame")
     pace = p.add_mutually_exclusive_group()
     pace.add_argument("--speed", type=float, default=None, help="replay at X times real time")
-    pace.add_argument("--max-speed", action="store_true", help="as fast as the workers take frames (default)")
+    pace.add_argument("--max-speed", action="store_true",
+                      help="as fast as the workers take frames (the default without --scene)")
     p.add_argument("--interval-s", type=float, default=None,
                    help="frame interval, s, when the file's metadata give none")
     p.set_defaults(func=run)
