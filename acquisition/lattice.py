@@ -13,11 +13,14 @@ Each `Frame.truth` holds:
   interpolated linearly at the previous frame's positions; NaN outside the
   gel); zeros on the first frame.
 - ``mean_areal_hencky``: the true per-step area-weighted mean of 0.5 ln J.
-- ``detached``: whether any wall node has let go (False for free scenes).
+- ``detached``: whether at least half of the nodes of either wall have let go
+  (the gel edge has left a wall; False for free scenes); ``released_fraction``:
+  the fraction of all wall nodes that have let go.
 - ``energy``: E_sim = U_stretch + U_bend; ``n_pinned``: wall nodes still held.
 
 ``truth_meta`` holds ``depin_time_s`` (the time each wall node that let go
-did so, s, sorted; grows during the run), ``time_unit_s``, ``px_per_unit``
+did so, s, sorted; grows during the run), ``detach_time_s`` (when half of
+either wall had let go, None until then; see `sim.walls.detach_time`), ``time_unit_s``, ``px_per_unit``
 and ``wall_columns_px`` (initial left/right wall x in px; None if free).
 """
 
@@ -34,6 +37,7 @@ from gelstream.sim.integrators import make_integrator
 from gelstream.sim.render import Renderer, mean_areal_hencky, true_displacement
 from gelstream.sim.scenes import TIME_UNIT_S, get_scene
 from gelstream.sim.simulate import simulate
+from gelstream.sim.walls import detach_time
 from gelstream.stream.frame import Frame
 from gelstream.stream.scene import LatticeSourceConfig, Scene
 
@@ -70,12 +74,14 @@ class LatticeSource:
         self._nodes = np.flatnonzero(~self._system.net.is_phantom)
         self.truth_step_px = int(truth_step_px)
         left, right = self._system.net.wall_nodes()
+        self._walls = [w[self._system.pinned[w]] for w in (left, right)] if self._system.pinned.any() else []
         walls = None
         if self._system.pinned.any():
             px = self.renderer.to_px(self._x0)
             walls = [float(px[left, 0].mean()), float(px[right, 0].mean())]
         self.truth_meta: dict[str, Any] = {
             "depin_time_s": [],
+            "detach_time_s": None,
             "time_unit_s": TIME_UNIT_S,
             "px_per_unit": self.renderer.scale,
             "wall_columns_px": walls,
@@ -141,13 +147,17 @@ class LatticeSource:
                 hencky = mean_areal_hencky(prev, snap.x, nodes=self._nodes)
             gone = np.isfinite(depin)
             self.truth_meta["depin_time_s"] = sorted((depin[gone] * TIME_UNIT_S).tolist())
+            td = detach_time(depin, self._walls)
+            self.truth_meta["detach_time_s"] = None if td is None else td * TIME_UNIT_S
+            n_wall = sum(w.size for w in self._walls)
             truth = {
                 "u_px": u,
                 "v_px": v,
                 "truth_x_px": gx,
                 "truth_y_px": gy,
                 "mean_areal_hencky": hencky,
-                "detached": bool(gone.any()),
+                "detached": td is not None,
+                "released_fraction": float(gone.sum() / n_wall) if n_wall else 0.0,
                 "energy": snap.energy_stretch + snap.energy_bend,
                 "n_pinned": snap.n_pinned,
             }

@@ -15,18 +15,25 @@ edges has been shortened n times. But the motor budget of the same table
 is far smaller: events arrive at k_on N_m0 e^{-t/tau_d} with
 N_m0 = 0.1 N_crosslinkers, so over all time there are
 k_on 0.1 N_xl tau_d = 2.4 N_xl events, about one per edge (40 x 40:
-~3700 events on ~3650 edges; 99.99 % of them inside 30 min). A tension of
-k_s delta per accumulated step, shared over the wall node's filaments, gives
-wall forces of tens, not hundreds: measured on 40 x 40 (seed 1), the largest
-|F_x| on a wall node is 29 at t = 500, 43 at 2000 and saturates at 45; the
-largest |F_y| is 38 at t = 500 and saturates at 51 (thresholds 148 and 74).
-The paper itself notes depinning only "where the boundary adhesion strength
-was weak enough". We keep every mechanical and motor constant and lower
-the adhesion: both thresholds times DETACH_SCALE = 0.6 (f_h = 88.8,
-f_v = 44.4, the table's 2:1 ratio kept), which the largest wall force
-crosses at t ~ 10^3 (about 2 min), while motors are still active, so the
-stall, the release and the rapid contraction after it all fall inside
-30 minutes.
+~3700 events on ~3650 edges, 99.99 % of them inside 30 min; 24 x 24: 1.07
+per edge). A tension of about k_s delta = 15 per accumulated step, shared
+over a wall node's filaments, gives wall forces of tens, not hundreds:
+on 40 x 40 (seed 1) the largest |F_x| on any wall node is 29 at t = 500,
+43 at 2000 and saturates at 45, the largest |F_y| saturates at 51
+(thresholds 148 and 74). The distribution over wall nodes is very skewed:
+on 24 x 24 (seed 0, `tools/sim_calibrate.py --forces`) the ratio
+max(|F_x|/148, |F_y|/74) saturates at 0.17 (median node), 0.35 (90th
+percentile) and 0.53 (largest) by t ~ 2000. And a release barely loads the
+neighbours (no avalanche): with thresholds x 0.25 the first node goes at
+t ~ 300-350 but only 23-25 % ever go.
+
+The paper notes depinning only "where the boundary adhesion strength was
+weak enough". We keep every mechanical and motor constant and lower the
+adhesion: both thresholds times DETACH_SCALE = 0.15 (f_h = 22.2,
+f_v = 11.1, the table's 2:1 ratio kept). Measured on 24 x 24 (3 seeds): the
+first single nodes go within seconds, half of the wall nodes by t = 750-1250
+(1.5-2.5 min, `detach_time`: half of one wall), 63-74 % by 12 min, so the
+gel leaves the walls inside the 30-minute window while motors are active.
 """
 
 from __future__ import annotations
@@ -43,7 +50,7 @@ from gelstream.sim.walls import WallParams
 from gelstream.errors import bad_value
 
 TIME_UNIT_S = 0.12  # one simulation time unit in seconds of experiment (paper table)
-DETACH_SCALE = 0.6
+DETACH_SCALE = 0.15
 
 
 @dataclass(frozen=True)

@@ -60,3 +60,30 @@ def release(force: np.ndarray, pinned: np.ndarray, walls: WallParams, t: float, 
 def release_reference(force: np.ndarray, pinned: np.ndarray, walls: WallParams) -> np.ndarray:
     """Numpy reference of the release rule: the mask of nodes that would let go."""
     return pinned & ((np.abs(force[:, 0]) > walls.f_depin_h) | (np.abs(force[:, 1]) > walls.f_depin_v))
+
+
+def detach_time(depin_time: np.ndarray, walls: list[np.ndarray], *, fraction: float = 0.5) -> float | None:
+    """When the gel left a wall: the earliest time at which ``fraction`` of one wall's nodes had let go.
+
+    Parameters
+    ----------
+    depin_time : ndarray (n_nodes,)
+        Release time per node (NaN: still pinned or never pinned).
+    walls : list of index arrays
+        The nodes of each wall.
+
+    Returns
+    -------
+    float or None
+        None while no wall has reached the fraction.
+    """
+    best = None
+    for w in walls:
+        if w.size == 0:
+            continue
+        t = np.sort(depin_time[w][np.isfinite(depin_time[w])])
+        k = int(np.ceil(fraction * w.size))
+        if t.size >= k:
+            tk = float(t[k - 1])
+            best = tk if best is None else min(best, tk)
+    return best

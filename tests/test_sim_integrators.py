@@ -138,3 +138,25 @@ def test_registry_rejects_unknown_names_and_bad_steps():
     with pytest.raises(ConfigError, match="dt"):
         make_integrator("backward_euler", s, dt=0.0)
     assert make_integrator(INTEGRATORS["bdf2"], s, dt=0.1).name == "bdf2"
+
+
+@pytest.mark.slow
+def test_backward_euler_within_one_percent_of_explicit_on_a_loaded_pinned_network():
+    from gelstream.sim.motors import MotorSchedule
+    from gelstream.sim.scenes import get_scene
+    from gelstream.sim.simulate import simulate
+
+    sc = get_scene("pinned", size=20, duration=120.0, seed=3)
+    system, x0, sched = sc.build()
+    warm = list(simulate(system, x0, sched, t_end=100.0, record_every=100.0, dt=0.125))[-1].x
+    m = sched.times >= 100.0
+    short = MotorSchedule(sched.times[m] - 100.0, sched.edges[m])
+    runs = {}
+    for method, dt in (("explicit_euler", 1e-4), ("backward_euler", 0.25)):
+        s = system.copy()
+        snaps = list(simulate(s, warm, short, t_end=20.0, record_every=1.0, integrator=method, dt=dt))
+        runs[method] = np.array([a.x for a in snaps])
+    ref = runs["explicit_euler"]
+    disp = np.sqrt(np.mean(np.sum((ref[-1] - warm) ** 2, 1)))
+    err = np.sqrt(np.mean(np.sum((runs["backward_euler"] - ref) ** 2, 2))) / disp
+    assert err < 0.01

@@ -115,3 +115,12 @@ def test_wall_force_from_the_wall_elements_equals_the_full_force():
     full = s.force(x)[s.pinned]
     s.release_walls(x, 0.0)
     np.testing.assert_allclose(s._f[s.pinned], full, atol=1e-12)
+
+
+def test_detach_time_is_when_half_of_one_wall_let_go():
+    t = np.array([1.0, 5.0, np.nan, 2.0, 7.0, 3.0, np.nan, np.nan])
+    left, right = np.array([0, 1, 2, 3]), np.array([4, 5, 6, 7])
+    assert walls.detach_time(t, [left, right]) == 2.0  # left: 1, 2 of 4
+    assert walls.detach_time(t, [right]) == 7.0  # right: 3 then 7, two of four
+    assert walls.detach_time(t, [np.array([2, 4, 6, 7])]) is None  # one of four
+    assert walls.detach_time(t, []) is None
