@@ -97,6 +97,32 @@ def test_replay_of_an_imagej_tiff_end_to_end(tmp_path):
     assert abs(np.nanmedian(u) + 1.0) < 0.1
 
 
+def test_replay_survives_nan_and_blank_frames_and_counts_them(tmp_path):
+    stack = _texture_stack(6).astype(np.float32)
+    stack[2, 10:20, 10:20] = np.nan
+    stack[4] = 700.0
+    path = tmp_path / "bad.tif"
+    tifffile.imwrite(path, stack, imagej=True, metadata={"axes": "TYX", "finterval": 1.0})
+    proc = gelstream("replay", str(path), "--out", str(tmp_path / "o"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "flagged frames:" in proc.stdout
+    h5 = read_h5(tmp_path / "o" / "run.h5")
+    c = h5["attrs"]["run_stop"]["counts"]
+    assert (c["source_nonfinite_frames"], c["source_blank_frames"]) == (1, 1)
+    assert (c["nonfinite_pairs"], c["blank_pairs"]) == (2, 2)  # each bad frame is in two pairs
+    assert c["frames_recorded"] == h5["frames"]["n_images"] == 6 and c["results"] == 5
+
+
+def test_replay_of_a_single_frame_records_it_and_analyses_nothing(tmp_path):
+    path = tmp_path / "one.tif"
+    tifffile.imwrite(path, _texture_stack(1), imagej=True, metadata={"axes": "TYX", "finterval": 1.0})
+    proc = gelstream("replay", str(path), "--out", str(tmp_path / "o"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    h5 = read_h5(tmp_path / "o" / "run.h5")
+    assert h5["frames"]["n_images"] == 1 and len(h5["frames"]["index"]) == 0
+    assert h5["attrs"]["run_stop"]["reason"] == "completed"
+
+
 @pytest.mark.parametrize("stage", ["source", "worker", "aggregator"])
 def test_stage_commands_have_help(stage):
     proc = gelstream(stage, "--help")

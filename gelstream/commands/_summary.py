@@ -33,6 +33,9 @@ def print_summary(summary: dict[str, Any], *, title: str) -> None:
                                                       for k, v in tim.items()))
     if bad:
         lines.append("  bad input counted: " + ", ".join(f"{k} {v}" for k, v in sorted(bad.items())))
+    flagged = {k: v for k, v in counts.items() if v and any(w in k for w in ("nonfinite", "blank", "clipped"))}
+    if flagged:
+        lines.append("  flagged frames: " + ", ".join(f"{k} {v}" for k, v in sorted(flagged.items())))
     if stop.get("gaps"):
         lines.append(f"  gaps (seq): {stop['gaps']}")
     for f in summary.get("files", []):
