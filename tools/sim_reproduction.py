@@ -5,10 +5,11 @@
 For ``free`` and ``pinned-detach``: the cumulative areal Hencky strain (sum of
 the per-snapshot area-weighted 0.5 ln J over Delaunay triangles of the nodes,
 negative = contraction) and E_sim = U_stretch + U_bend against time, each seed a
-line, the first wall release marked. Printed checks: free strain starts at
-once and fits a - a exp(-t / tau) (plateau); pinned shows a stall (strain rate
-before the first release) then faster contraction after it, then saturation;
-the time of the E_sim peak against the release time.
+line, the detachment (half of one wall's nodes let go, `sim.walls.detach_time`)
+marked. Printed checks: free strain starts at once and fits a - a exp(-t / tau)
+(plateau); pinned shows a stall (strain rate
+before detachment) then faster contraction after it, then saturation; the
+time of the E_sim peak against the detachment time.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from gelstream.sim.integrators import make_integrator
 from gelstream.sim.render import mean_areal_hencky
 from gelstream.sim.scenes import TIME_UNIT_S, get_scene
 from gelstream.sim.simulate import simulate
+from gelstream.sim.walls import detach_time
 
 
 def one_run(scene: str, size: int, seed: int, duration: float, every: float) -> dict:
@@ -40,7 +42,10 @@ def one_run(scene: str, size: int, seed: int, duration: float, every: float) -> 
         energy.append(snap.energy_stretch + snap.energy_bend)
         pinned.append(snap.n_pinned)
     gone = np.isfinite(system.depin_time)
+    left, right = system.net.wall_nodes()
+    td = detach_time(system.depin_time, [w[system.was_pinned[w]] for w in (left, right)] if gone.any() else [])
     return {
+        "detach_s": None if td is None else td * TIME_UNIT_S,
         "t_s": t,
         "strain": strain,
         "energy": energy,
@@ -65,8 +70,14 @@ def checks(scene: str, r: dict) -> dict:
             fit_rms=float(np.sqrt(np.mean((a * (1 - np.exp(-t / tau)) - s) ** 2))),
         )
     else:
-        tr = r["first_release_s"]
-        out.update(first_release_s=tr, released=r["released"], energy_peak_s=float(t[np.argmax(e)]))
+        tr = r["detach_s"]
+        out.update(
+            first_release_s=r["first_release_s"],
+            detach_s=tr,
+            released=r["released"],
+            wall_nodes=r["wall_nodes"],
+            energy_peak_s=float(t[np.argmax(e)]),
+        )
         if tr is not None:
             i = int(np.searchsorted(t, tr))
             w = max(2, len(t) // 30)
@@ -102,11 +113,11 @@ def main(argv=None) -> int:
         for seed, r in enumerate(runs):
             (ln,) = ax[0].plot(np.array(r["t_s"]) / 60, -np.array(r["strain"]), label=f"seed {seed}")
             ax[1].plot(np.array(r["t_s"]) / 60, r["energy"], color=ln.get_color())
-            if r["first_release_s"] is not None:
+            if r["detach_s"] is not None:
                 for k in (0, 1):
-                    ax[k].axvline(r["first_release_s"] / 60, color=ln.get_color(), ls=":", lw=1)
+                    ax[k].axvline(r["detach_s"] / 60, color=ln.get_color(), ls=":", lw=1)
         ax[0].set(xlabel="time (min)", ylabel="|cumulative areal Hencky strain|", title=f"{scene} {a.size}x{a.size}")
-        ax[1].set(xlabel="time (min)", ylabel="E_sim = U_stretch + U_bend", title="E_sim (dotted: first release)")
+        ax[1].set(xlabel="time (min)", ylabel="E_sim = U_stretch + U_bend", title="E_sim (dotted: detachment)")
         ax[0].legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(out / f"sim_{scene}.png", dpi=110)
