@@ -51,7 +51,8 @@ def _last_error(log_path: Path, stage: str) -> str | None:
         return None
     for line in reversed(lines):
         if line.startswith(f"[{stage}] gelstream: "):
-            return line.split("gelstream: ", 1)[1]
+            text = line.split("gelstream: ", 1)[1]
+            return text.removeprefix("error: ")
     return None
 
 

@@ -61,6 +61,16 @@ def test_existing_outputs_are_never_overwritten_without_overwrite(tmp_path):
     assert (out / "run.h5").read_bytes() == b"precious"
 
 
+def test_a_stage_failing_at_start_is_one_line_and_writes_no_output(tmp_path):
+    scene = tmp_path / "s.toml"
+    scene.write_text('interval_s = 1.0\n[source]\nkind = "tiff"\npath = "missing.tif"\n')
+    proc = gelstream("run", str(scene), "--out", str(tmp_path / "o"))
+    assert proc.returncode == 2
+    line = _one_error_line(proc)
+    assert line.startswith("gelstream: error: source: ") and "missing.tif" in line and "does not exist" in line
+    assert not (tmp_path / "o" / "run.h5").exists() and not (tmp_path / "o" / "run.rrd").exists()
+
+
 def test_debug_shows_the_traceback(tmp_path):
     proc = gelstream("--debug", "run", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o"))
     assert proc.returncode != 0 and "Traceback" in proc.stderr
