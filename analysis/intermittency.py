@@ -160,8 +160,9 @@ class CorrelationHistory:
             return float("nan")
         self._rows[slot] = row
         self._ok[slot] = True
-        idx = np.flatnonzero(self._ok)
-        c = (self._rows @ row)[idx]  # no fancy-index copy of the whole history
+        n_used = min(self.n_added, self.history_frames)  # slots 0..n_used-1 hold rows (the ring fills in order)
+        idx = np.flatnonzero(self._ok[:n_used])
+        c = (self._rows[:n_used] @ row)[idx]  # a view, no fancy-index copy of the history
         self._C[slot, idx] = c
         self._C[idx, slot] = c
         self._C[slot, slot] = 1.0

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -42,12 +43,13 @@ def _image(size: int, walls: tuple[float, float], rng: np.random.Generator) -> n
     return np.clip(img, 0, 65535).astype(np.uint16)
 
 
-def _time(fn, n: int) -> list[float]:
+def _time(fn, n: int) -> list[tuple[float, float]]:
+    """Wall and process-CPU seconds of each of ``n`` calls (CPU time is less sensitive to other load)."""
     out = []
     for _ in range(n):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        out.append(time.perf_counter() - t0)
+        out.append((time.perf_counter() - t0, time.process_time() - c0))
     return out
 
 
@@ -79,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     images = [_image(a.image_px, walls, rng) for _ in range(2)]
     st = strain_field(fields[0], k=a.k)
 
-    stages: dict[str, list[float]] = {}
+    stages: dict[str, list[tuple[float, float]]] = {}
     i = iter(range(10**9))
     stages["strain (plane fit, E, J)"] = _time(lambda: strain_field(fields[next(i) % n_pool], k=a.k), a.frames)
     lag = LagrangianAccumulator()
@@ -113,16 +115,22 @@ def main(argv: list[str] | None = None) -> int:
     print(f"bench_metrics: frame {a.image_px}^2, grid {a.grid}x{a.grid} ({a.grid**2} vectors), k={a.k}, "
           f"history {a.history}, {a.frames} timed frames; {platform.processor() or platform.machine()}, "
           f"python {sys.version.split()[0]}")
-    print(f"{'stage':<52} {'median ms':>10} {'p90 ms':>8}")
+    print(f"{'stage':<52} {'median ms':>10} {'p90 ms':>8} {'cpu ms':>8}")
     for name, ts in stages.items():
         ms = np.array(ts) * 1e3
-        rows.append({"stage": name, "median_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90))})
-        print(f"{name:<52} {rows[-1]['median_ms']:>10.1f} {rows[-1]['p90_ms']:>8.1f}")
+        rows.append({"stage": name, "median_ms": float(np.median(ms[:, 0])),
+                     "p90_ms": float(np.percentile(ms[:, 0], 90)), "cpu_median_ms": float(np.median(ms[:, 1]))})
+        print(f"{name:<52} {rows[-1]['median_ms']:>10.1f} {rows[-1]['p90_ms']:>8.1f} {rows[-1]['cpu_median_ms']:>8.1f}")
+    try:
+        load = f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores"
+    except OSError:
+        load = "load unknown"
+    print(f"({load}; wall times inflate under other load, CPU time less so)")
     whole = rows[-2]["median_ms"]
     print(f"target <= 50 ms per frame for the whole chain: {'MET' if whole <= 50 else 'NOT MET'} ({whole:.1f} ms)")
     if a.json:
         with open(a.json, "w") as fh:
-            json.dump({"params": vars(a), "rows": rows, "target_ms": 50.0}, fh, indent=2)
+            json.dump({"params": vars(a), "rows": rows, "target_ms": 50.0, "load": load}, fh, indent=2)
     return 0
 
 
