@@ -24,6 +24,7 @@ from gelstream.analysis.piv import piv
 from gelstream.analysis.vectorfield import VectorField
 
 from .messages import (
+    FrameHeader,
     Heartbeat,
     Message,
     PairHeader,
@@ -109,6 +110,14 @@ def _result_parts(msg: Message, field: VectorField, *, worker: str, timings: dic
         settings=settings, timings_s=timings, nonfinite_px=nonfinite, blank=blank, truth=h.truth,
         buffers=buffer_specs(named, units={"x": "px", "y": "px", "u": "px/frame", "v": "px/frame"}),
     )
+    return encode(header, [a for _, a in named])
+
+
+def _frame_only_parts(msg: Message, *, reason: str) -> list[Any]:
+    h: PairHeader = msg.header
+    named = [(n, a) for n, a in msg.arrays.items() if n == "image" or n.startswith("truth.")]
+    header = FrameHeader(run_id=h.run_id, seq=h.seq, index=h.index, time_s=h.time_s, wall_time=h.wall_time,
+                         truth=h.truth, reason=reason, buffers=buffer_specs(named))
     return encode(header, [a for _, a in named])
 
 
@@ -204,10 +213,14 @@ def run_worker(
             try:
                 field, nonfinite, blank = analyse_pair(msg.arrays["prev_image"], msg.arrays["image"],
                                                        scene=scene, predictor=predictor)
-            except Exception as err:  # one bad pair must not stop the run: count it, send no result
+            except Exception as err:  # one bad pair must not stop the run: the frame goes on alone, recorded
                 counts["piv_errors"] += 1
-                log.error("%s: PIV of pair seq=%d (frame %d) failed: %s", worker, h.seq, h.index, err)
-                dealer.send_multipart(encode(Ready(run_id=h.run_id, worker=worker, credit=1)))
+                log.error("%s: PIV of pair seq=%d (frame %d) failed: %s: %s", worker, h.seq, h.index,
+                          type(err).__name__, err)
+                if not send_or_stop(push, _frame_only_parts(msg, reason="piv_error"), stop,
+                                    timeout_s=max(30.0, 3 * cfg.peer_timeout_s)):
+                    break
+                dealer.send_multipart(encode(Ready(run_id=h.run_id, worker=worker, credit=1, done_seq=h.seq)))
                 continue
             t_piv = time.perf_counter() - t0
             last_field = (h.seq, field)

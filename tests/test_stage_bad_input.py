@@ -150,15 +150,15 @@ def test_worker_survives_bad_messages_and_counts_nan_and_blank_frames(tmp_path):
         b[5, 7] = np.nan
         router.send_multipart([ident, b"junk"])
         router.send_multipart([ident, b"pair", b'{"schema_version": 1, "kind": "pair"'])
-        for seq, (prev, cur) in enumerate([(a, b), (np.zeros_like(a), a)], start=1):
+        for seq, (prev, cur) in enumerate([(a, b), (np.zeros_like(a), a), (a[:32, :40].copy(), a)], start=1):
             named = [("image", cur), ("prev_image", prev)]
             h = m.PairHeader(run_id="R", seq=seq, index=seq, time_s=0.0, wall_time=time.time(),
                              buffers=m.buffer_specs(named), prev_index=seq - 1, prev_time_s=0.0)
             router.send_multipart([ident, *m.encode(h, [cur, prev])])
         results = []
-        while len(results) < 2 and pull.poll(30000):
+        while len(results) < 3 and pull.poll(30000):
             results.append(m.decode(pull.recv_multipart()))
-        acks = [recv_ready()[1] for _ in range(2)]
+        acks = [recv_ready()[1] for _ in range(3)]
         router.send_multipart([ident, *m.encode(m.RunStop(run_id="R", reason="completed", wall_time=0.0))])
         wrk.wait(timeout=10)
     finally:
@@ -167,13 +167,17 @@ def test_worker_survives_bad_messages_and_counts_nan_and_blank_frames(tmp_path):
         pull.close(0)
         ctx.term()
     assert wrk.returncode == 0
-    r1, r2 = (r.header for r in results)
+    r1, r2, r3 = (r.header for r in results)
     assert (r1.seq, r1.nonfinite_px, r1.blank) == (1, 1, False)
     assert (r2.seq, r2.nonfinite_px, r2.blank) == (2, 0, True)
     assert not results[1].arrays["valid"].any() or np.isfinite(results[0].arrays["u"]).any()
-    assert sorted(ack.done_seq for ack in acks) == [1, 2] and all(ack.credit == 1 for ack in acks)
+    # a pair PIV cannot take (frames of two shapes): its later frame goes on alone, acknowledged
+    assert (r3.kind, r3.seq, r3.reason) == ("frame", 3, "piv_error")
+    np.testing.assert_array_equal(results[2].arrays["image"], a)
+    assert sorted(ack.done_seq for ack in acks) == [1, 2, 3] and all(ack.credit == 1 for ack in acks)
     text = log.read_text()
     assert text.count("bad message on w9 work socket dropped") == 2
+    assert text.count("PIV of pair seq=3 (frame 3) failed") == 1
     assert "Traceback" not in text
 
 
