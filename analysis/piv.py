@@ -83,7 +83,7 @@ def _one_pass(a, b, weight, grid, field, s: PivSettings, *, final: bool, coef=No
         wb, oy, ox = offset_windows(b, grid, np.rint(pv).astype(np.int64), np.rint(pu).astype(np.int64))
         bw, pu, pv = b, ox.astype(np.float64), oy.astype(np.float64)
     corr, norm = correlate_windows(a, bw, grid, weight=weight, workers=s.workers, cache=cache, windows_b=wb)
-    pk = find_peaks(corr, subpixel=s.subpixel)
+    pk = find_peaks(corr, subpixel=s.subpixel, unbias=s.overlap_correction)
     with np.errstate(invalid="ignore", divide="ignore"):
         rho = np.where(norm > 0, pk.height / norm, np.nan)
         ratio = np.where(pk.second > 0, pk.height / pk.second, _PEAK_RATIO_CAP)
@@ -151,7 +151,8 @@ min_peak_ratio, min_correlation, replace :
         Override the preset (see `piv_presets.PivSettings`); ``window_px`` scales every pass so the last
         is ``window_px``. ``None`` keeps the preset's value.
     **overrides
-        Further `PivSettings` fields (``median_eps_px``, ``min_coverage``, ``workers``); any other key
+        Further `PivSettings` fields (``coarse_overlap``, ``seed``, ``dis_preset``, ``deform``,
+        ``overlap_correction``, ``median_eps_px``, ``min_coverage``, ``workers``); any other key
         raises `ConfigError` naming it and the valid options.
 
     Returns

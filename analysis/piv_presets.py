@@ -41,6 +41,9 @@ class PivSettings:
         DIS preset of the ``"dis"`` engine and seed (``ultrafast``, ``fast``, ``medium``).
     subpixel : str
         Peak fit, one of `SUBPIXEL_METHODS`.
+    overlap_correction : bool
+        Divide the correlation around the peak by the window overlap before the sub-pixel
+        fit (removes the bias towards zero lag of uncompensated displacement).
     deform : bool
         True: passes after the first warp frame ``b`` by the current field (window
         deformation); False: they only shift ``b``'s windows by the rounded field
@@ -71,6 +74,7 @@ class PivSettings:
     seed: str | None = None
     dis_preset: str = "medium"
     subpixel: str = "gauss3"
+    overlap_correction: bool = True
     deform: bool = True
     interp: str = "bspline"
     median_threshold: float = 2.0
@@ -91,7 +95,7 @@ class PivSettings:
 
 PRESETS: dict[str, PivSettings] = {
     "fast": PivSettings(windows=(32, 32), overlap=0.0, predictor_windows=(32,), deform=False),
-    "balanced": PivSettings(windows=(64, 32, 32), overlap=0.5, predictor_windows=(32,)),
+    "balanced": PivSettings(windows=(64, 32), overlap=0.5, predictor_windows=(32,)),
     "accurate": PivSettings(
         windows=(64, 32, 32, 32), overlap=0.5, predictor_windows=(32, 32, 32), seed="dis", dis_preset="fast"
     ),

@@ -1,0 +1,271 @@
+"""Benchmark of the PIV presets and optical-flow engines against OpenPIV 0.26, side by side.
+
+Synthetic particle images and filament-like textures (`gelstream.analysis.synthetic_images`)
+with exactly known fields: a uniform sub-pixel shift, isotropic contraction
+``u = -a (X - X0)`` (a = 0.01, 0.05), zero and a rotation. For every engine it
+reports seconds per pair (median of repeats), RMS and bias of the error over
+valid vectors, the invalid fraction, and the time ratio to OpenPIV ``windef``
+64->32 and ``extended_search_area_piv`` W32 measured in the same run on the
+same frames.
+
+Run heavy runs under the shared lock::
+
+    flock /tmp/gelstream-bench.lock .venv/bin/python tools/bench_piv.py \
+        --json bench.json --plot docs/piv_speed_accuracy.png --peak-locking
+    .venv/bin/python tools/bench_piv.py --quick
+
+OpenPIV's windef deforms both frames symmetrically, so its vectors belong to the
+midpoint between the frames; its truth is taken there (for ours and ESA: at the
+frame-a position), so no engine is charged for a convention.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import json
+import time
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from gelstream.analysis import piv
+from gelstream.analysis import synthetic_images as si
+
+ENGINES = ["fast", "balanced", "accurate", "fast+pred", "balanced+pred", "dis", "farneback"]
+OPENPIV = ["openpiv_esa_w32", "openpiv_windef_64_32"]
+
+
+def fields_for(n: int) -> dict[str, si.Field]:
+    c = (n - 1) / 2.0
+    return {
+        "uniform": si.uniform_field(0.37, -0.21),
+        "contract_0.01": si.contraction_field(0.01, c, c),
+        "contract_0.05": si.contraction_field(0.05, c, c),
+        "zero": si.zero_field(),
+        "rotation": si.rotation_field(np.deg2rad(0.5), c, c),
+    }
+
+
+def midpoint_truth(field: si.Field, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Displacement of the material whose midpoint position (X + u/2) is (x, y)."""
+    gx, gy = np.meshgrid(x, y)
+    px, py = gx.copy(), gy.copy()
+    for _ in range(30):
+        u, v = field(px, py)
+        px, py = gx - u / 2, gy - v / 2
+    return field(px, py)
+
+
+def run_ours(name: str, a: np.ndarray, b: np.ndarray, cache: dict) -> Callable[[], tuple]:
+    preset = name.split("+")[0]
+    engine = preset if preset in ("dis", "farneback") else "piv"
+    preset = "balanced" if engine != "piv" else preset
+    if name.endswith("+pred"):
+        # the streaming case: the previous pair (same motion) seeds this one
+        key = ("pred", preset)
+        if key not in cache:
+            cache[key] = piv(a, b, preset=preset)
+        pred = cache[key]
+        return lambda: _ours(piv(a, b, preset=preset, predictor=pred))
+    return lambda: _ours(piv(a, b, preset=preset, engine=engine))
+
+
+def _ours(r) -> tuple:
+    return r.x, r.y, r.u, r.v, r.valid, "frame_a"
+
+
+def run_openpiv(name: str, a: np.ndarray, b: np.ndarray) -> Callable[[], tuple]:
+    from openpiv import pyprocess, windef
+    from openpiv.settings import PIVSettings
+
+    if name == "openpiv_esa_w32":
+
+        def f():
+            u, v, _ = pyprocess.extended_search_area_piv(
+                a, b, window_size=32, overlap=16, dt=1, search_area_size=32, sig2noise_method="peak2peak"
+            )
+            x, y = pyprocess.get_coordinates(a.shape, search_area_size=32, overlap=16)
+            ok = np.isfinite(u) & np.isfinite(v)
+            return x[0] - 0.5, y[:, 0] - 0.5, u, v, ok, "frame_a"
+
+        return f
+
+    def g():
+        s = PIVSettings()
+        s.windowsizes, s.overlap, s.num_iterations = (64, 32), (32, 16), 2
+        s.show_plot = s.save_plot = False
+        x, y, u, v, flags = windef.simple_multipass(a, b, s)
+        ok = ~np.asarray(flags, bool) & np.isfinite(u) & np.isfinite(v)
+        return x[0] - 0.5, y[::-1, 0] - 0.5, u, -v, ok, "midpoint"  # windef flips y and v
+
+    return g
+
+
+def measure(fn: Callable[[], tuple], pair: si.SyntheticPair, repeats: int) -> dict[str, Any]:
+    times = []
+    out = None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")  # OpenPIV warns and prints per call
+            out = fn()
+        times.append(time.perf_counter() - t)
+    x, y, u, v, ok, convention = out
+    tu, tv = midpoint_truth(pair.field, x, y) if convention == "midpoint" else pair.truth(x, y)
+    ok = np.asarray(ok, bool) & np.isfinite(u) & np.isfinite(v)
+    eu = (np.asarray(u, float) - tu)[ok]
+    ev = (np.asarray(v, float) - tv)[ok]
+    rms = float(np.sqrt(np.mean(eu**2 + ev**2) / 2)) if eu.size else float("nan")
+    bias = float(max(abs(eu.mean()), abs(ev.mean()))) if eu.size else float("nan")
+    return {
+        "s_per_pair": float(np.median(times)),
+        "rms_px": rms,
+        "bias_px": bias,
+        "invalid_fraction": float(1 - ok.mean()) if ok.size else 1.0,
+        "n_vectors": int(ok.size),
+    }
+
+
+def fft_backends(n: int, repeats: int = 3) -> dict[str, float]:
+    """scipy.fft (workers=2, batched) vs cv2.dft (one call per window): forward transforms of W32 step-16 windows."""
+    import cv2
+    import scipy.fft
+
+    img = np.random.default_rng(0).random((n, n), dtype=np.float32)
+    win = np.ascontiguousarray(np.lib.stride_tricks.sliding_window_view(img, (32, 32))[::16, ::16]).reshape(-1, 32, 32)
+
+    def best(f):
+        ts = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            f()
+            ts.append(time.perf_counter() - t)
+        return float(np.median(ts))
+
+    return {
+        "windows": len(win),
+        "scipy_rfft2_workers2_s": best(lambda: scipy.fft.rfft2(win, workers=2)),
+        "scipy_rfft2_workers1_s": best(lambda: scipy.fft.rfft2(win, workers=1)),
+        "cv2_dft_loop_s": best(lambda: [cv2.dft(w, flags=cv2.DFT_COMPLEX_OUTPUT) for w in win]),
+    }
+
+
+def peak_locking(n: int = 256) -> list[dict[str, Any]]:
+    """Bias against the fractional shift for each sub-pixel fit and deformation interpolation (particles)."""
+    rows = []
+    fracs = np.linspace(0.05, 0.95, 10)
+    pairs = [si.particle_pair((n, n), si.uniform_field(2 + f, -1 - f), seed=i) for i, f in enumerate(fracs)]
+    configs = [
+        ("fast (offset only)", {"preset": "fast"}),
+        ("single pass W32, gauss3, no overlap correction", {"preset": "fast", "windows": (32,),
+                                                            "overlap_correction": False}),
+        ("single pass W32, gauss3", {"preset": "fast", "windows": (32,)}),
+        ("single pass W32, parabolic", {"preset": "fast", "windows": (32,), "subpixel": "parabolic"}),
+        ("single pass W32, gauss2d", {"preset": "fast", "windows": (32,), "subpixel": "gauss2d"}),
+        ("balanced, bspline", {"preset": "balanced"}),
+        ("balanced, catmull-rom cubic", {"preset": "balanced", "interp": "cubic"}),
+        ("balanced, cv2 cubic", {"preset": "balanced", "interp": "cv2_cubic"}),
+        ("balanced, cv2 linear", {"preset": "balanced", "interp": "cv2_linear"}),
+    ]
+    for label, kw in configs:
+        biases = []
+        for f, p in zip(fracs, pairs, strict=True):
+            r = piv(p.frame_a, p.frame_b, **kw)
+            biases.append(float(np.mean(r.u[r.valid]) - (2 + f)))
+        rows.append({"config": label, "max_abs_bias_px": float(np.max(np.abs(biases))), "bias_by_fraction": biases})
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="512² only, fewer cases, 2 repeats")
+    ap.add_argument("--sizes", type=int, nargs="*", default=None, help="frame sides, px (default 512 1024 2048)")
+    ap.add_argument("--repeats", type=int, default=None, help="timing repeats (median reported)")
+    ap.add_argument("--no-openpiv", action="store_true", help="skip OpenPIV")
+    ap.add_argument("--json", type=str, default=None, help="write all results to this JSON file")
+    ap.add_argument("--plot", type=str, default=None, help="write the speed/accuracy plot (PNG)")
+    ap.add_argument("--peak-locking", action="store_true", help="also measure peak locking (bias vs fractional shift)")
+    args = ap.parse_args(argv)
+    sizes = args.sizes or ([512] if args.quick else [512, 1024, 2048])
+    repeats = args.repeats or (2 if args.quick else 3)
+    textures = {"particles": si.particle_pair, "filaments": si.filament_pair}
+    engines = ENGINES + ([] if args.no_openpiv else OPENPIV)
+    results: list[dict[str, Any]] = []
+    header = (
+        f"{'size':>5} {'texture':9} {'field':13} {'engine':22} {'s/pair':>8} {'rms px':>8} {'bias px':>8} "
+        f"{'invalid':>7} {'x windef':>8} {'x ESA':>7}"
+    )
+    print(header)
+    print("-" * len(header))
+    for n in sizes:
+        fields = fields_for(n)
+        if args.quick:
+            fields = {k: fields[k] for k in ("uniform", "contract_0.01", "zero")}
+        for tex, make in textures.items():
+            for fname, field in fields.items():
+                pair = make((n, n), field, seed=7)
+                a, b = pair.frame_a, pair.frame_b
+                piv(a[:128, :128], b[:128, :128])  # compile/warm
+                cache: dict = {}
+                rows = []
+                for eng in engines:
+                    fn = run_openpiv(eng, a, b) if eng.startswith("openpiv") else run_ours(eng, a, b, cache)
+                    rep = 1 if (eng.startswith("openpiv") and n >= 2048) else repeats
+                    rows.append({"size": n, "texture": tex, "field": fname, "engine": eng, **measure(fn, pair, rep)})
+                ref = {r["engine"]: r["s_per_pair"] for r in rows}
+                for r in rows:
+                    r["speedup_vs_windef"] = ref.get("openpiv_windef_64_32", float("nan")) / r["s_per_pair"]
+                    r["speedup_vs_esa"] = ref.get("openpiv_esa_w32", float("nan")) / r["s_per_pair"]
+                    print(
+                        f"{n:5d} {tex:9} {fname:13} {r['engine']:22} {r['s_per_pair']:8.3f} {r['rms_px']:8.4f} "
+                        f"{r['bias_px']:8.4f} {r['invalid_fraction']:7.3f} {r['speedup_vs_windef']:8.1f} "
+                        f"{r['speedup_vs_esa']:7.1f}",
+                        flush=True,
+                    )
+                results += rows
+    extra: dict[str, Any] = {"fft_backends": {n: fft_backends(n) for n in sizes[-1:]}}
+    print("\nFFT of W32 step-16 windows (forward only):", json.dumps(extra["fft_backends"]))
+    if args.peak_locking:
+        extra["peak_locking"] = peak_locking()
+        print("\npeak locking (max |bias| over fractional shifts 0.05..0.95, particles 256², px):")
+        for row in extra["peak_locking"]:
+            print(f"  {row['config']:48} {row['max_abs_bias_px']:.4f}")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"results": results, **{k: v for k, v in extra.items()}}, fh, indent=1, default=str)
+    if args.plot:
+        plot(results, args.plot)
+    return 0
+
+
+def plot(results: list[dict[str, Any]], path: str) -> None:
+    """Seconds per pair against RMS error, largest size, uniform shift and a = 0.01 contraction."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = max(r["size"] for r in results)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=False)
+    for ax, field in zip(axes, ("uniform", "contract_0.01"), strict=True):
+        for tex, marker in (("particles", "o"), ("filaments", "s")):
+            for r in results:
+                if r["size"] == n and r["field"] == field and r["texture"] == tex and np.isfinite(r["rms_px"]):
+                    color = "tab:red" if r["engine"].startswith("openpiv") else "tab:blue"
+                    ax.scatter(r["s_per_pair"], r["rms_px"], marker=marker, color=color)
+                    ax.annotate(f"{r['engine']}", (r["s_per_pair"], r["rms_px"]), fontsize=7, alpha=0.8)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("seconds per pair (2 cores)")
+        ax.set_ylabel("RMS error, px")
+        ax.set_title(f"{n}² {field} (o particles, s filaments; red OpenPIV)")
+        ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
