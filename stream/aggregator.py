@@ -274,7 +274,11 @@ class Aggregator:
 
     # --- end ----------------------------------------------------------------------------------------
     def finish(self, reason: str) -> dict[str, Any]:
-        """Run the end-of-run analysis, close every sink with the run-stop document, return it."""
+        """Run the end-of-run analysis, close every sink with the run-stop document, return it.
+
+        The counts are the source's, then the aggregator's; an aggregator counter whose
+        name the source already uses is stored as ``aggregator_<name>``.
+        """
         self.release(force=True)
         if self.online is not None:
             for ev in self.online.finish():
