@@ -5,6 +5,7 @@ Nothing here does I/O or imports another gelstream subpackage (only the leaf
 """
 
 from .piv import piv
+from .piv_presets import PRESETS, PivSettings
 from .vectorfield import VectorField
 
-__all__ = ["VectorField", "piv"]
+__all__ = ["PRESETS", "PivSettings", "VectorField", "piv"]

@@ -88,7 +88,7 @@ def _one_pass(a, b, weight, grid, field, s: PivSettings, *, final: bool, coef=No
         rho = np.where(norm > 0, pk.height / norm, np.nan)
         ratio = np.where(pk.second > 0, pk.height / pk.second, _PEAK_RATIO_CAP)
     ratio = np.where(norm > 0, np.minimum(ratio, _PEAK_RATIO_CAP), np.nan)
-    if (field is None or not s.deform) and final and weight is None:
+    if (field is None or not s.deform) and final:
         # no deformation: the circular correlation cannot tell a displacement above half a window
         # from its wrapped image, so check the match directly at the integer displacement.
         jy, jx = np.meshgrid(grid.oy + np.arange(ny) * grid.step, grid.ox + np.arange(nx) * grid.step, indexing="ij")
