@@ -33,6 +33,7 @@ from .messages import (
     FrameHeader,
     Heartbeat,
     Message,
+    Received,
     ResultHeader,
     RunStart,
     RunStop,
@@ -42,7 +43,7 @@ from .messages import (
 )
 from .results import PairResult
 from .scene import Scene, scene_from_dict
-from .sockets import Endpoints, HandshakeMonitor, Liveness, gaps, make_socket
+from .sockets import Endpoints, HandshakeMonitor, Liveness, Ticker, gaps, make_socket
 from .stage import StopFlag, decode_counted, stage_logger
 
 log = stage_logger("aggregator")
@@ -102,6 +103,7 @@ class Aggregator:
         self.timings: list[dict[str, float]] = []
         self.pub: zmq.Socket | None = None
         self.last_update: Update | None = None
+        self.received: list[int] = []  # seqs taken in, not yet confirmed to the source
 
     # --- intake -------------------------------------------------------------------------------------
     def accept(self, msg: Message) -> None:
@@ -139,6 +141,7 @@ class Aggregator:
         if isinstance(h, (FrameHeader, ResultHeader)) and h.kind in ("frame", "result"):
             if not self._check_shapes(msg):
                 return
+            self.received.append(h.seq)
             if h.seq < self.next_seq or (h.seq in self.pending and not self._better(msg, self.pending[h.seq])):
                 self.counts["duplicate_seq"] += 1
                 return
@@ -319,6 +322,20 @@ class Aggregator:
         }
 
 
+def _confirm(sock: zmq.Socket, agg: Aggregator, heartbeat: Ticker) -> None:
+    """Tell the source which seqs arrived (so it re-sends only what a dead worker really lost)."""
+    run_id = agg.start.run_id if agg.start is not None else ""
+    try:
+        if agg.received and agg.start is not None:
+            sock.send_multipart(encode(Received(run_id=run_id, seqs=agg.received)), flags=zmq.NOBLOCK)
+            agg.received = []
+        if heartbeat.due():
+            sock.send_multipart(encode(Heartbeat(run_id=run_id, sender="aggregator", wall_time=time.time())),
+                                flags=zmq.NOBLOCK)
+    except zmq.Again:  # the source is gone or slow: confirmations wait for the next turn
+        pass
+
+
 def _count_handshakes(monitor: HandshakeMonitor, agg: Aggregator) -> None:
     for line in monitor.poll():
         agg.counts["bad_handshakes"] += 1
@@ -358,6 +375,8 @@ def run_aggregator(
     ctx = zmq.Context()
     pull = make_socket(ctx, zmq.PULL, hwm=8, bind=endpoints.collect)
     pub = make_socket(ctx, zmq.XPUB, hwm=64, bind=endpoints.events)
+    confirm = make_socket(ctx, zmq.DEALER, hwm=64, connect=endpoints.work, identity=b"aggregator")
+    heartbeat = Ticker(1.0)
     pub.setsockopt(zmq.XPUB_VERBOSE, 1)
     monitor = HandshakeMonitor(pull)
     log.info("listening: collect=%s events=%s -> %s", endpoints.collect, endpoints.events, out_dir)
@@ -391,6 +410,7 @@ def run_aggregator(
                 if m.kind == "run_start" and peer_timeout_s is None:
                     liveness.timeout_s = float(m.header.scene.get("stream", {}).get("peer_timeout_s", 10.0))
                 agg.accept(m)
+            _confirm(confirm, agg, heartbeat)
             agg.release()
             now = time.monotonic()
             if agg.stop_doc is not None:
@@ -424,6 +444,7 @@ def run_aggregator(
         monitor.close()
         pull.close(0)
         pub.close(0)
+        confirm.close(0)
         ctx.term()
     summary = agg.summary(doc)
     if summary_path is not None:

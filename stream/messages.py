@@ -165,6 +165,17 @@ class Ready(_Header):
     done_seq: int | None = Field(None, description="Sequence number of the pair it just finished (ack).")
 
 
+class Received(_Header):
+    """Aggregator -> source: these sequence numbers have arrived (the end-to-end acknowledgement).
+
+    A pair stays the source's responsibility until the aggregator has it: a
+    worker that dies with results still queued in its socket has them re-sent.
+    """
+
+    kind: Literal["received"] = Field("received", description="Document kind.")
+    seqs: list[int] = Field(description="Sequence numbers the aggregator has taken in since the last one.")
+
+
 class Update(_Header):
     """Aggregator -> viewers (PUB, lossy): the metrics and events of one analysed pair."""
 
@@ -178,11 +189,11 @@ class Update(_Header):
 
 
 Header = Annotated[
-    RunStart | Descriptor | FrameHeader | PairHeader | ResultHeader | RunStop | Heartbeat | Ready | Update,
+    RunStart | Descriptor | FrameHeader | PairHeader | ResultHeader | RunStop | Heartbeat | Ready | Received | Update,
     Field(discriminator="kind"),
 ]
 HEADER_MODELS: tuple[type[_Header], ...] = (
-    RunStart, Descriptor, FrameHeader, PairHeader, ResultHeader, RunStop, Heartbeat, Ready, Update,
+    RunStart, Descriptor, FrameHeader, PairHeader, ResultHeader, RunStop, Heartbeat, Ready, Received, Update,
 )  # fmt: skip
 KINDS = tuple(m.model_fields["kind"].default for m in HEADER_MODELS)
 _ADAPTER: TypeAdapter[Any] = TypeAdapter(Header)

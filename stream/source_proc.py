@@ -9,10 +9,12 @@ Handshake and losslessness: a worker announces itself with ``ready`` and a
 credit; a pair goes only to a worker holding credit, so a late worker loses
 nothing (the source waits ``worker_wait_s`` for the first one) and nothing
 waits in a socket queue beyond the credit. A worker returns one credit per
-finished pair with ``done_seq`` (the acknowledgement). A worker silent for
-``peer_timeout_s`` is dead: its unacknowledged pairs go to another worker; if
-none is left the run ends, reason ``worker_lost``, and those frames go to the
-aggregator alone so that every frame read so far is recorded.
+finished pair. A pair stays the source's until the aggregator confirms it has
+it (``received``, sent by the aggregator to this ROUTER): a worker silent for
+``peer_timeout_s`` is dead, and every pair it held that the aggregator has not
+confirmed (results still queued in its socket included) goes to another
+worker; if none is left the run ends, reason ``worker_lost``, and those frames
+go to the aggregator alone so that every frame read so far is recorded.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from .messages import (
     Heartbeat,
     PairHeader,
     Ready,
+    Received,
     RunStart,
     RunStop,
     buffer_specs,
@@ -143,6 +146,7 @@ def run_source(
     outstanding: dict[bytes, dict[int, tuple[Frame, Frame]]] = {}
     names: dict[bytes, str] = {}
     requeue: deque[tuple[int, Frame, Frame]] = deque()
+    held_by: dict[int, bytes] = {}  # seq -> worker holding it, until the aggregator confirms it
     liveness = Liveness(cfg.peer_timeout_s)
     heartbeat = Ticker(cfg.heartbeat_s)
     shape, dtype = tuple(source.shape), np.dtype(source.dtype)
@@ -170,6 +174,9 @@ def run_source(
         reader.start()
         exhausted = False
         started = time.monotonic()
+        last_agg = started
+        agg_ever = False
+
         ever_had_worker = False
         while True:
             if stop:
@@ -184,14 +191,26 @@ def run_source(
                 if msg is None:
                     continue
                 h = msg.header
+                if isinstance(h, Received):  # the aggregator has these: no longer ours to re-send
+                    last_agg, agg_ever = now, True
+                    for s in h.seqs:
+                        holder = held_by.pop(s, None)
+                        if holder is not None and outstanding.get(holder, {}).pop(s, None) is not None:
+                            counts["pairs_confirmed"] += 1
+                    if requeue and h.seqs:
+                        got = set(h.seqs)
+                        requeue = deque(t for t in requeue if t[0] not in got)
+                    continue
+                if isinstance(h, Heartbeat) and h.sender == "aggregator":
+                    last_agg, agg_ever = now, True
+                    continue
                 if isinstance(h, Ready):
                     worker = ident
                     names[worker] = h.worker
                     credit[worker] = credit.get(worker, 0) + h.credit
                     outstanding.setdefault(worker, {})
                     if h.done_seq is not None:
-                        if outstanding[worker].pop(h.done_seq, None) is not None:
-                            counts["pairs_acked"] += 1
+                        counts["pairs_done"] += 1
                     liveness.saw(h.worker, now)
                     if not ever_had_worker:
                         log.info("first worker %s ready after %.2f s", h.worker, now - started)
@@ -206,6 +225,8 @@ def run_source(
                 liveness.forget(name)
                 for ident in [i for i, n in names.items() if n == name]:
                     lost = outstanding.pop(ident, {})
+                    for s in lost:
+                        held_by.pop(s, None)
                     credit.pop(ident, None)
                     names.pop(ident, None)
                     for s, (a, b) in sorted(lost.items()):
@@ -266,8 +287,14 @@ def run_source(
                         break
                     credit[ident] -= 1
                     outstanding[ident][s] = (a, b)
+                    held_by[s] = ident
                     sent_any = True
             if exhausted and not requeue and not any(outstanding.values()):
+                break
+            if now - last_agg > cfg.peer_timeout_s + (0.0 if agg_ever else worker_wait_s) and (
+                    exhausted or any(outstanding.values())):
+                reason = "aggregator_lost"
+                log.warning("the aggregator has been silent for %.1f s: stopping", now - last_agg)
                 break
             if heartbeat.due():
                 hb = encode(Heartbeat(run_id=run_id, sender="source", wall_time=time.time()))

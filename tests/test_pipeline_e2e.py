@@ -36,7 +36,7 @@ def test_late_joining_workers_lose_no_frame(tmp_path):
                                h5["metrics"]["hencky_areal"], rtol=1e-5, equal_nan=True)
     log = (out / "run.log").read_text()
     assert "first worker" in log
-    done = [int(n) for n in re.findall(r"'pairs_done': (\d+)", log)]
+    done = [int(n) for n in re.findall(r"\[worker-\d\].*stopped.*'pairs_done': (\d+)", log)]
     assert len(done) == 2 and sum(done) == 11
 
 
