@@ -169,15 +169,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="fewer frames (a smoke run)")
     parser.add_argument("--json", type=Path, default=None, help="also write the results as JSON here")
     parser.add_argument("--sizes", type=int, nargs="+", default=list(SIZES), help="frame sides, px")
+    parser.add_argument("--repeat", type=int, default=3, help="runs per cell; the table shows medians")
     args = parser.parse_args(argv)
     rows = []
     for size in args.sizes:
         for mode in MODES:
             for transport in TRANSPORTS:
-                rows.append(measure(mode, transport, size, _frames_for(size, args.quick)))
+                reps = [measure(mode, transport, size, _frames_for(size, args.quick)) for _ in range(args.repeat)]
+                row = dict(reps[0])
+                for key in ("msgs_per_s", "frames_per_s", "mib_per_s", "latency_p50_ms", "latency_p95_ms"):
+                    row[key] = float(np.median([r[key] for r in reps]))
+                row["repeats"] = args.repeat
+                rows.append(row)
     import zmq
 
-    print(f"stream alone, HWM {HWM}, credit {CREDIT}; pyzmq {zmq.__version__}, libzmq {zmq.zmq_version()}, "
+    print(f"stream alone, median of {args.repeat} runs per cell, HWM {HWM}, credit {CREDIT}; "
+          f"pyzmq {zmq.__version__}, libzmq {zmq.zmq_version()}, "
           f"{platform.machine()}, {mp.cpu_count()} cores")
     print("push: 1 frame/msg (to the aggregator); pairs: 2 frames/msg, ROUTER->DEALER with credit (to a worker)")
     print(table(rows))
