@@ -111,6 +111,24 @@ def _one_pass(a, b, weight, grid, field, s: PivSettings, *, final: bool, coef=No
     return u, v, valid, inside, ratio.reshape(ny, nx).astype(np.float32)
 
 
+def _run_passes(a, b, weight, passes, field, s: PivSettings):
+    final_w = passes[-1]
+    passes = (*(w for w in passes[:-1] if w <= min(a.shape)), final_w)
+    deforms = s.deform and (field is not None or len(passes) > 1)
+    coef = bspline_coefficients(b) if s.interp == "bspline" and deforms else None
+    cache: dict = {}
+    for k, w in enumerate(passes):
+        final = k == len(passes) - 1
+        ov = s.overlap if final or w == final_w else s.coarse_overlap
+        grid = make_grid(a.shape, w, max(1, round(w * (1 - ov))))
+        u, v, valid, inside, ratio = _one_pass(a, b, weight, grid, field, s, final=final, coef=coef, cache=cache)
+        if final:
+            break
+        fu, fv = replace_invalid(u, v, valid, np.ones(u.shape, bool))
+        field = (grid.x, grid.y, fu, fv) if np.isfinite(fu).all() else None
+    return u, v, valid, inside, ratio, grid, passes
+
+
 def piv(
     frame_a: np.ndarray,
     frame_b: np.ndarray,
@@ -210,20 +228,15 @@ min_peak_ratio, min_correlation, replace :
     final_w = passes[-1]
     if make_grid(a.shape, final_w, max(1, round(final_w * (1 - s.overlap)))).ny == 0 or min(a.shape) < final_w:
         return _empty(settings, f"frame {a.shape} is smaller than the final window {final_w} px")
-    passes = (*(w for w in passes[:-1] if w <= min(a.shape)), final_w)
+    out = _run_passes(a, b, weight, passes, field, s)
+    if field is not None:
+        inside = out[3]
+        if inside.any() and out[2][inside].mean() < s.predictor_min_valid:
+            # the predictor was wrong (the motion changed): start again without it
+            settings["predictor_rejected"] = True
+            out = _run_passes(a, b, weight, s.windows, None, s)
+    u, v, valid, inside, ratio, grid, passes = out
     settings["passes_run"] = list(passes)
-    deforms = s.deform and (field is not None or len(passes) > 1)
-    coef = bspline_coefficients(b) if s.interp == "bspline" and deforms else None
-    cache: dict = {}
-    for k, w in enumerate(passes):
-        final = k == len(passes) - 1
-        ov = s.overlap if final or w == final_w else s.coarse_overlap
-        grid = make_grid(a.shape, w, max(1, round(w * (1 - ov))))
-        u, v, valid, inside, ratio = _one_pass(a, b, weight, grid, field, s, final=final, coef=coef, cache=cache)
-        if final:
-            break
-        fu, fv = replace_invalid(u, v, valid, np.ones(u.shape, bool))
-        field = (grid.x, grid.y, fu, fv) if np.isfinite(fu).all() else None
     if s.replace:
         ru, rv = replace_invalid(u, v, valid, inside)
     else:

@@ -33,6 +33,9 @@ class PivSettings:
         Overlap of the passes with larger windows (they only seed the deformation).
     predictor_windows : tuple of int
         Passes used when a predictor field (the previous pair's, or the seed) is given.
+    predictor_min_valid : float
+        If fewer than this fraction of the vectors seeded by a predictor are valid, the
+        predictor is dropped and the full ``windows`` passes run (``settings["predictor_rejected"]``).
     seed : str or None
         ``"dis"``: without a predictor, seed the passes with OpenCV DIS optical flow
         (pyramidal, so it follows displacements and gradients far beyond a window)
@@ -71,6 +74,7 @@ class PivSettings:
     overlap: float = 0.5
     coarse_overlap: float = 0.0
     predictor_windows: tuple[int, ...] = (32,)
+    predictor_min_valid: float = 0.5
     seed: str | None = None
     dis_preset: str = "medium"
     subpixel: str = "gauss3"

@@ -136,3 +136,24 @@ def test_window_px_override_scales_every_pass():
     r = piv(p.frame_a, p.frame_b, preset="balanced", window_px=48)
     assert r.settings["passes_run"] == [96, 48] and r.settings["window_px"] == 48
     assert errors(r, p)[0] < 0.03
+
+
+@pytest.mark.parametrize("preset", ["fast", "balanced", "accurate"])
+def test_a_wrong_predictor_is_rejected_and_the_full_passes_run(preset):
+    p = pair("particles", "uniform")
+    good = piv(p.frame_a, p.frame_b, preset=preset)
+    wrong = VectorField(good.x, good.y, good.u + 20.0, good.v - 20.0, good.valid, good.quality, {})
+    r = piv(p.frame_a, p.frame_b, preset=preset, predictor=wrong)
+    # fast and balanced (one pass after the predictor) reject it; accurate's three passes recover by themselves
+    assert r.settings.get("predictor_rejected", False) == (preset != "accurate")
+    assert errors(r, p)[0] < 0.15 and r.valid_fraction > 0.9
+
+
+@pytest.mark.slow
+def test_accurate_follows_a_strong_contraction_at_1024():
+    """a = 0.05 at 1024²: 25 px at the edges, 1.6 px across a 32 px window (the DIS seed carries it)."""
+    n = 1024
+    p = si.particle_pair((n, n), si.contraction_field(0.05, n / 2, n / 2), seed=2)
+    r = piv(p.frame_a, p.frame_b, preset="accurate")
+    rms, bias, _ = errors(r, p)
+    assert r.valid_fraction > 0.98 and rms < 0.02 and bias < 0.005
