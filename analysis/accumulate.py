@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gelstream.errors import InputError
+from gelstream.errors import InputError, bad_value
 
 from .strain import StrainField, nanmean_or_nan
 from .vectorfield import VectorField
@@ -101,7 +101,8 @@ class LagrangianAccumulator:
     Material points start at the nodes of the first field's grid. Each `add`
     interpolates the step's displacement, ``J - 1`` and gradients at the points'
     current positions, adds ``0.5 ln J`` to each point, composes
-    ``F_total <- F_step(x_p) F_total`` and moves the points by the displacement.
+    ``F_total <- F_step(x_p) F_total`` (unless ``compose_f=False``, which saves
+    four of the seven interpolations) and moves the points by the displacement.
 
     Steps on a grid smaller than 2 x 2 before the first usable one are skipped
     (counted in ``n_skipped``). A point whose displacement cannot be
@@ -111,7 +112,8 @@ class LagrangianAccumulator:
     that had one, which stays defined when some points miss a step.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, *, compose_f: bool = True) -> None:
+        self.compose_f = bool(compose_f)
         self.n_steps = 0
         self.n_skipped = 0
         self.mean_cum = 0.0
@@ -169,10 +171,8 @@ class LagrangianAccumulator:
                 "keep one PIV grid per run (same window, step and ROI)"
             )
         px, py = self.px[self.alive], self.py[self.alive]
-        u, v, jm1, ux, uy, vx, vy = bilinear_nan(
-            [field.u, field.v, strain.jm1, strain.ux, strain.uy, strain.vx, strain.vy],
-            self._x, self._y, px, py,
-        )
+        grads = [strain.ux, strain.uy, strain.vx, strain.vy] if self.compose_f else []
+        u, v, jm1, *g = bilinear_nan([field.u, field.v, strain.jm1, *grads], self._x, self._y, px, py)
         with np.errstate(invalid="ignore"):
             h = 0.5 * np.log1p(jm1)
         step = np.full(self.cum.shape, np.nan)
@@ -183,16 +183,16 @@ class LagrangianAccumulator:
         hfin = np.isfinite(step)
         self.cum = np.where(hfin, self.cum + np.where(hfin, step, 0.0), self.cum)
         self.complete &= hfin
-        # compose F with the step's F at the points
-        fs = np.zeros((4, *self.cum.shape))
-        fs[:] = np.nan
-        fs[0][self.alive] = 1 + ux
-        fs[1][self.alive] = uy
-        fs[2][self.alive] = vx
-        fs[3][self.alive] = 1 + vy
-        a, b, c, d = self.F
-        self.F = np.stack([fs[0] * a + fs[1] * c, fs[0] * b + fs[1] * d,
-                           fs[2] * a + fs[3] * c, fs[2] * b + fs[3] * d])
+        if self.compose_f:  # F_total <- F_step(x_p) F_total
+            ux, uy, vx, vy = g
+            fs = np.full((4, *self.cum.shape), np.nan)
+            fs[0][self.alive] = 1 + ux
+            fs[1][self.alive] = uy
+            fs[2][self.alive] = vx
+            fs[3][self.alive] = 1 + vy
+            a, b, c, d = self.F
+            self.F = np.stack([fs[0] * a + fs[1] * c, fs[0] * b + fs[1] * d,
+                               fs[2] * a + fs[3] * c, fs[2] * b + fs[3] * d])
         moved = np.isfinite(u) & np.isfinite(v)
         idx = np.flatnonzero(self.alive.ravel())
         self.px.ravel()[idx[moved]] += u[moved]
@@ -216,7 +216,15 @@ class LagrangianAccumulator:
         return 0 if self._x is None else int((~self.alive).sum())
 
     def green_lagrange(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Accumulated Green-Lagrange ``(Exx, Eyy, Exy)`` from the composed F, on the reference grid."""
+        """Accumulated Green-Lagrange ``(Exx, Eyy, Exy)`` from the composed F, on the reference grid.
+
+        Raises
+        ------
+        ConfigError
+            If the accumulator was made with ``compose_f=False``.
+        """
+        if not self.compose_f:
+            raise bad_value("compose_f", False, "make the accumulator with compose_f=True to have the composed F")
         a, b, c, d = self.F
         exx = 0.5 * (a * a + c * c - 1)
         eyy = 0.5 * (b * b + d * d - 1)

@@ -163,7 +163,7 @@ class OnlineAnalysis:
         self.stall_params = {"k_sd": float(stall_k_sd), "m_frames": int(stall_m_frames),
                              "baseline_frames": int(baseline_frames)}
         self._paper = PaperAccumulator()
-        self._lag = LagrangianAccumulator()
+        self._lag = LagrangianAccumulator(compose_f=False)  # the metrics need 0.5 ln J only
         self._corr = CorrelationHistory(history_frames=history_frames) if self.do_intermittency else None
         self._bnd = BoundaryStrain()
         mask_events = tuple(e for e in events if e in MASK_EVENTS)

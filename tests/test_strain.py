@@ -179,6 +179,21 @@ def test_lagrangian_beats_fixed_grid_on_rotating_heterogeneous_flow():
     assert np.nanmean(lag[inner]) == pytest.approx(np.mean(truth[inner]), rel=0.02)
 
 
+def test_accumulation_without_composed_f_gives_the_same_strain():
+    a, b = LagrangianAccumulator(), LagrangianAccumulator(compose_f=False)
+    fields, _, _ = swirl_truth(24, 8.0, 10)
+    for f in fields:
+        st = strain_field(f)
+        a.add(f, st)
+        b.add(f, st)
+    np.testing.assert_array_equal(a.cum_field, b.cum_field)
+    assert a.mean_cum == b.mean_cum
+    with pytest.raises(ConfigError, match="compose_f"):
+        b.green_lagrange()
+    exx, _, _ = a.green_lagrange()
+    assert exx.shape == (24, 24)
+
+
 def test_bilinear_nan_ignores_nan_corners_and_outside():
     x = np.array([0.0, 1.0, 2.0])
     f = np.array([[0.0, 1.0, 2.0], [10.0, np.nan, 12.0], [20.0, 21.0, 22.0]])

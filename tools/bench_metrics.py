@@ -84,8 +84,11 @@ def main(argv: list[str] | None = None) -> int:
     stages: dict[str, list[tuple[float, float]]] = {}
     i = iter(range(10**9))
     stages["strain (plane fit, E, J)"] = _time(lambda: strain_field(fields[next(i) % n_pool], k=a.k), a.frames)
-    lag = LagrangianAccumulator()
-    stages["lagrangian accumulation"] = _time(lambda: lag.add(fields[next(i) % n_pool], st), a.frames)
+    lag_f = LagrangianAccumulator()
+    stages["lagrangian accumulation, composing F"] = _time(lambda: lag_f.add(fields[next(i) % n_pool], st), a.frames)
+    lag = LagrangianAccumulator(compose_f=False)
+    stages["lagrangian accumulation, 0.5 ln J only (online)"] = _time(lambda: lag.add(fields[next(i) % n_pool], st),
+                                                                      a.frames)
     stages["order (|Q|, cos2theta)"] = _time(lambda: nematic_order(st.exx, st.eyy, st.exy), a.frames)
     hist = CorrelationHistory(history_frames=a.history)
     for k in range(a.history):
