@@ -189,10 +189,15 @@ class Aggregator:
                  start.dtype, tuple(start.shape), self.out_dir)
 
     # --- release in order ---------------------------------------------------------------------------
-    def release(self, *, force: bool = False) -> int:
-        """Process pending messages in seq order; ``force`` skips over missing seqs. Returns how many."""
+    def release(self, *, force: bool = False, budget_s: float | None = None) -> int:
+        """Process pending messages in seq order; returns how many.
+
+        ``force`` skips over missing seqs; ``budget_s`` stops after that much time, so the
+        receive loop turns often (heartbeats, confirmations) even with a backlog.
+        """
         n = 0
-        while self.pending:
+        t_end = None if budget_s is None else time.monotonic() + budget_s
+        while self.pending and (t_end is None or time.monotonic() < t_end):
             if self.next_seq not in self.pending:
                 if not (force or len(self.pending) > MAX_PENDING):
                     break
@@ -215,7 +220,7 @@ class Aggregator:
         self.counts["frames_recorded"] += 1
         if h.kind == "frame":
             if h.reason not in ("", "first"):
-                self.counts["frames_unanalysed"] += 1
+                self.counts["frames_alone"] += 1  # recorded without analysis
             return
         if h.nonfinite_px:
             self.counts["nonfinite_pairs"] += 1
@@ -411,19 +416,20 @@ def run_aggregator(
                     liveness.timeout_s = float(m.header.scene.get("stream", {}).get("peer_timeout_s", 10.0))
                 agg.accept(m)
             _confirm(confirm, agg, heartbeat)
-            agg.release()
+            agg.release(budget_s=0.2)
             now = time.monotonic()
+            backlog = agg.next_seq in agg.pending or bool(pull.poll(0))  # not silent: we are behind
             if agg.stop_doc is not None:
                 if stop_seen_at is None:
                     stop_seen_at = now
                 expected = agg.stop_doc.expected_seqs or 0
                 if agg.next_seq >= expected and not agg.pending and stopped_at is None:
                     break
-                if now - stop_seen_at > liveness.timeout_s:
+                if now - stop_seen_at > liveness.timeout_s and not backlog:
                     log.warning("run_stop seen but seq %d.. missing after %.1f s: closing", agg.next_seq,
                                 liveness.timeout_s)
                     break
-            elif agg.start is not None and liveness.dead(now):
+            elif agg.start is not None and liveness.dead(now) and not backlog:
                 reason = "source_lost"
                 log.warning("source silent for %.1f s: closing the run", liveness.timeout_s)
                 break

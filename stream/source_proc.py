@@ -291,7 +291,7 @@ def run_source(
                     sent_any = True
             if exhausted and not requeue and not any(outstanding.values()):
                 break
-            if now - last_agg > cfg.peer_timeout_s + (0.0 if agg_ever else worker_wait_s) and (
+            if now - last_agg > 3 * cfg.peer_timeout_s + (0.0 if agg_ever else worker_wait_s) and (
                     exhausted or any(outstanding.values())):
                 reason = "aggregator_lost"
                 log.warning("the aggregator has been silent for %.1f s: stopping", now - last_agg)

@@ -67,7 +67,7 @@ def test_a_dead_workers_pairs_are_resent_to_the_other(tmp_path):
     assert doc["reason"] == "completed" and doc["gaps"] == []
     assert c["workers_lost"] == 1 and c["resent_pairs"] >= 1
     assert c["frames_sent"] == c["frames_recorded"] == h5["frames"]["n_images"] == 120
-    assert c.get("frames_unanalysed", 0) == 0
+    assert c.get("frames_unanalysed", 0) == 0 and c.get("frames_alone", 0) == 0
     assert c["results"] == 119  # every pair analysed, the dead worker's by the other one
     np.testing.assert_array_equal(h5["frames"]["index"], np.arange(1, 120))
 
@@ -103,7 +103,7 @@ def test_killed_worker_ends_the_run_cleanly_with_every_frame_recorded(tmp_path):
     assert doc["gaps"] == []
     assert h5["frames"]["n_images"] == counts["frames_sent"] == counts["frames_recorded"]
     assert len(h5["frames"]["index"]) == counts["results"]
-    assert counts["results"] + counts.get("frames_unanalysed", 0) + 1 == counts["frames_sent"]
+    assert counts["results"] + counts.get("frames_alone", 0) + 1 == counts["frames_sent"]
 
 
 def test_sigint_stops_every_stage_within_5s_with_closed_files(tmp_path):
