@@ -51,7 +51,7 @@ log = stage_logger("aggregator")
 INTERRUPT_DRAIN_S = 1.5
 """After SIGINT/SIGTERM, how long the aggregator still takes messages in flight before closing, s."""
 
-MAX_PENDING = 256
+MAX_PENDING = 64
 """Out-of-order messages held before the aggregator skips a missing seq (reported as a gap)."""
 
 
@@ -104,6 +104,8 @@ class Aggregator:
         self.pub: zmq.Socket | None = None
         self.last_update: Update | None = None
         self.received: list[int] = []  # seqs taken in, not yet confirmed to the source
+        self.stalled_since: float | None = None  # when the next seq was first found missing
+        self.skip_after_s = 21.0  # a missing seq is given up after this (re-sends take a peer timeout)
 
     # --- intake -------------------------------------------------------------------------------------
     def accept(self, msg: Message) -> None:
@@ -199,9 +201,13 @@ class Aggregator:
         t_end = None if budget_s is None else time.monotonic() + budget_s
         while self.pending and (t_end is None or time.monotonic() < t_end):
             if self.next_seq not in self.pending:
-                if not (force or len(self.pending) > MAX_PENDING):
+                now = time.monotonic()
+                self.stalled_since = self.stalled_since or now
+                if not (force or len(self.pending) > MAX_PENDING or now - self.stalled_since > self.skip_after_s):
                     break
+                log.warning("seq %d..%d missing: skipped (reported as a gap)", self.next_seq, min(self.pending) - 1)
                 self.next_seq = min(self.pending)
+            self.stalled_since = None
             msg = self.pending.pop(self.next_seq)
             self.next_seq += 1
             self._process(msg)
@@ -388,6 +394,7 @@ def run_aggregator(
     agg = Aggregator(out_dir=out_dir, overwrite=overwrite, expected_run_id=run_id)
     agg.pub = pub
     liveness = Liveness(peer_timeout_s or 10.0)
+    agg.skip_after_s = 2 * liveness.timeout_s + 1.0
     started = time.monotonic()
     reason = "completed"
     stop_seen_at: float | None = None
@@ -414,6 +421,7 @@ def run_aggregator(
                     liveness.saw("source")
                 if m.kind == "run_start" and peer_timeout_s is None:
                     liveness.timeout_s = float(m.header.scene.get("stream", {}).get("peer_timeout_s", 10.0))
+                    agg.skip_after_s = 2 * liveness.timeout_s + 1.0
                 agg.accept(m)
             _confirm(confirm, agg, heartbeat)
             agg.release(budget_s=0.2)

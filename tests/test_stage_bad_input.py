@@ -230,3 +230,50 @@ def test_source_skips_and_counts_frames_of_another_shape_or_dtype(tmp_path):
     assert h5["frames"]["n_images"] == 4
     np.testing.assert_array_equal(h5["frames"]["index"], [1, 3, 5])  # source indices; the bad ones skipped
     assert h5["attrs"]["run_stop"]["gaps"] == []
+
+
+def test_a_missing_seq_is_skipped_after_a_while_and_reported_as_a_gap(tmp_path):
+    """Seq 1 never comes: the aggregator does not stall; it goes on after 2 peer timeouts and reports the gap."""
+    scene_path = write_scene(tmp_path, rerun=False, peer_timeout_s=0.5)
+    scene = load_scene(scene_path)
+    eps = default_endpoints(transport="ipc", run_dir=tmp_path / "s")
+    out = tmp_path / "out"
+    log = tmp_path / "agg.log"
+    agg = gelstream("aggregator", "--scene", str(scene_path), "--endpoints", eps.as_arg(), "--out", str(out),
+                    log=log)
+    wait_for(lambda: "listening" in log.read_text(), timeout_s=30, what="the aggregator to bind")
+    ctx = zmq.Context()
+    push, sub = ctx.socket(zmq.PUSH), ctx.socket(zmq.SUB)
+    for sock in (push, sub):
+        sock.setsockopt(zmq.LINGER, 0)
+    sub.setsockopt(zmq.SUBSCRIBE, b"update")
+    push.connect(eps.collect)
+    sub.connect(eps.events)
+    img = np.random.default_rng(3).integers(100, 4000, SHAPE, dtype=np.uint16)
+    try:
+        start = m.RunStart(run_id="G", scene=scene.model_dump(mode="json"), versions={}, wall_time=0.0,
+                           shape=list(SHAPE), dtype="uint16", interval_s=1.0, n_frames=4, has_truth=False)
+        push.send_multipart(m.encode(start))
+        t0 = time.monotonic()
+        for parts in (_frame("G", 0, img), _result("G", 2, img), _result("G", 3, img)):
+            push.send_multipart(parts, copy=False)
+        hb = m.encode(m.Heartbeat(run_id="G", sender="source", wall_time=0.0))
+        got = None
+        while got is None and time.monotonic() - t0 < 10:
+            push.send_multipart(hb)  # the source is alive, just seq 1 is lost
+            if sub.poll(100):
+                got = m.decode(sub.recv_multipart()).header
+        waited = time.monotonic() - t0
+        push.send_multipart(m.encode(m.RunStop(run_id="G", reason="completed", wall_time=0.0, expected_seqs=4)))
+        agg.wait(timeout=20)
+    finally:
+        push.close(0)
+        sub.close(0)
+        ctx.term()
+        stop(agg)
+    assert got is not None and got.index == 2
+    assert 1.5 < waited < 6  # skip_after_s = 2 x 0.5 s + 1 s
+    h5 = read_h5(out / "run.h5")
+    assert h5["attrs"]["run_stop"]["gaps"] == [[1, 1]]
+    np.testing.assert_array_equal(h5["frames"]["index"], [2, 3])
+    assert "seq 1..1 missing: skipped" in log.read_text()
