@@ -111,6 +111,17 @@ def _one_pass(a, b, weight, grid, field, s: PivSettings, *, final: bool, coef=No
     return u, v, valid, inside, ratio.reshape(ny, nx).astype(np.float32)
 
 
+def _seed(a, b, weight, s: PivSettings, settings: dict) -> VectorField | None:
+    """The DIS optical-flow seed field (None when the preset has no seed or the frame is too small)."""
+    if s.seed != "dis" or min(a.shape) < 2 * s.windows[-1]:
+        return None
+    from .optical_flow import optical_flow
+
+    settings["seeded_by"] = "dis"
+    return optical_flow(a, b, engine="dis", window_px=2 * s.windows[-1], overlap=0.0, weight=weight,
+                        min_coverage=s.min_coverage, dis_preset=s.seed_preset)
+
+
 def _run_passes(a, b, weight, passes, field, s: PivSettings):
     final_w = passes[-1]
     passes = (*(w for w in passes[:-1] if w <= min(a.shape)), final_w)
@@ -169,7 +180,7 @@ min_peak_ratio, min_correlation, replace :
         Override the preset (see `piv_presets.PivSettings`); ``window_px`` scales every pass so the last
         is ``window_px``. ``None`` keeps the preset's value.
     **overrides
-        Further `PivSettings` fields (``coarse_overlap``, ``seed``, ``dis_preset``, ``deform``,
+        Further `PivSettings` fields (``coarse_overlap``, ``seed``, ``seed_preset``, ``dis_preset``, ``deform``,
         ``overlap_correction``, ``median_eps_px``, ``min_coverage``, ``workers``); any other key
         raises `ConfigError` naming it and the valid options.
 
@@ -209,13 +220,8 @@ min_peak_ratio, min_correlation, replace :
         return optical_flow(a, b, engine=s.engine, window_px=s.windows[-1], overlap=s.overlap, weight=weight,
                             min_coverage=s.min_coverage, min_correlation=s.min_correlation,
                             median_threshold=s.median_threshold, dis_preset=s.dis_preset, settings=settings)
-    if predictor is None and s.seed == "dis" and min(a.shape) >= 2 * s.windows[-1]:
-        from .optical_flow import optical_flow
-
-        predictor = optical_flow(a, b, engine="dis", window_px=2 * s.windows[-1], overlap=0.0, weight=weight,
-                                 min_coverage=s.min_coverage, dis_preset=s.dis_preset)
-        settings["seeded_by"] = "dis"
-
+    if predictor is None:
+        predictor = _seed(a, b, weight, s, settings)
     field = None
     passes = s.windows
     if predictor is not None and predictor.u.size:
@@ -234,7 +240,13 @@ min_peak_ratio, min_correlation, replace :
         if inside.any() and out[2][inside].mean() < s.predictor_min_valid:
             # the predictor was wrong (the motion changed): start again without it
             settings["predictor_rejected"] = True
-            out = _run_passes(a, b, weight, s.windows, None, s)
+            seed = _seed(a, b, weight, s, settings)
+            if seed is not None:
+                su, sv = replace_invalid(seed.u, seed.v, seed.valid, np.ones(seed.u.shape, bool))
+            if seed is not None and np.isfinite(su).all():
+                out = _run_passes(a, b, weight, s.predictor_windows, (seed.x, seed.y, su, sv), s)
+            else:
+                out = _run_passes(a, b, weight, s.windows, None, s)
     u, v, valid, inside, ratio, grid, passes = out
     settings["passes_run"] = list(passes)
     if s.replace:

@@ -37,11 +37,15 @@ class PivSettings:
         If fewer than this fraction of the vectors seeded by a predictor are valid, the
         predictor is dropped and the full ``windows`` passes run (``settings["predictor_rejected"]``).
     seed : str or None
-        ``"dis"``: without a predictor, seed the passes with OpenCV DIS optical flow
-        (pyramidal, so it follows displacements and gradients far beyond a window)
-        and run ``predictor_windows``; None: run ``windows``.
+        ``"dis"``: without a predictor (or when it is rejected), seed the passes with
+        OpenCV DIS optical flow (pyramidal, so it follows displacements and gradients far
+        beyond a window) and run ``predictor_windows``; None (override with ``"none"``):
+        run ``windows``. ``windows``
+        also run when the frame is too small for the seed (less than two final windows).
+    seed_preset : str
+        DIS preset of the seed (``ultrafast``, ``fast``, ``medium``).
     dis_preset : str
-        DIS preset of the ``"dis"`` engine and seed (``ultrafast``, ``fast``, ``medium``).
+        DIS preset of the ``"dis"`` engine.
     subpixel : str
         Peak fit, one of `SUBPIXEL_METHODS`.
     overlap_correction : bool
@@ -76,6 +80,7 @@ class PivSettings:
     predictor_windows: tuple[int, ...] = (32,)
     predictor_min_valid: float = 0.5
     seed: str | None = None
+    seed_preset: str = "fast"
     dis_preset: str = "medium"
     subpixel: str = "gauss3"
     overlap_correction: bool = True
@@ -99,9 +104,11 @@ class PivSettings:
 
 PRESETS: dict[str, PivSettings] = {
     "fast": PivSettings(windows=(32, 32), overlap=0.0, predictor_windows=(32,), deform=False),
-    "balanced": PivSettings(windows=(64, 32), overlap=0.5, predictor_windows=(32,)),
+    "balanced": PivSettings(
+        windows=(64, 32), overlap=0.5, predictor_windows=(32,), seed="dis", seed_preset="ultrafast"
+    ),
     "accurate": PivSettings(
-        windows=(64, 32, 32, 32), overlap=0.5, predictor_windows=(32, 32, 32), seed="dis", dis_preset="fast"
+        windows=(64, 32, 32, 32), overlap=0.5, predictor_windows=(32, 32, 32), seed="dis", seed_preset="fast"
     ),
 }
 
@@ -171,10 +178,13 @@ def resolve_settings(preset: str, window_px: int | None = None, **changes: Any) 
         raise bad_value("coarse_overlap", s.coarse_overlap, "use a fraction in [0, 1)")
     if not 0.0 <= s.min_coverage <= 1.0:
         raise bad_value("min_coverage", s.min_coverage, "use a fraction in [0, 1]")
+    if s.seed == "none":
+        s = replace(s, seed=None)
     if s.seed not in (None, "dis"):
-        raise bad_value("seed", s.seed, "use 'dis' or None")
-    if s.dis_preset not in ("ultrafast", "fast", "medium"):
-        raise bad_value("dis_preset", s.dis_preset, "use 'ultrafast', 'fast' or 'medium'")
+        raise bad_value("seed", s.seed, "use 'dis' or 'none'")
+    for key in ("dis_preset", "seed_preset"):
+        if getattr(s, key) not in ("ultrafast", "fast", "medium"):
+            raise bad_value(key, getattr(s, key), "use 'ultrafast', 'fast' or 'medium'")
     if s.workers < 1:
         raise bad_value("workers", s.workers, "use at least 1 thread")
     return s

@@ -63,7 +63,8 @@ def test_vector_field_layout_and_settings():
     r = piv(p.frame_a, p.frame_b, preset="balanced")
     assert r.u.dtype == np.float32 and r.v.dtype == np.float32 and r.valid.dtype == bool
     assert r.x.ndim == 1 and r.y.ndim == 1 and r.u.shape == (len(r.y), len(r.x))
-    assert r.settings["preset"] == "balanced" and r.settings["passes_run"] == [64, 32]
+    assert r.settings["preset"] == "balanced" and r.settings["passes_run"] == [32]
+    assert r.settings["seeded_by"] == "dis"
     assert r.spacing_px == (16.0, 16.0)
     assert np.nanmedian(r.u) == pytest.approx(2.3, abs=0.02)  # +u along columns
     assert np.nanmedian(r.v) == pytest.approx(-1.6, abs=0.02)  # +v along rows
@@ -91,7 +92,7 @@ def test_predictor_single_pass_matches_multipass():
     assert seeded.settings["predictor_used"] and seeded.settings["passes_run"] == [32]
     assert errors(seeded, p)[0] < 0.02
     # without the predictor the same single 32 px pass is much worse
-    single = piv(p.frame_a, p.frame_b, preset="balanced", windows=(32,))
+    single = piv(p.frame_a, p.frame_b, preset="balanced", seed="none", windows=(32,))
     assert errors(single, p)[0] > 2 * errors(seeded, p)[0]
 
 
@@ -131,9 +132,16 @@ def test_mask_roi_vectors_outside_are_nan_and_never_replaced():
     assert errors(r, p)[0] < 0.03
 
 
+def test_balanced_without_its_seed_runs_the_multipass():
+    p = pair("particles", "contraction_0.01")
+    r = piv(p.frame_a, p.frame_b, preset="balanced", seed="none")
+    assert r.settings["passes_run"] == [64, 32] and "seeded_by" not in r.settings
+    assert errors(r, p)[0] < 0.02
+
+
 def test_window_px_override_scales_every_pass():
     p = pair("particles", "uniform")
-    r = piv(p.frame_a, p.frame_b, preset="balanced", window_px=48)
+    r = piv(p.frame_a, p.frame_b, preset="balanced", window_px=48, seed="none")
     assert r.settings["passes_run"] == [96, 48] and r.settings["window_px"] == 48
     assert errors(r, p)[0] < 0.03
 

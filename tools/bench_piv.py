@@ -34,7 +34,7 @@ import numpy as np
 from gelstream.analysis import piv
 from gelstream.analysis import synthetic_images as si
 
-ENGINES = ["fast", "balanced", "accurate", "fast+pred", "balanced+pred", "dis", "farneback"]
+ENGINES = ["fast", "balanced", "accurate", "fast+pred", "balanced+pred", "balanced/noseed", "dis", "farneback"]
 OPENPIV = ["openpiv_esa_w32", "openpiv_windef_64_32"]
 
 
@@ -60,7 +60,7 @@ def midpoint_truth(field: si.Field, x: np.ndarray, y: np.ndarray) -> tuple[np.nd
 
 
 def run_ours(name: str, a: np.ndarray, b: np.ndarray, cache: dict) -> Callable[[], tuple]:
-    preset = name.split("+")[0]
+    preset = name.split("+")[0].split("/")[0]
     engine = preset if preset in ("dis", "farneback") else "piv"
     preset = "balanced" if engine != "piv" else preset
     if name.endswith("+pred"):
@@ -70,6 +70,8 @@ def run_ours(name: str, a: np.ndarray, b: np.ndarray, cache: dict) -> Callable[[
             cache[key] = piv(a, b, preset=preset)
         pred = cache[key]
         return lambda: _ours(piv(a, b, preset=preset, predictor=pred))
+    if name == "balanced/noseed":  # the 64 -> 32 multipass without the DIS seed
+        return lambda: _ours(piv(a, b, preset="balanced", seed="none"))
     return lambda: _ours(piv(a, b, preset=preset, engine=engine))
 
 
