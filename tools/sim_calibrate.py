@@ -43,13 +43,15 @@ def force_ratios(size: int, seed: int, duration: float, every: float) -> list[di
     return out
 
 
-def release_curve(size: int, seed: int, scale: float, duration: float, every: float) -> dict:
+def release_curve(
+    size: int, seed: int, scale: float, duration: float, every: float, v_scale: float | None = None
+) -> dict:
     sc = get_scene(
         "pinned",
         size=size,
         duration=duration,
         seed=seed,
-        walls=WallParams(f_depin_h=148.0 * scale, f_depin_v=74.0 * scale),
+        walls=WallParams(f_depin_h=148.0 * scale, f_depin_v=74.0 * (scale if v_scale is None else v_scale)),
     )
     system, x0, sched = sc.build()
     n_wall = int(system.pinned.sum())
@@ -60,7 +62,14 @@ def release_curve(size: int, seed: int, scale: float, duration: float, every: fl
     ]
     first = float(np.nanmin(system.depin_time)) if np.isfinite(system.depin_time).any() else None
     half = next((t for t, f in frac if f >= 0.5), None)
-    return {"scale": scale, "seed": seed, "first_release": first, "half_released": half, "final_fraction": frac[-1][1]}
+    return {
+        "scale": scale,
+        "v_scale": scale if v_scale is None else v_scale,
+        "seed": seed,
+        "first_release": first,
+        "half_released": half,
+        "final_fraction": frac[-1][1],
+    }
 
 
 def main(argv=None) -> int:
@@ -69,6 +78,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--duration", type=float, default=6000.0)
     ap.add_argument("--scales", default="0.15,0.25,0.35,0.6")
+    ap.add_argument("--v-scale", type=float, default=None, help="separate scale of the vertical threshold")
     ap.add_argument("--forces", action="store_true", help="also print the wall-force ratios of the table")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
@@ -85,7 +95,7 @@ def main(argv=None) -> int:
     res["release"] = []
     for scale in (float(s) for s in a.scales.split(",")):
         for seed in range(a.seeds):
-            r = release_curve(a.size, seed, scale, a.duration, 50.0)
+            r = release_curve(a.size, seed, scale, a.duration, 50.0, a.v_scale)
             res["release"].append(r)
             print(json.dumps(r), flush=True)
     if a.json:
