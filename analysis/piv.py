@@ -13,6 +13,7 @@ Convention: ``u(x, y)`` is the displacement, px, of the material at column
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -123,6 +124,8 @@ def _seed(a, b, weight, s: PivSettings, settings: dict) -> VectorField | None:
 
 
 def _run_passes(a, b, weight, passes, field, s: PivSettings):
+    if field is not None:
+        s = dataclasses.replace(s, deform=s.predictor_deform)
     final_w = passes[-1]
     passes = (*(w for w in passes[:-1] if w <= min(a.shape)), final_w)
     deforms = s.deform and (field is not None or len(passes) > 1)

@@ -55,6 +55,8 @@ class PivSettings:
         True: passes after the first warp frame ``b`` by the current field (window
         deformation); False: they only shift ``b``'s windows by the rounded field
         (discrete window offset: no interpolation, cheaper, blind to gradients).
+    predictor_deform : bool
+        ``deform`` for the passes seeded by a predictor or the seed.
     interp : str
         Image interpolation of the deformation, one of `INTERPOLATIONS`.
     median_threshold : float
@@ -85,6 +87,7 @@ class PivSettings:
     subpixel: str = "gauss3"
     overlap_correction: bool = True
     deform: bool = True
+    predictor_deform: bool = True
     interp: str = "bspline"
     median_threshold: float = 2.0
     median_eps_px: float = 0.1
