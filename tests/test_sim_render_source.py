@@ -111,3 +111,36 @@ def test_cli_sim_writes_h5_and_refuses_to_overwrite(tmp_path, capsys):
     assert main(args) == 2
     assert "exists" in capsys.readouterr().err
     assert main(["sim", "ci-free", "--out", str(out), "--frames-every-s", "0"]) == 2
+
+
+def test_lattice_source_pinned_detach_reports_the_detachment():
+    from gelstream.acquisition.lattice import LatticeSource
+    from gelstream.stream.scene import scene_from_dict
+
+    sc = scene_from_dict(
+        {
+            "source": {
+                "kind": "lattice",
+                "scene": "pinned-detach",
+                "size": 8,
+                "duration_s": 240.0,
+                "frames_every_s": 20.0,
+                "render_px": 64,
+                "seed": 2,
+            }
+        }
+    )
+    src = LatticeSource(sc)
+    frames = list(src)
+    src.close()
+    td = src.truth_meta["detach_time_s"]
+    assert td is not None and 0 < td <= 240.0
+    flags = [f.truth["detached"] for f in frames]
+    assert flags == sorted(flags)  # once detached, stays detached
+    for f in frames:
+        assert f.truth["detached"] == (f.time_s >= td)
+    depin = src.truth_meta["depin_time_s"]
+    assert depin == sorted(depin) and min(depin) <= td
+    assert frames[-1].truth["released_fraction"] >= 0.5 * min(len(w) for w in src._walls) / sum(
+        len(w) for w in src._walls
+    )
