@@ -149,7 +149,9 @@ class StressModelConfig(_Strict):
 class MetricsConfig(_Strict):
     """Which metrics run and their numerical parameters."""
 
-    strain_fit_k: int = Field(3, ge=2, le=15, description="Neighbourhood (k x k) of the gradient plane fit.")
+    strain_fit_k: int = Field(
+        3, ge=3, le=15, description="Neighbourhood (k x k, k odd) of the gradient plane fit."
+    )
     j_min: float = Field(0.05, gt=0, lt=1, description="det F at or below this is invalid (counted).")
     order: bool = Field(True, description="Compute q_abs and cos2theta.")
     anisotropy_floor: float = Field(
@@ -165,6 +167,13 @@ class MetricsConfig(_Strict):
     events: list[Literal["stall_end", "detachment", "hourglass", "local_rupture", "global_rupture"]] | None = (
         Field(None, description="Event detectors to run (None: those the boundary allows).")
     )
+
+
+    @model_validator(mode="after")
+    def _odd_k(self) -> MetricsConfig:
+        if self.strain_fit_k % 2 == 0:
+            raise ValueError(f"metrics.strain_fit_k={self.strain_fit_k} must be odd (3, 5, 7, ...)")
+        return self
 
 
 class OutputsConfig(_Strict):

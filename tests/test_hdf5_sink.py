@@ -117,9 +117,10 @@ def test_truth_of_the_synthetic_source_on_the_piv_grid(tmp_path):
     cx, cy = (64 - 1) / 2, (48 - 1) / 2
     yy, xx = np.meshgrid(GRID_Y, GRID_X, indexing="ij")
     for t, hk in enumerate(hs):
-        ratio = np.exp(hk)  # isotropic step: 0.5 ln J = ln(linear ratio)
-        np.testing.assert_allclose(h["truth"]["u"][t], (ratio - 1) * (xx - cx), rtol=1e-5, atol=1e-7)
-        np.testing.assert_allclose(h["truth"]["v"][t], (ratio - 1) * (yy - cy), rtol=1e-5, atol=1e-7)
+        # pinned (frames < 5): the walls hold x, all of 0.5 ln J is along y; detached: isotropic
+        rx, ry = (1.0, np.exp(2 * hk)) if t + 1 < 5 else (np.exp(hk), np.exp(hk))
+        np.testing.assert_allclose(h["truth"]["u"][t], (rx - 1) * (xx - cx), rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(h["truth"]["v"][t], (ry - 1) * (yy - cy), rtol=1e-5, atol=1e-7)
 
 
 def test_truth_on_grid_from_pixel_grid_and_from_its_own_grid():

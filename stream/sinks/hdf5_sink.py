@@ -162,7 +162,9 @@ class Hdf5Sink:
             ds = self._ds[key] = self._f[key]
         return ds
 
-    def _series(self, name: str, shape: tuple[int, ...], dtype: Any, fill: Any, length: int) -> h5py.Dataset:
+    def _series(
+        self, name: str, shape: tuple[int, ...], dtype: Any, fill: Any, length: int, *, compress: bool = False
+    ) -> h5py.Dataset:
         """Create a per-pair dataset (rows grow with the pairs) and register its handle."""
         ds = self._ds[name] = self._f.create_dataset(
             name,
@@ -171,13 +173,18 @@ class Hdf5Sink:
             chunks=(1, *shape) if shape else (256,),
             dtype=dtype,
             fillvalue=fill,
+            compression="lzf" if compress else None,
         )
         self._pair.append(ds)
         return ds
 
     @staticmethod
     def _map_kind(arr: np.ndarray) -> tuple[Any, Any]:
-        return (np.bool_, False) if arr.dtype == np.bool_ else (np.float32, np.nan)
+        if arr.dtype == np.bool_:
+            return (np.bool_, False)
+        if np.issubdtype(arr.dtype, np.integer):
+            return (arr.dtype, 0)  # masks and labels stay integers (a uint8 mask is 4x smaller than float32)
+        return (np.float32, np.nan)
 
     def _create_pair_datasets(self, r: PairResult) -> None:
         f, fld = self._f, r.field
@@ -191,7 +198,7 @@ class Hdf5Sink:
             self._series(f"metrics/{name}", (), np.float64, np.nan, 0)
         for name, arr in r.maps.items():
             arr = np.asarray(arr)
-            self._series(f"maps/{name}", arr.shape, *self._map_kind(arr), 0)
+            self._series(f"maps/{name}", arr.shape, *self._map_kind(arr), 0, compress=arr.size >= 65536)
         if self.has_truth:
             for name in ("u", "v"):
                 self._series(f"truth/{name}", (ny, nx), np.float32, np.nan, 0)
