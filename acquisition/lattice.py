@@ -68,7 +68,9 @@ class LatticeSource:
         self.shape = (cfg.render_px, cfg.render_px)
         self.dtype = np.dtype(np.uint16)
         self.interval_s = float(cfg.frames_every_s)
-        self.n_frames = int(np.floor(cfg.duration_s / cfg.frames_every_s + 1e-9)) + 1
+        n_int = int(np.floor(cfg.duration_s / cfg.frames_every_s + 1e-9))
+        # a snapshot every interval, and one at the end when the duration is not a multiple
+        self.n_frames = n_int + 1 + int(cfg.duration_s - n_int * cfg.frames_every_s > 1e-9 * cfg.duration_s)
         self._system, self._x0, self._sched = self.sim_scene.build()
         self.renderer = Renderer(self._system.net, shape=self.shape, seed=cfg.seed + 1)
         self._nodes = np.flatnonzero(~self._system.net.is_phantom)

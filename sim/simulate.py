@@ -77,7 +77,8 @@ def simulate(
     keep = schedule.times < t_end
     ev_t, ev_edges = schedule.times[keep], schedule.edges[keep]
     n_rec = int(np.floor(t_end / record_every + 1e-9))
-    rec_t = np.append(np.arange(1, n_rec + 1) * record_every, t_end)
+    rec_t = np.unique(np.minimum(np.append(np.arange(1, n_rec + 1) * record_every, t_end), t_end))
+    rec_t = rec_t[rec_t > 0] if t_end > 0 else np.array([0.0])
     x = np.array(x0, dtype=np.float64, copy=True)
     n_events = n_clamped = 0
     t = 0.0

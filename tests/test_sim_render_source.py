@@ -113,6 +113,29 @@ def test_cli_sim_writes_h5_and_refuses_to_overwrite(tmp_path, capsys):
     assert main(["sim", "ci-free", "--out", str(out), "--frames-every-s", "0"]) == 2
 
 
+def test_lattice_source_frame_count_when_the_duration_is_not_a_multiple():
+    from gelstream.acquisition.lattice import LatticeSource
+    from gelstream.stream.scene import scene_from_dict
+
+    sc = scene_from_dict(
+        {
+            "source": {
+                "kind": "lattice",
+                "scene": "free",
+                "size": 5,
+                "duration_s": 5.0,
+                "frames_every_s": 2.0,
+                "render_px": 32,
+            }
+        }
+    )
+    src = LatticeSource(sc)
+    frames = list(src)
+    src.close()
+    assert len(frames) == src.n_frames == 4
+    assert [f.time_s for f in frames] == pytest.approx([0, 2, 4, 5])
+
+
 def test_lattice_source_pinned_detach_reports_the_detachment():
     from gelstream.acquisition.lattice import LatticeSource
     from gelstream.stream.scene import scene_from_dict

@@ -124,3 +124,14 @@ def test_detach_time_is_when_half_of_one_wall_let_go():
     assert walls.detach_time(t, [right]) == 7.0  # right: 3 then 7, two of four
     assert walls.detach_time(t, [np.array([2, 4, 6, 7])]) is None  # one of four
     assert walls.detach_time(t, []) is None
+
+
+def test_snapshots_land_on_every_interval_and_the_end_despite_rounding():
+    net, _ = _prestressed(size=5)
+    s = System(net)
+    empty = MotorSchedule(np.zeros(0), np.zeros(0, dtype=np.int64))
+    every = 10.0 / 0.12  # 83.33..., six intervals in 500 do not add up exactly
+    snaps = list(simulate(s, net.positions, empty, t_end=500.0, record_every=every, dt=0.5))
+    assert len(snaps) == 7 and snaps[-1].t == 500.0
+    np.testing.assert_allclose([a.t for a in snaps], np.linspace(0, 500, 7), atol=1e-9)
+    assert len(list(simulate(s, net.positions, empty, t_end=0.0, record_every=1.0))) == 1
