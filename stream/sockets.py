@@ -18,6 +18,7 @@ declared dead after ``peer_timeout_s`` of silence.
 
 from __future__ import annotations
 
+import logging
 import os
 import socket as pysocket
 import tempfile
@@ -31,6 +32,7 @@ import zmq
 from gelstream.errors import ConfigError, bad_value
 
 ENDPOINT_NAMES = ("work", "collect", "events")
+_log = logging.getLogger("gelstream.sockets")
 
 
 @dataclass(frozen=True)
@@ -178,7 +180,9 @@ class HandshakeMonitor:
     zmq drops such a connection itself; this monitor makes it visible and
     counted. A connection is accepted (event value: its fd), then either
     completes its handshake or is disconnected; a disconnect of an fd that
-    never completed one is a failed handshake. Call `poll` from the owner's loop.
+    never completed one is a failed handshake (handshakes are matched to accepted
+    connections oldest first, so a bad and a good peer connecting at the same
+    instant may be confused). Call `poll` from the owner's loop.
     """
 
     _EVENTS = (zmq.EVENT_ACCEPTED | zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_DISCONNECTED
@@ -197,6 +201,7 @@ class HandshakeMonitor:
         while self._mon.poll(0):
             ev = recv_monitor_message(self._mon)
             kind, value = ev["event"], int(ev["value"])
+            _log.debug("monitor %s %s (waiting %s)", kind, value, self._waiting)
             if kind == zmq.EVENT_ACCEPTED:
                 self._waiting.append(value)
             elif kind == zmq.EVENT_HANDSHAKE_SUCCEEDED and self._waiting:

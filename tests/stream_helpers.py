@@ -59,7 +59,8 @@ def write_scene(folder: Path, *, n_frames: int = 10, height: int = 96, width: in
 def gelstream(*args: str, log: Path | None = None) -> subprocess.Popen:
     """Start ``python -m gelstream ARGS`` (stdout/stderr to ``log`` or pipes)."""
     out = open(log, "a") if log else subprocess.PIPE
-    proc = subprocess.Popen([sys.executable, "-m", "gelstream", *args], stdout=out, stderr=subprocess.STDOUT
+    debug = ["--debug"] if os.environ.get("GELSTREAM_TEST_DEBUG") else []
+    proc = subprocess.Popen([sys.executable, "-m", "gelstream", *debug, *args], stdout=out, stderr=subprocess.STDOUT
                             if log else subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
     if log:
         out.close()

@@ -53,6 +53,7 @@ def test_aggregator_survives_and_counts_every_kind_of_bad_message(tmp_path):
         start = m.RunStart(run_id="R", scene=scene.model_dump(mode="json"), versions={"x": "1"}, wall_time=0.0,
                            shape=list(SHAPE), dtype="uint16", interval_s=1.0, n_frames=4, has_truth=False)
         push.send_multipart(m.encode(start))
+        wait_for(lambda: "run R:" in log.read_text(), timeout_s=30, what="the run to open")  # PUSH connected
         good0 = _frame("R", 0, img)
         bad = [
             [bytes(rng.integers(0, 256, 64, dtype=np.uint8))],  # random bytes, one part
