@@ -114,7 +114,7 @@ def _one_pass(a, b, weight, grid, field, s: PivSettings, *, final: bool, coef=No
 
 def _seed(a, b, weight, s: PivSettings, settings: dict) -> VectorField | None:
     """The DIS optical-flow seed field (None when the preset has no seed or the frame is too small)."""
-    if s.seed != "dis" or min(a.shape) < 2 * s.windows[-1]:
+    if s.seed not in ("dis", "auto") or min(a.shape) < 2 * s.windows[-1]:
         return None
     from .optical_flow import optical_flow
 
@@ -223,7 +223,7 @@ min_peak_ratio, min_correlation, replace :
         return optical_flow(a, b, engine=s.engine, window_px=s.windows[-1], overlap=s.overlap, weight=weight,
                             min_coverage=s.min_coverage, min_correlation=s.min_correlation,
                             median_threshold=s.median_threshold, dis_preset=s.dis_preset, settings=settings)
-    if predictor is None:
+    if predictor is None and s.seed == "dis":
         predictor = _seed(a, b, weight, s, settings)
     field = None
     passes = s.windows
@@ -238,6 +238,17 @@ min_peak_ratio, min_correlation, replace :
     if make_grid(a.shape, final_w, max(1, round(final_w * (1 - s.overlap)))).ny == 0 or min(a.shape) < final_w:
         return _empty(settings, f"frame {a.shape} is smaller than the final window {final_w} px")
     out = _run_passes(a, b, weight, passes, field, s)
+    if field is None and s.seed == "auto" and out[3].any() and 1 - out[2][out[3]].mean() > s.seed_trigger:
+        # the multipass lost vectors (displacement or gradient beyond its first window): seed with DIS
+        seed = _seed(a, b, weight, s, settings)
+        if seed is not None:
+            su, sv = replace_invalid(seed.u, seed.v, seed.valid, np.ones(seed.u.shape, bool))
+            if np.isfinite(su).all():
+                seeded = _run_passes(a, b, weight, s.predictor_windows, (seed.x, seed.y, su, sv), s)
+                if seeded[2][seeded[3]].mean() >= out[2][out[3]].mean():
+                    out = seeded
+                else:
+                    settings["seed_rejected"] = True
     if field is not None:
         inside = out[3]
         if inside.any() and out[2][inside].mean() < s.predictor_min_valid:

@@ -39,9 +39,13 @@ class PivSettings:
     seed : str or None
         ``"dis"``: without a predictor (or when it is rejected), seed the passes with
         OpenCV DIS optical flow (pyramidal, so it follows displacements and gradients far
-        beyond a window) and run ``predictor_windows``; None (override with ``"none"``):
+        beyond a window) and run ``predictor_windows``; ``"auto"``: run ``windows`` and
+        seed only if they leave more than ``seed_trigger`` invalid; None (override with ``"none"``):
         run ``windows``. ``windows``
         also run when the frame is too small for the seed (less than two final windows).
+    seed_trigger : float
+        ``seed="auto"``: the DIS seed runs only when the ``windows`` passes leave more
+        than this fraction of the vectors (inside the mask) invalid.
     seed_preset : str
         DIS preset of the seed (``ultrafast``, ``fast``, ``medium``).
     dis_preset : str
@@ -82,6 +86,7 @@ class PivSettings:
     predictor_windows: tuple[int, ...] = (32,)
     predictor_min_valid: float = 0.5
     seed: str | None = None
+    seed_trigger: float = 0.02
     seed_preset: str = "fast"
     dis_preset: str = "medium"
     subpixel: str = "gauss3"
@@ -108,7 +113,7 @@ class PivSettings:
 PRESETS: dict[str, PivSettings] = {
     "fast": PivSettings(windows=(32, 32), overlap=0.0, predictor_windows=(32,), deform=False),
     "balanced": PivSettings(
-        windows=(64, 32), overlap=0.5, predictor_windows=(32,), seed="dis", seed_preset="ultrafast"
+        windows=(64, 32), overlap=0.5, predictor_windows=(32,), seed="auto", seed_preset="ultrafast"
     ),
     "accurate": PivSettings(
         windows=(64, 32, 32, 32), overlap=0.5, predictor_windows=(32, 32, 32), seed="dis", seed_preset="fast"
@@ -183,8 +188,8 @@ def resolve_settings(preset: str, window_px: int | None = None, **changes: Any) 
         raise bad_value("min_coverage", s.min_coverage, "use a fraction in [0, 1]")
     if s.seed == "none":
         s = replace(s, seed=None)
-    if s.seed not in (None, "dis"):
-        raise bad_value("seed", s.seed, "use 'dis' or 'none'")
+    if s.seed not in (None, "dis", "auto"):
+        raise bad_value("seed", s.seed, "use 'dis', 'auto' or 'none'")
     for key in ("dis_preset", "seed_preset"):
         if getattr(s, key) not in ("ultrafast", "fast", "medium"):
             raise bad_value(key, getattr(s, key), "use 'ultrafast', 'fast' or 'medium'")

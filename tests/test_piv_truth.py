@@ -63,8 +63,8 @@ def test_vector_field_layout_and_settings():
     r = piv(p.frame_a, p.frame_b, preset="balanced")
     assert r.u.dtype == np.float32 and r.v.dtype == np.float32 and r.valid.dtype == bool
     assert r.x.ndim == 1 and r.y.ndim == 1 and r.u.shape == (len(r.y), len(r.x))
-    assert r.settings["preset"] == "balanced" and r.settings["passes_run"] == [32]
-    assert r.settings["seeded_by"] == "dis"
+    assert r.settings["preset"] == "balanced" and r.settings["passes_run"] == [64, 32]
+    assert "seeded_by" not in r.settings  # seed="auto": not needed here
     assert r.spacing_px == (16.0, 16.0)
     assert np.nanmedian(r.u) == pytest.approx(2.3, abs=0.02)  # +u along columns
     assert np.nanmedian(r.v) == pytest.approx(-1.6, abs=0.02)  # +v along rows
@@ -130,6 +130,16 @@ def test_mask_roi_vectors_outside_are_nan_and_never_replaced():
     inside = r.x < N / 2 - 16
     assert r.valid[:, inside].mean() > 0.95
     assert errors(r, p)[0] < 0.03
+
+
+def test_balanced_seeds_itself_when_the_multipass_loses_vectors():
+    n = 512
+    p = si.particle_pair((n, n), si.uniform_field(40.0, -3.0), seed=4)  # beyond half of the 64 px first window
+    plain = piv(p.frame_a, p.frame_b, preset="balanced", seed="none")
+    r = piv(p.frame_a, p.frame_b, preset="balanced")
+    assert plain.valid_fraction < 0.5
+    assert r.settings["seeded_by"] == "dis" and r.valid_fraction > 0.9
+    assert errors(r, p)[0] < 0.05
 
 
 def test_balanced_without_its_seed_runs_the_multipass():
