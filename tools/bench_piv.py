@@ -249,6 +249,7 @@ def plot(results: list[dict[str, Any]], path: str) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     n = max(r["size"] for r in results)
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=False)
@@ -261,6 +262,8 @@ def plot(results: list[dict[str, Any]], path: str) -> None:
                     ax.annotate(f"{r['engine']}", (r["s_per_pair"], r["rms_px"]), fontsize=7, alpha=0.8)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
         ax.set_xlabel("seconds per pair (2 cores)")
         ax.set_ylabel("RMS error, px")
         ax.set_title(f"{n}² {field} (o particles, s filaments; red OpenPIV)")
