@@ -9,6 +9,8 @@ import sys
 import time
 
 import numpy as np
+import pytest
+
 from gelstream.stream.pipeline import Pipeline
 from gelstream.stream.scene import load_scene
 from gelstream.stream.sinks.readback import read_h5, read_rrd
@@ -160,6 +162,15 @@ def test_demo_end_to_end_follows_the_truth(tmp_path):
     assert 0.6 < measured.sum() / truth.sum() < 1.4
     before, after = measured[h5["frames"]["index"] < 30], measured[h5["frames"]["index"] >= 30]
     assert after.mean() < 3 * before.mean() < 0  # contraction is negative strain; faster once detached
+    # the accumulated (Lagrangian) areal strain and the boundary strain end within a few % of the truth
+    true_cum = float(np.sum(truth))
+    assert h5["metrics"]["hencky_areal_cum"][-1] == pytest.approx(true_cum, rel=0.03)
+    assert h5["metrics"]["boundary_hencky_cum"][-1] == pytest.approx(true_cum, rel=0.1)
+    # the detachment is flagged live at the true frame (30), once, and no rupture is reported
+    kinds = [e["kind"] for e in h5["events"]]
+    detach = [e["frame"] for e in h5["events"] if e["kind"] == "detachment"]
+    assert len(detach) == 1 and abs(detach[0] - h5["truth_attrs"]["detach_frame"]) <= 2
+    assert not {"local_rupture", "global_rupture"} & set(kinds)
     rrd = read_rrd(out / "run.rrd")
     assert rrd["rows"]["/camera/image"] == 60
     series = rrd["scalars"]["/metrics/hencky_areal"]

@@ -43,6 +43,7 @@ from typing import Any
 
 import h5py
 import numpy as np
+
 from gelstream.analysis.events import Event
 from gelstream.stream.frame import Frame
 from gelstream.stream.results import PairResult
@@ -169,8 +170,9 @@ class Hdf5Sink:
         ds = self._ds[name] = self._f.create_dataset(
             name,
             (length, *shape),
-            maxshape=(None, *shape),
-            chunks=(1, *shape) if shape else (256,),
+            # an empty grid (frames smaller than one window) still needs positive chunk dimensions
+            maxshape=(None, *(d if d else None for d in shape)),
+            chunks=(1, *(max(d, 1) for d in shape)) if shape else (256,),
             dtype=dtype,
             fillvalue=fill,
             compression="lzf" if compress else None,
