@@ -33,6 +33,8 @@ from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
+
+from gelstream.errors import ConfigError
 from gelstream.sim.integrators import make_integrator
 from gelstream.sim.render import Renderer, mean_areal_hencky, true_displacement
 from gelstream.sim.scenes import TIME_UNIT_S, get_scene
@@ -40,8 +42,6 @@ from gelstream.sim.simulate import simulate
 from gelstream.sim.walls import detach_time
 from gelstream.stream.frame import Frame
 from gelstream.stream.scene import LatticeSourceConfig, Scene
-
-from gelstream.errors import ConfigError
 
 _DONE = object()
 

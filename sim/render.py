@@ -21,10 +21,10 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from gelstream.sim import kernels
-from gelstream.sim.network import Network
 
 from gelstream.errors import bad_value
+from gelstream.sim import kernels
+from gelstream.sim.network import Network
 
 
 @dataclass(frozen=True)

@@ -19,12 +19,12 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+
+from gelstream.errors import OutputExistsError
 from gelstream.sim.integrators import make_integrator
 from gelstream.sim.render import Renderer
 from gelstream.sim.scenes import TIME_UNIT_S, SimScene
 from gelstream.sim.simulate import simulate
-
-from gelstream.errors import OutputExistsError
 
 
 def scene_json(scene: SimScene) -> str:

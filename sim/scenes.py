@@ -5,6 +5,9 @@
   (f_depin_h = 148, f_depin_v = 74 per node). It never depins: see below.
 - ``pinned-detach``: ``pinned`` with both thresholds scaled by
   ``DETACH_SCALE`` so the gel lets go inside the 30-minute window.
+- ``free-motors10``, ``pinned-motors10``: the other way to make the table
+  consistent: the table's thresholds kept, the motor budget raised to what
+  they assume (N_m0 = 1.0 N_crosslinkers instead of 0.1: ~10 steps per edge).
 - ``ci-free``, ``ci-pinned``, ``ci-pinned-detach``: the same on an 8 x 8
   lattice over a short span, with motors 20x faster and thresholds scaled
   to match, for tests (seconds).
@@ -41,13 +44,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 
 import numpy as np
+
+from gelstream.errors import bad_value
 from gelstream.sim.mechanics import MechanicsParams
 from gelstream.sim.motors import MotorParams, draw_schedule
 from gelstream.sim.network import build_network
 from gelstream.sim.system import System
 from gelstream.sim.walls import WallParams
-
-from gelstream.errors import bad_value
 
 TIME_UNIT_S = 0.12  # one simulation time unit in seconds of experiment (paper table)
 DETACH_SCALE = 0.15
@@ -113,6 +116,9 @@ SCENES: dict[str, SimScene] = {
     "pinned-detach": SimScene(
         "pinned-detach", walls=WallParams(f_depin_h=148.0 * DETACH_SCALE, f_depin_v=74.0 * DETACH_SCALE)
     ),
+    # the other reading: keep the table's adhesion, give the motors the budget its thresholds assume
+    "free-motors10": SimScene("free-motors10", motors=MotorParams(fraction=1.0), walls=WallParams(pinned=False)),
+    "pinned-motors10": SimScene("pinned-motors10", motors=MotorParams(fraction=1.0), walls=_TABLE_WALLS),
     "ci-free": SimScene("ci-free", size=8, duration=300.0, motors=_CI_MOTORS, walls=WallParams(pinned=False)),
     "ci-pinned": SimScene("ci-pinned", size=8, duration=300.0, motors=_CI_MOTORS, walls=_TABLE_WALLS),
     "ci-pinned-detach": SimScene(

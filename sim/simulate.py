@@ -13,11 +13,11 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
+
+from gelstream.errors import bad_value
 from gelstream.sim import motors as motors_mod
 from gelstream.sim.integrators import Integrator, make_integrator
 from gelstream.sim.system import System
-
-from gelstream.errors import bad_value
 
 
 @dataclass(frozen=True)

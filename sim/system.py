@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
+
 from gelstream.sim import kernels, walls
 from gelstream.sim.mechanics import MechanicsParams
 from gelstream.sim.network import Network

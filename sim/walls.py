@@ -12,9 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from gelstream.sim import kernels
 
 from gelstream.errors import bad_value
+from gelstream.sim import kernels
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,8 @@
 
 import numpy as np
 import pytest
+
+from gelstream.errors import ConfigError
 from gelstream.sim.integrators import (
     INTEGRATORS,
     IntegrationError,
@@ -11,8 +13,6 @@ from gelstream.sim.integrators import (
 from gelstream.sim.network import build_network
 from gelstream.sim.system import System
 from gelstream.sim.walls import WallParams
-
-from gelstream.errors import ConfigError
 
 FREE = WallParams(pinned=False)
 

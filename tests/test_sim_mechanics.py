@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from gelstream.sim import kernels
 from gelstream.sim import mechanics as M
 from gelstream.sim.network import build_network

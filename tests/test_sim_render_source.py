@@ -3,11 +3,11 @@
 import h5py
 import numpy as np
 import pytest
+
+from gelstream.cli import main
 from gelstream.sim import kernels
 from gelstream.sim.network import build_network
 from gelstream.sim.render import Renderer, mean_areal_hencky, splat_segments_reference, true_displacement
-
-from gelstream.cli import main
 
 
 def test_splat_kernel_matches_reference_and_conserves_mass():

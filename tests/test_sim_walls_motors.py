@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from gelstream.sim import motors as mot
 from gelstream.sim import walls
 from gelstream.sim.motors import MotorParams, MotorSchedule

@@ -21,6 +21,7 @@ import time
 from collections import deque
 
 import numpy as np
+
 from gelstream.sim.integrators import make_integrator
 from gelstream.sim.motors import MotorSchedule
 from gelstream.sim.render import Renderer

@@ -15,6 +15,7 @@ import argparse
 import json
 
 import numpy as np
+
 from gelstream.sim.integrators import make_integrator
 from gelstream.sim.scenes import TIME_UNIT_S, get_scene
 from gelstream.sim.simulate import simulate

@@ -19,6 +19,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+
 from gelstream.sim.integrators import make_integrator
 from gelstream.sim.render import mean_areal_hencky
 from gelstream.sim.scenes import TIME_UNIT_S, get_scene
@@ -59,7 +60,7 @@ def one_run(scene: str, size: int, seed: int, duration: float, every: float) -> 
 def checks(scene: str, r: dict) -> dict:
     t, e, s = np.array(r["t_s"]), np.array(r["energy"]), -np.array(r["strain"])
     out = {"final_strain": float(s[-1])}
-    if scene == "free":
+    if scene.startswith("free"):
         from scipy.optimize import curve_fit
 
         (a, tau), _ = curve_fit(lambda tt, a, tau: a * (1 - np.exp(-tt / tau)), t, s, p0=(s[-1], 120.0), maxfev=10000)
@@ -94,6 +95,7 @@ def main(argv=None) -> int:
     ap.add_argument("--size", type=int, default=16)
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--duration", type=float, default=15000.0, help="time units (15000 = 30 min)")
+    ap.add_argument("--scenes", default="free,pinned-detach", help="comma-separated sim scenes")
     ap.add_argument("--every", type=float, default=50.0, help="snapshot interval, time units")
     a = ap.parse_args(argv)
     import matplotlib
@@ -104,7 +106,7 @@ def main(argv=None) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     summary = {}
-    for scene in ("free", "pinned-detach"):
+    for scene in a.scenes.split(","):
         runs = [one_run(scene, a.size, seed, a.duration, a.every) for seed in range(a.seeds)]
         summary[scene] = [checks(scene, r) for r in runs]
         for c in summary[scene]:
@@ -123,7 +125,7 @@ def main(argv=None) -> int:
         fig.savefig(out / f"sim_{scene}.png", dpi=110)
         plt.close(fig)
     (out / "sim_reproduction.json").write_text(json.dumps(summary, indent=2))
-    print("wrote", out / "sim_free.png", out / "sim_pinned-detach.png")
+    print("wrote", *(str(out / f"sim_{scene}.png") for scene in summary))
     return 0
 
 

@@ -8,11 +8,10 @@ See `base` for the contract every method keeps.
 
 from __future__ import annotations
 
+from gelstream.errors import bad_value
 from gelstream.sim.integrators.base import IntegrationError, Integrator
 from gelstream.sim.integrators.explicit import ExplicitEuler, explicit_stability_limit
 from gelstream.sim.integrators.implicit import BDF2, BackwardEuler
-
-from gelstream.errors import bad_value
 
 INTEGRATORS: dict[str, type[Integrator]] = {c.name: c for c in (ExplicitEuler, BackwardEuler, BDF2)}
 

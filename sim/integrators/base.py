@@ -32,9 +32,9 @@ from __future__ import annotations
 from typing import ClassVar
 
 import numpy as np
-from gelstream.sim.system import System
 
 from gelstream.errors import GelstreamError, bad_value
+from gelstream.sim.system import System
 
 
 class IntegrationError(GelstreamError):

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse.linalg as spla
+
 from gelstream.sim import kernels
 from gelstream.sim.integrators.base import IntegrationError, Integrator
 from gelstream.sim.system import System

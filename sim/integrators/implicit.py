@@ -17,11 +17,11 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-from gelstream.sim.integrators.base import IntegrationError, Integrator
-from gelstream.sim.system import System
 from scipy.sparse.linalg import splu
 
 from gelstream.errors import bad_value
+from gelstream.sim.integrators.base import IntegrationError, Integrator
+from gelstream.sim.system import System
 
 
 class _Implicit(Integrator):
