@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 import zmq
+
 from gelstream.analysis.online import OnlineAnalysis
 from gelstream.analysis.vectorfield import VectorField
 
@@ -307,6 +308,8 @@ class Aggregator:
             "schema_version": 1, "run_id": self.start.run_id if self.start else "", "kind": "run_stop",
             "reason": final_reason, "wall_time": time.time(), "counts": dict(counts),
             "gaps": gaps(self.seen, expected), "expected_seqs": expected,
+            "truth_meta": dict(src.truth_meta) if src is not None else {},
+            "analysis_summary": self._analysis_summary(),
         }
         for sink in self.sinks:
             try:
@@ -314,6 +317,17 @@ class Aggregator:
             except Exception as err:  # one failing sink must not keep the others open
                 log.error("closing %s failed: %s", getattr(sink, "path", sink), err)
         return doc
+
+    def _analysis_summary(self) -> dict[str, float | None]:
+        """Whole-run numbers of the analysis (offline stall and rise times, activity decay rates, t_relax)."""
+        if self.online is None:
+            return {}
+        try:
+            return _finite_or_none(self.online.summary())
+        except Exception as err:  # the files must close whatever the summary does
+            log.error("end-of-run analysis summary failed: %s", err)
+            self.counts["analysis_summary_errors"] += 1
+            return {}
 
     def summary(self, doc: dict[str, Any]) -> dict[str, Any]:
         """A short summary of the run (printed by ``gelstream demo``)."""

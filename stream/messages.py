@@ -146,6 +146,10 @@ class RunStop(_Header):
         default_factory=list, description="Missing sequence ranges [first, last] (inclusive); empty if none."
     )
     expected_seqs: int | None = Field(None, ge=0, description="Messages the aggregator should have: seq 0..n-1.")
+    truth_meta: dict[str, Any] = Field(
+        default_factory=dict,
+        description="Run-level ground truth of a simulated source as it stands at the end (e.g. depin_time_s).",
+    )
 
 
 class Heartbeat(_Header):

@@ -339,6 +339,7 @@ def run_source(
         counts[f"source_{key}"] += int(value)
     stop_doc = RunStop(
         run_id=run_id, reason=reason, wall_time=time.time(), counts=dict(counts), expected_seqs=seq,
+        truth_meta=_jsonable(dict(getattr(source, "truth_meta", None) or {})),
     )
     send_or_stop(push, encode(stop_doc), StopFlag(), timeout_s=2.0)
     bye = encode(stop_doc)

@@ -11,16 +11,16 @@ import sys
 import h5py
 import numpy as np
 import pytest
+
 from gelstream.acquisition import open_source
 from gelstream.analysis.events import Event
+from gelstream.errors import ConfigError, OutputExistsError
 from gelstream.stream.scene import scene_from_dict
 from gelstream.stream.sinks import HDF5_SCHEMA_VERSION, open_sinks
 from gelstream.stream.sinks.hdf5_sink import KNOWN_METRICS
 from gelstream.stream.sinks.readback import read_h5
 from gelstream.stream.sinks.truth_grid import truth_on_grid
 from gelstream.tests.sink_helpers import GRID_X, GRID_Y, expected_u, make_frame, make_result, make_scene
-
-from gelstream.errors import ConfigError, OutputExistsError
 
 N_PAIRS = 6
 
@@ -297,3 +297,14 @@ def test_keep_frames_off_stores_no_images(tmp_path):
     with h5py.File(tmp_path / "run.h5", "r") as f:
         assert "frames/image" not in f
         assert f["frames/index"].shape == (1,)
+
+
+def test_detach_time_of_a_lattice_run_becomes_the_first_frame_at_or_after_it(tmp_path):
+    scene = make_scene(rerun=False, n_frames=8, detach_frame=50)  # the scene itself names no detach frame
+    sink = _open(tmp_path, scene, has_truth=True)
+    for i in range(1, 8):  # make_result: time_s = 2 i - 4 -> -2, 0, 2, 4, ...
+        sink.write_result(make_result(i, truth={"mean_areal_hencky": 0.0, "detached": i >= 4}))
+    sink.close({"reason": "completed", "truth_meta": {"detach_time_s": 3.5, "depin_time_s": [3.1, 3.5]}})
+    h = read_h5(tmp_path / "run.h5")
+    assert h["truth_attrs"]["detach_frame"] == 4
+    assert json.loads(h["truth_attrs"]["truth_meta"])["depin_time_s"] == [3.1, 3.5]

@@ -382,6 +382,12 @@ class Hdf5Sink:
                 for row, value in rows.items():
                     ds[row] = value
             meta = {**self._truth_meta, **dict(run_stop.get("truth_meta") or {})}
+            if meta.get("detach_frame") is None and meta.get("detach_time_s") is not None and t:
+                # a lattice source knows when its gel let go, not at which frame: the first frame at or after it
+                times = self._d("frames/time_s")[:t]
+                later = np.flatnonzero(times >= float(meta["detach_time_s"]))
+                if len(later):
+                    meta["detach_frame"] = int(self._d("frames/index")[int(later[0])])
             if self.has_truth:
                 f["truth"].attrs["detach_frame"] = (
                     int(meta["detach_frame"]) if meta.get("detach_frame") is not None else -1
