@@ -171,6 +171,8 @@ def test_demo_end_to_end_follows_the_truth(tmp_path):
     detach = [e["frame"] for e in h5["events"] if e["kind"] == "detachment"]
     assert len(detach) == 1 and abs(detach[0] - h5["truth_attrs"]["detach_frame"]) <= 2
     assert not {"local_rupture", "global_rupture"} & set(kinds)
+    summary = h5["attrs"]["run_stop"]["analysis_summary"]  # whole-run numbers at the end of the run
+    assert summary["stall_time_s"] is not None and summary["rise_time_s"] > 0
     rrd = read_rrd(out / "run.rrd")
     assert rrd["rows"]["/camera/image"] == 60
     series = rrd["scalars"]["/metrics/hencky_areal"]
