@@ -105,6 +105,9 @@ class OnlineAnalysis:
         Consecutive frames beyond the threshold.
     baseline_frames : int
         Baseline frames when none precede uncaging.
+    segmentation_smooth_px, segmentation_min_contrast : float
+        `segmentation.segment_gel`'s ``smooth_px`` and ``min_contrast`` (a sparse network,
+        such as a small rendered lattice, needs a lower contrast than a dense gel).
     """
 
     def __init__(
@@ -130,9 +133,13 @@ class OnlineAnalysis:
         stall_k_sd: float = 3.0,
         stall_m_frames: int = 3,
         baseline_frames: int = 5,
+        segmentation_smooth_px: float = 8.0,
+        segmentation_min_contrast: float = 1.0,
     ) -> None:
         if not (isinstance(interval_s, (int, float)) and math.isfinite(interval_s) and interval_s > 0):
             raise bad_value("interval_s", interval_s, "give the frame interval in seconds (> 0)")
+        self._seg_smooth_px = float(segmentation_smooth_px)
+        self._seg_min_contrast = float(segmentation_min_contrast)
         if boundary not in ("pinned", "free"):
             raise bad_value("boundary", boundary, "choose 'pinned' or 'free'")
         if boundary == "pinned":
@@ -209,7 +216,8 @@ class OnlineAnalysis:
 
         seg = None
         if self._segment and image is not None:
-            seg = segment_gel(image, walls_px=self.walls_px)
+            seg = segment_gel(image, walls_px=self.walls_px, smooth_px=self._seg_smooth_px,
+                              min_contrast=self._seg_min_contrast)
             maps["gel_mask"] = seg.upsampled(np.shape(image))
         # windows inside the gel: the mask of the earlier frame (the field's reference), sampled at the nodes
         ref_seg = self._prev_seg if self._prev_seg is not None else seg

@@ -67,7 +67,8 @@ def online_from_scene(scene: Scene, *, interval_s: float) -> OnlineAnalysis:
         boundary_strain=m.boundary_strain, G=m.stress_model.G, eta=m.stress_model.eta, zeta=m.stress_model.zeta,
         beta_per_s=m.stress_model.beta_per_s, stall_k_sd=m.stall_k_sd, stall_m_frames=m.stall_m_frames,
         baseline_frames=m.baseline_frames, pixel_size_um=scene.pixel_size_um,
-        uncaging_time_s=scene.uncaging_time_s,
+        uncaging_time_s=scene.uncaging_time_s, segmentation_smooth_px=m.segmentation_smooth_px,
+        segmentation_min_contrast=m.segmentation_min_contrast,
     )
 
 

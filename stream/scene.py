@@ -160,6 +160,12 @@ class MetricsConfig(_Strict):
     intermittency: bool = Field(True, description="Compute the correlation-matrix kurtosis.")
     intermittency_history_frames: int = Field(500, ge=2, description="Bounded history of strain fields.")
     boundary_strain: bool = Field(True, description="Segment the gel and compute boundary_hencky_cum.")
+    segmentation_smooth_px: float = Field(
+        8.0, gt=0, description="Gaussian sigma of the gel segmentation, px (wider than the texture)."
+    )
+    segmentation_min_contrast: float = Field(
+        1.0, gt=0, description="Gel/background step needed, in SDs of the texture; lower it for a sparse network."
+    )
     stress_model: StressModelConfig = Field(default_factory=StressModelConfig, description="Stress model.")
     stall_k_sd: float = Field(3.0, gt=0, description="Stall detection threshold in baseline SDs.")
     stall_m_frames: int = Field(3, ge=1, description="Consecutive frames above threshold to end the stall.")
