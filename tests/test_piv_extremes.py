@@ -7,9 +7,9 @@ be replaced, NaN where nothing can be measured.
 
 import numpy as np
 import pytest
+
 from gelstream.analysis import piv
 from gelstream.analysis import synthetic_images as si
-
 from gelstream.errors import ConfigError, InputError
 
 N = 256

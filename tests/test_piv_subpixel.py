@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from gelstream.analysis import piv
 from gelstream.analysis import synthetic_images as si
 from gelstream.analysis.piv_subpixel import SUBPIXEL_METHODS, find_peaks

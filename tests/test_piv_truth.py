@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from gelstream.analysis import VectorField, piv
 from gelstream.analysis import synthetic_images as si
 

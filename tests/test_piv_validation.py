@@ -1,6 +1,7 @@
 """Validation (normalised median test) and replacement, against planted outliers."""
 
 import numpy as np
+
 from gelstream.analysis.piv_validation import _nanmedian_last, normalized_median_outliers, replace_invalid
 
 

@@ -31,6 +31,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+
 from gelstream.analysis import piv
 from gelstream.analysis import synthetic_images as si
 
@@ -187,6 +188,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sizes", type=int, nargs="*", default=None, help="frame sides, px (default 512 1024 2048)")
     ap.add_argument("--repeats", type=int, default=None, help="timing repeats (median reported)")
     ap.add_argument("--no-openpiv", action="store_true", help="skip OpenPIV")
+    ap.add_argument("--fields", nargs="*", default=None, help="subset of fields (uniform, contract_0.01, ...)")
+    ap.add_argument("--textures", nargs="*", default=None, help="subset of textures (particles, filaments)")
     ap.add_argument("--json", type=str, default=None, help="write all results to this JSON file")
     ap.add_argument("--plot", type=str, default=None, help="write the speed/accuracy plot (PNG)")
     ap.add_argument("--peak-locking", action="store_true", help="also measure peak locking (bias vs fractional shift)")
@@ -194,6 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     sizes = args.sizes or ([512] if args.quick else [512, 1024, 2048])
     repeats = args.repeats or (2 if args.quick else 3)
     textures = {"particles": si.particle_pair, "filaments": si.filament_pair}
+    textures = {k: v for k, v in textures.items() if args.textures is None or k in args.textures}
     engines = ENGINES + ([] if args.no_openpiv else OPENPIV)
     results: list[dict[str, Any]] = []
     header = (
@@ -206,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
         fields = fields_for(n)
         if args.quick:
             fields = {k: fields[k] for k in ("uniform", "contract_0.01", "zero")}
+        if args.fields:
+            fields = {k: v for k, v in fields.items() if k in args.fields}
         for tex, make in textures.items():
             for fname, field in fields.items():
                 pair = make((n, n), field, seed=7)
@@ -215,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
                 rows = []
                 for eng in engines:
                     fn = run_openpiv(eng, a, b) if eng.startswith("openpiv") else run_ours(eng, a, b, cache)
-                    rep = 1 if (eng.startswith("openpiv") and n >= 2048) else repeats
+                    rep = 1 if (eng.startswith("openpiv") and n >= 2048 and not args.repeats) else repeats
                     rows.append({"size": n, "texture": tex, "field": fname, "engine": eng, **measure(fn, pair, rep)})
                 ref = {r["engine"]: r["s_per_pair"] for r in rows}
                 for r in rows:
