@@ -45,15 +45,12 @@ from .messages import (
 from .results import PairResult
 from .scene import Scene, scene_from_dict
 from .sockets import Endpoints, HandshakeMonitor, Liveness, Ticker, gaps, make_socket
-from .stage import StopFlag, decode_counted, stage_logger
+from .stage import MAX_PENDING, StopFlag, decode_counted, stage_logger
 
 log = stage_logger("aggregator")
 
 INTERRUPT_DRAIN_S = 1.5
 """After SIGINT/SIGTERM, how long the aggregator still takes messages in flight before closing, s."""
-
-MAX_PENDING = 64
-"""Out-of-order messages held before the aggregator skips a missing seq (reported as a gap)."""
 
 
 def online_from_scene(scene: Scene, *, interval_s: float) -> OnlineAnalysis:

@@ -47,7 +47,7 @@ from .messages import (
 )
 from .scene import Scene
 from .sockets import Endpoints, Liveness, Ticker, make_socket
-from .stage import StopFlag, decode_counted, package_versions, send_or_stop, stage_logger
+from .stage import UNCONFIRMED_WINDOW, StopFlag, decode_counted, package_versions, send_or_stop, stage_logger
 
 log = stage_logger("source")
 _END = object()
@@ -250,6 +250,9 @@ def run_source(
                     else:
                         if exhausted:
                             break
+                        oldest = min(min(held_by, default=seq), min((t[0] for t in requeue), default=seq))
+                        if seq - oldest >= UNCONFIRMED_WINDOW:
+                            break  # flow control: wait for the aggregator to confirm the oldest pairs
                         try:
                             item = frames_q.get_nowait()
                         except queue.Empty:

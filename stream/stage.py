@@ -24,6 +24,15 @@ _DISTRIBUTIONS = (
 )  # fmt: skip
 
 
+MAX_PENDING = 64
+"""Out-of-order messages the aggregator holds before it skips a missing seq (reported as a gap)."""
+
+UNCONFIRMED_WINDOW = MAX_PENDING // 2
+"""The source hands out no new pair more than this many seqs past the oldest one the aggregator
+has not confirmed, so the aggregator never holds more than about this many out of order while a
+dead worker's pairs are re-sent: the gap is filled, never skipped."""
+
+
 def package_versions() -> dict[str, str]:
     """Versions of the packages a run depends on (and of libzmq and Python)."""
     out = {}
