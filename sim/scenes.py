@@ -3,11 +3,12 @@
 - ``free``: the table's mechanics and motors, no walls (the control).
 - ``pinned``: the same between two walls with the table's thresholds
   (f_depin_h = 148, f_depin_v = 74 per node). It never depins: see below.
-- ``pinned-detach``: ``pinned`` with both thresholds scaled by
-  ``DETACH_SCALE`` so the gel lets go inside the 30-minute window.
-- ``free-motors10``, ``pinned-motors10``: the other way to make the table
-  consistent: the table's thresholds kept, the motor budget raised to what
-  they assume (N_m0 = 1.0 N_crosslinkers instead of 0.1: ~10 steps per edge).
+- ``pinned-detach`` (calibrated): the table's thresholds kept, the motor
+  budget raised to what they assume: N_m0 = DETACH_MOTOR_FRACTION (1.0) x
+  N_crosslinkers instead of 0.1, about 10 steps per edge.
+- ``free-motors10``: ``free`` with that motor budget (its control).
+- ``pinned-weak``: the other reading: the table's motors kept, both
+  thresholds x WEAK_SCALE (0.15).
 - ``ci-free``, ``ci-pinned``, ``ci-pinned-detach``: the same on an 8 x 8
   lattice over a short span, with motors 20x faster and thresholds scaled
   to match, for tests (seconds).
@@ -30,13 +31,26 @@ percentile) and 0.53 (largest) by t ~ 2000. And a release barely loads the
 neighbours (no avalanche): with thresholds x 0.25 the first node goes at
 t ~ 300-350 but only 23-25 % ever go.
 
-The paper notes depinning only "where the boundary adhesion strength was
-weak enough". We keep every mechanical and motor constant and lower the
-adhesion: both thresholds times DETACH_SCALE = 0.15 (f_h = 22.2,
-f_v = 11.1, the table's 2:1 ratio kept). Measured on 24 x 24 (3 seeds): the
-first single nodes go within seconds, half of the wall nodes by t = 750-1250
-(1.5-2.5 min, `detach_time`: half of one wall), 63-74 % by 12 min, so the
-gel leaves the walls inside the 30-minute window while motors are active.
+Two ways to make the table consistent, both measured on 24 x 24 over 5
+seeds (docs/sim.md, tools/sim_reproduction.py, tools/sim_calibrate.py):
+
+- pinned-detach: keep the adhesion, give the motors the budget the
+  thresholds were derived from (N_m0 = 1.0 N_xl, ~10 steps per edge). The
+  first wall nodes go at 26-44 s, half of one wall by 99-162 s, 65-77 %
+  in all; contraction reaches 18-35 % (free-motors10: 18-23 %, tau ~ 140 s);
+  E_sim builds up to the releases and drops sharply at the large ones.
+  Chosen as the calibrated scene: it changes one number, the one the
+  thresholds' own formula says is inconsistent, and it detaches inside the
+  window with the paper's signatures (rapid contraction and E_sim drops at
+  release).
+- pinned-weak: keep the motors, weaken the adhesion (the paper notes
+  depinning only "where the boundary adhesion strength was weak enough"):
+  thresholds x 0.15 (f_h = 22.2, f_v = 11.1). Detaches (half of one wall by
+  55-133 s) but contracts only ~1 %, and E_sim barely drops.
+
+A release barely loads its neighbours at the table's budget (no
+avalanche): thresholds x 0.25 release 23-25 % of the wall nodes, x 0.35
+under 10 %, x 0.6 none (24 x 24, 3 seeds).
 """
 
 from __future__ import annotations
@@ -53,7 +67,8 @@ from gelstream.sim.system import System
 from gelstream.sim.walls import WallParams
 
 TIME_UNIT_S = 0.12  # one simulation time unit in seconds of experiment (paper table)
-DETACH_SCALE = 0.15
+WEAK_SCALE = 0.15
+DETACH_MOTOR_FRACTION = 1.0
 
 
 @dataclass(frozen=True)
@@ -113,12 +128,12 @@ _CI_MOTORS = MotorParams(k_on=0.024 * 20, tau_d=50.0)
 SCENES: dict[str, SimScene] = {
     "free": SimScene("free", walls=WallParams(pinned=False)),
     "pinned": SimScene("pinned", walls=_TABLE_WALLS),
-    "pinned-detach": SimScene(
-        "pinned-detach", walls=WallParams(f_depin_h=148.0 * DETACH_SCALE, f_depin_v=74.0 * DETACH_SCALE)
-    ),
+    "pinned-detach": SimScene("pinned-detach", motors=MotorParams(fraction=DETACH_MOTOR_FRACTION), walls=_TABLE_WALLS),
+    "pinned-weak": SimScene("pinned-weak", walls=WallParams(f_depin_h=148.0 * WEAK_SCALE, f_depin_v=74.0 * WEAK_SCALE)),
     # the other reading: keep the table's adhesion, give the motors the budget its thresholds assume
-    "free-motors10": SimScene("free-motors10", motors=MotorParams(fraction=1.0), walls=WallParams(pinned=False)),
-    "pinned-motors10": SimScene("pinned-motors10", motors=MotorParams(fraction=1.0), walls=_TABLE_WALLS),
+    "free-motors10": SimScene(
+        "free-motors10", motors=MotorParams(fraction=DETACH_MOTOR_FRACTION), walls=WallParams(pinned=False)
+    ),
     "ci-free": SimScene("ci-free", size=8, duration=300.0, motors=_CI_MOTORS, walls=WallParams(pinned=False)),
     "ci-pinned": SimScene("ci-pinned", size=8, duration=300.0, motors=_CI_MOTORS, walls=_TABLE_WALLS),
     "ci-pinned-detach": SimScene(
