@@ -148,7 +148,8 @@ class Pipeline:
 
     # --- processes ----------------------------------------------------------------------------------
     def _spawn(self, stage: str, name: str, extra: list[str]) -> None:
-        cmd = [sys.executable, "-u", "-m", "gelstream", *(["--debug"] if self.debug else []), stage,
+        # -P: the working folder must not shadow the installed package (a checkout's gelstream/ holds only the root)
+        cmd = [sys.executable, "-u", "-P", "-m", "gelstream", *(["--debug"] if self.debug else []), stage,
                "--scene", str(self.run_dir / "scene.json"), "--endpoints", self.endpoints.as_arg(),
                "--parent-pid", str(_getpid()), "--log-prefix", f"[{name}] ", *extra]
         log = open(self.log_path, "a")
