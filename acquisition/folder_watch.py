@@ -21,11 +21,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from gelstream.acquisition.checks import FrameCounter, natural_key
 from gelstream.acquisition.tiff_layout import TiffFrameReader, TiffLayout, inspect_tiff_file
-from gelstream.stream.frame import Frame
-
 from gelstream.errors import InputError
+from gelstream.stream.frame import Frame
 
 log = logging.getLogger(__name__)
 

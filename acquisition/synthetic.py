@@ -37,12 +37,12 @@ from typing import Any
 
 import cv2
 import numpy as np
+
 from gelstream.acquisition.checks import FrameCounter
 from gelstream.acquisition.pacing import Pacer
+from gelstream.errors import bad_value
 from gelstream.stream.frame import Frame
 from gelstream.stream.scene import SyntheticSourceConfig
-
-from gelstream.errors import bad_value
 
 log = logging.getLogger(__name__)
 

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import tifffile
-from gelstream.acquisition.checks import check_dtype, check_mono_shape
 
+from gelstream.acquisition.checks import check_dtype, check_mono_shape
 from gelstream.errors import InputError
 
 _TIME_UNITS_S = {

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
 from gelstream.analysis.events import Event
 from gelstream.analysis.vectorfield import VectorField
 

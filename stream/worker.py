@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 import zmq
+
 from gelstream.analysis.piv import piv
 from gelstream.analysis.vectorfield import VectorField
 

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from gelstream.analysis.events import Event
 from gelstream.analysis.vectorfield import VectorField
 from gelstream.stream.frame import Frame

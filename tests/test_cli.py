@@ -8,6 +8,7 @@ import sys
 import numpy as np
 import pytest
 import tifffile
+
 from gelstream.stream.sinks.readback import read_h5
 from gelstream.tests.stream_helpers import write_scene
 

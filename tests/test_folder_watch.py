@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import tifffile
-from gelstream.acquisition import FolderWatchSource, open_source
-from gelstream.stream.scene import scene_from_dict
 
+from gelstream.acquisition import FolderWatchSource, open_source
 from gelstream.errors import ConfigError, InputError
+from gelstream.stream.scene import scene_from_dict
 
 
 def _tiff_bytes(image: np.ndarray) -> bytes:

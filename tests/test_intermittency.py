@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
-from gelstream.analysis.intermittency import CorrelationHistory, correlation_matrix, row_kurtosis
 from scipy import stats
 
+from gelstream.analysis.intermittency import CorrelationHistory, correlation_matrix, row_kurtosis
 from gelstream.errors import ConfigError, InputError
 
 

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zmq
-from gelstream.stream import messages as m
 
 from gelstream.errors import ProtocolError
+from gelstream.stream import messages as m
 
 
 def _frame(image: np.ndarray, **truth) -> tuple[m.FrameHeader, list[np.ndarray]]:

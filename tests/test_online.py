@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
+
 from gelstream.analysis.online import METRIC_NAMES, OnlineAnalysis
 from gelstream.analysis.vectorfield import VectorField
+from gelstream.errors import ConfigError
 from gelstream.tests.gel_images import WALLS, render, slab
 from gelstream.tests.strain_truth import CASES, affine_field, green_lagrange
-
-from gelstream.errors import ConfigError
 
 CONTRACT = ("hencky_areal", "hencky_areal_cum", "hencky_paper", "hencky_paper_cum", "boundary_hencky_cum",
             "q_abs", "cos2theta", "kurtosis", "activity", "valid_fraction")

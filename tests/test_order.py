@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
+
 from gelstream.analysis.order import nematic_order, principal_angle2, q_noise_floor
 from gelstream.analysis.strain import strain_field
-from gelstream.tests.strain_truth import CASES, affine_field, green_lagrange, rot
-
 from gelstream.errors import ConfigError
+from gelstream.tests.strain_truth import CASES, affine_field, green_lagrange, rot
 
 
 def _field_with_angle(theta, mag=0.01, shape=(10, 10)):

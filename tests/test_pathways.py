@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
+
 from gelstream.analysis.pathways import MASK_EVENTS, PathwayDetector
 from gelstream.analysis.segmentation import segment_gel
-from gelstream.tests.gel_images import WALLS, hourglass, render, slab, split, with_hole
-
 from gelstream.errors import ConfigError
+from gelstream.tests.gel_images import WALLS, hourglass, render, slab, split, with_hole
 
 
 def _run(shapes, enabled=MASK_EVENTS, walls=WALLS):

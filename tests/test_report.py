@@ -6,15 +6,15 @@ import json
 
 import numpy as np
 import pytest
+
 from gelstream.analysis.events import Event
 from gelstream.analysis.vectorfield import VectorField
+from gelstream.cli import main
+from gelstream.errors import InputError, OutputExistsError
 from gelstream.stream.results import PairResult
 from gelstream.stream.scene import scene_from_dict
 from gelstream.stream.sinks import open_sinks
 from gelstream.tools.report import make_report
-
-from gelstream.cli import main
-from gelstream.errors import InputError, OutputExistsError
 
 T0_S, TAU_S, AMP, DT_S = 20.0, 15.0, 0.08, 1.0
 

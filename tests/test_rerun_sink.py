@@ -7,13 +7,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from gelstream.analysis.events import Event
+from gelstream.errors import OutputExistsError
 from gelstream.stream.sinks import open_sinks
 from gelstream.stream.sinks.readback import read_rrd
 from gelstream.stream.sinks.rerun_sink import downsample
 from gelstream.tests.sink_helpers import make_frame, make_result, make_scene
-
-from gelstream.errors import OutputExistsError
 
 N_FRAMES = 7
 

@@ -6,9 +6,9 @@ from importlib.resources import files
 from pathlib import Path
 
 import pytest
-from gelstream.stream.scene import builtin_scene_path, load_scene, scene_from_dict
 
 from gelstream.errors import ConfigError
+from gelstream.stream.scene import builtin_scene_path, load_scene, scene_from_dict
 
 SCENES = sorted(Path(str(files("gelstream") / "scenes")).glob("*.toml"))
 

@@ -2,11 +2,11 @@
 
 import numpy as np
 import pytest
+
 from gelstream.analysis.boundary_strain import BoundaryStrain, cumulative, hencky_step, paper_step
 from gelstream.analysis.segmentation import block_mean, segment_gel
-from gelstream.tests.gel_images import WALLS, render, slab, split, with_hole
-
 from gelstream.errors import InputError
+from gelstream.tests.gel_images import WALLS, render, slab, split, with_hole
 
 
 def _iou(a, b):

@@ -7,6 +7,8 @@ import time
 
 import pytest
 import zmq
+
+from gelstream.errors import ConfigError
 from gelstream.stream.sockets import (
     Endpoints,
     HandshakeMonitor,
@@ -16,8 +18,6 @@ from gelstream.stream.sockets import (
     gaps,
     make_socket,
 )
-
-from gelstream.errors import ConfigError
 
 
 def test_endpoints_round_trip_and_refuse_bad_forms():

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 import zmq
+
 from gelstream.stream import messages as m
 from gelstream.stream.scene import load_scene
 from gelstream.stream.sinks.readback import read_h5

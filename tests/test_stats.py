@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
-from gelstream.analysis.stats import compare_phases, levene, t_test
 from scipy import stats
 
+from gelstream.analysis.stats import compare_phases, levene, t_test
 from gelstream.errors import ConfigError
 
 

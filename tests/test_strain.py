@@ -4,14 +4,14 @@ import itertools
 
 import numpy as np
 import pytest
+
 from gelstream.analysis.accumulate import LagrangianAccumulator, PaperAccumulator, bilinear_nan, fixed_grid_cumulative
 from gelstream.analysis.gradients import plane_fit_gradients
 from gelstream.analysis.order import nematic_order
 from gelstream.analysis.strain import hencky_areal_mean, hencky_paper_mean, nanmean_or_nan, strain_field
 from gelstream.analysis.vectorfield import VectorField
-from gelstream.tests.strain_truth import CASES, affine_field, green_lagrange, swirl_truth, warped_sequence
-
 from gelstream.errors import ConfigError, InputError
+from gelstream.tests.strain_truth import CASES, affine_field, green_lagrange, swirl_truth, warped_sequence
 
 # ---------------------------------------------------------------- gradients
 

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from gelstream.analysis.stress import (
     activity,
     activity_from_moments,
@@ -12,7 +13,6 @@ from gelstream.analysis.stress import (
     stress,
     t_relax,
 )
-
 from gelstream.errors import ConfigError
 
 

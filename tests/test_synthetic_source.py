@@ -5,6 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+
 from gelstream.acquisition import SyntheticSource, open_source
 from gelstream.acquisition.synthetic import SIGNAL_COUNTS, SyntheticCamera, step_hencky
 from gelstream.stream.scene import SyntheticSourceConfig, scene_from_dict

@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import tifffile
+
 from gelstream.acquisition import open_source, probe_tiff
 from gelstream.acquisition.tiff import TiffSource
-from gelstream.stream.scene import scene_from_dict
-
 from gelstream.errors import InputError
+from gelstream.stream.scene import scene_from_dict
 
 
 def _stack(n: int = 6, shape: tuple[int, int] = (12, 16), seed: int = 0) -> np.ndarray:

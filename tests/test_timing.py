@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-from gelstream.analysis.timing import StallDetector, baseline, phase_labels, rise_time, stall_time
 
+from gelstream.analysis.timing import StallDetector, baseline, phase_labels, rise_time, stall_time
 from gelstream.errors import ConfigError
 
 

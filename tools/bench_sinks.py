@@ -18,6 +18,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
 from gelstream.analysis.vectorfield import VectorField
 from gelstream.stream.frame import Frame
 from gelstream.stream.results import PairResult

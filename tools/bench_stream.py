@@ -42,6 +42,7 @@ def _frames_for(size: int, quick: bool) -> int:
 
 def _receiver(mode: str, endpoint: str, n: int, size: int, out: Any) -> None:
     import zmq
+
     from gelstream.stream import messages as m
     from gelstream.stream.sockets import make_socket
 
@@ -76,6 +77,7 @@ def _receiver(mode: str, endpoint: str, n: int, size: int, out: Any) -> None:
 
 def _send_all(mode: str, endpoint: str, n: int, size: int) -> int:
     import zmq
+
     from gelstream.stream import messages as m
     from gelstream.stream.sockets import make_socket
 

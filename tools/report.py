@@ -27,11 +27,11 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+
 from gelstream.analysis.intermittency import correlation_matrix, row_kurtosis
 from gelstream.analysis.stats import compare_phases
 from gelstream.analysis.stress import decay_rates_around
 from gelstream.analysis.timing import PHASES, phase_labels, rise_time, stall_time
-
 from gelstream.errors import InputError, OutputExistsError
 
 PHASE_NAMES = {v: k for k, v in PHASES.items()}

@@ -8,11 +8,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from gelstream.errors import bad_value
 from gelstream.stream.scene import Scene
 from gelstream.stream.sinks.base import Sink, claim_output
 from gelstream.stream.sinks.hdf5_sink import HDF5_SCHEMA_VERSION, Hdf5Sink
-
-from gelstream.errors import bad_value
 
 __all__ = ["HDF5_SCHEMA_VERSION", "Hdf5Sink", "Sink", "claim_output", "open_sinks"]
 

@@ -6,10 +6,9 @@ from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 from gelstream.analysis.events import Event
+from gelstream.errors import OutputExistsError
 from gelstream.stream.frame import Frame
 from gelstream.stream.results import PairResult
-
-from gelstream.errors import OutputExistsError
 
 
 @runtime_checkable

@@ -30,12 +30,13 @@ from typing import Any
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun.chunk import RrdReader
+
 from gelstream.analysis.events import Event
 from gelstream.stream.frame import Frame
 from gelstream.stream.results import PairResult
 from gelstream.stream.scene import Scene
 from gelstream.stream.sinks.base import claim_output, metric_value
-from rerun.chunk import RrdReader
 
 log = logging.getLogger(__name__)
 
