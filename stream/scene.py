@@ -7,6 +7,7 @@ Unknown keys are rejected with the key named. Units are in field names.
 
 from __future__ import annotations
 
+import json
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -274,7 +275,7 @@ def scene_from_dict(data: dict[str, Any], *, origin: str = "scene") -> Scene:
 
 
 def load_scene(path: str | Path) -> Scene:
-    """Load and validate a scene TOML file.
+    """Load and validate a scene TOML file (or the ``.json`` a pipeline writes for its stages).
 
     Relative source paths are resolved against the TOML file's folder.
 
@@ -284,12 +285,16 @@ def load_scene(path: str | Path) -> Scene:
         If the file is missing, not TOML, or not a valid scene.
     """
     path = Path(path)
+    fmt, parse, bad = (
+        ("JSON", json.loads, json.JSONDecodeError) if path.suffix == ".json"
+        else ("TOML", tomllib.loads, tomllib.TOMLDecodeError)
+    )
     try:
-        data = tomllib.loads(path.read_text())
+        data = parse(path.read_text())
     except FileNotFoundError:
-        raise ConfigError(f"scene file {path} does not exist: give the path of a .toml scene") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"scene file {path} is not valid TOML: {err}") from None
+        raise ConfigError(f"scene file {path} does not exist: give the path of a .toml (or .json) scene") from None
+    except bad as err:
+        raise ConfigError(f"scene file {path} is not valid {fmt}: {err}") from None
     src = data.get("source")
     if isinstance(src, dict) and "path" in src and not Path(src["path"]).is_absolute():
         src["path"] = str((path.parent / src["path"]).resolve())

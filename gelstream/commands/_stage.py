@@ -3,28 +3,18 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from gelstream.errors import ConfigError, GelstreamError
+from gelstream.errors import GelstreamError
 
 
 def load_any_scene(path: str | Path) -> Any:
     """A scene from a ``.toml`` file or from the ``.json`` a pipeline writes for its stages."""
-    from gelstream.stream.scene import load_scene, scene_from_dict
+    from gelstream.stream.scene import load_scene
 
-    path = Path(path)
-    if path.suffix == ".json":
-        try:
-            data = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"--scene {path} does not exist: give a .toml or .json scene") from None
-        except json.JSONDecodeError as err:
-            raise ConfigError(f"--scene {path} is not valid JSON: {err}") from None
-        return scene_from_dict(data, origin=str(path))
     return load_scene(path)
 
 
