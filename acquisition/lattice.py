@@ -120,10 +120,14 @@ class LatticeSource:
         except BaseException as err:  # re-raised in the consumer
             self._error = err
         finally:
-            try:
-                q.put(_DONE, timeout=1.0)
-            except queue.Full:
-                pass
+            # deliver the end marker even when a slow consumer keeps the queue full
+            while True:
+                try:
+                    q.put(_DONE, timeout=0.1)
+                    break
+                except queue.Full:
+                    if self._stop.is_set():
+                        break
 
     def __iter__(self) -> Iterator[Frame]:
         q: queue.Queue = queue.Queue(maxsize=4)
@@ -132,7 +136,12 @@ class LatticeSource:
         prev = None
         index = 0
         while True:
-            item = q.get()
+            try:
+                item = q.get(timeout=0.5)
+            except queue.Empty:
+                if self._thread.is_alive():
+                    continue
+                break  # the producer ended without its marker (stopped): nothing more will come
             if item is _DONE:
                 break
             snap, depin = item

@@ -167,3 +167,35 @@ def test_lattice_source_pinned_detach_reports_the_detachment():
     assert frames[-1].truth["released_fraction"] >= 0.5 * min(len(w) for w in src._walls) / sum(
         len(w) for w in src._walls
     )
+
+
+def test_lattice_source_slow_consumer_gets_every_frame_and_close_stops_the_thread():
+    import time
+
+    from gelstream.acquisition.lattice import LatticeSource
+    from gelstream.stream.scene import scene_from_dict
+
+    sc = scene_from_dict(
+        {
+            "source": {
+                "kind": "lattice",
+                "scene": "free",
+                "size": 5,
+                "duration_s": 9.0,
+                "frames_every_s": 1.0,
+                "render_px": 32,
+            }
+        }
+    )
+    src = LatticeSource(sc)
+    got = []
+    for f in src:  # the producer fills the queue (4) long before we read: it must still end cleanly
+        got.append(f.index)
+        time.sleep(0.15)
+    src.close()
+    assert got == list(range(src.n_frames))
+    src2 = LatticeSource(sc)
+    it = iter(src2)
+    next(it)
+    src2.close()
+    assert not src2._thread.is_alive()
