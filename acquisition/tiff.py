@@ -67,7 +67,11 @@ def list_tiff_folder(folder: Path) -> list[Path]:
 
 def _layouts(path: Path, **axis_opts: Any) -> list[TiffLayout]:
     path = Path(path)
-    if path.is_dir():
+    try:
+        is_dir = path.is_dir()
+    except PermissionError:  # a folder on the way that we may not enter
+        raise InputError(f"{path}: cannot be read (permission denied): fix its (or its folder's) permissions") from None
+    if is_dir:
         files = list_tiff_folder(path)
         if not files:
             raise InputError(f"{path}: folder holds no .tif/.tiff files: give a TIFF file or a folder of TIFFs")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import multiprocessing
 import os
 import time
 from pathlib import Path
@@ -226,14 +227,32 @@ def test_unreadable_file(tmp_path):
     _one_line_error(ei, p, "not a readable TIFF")
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root reads files without permission")
+def _probe_error_as_nobody(path, conn):
+    os.setuid(65534)  # root reads any file: drop to 'nobody' in this child only
+    try:
+        probe_tiff(path)
+        conn.send(None)
+    except InputError as err:
+        conn.send(str(err))
+
+
 def test_file_without_read_permission(tmp_path):
     p = tmp_path / "locked.tif"
     _imwrite(p, _stack(2))
     p.chmod(0)
-    with pytest.raises(InputError) as ei:
-        probe_tiff(p)
-    _one_line_error(ei, p, "permission")
+    if os.geteuid() != 0:
+        with pytest.raises(InputError) as ei:
+            probe_tiff(p)
+        _one_line_error(ei, p, "permission")
+        return
+    ctx = multiprocessing.get_context("fork")
+    parent, child = ctx.Pipe()
+    proc = ctx.Process(target=_probe_error_as_nobody, args=(p, child))
+    proc.start()
+    proc.join(timeout=30)
+    assert proc.exitcode == 0
+    msg = parent.recv()
+    assert msg is not None and str(p) in msg and "permission" in msg.lower() and "\n" not in msg
 
 
 def test_truncated_uncompressed_tiff(tmp_path):
