@@ -13,6 +13,7 @@ stage also watches its parent pid and shuts down alone if the supervisor dies.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -24,6 +25,8 @@ from typing import Any
 
 import zmq
 
+import gelstream
+from gelstream import PARENT_PACKAGE_ENV
 from gelstream.errors import GelstreamError, OutputExistsError
 
 from .messages import decode
@@ -153,8 +156,10 @@ class Pipeline:
                "--scene", str(self.run_dir / "scene.json"), "--endpoints", self.endpoints.as_arg(),
                "--parent-pid", str(_getpid()), "--log-prefix", f"[{name}] ", *extra]
         log = open(self.log_path, "a")
+        # the stage checks that it imports this very copy of gelstream (gelstream/__main__.py)
+        env = {**os.environ, PARENT_PACKAGE_ENV: os.path.dirname(os.path.realpath(gelstream.__file__))}
         self.procs[name] = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
-                                            start_new_session=True)
+                                            start_new_session=True, env=env)
         log.close()
         with open(self.log_path, "a") as f:
             f.write(f"[pipeline] started {name} pid {self.procs[name].pid}\n")
