@@ -28,6 +28,9 @@ class Frame:
         pipeline: ``u_px`` and ``v_px`` (true displacement from the previous
         frame on the frame's pixel grid, or on ``truth_x_px``/``truth_y_px``),
         ``mean_areal_hencky`` (true per-step 0.5 ln J), ``detached`` (bool).
+    uncaging_signal : float or None
+        Robust mean of the uncaging channel in this frame (of the analysed image when the source has no
+        such channel); None: not computed by the source (the source stage computes it from the image).
     """
 
     index: int
@@ -35,3 +38,4 @@ class Frame:
     image: np.ndarray
     wall_time: float = 0.0
     truth: dict[str, Any] = field(default_factory=dict)
+    uncaging_signal: float | None = None

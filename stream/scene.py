@@ -56,10 +56,11 @@ class FolderWatchSourceConfig(_Strict):
 
 
 class SyntheticSourceConfig(_Strict):
-    """Simulated camera: a fluorescence-like texture moved by a known displacement sequence."""
+    """Simulated camera: a fluorescence-like texture moved by a known displacement sequence, with the
+    artefacts of a real uncaging experiment (see acquisition.synthetic)."""
 
     kind: Literal["synthetic"] = Field(description="Source kind.")
-    motion: Literal["still", "free", "pinned-detach"] = Field(
+    motion: Literal["still", "free", "pinned-detach", "pinned-holds", "hourglass"] = Field(
         "pinned-detach", description="Known displacement sequence (see acquisition.synthetic)."
     )
     n_frames: int = Field(60, ge=2, le=100_000, description="Number of frames to produce.")
@@ -69,7 +70,31 @@ class SyntheticSourceConfig(_Strict):
     strain_rate_per_frame: float = Field(
         0.004, ge=0, le=0.1, description="Peak areal contraction rate per frame (dimensionless)."
     )
-    detach_frame: int = Field(30, ge=1, description="Frame at which the gel lets go (pinned-detach).")
+    detach_frame: int = Field(
+        30, ge=1, description="Frame at which the gel lets go (pinned-detach; absolute index, > uncaging_frame)."
+    )
+    detach_wall: Literal["both", "left", "right"] = Field(
+        "both", description="Which wall lets go (pinned-detach): one wall moves the gel edge away from it only."
+    )
+    uncaging_frame: int = Field(
+        0, ge=0, description="Frame of the UV uncaging: before it no motion, the uncaging channel steps up at it."
+    )
+    channels: Literal[1, 2] = Field(
+        1, description="2 adds channel 1, the dim uncaging (NADH/DAPI-like) channel that steps up at uncaging_frame."
+    )
+    flash_frames: list[int] = Field(
+        default_factory=list, description="UV-flash frames: abnormally bright analysed channel, may saturate."
+    )
+    defocus_frames: list[int] = Field(default_factory=list, description="Defocused frames: blurred, lower contrast.")
+    bleach_per_min: float = Field(
+        0.0, ge=0, lt=100, description="Photobleaching, % of the signal lost per minute (at the scene interval)."
+    )
+    drift_px_per_frame: tuple[float, float] = Field(
+        (0.0, 0.0), description="Rigid stage drift (dx, dy) per frame, px; part of the true displacement."
+    )
+    texture: Literal["blobs", "particles", "filaments", "photo"] = Field(
+        "blobs", description="Texture: blobs and short filaments, PIV particles, long fibres, or a photograph."
+    )
     gel_width_px: int | None = Field(
         None, ge=4, description="Width of a finite gel body in frame 0, px (None: the gel extends past the frame)."
     )
@@ -78,6 +103,21 @@ class SyntheticSourceConfig(_Strict):
     )
     noise_rel: float = Field(0.02, ge=0, le=1, description="Camera noise relative to the signal range.")
     pacing: Literal["realtime", "max"] = Field("max", description="Pace at the interval or as fast as consumed.")
+
+    @model_validator(mode="after")
+    def _timeline(self) -> SyntheticSourceConfig:
+        if self.motion == "pinned-detach" and not self.detach_frame > self.uncaging_frame:
+            raise ValueError(
+                f"source.detach_frame={self.detach_frame} must be > source.uncaging_frame={self.uncaging_frame} "
+                "(the gel lets go after uncaging): raise detach_frame or lower uncaging_frame"
+            )
+        for name in ("flash_frames", "defocus_frames"):
+            bad = [i for i in getattr(self, name) if not 0 <= i < self.n_frames]
+            if bad:
+                raise ValueError(
+                    f"source.{name}={bad} outside the run: give frame indices 0..{self.n_frames - 1}"
+                )
+        return self
 
 
 class LatticeSourceConfig(_Strict):

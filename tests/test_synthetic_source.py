@@ -112,7 +112,8 @@ def test_free_contraction_rises_to_a_plateau():
 
 def test_pinned_then_detach_truth():
     src = SyntheticSource(_cfg(motion="pinned-detach", detach_frame=6, n_frames=12, strain_rate_per_frame=0.01))
-    assert src.truth_meta == {"detach_frame": 6, "motion": "pinned-detach"}
+    assert {k: src.truth_meta[k] for k in ("kind", "detach_frame", "detach_wall", "uncaging_frame")} == {
+        "kind": "pinned-detach", "detach_frame": 6, "detach_wall": "both", "uncaging_frame": 0}
     frames = list(src)
     h = np.array([f.truth["mean_areal_hencky"] for f in frames])
     assert [f.truth["detached"] for f in frames] == [i >= 6 for i in range(12)]
