@@ -147,6 +147,7 @@ class Aggregator:
                 self.counts["duplicate_seq"] += 1
                 return
             self.pending[h.seq] = msg
+            self.counts["pending_peak"] = max(self.counts["pending_peak"], len(self.pending))
             return
         self._bad("bad_unexpected_kind", f"{h.kind} message on the collect socket dropped")
 
@@ -424,7 +425,10 @@ def run_aggregator(
                     agg.welcome()
             _count_handshakes(monitor, agg)
             n = 0
-            while n < 32 and pull.poll(0 if n else 100):
+            # bounded intake: past MAX_PENDING held messages the PULL is left to fill, so its high-water
+            # mark pushes back on the workers and the source (and a slow aggregator's memory stays flat);
+            # one more than MAX_PENDING still lets `release` give up a missing seq
+            while n < 32 and len(agg.pending) <= MAX_PENDING and pull.poll(0 if n else 100):
                 m = decode_counted(pull.recv_multipart(copy=False), agg.counts, log, where="collect")
                 n += 1
                 if m is None:
