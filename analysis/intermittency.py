@@ -1,7 +1,10 @@
 """Intermittency: the correlation matrix of strain fields between frames and its row kurtosis.
 
 ``C_ij`` is the Pearson correlation of the strain fields of frames i and j over
-a common mask (the paper's Methods). Each row is normalised once (centred, unit
+a common mask (the paper's Methods): the gel's windows, on the Hencky strain
+field of each configuration (accumulated from the reference, on the material
+points of the reference grid) by default, per-step fields as an option (the
+caller chooses what it adds). Each row is normalised once (centred, unit
 norm); a new frame then costs one matrix-vector product with the stored rows:
 O(N M) for N frames of history and M windows. The history is a ring buffer of
 ``history_frames`` rows, so memory and time per frame stay bounded.
@@ -14,6 +17,13 @@ frames in the history is available (`CorrelationHistory.matrix`).
 Inside the common mask, a non-finite entry is replaced by its row's mean (so
 it adds nothing to the correlation) and counted. A row with zero variance (or
 no finite entry) has no correlation: its entries are NaN, its kurtosis NaN.
+
+Noise alone makes a row's kurtosis grow with its length: uncorrelated fields
+give rows of ~0 with a single 1 on the diagonal, whose kurtosis is ~N (8, 45,
+79, 131 at rows 10, 50, 100, 200 measured on pure noise). So a field whose
+spatial SD over the mask is below ``snr_min`` times the SD noise alone would give
+it (``noise_sd``, from the measured PIV noise) has no row either: NaN, counted in
+``n_low_snr``.
 """
 
 from __future__ import annotations
@@ -126,10 +136,25 @@ class CorrelationHistory:
         self.n_added = 0
         self.n_filled = 0
         self.n_zero_variance = 0
+        self.n_low_snr = 0
         self._shape: tuple[int, ...] | None = None
 
-    def add(self, field: np.ndarray, *, frame: int | None = None) -> float:
+    def add(self, field: np.ndarray, *, frame: int | None = None, noise_sd: float | None = None,
+            snr_min: float = 0.0) -> float:
         """Add the newest field; return the kurtosis of its causal row (NaN if undefined).
+
+        Parameters
+        ----------
+        field : numpy.ndarray
+            The strain field (one grid per run).
+        frame : int, optional
+            Its frame index (default: the count of fields added).
+        noise_sd : float, optional
+            SD of this field from noise alone; with ``snr_min > 0`` a field whose spatial SD over
+            the mask is below ``snr_min * noise_sd`` gives a NaN row (counted in ``n_low_snr``); a
+            non-finite ``noise_sd`` (noise not measurable) is not checked.
+        snr_min : float
+            Signal-to-noise threshold (0: no check).
 
         Raises
         ------
@@ -149,14 +174,22 @@ class CorrelationHistory:
             raise InputError(f"strain field shape {field.shape} differs from the first {self._shape}: keep one grid")
         row, filled = normalise_row(field, self.mask)
         self.n_filled += filled
+        low_snr = False
+        if row is not None and snr_min > 0 and noise_sd is not None:
+            vals = field[self.mask]
+            sd = float(np.nanstd(vals)) if np.isfinite(vals).any() else 0.0
+            low_snr = bool(np.isfinite(noise_sd) and sd < snr_min * noise_sd)  # unknown noise: not checked
         slot = self.n_added % self.history_frames
         self._frames[slot] = self.n_added if frame is None else frame
         self.n_added += 1
         self._C[slot, :] = np.nan
         self._C[:, slot] = np.nan
-        if row is None:
+        if row is None or low_snr:
             self._ok[slot] = False
-            self.n_zero_variance += 1
+            if row is None:
+                self.n_zero_variance += 1
+            else:
+                self.n_low_snr += 1
             return float("nan")
         self._rows[slot] = row
         self._ok[slot] = True

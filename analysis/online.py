@@ -25,19 +25,22 @@ from .accumulate import LagrangianAccumulator, PaperAccumulator
 from .boundary_strain import BoundaryStrain
 from .events import EVENT_KINDS, Event
 from .intermittency import CorrelationHistory
-from .order import nematic_order
+from .noise import anisotropy_floor as noise_anisotropy_floor
+from .noise import hencky_step_noise_sd, piv_noise_px
+from .order import strain_order
 from .pathways import MASK_EVENTS, WALL_EVENTS, PathwayDetector, WallMotionDetector
 from .segmentation import Segmentation, segment_gel
 from .strain import nanmean_or_nan, strain_field
-from .stress import activity, decay_rates_around, moments, stress, t_relax
+from .stress import activity, decay_rates_around, moments, stress, t_relax, tensor_activity_and_moments
 from .timing import PHASES, StallDetector, rise_time, stall_time
 from .vectorfield import VectorField
 
 METRIC_NAMES = (
     "hencky_areal", "hencky_areal_cum", "hencky_paper", "hencky_paper_cum", "boundary_hencky_cum",
-    "boundary_hencky_paper_cum", "gel_area_um2", "q_abs", "q_abs_weighted", "q_abs_noise_floor", "cos2theta",
-    "n_no_direction", "kurtosis", "activity", "valid_fraction", "n_no_gradient", "n_invalid_j", "n_lost_points",
-    "phase",
+    "boundary_hencky_paper_cum", "gel_area_um2", "cos2theta", "q_abs", "q_abs_noise_floor", "nematic_order",
+    "nematic_order_weighted", "nematic_order_noise_floor", "n_directed", "n_no_direction", "anisotropy_floor",
+    "piv_noise_px", "linear_contractility", "kurtosis", "activity", "valid_fraction", "n_no_gradient", "n_invalid_j",
+    "n_lost_points", "phase",
 )
 """Every per-pair metric `OnlineAnalysis.update` returns (NaN when not computed)."""
 
@@ -88,13 +91,28 @@ class OnlineAnalysis:
     j_min : float
         ``det F`` at or below this is invalid (counted in ``n_invalid_j``).
     anisotropy_floor : float
-        Windows with strain anisotropy below this have no direction.
+        Absolute lower bound of the anisotropy floor (strain; 1e-6 is below any PIV noise and above
+        the float32 roundoff of a field).
+    anisotropy_floor_noise_sd : float
+        The floor is the larger of ``anisotropy_floor`` and this many Rayleigh scales of the
+        anisotropy that the measured PIV noise gives (`noise.anisotropy_floor`); the noise is
+        the running median of the pairs' median-test residual estimates inside the gel.
     order : bool
-        Compute ``q_abs``, ``cos2theta``.
+        Compute ``cos2theta``, ``q_abs`` and ``nematic_order``.
     intermittency : bool
-        Compute ``kurtosis`` (live row of the correlation matrix).
+        Compute ``kurtosis`` (live: the causal row of the correlation matrix).
     history_frames : int
         Bounded history of the correlation matrix.
+    intermittency_field : {'accumulated', 'step'}
+        Correlate the accumulated areal Hencky field of each configuration (material points of
+        the reference grid that start inside the gel) or the per-step field (the first pair's gel
+        windows).
+    intermittency_snr_min : float
+        Rows whose field SD over the mask is below this many times its SD from noise alone are NaN
+        (counted in ``n_low_snr_rows``); 0 turns the check off.
+    stress_tensor : bool
+        The stress model on the accumulated Green-Lagrange tensor (``activity = <sigma:sigma>``)
+        instead of the scalar areal Hencky strain.
     boundary_strain : bool
         Segment the gel and compute ``boundary_hencky_cum``.
     G, eta, zeta, beta_per_s : float
@@ -121,10 +139,14 @@ class OnlineAnalysis:
         uncaging_time_s: float = 0.0,
         strain_fit_k: int = 3,
         j_min: float = 0.05,
-        anisotropy_floor: float = 1e-4,
+        anisotropy_floor: float = 1e-6,
+        anisotropy_floor_noise_sd: float = 2.0,
         order: bool = True,
         intermittency: bool = True,
         history_frames: int = 500,
+        intermittency_field: str = "accumulated",
+        intermittency_snr_min: float = 2.0,
+        stress_tensor: bool = False,
         boundary_strain: bool = True,
         G: float = 1.0,
         eta: float = 250.0,
@@ -166,12 +188,25 @@ class OnlineAnalysis:
         self.uncaging_time_s = float(uncaging_time_s)
         self.k, self.j_min = int(strain_fit_k), float(j_min)
         self.anisotropy_floor = float(anisotropy_floor)
+        if not anisotropy_floor_noise_sd >= 0:
+            raise bad_value("anisotropy_floor_noise_sd", anisotropy_floor_noise_sd, "use a non-negative number, e.g. 2")
+        self.anisotropy_floor_noise_sd = float(anisotropy_floor_noise_sd)
+        if intermittency_field not in ("accumulated", "step"):
+            raise bad_value("intermittency_field", intermittency_field, "choose 'accumulated' or 'step'")
+        if not intermittency_snr_min >= 0:
+            raise bad_value("intermittency_snr_min", intermittency_snr_min, "use a non-negative ratio, e.g. 2")
+        self.intermittency_field = intermittency_field
+        self.intermittency_snr_min = float(intermittency_snr_min)
+        self.stress_tensor = bool(stress_tensor)
+        self._noise_hist: list[float] = []
+        self._eps_prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.do_order, self.do_intermittency, self.do_boundary = bool(order), bool(intermittency), bool(boundary_strain)
         self.stress_params = {"G": float(G), "eta": float(eta), "zeta": float(zeta), "beta_per_s": float(beta_per_s)}
         self.stall_params = {"k_sd": float(stall_k_sd), "m_frames": int(stall_m_frames),
                              "baseline_frames": int(baseline_frames)}
         self._paper = PaperAccumulator()
-        self._lag = LagrangianAccumulator(compose_f=False)  # the metrics need 0.5 ln J only
+        # the scalar metrics need 0.5 ln J only; the tensor stress model needs the composed F
+        self._lag = LagrangianAccumulator(compose_f=self.stress_tensor)
         self._corr = CorrelationHistory(history_frames=history_frames) if self.do_intermittency else None
         self._bnd = BoundaryStrain()
         mask_events = tuple(e for e in events if e in MASK_EVENTS)
@@ -237,20 +272,32 @@ class OnlineAnalysis:
         m["n_no_gradient"] = float(st.n_no_gradient)
         m["n_invalid_j"] = float(st.n_invalid_j)
 
+        m["linear_contractility"] = nanmean_or_nan(st.exx + st.eyy, in_gel)
+        noise_px, step_noise = self._noise(field, in_gel)
+        m["piv_noise_px"] = self._noise_hist[-1] if self._noise_hist else nan
         if self.do_order:
-            o = nematic_order(st.exx, st.eyy, st.exy, anisotropy_floor=self.anisotropy_floor, mask=in_gel)
-            m.update(q_abs=o.q_abs, q_abs_weighted=o.q_abs_weighted, cos2theta=o.cos2theta,
-                     n_no_direction=float(o.n_no_direction), q_abs_noise_floor=o.q_abs_noise_floor)
+            floor = self.anisotropy_floor
+            if np.isfinite(noise_px) and min(field.shape) >= 2:
+                floor = max(floor, noise_anisotropy_floor(noise_px, float(np.mean(field.spacing_px)), self.k,
+                                                          n_sd=self.anisotropy_floor_noise_sd))
+            o = strain_order(st.exx, st.eyy, st.exy, anisotropy_floor=floor, mask=in_gel)
+            m.update(cos2theta=o.cos2theta, q_abs=o.q_abs, q_abs_noise_floor=o.noise_floor,
+                     nematic_order=o.nematic_order, nematic_order_weighted=o.nematic_order_weighted,
+                     nematic_order_noise_floor=o.noise_floor, n_directed=float(o.n_directed),
+                     n_no_direction=float(o.n_no_direction), anisotropy_floor=floor)
         if self._corr is not None:
-            m["kurtosis"] = self._corr.add(st.hencky_areal, frame=index)
+            m["kurtosis"] = self._intermittency(st, in_gel, lag_mask, index, step_noise)
 
         eps = self._lag.cum_field
         rate = self._lag.last_step / self.interval_s
-        sig = stress(eps, rate, time_s, **self.stress_params)
-        if lag_mask is not None:
-            sig = np.where(lag_mask, sig, np.nan)
-        m["activity"] = activity(sig)
-        mo = moments(np.where(np.isfinite(sig), eps, np.nan), rate)
+        if self.stress_tensor:
+            m["activity"], mo = self._tensor_stress(lag_mask, time_s)
+        else:
+            sig = stress(eps, rate, time_s, **self.stress_params)
+            if lag_mask is not None:
+                sig = np.where(lag_mask, sig, np.nan)
+            m["activity"] = activity(sig)
+            mo = moments(np.where(np.isfinite(sig), eps, np.nan), rate)
 
         if seg is not None:
             if self.do_boundary:
@@ -286,6 +333,46 @@ class OnlineAnalysis:
             hencky_areal_cum_field=eps.astype(np.float32),
         )
         return OnlineUpdate(metrics=m, maps=maps, events=events)
+
+    def _noise(self, field: VectorField, in_gel: np.ndarray | None) -> tuple[float, float]:
+        """Running median PIV noise (px) inside the gel and the step Hencky noise SD it implies (NaN if unknown)."""
+        valid = np.asarray(field.valid, bool) if in_gel is None else (np.asarray(field.valid, bool) & in_gel)
+        est = piv_noise_px(field.u, field.v, valid) if min(field.shape) >= 3 else float("nan")
+        if np.isfinite(est):
+            self._noise_hist.append(est)
+        elif self._noise_hist:
+            self._noise_hist.append(self._noise_hist[-1])
+        if not self._noise_hist:
+            return float("nan"), float("nan")
+        noise = float(np.median(self._noise_hist))
+        return noise, hencky_step_noise_sd(noise, float(np.mean(field.spacing_px)), self.k)
+
+    def _intermittency(self, st, in_gel: np.ndarray | None, lag_mask: np.ndarray | None, index: int,
+                       step_noise: float) -> float:
+        """Add this pair's field to the correlation history; the kurtosis of its causal row."""
+        if self.intermittency_field == "accumulated":
+            # at the first pair the material points still sit on the field's nodes: its gel windows are theirs
+            mask = lag_mask if lag_mask is not None else in_gel
+            fld, noise_sd = self._lag.cum_field, step_noise * math.sqrt(max(self._lag.n_steps, 1))
+        else:
+            fld, mask, noise_sd = st.hencky_areal, in_gel, step_noise
+        if self._corr.n_added == 0 and self._corr.mask is None and mask is not None and fld.shape == mask.shape:
+            self._corr.mask = np.asarray(mask, bool)  # the first pair's gel windows: one mask for every row
+        if fld.size == 0:
+            return float("nan")
+        return self._corr.add(fld, frame=index, noise_sd=noise_sd, snr_min=self.intermittency_snr_min)
+
+    def _tensor_stress(self, lag_mask: np.ndarray | None, time_s: float):
+        """Activity ``<sigma:sigma>`` and moments of the tensor model on the accumulated Green-Lagrange tensor."""
+        if self._lag.shape is None:
+            return float("nan"), moments(np.zeros(0), np.zeros(0))
+        eps = self._lag.green_lagrange()
+        prev = self._eps_prev if self._eps_prev is not None else tuple(np.zeros_like(e) for e in eps)
+        self._eps_prev = eps
+        rate = tuple((e - p) / self.interval_s for e, p in zip(eps, prev, strict=True))
+        if lag_mask is not None:
+            eps = tuple(np.where(lag_mask, e, np.nan) for e in eps)
+        return tensor_activity_and_moments(eps, rate, time_s, **self.stress_params)
 
     def _detached(self) -> bool:
         return any(e.kind == "detachment" for e in self._fired) or (
@@ -331,6 +418,24 @@ class OnlineAnalysis:
             out.update(decay_rate_before_per_s=before.rate_per_s, decay_rate_after_per_s=after.rate_per_s)
         if self._corr is not None:
             out["n_zero_variance_rows"] = float(self._corr.n_zero_variance)
+            out["n_low_snr_rows"] = float(self._corr.n_low_snr)
+            out["n_filled_entries"] = float(self._corr.n_filled)
+            k_off, _ = self._corr.offline_kurtosis()
+            out["kurtosis_offline_max"] = float(np.nanmax(k_off)) if np.isfinite(k_off).any() else float("nan")
+        if self._noise_hist:
+            out["piv_noise_px"] = float(np.median(self._noise_hist))
+        return out
+
+    def offline_arrays(self) -> dict[str, np.ndarray]:
+        """Whole-run arrays for ``/offline`` in run.h5: the correlation matrix, its rows' kurtosis, the mask."""
+        if self._corr is None or self._corr.n_added == 0:
+            return {}
+        C, frames = self._corr.matrix()
+        k_off, _ = self._corr.offline_kurtosis()
+        out = {"correlation_matrix": C.astype(np.float32), "correlation_frames": frames.astype(np.int64),
+               "kurtosis_offline": np.asarray(k_off, np.float64)}
+        if self._corr.mask is not None:
+            out["correlation_mask"] = self._corr.mask.astype(np.uint8)
         return out
 
     def correlation(self) -> tuple[np.ndarray, np.ndarray] | None:

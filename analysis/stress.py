@@ -1,10 +1,25 @@
 """The paper's active viscoelastic stress model and its activity.
 
 ``sigma = G eps + eta d(eps)/dt + zeta exp(-beta t) eps`` per window (paper
-defaults G=1, eta=250, zeta=10, beta=0.01 /s), with ``eps`` the accumulated
+defaults G=1, eta=250, zeta=10, beta=0.01), with ``eps`` the accumulated
 areal Hencky strain of the window's material point and ``d(eps)/dt`` its step
 strain over the frame interval. The active term is zero before uncaging
 (``t < 0``). ``activity = <sigma^2>`` over the windows.
+
+Tensor form (``metrics.stress_model.tensor = true``): ``sigma_ij = a(t) eps_ij +
+eta d(eps_ij)/dt`` with ``eps_ij`` the accumulated Green-Lagrange tensor of each
+material point (the paper's strain tensor) and its rate the change over the
+frame interval; ``activity = <sigma:sigma> = <sxx^2 + syy^2 + 2 sxy^2>``. The
+moments become ``<eps:eps>``, ``<eps:eps'>``, ``<eps':eps'>`` and everything below
+holds unchanged.
+
+Units. Strain is dimensionless and time is in seconds since uncaging, so
+``beta`` is per second (the paper's 0.01 means activity halves in 69 s) and
+``eta`` is in stress units times seconds (``eta = 250`` weighs a strain rate of
+1/250 per s like a unit of strain: a viscous time ``eta/G`` of 250 s). G and
+zeta set the stress unit, which is arbitrary ("model units", as in the paper):
+activity is in model units squared. To use the paper's parameters with frames
+at another interval nothing changes, because rates are per second, not per frame.
 
 Because ``sigma^2 = a^2 eps^2 + 2 a eta eps eps' + eta^2 eps'^2`` with
 ``a(t) = G + zeta exp(-beta t)``, the activity for *any* parameters follows from
@@ -76,6 +91,46 @@ def activity_from_moments(
     """Activity series from the moment series for given parameters (exact, no fields needed)."""
     a = active_factor(t_s, G=G, zeta=zeta, beta_per_s=beta_per_s)
     return a * a * np.asarray(ee) + 2 * a * eta * np.asarray(ed) + eta * eta * np.asarray(dd)
+
+
+def tensor_activity_and_moments(
+    eps: tuple[np.ndarray, np.ndarray, np.ndarray], rate_per_s: tuple[np.ndarray, np.ndarray, np.ndarray],
+    t_s: float, *, G: float = 1.0, eta: float = 250.0, zeta: float = 10.0, beta_per_s: float = 0.01,
+) -> tuple[float, StressMoments]:
+    """Activity ``<sigma:sigma>`` and tensor moments of the tensor model.
+
+    Parameters
+    ----------
+    eps : tuple of numpy.ndarray
+        ``(Exx, Eyy, Exy)`` accumulated strain per window (NaN where undefined or outside the gel).
+    rate_per_s : tuple of numpy.ndarray
+        Their rates, 1/s.
+    t_s : float
+        Time since uncaging, s.
+
+    Returns
+    -------
+    (float, StressMoments)
+        NaN activity and moments where no window has both a strain and a rate.
+    """
+    a = float(active_factor(t_s, G=G, zeta=zeta, beta_per_s=beta_per_s))
+    e = [np.asarray(x, dtype=np.float64) for x in eps]
+    d = [np.asarray(x, dtype=np.float64) for x in rate_per_s]
+    ok = np.ones(np.shape(e[0]), bool)
+    for x in (*e, *d):
+        ok &= np.isfinite(x)
+    nan = float("nan")
+    if not ok.any():
+        return nan, StressMoments(nan, nan, nan)
+    w = (1.0, 1.0, 2.0)  # sigma:sigma = sxx^2 + syy^2 + 2 sxy^2
+    e = [x[ok] for x in e]
+    d = [x[ok] for x in d]
+    sig = [a * ei + eta * di for ei, di in zip(e, d, strict=True)]
+    act = float(sum(wi * (s * s).mean() for wi, s in zip(w, sig, strict=True)))
+    ee = float(sum(wi * (x * x).mean() for wi, x in zip(w, e, strict=True)))
+    ed = float(sum(wi * (x * y).mean() for wi, x, y in zip(w, e, d, strict=True)))
+    dd = float(sum(wi * (y * y).mean() for wi, y in zip(w, d, strict=True)))
+    return act, StressMoments(ee, ed, dd)
 
 
 def t_relax(*, G: float = 1.0, eta: float = 250.0, zeta: float = 10.0, beta_per_s: float = 0.01) -> float:

@@ -66,6 +66,8 @@ def online_from_scene(scene: Scene, *, interval_s: float) -> OnlineAnalysis:
         baseline_frames=m.baseline_frames, pixel_size_um=scene.pixel_size_um,
         uncaging_time_s=scene.uncaging_time_s, segmentation_smooth_px=m.segmentation_smooth_px,
         segmentation_min_contrast=m.segmentation_min_contrast,
+        anisotropy_floor_noise_sd=m.anisotropy_floor_noise_sd, intermittency_field=m.intermittency_field,
+        intermittency_snr_min=m.intermittency_snr_min, stress_tensor=m.stress_model.tensor,
     )
 
 
@@ -309,12 +311,27 @@ class Aggregator:
             "truth_meta": dict(src.truth_meta) if src is not None else {},
             "analysis_summary": self._analysis_summary(),
         }
+        self._write_offline()
         for sink in self.sinks:
             try:
                 sink.close(doc)
             except Exception as err:  # one failing sink must not keep the others open
                 log.error("closing %s failed: %s", getattr(sink, "path", sink), err)
         return doc
+
+    def _write_offline(self) -> None:
+        """Whole-run arrays (the offline correlation matrix and its kurtosis) to sinks that keep them."""
+        if self.online is None:
+            return
+        try:
+            arrays = self.online.offline_arrays()
+        except Exception as err:  # the files must close whatever the offline analysis does
+            log.error("end-of-run offline arrays failed: %s", err)
+            self.counts["analysis_summary_errors"] += 1
+            return
+        for sink in self.sinks:
+            if arrays and hasattr(sink, "write_offline"):
+                sink.write_offline(arrays)
 
     def _analysis_summary(self) -> dict[str, float | None]:
         """Whole-run numbers of the analysis (offline stall and rise times, activity decay rates, t_relax)."""

@@ -142,9 +142,16 @@ class StressModelConfig(_Strict):
     """Parameters of sigma = G eps + eta d(eps)/dt + zeta exp(-beta t) eps (paper defaults)."""
 
     G: float = Field(1.0, description="Elastic modulus (model units).")
-    eta: float = Field(250.0, description="Viscosity (model units x s).")
+    eta: float = Field(250.0, description="Viscosity, model units x s (the strain rate is per s).")
     zeta: float = Field(10.0, description="Active modulus amplitude (model units).")
-    beta_per_s: float = Field(0.01, description="Decay rate of activity, 1/s.")
+    beta_per_s: float = Field(
+        0.01, description="Decay rate of the active term, 1/s (exp(-beta t) with t in s since uncaging)."
+    )
+    tensor: bool = Field(
+        False,
+        description="Use the strain tensor: sigma_ij = (G + zeta e^(-beta t)) eps_ij + eta d(eps_ij)/dt with eps the "
+        "accumulated Green-Lagrange tensor; activity = <sigma:sigma>. False: the scalar areal Hencky strain.",
+    )
 
 
 class MetricsConfig(_Strict):
@@ -154,11 +161,25 @@ class MetricsConfig(_Strict):
         3, ge=3, le=15, description="Neighbourhood (k x k, k odd) of the gradient plane fit."
     )
     j_min: float = Field(0.05, gt=0, lt=1, description="det F at or below this is invalid (counted).")
-    order: bool = Field(True, description="Compute q_abs and cos2theta.")
+    order: bool = Field(True, description="Compute cos2theta, q_abs and nematic_order.")
     anisotropy_floor: float = Field(
-        1e-4, ge=0, description="Windows with strain anisotropy below this have no direction."
+        1e-6, ge=0, description="Absolute lower bound of the anisotropy floor (strain; float32 roundoff of a PIV "
+        "field is ~1e-8, PIV noise gives ~1e-4); the floor used is the "
+        "larger of this and anisotropy_floor_noise_sd times the anisotropy of the measured PIV noise."
+    )
+    anisotropy_floor_noise_sd: float = Field(
+        2.0, ge=0, description="Windows whose strain anisotropy is below this many noise scales (Rayleigh scale "
+        "of the anisotropy that the measured PIV noise gives) have no direction (excluded, counted)."
     )
     intermittency: bool = Field(True, description="Compute the correlation-matrix kurtosis.")
+    intermittency_field: Literal["accumulated", "step"] = Field(
+        "accumulated", description="Strain field correlated: the accumulated areal Hencky field of each "
+        "configuration (on the reference's material points, the paper's) or the per-step field."
+    )
+    intermittency_snr_min: float = Field(
+        2.0, ge=0, description="A field whose spatial SD over the gel is below this many times its SD from the "
+        "measured PIV noise has no correlation row (NaN, counted); 0 turns the check off."
+    )
     intermittency_history_frames: int = Field(500, ge=2, description="Bounded history of strain fields.")
     boundary_strain: bool = Field(True, description="Segment the gel and compute boundary_hencky_cum.")
     segmentation_smooth_px: float = Field(

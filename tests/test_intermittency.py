@@ -111,3 +111,37 @@ def test_an_empty_common_mask_gives_nan_rows():
     C, _ = h.matrix()
     assert np.isnan(C).all() and h.n_zero_variance == 2
     assert correlation_matrix([]).shape == (0, 0)
+
+
+def test_pure_noise_kurtosis_grows_with_the_row_unless_the_snr_guard_rejects_it():
+    # uncorrelated fields: a row is ~0 with a single 1 on the diagonal, so its kurtosis is ~ its length
+    rng = np.random.default_rng(4)
+    sd = 0.01
+    h = CorrelationHistory(history_frames=300)
+    ks = [h.add(rng.normal(scale=sd, size=(16, 16))) for _ in range(200)]
+    assert ks[9] > 5 and ks[199] > 40 and ks[199] > 5 * ks[9]  # measured 7.5, 36, 57, 61 at rows 10, 50, 100, 200
+    g = CorrelationHistory(history_frames=300)
+    ks = [g.add(rng.normal(scale=sd, size=(16, 16)), noise_sd=sd, snr_min=2.0) for _ in range(50)]
+    assert np.isnan(ks).all() and g.n_low_snr == 50 and g.n_zero_variance == 0
+    # a field well above the noise passes, NaN noise is not checked
+    base = rng.normal(scale=10 * sd, size=(16, 16))
+    g.add(base, noise_sd=sd, snr_min=2.0)  # its row is only its diagonal: NaN, but it is kept
+    assert np.isfinite(g.add(base + rng.normal(scale=sd, size=(16, 16)), noise_sd=sd, snr_min=2.0))
+    assert np.isfinite(g.add(base, noise_sd=float("nan"), snr_min=2.0))
+    assert g.n_low_snr == 50
+
+
+def test_smooth_evolving_field_gives_low_kurtosis_and_one_jump_gives_a_burst():
+    # a slowly rotating pattern decorrelates smoothly: kurtosis of full rows stays near that of a smooth ramp;
+    # a configuration that jumps away once and back makes its row and column outliers
+    y, x = np.mgrid[0:24, 0:24] / 24.0
+    n = 40
+    rng = np.random.default_rng(6)
+    fields = [np.sin(2 * np.pi * (x * np.cos(0.005 * i) + y * np.sin(0.005 * i))) + 0.01 * rng.normal(size=x.shape)
+              for i in range(n)]
+    smooth = row_kurtosis(correlation_matrix(fields))
+    jumped = list(fields)
+    jumped[20] = np.cos(2 * np.pi * 3 * y)  # an unrelated configuration for one frame
+    k = row_kurtosis(correlation_matrix(jumped))
+    assert np.nanmax(smooth) < 4
+    assert k[0] > 10 and k[20] > 10  # every other row now holds one outlier, and row 20 is all outliers but one

@@ -172,7 +172,9 @@ def test_warped_images_through_piv_and_the_whole_chain():
     for i in range(1, 6):
         m = oa.update(piv(frames[i - 1], frames[i], preset="balanced"), frames[i], index=i, time_s=float(i)).metrics
     assert m["hencky_areal_cum"] == pytest.approx(5 * np.log(0.99), rel=0.02)
-    assert m["q_abs"] < 3 * m["q_abs_noise_floor"]
+    # nematic_order of PIV noise sits at its floor; the paper's q_abs (4 theta_p) sees the grid's 4-fold
+    # preference of noise directions (docs/numerics.md, order metrics) and reads higher
+    assert m["nematic_order"] < 3 * m["nematic_order_noise_floor"]
 
 
 def test_a_degenerate_one_row_grid_gives_nan_metrics_not_an_error():
@@ -198,3 +200,38 @@ def test_detachment_from_the_flow_is_reported_once():
     # steady contraction after the event: activity grows to the last frame, so there is no decay after
     # its peak to fit (NaN), while the pinned part before it has a rate
     assert np.isfinite(s["decay_rate_before_per_s"]) and np.isnan(s["decay_rate_after_per_s"])
+
+
+def _spot_field(n, amp, rng, noise_px, spacing=16.0):
+    # a radial inflow towards an off-centre spot: heterogeneous contraction (strain varies in space)
+    x = (np.arange(n) * spacing + spacing / 2).astype(np.float32)
+    gx, gy = np.meshgrid(x.astype(np.float64), x.astype(np.float64))
+    cx, cy, w = 0.3 * n * spacing, 0.6 * n * spacing, 0.2 * n * spacing
+    g = np.exp(-((gx - cx) ** 2 + (gy - cy) ** 2) / (2 * w * w))
+    u = -amp * (gx - cx) * g + rng.normal(0, noise_px, g.shape)
+    v = -amp * (gy - cy) * g + rng.normal(0, noise_px, g.shape)
+    return VectorField(x=x, y=x.copy(), u=u.astype(np.float32), v=v.astype(np.float32),
+                       valid=np.ones(g.shape, bool), quality=np.ones(g.shape, np.float32))
+
+
+def test_kurtosis_is_on_the_accumulated_field_and_noise_rows_are_nan_and_counted():
+    rng = np.random.default_rng(7)
+    # pure noise (no motion): the accumulated field is a random walk of noise -> every row below the SNR guard
+    oa = OnlineAnalysis(interval_s=1.0, boundary_strain=False)
+    ks = [oa.update(_spot_field(24, 0.0, rng, 0.05), None, index=i, time_s=float(i)).metrics["kurtosis"]
+          for i in range(1, 21)]
+    assert np.isnan(ks).all() and oa.summary()["n_low_snr_rows"] == 20
+    # the same without the guard: noise alone drives the causal-row kurtosis up with the row length
+    raw = OnlineAnalysis(interval_s=1.0, boundary_strain=False, intermittency_field="step", intermittency_snr_min=0)
+    kr = [raw.update(_spot_field(24, 0.0, rng, 0.05), None, index=i, time_s=float(i)).metrics["kurtosis"]
+          for i in range(1, 21)]
+    assert kr[-1] > 8 and kr[-1] > 2 * kr[4]
+    # a heterogeneous contraction well above the noise: rows exist, kurtosis of a smooth history stays low
+    sp = OnlineAnalysis(interval_s=1.0, boundary_strain=False)
+    kk = [sp.update(_spot_field(24, 0.01, rng, 0.02), None, index=i, time_s=float(i)).metrics["kurtosis"]
+          for i in range(1, 21)]
+    assert np.isfinite(kk[2:]).all() and sp.summary()["n_low_snr_rows"] == 0
+    C = sp.offline_arrays()["correlation_matrix"]
+    assert C.shape == (20, 20) and np.nanmin(C) > 0.95  # one pattern growing: configurations stay correlated
+    with pytest.raises(ConfigError, match="intermittency_field"):
+        OnlineAnalysis(interval_s=1.0, intermittency_field="cum")

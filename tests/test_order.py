@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from gelstream.analysis.order import nematic_order, principal_angle2, q_noise_floor
+from gelstream.analysis.order import nematic_order, principal_angle2, q_noise_floor, strain_order
 from gelstream.analysis.strain import strain_field
 from gelstream.errors import ConfigError
 from gelstream.tests.strain_truth import CASES, affine_field, green_lagrange, rot
@@ -71,19 +71,47 @@ def test_noise_floor_formula_matches_random_angles():
     assert np.isnan(q_noise_floor(0))
 
 
-def test_circular_alignment_equals_q_abs_identity_and_conventions():
+def test_the_three_metrics_against_independent_formulas():
+    # directions spread around 0.4 rad: each metric written out from the paper's text, independently
     rng = np.random.default_rng(5)
     th = rng.normal(0.4, 0.3, size=(20, 20))
     exx, eyy, exy = (np.cos(2 * th) * 0.01, np.zeros_like(th), np.sin(2 * th) * 0.005)
-    o = nematic_order(exx, eyy, exy)
-    assert o.cos2theta == pytest.approx(o.q_abs, rel=1e-12)
-    a2, _ = principal_angle2(exx, eyy, exy)
-    p = nematic_order(exx, eyy, exy, convention="paper")
-    assert p.cos2theta == pytest.approx(np.mean(np.cos(2 * (a2 - a2.mean()))))
-    ax = nematic_order(exx, eyy, exy, convention="axis", axis_rad=0.0)
-    assert ax.cos2theta == pytest.approx(np.mean(np.cos(a2)))
+    o = strain_order(exx, eyy, exy)
+    two_tp = np.arctan2(2 * exy, exx - eyy).ravel()
+    theta = two_tp - two_tp.mean()  # the paper: theta = 2 theta_p - <2 theta_p>
+    assert o.cos2theta == pytest.approx(np.mean(np.cos(2 * theta)), rel=1e-12)
+    assert o.q_abs == pytest.approx(np.hypot(np.mean(np.cos(2 * theta)), np.mean(np.sin(2 * theta))), rel=1e-12)
+    assert o.nematic_order == pytest.approx(np.hypot(np.mean(np.cos(two_tp)), np.mean(np.sin(two_tp))), rel=1e-12)
+    # the circular-mean alignment <cos 2(theta_p - theta_mean)> equals nematic_order identically (no 4th metric)
+    assert np.mean(np.cos(two_tp - 2 * o.theta_mean)) == pytest.approx(o.nematic_order, rel=1e-12)
+    ax = strain_order(exx, eyy, exy, convention="axis", axis_rad=0.0)
+    assert ax.cos2theta == pytest.approx(np.mean(np.cos(two_tp)))
     with pytest.raises(ConfigError, match="convention"):
-        nematic_order(exx, eyy, exy, convention="ratio")
+        strain_order(exx, eyy, exy, convention="circular")
+
+
+def test_cos2theta_spans_minus_one_to_one_and_differs_from_q_abs():
+    # half the windows along x (2 theta_p = 0), half at 45 degrees (2 theta_p = pi/2): <2 theta_p> = pi/4,
+    # theta = -+pi/4, cos 2 theta = 0 everywhere -> C = 0 while |Q| of e^{i 2 theta} = |<e^{-+i pi/2}>| = 0 too;
+    # with directions at 0 and 90 degrees (2 theta_p = 0 and pi): <2 theta_p> = pi/2, theta = -+pi/2, C = -1, q = 1
+    e0 = _field_with_angle(0.0, shape=(4, 4))
+    e90 = _field_with_angle(np.pi / 2 - 1e-9, shape=(4, 4))
+    cat = [np.concatenate([a, b]) for a, b in zip(e0, e90, strict=True)]
+    o = strain_order(*cat)
+    assert o.cos2theta == pytest.approx(-1.0, abs=1e-6) and o.q_abs == pytest.approx(1.0, abs=1e-6)
+    assert o.nematic_order == pytest.approx(0.0, abs=1e-6)  # two perpendicular axes: no nematic order
+
+
+def test_cos2theta_of_a_field_along_y_jumps_with_the_atan2_cut():
+    # axes along y: 2 theta_p = +-pi by the sign of a tiny Exy. The arithmetic mean lands between, so C(t) moves
+    # with the split: 50/50 -> +1, 70/30 -> cos(0.8 pi) = -0.81. nematic_order stays 1.
+    n = 100
+    exx, eyy = np.zeros(n), np.full(n, 0.01)
+    for frac, c_expect in ((0.5, 1.0), (0.7, np.cos(0.8 * np.pi))):
+        exy = np.where(np.arange(n) < frac * n, 1e-9, -1e-9)
+        o = strain_order(exx, eyy, exy)
+        assert o.cos2theta == pytest.approx(c_expect, abs=1e-6)
+        assert o.nematic_order == pytest.approx(1.0, abs=1e-6) and o.q_abs == pytest.approx(1.0, abs=1e-6)
 
 
 def test_weighted_variant_and_mask_and_all_nan():
@@ -92,7 +120,7 @@ def test_weighted_variant_and_mask_and_all_nan():
     exy = exy.copy()
     exx[0, 0], exy[0, 0] = 0.0, 0.1  # one strong window at 45 degrees
     o = nematic_order(exx, eyy, exy)
-    assert o.q_abs_weighted > o.q_abs or o.q_abs_weighted != o.q_abs
+    assert o.nematic_order_weighted != o.nematic_order
     m = np.ones((2, 2), bool)
     m[0, 0] = False
     assert nematic_order(exx, eyy, exy, mask=m).q_abs == pytest.approx(1.0)

@@ -275,4 +275,7 @@ def test_warped_images_through_piv(name, piv_fn):
     if name in ("isotropic", "rotation"):
         # no true direction: what remains is PIV noise, at the |Q| noise floor
         for o in q:
-            assert o.q_abs < 3 * o.q_abs_noise_floor
+            assert o.nematic_order < 3 * o.noise_floor
+        # the paper's q_abs (it doubles 2 theta_p again) reads the square grid's 4-fold preference of
+        # noise directions, above the floor (docs/numerics.md, order metrics): measured 0.10-0.63 per step
+        assert max(o.q_abs for o in q) > 3 * q[0].noise_floor

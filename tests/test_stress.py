@@ -92,3 +92,28 @@ def test_fit_recovers_parameters_from_model_activity():
         assert getattr(fit, k) == pytest.approx(true[k], rel=1e-3)
     with pytest.raises(ConfigError, match="target"):
         fit_stress_model(t[:3], ee[:3], ed[:3], dd[:3], target[:3])
+
+
+def test_tensor_model_on_exact_uniaxial_steps_matches_the_analytic_tensor():
+    # F_step = diag(0.97, 1) n times: the accumulated Green-Lagrange tensor is Exx = (0.97^(2n) - 1)/2, the rest 0;
+    # sigma_xx = (G + zeta e^(-beta t)) Exx + eta dExx/dt and activity = sigma_xx^2
+    from gelstream.analysis.online import OnlineAnalysis
+    from gelstream.tests.strain_truth import CASES, affine_field
+
+    dt, G, eta, zeta, beta = 2.0, 1.0, 250.0, 10.0, 0.01
+    oa = OnlineAnalysis(interval_s=dt, stress_tensor=True, intermittency=False, boundary_strain=False,
+                        G=G, eta=eta, zeta=zeta, beta_per_s=beta)
+    scalar = OnlineAnalysis(interval_s=dt, intermittency=False, boundary_strain=False)
+    for n in range(1, 6):
+        f = affine_field(CASES["uniaxial"], n=24)
+        m = oa.update(f, None, index=n, time_s=dt * n).metrics
+        ms = scalar.update(f, None, index=n, time_s=dt * n).metrics
+        exx = 0.5 * (0.97 ** (2 * n) - 1)
+        rate = (exx - 0.5 * (0.97 ** (2 * (n - 1)) - 1)) / dt
+        a = G + zeta * np.exp(-beta * dt * n)
+        assert m["activity"] == pytest.approx((a * exx + eta * rate) ** 2, rel=2e-3)
+        # the scalar model uses 0.5 ln J = 0.5 n ln 0.97 instead: another number for the same motion
+        eps = 0.5 * n * np.log(0.97)
+        assert ms["activity"] == pytest.approx((a * eps + eta * 0.5 * np.log(0.97) / dt) ** 2, rel=2e-3)
+    assert m["linear_contractility"] == pytest.approx(0.5 * (0.97**2 - 1), rel=1e-3)  # <Exx + Eyy> of one step
+    assert oa.series()["m_ee"][-1] == pytest.approx(exx**2, rel=2e-3)  # <eps:eps>, for the fit of (G, eta, zeta, beta)

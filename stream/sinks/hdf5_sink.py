@@ -17,6 +17,9 @@ Layout (DESIGN §7; names are a contract, changed only with `HDF5_SCHEMA_VERSION
   ``/truth/mean_areal_hencky``, ``/truth/detached``, ``/truth/<key>`` for any
   other scalar in the frames' truth; attribute ``detach_frame``
   (-1: none) and ``truth_meta`` (JSON). Only for simulated sources.
+- ``/offline/<name>``: whole-run arrays written at close: ``correlation_matrix``
+  (n x n, the strain fields' C_ij over the history, oldest first),
+  ``correlation_frames``, ``kurtosis_offline`` (per full row), ``correlation_mask``.
 - Attributes on ``/``: ``scene``, ``versions`` (JSON), ``schema_version``,
   ``run_id``; at close ``run_stop`` (JSON) and ``sink_counts`` (JSON).
 
@@ -53,15 +56,21 @@ from gelstream.stream.sinks.truth_grid import extra_truth_scalars, truth_on_grid
 
 log = logging.getLogger(__name__)
 
-HDF5_SCHEMA_VERSION = 1
+HDF5_SCHEMA_VERSION = 2
+"""2: ``cos2theta`` and ``q_abs`` are the paper's (C(t) and |<exp(i 2 theta)>|, theta = 2 theta_p - <2 theta_p>),
+``nematic_order`` (+ ``_weighted``, ``_noise_floor``), ``linear_contractility``, ``piv_noise_px``,
+``anisotropy_floor``, ``n_directed`` are new, ``q_abs_weighted`` is gone, ``kurtosis`` is on the accumulated
+field over the gel with a noise guard, ``/offline`` is new, ``/events`` gains ``emitted_frame``."""
 KNOWN_METRICS = (
     "hencky_areal",
     "hencky_areal_cum",
     "hencky_paper",
     "hencky_paper_cum",
     "boundary_hencky_cum",
-    "q_abs",
     "cos2theta",
+    "q_abs",
+    "nematic_order",
+    "linear_contractility",
     "kurtosis",
     "activity",
     "valid_fraction",
@@ -364,6 +373,20 @@ class Hdf5Sink:
         row["confidence"], row["detail"] = event.confidence, _utf8(event.detail, 256)
         ds[n] = row
         self.counts["events"] += 1
+        self._f.flush()
+
+    def write_offline(self, arrays: dict[str, np.ndarray]) -> None:
+        """Store whole-run arrays under ``/offline/<name>`` (once, before `close`; a name already there is kept)."""
+        if self._closed:
+            return
+        g = self._f.require_group("offline")
+        for name, arr in arrays.items():
+            if name in g:
+                self.counts.setdefault("skipped_offline", 0)
+                self.counts["skipped_offline"] += 1
+                continue
+            arr = np.asarray(arr)
+            g.create_dataset(name, data=arr, compression="gzip" if arr.size >= 4096 else None)
         self._f.flush()
 
     def close(self, run_stop: dict[str, Any]) -> None:

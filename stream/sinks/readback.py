@@ -43,7 +43,7 @@ def read_h5(path: str | Path, *, swmr: bool = False) -> dict[str, Any]:
             "time_s": f["frames/time_s"][:],
             "n_images": f["frames/image"].shape[0] if "frames/image" in f else 0,
         }
-        for group in ("piv", "metrics", "maps", "truth"):
+        for group in ("piv", "metrics", "maps", "truth", "offline"):
             out[group] = {k: v[()] for k, v in f[group].items()} if group in f else {}
         out["truth_attrs"] = dict(f["truth"].attrs) if "truth" in f else {}
         out["events"] = [
