@@ -93,19 +93,32 @@ OUTPUTS: tuple[Output, ...] = (
            "gel's windows with a direction; in [-1, 1]", "cos 2θ (paper's C(t))"),
     Output("metrics/q_abs", "1", "the paper's |<exp(i 2 theta)>| over the gel's windows with a direction; "
            "in [0, 1]", "|Q|"),
-    Output("metrics/q_abs_weighted", "1", "|Q| with each window weighted by its strain anisotropy",
-           "|Q|, anisotropy-weighted"),
     Output("metrics/q_abs_noise_floor", "1", "|Q| that random directions give for the windows counted, "
            "~sqrt(pi / 4N)", "|Q| noise floor"),
     Output("metrics/nematic_order", "1", "axis-free nematic order |<exp(2i theta_p)>| of the principal strain "
            "directions", "nematic order"),
+    Output("metrics/nematic_order_weighted", "1", "nematic order with each window weighted by its strain "
+           "anisotropy", "nematic order, anisotropy-weighted"),
+    Output("metrics/nematic_order_noise_floor", "1", "nematic order that random directions give for the windows "
+           "counted, sqrt(pi / 4N)", "nematic order noise floor"),
+    Output("metrics/n_directed", "count", "gel windows with a direction (anisotropy at or above the floor)",
+           "windows with direction"),
     Output("metrics/n_no_direction", "count", "gel windows whose strain anisotropy is below the floor (no "
            "direction, excluded from the order metrics)", "windows without direction"),
+    Output("metrics/anisotropy_floor", "1", "strain anisotropy floor used: metrics.anisotropy_floor_noise_sd "
+           "Rayleigh scales of the anisotropy the measured PIV noise gives (at least metrics.anisotropy_floor)",
+           "anisotropy floor"),
+    Output("metrics/piv_noise_px", "px", "PIV displacement noise SD of the pair, from the median-test residuals "
+           "of the valid vectors in the gel", "PIV noise"),
+    Output("metrics/linear_contractility", "1", f"the paper's linear contractility <Exx + Eyy> {_STEP}, mean "
+           "over the gel (Green-Lagrange; not cos2theta's C(t))", "linear contractility"),
     # metrics: intermittency, activity, phase
     Output("metrics/kurtosis", "1", "Pearson kurtosis m4/m2^2 (non-excess, Gaussian = 3) of the newest causal "
-           "row of the strain correlation matrix", "kurtosis"),
+           "row of the correlation matrix of the gel's accumulated Hencky fields (metrics.intermittency_field); "
+           "NaN for a field below metrics.intermittency_snr_min times its noise SD", "kurtosis"),
     Output("metrics/activity", "model units", "stress-model activity <sigma^2> (sigma = G eps + eta deps/dt + "
-           "zeta exp(-beta t) eps)", "activity ⟨σ²⟩"),
+           "zeta exp(-beta t) eps; with metrics.stress_model.tensor <sigma:sigma> on the Green-Lagrange tensor)",
+           "activity ⟨σ²⟩"),
     Output("metrics/phase", "code", "phase of the run: " + ", ".join(f"{c} = {n}" for c, n in PHASE_CODES.items())
            + "; NaN before it is known (attribute codes)", "phase"),
     # metrics: quality
@@ -125,6 +138,14 @@ OUTPUTS: tuple[Output, ...] = (
     Output("maps/hencky_areal_cum_field", "1", "areal Hencky strain accumulated per material point, on the "
            "reference PIV grid", "areal Hencky strain, accumulated"),
     Output("maps/gel_mask", "bool", "segmented gel on the image grid (uint8, 1 = gel)", "gel mask"),
+    # offline (whole run, written at close)
+    Output("offline/correlation_matrix", "1", "C_ij of the strain fields of the frames in the history (oldest "
+           "first; NaN rows: zero variance or below the SNR guard)", "correlation C_ij"),
+    Output("offline/correlation_frames", "index", "frame number of each row of the correlation matrix", "frame"),
+    Output("offline/kurtosis_offline", "1", "Pearson kurtosis of each full row of the correlation matrix",
+           "kurtosis (full rows)"),
+    Output("offline/correlation_mask", "bool", "windows correlated (uint8 on the PIV grid, 1 = used)",
+           "correlation mask"),
     # events
     Output("events", "-", "detected events: kind, frame (when it happened, index), time_s (s since uncaging), "
            "confidence (1, in [0, 1]), detail (text)", "event"),
@@ -182,7 +203,7 @@ def _lookup(name: str) -> Output:
     name = name.lstrip("/")
     if name in TABLE:
         return TABLE[name]
-    for group in ("metrics", "maps", "piv", "frames", "truth"):
+    for group in ("metrics", "maps", "piv", "frames", "truth", "offline"):
         if f"{group}/{name}" in TABLE:
             return TABLE[f"{group}/{name}"]
     return describe(name)
