@@ -17,6 +17,7 @@ a buffer size that disagrees with the declared dtype and shape.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Annotated, Any, Literal
@@ -35,7 +36,17 @@ ALLOWED_DTYPES = (
 )  # fmt: skip
 """Buffer dtypes accepted on the wire (little-endian numeric only; no objects)."""
 
-MAX_HEADER_BYTES = 1 << 22
+MAX_HEADER_BYTES = 1 << 20
+"""Largest header accepted (a run-start with its full scene is a few KiB)."""
+MAX_JSON_DEPTH = 16
+"""Deepest nesting of objects and arrays a header may have (ours need 6)."""
+MAX_JSON_NODES = 200_000
+"""Most values (objects, arrays, scalars) a header may hold."""
+INT64_MIN, INT64_MAX = -(1 << 63), (1 << 63) - 1
+MAX_NDIM = 4
+"""Most axes a buffer may have."""
+MAX_DIM = 1 << 20
+"""Longest axis a buffer may declare; the product must also match the bytes that arrived."""
 
 
 class _Header(BaseModel):
@@ -52,7 +63,9 @@ class BufferSpec(BaseModel):
 
     name: str = Field(description="What the buffer holds (e.g. 'image', 'prev_image', 'u', 'truth.u_px').")
     dtype: Literal[ALLOWED_DTYPES] = Field(description="numpy dtype name (little-endian).")  # type: ignore[valid-type]
-    shape: list[Annotated[int, Field(ge=0)]] = Field(description="Array shape (C order).")
+    shape: list[Annotated[int, Field(ge=0, le=MAX_DIM)]] = Field(
+        max_length=MAX_NDIM, description="Array shape (C order)."
+    )
     units: str = Field("", description="Units of the values ('' if dimensionless or counts).")
 
 
@@ -268,6 +281,33 @@ def _as_buffer(part: Any) -> memoryview:
     return memoryview(part)
 
 
+def _check_json_size(doc: Any, kind: str) -> None:
+    """Refuse a parsed header that nests deeper than `MAX_JSON_DEPTH` or holds more than `MAX_JSON_NODES` values.
+
+    Iterative, so the check itself cannot overflow the stack.
+    """
+    stack = [(doc, 1)]
+    nodes = 0
+    while stack:
+        value, depth = stack.pop()
+        nodes += 1
+        if nodes > MAX_JSON_NODES:
+            raise ProtocolError(f"{kind} header holds more than {MAX_JSON_NODES} values")
+        if isinstance(value, dict):
+            children = value.values()
+        elif isinstance(value, list):
+            children = value
+        else:
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ProtocolError(f"{kind} header holds a non-finite number ({value})")
+            if isinstance(value, int) and not INT64_MIN <= value <= INT64_MAX:
+                raise ProtocolError(f"{kind} header holds an integer outside int64 ({str(value)[:24]}...)")
+            continue
+        if depth >= MAX_JSON_DEPTH and children:
+            raise ProtocolError(f"{kind} header nests deeper than {MAX_JSON_DEPTH} levels")
+        stack.extend((child, depth + 1) for child in children)
+
+
 def decode(parts: Sequence[Any]) -> Message:
     """Decode and check one multipart message.
 
@@ -302,8 +342,13 @@ def decode(parts: Sequence[Any]) -> Message:
         doc = json.loads(bytes(raw))
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ProtocolError(f"{kind} header is not valid JSON: {err}") from None
+    except RecursionError:
+        raise ProtocolError(f"{kind} header nests deeper than {MAX_JSON_DEPTH} levels") from None
+    except ValueError as err:  # e.g. an integer of more digits than Python converts
+        raise ProtocolError(f"{kind} header has a value JSON cannot hold here: {str(err)[:120]}") from None
     if not isinstance(doc, dict):
         raise ProtocolError(f"{kind} header is a JSON {type(doc).__name__}, expected an object")
+    _check_json_size(doc, kind)
     version = doc.get("schema_version")
     if version != SCHEMA_VERSION:
         raise ProtocolError(f"{kind} header has unknown schema_version={version!r}: this build speaks {SCHEMA_VERSION}")
@@ -315,6 +360,8 @@ def decode(parts: Sequence[Any]) -> Message:
         first = err.errors()[0]
         loc = ".".join(str(p) for p in first["loc"][1:]) or "header"
         raise ProtocolError(f"{kind} header field '{loc}': {first['msg']}") from None
+    except (ValueError, TypeError, OverflowError, RecursionError) as err:
+        raise ProtocolError(f"{kind} header rejected: {type(err).__name__}: {str(err)[:120]}") from None
     specs = getattr(header, "buffers", [])
     if len(specs) != len(parts) - 2:
         raise ProtocolError(f"{kind} header lists {len(specs)} buffers but {len(parts) - 2} followed")
@@ -322,7 +369,7 @@ def decode(parts: Sequence[Any]) -> Message:
     for spec, part in zip(specs, parts[2:], strict=True):
         buf = _as_buffer(part)
         dt = np.dtype(spec.dtype).newbyteorder("<")
-        expected = int(np.prod(spec.shape, dtype=np.int64)) * dt.itemsize
+        expected = math.prod(spec.shape) * dt.itemsize  # exact Python ints: no int64 wrap-around
         if buf.nbytes != expected:
             raise ProtocolError(
                 f"{kind} buffer '{spec.name}' has {buf.nbytes} bytes but dtype {spec.dtype} shape {spec.shape} "
