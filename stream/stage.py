@@ -115,6 +115,13 @@ BAD_KEYS = {
     "bytes but dtype": "bad_buffer_size",
     "buffers but": "bad_buffer_count",
     "field": "bad_header_field",
+    "nests deeper": "bad_json_depth",
+    "values": "bad_json_size",
+    "int64": "bad_json_value",
+    "non-finite": "bad_json_value",
+    "cannot hold": "bad_json_value",
+    "rejected": "bad_header_field",
+    "bytes, more than": "bad_header_size",
 }
 
 
