@@ -359,6 +359,21 @@ def _confirm(sock: zmq.Socket, agg: Aggregator, heartbeat: Ticker) -> None:
         pass
 
 
+SUBSCRIPTIONS_PER_TURN = 64
+"""Most subscription messages taken from the viewers' socket per loop turn: a flood cannot stall the lossless path."""
+
+
+def _take_subscriptions(pub: zmq.Socket, agg: Aggregator) -> None:
+    """Read at most `SUBSCRIPTIONS_PER_TURN` (un)subscriptions; welcome new viewers once per turn, however many."""
+    subscribed = False
+    for _ in range(SUBSCRIPTIONS_PER_TURN):
+        if not pub.poll(0):
+            break
+        subscribed |= pub.recv()[:1] == b"\x01"
+    if subscribed:  # a viewer subscribed: welcome it with the current state
+        agg.welcome()
+
+
 def _count_handshakes(monitor: HandshakeMonitor, agg: Aggregator) -> None:
     for line in monitor.poll():
         agg.counts["bad_handshakes"] += 1
@@ -419,9 +434,7 @@ def run_aggregator(
                     agg.stop_doc is not None and agg.next_seq >= (agg.stop_doc.expected_seqs or 0))):
                 reason = stop.reason or "interrupted"
                 break
-            while pub.poll(0):
-                if pub.recv()[:1] == b"\x01":  # a viewer subscribed: welcome it with the current state
-                    agg.welcome()
+            _take_subscriptions(pub, agg)
             _count_handshakes(monitor, agg)
             n = 0
             while n < 32 and pull.poll(0 if n else 100):

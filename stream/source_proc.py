@@ -51,6 +51,8 @@ from .stage import UNCONFIRMED_WINDOW, StopFlag, decode_counted, package_version
 
 log = stage_logger("source")
 _END = object()
+CONTROL_MESSAGES_PER_TURN = 256
+"""Most messages taken from the work socket per loop turn (credit, acks, heartbeats, or a flood of junk)."""
 
 
 def _reader(source: Any, out: queue.Queue, stop: threading.Event, spill: list) -> None:
@@ -184,7 +186,9 @@ def run_source(
                 break
             now = time.monotonic()
             # incoming: credit, acks, heartbeats
-            while router.poll(0):
+            for _ in range(CONTROL_MESSAGES_PER_TURN):  # bounded: a flood cannot stop the frames
+                if not router.poll(0):
+                    break
                 ident, *parts = router.recv_multipart(copy=False)
                 ident = bytes(ident.buffer)
                 msg = decode_counted(parts, counts, log, where="work socket")

@@ -91,3 +91,57 @@ def test_hostile_messages_on_every_port_are_counted_and_the_run_completes(tmp_pa
     assert counts.get("aggregator_bad_json_depth") == 2 and counts.get("bad_json_depth") == 2, counts
     text = log.read_text()
     assert "Traceback" not in text and "internal error" not in text
+
+
+def test_a_subscription_flood_on_the_viewers_socket_does_not_stall_the_run(tmp_path):
+    """Before: a 25 s flood of (un)subscriptions froze the run at 14/120 with no run_stop written."""
+    import threading
+
+    scene = write_scene(tmp_path, n_frames=24, pacing="realtime", interval_s=0.15, transport="tcp", rerun=False,
+                        peer_timeout_s=3.0)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "gelstream", "run", str(scene), "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True)
+    ctx = zmq.Context()
+    done = threading.Event()
+    sent = [0]
+
+    def flood(endpoint: str) -> None:
+        xsub = ctx.socket(zmq.XSUB)
+        xsub.setsockopt(zmq.LINGER, 0)
+        xsub.setsockopt(zmq.SNDHWM, 100_000)
+        xsub.connect(endpoint)
+        t_end = time.monotonic() + 8.0
+        try:
+            while not done.is_set() and time.monotonic() < t_end and sent[0] < 2_000_000:
+                for i in range(500):
+                    topic = b"t%d" % (sent[0] + i)
+                    try:
+                        xsub.send(b"\x01" + topic, zmq.NOBLOCK)
+                        xsub.send(b"\x00" + topic, zmq.NOBLOCK)
+                    except zmq.Again:
+                        time.sleep(0.001)
+                sent[0] += 500
+        finally:
+            xsub.close(0)
+
+    thread = None
+    try:
+        log = out / "run.log"
+        wait_for(lambda: log.exists() and "listening" in log.read_text(), timeout_s=60, what="the aggregator")
+        thread = threading.Thread(target=flood, args=(_stage_endpoints(log)["events"],), daemon=True)
+        t0 = time.monotonic()
+        thread.start()
+        output, _ = proc.communicate(timeout=120)
+        took = time.monotonic() - t0
+    finally:
+        done.set()
+        if thread is not None:
+            thread.join(timeout=10)
+        ctx.term()
+        stop(proc)
+    assert sent[0] > 10_000
+    assert proc.returncode == 0, output
+    doc = read_h5(out / "run.h5")["attrs"]["run_stop"]
+    assert doc["reason"] == "completed" and doc["gaps"] == [] and doc["counts"]["frames_recorded"] == 24
+    assert took < 60, f"the run took {took:.1f} s under the flood"
