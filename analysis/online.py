@@ -39,7 +39,7 @@ METRIC_NAMES = (
     "hencky_areal", "hencky_areal_cum", "hencky_paper", "hencky_paper_cum", "boundary_hencky_cum",
     "boundary_hencky_paper_cum", "gel_area_um2", "cos2theta", "q_abs", "q_abs_noise_floor", "nematic_order",
     "nematic_order_weighted", "nematic_order_noise_floor", "n_directed", "n_no_direction", "anisotropy_floor",
-    "piv_noise_px", "linear_contractility", "kurtosis", "activity", "valid_fraction", "n_no_gradient", "n_invalid_j",
+    "piv_noise_px", "linear_contractility", "kurtosis", "activity", "stress_m_ee", "stress_m_ed", "stress_m_dd", "valid_fraction", "n_no_gradient", "n_invalid_j",
     "n_lost_points", "phase",
 )
 """Every per-pair metric `OnlineAnalysis.update` returns (NaN when not computed)."""
@@ -323,6 +323,7 @@ class OnlineAnalysis:
                                     f"for {self.stall_params['m_frames']} frames"))
         m["phase"] = float(self._update_phase(m["hencky_areal"], events))
 
+        m.update(stress_m_ee=mo.ee, stress_m_ed=mo.ed, stress_m_dd=mo.dd)
         for k, v in (("time_s", time_s), ("hencky_areal_cum", m["hencky_areal_cum"]), ("activity", m["activity"]),
                      ("m_ee", mo.ee), ("m_ed", mo.ed), ("m_dd", mo.dd)):
             self._series[k].append(float(v))

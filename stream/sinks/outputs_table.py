@@ -119,6 +119,12 @@ OUTPUTS: tuple[Output, ...] = (
     Output("metrics/activity", "model units", "stress-model activity <sigma^2> (sigma = G eps + eta deps/dt + "
            "zeta exp(-beta t) eps; with metrics.stress_model.tensor <sigma:sigma> on the Green-Lagrange tensor)",
            "activity ⟨σ²⟩"),
+    Output("metrics/stress_m_ee", "1", "stress-model moment <eps^2> (tensor model: <eps:eps>) over the gel; "
+           "with the two below the activity follows for any (G, eta, zeta, beta)", "moment ⟨ε²⟩"),
+    Output("metrics/stress_m_ed", "1/s", "stress-model moment <eps deps/dt> (tensor: <eps:deps/dt>)",
+           "moment ⟨ε ε̇⟩"),
+    Output("metrics/stress_m_dd", "1/s^2", "stress-model moment <(deps/dt)^2> (tensor: <deps/dt:deps/dt>)",
+           "moment ⟨ε̇²⟩"),
     Output("metrics/phase", "code", "phase of the run: " + ", ".join(f"{c} = {n}" for c, n in PHASE_CODES.items())
            + "; NaN before it is known (attribute codes)", "phase"),
     # metrics: quality
