@@ -141,7 +141,7 @@ def per_condition(groups: dict[str, list[RunData]], values: dict[str, dict[str, 
             fin = xs[np.isfinite(xs)]
             if len(fin):
                 d[key] = {"mean": float(fin.mean()), "sd": float(fin.std(ddof=1)) if len(fin) > 1 else float("nan"),
-                          "n": int(len(fin))}
+                          "n": len(fin)}
         out[cond] = d
     return out
 
