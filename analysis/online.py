@@ -39,8 +39,8 @@ METRIC_NAMES = (
     "hencky_areal", "hencky_areal_cum", "hencky_paper", "hencky_paper_cum", "boundary_hencky_cum",
     "boundary_hencky_paper_cum", "gel_area_um2", "cos2theta", "q_abs", "q_abs_noise_floor", "nematic_order",
     "nematic_order_weighted", "nematic_order_noise_floor", "n_directed", "n_no_direction", "anisotropy_floor",
-    "piv_noise_px", "linear_contractility", "kurtosis", "activity", "stress_m_ee", "stress_m_ed", "stress_m_dd", "valid_fraction", "n_no_gradient", "n_invalid_j",
-    "n_lost_points", "phase",
+    "piv_noise_px", "linear_contractility", "kurtosis", "activity", "stress_m_ee", "stress_m_ed", "stress_m_dd",
+    "valid_fraction", "n_no_gradient", "n_invalid_j", "n_lost_points", "phase",
 )
 """Every per-pair metric `OnlineAnalysis.update` returns (NaN when not computed)."""
 

@@ -15,6 +15,7 @@ NaN samples are dropped (and counted) before testing.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,7 +65,9 @@ def levene(a: np.ndarray, b: np.ndarray, *, center: str = "median") -> TwoSample
     fa, fb, nd = _clean(a, b)
     if len(fa) < 2 or len(fb) < 2 or (np.ptp(fa) == 0 and np.ptp(fb) == 0):
         return TwoSampleTest("levene", float("nan"), float("nan"), center, len(fa), len(fb), nd)
-    r = sps.levene(fa, fb, center=center)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        r = sps.levene(fa, fb, center=center)
     return TwoSampleTest("levene", float(r.statistic), float(r.pvalue), center, len(fa), len(fb), nd)
 
 
@@ -74,7 +77,9 @@ def t_test(a: np.ndarray, b: np.ndarray, *, equal_var: bool = False) -> TwoSampl
     name = "student_t" if equal_var else "welch_t"
     if len(fa) < 2 or len(fb) < 2 or (np.ptp(fa) == 0 and np.ptp(fb) == 0):
         return TwoSampleTest(name, float("nan"), float("nan"), "", len(fa), len(fb), nd)
-    r = sps.ttest_ind(fa, fb, equal_var=equal_var)
+    with warnings.catch_warnings():  # nearly identical samples: scipy warns of precision loss, p is still given
+        warnings.simplefilter("ignore", RuntimeWarning)
+        r = sps.ttest_ind(fa, fb, equal_var=equal_var)
     return TwoSampleTest(name, float(r.statistic), float(r.pvalue), "", len(fa), len(fb), nd)
 
 

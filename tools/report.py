@@ -59,8 +59,11 @@ CSV_COLUMNS = (
 def make_report(
     paths: list[str | Path], out_dir: str | Path, *, group_by: str = "boundary", overwrite: bool = False,
     levene_center: str = "median", formats: tuple[str, ...] | None = None, n_boot: int = 2000,
+    figures: bool = True,
 ) -> dict[str, Any]:
     """Write the report of the given runs into ``out_dir``; return the summary (as in ``summary.json``).
+
+    ``figures=False`` writes the tables only (the statistics are the same).
 
     Raises
     ------
@@ -99,7 +102,7 @@ def make_report(
                          ("free_fit", lambda: figs.free_fit(groups, out, formats)),
                          ("overlay", lambda: figs.overlay(groups, out, formats)),
                          ("stress", lambda: figs.stress(groups, out, formats))):
-            written[name] = [p.name for p in fn()]
+            written[name] = [p.name for p in fn()] if figures else []
     summary = {
         "group_by": group_by, "levene_center": levene_center,
         "conditions": {c: [str(r.path) for r in rs] for c, rs in groups.items()},
@@ -119,6 +122,8 @@ def notes(groups: dict[str, list[RunData]], written: dict[str, list[str]]) -> li
     out = ["Order box plots pool the frames of all runs of a condition (as the paper does): their Levene and "
            "Welch p-values count frames, which are not independent; the block bootstrap resamples whole runs "
            "and its p-value counts runs."]
+    if not any(written.values()):
+        return [*out, "Figures not drawn (tables only)."]
     why = {"kymograph": "no run has the accumulated strain maps", "free_fit": "no free gel among the runs",
            "overlay": "no run kept its frames (outputs.keep_frames)",
            "stress": "no run has ℰ_sim (/truth/energy, lattice simulation) to fit (G, η, ζ, β) to"}

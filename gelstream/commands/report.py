@@ -20,6 +20,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="Levene's centre: median (Brown-Forsythe, default) or mean (the original, the paper's)")
     p.add_argument("--formats", default=None, metavar="png,pdf,svg",
                    help="figure formats besides PNG (default: $GELSTREAM_FIG_FORMATS or PNG only)")
+    p.add_argument("--no-figures", action="store_true", help="tables only (summary.csv/.md/.json, index.html)")
     p.add_argument("--overwrite", action="store_true", help="replace a report already in --out")
     p.set_defaults(func=run)
 
@@ -34,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
 
     formats = tuple(f for f in args.formats.split(",") if f) if args.formats else None
     summary = make_report(args.runs, args.out, group_by=args.group_by, overwrite=args.overwrite,
-                          levene_center=args.levene_center, formats=formats)
+                          levene_center=args.levene_center, formats=formats, figures=not args.no_figures)
     for path, s in summary["runs"].items():
         print(f"{path} [{s['condition']}]: {s['pairs']} pairs, stall field {_fmt(s['stall_field_s'])}, "
               f"boundary {_fmt(s['stall_boundary_s'])}, rise {_fmt(s['rise_s'])}", file=sys.stdout)
