@@ -149,6 +149,7 @@ class Aggregator:
                 self.counts["duplicate_seq"] += 1
                 return
             self.pending[h.seq] = msg
+            self.counts["pending_peak"] = max(self.counts["pending_peak"], len(self.pending))
             return
         self._bad("bad_unexpected_kind", f"{h.kind} message on the collect socket dropped")
 
@@ -376,6 +377,21 @@ def _confirm(sock: zmq.Socket, agg: Aggregator, heartbeat: Ticker) -> None:
         pass
 
 
+SUBSCRIPTIONS_PER_TURN = 64
+"""Most subscription messages taken from the viewers' socket per loop turn: a flood cannot stall the lossless path."""
+
+
+def _take_subscriptions(pub: zmq.Socket, agg: Aggregator) -> None:
+    """Read at most `SUBSCRIPTIONS_PER_TURN` (un)subscriptions; welcome new viewers once per turn, however many."""
+    subscribed = False
+    for _ in range(SUBSCRIPTIONS_PER_TURN):
+        if not pub.poll(0):
+            break
+        subscribed |= pub.recv()[:1] == b"\x01"
+    if subscribed:  # a viewer subscribed: welcome it with the current state
+        agg.welcome()
+
+
 def _count_handshakes(monitor: HandshakeMonitor, agg: Aggregator) -> None:
     for line in monitor.poll():
         agg.counts["bad_handshakes"] += 1
@@ -436,12 +452,13 @@ def run_aggregator(
                     agg.stop_doc is not None and agg.next_seq >= (agg.stop_doc.expected_seqs or 0))):
                 reason = stop.reason or "interrupted"
                 break
-            while pub.poll(0):
-                if pub.recv()[:1] == b"\x01":  # a viewer subscribed: welcome it with the current state
-                    agg.welcome()
+            _take_subscriptions(pub, agg)
             _count_handshakes(monitor, agg)
             n = 0
-            while n < 32 and pull.poll(0 if n else 100):
+            # bounded intake: past MAX_PENDING held messages the PULL is left to fill, so its high-water
+            # mark pushes back on the workers and the source (and a slow aggregator's memory stays flat);
+            # one more than MAX_PENDING still lets `release` give up a missing seq
+            while n < 32 and len(agg.pending) <= MAX_PENDING and pull.poll(0 if n else 100):
                 m = decode_counted(pull.recv_multipart(copy=False), agg.counts, log, where="collect")
                 n += 1
                 if m is None:
