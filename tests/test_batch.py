@@ -21,6 +21,9 @@ from gelstream.errors import ConfigError, OutputExistsError
 from gelstream.stream.scene import SyntheticSourceConfig
 from gelstream.tests.stream_helpers import write_scene
 
+# a venv made before dask[distributed] became a dependency lacks it: say how to fix it, do not fail 4 ways
+pytest.importorskip("distributed", reason="dask[distributed] is a dependency now: rerun pip install -e '.[test]'")
+
 
 def write_tiff_recording(path: Path, *, seed: int, n_frames: int = 10, height: int = 80, width: int = 96) -> Path:
     """A single-channel ImageJ TIFF (TYX, 2 s interval) of a synthetic free gel contracting."""
