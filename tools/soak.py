@@ -182,13 +182,18 @@ def flatness(frames_done: np.ndarray, rss: np.ndarray, *, warmup_frames: int, la
 def _h5_counts(path: Path) -> dict[str, int]:
     import h5py
 
-    with h5py.File(path, "r") as f:
+    try:
+        f = h5py.File(path, "r")
+    except OSError:  # the aggregator was killed before it closed the file: SWMR reads what was flushed
+        f = h5py.File(path, "r", libver="latest", swmr=True)
+    with f:
         return {"frames_in_h5": int(f["frames/image"].shape[0]) if "frames/image" in f else 0,
                 "pairs_in_h5": int(f["frames/index"].shape[0])}
 
 
 def soak(*, frames: int, size: int = 512, preset: str = "fast", workers: int = 1, period_s: float = 0.5,
-         warmup: float = WARMUP, tolerance: float = TOLERANCE, out_dir: Path | None = None) -> dict[str, Any]:
+         warmup: float = WARMUP, tolerance: float = TOLERANCE, out_dir: Path | None = None,
+         max_wall_s: float | None = None) -> dict[str, Any]:
     """Run the soak; returns the report (see the module docstring).
 
     Parameters
@@ -207,6 +212,8 @@ def soak(*, frames: int, size: int = 512, preset: str = "fast", workers: int = 1
         Largest relative RSS spread after warm-up that counts as flat.
     out_dir : Path, optional
         Where run.h5/run.rrd go (kept); default a temporary folder, removed at the end.
+    max_wall_s : float, optional
+        Stop the run in order (as Ctrl-C does) after this long and report what was done by then.
     """
     from gelstream.errors import bad_value
     from gelstream.stream.pipeline import Pipeline
@@ -225,10 +232,16 @@ def soak(*, frames: int, size: int = 512, preset: str = "fast", workers: int = 1
     load_before = os.getloadavg()
     t0 = time.monotonic()
     sampler.start()
+    timer = threading.Timer(max_wall_s, pipe.request_stop, args=("interrupted",)) if max_wall_s else None
+    if timer is not None:
+        timer.daemon = True
+        timer.start()
     try:
         summary = pipe.run(handle_signals=True)
     finally:
         sampler.stop()
+        if timer is not None:
+            timer.cancel()
     wall_s = time.monotonic() - t0
     try:
         h5 = _h5_counts(out / "run.h5")
@@ -249,15 +262,17 @@ def soak(*, frames: int, size: int = 512, preset: str = "fast", workers: int = 1
     pairs = h5["pairs_in_h5"]
     span = (clock.t_last - clock.t_first) if clock.t_first is not None and clock.t_last else float("nan")
     pairs_per_s = (clock.pairs_seen - 1) / span if span and span > 0 else float("nan")
-    frames_lost = frames - h5["frames_in_h5"]
-    ok = (frames_lost == 0 and not stop.get("gaps") and pairs == frames - 1
-          and all(v["flat"] for v in verdict.values()))
+    sent = counts.get("frames_sent")  # None: the aggregator was killed before its summary
+    frames_lost = sent - h5["frames_in_h5"] if sent is not None else None  # sent but not in run.h5
+    ok = (stop.get("reason") == "completed" and sent == frames and frames_lost == 0 and not stop.get("gaps")
+          and pairs == frames - 1 and all(v["flat"] for v in verdict.values()))
     return {
         "frames_requested": frames, "size_px": size, "preset": preset, "workers": workers,
         "reason": stop.get("reason"), "frames_sent": counts.get("frames_sent"),
-        "frames_recorded": counts.get("frames_recorded"), **h5,
+        "frames_recorded": counts.get("frames_recorded"), **h5, "frames_not_sent": frames - sent if sent is not None else None,
+        "max_wall_s": max_wall_s,
         "aggregator_pending_peak": counts.get("pending_peak"), "frames_lost": frames_lost,
-        "pairs_lost": frames - 1 - pairs, "gaps": stop.get("gaps", []),
+        "pairs_lost": max(0, sent - 1 - pairs) if sent is not None else None, "gaps": stop.get("gaps", []),
         "bad_counts": {k: v for k, v in counts.items() if k.startswith("bad_") and v},
         "wall_s": wall_s, "analysis_span_s": span, "pairs_per_s": pairs_per_s,
         "input_mib_per_s": pairs_per_s * size * size * 2 / 2**20,
@@ -279,7 +294,8 @@ def table(report: dict[str, Any]) -> str:
         f"soak: {r['frames_requested']} frames of {r['size_px']}² u16, preset {r['preset']}, "
         f"{r['workers']} worker(s); run {r['reason']}",
         f"  frames sent {r['frames_sent']}, recorded {r['frames_recorded']}, in run.h5 {r['frames_in_h5']}; "
-        f"frames lost {r['frames_lost']}, pairs lost {r['pairs_lost']}, gaps {r['gaps']}",
+        f"frames lost {r['frames_lost']}, pairs lost {r['pairs_lost']}, gaps {r['gaps']}"
+        + (f"; stopped at the time limit, {r['frames_not_sent']} frames not sent" if r["frames_not_sent"] else ""),
         f"  throughput {r['pairs_per_s']:.1f} pairs/s ({r['input_mib_per_s']:.1f} MiB/s of frames), "
         f"wall {r['wall_s']:.1f} s (analysis {r['analysis_span_s']:.1f} s); "
         f"aggregator held at most {r['aggregator_pending_peak']} messages",
@@ -295,7 +311,8 @@ def table(report: dict[str, Any]) -> str:
         lines.append(f"  {name:<12} {v['n_samples']:>7} {v['rss_ref_mib']:>8.1f} {v['rss_end_mib']:>8.1f} "
                      f"{v['rss_min_mib']:>7.1f} {v['rss_max_mib']:>7.1f} {v['growth']:>+7.1%} "
                      f"{v['slope_mib_per_1000_frames']:>+11.2f}  {'flat' if v['flat'] else 'NOT FLAT'}")
-    lines.append(f"  verdict: {'PASS' if r['ok'] else 'FAIL'} (no frame lost, no gap, every stage flat)")
+    lines.append(f"  verdict: {'PASS' if r['ok'] else 'FAIL'} (every frame sent and in run.h5, no gap, every stage "
+                 "flat)")
     return "\n".join(lines)
 
 
@@ -331,11 +348,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tolerance", type=float, default=TOLERANCE, help="flat: (max-min)/min at most this")
     parser.add_argument("--json", type=Path, default=None, help="write the report (with the RSS series) here")
     parser.add_argument("--png", type=Path, default=None, help="draw RSS over frames into this PNG")
+    parser.add_argument("--max-wall-s", type=float, default=None,
+                        help="stop the run in order after this many seconds and report what was done")
     parser.add_argument("--out", type=Path, default=None,
                         help="keep run.h5/run.rrd in this folder (default: a temporary one, removed)")
     args = parser.parse_args(argv)
     report = soak(frames=args.frames, size=args.size, preset=args.preset, workers=args.workers,
-                  period_s=args.period_s, warmup=args.warmup, tolerance=args.tolerance, out_dir=args.out)
+                  period_s=args.period_s, warmup=args.warmup, tolerance=args.tolerance, out_dir=args.out,
+                  max_wall_s=args.max_wall_s)
     print(table(report), flush=True)
     if args.json is not None:
         args.json.write_text(json.dumps(report, indent=1))
