@@ -269,7 +269,8 @@ def soak(*, frames: int, size: int = 512, preset: str = "fast", workers: int = 1
     return {
         "frames_requested": frames, "size_px": size, "preset": preset, "workers": workers,
         "reason": stop.get("reason"), "frames_sent": counts.get("frames_sent"),
-        "frames_recorded": counts.get("frames_recorded"), **h5, "frames_not_sent": frames - sent if sent is not None else None,
+        "frames_recorded": counts.get("frames_recorded"), **h5,
+        "frames_not_sent": frames - sent if sent is not None else None,
         "max_wall_s": max_wall_s,
         "aggregator_pending_peak": counts.get("pending_peak"), "frames_lost": frames_lost,
         "pairs_lost": max(0, sent - 1 - pairs) if sent is not None else None, "gaps": stop.get("gaps", []),
