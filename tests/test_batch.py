@@ -141,3 +141,41 @@ def test_plan_names_outputs_uniquely_and_refuses_to_overwrite(tmp_path):
     assert len(plan_recordings([a / "gel.tif", b / "gel.tif"], tmp_path / "out", overwrite=True)) == 2
     with pytest.raises(ConfigError, match="PATHS"):
         plan_recordings([], tmp_path / "out")
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_a_batch_with_closed_files_and_no_stage_left(tmp_path):
+    """SIGINT to the batch's process group mid-run: exit 130, every stage of every running pipeline gone,
+    each run.h5 closed with run_stop 'interrupted'. Slow: two 200-frame pipelines must be under way."""
+    import signal
+    import time
+
+    from gelstream.stream.sinks.readback import read_h5
+    from gelstream.tests.stream_helpers import pid_alive, wait_for
+
+    paths = [write_tiff_recording(tmp_path / f"long{i}.tif", seed=40 + i, n_frames=200) for i in range(2)]
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "gelstream", "batch", *map(str, paths), "--out", str(out),
+                             "--workers", "2", "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True, stdin=subprocess.DEVNULL)
+    try:
+        wait_for(lambda: all((out / f"long{i}" / "run.h5").exists() for i in range(2)), timeout_s=120,
+                 what="both pipelines writing")
+        time.sleep(2.0)
+        logs = [(out / f"long{i}" / "run.log").read_text() for i in range(2)]
+        pids = [int(p) for text in logs for p in re.findall(r"started \S+ pid (\d+)", text)]
+        assert len(pids) == 6
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    assert proc.returncode == 130, err[-2000:]
+    assert "interrupted" in err
+    wait_for(lambda: not [p for p in pids if pid_alive(p)], timeout_s=10, what="every stage gone")
+    for i in range(2):
+        h5 = read_h5(out / f"long{i}" / "run.h5")
+        doc = h5["attrs"]["run_stop"]
+        assert doc["reason"] == "interrupted"
+        assert 0 < h5["frames"]["n_images"] == doc["counts"]["frames_recorded"] < 200

@@ -202,10 +202,10 @@ def run_batch(recordings: Sequence[Recording], *, scheduler: str | None = None, 
         client = Client(cluster)
     rows: dict[str, dict[str, Any]] = {}
     bar = None
+    futures: list[Any] = []
     try:
         token = uuid.uuid4().hex[:8]
         by_key = {}
-        futures = []
         for rec in recordings:
             fut = client.submit(analyse_recording, rec, key=f"gelstream-batch-{rec.name}-{token}", pure=False,
                                 **task_options)
@@ -222,6 +222,10 @@ def run_batch(recordings: Sequence[Recording], *, scheduler: str | None = None, 
             bar.update(1)
             if on_done is not None:
                 on_done(row)
+    except BaseException:  # Ctrl-C or SIGTERM: cancel what is left; the local cluster's close stops its
+        # workers, and each running pipeline's stages see their parent go and close their files
+        client.cancel([f for f in futures if not f.done()])
+        raise
     finally:
         if bar is not None:
             bar.close()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 import time
 from pathlib import Path
@@ -42,6 +43,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs in DIR/<name>/")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
 
 
 def _status(row: dict[str, Any]) -> str:
@@ -90,9 +95,18 @@ def run(args: argparse.Namespace) -> int:
             print(f"gelstream batch: {row['name']}: failed: {row['error']}", file=sys.stderr, flush=True)
 
     t0 = time.monotonic()
-    rows = run_batch(recordings, scheduler=args.scheduler, n_workers=args.workers, progress=not args.no_progress,
-                     on_done=done, scene_path=str(args.scene.resolve()) if args.scene else None,
-                     interval_s=args.interval_s, overwrite=args.overwrite, piv_workers=args.piv_workers)
+    old = signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops the batch as Ctrl-C does
+    try:
+        rows = run_batch(recordings, scheduler=args.scheduler, n_workers=args.workers,
+                         progress=not args.no_progress, on_done=done,
+                         scene_path=str(args.scene.resolve()) if args.scene else None, interval_s=args.interval_s,
+                         overwrite=args.overwrite, piv_workers=args.piv_workers)
+    except KeyboardInterrupt:
+        print(f"gelstream batch: interrupted after {time.monotonic() - t0:.1f} s: the recordings still running "
+              "were stopped (their files are closed, run_stop says why)", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, old)
     wall = time.monotonic() - t0
     index = args.out / f"batch-{time.strftime('%Y%m%dT%H%M%S')}.json"
     index.write_text(json.dumps({"scheduler": args.scheduler, "workers": args.workers, "wall_s": wall,
