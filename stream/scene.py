@@ -17,10 +17,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from gelstream.errors import ConfigError
 
 SCENE_SCHEMA_VERSION = 1
+MAX_TIME_S = 1e7
+"""Largest |time| a scene may give, s (116 days): beyond it, a typo, and float arithmetic on it overflows."""
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class TiffSourceConfig(_Strict):
@@ -284,7 +286,9 @@ class Scene(_Strict):
     interval_s: float | None = Field(
         None, gt=0, description="Frame interval, s (None: from the file's metadata, else an error)."
     )
-    uncaging_time_s: float = Field(0.0, description="Acquisition time of the UV flash, s from the first frame.")
+    uncaging_time_s: float = Field(
+        0.0, ge=-MAX_TIME_S, le=MAX_TIME_S, description="Acquisition time of the UV flash, s from the first frame."
+    )
     boundary: BoundaryConfig = Field(default_factory=BoundaryConfig, description="Boundary condition.")
     roi: RoiConfig | None = Field(None, description="Region analysed (None: the whole frame).")
     piv: PivConfig = Field(default_factory=PivConfig, description="PIV settings.")
@@ -300,6 +304,37 @@ class Scene(_Strict):
         if self.boundary.kind == "pinned":
             events += ["detachment", "hourglass"]
         return events
+
+
+def check_scene_fits_frame(scene: Scene, shape: tuple[int, ...]) -> None:
+    """Check the scene's ROI and walls against the frame size the source delivers.
+
+    Raises
+    ------
+    ConfigError
+        Naming the key, its value, the frame size and the fix (an ROI or a wall outside the frame would
+        run to the end with an empty grid or a detector that can never fire).
+    """
+    height, width = int(shape[-2]), int(shape[-1])
+    size = f"the frames are {width} px wide and {height} px high"
+    roi = scene.roi
+    if roi is not None:
+        x1 = roi.x1_px if roi.x1_px is not None else width
+        y1 = roi.y1_px if roi.y1_px is not None else height
+        for key, value, limit in (("roi.x1_px", x1, width), ("roi.y1_px", y1, height)):
+            if not 0 < value <= limit:
+                raise ConfigError(f"{key}={value} is outside the frame ({size}): give a value in 1..{limit}")
+        for key, lo, hi in (("roi.x0_px", roi.x0_px, x1), ("roi.y0_px", roi.y0_px, y1)):
+            if not lo < hi:
+                raise ConfigError(f"{key}={lo} must be below {key[:-5]}1_px={hi} ({size}): the ROI would be empty")
+    b = scene.boundary
+    if b.kind == "pinned":
+        for key, value in (("boundary.left_wall_px", b.left_wall_px), ("boundary.right_wall_px", b.right_wall_px)):
+            if not 0 <= float(value) <= width - 1:
+                raise ConfigError(
+                    f"{key}={value} is outside the frame ({size}): give a column in 0..{width - 1}, where the wall "
+                    "is seen in the image"
+                )
 
 
 def _format_validation_error(err: ValidationError, origin: str) -> str:

@@ -45,7 +45,7 @@ from .messages import (
     encode,
     json_scalars,
 )
-from .scene import Scene
+from .scene import Scene, check_scene_fits_frame
 from .sockets import Endpoints, Liveness, Ticker, make_socket
 from .stage import UNCONFIRMED_WINDOW, StopFlag, decode_counted, package_versions, send_or_stop, stage_logger
 
@@ -135,6 +135,7 @@ def run_source(
         from gelstream.acquisition import open_source
 
         source = open_source(scene)
+    check_scene_fits_frame(scene, tuple(source.shape))
     ctx = zmq.Context()
     router = make_socket(ctx, zmq.ROUTER, hwm=max(cfg.hwm_messages, 8), bind=endpoints.work)
     push = make_socket(ctx, zmq.PUSH, hwm=cfg.hwm_messages, connect=endpoints.collect)
