@@ -30,6 +30,7 @@ from gelstream import PARENT_PACKAGE_ENV
 from gelstream.errors import GelstreamError, OutputExistsError
 
 from .messages import decode
+from .out_folder import OutputLock, prepare_out_dir
 from .scene import Scene
 from .sockets import Endpoints, default_endpoints
 from .stage import new_run_id
@@ -148,6 +149,7 @@ class Pipeline:
         self.endpoints: Endpoints | None = None
         self.log_path = self.out_dir / "run.log"
         self._stop_reason: str | None = None
+        self._lock: OutputLock | None = None
 
     # --- processes ----------------------------------------------------------------------------------
     def _spawn(self, stage: str, name: str, extra: list[str]) -> None:
@@ -166,8 +168,9 @@ class Pipeline:
 
     def start(self) -> None:
         """Check outputs, choose endpoints, start aggregator, source and workers."""
+        prepare_out_dir(self.out_dir)
+        self._lock = OutputLock(self.out_dir).acquire()  # before anything in the folder is looked at or removed
         check_outputs(self.out_dir, overwrite=self.overwrite)
-        self.out_dir.mkdir(parents=True, exist_ok=True)
         if self.overwrite and self.log_path.exists():
             self.log_path.unlink()
         self.run_dir = Path(tempfile.mkdtemp(prefix="gs-"))
@@ -274,6 +277,8 @@ class Pipeline:
             sub.close(0)
             ctx.term()
             self._reap(deadline=time.monotonic() + SHUTDOWN_S)
+            if self._lock is not None:
+                self._lock.release()
         summary_path = self.run_dir / "summary.json"
         summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
         shutil.rmtree(self.run_dir, ignore_errors=True)
@@ -294,6 +299,8 @@ class Pipeline:
             for p in self.procs.values():
                 if p.poll() is None:
                     p.kill()
+            if self._lock is not None:
+                self._lock.release()
 
 
 def _getpid() -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from contextlib import nullcontext
 from pathlib import Path
 
 from gelstream.commands._stage import add_stage_options, guarded, load_any_scene
@@ -25,6 +26,7 @@ def run(args: argparse.Namespace) -> int:
 
     def body() -> int:
         from gelstream.stream.aggregator import run_aggregator
+        from gelstream.stream.out_folder import OutputLock, prepare_out_dir
         from gelstream.stream.pipeline import check_outputs
         from gelstream.stream.sockets import Endpoints
         from gelstream.stream.stage import StopFlag
@@ -32,10 +34,13 @@ def run(args: argparse.Namespace) -> int:
         stop = StopFlag(parent_pid=args.parent_pid)
         stop.install()
         timeout = load_any_scene(args.scene).stream.peer_timeout_s if args.scene else None
-        check_outputs(args.out, overwrite=args.overwrite)
-        run_aggregator(Endpoints.parse(args.endpoints), out_dir=args.out, overwrite=args.overwrite, stop=stop,
-                       peer_timeout_s=timeout, first_contact_s=args.first_contact_s, summary_path=args.summary,
-                       run_id=args.run_id)
+        prepare_out_dir(args.out)
+        # started by a pipeline (--parent-pid), the supervisor holds the folder; alone, this stage holds it
+        with nullcontext() if args.parent_pid is not None else OutputLock(args.out):
+            check_outputs(args.out, overwrite=args.overwrite)
+            run_aggregator(Endpoints.parse(args.endpoints), out_dir=args.out, overwrite=args.overwrite, stop=stop,
+                           peer_timeout_s=timeout, first_contact_s=args.first_contact_s,
+                           summary_path=args.summary, run_id=args.run_id)
         return 0
 
     return guarded(args, body)
