@@ -242,6 +242,7 @@ class Pipeline:
         sub.setsockopt(zmq.RCVHWM, 64)
         sub.setsockopt(zmq.SUBSCRIBE, b"update")
         sub.connect(self.endpoints.events)
+        source_gone_at: float | None = None
         try:
             while True:
                 if self._stop_reason is not None:
@@ -268,9 +269,14 @@ class Pipeline:
                         raise GelstreamError(f"aggregator: {msg} (see {self.log_path})")
                     break
                 if src is not None and src != 0:
+                    msg = _last_error(self.log_path, "source")
+                    if msg is None:  # killed or crashed without a word: the aggregator closes it 'source_lost'
+                        source_gone_at = source_gone_at or self._note_source_gone(src)
+                        if time.monotonic() - source_gone_at < self.scene.stream.peer_timeout_s + SHUTDOWN_S:
+                            continue
                     self._signal_all(list(self.procs), signal.SIGTERM)
                     self._reap(deadline=time.monotonic() + SHUTDOWN_S)
-                    msg = _last_error(self.log_path, "source") or f"exited with status {src}"
+                    msg = msg or f"exited with status {src}"
                     raise GelstreamError(f"source: {msg} (see {self.log_path})")
         finally:
             self.progress.close()
@@ -283,6 +289,12 @@ class Pipeline:
         summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
         shutil.rmtree(self.run_dir, ignore_errors=True)
         return summary
+
+    def _note_source_gone(self, status: int) -> float:
+        with open(self.log_path, "a") as f:
+            f.write(f"[pipeline] the source ended with status {status} and no message: the aggregator will close "
+                    "the run as source_lost once it has taken what arrived\n")
+        return time.monotonic()
 
     def run(self, *, handle_signals: bool = True) -> dict[str, Any]:
         """`start` then `wait`, turning SIGINT/SIGTERM into an orderly stop."""

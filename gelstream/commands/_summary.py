@@ -12,7 +12,7 @@ def print_summary(summary: dict[str, Any], *, title: str) -> None:
     """Frames, mean strain, events, timings and file paths, a few lines on stdout."""
     stop = summary.get("run_stop", {})
     counts = stop.get("counts", {})
-    bad = {k: v for k, v in counts.items() if k.startswith("bad_") and v}
+    bad = bad_input_by_stage(counts)
     mean = summary.get("mean_hencky_areal")
     cum = summary.get("final_metrics", {}).get("hencky_areal_cum")
     lines = [
@@ -32,20 +32,34 @@ def print_summary(summary: dict[str, Any], *, title: str) -> None:
         lines.append("  timings (median): " + ", ".join(f"{k.replace('_median_s', '')} {v * 1e3:.1f} ms"
                                                       for k, v in tim.items()))
     if bad:
-        lines.append("  bad input counted: " + ", ".join(f"{k} {v}" for k, v in sorted(bad.items())))
+        total = sum(sum(per.values()) for per in bad.values())
+        lines.append(f"  bad input counted: {total} (" + "; ".join(
+            f"{stage} " + ", ".join(f"{k} {v}" for k, v in sorted(per.items())) for stage, per in bad.items()) + ")")
     flagged = {k: v for k, v in counts.items() if v and any(w in k for w in ("nonfinite", "blank", "clipped"))}
     if flagged:
         lines.append("  flagged frames: " + ", ".join(f"{k} {v}" for k, v in sorted(flagged.items())))
     if stop.get("gaps"):
-        lines.append(f"  gaps (seq): {stop['gaps']}")
+        lines.append(f"  gaps (seq): {stop['gaps']}: frames are missing from this run (exit status {EXIT_EARLY})")
     for f in summary.get("files", []):
         lines.append(f"  wrote {f}")
     print("\n".join(lines), flush=True)
 
 
+def bad_input_by_stage(counts: dict[str, Any]) -> dict[str, dict[str, int]]:
+    """The non-zero ``bad_*`` counters of every stage: run_stop keeps the source's bare, the others' prefixed."""
+    out: dict[str, dict[str, int]] = {}
+    for key, value in counts.items():
+        if not value or "bad_" not in key or key.endswith("bad_messages"):
+            continue
+        stage, _, name = key.partition("bad_")
+        out.setdefault(stage.rstrip("_") or "source", {})["bad_" + name] = int(value)
+    return out
+
+
 def exit_status(summary: dict[str, Any]) -> int:
-    """0 for a completed run, 130 when interrupted, `EXIT_EARLY` otherwise."""
-    reason = summary.get("run_stop", {}).get("reason", "")
+    """0 for a completed run without gaps, 130 when interrupted, `EXIT_EARLY` otherwise (gaps included)."""
+    stop = summary.get("run_stop", {})
+    reason = stop.get("reason", "")
     if reason == "completed":
-        return 0
+        return EXIT_EARLY if stop.get("gaps") else 0
     return 130 if reason == "interrupted" else EXIT_EARLY
