@@ -65,11 +65,12 @@ def open_source(scene: Scene, *, pacing: str | None = None, speed: float | None 
         return TiffSource(
             src.path,
             interval_s=scene.interval_s,
-            uncaging_time_s=scene.uncaging_time_s,
+            uncaging_time_s=scene.uncaging_offset_s,
             pacing=pacing or src.pacing,
             speed=speed if speed is not None else src.speed_factor,
             time_axis=src.time_axis,
             channel=src.channel,
+            uncaging_channel=src.uncaging_channel,
             z_index=src.z_index,
         )
     if src.kind == "folder_watch":
@@ -78,18 +79,20 @@ def open_source(scene: Scene, *, pacing: str | None = None, speed: float | None 
         return FolderWatchSource(
             src.path,
             interval_s=scene.interval_s,
-            uncaging_time_s=scene.uncaging_time_s,
+            uncaging_time_s=scene.uncaging_offset_s,
             pattern=src.pattern,
             stop_file=src.stop_file,
             timeout_s=src.timeout_s,
             settle_s=src.settle_s,
             poll_s=src.poll_s,
+            channel=src.channel,
+            uncaging_channel=src.uncaging_channel,
         )
     if src.kind == "synthetic":
         return SyntheticSource(
             src,
             interval_s=scene.interval_s if scene.interval_s is not None else 1.0,
-            uncaging_time_s=scene.uncaging_time_s,
+            uncaging_time_s=scene.uncaging_offset_s,
             pacing=pacing,
             speed=speed if speed is not None else 1.0,
         )

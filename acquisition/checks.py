@@ -13,6 +13,7 @@ import logging
 import re
 
 import numpy as np
+from scipy.stats import trim_mean
 
 from gelstream.errors import InputError
 
@@ -21,6 +22,32 @@ log = logging.getLogger(__name__)
 SUPPORTED_DTYPES = tuple(
     np.dtype(t) for t in ("uint8", "uint16", "uint32", "int8", "int16", "int32", "float32", "float64")
 )
+
+
+ROBUST_TRIM = 0.1  # fraction of the pixels cut at each end by `robust_mean`
+ROBUST_MAX_SAMPLES = 1 << 18  # a larger frame is subsampled on a regular stride
+
+
+def robust_mean(image: np.ndarray) -> float:
+    """Trimmed mean of a frame: ``ROBUST_TRIM`` of the pixels cut at each end, NaN/inf ignored.
+
+    The per-frame signal of the uncaging channel (``Frame.uncaging_signal``): a few hot or saturated
+    pixels do not move it. Frames over ``ROBUST_MAX_SAMPLES`` pixels are read on a regular stride.
+
+    Parameters
+    ----------
+    image : numpy.ndarray
+        Any real dtype.
+
+    Returns
+    -------
+    float
+        NaN when no pixel is finite.
+    """
+    a = np.asarray(image).ravel()
+    a = a[:: max(1, a.size // ROBUST_MAX_SAMPLES)].astype(np.float64)
+    a = a[np.isfinite(a)]
+    return float(trim_mean(a, ROBUST_TRIM)) if a.size else float("nan")
 
 
 def natural_key(name: str) -> list[object]:

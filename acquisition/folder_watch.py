@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from gelstream.acquisition.checks import FrameCounter, natural_key
+from gelstream.acquisition.checks import FrameCounter, natural_key, robust_mean
 from gelstream.acquisition.tiff_layout import TiffFrameReader, TiffLayout, inspect_tiff_file
 from gelstream.errors import InputError
 from gelstream.stream.frame import Frame
@@ -52,6 +52,11 @@ class FolderWatchSource:
         A file is complete once unchanged this long (and readable).
     poll_s : float
         Polling period.
+    channel : int, optional
+        Channel (C index) to analyse from multi-channel files.
+    uncaging_channel : int, optional
+        Channel whose per-frame robust mean is each frame's ``uncaging_signal`` (default: the analysed
+        image's); a file without it is skipped and counted like any unusable file.
 
     Notes
     -----
@@ -70,6 +75,8 @@ class FolderWatchSource:
         timeout_s: float = 60.0,
         settle_s: float = 0.5,
         poll_s: float = 0.1,
+        channel: int | None = None,
+        uncaging_channel: int | None = None,
     ) -> None:
         self.folder = Path(folder)
         if not self.folder.is_dir():
@@ -77,6 +84,8 @@ class FolderWatchSource:
         self.pattern, self.stop_file = pattern, stop_file
         self.timeout_s, self.settle_s, self.poll_s = float(timeout_s), float(settle_s), float(poll_s)
         self.uncaging_time_s = float(uncaging_time_s)
+        self.channel, self.uncaging_channel = channel, uncaging_channel
+        self._uncaging_of: dict[Path, TiffLayout] = {}  # analysed layout's path -> the uncaging channel's layout
         self._interval = interval_s
         self.n_frames: int | None = None
         self.truth_meta: dict[str, Any] = {}
@@ -130,9 +139,16 @@ class FolderWatchSource:
     # -- polling ----------------------------------------------------------------------------
     def _complete(self, path: Path) -> TiffLayout | None:
         try:
-            lay = inspect_tiff_file(path)
+            lay = inspect_tiff_file(path, channel=self.channel)
             with TiffFrameReader(lay) as reader:
                 reader.read(lay.n_frames - 1)  # decodes: a half-written page fails here
+            if self.uncaging_channel is not None:
+                from gelstream.acquisition.tiff import uncaging_layouts
+
+                ulay = uncaging_layouts([lay], self.uncaging_channel)[0]  # type: ignore[index]
+                with TiffFrameReader(ulay) as reader:
+                    reader.read(ulay.n_frames - 1)
+                self._uncaging_of[lay.path] = ulay
         except InputError as err:
             return _Unusable(str(err))  # type: ignore[return-value]
         return lay
@@ -204,17 +220,24 @@ class FolderWatchSource:
                 try:  # read the whole file first: it may be moved away or damaged meanwhile
                     with TiffFrameReader(lay) as reader:
                         images = [np.array(reader.read(k)) for k in range(lay.n_frames)]
+                    ulay = self._uncaging_of.pop(lay.path, None)
+                    if ulay is not None:
+                        with TiffFrameReader(ulay) as reader:
+                            signals = [robust_mean(reader.read(k)) for k in range(ulay.n_frames)]
+                    else:
+                        signals = [robust_mean(im) for im in images]
                 except (InputError, OSError) as err:
                     self._unreadable += 1
                     log.warning("skipped (counted in unreadable_files): %s: %s", lay.path, err)
                     continue
-                for image in images:
+                for image, signal in zip(images, signals, strict=True):
                     self._counter.see(index, image, where=f" ({lay.path.name})")
                     yield Frame(
                         index=index,
                         time_s=index * interval - self.uncaging_time_s,
                         image=image,
                         wall_time=time.time(),
+                        uncaging_signal=signal,
                     )
                     index += 1
             if stop:

@@ -59,9 +59,8 @@ from typing import Any
 
 import cv2
 import numpy as np
-from scipy.stats import trim_mean
 
-from gelstream.acquisition.checks import FrameCounter
+from gelstream.acquisition.checks import FrameCounter, robust_mean
 from gelstream.acquisition.pacing import Pacer
 from gelstream.errors import bad_value
 from gelstream.stream.frame import Frame
@@ -85,25 +84,6 @@ UNCAGING_SIGNAL_COUNTS = 1200.0
 UNCAGING_PRE_LEVEL = 0.3
 UNCAGING_BLEACH_FACTOR = 2.0  # the uncaging channel bleaches this much faster than the analysed one
 UNCAGING_SMOOTH_PX = 4.0
-ROBUST_TRIM = 0.1  # fraction cut from each end for the robust mean
-
-
-def robust_mean(image: np.ndarray) -> float:
-    """Trimmed mean of an image (``ROBUST_TRIM`` of the pixels cut at each end; NaNs ignored).
-
-    Parameters
-    ----------
-    image : numpy.ndarray
-        Any real dtype.
-
-    Returns
-    -------
-    float
-        NaN when no pixel is finite.
-    """
-    a = np.asarray(image, dtype=np.float64).ravel()
-    a = a[np.isfinite(a)]
-    return float(trim_mean(a, ROBUST_TRIM)) if a.size else float("nan")
 
 
 def step_hencky(

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from gelstream.acquisition.checks import FrameCounter, natural_key
+from gelstream.acquisition.checks import FrameCounter, natural_key, robust_mean
 from gelstream.acquisition.pacing import Pacer
 from gelstream.acquisition.tiff_layout import TiffFrameReader, TiffLayout, inspect_tiff_file
 from gelstream.errors import InputError
@@ -90,8 +90,44 @@ def _layouts(path: Path, **axis_opts: Any) -> list[TiffLayout]:
     return layouts
 
 
+def uncaging_layouts(
+    layouts: list[TiffLayout], uncaging_channel: int | None, **axis_opts: Any
+) -> list[TiffLayout] | None:
+    """The layouts of the uncaging channel beside the analysed ones (None: no uncaging channel asked).
+
+    Raises
+    ------
+    InputError
+        A file has no channel axis C, or ``uncaging_channel`` is out of its range.
+    """
+    if uncaging_channel is None:
+        return None
+    out = []
+    for lay in layouts:
+        if "C" not in lay.axes:
+            raise InputError(
+                f"{lay.path}: source.uncaging_channel={uncaging_channel} but the file has no channel axis C "
+                f"(axes {lay.axes}): drop uncaging_channel or give a multi-channel file"
+            )
+        n_c = lay.series_shape[lay.axes.index("C")]
+        if not 0 <= uncaging_channel < n_c:
+            raise InputError(
+                f"{lay.path}: source.uncaging_channel={uncaging_channel} is out of range for C={n_c}: give 0..{n_c - 1}"
+            )
+        ulay = inspect_tiff_file(lay.path, **{**axis_opts, "channel": uncaging_channel})
+        if ulay.n_frames != lay.n_frames:
+            raise InputError(f"{lay.path}: channel {uncaging_channel} has {ulay.n_frames} frames, not {lay.n_frames}")
+        out.append(ulay)
+    return out
+
+
 def probe_tiff(
-    path: str | Path, *, time_axis: str | None = None, channel: int | None = None, z_index: int | None = None
+    path: str | Path,
+    *,
+    time_axis: str | None = None,
+    channel: int | None = None,
+    z_index: int | None = None,
+    uncaging_channel: int | None = None,
 ) -> TiffInfo:
     """Shape, dtype, frame count and metadata interval of a TIFF or folder of TIFFs.
 
@@ -101,6 +137,8 @@ def probe_tiff(
         A TIFF file or a folder of TIFFs.
     time_axis, channel, z_index : optional
         Axis choices for hyperstacks (see `inspect_tiff_file`).
+    uncaging_channel : int, optional
+        Checked to exist beside ``channel`` (see `uncaging_layouts`).
 
     Returns
     -------
@@ -112,6 +150,7 @@ def probe_tiff(
         One line naming the file and what is wrong with it.
     """
     layouts = _layouts(Path(path), time_axis=time_axis, channel=channel, z_index=z_index)
+    uncaging_layouts(layouts[:1], uncaging_channel, time_axis=time_axis, z_index=z_index)
     first = layouts[0]
     return TiffInfo(
         shape=first.shape,
@@ -154,6 +193,9 @@ class TiffSource:
         Speed multiplier for ``pacing='speed'``.
     time_axis, channel, z_index : optional
         Axis choices for hyperstacks.
+    uncaging_channel : int, optional
+        Channel whose per-frame robust mean is each frame's ``uncaging_signal`` (default: the analysed
+        image's); its pixels are read, never yielded.
 
     Attributes
     ----------
@@ -172,9 +214,11 @@ class TiffSource:
         time_axis: str | None = None,
         channel: int | None = None,
         z_index: int | None = None,
+        uncaging_channel: int | None = None,
     ) -> None:
         self.path = Path(path)
         self._layouts = _layouts(self.path, time_axis=time_axis, channel=channel, z_index=z_index)
+        self._uncaging = uncaging_layouts(self._layouts, uncaging_channel, time_axis=time_axis, z_index=z_index)
         first = self._layouts[0]
         self.shape: tuple[int, int] = first.shape
         self.dtype: np.dtype = first.dtype
@@ -185,6 +229,7 @@ class TiffSource:
         self._pacer = Pacer(pacing, interval_s=self.interval_s, speed=speed)
         self._counter = FrameCounter(str(self.path))
         self._reader: TiffFrameReader | None = None
+        self._uncaging_reader: TiffFrameReader | None = None
 
     @property
     def counts(self) -> dict[str, int]:
@@ -193,11 +238,13 @@ class TiffSource:
 
     def __iter__(self) -> Iterator[Frame]:
         index = 0
-        for lay in self._layouts:
+        for n, lay in enumerate(self._layouts):
             self._reader = TiffFrameReader(lay)
+            self._uncaging_reader = TiffFrameReader(self._uncaging[n]) if self._uncaging else None
             try:
                 for k in range(lay.n_frames):
                     image = self._reader.read(k)
+                    signal = robust_mean(self._uncaging_reader.read(k) if self._uncaging_reader else image)
                     where = f" ({lay.path.name} #{k})" if len(self._layouts) > 1 else ""
                     self._counter.see(index, image, where=where)
                     self._pacer.wait(index)
@@ -211,6 +258,7 @@ class TiffSource:
                         time_s=t - self.uncaging_time_s,
                         image=image,
                         wall_time=time.time(),
+                        uncaging_signal=signal,
                     )
                     index += 1
             finally:
@@ -218,6 +266,7 @@ class TiffSource:
 
     def close(self) -> None:
         """Release the open file (idempotent)."""
-        if self._reader is not None:
-            self._reader.close()
-            self._reader = None
+        for reader in (self._reader, self._uncaging_reader):
+            if reader is not None:
+                reader.close()
+        self._reader = self._uncaging_reader = None

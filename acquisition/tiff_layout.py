@@ -166,7 +166,8 @@ def _choose_axes(
     elif "T" in lead_axes:
         t_ax = "T"
     else:
-        big = [a for a in lead_axes if sizes[a] > 1]
+        picked = {"C": channel, "Z": z_index}  # a channel or slice chosen is no time axis (a CYX file per frame)
+        big = [a for a in lead_axes if sizes[a] > 1 and picked.get(a) is None]
         if not big:
             t_ax = None
         elif len(big) == 1 and big[0] in _GENERIC_AXES:

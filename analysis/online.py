@@ -188,6 +188,17 @@ class OnlineAnalysis:
         self._series: dict[str, list[float]] = {k: [] for k in ("time_s", "hencky_areal_cum", "activity",
                                                                  "m_ee", "m_ed", "m_dd")}
         self._fired: list[Event] = []
+        self.baseline_end_frame: int | None = None  # the uncaging frame once found from the data (set_uncaging)
+
+    def set_uncaging(self, frame: int, offset_s: float) -> None:
+        """The uncaging frame was found from the data (`analysis.uncaging`) at the arrival of a later frame.
+
+        Frames before ``frame`` are the baseline (``baseline_end_frame``); the times given so far were
+        since the first frame: they are shifted by ``-offset_s`` so that every stored time is since uncaging,
+        as are the times of the updates that follow.
+        """
+        self.baseline_end_frame = int(frame)
+        self._series["time_s"] = [t - float(offset_s) for t in self._series["time_s"]]
 
     # ------------------------------------------------------------------ update
     def update(self, field: VectorField, image: np.ndarray | None, *, index: int, time_s: float) -> OnlineUpdate:

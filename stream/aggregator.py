@@ -25,7 +25,9 @@ from typing import Any
 import numpy as np
 import zmq
 
+from gelstream.analysis.events import Event
 from gelstream.analysis.online import OnlineAnalysis
+from gelstream.analysis.uncaging import UncagingClock, UncagingResult
 from gelstream.analysis.vectorfield import VectorField
 
 from .frame import Frame
@@ -64,7 +66,7 @@ def online_from_scene(scene: Scene, *, interval_s: float) -> OnlineAnalysis:
         boundary_strain=m.boundary_strain, G=m.stress_model.G, eta=m.stress_model.eta, zeta=m.stress_model.zeta,
         beta_per_s=m.stress_model.beta_per_s, stall_k_sd=m.stall_k_sd, stall_m_frames=m.stall_m_frames,
         baseline_frames=m.baseline_frames, pixel_size_um=scene.pixel_size_um,
-        uncaging_time_s=scene.uncaging_time_s, segmentation_smooth_px=m.segmentation_smooth_px,
+        uncaging_time_s=scene.uncaging_offset_s, segmentation_smooth_px=m.segmentation_smooth_px,
         segmentation_min_contrast=m.segmentation_min_contrast,
     )
 
@@ -91,6 +93,7 @@ class Aggregator:
         self.scene: Scene | None = None
         self.sinks: list[Any] = []
         self.online: OnlineAnalysis | None = None
+        self.clock: UncagingClock | None = None  # t = 0: the scene's, or found from the uncaging signal
         self.pending: dict[int, Message] = {}
         self.early: list[Message] = []
         self.next_seq = 0
@@ -186,6 +189,7 @@ class Aggregator:
         self.sinks = open_sinks(self.out_dir, self.scene, run_id=start.run_id, versions=start.versions,
                                 overwrite=self.overwrite, has_truth=start.has_truth)
         self.online = online_from_scene(self.scene, interval_s=start.interval_s)
+        self.clock = UncagingClock(self.scene.uncaging_method())
         log.info("run %s: %s %s frames of %s %s -> %s", start.run_id, start.n_frames, self.scene.source.kind,
                  start.dtype, tuple(start.shape), self.out_dir)
 
@@ -218,7 +222,12 @@ class Aggregator:
         t0 = time.perf_counter()
         image = np.asarray(msg.arrays["image"])
         truth = truth_from(msg)
-        frame = Frame(index=h.index, time_s=h.time_s, image=image, wall_time=h.wall_time, truth=truth)
+        found = self.clock.update(h.index, h.uncaging_signal, h.time_s)
+        if found is not None:
+            self._uncaging(found)
+        time_s = self.clock.time_s(h.time_s)
+        frame = Frame(index=h.index, time_s=time_s, image=image, wall_time=h.wall_time, truth=truth,
+                      uncaging_signal=h.uncaging_signal)
         self.seen.add(h.seq)
         for sink in self.sinks:
             sink.write_frame(frame)
@@ -238,7 +247,7 @@ class Aggregator:
                             valid=np.array(a["valid"]), quality=np.array(a["quality"]), settings=dict(h.settings))
         t1 = time.perf_counter()
         try:
-            upd = self.online.update(field, image, index=h.index, time_s=h.time_s)
+            upd = self.online.update(field, image, index=h.index, time_s=time_s)
         except Exception as err:  # one pair the metrics cannot digest must not end the run
             self.counts["analysis_errors"] += 1
             log.error("frame %d: metrics failed (%s: %s): frame recorded, pair skipped", h.index,
@@ -246,7 +255,7 @@ class Aggregator:
             return
         t2 = time.perf_counter()
         timings = {**h.timings_s, "analysis_s": t2 - t1}
-        result = PairResult(index=h.index, time_s=h.time_s, field=field, metrics=dict(upd.metrics),
+        result = PairResult(index=h.index, time_s=time_s, field=field, metrics=dict(upd.metrics),
                             maps=dict(upd.maps), timings_s=timings, truth=truth)
         for sink in self.sinks:
             sink.write_result(result)
@@ -259,9 +268,29 @@ class Aggregator:
         self.counts["results"] += 1
         metrics = _finite_or_none(upd.metrics)
         self.metrics_log.append(metrics)
-        self.last_update = Update(run_id=self.start.run_id, seq=h.seq, index=h.index, time_s=h.time_s,
+        self.last_update = Update(run_id=self.start.run_id, seq=h.seq, index=h.index, time_s=time_s,
                                   metrics=metrics, events=[e.kind for e in upd.events], n_frames=self.start.n_frames)
         self._publish(self.last_update)
+
+    def _uncaging(self, found: UncagingResult) -> None:
+        """The uncaging frame is found: times become times since it, earlier records are shifted to match."""
+        c = self.clock
+        for sink in self.sinks:
+            shift = getattr(sink, "set_time_origin", None)
+            if shift is not None:
+                shift(c.offset_s)
+        for doc in self.events:
+            doc["time_s"] -= c.offset_s
+        set_uncaging = getattr(self.online, "set_uncaging", None)
+        if set_uncaging is not None:
+            set_uncaging(c.frame, c.offset_s)
+        detail = (f"{found.method}: rise {found.excess:.4g} over threshold {found.threshold:.4g}, "
+                  f"emitted at frame {c.emitted_frame}")
+        fields = {"kind": "uncaging", "frame": c.frame, "time_s": 0.0, "confidence": found.confidence,
+                  "detail": detail}
+        if "emitted_frame" in getattr(Event, "__dataclass_fields__", {}):
+            fields["emitted_frame"] = c.emitted_frame
+        self._event(Event(**fields))
 
     def _event(self, ev: Any) -> None:
         for sink in self.sinks:
@@ -308,6 +337,7 @@ class Aggregator:
             "gaps": gaps(self.seen, expected), "expected_seqs": expected,
             "truth_meta": dict(src.truth_meta) if src is not None else {},
             "analysis_summary": self._analysis_summary(),
+            "uncaging": self.clock.summary() if self.clock is not None else {},
         }
         for sink in self.sinks:
             try:

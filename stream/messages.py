@@ -100,6 +100,10 @@ class FrameHeader(_Header):
     wall_time: float = Field(description="Unix time the source produced the frame, s.")
     truth: dict[str, Any] = Field(default_factory=dict, description="Scalar ground truth (arrays travel as buffers).")
     reason: str = Field("", description="Why the frame travels alone ('first', 'worker_lost', ...).")
+    uncaging_signal: float | None = Field(
+        None, description="Robust mean of the uncaging channel in this frame (else of the image); only "
+        "the analysed channel's image travels."
+    )
     buffers: list[BufferSpec] = Field(description="The buffers that follow: 'image', then 'truth.<key>' arrays.")
 
 
@@ -125,6 +129,9 @@ class ResultHeader(_Header):
     nonfinite_px: int = Field(0, ge=0, description="Non-finite pixels in the two frames (zeroed for PIV).")
     blank: bool = Field(False, description="One of the two frames is constant (no texture to correlate).")
     truth: dict[str, Any] = Field(default_factory=dict, description="Scalar ground truth of the later frame.")
+    uncaging_signal: float | None = Field(
+        None, description="Robust mean of the uncaging channel in the later frame (else of its image)."
+    )
     buffers: list[BufferSpec] = Field(
         description="'image', 'x', 'y', 'u', 'v', 'valid', 'quality', then 'truth.<key>' arrays."
     )

@@ -23,6 +23,14 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+def _check_channels(channel: int | None, uncaging_channel: int | None) -> None:
+    if uncaging_channel is not None and uncaging_channel == (channel or 0):
+        raise ValueError(
+            f"source.uncaging_channel={uncaging_channel} is the analysed channel (source.channel={channel}): "
+            "give the other channel, or drop uncaging_channel"
+        )
+
+
 class TiffSourceConfig(_Strict):
     """Replay of a recorded TIFF: multi-page, ImageJ hyperstack, OME-TIFF or a folder."""
 
@@ -40,7 +48,17 @@ class TiffSourceConfig(_Strict):
         "plain multi-page TIFF).",
     )
     channel: int | None = Field(None, ge=0, description="Channel (C index) to replay from a multi-channel file.")
+    uncaging_channel: int | None = Field(
+        None, ge=0, description="Channel (C index) whose step up marks the uncaging (NADH/DAPI); only its "
+        "per-frame robust mean is used (None: none)."
+    )
     z_index: int | None = Field(None, ge=0, description="Z slice to replay from a file with several slices.")
+
+
+    @model_validator(mode="after")
+    def _channels(self) -> TiffSourceConfig:
+        _check_channels(self.channel, self.uncaging_channel)
+        return self
 
 
 class FolderWatchSourceConfig(_Strict):
@@ -53,6 +71,17 @@ class FolderWatchSourceConfig(_Strict):
     timeout_s: float = Field(60.0, gt=0, description="End the run when no new file arrives for this long.")
     settle_s: float = Field(0.5, ge=0, description="A file counts as complete once its size is stable this long.")
     poll_s: float = Field(0.1, gt=0, description="Polling period of the folder.")
+    channel: int | None = Field(None, ge=0, description="Channel (C index) to analyse from multi-channel files.")
+    uncaging_channel: int | None = Field(
+        None, ge=0, description="Channel (C index) whose step up marks the uncaging; only its per-frame robust "
+        "mean is used (None: none)."
+    )
+
+
+    @model_validator(mode="after")
+    def _channels(self) -> FolderWatchSourceConfig:
+        _check_channels(self.channel, self.uncaging_channel)
+        return self
 
 
 class SyntheticSourceConfig(_Strict):
@@ -263,13 +292,38 @@ class Scene(_Strict):
     interval_s: float | None = Field(
         None, gt=0, description="Frame interval, s (None: from the file's metadata, else an error)."
     )
-    uncaging_time_s: float = Field(0.0, description="Acquisition time of the UV flash, s from the first frame.")
+    uncaging_time_s: float | None = Field(
+        None,
+        description="Acquisition time of the UV flash, s from the first frame (None: found from the data, see "
+        "uncaging_detect; t = 0 at the first frame when it is not found).",
+    )
+    uncaging_detect: Literal["auto", "flash", "off"] = Field(
+        "auto",
+        description="When uncaging_time_s is not given: auto finds the step up of source.uncaging_channel "
+        "(a synthetic source with channels = 2 has one); flash finds a one-frame flash in the analysed "
+        "channel; off keeps t = 0 at the first frame.",
+    )
     boundary: BoundaryConfig = Field(default_factory=BoundaryConfig, description="Boundary condition.")
     roi: RoiConfig | None = Field(None, description="Region analysed (None: the whole frame).")
     piv: PivConfig = Field(default_factory=PivConfig, description="PIV settings.")
     metrics: MetricsConfig = Field(default_factory=MetricsConfig, description="Metrics settings.")
     outputs: OutputsConfig = Field(default_factory=OutputsConfig, description="Outputs.")
     stream: StreamConfig = Field(default_factory=StreamConfig, description="Sockets and processes.")
+
+    @property
+    def uncaging_offset_s(self) -> float:
+        """The uncaging time the sources subtract, s (0 when it is to be found from the data)."""
+        return float(self.uncaging_time_s) if self.uncaging_time_s is not None else 0.0
+
+    def uncaging_method(self) -> Literal["scene", "channel", "flash", "none"]:
+        """How t = 0 is set: the scene's time, the uncaging channel's step, a flash, or the first frame."""
+        if self.uncaging_time_s is not None:
+            return "scene"
+        if self.uncaging_detect == "flash":
+            return "flash"
+        src = self.source
+        has_channel = getattr(src, "uncaging_channel", None) is not None or getattr(src, "channels", 1) == 2
+        return "channel" if self.uncaging_detect == "auto" and has_channel else "none"
 
     def enabled_events(self) -> list[str]:
         """Event detectors this scene runs: a free scene runs no wall detector."""

@@ -71,12 +71,20 @@ def _reader(source: Any, out: queue.Queue, stop: threading.Event, spill: list) -
         out.put(err)
 
 
+def _signal(frame: Frame) -> float | None:
+    """The frame's uncaging signal: the source's, else the robust mean of its image (None when not finite)."""
+    from gelstream.acquisition.checks import robust_mean
+
+    value = frame.uncaging_signal if frame.uncaging_signal is not None else robust_mean(frame.image)
+    return float(value) if np.isfinite(value) else None
+
+
 def _frame_parts(run_id: str, seq: int, frame: Frame, *, reason: str) -> list[Any]:
     scalars, truth_arrays = json_scalars(frame.truth)
     named = [("image", frame.image), *truth_arrays]
     header = FrameHeader(
         run_id=run_id, seq=seq, index=frame.index, time_s=frame.time_s, wall_time=frame.wall_time or time.time(),
-        truth=scalars, reason=reason, buffers=buffer_specs(named),
+        truth=scalars, reason=reason, buffers=buffer_specs(named), uncaging_signal=_signal(frame),
     )
     return encode(header, [a for _, a in named])
 
@@ -87,6 +95,7 @@ def _pair_parts(run_id: str, seq: int, prev: Frame, cur: Frame) -> list[Any]:
     header = PairHeader(
         run_id=run_id, seq=seq, index=cur.index, time_s=cur.time_s, wall_time=cur.wall_time or time.time(),
         truth=scalars, buffers=buffer_specs(named), prev_index=prev.index, prev_time_s=prev.time_s,
+        uncaging_signal=_signal(cur),
     )
     return encode(header, [a for _, a in named])
 

@@ -109,6 +109,7 @@ def _result_parts(msg: Message, field: VectorField, *, worker: str, timings: dic
     header = ResultHeader(
         run_id=h.run_id, seq=h.seq, index=h.index, time_s=h.time_s, wall_time=h.wall_time, worker=worker,
         settings=settings, timings_s=timings, nonfinite_px=nonfinite, blank=blank, truth=h.truth,
+        uncaging_signal=h.uncaging_signal,
         buffers=buffer_specs(named, units={"x": "px", "y": "px", "u": "px/frame", "v": "px/frame"}),
     )
     return encode(header, [a for _, a in named])
@@ -118,7 +119,8 @@ def _frame_only_parts(msg: Message, *, reason: str) -> list[Any]:
     h: PairHeader = msg.header
     named = [(n, a) for n, a in msg.arrays.items() if n == "image" or n.startswith("truth.")]
     header = FrameHeader(run_id=h.run_id, seq=h.seq, index=h.index, time_s=h.time_s, wall_time=h.wall_time,
-                         truth=h.truth, reason=reason, buffers=buffer_specs(named))
+                         truth=h.truth, reason=reason, buffers=buffer_specs(named),
+                         uncaging_signal=h.uncaging_signal)
     return encode(header, [a for _, a in named])
 
 

@@ -27,6 +27,9 @@ def print_summary(summary: dict[str, Any], *, title: str) -> None:
         lines.append("  events: " + ", ".join(f"{e['kind']} @ frame {e['frame']}" for e in events))
     else:
         lines.append("  events: none")
+    unc = stop.get("uncaging") or {}
+    if unc.get("note"):
+        lines.append(f"  t = 0: {unc['note']}")
     tim = summary.get("timings", {})
     if tim:
         lines.append("  timings (median): " + ", ".join(f"{k.replace('_median_s', '')} {v * 1e3:.1f} ms"

@@ -7,6 +7,8 @@ Layout (DESIGN §7; names are a contract, changed only with `HDF5_SCHEMA_VERSION
 - ``/frames/image`` (N x rows x cols, the raw frames, one chunk per frame,
   ``outputs.frames_compression``: lzf (default), gzip or none, with byte shuffle),
   ``/frames/image_index``, ``/frames/image_time_s``: when ``outputs.keep_frames``.
+- ``/frames/uncaging_signal``, ``/frames/uncaging_signal_index``: one entry per frame received, the
+  robust mean of the uncaging channel (of the analysed image when there is none), and the frame index.
 - ``/piv/x``, ``/piv/y`` (grid centres, px), ``/piv/u``, ``/piv/v`` (T x ny x nx,
   px per pair), ``/piv/valid`` (bool), ``/piv/quality``.
 - ``/metrics/<name>`` (length T, float64, NaN where a pair has no value).
@@ -137,6 +139,8 @@ class Hdf5Sink:
         self._series("frames/index", (), "<i8", 0, 0)
         self._series("frames/time_s", (), "<f8", np.nan, 0)
         f.create_dataset("events", (0,), maxshape=(None,), chunks=(64,), dtype=EVENT_DTYPE)
+        f.create_dataset("frames/uncaging_signal", (0,), maxshape=(None,), chunks=(256,), dtype="<f8")
+        f.create_dataset("frames/uncaging_signal_index", (0,), maxshape=(None,), chunks=(256,), dtype="<i8")
         if has_truth:
             f.create_group("truth")
         f.flush()
@@ -211,9 +215,33 @@ class Hdf5Sink:
         self._grid = (np.asarray(fld.x), np.asarray(fld.y))
 
     # -- Sink API -----------------------------------------------------------------------
+    def set_time_origin(self, offset_s: float) -> None:
+        """The uncaging was found ``offset_s`` after the old t = 0: shift every time written so far."""
+        if self._closed:
+            return
+        for name in ("frames/time_s", "frames/image_time_s"):
+            if name in self._f and self._f[name].shape[0]:
+                ds = self._f[name]
+                ds[:] = ds[:] - offset_s
+        ev = self._f["events"]
+        if ev.shape[0]:
+            rows = ev[:]
+            rows["time_s"] -= offset_s
+            ev[:] = rows
+        self._f.flush()
+
     def write_frame(self, frame: Frame) -> None:
-        """Store the raw frame in ``/frames/image`` (when ``keep_frames``) and flush."""
-        if self._closed or not self.keep_frames:
+        """Store the frame's uncaging signal, and the raw frame in ``/frames/image`` (when ``keep_frames``); flush."""
+        if self._closed:
+            return
+        sig, sig_index = self._f["frames/uncaging_signal"], self._f["frames/uncaging_signal_index"]
+        n = sig.shape[0]
+        sig.resize(n + 1, axis=0)
+        sig_index.resize(n + 1, axis=0)
+        sig[n] = np.nan if frame.uncaging_signal is None else float(frame.uncaging_signal)
+        sig_index[n] = frame.index
+        if not self.keep_frames:
+            self._f.flush()
             return
         img = np.asarray(frame.image)
         f = self._f
@@ -262,7 +290,7 @@ class Hdf5Sink:
         if "piv/u" not in self._ds:
             self._create_pair_datasets(r)
         t = self._d("frames/index").shape[0]
-        for ds in self._pair:
+        for ds in reversed(self._pair):  # /frames/index grows last: a SWMR reader that sees a row sees its data
             ds.resize(t + 1, axis=0)
         self._d("frames/index")[t] = r.index
         self._d("frames/time_s")[t] = r.time_s

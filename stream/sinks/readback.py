@@ -42,6 +42,7 @@ def read_h5(path: str | Path, *, swmr: bool = False) -> dict[str, Any]:
             "index": f["frames/index"][:],
             "time_s": f["frames/time_s"][:],
             "n_images": f["frames/image"].shape[0] if "frames/image" in f else 0,
+            **{k: f[f"frames/{k}"][:] for k in ("uncaging_signal", "uncaging_signal_index") if f"frames/{k}" in f},
         }
         for group in ("piv", "metrics", "maps", "truth"):
             out[group] = {k: v[()] for k, v in f[group].items()} if group in f else {}

@@ -117,12 +117,14 @@ class RerunSink:
         self.rec.set_time("time_since_uncaging", duration=float(time_s))
 
     def write_frame(self, frame: Frame) -> None:
-        """Log the downsampled frame at ``camera/image``."""
+        """Log the downsampled frame at ``camera/image`` and its uncaging signal at ``metrics/uncaging_signal``."""
         if self._closed:
             return
         self._time(frame.index, frame.time_s)
         self._frame_shape = tuple(np.shape(frame.image))
         self.rec.log("camera/image", rr.Image(downsample(frame.image, self.downsample)))
+        if frame.uncaging_signal is not None and np.isfinite(frame.uncaging_signal):
+            self.rec.log("metrics/uncaging_signal", rr.Scalars(float(frame.uncaging_signal)))
         self.counts["frames"] += 1
 
     def write_result(self, result: PairResult) -> None:
