@@ -167,7 +167,7 @@ with h5py.File({str(tmp_path / "run.h5")!r}, "r", libver="latest", swmr=True) as
     t_end = time.monotonic() + 30
     while time.monotonic() < t_end:
         idx.refresh(); u.refresh()
-        k = idx.shape[0]
+        k = min(idx.shape[0], u.shape[0])  # a flush in progress may show one dataset's new row before another's
         if not seen or seen[-1] != k:
             seen.append(k)
             if k:

@@ -299,7 +299,7 @@ class Hdf5Sink:
         if "piv/u" not in self._ds:
             self._create_pair_datasets(r)
         t = self._d("frames/index").shape[0]
-        for ds in reversed(self._pair):  # /frames/index grows last: a SWMR reader that sees a row sees its data
+        for ds in self._pair:
             ds.resize(t + 1, axis=0)
         self._d("frames/index")[t] = r.index
         self._d("frames/time_s")[t] = r.time_s
