@@ -91,7 +91,8 @@ def plan_recordings(paths: Sequence[str | Path], out_dir: str | Path, *, overwri
     return recs
 
 
-def recording_scene(rec: Recording, *, scene_path: str | None = None, interval_s: float | None = None):
+def recording_scene(rec: Recording, *, scene_path: str | None = None, interval_s: float | None = None,
+                    channel: int | None = None, uncaging_channel: int | None = None):
     """The scene and source pacing of one recording: exactly those of ``replay`` / ``run``.
 
     Returns
@@ -110,13 +111,14 @@ def recording_scene(rec: Recording, *, scene_path: str | None = None, interval_s
             raise ConfigError(f"{rec.path}: a folder-watch scene is live acquisition, not a recording: "
                               "give its TIFFs (or the folder) to batch instead")
         return scene, ("max" if kind in ("tiff", "synthetic") else None)
-    scene = replay_scene(Path(rec.path), scene_path=Path(scene_path) if scene_path else None, interval_s=interval_s)
+    scene = replay_scene(Path(rec.path), scene_path=Path(scene_path) if scene_path else None, interval_s=interval_s,
+                         channel=channel, uncaging_channel=uncaging_channel)
     return scene, "max"
 
 
 def analyse_recording(rec: Recording, *, scene_path: str | None = None, interval_s: float | None = None,
-                      overwrite: bool = False, piv_workers: int | None = None,
-                      transport: str | None = None) -> dict[str, Any]:
+                      channel: int | None = None, uncaging_channel: int | None = None, overwrite: bool = False,
+                      piv_workers: int | None = None, transport: str | None = None) -> dict[str, Any]:
     """Run one recording's pipeline (this is the dask task); returns its result row.
 
     A recording that cannot be read or run (a `GelstreamError`, naming it) gives a ``failed`` row; any
@@ -128,7 +130,8 @@ def analyse_recording(rec: Recording, *, scene_path: str | None = None, interval
 
     t0 = time.monotonic()
     try:
-        scene, pacing = recording_scene(rec, scene_path=scene_path, interval_s=interval_s)
+        scene, pacing = recording_scene(rec, scene_path=scene_path, interval_s=interval_s, channel=channel,
+                                        uncaging_channel=uncaging_channel)
         summary = Pipeline(scene, Path(rec.out_dir), overwrite=overwrite, n_workers=piv_workers,
                            transport=transport, pacing=pacing, progress=False,
                            label=rec.name).run(handle_signals=False)
@@ -183,7 +186,8 @@ def run_batch(recordings: Sequence[Recording], *, scheduler: str | None = None, 
     connect_timeout_s : float
         How long to wait for ``scheduler`` to answer.
     **task_options
-        Passed to `analyse_recording` (scene_path, interval_s, overwrite, piv_workers, transport).
+        Passed to `analyse_recording` (scene_path, interval_s, channel, uncaging_channel,
+        overwrite, piv_workers, transport).
     """
     from distributed import Client, as_completed
     from tqdm import tqdm

@@ -33,6 +33,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    help="scene TOML for the TIFF recordings (its source is replaced by each PATH), as in replay")
     p.add_argument("--interval-s", type=float, default=None,
                    help="frame interval, s, for TIFFs whose metadata give none")
+    p.add_argument("--channel", type=int, default=None, metavar="C",
+                   help="channel to analyse in multi-channel TIFFs, as in replay")
+    p.add_argument("--uncaging-channel", type=int, default=None, metavar="C2",
+                   help="channel whose step up marks the uncaging in multi-channel TIFFs, as in replay")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="a running dask scheduler (tcp://HOST:8786); default: a local cluster on 127.0.0.1")
     p.add_argument("--workers", type=int, default=None,
@@ -100,7 +104,8 @@ def run(args: argparse.Namespace) -> int:
         rows = run_batch(recordings, scheduler=args.scheduler, n_workers=args.workers,
                          progress=not args.no_progress, on_done=done,
                          scene_path=str(args.scene.resolve()) if args.scene else None, interval_s=args.interval_s,
-                         overwrite=args.overwrite, piv_workers=args.piv_workers)
+                         channel=args.channel, uncaging_channel=args.uncaging_channel, overwrite=args.overwrite,
+                         piv_workers=args.piv_workers)
     except KeyboardInterrupt:
         print(f"gelstream batch: interrupted after {time.monotonic() - t0:.1f} s: the recordings still running "
               "were stopped (their files are closed, run_stop says why)", file=sys.stderr)
