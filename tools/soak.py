@@ -87,7 +87,8 @@ class FrameClock:
 class RssSampler(threading.Thread):
     """Samples the RSS of every process of a `Pipeline` (and this one) every ``period_s``.
 
-    ``samples`` holds ``(t_s, frames_done, {name: rss_bytes})`` with ``t_s`` from the sampler's start.
+    ``samples`` holds ``(t_s, frames_done, {name: rss_bytes}, {name: cpu_s})`` with ``t_s`` from the sampler's
+    start and ``cpu_s`` the process's user + system CPU time so far.
     """
 
     def __init__(self, pipeline: Any, clock: FrameClock, *, period_s: float) -> None:
@@ -95,14 +96,15 @@ class RssSampler(threading.Thread):
         self.pipeline = pipeline
         self.clock = clock
         self.period_s = period_s
-        self.samples: list[tuple[float, int, dict[str, int]]] = []
+        self.samples: list[tuple[float, int, dict[str, int], dict[str, float]]] = []
         self._stop_event = threading.Event()
         self._procs: dict[str, Any] = {}
 
-    def _rss(self) -> dict[str, int]:
+    def _rss(self) -> tuple[dict[str, int], dict[str, float]]:
         import psutil
 
         out: dict[str, int] = {}
+        cpu: dict[str, float] = {}
         for name, popen in list(self.pipeline.procs.items()):
             if popen.poll() is not None:  # exited (a zombie until reaped reads 0)
                 continue
@@ -113,18 +115,22 @@ class RssSampler(threading.Thread):
                     continue
             try:
                 rss = self._procs[name].memory_info().rss
+                times = self._procs[name].cpu_times()
             except (psutil.NoSuchProcess, psutil.AccessDenied):
                 continue
             if rss > 0:
                 out[name] = rss
-        out["supervisor"] = psutil.Process(os.getpid()).memory_info().rss
-        return out
+                cpu[name] = times.user + times.system
+        me = psutil.Process(os.getpid())
+        out["supervisor"] = me.memory_info().rss
+        cpu["supervisor"] = me.cpu_times().user + me.cpu_times().system
+        return out, cpu
 
     def run(self) -> None:
         """Sample until `stop`."""
         t0 = time.monotonic()
         while not self._stop_event.is_set():
-            self.samples.append((time.monotonic() - t0, self.clock.done, self._rss()))
+            self.samples.append((time.monotonic() - t0, self.clock.done, *self._rss()))
             self._stop_event.wait(self.period_s)
 
     def stop(self) -> None:
@@ -177,6 +183,14 @@ def flatness(frames_done: np.ndarray, rss: np.ndarray, *, warmup_frames: int, la
             "rss_min_mib": float(r.min()), "rss_max_mib": float(r.max()), "growth": growth,
             "spread": float((r.max() - r.min()) / r.min()), "slope_mib_per_1000_frames": slope,
             "flat": bool(growth <= tolerance)}
+
+
+def _cpu_share(samples: list, name: str, *, warmup_frames: int, last_frame: int) -> float | None:
+    """CPU time of process ``name`` per wall second (1.0 = one core busy) between warm-up and the last frame."""
+    pts = [(t, cpu[name]) for t, done, _, cpu in samples if name in cpu and warmup_frames <= done <= last_frame]
+    if len(pts) < 2 or pts[-1][0] <= pts[0][0]:
+        return None
+    return (pts[-1][1] - pts[0][1]) / (pts[-1][0] - pts[0][0])
 
 
 def _h5_counts(path: Path) -> dict[str, int]:
@@ -251,7 +265,7 @@ def soak(*, frames: int, size: int = 512, preset: str = "fast", workers: int = 1
             shutil.rmtree(out, ignore_errors=True)
     stop = summary.get("run_stop", {})
     counts = stop.get("counts", {})
-    names = sorted({n for _, _, d in sampler.samples for n in d}, key=lambda n: (n == "supervisor", n))
+    names = sorted({n for _, _, d, _ in sampler.samples for n in d}, key=lambda n: (n == "supervisor", n))
     t = np.array([s[0] for s in sampler.samples])
     done = np.array([s[1] for s in sampler.samples])
     series = {n: np.array([s[2].get(n, np.nan) for s in sampler.samples], dtype=np.float64) for n in names}
@@ -259,6 +273,8 @@ def soak(*, frames: int, size: int = 512, preset: str = "fast", workers: int = 1
     last_frame = int(done.max()) if done.size else 0
     verdict = {n: flatness(done, series[n], warmup_frames=warmup_frames, last_frame=last_frame,
                            tolerance=tolerance) for n in names}
+    for n in names:
+        verdict[n]["cpu_cores"] = _cpu_share(sampler.samples, n, warmup_frames=warmup_frames, last_frame=last_frame)
     pairs = h5["pairs_in_h5"]
     span = (clock.t_last - clock.t_first) if clock.t_first is not None and clock.t_last else float("nan")
     pairs_per_s = (clock.pairs_seen - 1) / span if span and span > 0 else float("nan")
@@ -303,7 +319,7 @@ def table(report: dict[str, Any]) -> str:
         f"  RSS after warm-up ({r['warmup_frames']} frames); flat: never more than {r['tolerance']:.0%} above "
         "the level just after warm-up (ref):",
         f"  {'stage':<12} {'samples':>7} {'ref MiB':>8} {'end MiB':>8} {'min':>7} {'max':>7} {'growth':>7} "
-        f"{'MiB/1000 fr':>11}  verdict",
+        f"{'MiB/1000 fr':>11} {'CPU cores':>9}  verdict",
     ]
     for name, v in r["rss_verdict"].items():
         if v["flat"] is None:
@@ -311,10 +327,15 @@ def table(report: dict[str, Any]) -> str:
             continue
         lines.append(f"  {name:<12} {v['n_samples']:>7} {v['rss_ref_mib']:>8.1f} {v['rss_end_mib']:>8.1f} "
                      f"{v['rss_min_mib']:>7.1f} {v['rss_max_mib']:>7.1f} {v['growth']:>+7.1%} "
-                     f"{v['slope_mib_per_1000_frames']:>+11.2f}  {'flat' if v['flat'] else 'NOT FLAT'}")
+                     f"{v['slope_mib_per_1000_frames']:>+11.2f} {_fmt_cpu(v.get('cpu_cores')):>9}  "
+                     f"{'flat' if v['flat'] else 'NOT FLAT'}")
     lines.append(f"  verdict: {'PASS' if r['ok'] else 'FAIL'} (every frame sent and in run.h5, no gap, every stage "
                  "flat)")
     return "\n".join(lines)
+
+
+def _fmt_cpu(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}"
 
 
 def plot(report: dict[str, Any], path: Path) -> list[Path]:
