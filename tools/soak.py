@@ -40,7 +40,8 @@ WARMUP = 0.2
 """Fraction of the frames counted as warm-up (JIT compiles, caches and bounded histories filling)."""
 
 
-def soak_scene(*, frames: int, size: int, preset: str = "fast", workers: int = 1, seed: int = 11):
+def soak_scene(*, frames: int, size: int, preset: str = "fast", workers: int = 1, seed: int = 11,
+               rerun: bool = True):
     """The soak's scene: a synthetic free gel, ``size``² px, source pacing ``max``, every output on.
 
     Returns
@@ -59,6 +60,7 @@ def soak_scene(*, frames: int, size: int, preset: str = "fast", workers: int = 1
         "boundary": {"kind": "free"},
         "piv": {"preset": preset},
         "stream": {"n_workers": workers},
+        "outputs": {"rerun": rerun},
     }, origin="soak")
 
 
@@ -99,6 +101,7 @@ class RssSampler(threading.Thread):
         self.samples: list[tuple[float, int, dict[str, int], dict[str, float]]] = []
         self._stop_event = threading.Event()
         self._procs: dict[str, Any] = {}
+        self.t0 = time.monotonic()
 
     def _rss(self) -> tuple[dict[str, int], dict[str, float]]:
         import psutil
@@ -128,7 +131,7 @@ class RssSampler(threading.Thread):
 
     def run(self) -> None:
         """Sample until `stop`."""
-        t0 = time.monotonic()
+        self.t0 = t0 = time.monotonic()
         while not self._stop_event.is_set():
             self.samples.append((time.monotonic() - t0, self.clock.done, *self._rss()))
             self._stop_event.wait(self.period_s)
@@ -207,7 +210,7 @@ def _h5_counts(path: Path) -> dict[str, int]:
 
 def soak(*, frames: int, size: int = 512, preset: str = "fast", workers: int = 1, period_s: float = 0.5,
          warmup: float = WARMUP, tolerance: float = TOLERANCE, out_dir: Path | None = None,
-         max_wall_s: float | None = None) -> dict[str, Any]:
+         max_wall_s: float | None = None, rerun: bool = True) -> dict[str, Any]:
     """Run the soak; returns the report (see the module docstring).
 
     Parameters
@@ -228,6 +231,8 @@ def soak(*, frames: int, size: int = 512, preset: str = "fast", workers: int = 1
         Where run.h5/run.rrd go (kept); default a temporary folder, removed at the end.
     max_wall_s : float, optional
         Stop the run in order (as Ctrl-C does) after this long and report what was done by then.
+    rerun : bool
+        Write run.rrd (off only to tell which sink holds memory).
     """
     from gelstream.errors import bad_value
     from gelstream.stream.pipeline import Pipeline
@@ -236,7 +241,7 @@ def soak(*, frames: int, size: int = 512, preset: str = "fast", workers: int = 1
         raise bad_value("--frames", frames, "give at least 10 frames")
     if not 0 <= warmup < 1:
         raise bad_value("--warmup", warmup, "give a fraction in [0, 1)")
-    scene = soak_scene(frames=frames, size=size, preset=preset, workers=workers)
+    scene = soak_scene(frames=frames, size=size, preset=preset, workers=workers, rerun=rerun)
     tmp = out_dir is None
     out = Path(tempfile.mkdtemp(prefix="gs-soak-")) if tmp else Path(out_dir)
     clock = FrameClock()
@@ -271,8 +276,15 @@ def soak(*, frames: int, size: int = 512, preset: str = "fast", workers: int = 1
     series = {n: np.array([s[2].get(n, np.nan) for s in sampler.samples], dtype=np.float64) for n in names}
     warmup_frames = round(warmup * frames)
     last_frame = int(done.max()) if done.size else 0
-    verdict = {n: flatness(done, series[n], warmup_frames=warmup_frames, last_frame=last_frame,
-                           tolerance=tolerance) for n in names}
+    # the run proper ends with the last analysed pair; closing the files afterwards is reported apart
+    t_end = (clock.t_last - sampler.t0) if clock.t_last is not None else np.inf
+    running = t <= t_end + 1e-9
+    verdict = {n: flatness(done, np.where(running, series[n], np.nan), warmup_frames=warmup_frames,
+                           last_frame=last_frame, tolerance=tolerance) for n in names}
+    for n in names:
+        closing = series[n][~running]
+        closing = closing[np.isfinite(closing)]
+        verdict[n]["rss_closing_peak_mib"] = float(closing.max() / 2**20) if closing.size else None
     for n in names:
         verdict[n]["cpu_cores"] = _cpu_share(sampler.samples, n, warmup_frames=warmup_frames, last_frame=last_frame)
     pairs = h5["pairs_in_h5"]
@@ -283,7 +295,7 @@ def soak(*, frames: int, size: int = 512, preset: str = "fast", workers: int = 1
     ok = (stop.get("reason") == "completed" and sent == frames and frames_lost == 0 and not stop.get("gaps")
           and pairs == frames - 1 and all(v["flat"] for v in verdict.values()))
     return {
-        "frames_requested": frames, "size_px": size, "preset": preset, "workers": workers,
+        "frames_requested": frames, "size_px": size, "preset": preset, "workers": workers, "rerun": rerun,
         "reason": stop.get("reason"), "frames_sent": counts.get("frames_sent"),
         "frames_recorded": counts.get("frames_recorded"), **h5,
         "frames_not_sent": frames - sent if sent is not None else None,
@@ -316,10 +328,10 @@ def table(report: dict[str, Any]) -> str:
         f"  throughput {r['pairs_per_s']:.1f} pairs/s ({r['input_mib_per_s']:.1f} MiB/s of frames), "
         f"wall {r['wall_s']:.1f} s (analysis {r['analysis_span_s']:.1f} s); "
         f"aggregator held at most {r['aggregator_pending_peak']} messages",
-        f"  RSS after warm-up ({r['warmup_frames']} frames); flat: never more than {r['tolerance']:.0%} above "
-        "the level just after warm-up (ref):",
+        f"  RSS after warm-up ({r['warmup_frames']} frames) until the last pair; flat: never more than "
+        f"{r['tolerance']:.0%} above the level just after warm-up (ref); closing = peak while the files close:",
         f"  {'stage':<12} {'samples':>7} {'ref MiB':>8} {'end MiB':>8} {'min':>7} {'max':>7} {'growth':>7} "
-        f"{'MiB/1000 fr':>11} {'CPU cores':>9}  verdict",
+        f"{'MiB/1000 fr':>11} {'CPU cores':>9} {'closing':>8}  verdict",
     ]
     for name, v in r["rss_verdict"].items():
         if v["flat"] is None:
@@ -327,7 +339,8 @@ def table(report: dict[str, Any]) -> str:
             continue
         lines.append(f"  {name:<12} {v['n_samples']:>7} {v['rss_ref_mib']:>8.1f} {v['rss_end_mib']:>8.1f} "
                      f"{v['rss_min_mib']:>7.1f} {v['rss_max_mib']:>7.1f} {v['growth']:>+7.1%} "
-                     f"{v['slope_mib_per_1000_frames']:>+11.2f} {_fmt_cpu(v.get('cpu_cores')):>9}  "
+                     f"{v['slope_mib_per_1000_frames']:>+11.2f} {_fmt_cpu(v.get('cpu_cores')):>9} "
+                     f"{_fmt_mib(v.get('rss_closing_peak_mib')):>8}  "
                      f"{'flat' if v['flat'] else 'NOT FLAT'}")
     lines.append(f"  verdict: {'PASS' if r['ok'] else 'FAIL'} (every frame sent and in run.h5, no gap, every stage "
                  "flat)")
@@ -336,6 +349,10 @@ def table(report: dict[str, Any]) -> str:
 
 def _fmt_cpu(x: float | None) -> str:
     return "-" if x is None else f"{x:.2f}"
+
+
+def _fmt_mib(x: float | None) -> str:
+    return "-" if x is None else f"{x:.1f}"
 
 
 def plot(report: dict[str, Any], path: Path) -> list[Path]:
@@ -372,12 +389,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--png", type=Path, default=None, help="draw RSS over frames into this PNG")
     parser.add_argument("--max-wall-s", type=float, default=None,
                         help="stop the run in order after this many seconds and report what was done")
+    parser.add_argument("--no-rerun", action="store_true", help="no run.rrd (to tell which sink holds memory)")
     parser.add_argument("--out", type=Path, default=None,
                         help="keep run.h5/run.rrd in this folder (default: a temporary one, removed)")
     args = parser.parse_args(argv)
     report = soak(frames=args.frames, size=args.size, preset=args.preset, workers=args.workers,
                   period_s=args.period_s, warmup=args.warmup, tolerance=args.tolerance, out_dir=args.out,
-                  max_wall_s=args.max_wall_s)
+                  max_wall_s=args.max_wall_s, rerun=not args.no_rerun)
     print(table(report), flush=True)
     if args.json is not None:
         args.json.write_text(json.dumps(report, indent=1))
