@@ -14,7 +14,7 @@ import sys
 from gelstream import __version__
 from gelstream.errors import GelstreamError
 
-COMMANDS = ["demo", "run", "replay", "batch", "sim", "report", "source", "worker", "aggregator"]
+COMMANDS = ["demo", "run", "replay", "batch", "sim", "report", "source", "worker", "aggregator", "keys"]
 
 
 def build_parser() -> argparse.ArgumentParser:

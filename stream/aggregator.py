@@ -28,6 +28,7 @@ import zmq
 from gelstream.analysis.online import OnlineAnalysis
 from gelstream.analysis.vectorfield import VectorField
 
+from .curve import CurveKeys, start_authenticator
 from .frame import Frame
 from .messages import (
     Descriptor,
@@ -409,6 +410,7 @@ def run_aggregator(
     first_contact_s: float = 120.0,
     summary_path: Path | None = None,
     run_id: str | None = None,
+    keys: CurveKeys | None = None,
 ) -> dict[str, Any]:
     """Run the aggregator until the run ends; returns the summary (and writes it to ``summary_path``).
 
@@ -429,9 +431,10 @@ def run_aggregator(
     """
     stop = stop if stop is not None else StopFlag()
     ctx = zmq.Context()
-    pull = make_socket(ctx, zmq.PULL, hwm=8, bind=endpoints.collect)
-    pub = make_socket(ctx, zmq.XPUB, hwm=64, bind=endpoints.events)
-    confirm = make_socket(ctx, zmq.DEALER, hwm=64, connect=endpoints.work, identity=b"aggregator")
+    auth = start_authenticator(ctx, keys)  # with keys: only the run's peers get through the handshake
+    pull = make_socket(ctx, zmq.PULL, hwm=8, bind=endpoints.collect, keys=keys)
+    pub = make_socket(ctx, zmq.XPUB, hwm=64, bind=endpoints.events, keys=keys)
+    confirm = make_socket(ctx, zmq.DEALER, hwm=64, connect=endpoints.work, identity=b"aggregator", keys=keys)
     heartbeat = Ticker(1.0)
     pub.setsockopt(zmq.XPUB_VERBOSE, 1)
     monitor = HandshakeMonitor(pull)
@@ -505,6 +508,8 @@ def run_aggregator(
         pull.close(0)
         pub.close(0)
         confirm.close(0)
+        if auth is not None:
+            auth.stop()
         ctx.term()
     summary = agg.summary(doc)
     if summary_path is not None:

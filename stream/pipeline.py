@@ -29,6 +29,7 @@ import gelstream
 from gelstream import PARENT_PACKAGE_ENV
 from gelstream.errors import GelstreamError, OutputExistsError
 
+from .curve import create_keys, load_keys, secure
 from .messages import decode
 from .out_folder import OutputLock, prepare_out_dir
 from .scene import Scene
@@ -150,13 +151,15 @@ class Pipeline:
         self.log_path = self.out_dir / "run.log"
         self._stop_reason: str | None = None
         self._lock: OutputLock | None = None
+        self.keys_dir: Path | None = None
 
     # --- processes ----------------------------------------------------------------------------------
     def _spawn(self, stage: str, name: str, extra: list[str]) -> None:
         # -P: the working folder must not shadow the installed package (a checkout's gelstream/ holds only the root)
         cmd = [sys.executable, "-u", "-P", "-m", "gelstream", *(["--debug"] if self.debug else []), stage,
                "--scene", str(self.run_dir / "scene.json"), "--endpoints", self.endpoints.as_arg(),
-               "--parent-pid", str(_getpid()), "--log-prefix", f"[{name}] ", *extra]
+               "--parent-pid", str(_getpid()), "--log-prefix", f"[{name}] ",
+               *(["--keys", str(self.keys_dir)] if self.keys_dir is not None else []), *extra]
         log = open(self.log_path, "a")
         # the stage checks that it imports this very copy of gelstream (gelstream/__main__.py)
         env = {**os.environ, PARENT_PACKAGE_ENV: os.path.dirname(os.path.realpath(gelstream.__file__))}
@@ -175,6 +178,7 @@ class Pipeline:
             self.log_path.unlink()
         self.run_dir = Path(tempfile.mkdtemp(prefix="gs-"))
         (self.run_dir / "scene.json").write_text(self.scene.model_dump_json())
+        self.keys_dir = self._keys_folder()
         self.endpoints = default_endpoints(transport=self.transport, run_dir=self.run_dir,
                                            host=self.scene.stream.host)
         agg_extra = ["--out", str(self.out_dir), "--run-id", self.run_id,
@@ -241,6 +245,7 @@ class Pipeline:
         sub.setsockopt(zmq.LINGER, 0)
         sub.setsockopt(zmq.RCVHWM, 64)
         sub.setsockopt(zmq.SUBSCRIBE, b"update")
+        secure(sub, load_keys(self.keys_dir, binder=False) if self.keys_dir is not None else None, binder=False)
         sub.connect(self.endpoints.events)
         source_gone_at: float | None = None
         try:
@@ -289,6 +294,17 @@ class Pipeline:
         summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
         shutil.rmtree(self.run_dir, ignore_errors=True)
         return summary
+
+    def _keys_folder(self) -> Path | None:
+        """CURVE keys for tcp: the scene's folder (several hosts) or ephemeral ones in the private run folder."""
+        stream = self.scene.stream
+        if self.transport != "tcp":
+            return None
+        if not stream.uses_curve(self.transport):
+            print("gelstream: warning: tcp without CURVE (stream.insecure): any process that reaches the ports "
+                  "can talk to this run", file=sys.stderr, flush=True)
+            return None
+        return stream.keys_dir or create_keys(self.run_dir / "keys")
 
     def _note_source_gone(self, status: int) -> float:
         with open(self.log_path, "a") as f:

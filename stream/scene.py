@@ -273,6 +273,35 @@ class StreamConfig(_Strict):
     hwm_messages: int = Field(4, ge=1, le=1000, description="High-water mark in messages (a frame may be MiBs).")
     heartbeat_s: float = Field(1.0, gt=0, description="Heartbeat period.")
     peer_timeout_s: float = Field(10.0, gt=0, description="A peer silent this long is considered dead.")
+    curve: bool | None = Field(
+        None, description="CURVE-authenticate tcp sockets (None: on for tcp unless insecure; ipc needs none)."
+    )
+    keys_dir: Path | None = Field(
+        None, description="Keys folder from `gelstream keys DIR`, for stages on several hosts (None: a run on one "
+        "host makes ephemeral keys in its private run folder)."
+    )
+    insecure: bool = Field(
+        False, description="Plain tcp without CURVE: any process that reaches the ports can talk to the run "
+        "(a warning is printed)."
+    )
+
+    @model_validator(mode="after")
+    def _security(self) -> StreamConfig:
+        if self.curve and self.insecure:
+            raise ValueError("stream.curve=true and stream.insecure=true contradict each other: keep one")
+        loopback = self.host in ("127.0.0.1", "localhost", "::1")
+        if self.transport == "tcp" and not loopback and not self.insecure and self.keys_dir is None:
+            raise ValueError(
+                f"stream.host={self.host!r} binds beyond loopback: give stream.keys_dir (made with "
+                "`gelstream keys DIR`, copied to every host) for CURVE, or set stream.insecure = true"
+            )
+        return self
+
+    def uses_curve(self, transport: str | None = None) -> bool:
+        """Whether this stream's tcp sockets are CURVE-authenticated (``transport`` overrides the scene's)."""
+        if (transport or self.transport) != "tcp" or self.insecure:
+            return False
+        return self.curve is not False
 
 
 class Scene(_Strict):

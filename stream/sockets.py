@@ -31,6 +31,8 @@ import zmq
 
 from gelstream.errors import ConfigError, bad_value
 
+from .curve import CurveKeys, secure
+
 ENDPOINT_NAMES = ("work", "collect", "events")
 _log = logging.getLogger("gelstream.sockets")
 
@@ -134,6 +136,7 @@ def make_socket(
     bind: str | None = None,
     connect: str | None = None,
     identity: bytes | None = None,
+    keys: CurveKeys | None = None,
 ) -> zmq.Socket:
     """A socket with explicit small high-water marks and linger 0, bound or connected.
 
@@ -148,6 +151,8 @@ def make_socket(
         Exactly one endpoint to bind or connect.
     identity : bytes, optional
         Routing id (DEALER workers).
+    keys : CurveKeys, optional
+        CURVE keys: a bound socket is a CURVE server, a connected one a client (`gelstream.stream.curve`).
     """
     if (bind is None) == (connect is None):
         raise ConfigError("make_socket needs exactly one of bind= or connect=")
@@ -159,6 +164,7 @@ def make_socket(
         sock.setsockopt(zmq.IDENTITY, identity)
     if kind == zmq.ROUTER:
         sock.setsockopt(zmq.ROUTER_MANDATORY, 1)
+    secure(sock, keys, binder=bind is not None)
     if bind is not None:
         if bind.startswith("ipc://"):
             path = bind[len("ipc://"):]
@@ -186,7 +192,8 @@ class HandshakeMonitor:
     """
 
     _EVENTS = (zmq.EVENT_ACCEPTED | zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_DISCONNECTED
-               | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL)
+               | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+               | zmq.EVENT_HANDSHAKE_FAILED_AUTH)
 
     def __init__(self, sock: zmq.Socket) -> None:
         self._mon = sock.get_monitor_socket(self._EVENTS)
@@ -209,7 +216,8 @@ class HandshakeMonitor:
             elif kind == zmq.EVENT_DISCONNECTED and value in self._waiting:
                 self._waiting.remove(value)
                 self.failed += 1
-                lines.append(f"handshake failed on {ev['endpoint'].decode(errors='replace')} (not a ZMTP peer)")
+                where = ev["endpoint"].decode(errors="replace")
+                lines.append(f"handshake failed on {where} (not a ZMTP peer, or without the run's keys)")
         return lines
 
     def close(self) -> None:

@@ -30,6 +30,7 @@ import zmq
 
 from gelstream.errors import GelstreamError
 
+from .curve import CurveKeys, start_authenticator
 from .frame import Frame
 from .messages import (
     DataKey,
@@ -106,6 +107,7 @@ def run_source(
     source: Any = None,
     stop: StopFlag | None = None,
     worker_wait_s: float = 60.0,
+    keys: CurveKeys | None = None,
 ) -> dict[str, Any]:
     """Run the source stage until the frames end, the workers are lost, or ``stop`` is set.
 
@@ -137,8 +139,9 @@ def run_source(
         source = open_source(scene)
     check_scene_fits_frame(scene, tuple(source.shape))
     ctx = zmq.Context()
-    router = make_socket(ctx, zmq.ROUTER, hwm=max(cfg.hwm_messages, 8), bind=endpoints.work)
-    push = make_socket(ctx, zmq.PUSH, hwm=cfg.hwm_messages, connect=endpoints.collect)
+    auth = start_authenticator(ctx, keys)  # with keys: only the run's peers get through the handshake
+    router = make_socket(ctx, zmq.ROUTER, hwm=max(cfg.hwm_messages, 8), bind=endpoints.work, keys=keys)
+    push = make_socket(ctx, zmq.PUSH, hwm=cfg.hwm_messages, connect=endpoints.collect, keys=keys)
     counts: Counter = Counter()
     frames_q: queue.Queue = queue.Queue(maxsize=2)
     reader_stop = threading.Event()
@@ -362,6 +365,8 @@ def run_source(
         log.warning("closing the source failed: %s", err)
     push.close(linger=2000)  # deliver the run-stop
     router.close(linger=500)
+    if auth is not None:
+        auth.stop()
     ctx.term()
     log.info("run %s stopped: %s (%s)", run_id, reason, dict(counts))
     return stop_doc.model_dump(mode="json")

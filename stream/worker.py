@@ -24,6 +24,7 @@ import zmq
 from gelstream.analysis.piv import piv
 from gelstream.analysis.vectorfield import VectorField
 
+from .curve import CurveKeys
 from .messages import (
     FrameHeader,
     Heartbeat,
@@ -123,8 +124,8 @@ def _frame_only_parts(msg: Message, *, reason: str) -> list[Any]:
 
 
 def _heartbeats(ctx: zmq.Context, endpoint: str, worker: str, period_s: float, done: threading.Event,
-                run_id: list[str]) -> None:
-    sock = make_socket(ctx, zmq.DEALER, hwm=2, connect=endpoint, identity=f"{worker}.hb".encode())
+                run_id: list[str], keys: CurveKeys | None = None) -> None:
+    sock = make_socket(ctx, zmq.DEALER, hwm=2, connect=endpoint, identity=f"{worker}.hb".encode(), keys=keys)
     try:
         while not done.wait(period_s):
             try:
@@ -146,6 +147,7 @@ def run_worker(
     credit: int = 2,
     stop: StopFlag | None = None,
     first_contact_s: float = 120.0,
+    keys: CurveKeys | None = None,
 ) -> dict[str, int]:
     """Run a worker until the source says stop, goes silent, or ``stop`` is set.
 
@@ -172,11 +174,11 @@ def run_worker(
     cfg = scene.stream
     ctx = zmq.Context()
     dealer = make_socket(ctx, zmq.DEALER, hwm=max(cfg.hwm_messages, credit + 2), connect=endpoints.work,
-                         identity=worker.encode())
-    push = make_socket(ctx, zmq.PUSH, hwm=cfg.hwm_messages, connect=endpoints.collect)
+                         identity=worker.encode(), keys=keys)
+    push = make_socket(ctx, zmq.PUSH, hwm=cfg.hwm_messages, connect=endpoints.collect, keys=keys)
     run_id = [""]
     done = threading.Event()
-    hb = threading.Thread(target=_heartbeats, args=(ctx, endpoints.work, worker, cfg.heartbeat_s, done, run_id),
+    hb = threading.Thread(target=_heartbeats, args=(ctx, endpoints.work, worker, cfg.heartbeat_s, done, run_id, keys),
                           daemon=True, name="heartbeat")
     hb.start()
     counts: Counter = Counter()

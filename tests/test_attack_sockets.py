@@ -41,6 +41,12 @@ def _attacks() -> list[list[bytes]]:
     ]
 
 
+def _insecure(scene: Path) -> Path:
+    """Plain tcp, so that the hostile bytes reach the decoders (with CURVE they never pass the handshake)."""
+    scene.write_text(scene.read_text().replace("[stream]\n", "[stream]\ninsecure = true\n"))
+    return scene
+
+
 def _stage_endpoints(log: Path) -> dict[str, str]:
     pid = int(re.search(r"started aggregator pid (\d+)", log.read_text()).group(1))
     cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
@@ -49,8 +55,8 @@ def _stage_endpoints(log: Path) -> dict[str, str]:
 
 
 def test_hostile_messages_on_every_port_are_counted_and_the_run_completes(tmp_path):
-    scene = write_scene(tmp_path, n_frames=24, pacing="realtime", interval_s=0.15, transport="tcp", rerun=False,
-                        peer_timeout_s=5.0)
+    scene = _insecure(write_scene(tmp_path, n_frames=24, pacing="realtime", interval_s=0.15, transport="tcp",
+                                  rerun=False, peer_timeout_s=5.0))
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "gelstream", "run", str(scene), "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True)
@@ -97,8 +103,8 @@ def test_a_subscription_flood_on_the_viewers_socket_does_not_stall_the_run(tmp_p
     """Before: a 25 s flood of (un)subscriptions froze the run at 14/120 with no run_stop written."""
     import threading
 
-    scene = write_scene(tmp_path, n_frames=24, pacing="realtime", interval_s=0.15, transport="tcp", rerun=False,
-                        peer_timeout_s=3.0)
+    scene = _insecure(write_scene(tmp_path, n_frames=24, pacing="realtime", interval_s=0.15, transport="tcp",
+                                  rerun=False, peer_timeout_s=3.0))
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "gelstream", "run", str(scene), "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True)

@@ -28,6 +28,24 @@ def add_stage_options(p: argparse.ArgumentParser, *, scene_required: bool = True
     )
     p.add_argument("--parent-pid", type=int, default=None, help="shut down when this process is gone")
     p.add_argument("--log-prefix", default="", help="text in front of every log line (e.g. '[worker-0] ')")
+    p.add_argument("--keys", type=Path, default=None,
+                   help="CURVE keys folder (`gelstream keys DIR`; default: the scene's stream.keys_dir)")
+
+
+def stage_keys(args: argparse.Namespace, scene: Any, *, binder: bool) -> Any:
+    """The CURVE keys of a stage: ``--keys``, else the scene's ``stream.keys_dir``, else none (plain tcp, warned)."""
+    import logging
+
+    from gelstream.stream.curve import load_keys
+
+    folder = args.keys or (scene.stream.keys_dir if scene is not None else None)
+    if folder is not None:
+        return load_keys(folder, binder=binder)
+    if "tcp://" in args.endpoints and not (scene is not None and scene.stream.insecure):
+        logging.getLogger("gelstream").warning(
+            "tcp without CURVE keys: any process that reaches these ports can talk to this run; "
+            "give --keys DIR (gelstream keys DIR) or set stream.insecure = true to say it is intended")
+    return None
 
 
 def guarded(args: argparse.Namespace, body: Callable[[], int]) -> int:

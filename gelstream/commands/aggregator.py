@@ -6,7 +6,7 @@ import argparse
 from contextlib import nullcontext
 from pathlib import Path
 
-from gelstream.commands._stage import add_stage_options, guarded, load_any_scene
+from gelstream.commands._stage import add_stage_options, guarded, load_any_scene, stage_keys
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -33,14 +33,16 @@ def run(args: argparse.Namespace) -> int:
 
         stop = StopFlag(parent_pid=args.parent_pid)
         stop.install()
-        timeout = load_any_scene(args.scene).stream.peer_timeout_s if args.scene else None
+        scene = load_any_scene(args.scene) if args.scene else None
+        timeout = scene.stream.peer_timeout_s if scene is not None else None
+        keys = stage_keys(args, scene, binder=True)
         prepare_out_dir(args.out)
         # started by a pipeline (--parent-pid), the supervisor holds the folder; alone, this stage holds it
         with nullcontext() if args.parent_pid is not None else OutputLock(args.out):
             check_outputs(args.out, overwrite=args.overwrite)
             run_aggregator(Endpoints.parse(args.endpoints), out_dir=args.out, overwrite=args.overwrite, stop=stop,
                            peer_timeout_s=timeout, first_contact_s=args.first_contact_s,
-                           summary_path=args.summary, run_id=args.run_id)
+                           summary_path=args.summary, run_id=args.run_id, keys=keys)
         return 0
 
     return guarded(args, body)

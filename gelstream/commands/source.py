@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from gelstream.commands._stage import add_stage_options, guarded, load_any_scene
+from gelstream.commands._stage import add_stage_options, guarded, load_any_scene, stage_keys
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
         endpoints = Endpoints.parse(args.endpoints)
         source = open_source(scene, pacing=args.pacing, speed=args.speed)
         run_source(scene, endpoints, run_id=args.run_id or new_run_id(), source=source, stop=stop,
-                   worker_wait_s=args.worker_wait_s)
+                   worker_wait_s=args.worker_wait_s, keys=stage_keys(args, scene, binder=True))
         return 0
 
     return guarded(args, body)

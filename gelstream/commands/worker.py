@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from gelstream.commands._stage import add_stage_options, guarded, load_any_scene
+from gelstream.commands._stage import add_stage_options, guarded, load_any_scene, stage_keys
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -32,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
         stop.install()
         scene = load_any_scene(args.scene)
         run_worker(scene, Endpoints.parse(args.endpoints), worker_id=args.worker_id, credit=args.credit,
-                   stop=stop, first_contact_s=args.first_contact_s)
+                   stop=stop, first_contact_s=args.first_contact_s, keys=stage_keys(args, scene, binder=False))
         return 0
 
     return guarded(args, body)
