@@ -72,6 +72,7 @@ def open_source(scene: Scene, *, pacing: str | None = None, speed: float | None 
             channel=src.channel,
             uncaging_channel=src.uncaging_channel,
             z_index=src.z_index,
+            max_frame_px=src.max_frame_px,
         )
     if src.kind == "folder_watch":
         if pacing not in (None, "realtime"):

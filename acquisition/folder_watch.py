@@ -140,6 +140,8 @@ class FolderWatchSource:
     def _complete(self, path: Path) -> TiffLayout | None:
         try:
             lay = inspect_tiff_file(path, channel=self.channel)
+            if lay.n_frames < lay.n_promised:  # still being written: every declared frame must be there
+                raise InputError(f"{path}: {lay.n_frames} of the {lay.n_promised} frames it declares are written")
             with TiffFrameReader(lay) as reader:
                 reader.read(lay.n_frames - 1)  # decodes: a half-written page fails here
             if self.uncaging_channel is not None:

@@ -22,7 +22,13 @@ import numpy as np
 
 from gelstream.acquisition.checks import FrameCounter, natural_key, robust_mean
 from gelstream.acquisition.pacing import Pacer
-from gelstream.acquisition.tiff_layout import TiffFrameReader, TiffLayout, inspect_tiff_file
+from gelstream.acquisition.tiff_layout import (
+    MAX_FRAME_PX,
+    TiffFrameReader,
+    TiffLayout,
+    TiffTruncatedError,
+    inspect_tiff_file,
+)
 from gelstream.errors import InputError
 from gelstream.stream.frame import Frame
 
@@ -115,8 +121,9 @@ def uncaging_layouts(
                 f"{lay.path}: source.uncaging_channel={uncaging_channel} is out of range for C={n_c}: give 0..{n_c - 1}"
             )
         ulay = inspect_tiff_file(lay.path, **{**axis_opts, "channel": uncaging_channel})
-        if ulay.n_frames != lay.n_frames:
-            raise InputError(f"{lay.path}: channel {uncaging_channel} has {ulay.n_frames} frames, not {lay.n_frames}")
+        if ulay.n_promised != lay.n_promised:
+            raise InputError(f"{lay.path}: channel {uncaging_channel} has {ulay.n_promised} frames, "
+                             f"not {lay.n_promised}")
         out.append(ulay)
     return out
 
@@ -196,11 +203,18 @@ class TiffSource:
     uncaging_channel : int, optional
         Channel whose per-frame robust mean is each frame's ``uncaging_signal`` (default: the analysed
         image's); its pixels are read, never yielded.
+    max_frame_px : int
+        Frames of more than ``max_frame_px**2`` pixels are refused before anything is read.
 
     Attributes
     ----------
     counts : dict[str, int]
         ``frames``, ``nonfinite_frames``, ``blank_frames`` yielded so far.
+    n_promised : int
+        Frames the files' metadata declare; ``n_frames`` counts those whose data are in the files.
+    truncated : dict or None
+        After the replay: ``{"promised": P, "read": R}`` when fewer frames could be read than promised
+        (a truncated or damaged file, or one cut during the replay), else None.
     """
 
     def __init__(
@@ -215,14 +229,23 @@ class TiffSource:
         channel: int | None = None,
         z_index: int | None = None,
         uncaging_channel: int | None = None,
+        max_frame_px: int = MAX_FRAME_PX,
     ) -> None:
         self.path = Path(path)
-        self._layouts = _layouts(self.path, time_axis=time_axis, channel=channel, z_index=z_index)
-        self._uncaging = uncaging_layouts(self._layouts, uncaging_channel, time_axis=time_axis, z_index=z_index)
+        self._layouts = _layouts(self.path, time_axis=time_axis, channel=channel, z_index=z_index,
+                                 max_frame_px=max_frame_px)
+        self._uncaging = uncaging_layouts(self._layouts, uncaging_channel, time_axis=time_axis, z_index=z_index,
+                                          max_frame_px=max_frame_px)
         first = self._layouts[0]
         self.shape: tuple[int, int] = first.shape
         self.dtype: np.dtype = first.dtype
         self.n_frames: int | None = sum(lay.n_frames for lay in self._layouts)
+        self.n_promised: int = sum(lay.n_promised for lay in self._layouts)
+        self.truncated: dict[str, int] | None = None
+        for lay in self._layouts:
+            if lay.n_frames < lay.n_promised:
+                log.warning("%s: truncated TIFF: %d of the %d frames its metadata declare are in the file; "
+                            "replaying those", lay.path, lay.n_frames, lay.n_promised)
         self.interval_s: float = resolve_interval(first.interval_s, interval_s, origin=str(self.path))
         self.uncaging_time_s = float(uncaging_time_s)
         self.truth_meta: dict[str, Any] = {}
@@ -241,10 +264,16 @@ class TiffSource:
         for n, lay in enumerate(self._layouts):
             self._reader = TiffFrameReader(lay)
             self._uncaging_reader = TiffFrameReader(self._uncaging[n]) if self._uncaging else None
+            n_readable = lay.n_frames if not self._uncaging else min(lay.n_frames, self._uncaging[n].n_frames)
             try:
-                for k in range(lay.n_frames):
-                    image = self._reader.read(k)
-                    signal = robust_mean(self._uncaging_reader.read(k) if self._uncaging_reader else image)
+                for k in range(n_readable):
+                    try:
+                        image = self._reader.read(k)
+                        signal = robust_mean(self._uncaging_reader.read(k) if self._uncaging_reader else image)
+                    except TiffTruncatedError as err:  # cut during the replay: what was read stays
+                        log.warning("%s", err)
+                        self.truncated = {"promised": self.n_promised, "read": index}
+                        return
                     where = f" ({lay.path.name} #{k})" if len(self._layouts) > 1 else ""
                     self._counter.see(index, image, where=where)
                     self._pacer.wait(index)
@@ -263,6 +292,8 @@ class TiffSource:
                     index += 1
             finally:
                 self.close()
+        if index < self.n_promised:
+            self.truncated = {"promised": self.n_promised, "read": index}
 
     def close(self) -> None:
         """Release the open file (idempotent)."""

@@ -1,8 +1,16 @@
 """How the frames of one TIFF file are laid out: series, axes, time axis, interval.
 
 `inspect_tiff_file` reads only the header and IFDs of a file and returns a
-`TiffLayout` that knows how to read frame ``k`` alone (memory-mapped when the
-data are contiguous and uncompressed, page by page otherwise).
+`TiffLayout` that knows how to read frame ``k`` alone (one positioned read when
+the data are contiguous and uncompressed, page by page otherwise).
+
+A truncated or damaged file is not an error as long as one frame is readable:
+the layout counts the frames its metadata promise (ImageJ ``images``/``frames``,
+tifffile's shaped description, the series) and those whose bytes are in the
+file, and the reader raises `TiffTruncatedError` where the data end, also when
+the file shrinks during a replay (reads are plain reads, never a memory map
+that would die of SIGBUS). A declared frame larger than ``max_frame_px``
+squared is refused before anything is allocated.
 """
 
 from __future__ import annotations
@@ -17,6 +25,13 @@ import tifffile
 
 from gelstream.acquisition.checks import check_dtype, check_mono_shape
 from gelstream.errors import InputError
+
+MAX_FRAME_PX = 16384
+"""Default bound on a frame's side: frames of more than MAX_FRAME_PX**2 pixels are refused unread."""
+
+
+class TiffTruncatedError(InputError):
+    """The file's data end before the frame asked for (truncated, or shrunk during the replay)."""
 
 _TIME_UNITS_S = {
     "s": 1.0,
@@ -79,6 +94,15 @@ class TiffLayout:
     time_pos: int | None  # position of the time axis among the leading (non-YX) axes
     fixed: dict[int, int]  # leading-axis position -> selected index (channel, z)
     plane_times_s: tuple[float, ...] | None = None  # OME DeltaT of each frame since the first, s
+    n_promised: int = 0  # time points the metadata declare (n_frames: those whose data are in the file)
+    data_offset: int | None = None  # byte offset of plane 0 of contiguous data
+    file_dtype: np.dtype | None = None  # dtype with the file's byte order
+    use_file_pages: bool = False  # pages are the file's IFDs (the declared series had to be rebuilt)
+
+    def page_number(self, k: int) -> int:
+        """Flat plane (page) number of time point ``k``."""
+        lead = self.leading_index(k)
+        return int(np.ravel_multi_index(lead, self.series_shape[:-2])) if lead else 0
 
     def leading_index(self, k: int) -> tuple[int, ...]:
         """Index tuple over the leading (non-YX) axes of time point ``k``."""
@@ -145,6 +169,36 @@ def _ome_times(tif: tifffile.TiffFile) -> tuple[float | None, dict[int, float]]:
     return None, times
 
 
+def _declared_series(tif: tifffile.TiffFile, axes: str, shape: tuple[int, ...]) -> tuple[str, tuple[int, ...], bool]:
+    """The series as the metadata declare it, and whether tifffile had to collapse it (a truncated file)."""
+    planes = math.prod(shape[:-2])
+    ij = tif.imagej_metadata if tif.is_imagej else None
+    if ij:
+        sizes = [(a, int(ij.get(key, 1) or 1)) for a, key in (("T", "frames"), ("Z", "slices"), ("C", "channels"))]
+        images = int(ij.get("images", 1) or 1)
+        if math.prod(n for _, n in sizes) == images and images > planes:
+            lead = [(a, n) for a, n in sizes if n > 1]
+            return "".join(a for a, _ in lead) + axes[-2:], (*(n for _, n in lead), *shape[-2:]), True
+    shaped = tif.shaped_metadata if tif.is_shaped else None
+    if shaped and "shape" in shaped[0]:
+        dshape = tuple(int(v) for v in shaped[0]["shape"])
+        if len(dshape) >= 2 and dshape[-2:] == tuple(shape[-2:]) and math.prod(dshape[:-2]) > planes:
+            daxes = shaped[0].get("axes") or "Q" * (len(dshape) - 2) + "YX"
+            if len(daxes) == len(dshape):
+                return daxes, dshape, True
+    return axes, shape, False
+
+
+def _readable_frames(lay_lead: tuple[int, ...], t_pos: int | None, base: int, n: int, available: int) -> int:
+    """How many time points ``k = 0..n-1`` have their plane (``base + k * stride``) among ``available``."""
+    if t_pos is None:
+        return 1 if base < available else 0
+    stride = math.prod(lay_lead[t_pos + 1:])
+    if available <= base:
+        return 0
+    return min(n, (available - base - 1) // stride + 1)
+
+
 def _choose_axes(
     path: Path,
     axes: str,
@@ -197,7 +251,8 @@ def _choose_axes(
 
 
 def inspect_tiff_file(
-    path: Path, *, time_axis: str | None = None, channel: int | None = None, z_index: int | None = None
+    path: Path, *, time_axis: str | None = None, channel: int | None = None, z_index: int | None = None,
+    max_frame_px: int = MAX_FRAME_PX,
 ) -> TiffLayout:
     """Read the layout of one TIFF file without loading its pixels.
 
@@ -210,12 +265,15 @@ def inspect_tiff_file(
         page axis of a plain multi-page file).
     channel, z_index : int, optional
         Plane to take along ``C`` / ``Z`` when the file has several.
+    max_frame_px : int
+        Frames of more than ``max_frame_px**2`` pixels are refused before any pixel is read.
 
     Raises
     ------
     InputError
-        Missing, unreadable or truncated file; mixed page shapes; RGB or an
-        unsupported dtype; ambiguous axes (naming the option that resolves it).
+        Missing or unreadable file, or a truncated one with no readable frame; a frame beyond
+        ``max_frame_px``; mixed page shapes; RGB or an unsupported dtype; ambiguous axes (naming
+        the option that resolves it).
     """
     path = Path(path)
     with _open(path) as tif:
@@ -239,6 +297,14 @@ def inspect_tiff_file(
         axes, shape = series.axes, tuple(series.shape)
         if per_series:  # one 2-D series per frame, as a page-by-page writer leaves it
             axes, shape = "I" + axes, (len(tif.series), *shape)
+        if len(shape) >= 2 and shape[-1] * shape[-2] > max_frame_px**2:
+            raise InputError(
+                f"{path}: frames of {shape[-1]} x {shape[-2]} px exceed source.max_frame_px={max_frame_px} "
+                f"squared: refused unread (raise source.max_frame_px if such frames are real)"
+            )
+        rebuilt = False
+        if not per_series:
+            axes, shape, rebuilt = _declared_series(tif, axes, shape)
         if "S" in axes:
             check_mono_shape(shape[-3:] if axes.endswith("S") else shape, origin=str(path), axes="YXS")
             raise InputError(f"{path}: frames have colour samples (axes {axes}): save a mono (grayscale) image")
@@ -247,7 +313,8 @@ def inspect_tiff_file(
             raise InputError(f"{path}: series axes {axes} do not end in YX: re-export with rows and columns last")
         frame_shape = check_mono_shape(shape[-2:], origin=str(path))
         t_pos, fixed = _choose_axes(path, axes, shape[:-2], time_axis=time_axis, channel=channel, z_index=z_index)
-        n_frames = shape[t_pos] if t_pos is not None else 1
+        n_promised = shape[t_pos] if t_pos is not None else 1
+        n_frames = n_promised
         interval = _imagej_interval(tif) if tif.is_imagej else None
         plane_times: tuple[float, ...] | None = None
         if tif.is_ome:
@@ -261,21 +328,26 @@ def inspect_tiff_file(
         size = path.stat().st_size
         offset = None if per_series else series.dataoffset
         contiguous = offset is not None
+        lead_shape = tuple(shape[:-2])
+        fixed_lead = [fixed.get(p, 0) for p in range(len(lead_shape))]
+        base = int(np.ravel_multi_index(tuple(fixed_lead), lead_shape)) if lead_shape else 0
+        plane_bytes = math.prod(frame_shape) * dtype.itemsize
         if contiguous:
-            need = offset + int(np.prod(shape)) * dtype.itemsize
-            if need > size:
-                raise InputError(
-                    f"{path}: truncated TIFF: its {n_frames} frames need {need} bytes, the file has {size}"
-                )
+            available = max(0, size - offset) // plane_bytes
         else:
-            pages = [s.pages[0] for s in tif.series] if per_series else series.pages
-            expected = int(np.prod(shape[:-2])) if len(shape) > 2 else 1
-            if len(pages) < expected or any(p is None for p in pages):
-                raise InputError(f"{path}: truncated TIFF: {len(pages)} of {expected} pages are readable")
-            last = pages[-1]
-            ends = [o + c for o, c in zip(last.dataoffsets, last.databytecounts, strict=True)]
-            if ends and max(ends) > size:
-                raise InputError(f"{path}: truncated TIFF: the last page ends at byte {max(ends)}, file has {size}")
+            pages = [s.pages[0] for s in tif.series] if per_series else (tif.pages if rebuilt else series.pages)
+            available = 0
+            for page in pages:  # the leading pages whose data are all in the file
+                if page is None or not hasattr(page, "dataoffsets"):
+                    break
+                ends = [o + c for o, c in zip(page.dataoffsets, page.databytecounts, strict=True)]
+                if not ends or max(ends) > size:
+                    break
+                available += 1
+        n_frames = _readable_frames(lead_shape, t_pos, base, n_promised, available)
+        if n_frames == 0:
+            raise InputError(f"{path}: truncated TIFF: none of its {n_promised} frame(s) is in the file ({size} "
+                             "bytes): re-export or copy the file again")
     return TiffLayout(
         path=path,
         shape=frame_shape,
@@ -289,45 +361,75 @@ def inspect_tiff_file(
         time_pos=t_pos,
         fixed=fixed,
         plane_times_s=plane_times,
+        n_promised=int(n_promised),
+        data_offset=offset,
+        file_dtype=dtype.newbyteorder(tif.byteorder),
+        use_file_pages=rebuilt and not contiguous,
     )
 
 
 class TiffFrameReader:
-    """Reads time point ``k`` of one file alone; memory-mapped when contiguous.
+    """Reads time point ``k`` of one file alone: one positioned read when contiguous, else its page.
 
-    Use as a context manager, or call `close`.
+    Reads are plain reads into a fresh array (no memory map), so a file that shrinks during the
+    replay gives a `TiffTruncatedError`, never a SIGBUS. Use as a context manager, or call `close`.
     """
 
     def __init__(self, layout: TiffLayout) -> None:
         self.layout = layout
-        self._mm: np.ndarray | None = None
+        self._fh = None
         self._tif: tifffile.TiffFile | None = None
-        if layout.contiguous:
+        if layout.contiguous and layout.data_offset is not None:
             try:
-                self._mm = tifffile.memmap(layout.path, series=layout.series_index, mode="r")
-            except Exception:  # e.g. byte order the memmap cannot express; read pages instead
-                self._mm = None
-        if self._mm is None:
+                self._fh = open(layout.path, "rb", buffering=0)
+            except OSError as err:
+                raise InputError(f"{layout.path}: cannot be opened ({err.strerror})") from None
+        else:
             self._tif = _open(layout.path)
 
     def read(self, k: int) -> np.ndarray:
-        """Return frame ``k`` as a 2-D array (a read-only view when memory-mapped)."""
+        """Return frame ``k`` as a 2-D array in native byte order.
+
+        Raises
+        ------
+        TiffTruncatedError
+            The file holds no complete data for frame ``k`` (any more).
+        InputError
+            The reader is closed, or a page cannot be decoded although its bytes are there.
+        """
         lay = self.layout
-        if not 0 <= k < lay.n_frames:
-            raise IndexError(f"{lay.path}: frame {k} out of range 0..{lay.n_frames - 1}")
-        lead = lay.leading_index(k)
-        if self._mm is not None:
-            view = self._mm[lead] if lead else self._mm
-            # a big-endian file maps as '>u2': hand out native order, as a page read would
-            return view if view.dtype.isnative else view.astype(view.dtype.newbyteorder("="))
+        if not 0 <= k < lay.n_promised:
+            raise IndexError(f"{lay.path}: frame {k} out of range 0..{lay.n_promised - 1}")
+        page_no = lay.page_number(k)
+        if self._fh is not None:
+            dtype = lay.file_dtype if lay.file_dtype is not None else lay.dtype
+            out = np.empty(lay.shape, dtype=dtype)
+            want = out.nbytes
+            self._fh.seek(lay.data_offset + page_no * want)
+            got = self._fh.readinto(memoryview(out).cast("B"))
+            if got != want:
+                raise TiffTruncatedError(f"{lay.path}: the data end inside frame {k} (plane {page_no}): the file is "
+                                         "truncated or was cut during the replay")
+            return out if out.dtype.isnative else out.astype(out.dtype.newbyteorder("="))
         if self._tif is None:
             raise InputError(f"{lay.path}: reader is closed")
-        page_no = int(np.ravel_multi_index(lead, lay.series_shape[:-2])) if lead else 0
         try:
             if lay.series_index < 0:
-                data = self._tif.series[page_no].pages[0].asarray()
+                page = self._tif.series[page_no].pages[0]
+            elif lay.use_file_pages:
+                page = self._tif.pages[page_no]
             else:
-                data = self._tif.series[lay.series_index].pages[page_no].asarray()
+                page = self._tif.series[lay.series_index].pages[page_no]
+        except (IndexError, KeyError):
+            page = None
+        if page is None:
+            raise TiffTruncatedError(f"{lay.path}: frame {k} (page {page_no}) is not in the file: truncated")
+        size = lay.path.stat().st_size
+        ends = [o + c for o, c in zip(page.dataoffsets, page.databytecounts, strict=True)]
+        if ends and max(ends) > size:
+            raise TiffTruncatedError(f"{lay.path}: frame {k} (page {page_no}) ends past the file's end: truncated")
+        try:
+            data = page.asarray()
         except Exception as err:
             raise InputError(
                 f"{lay.path}: frame {k} (page {page_no}) cannot be decoded ({err}): file damaged?"
@@ -339,7 +441,9 @@ class TiffFrameReader:
         if self._tif is not None:
             self._tif.close()
             self._tif = None
-        self._mm = None
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
 
     def __enter__(self) -> TiffFrameReader:
         return self

@@ -55,6 +55,10 @@ class TiffSourceConfig(_Strict):
         "per-frame robust mean is used (None: none)."
     )
     z_index: int | None = Field(None, ge=0, description="Z slice to replay from a file with several slices.")
+    max_frame_px: int = Field(
+        16384, ge=16, le=1 << 20, description="Frames of more than max_frame_px squared pixels are refused before "
+        "anything is allocated (a damaged header can declare any size)."
+    )
 
 
     @model_validator(mode="after")

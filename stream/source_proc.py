@@ -276,6 +276,13 @@ def run_source(
                             break
                         if item is _END:
                             exhausted = True
+                            truncated = getattr(source, "truncated", None)
+                            if truncated:  # every readable frame was sent; the file promised more
+                                reason = "source_truncated"
+                                counts["source_frames_promised"] = int(truncated["promised"])
+                                counts["source_frames_read"] = int(truncated["read"])
+                                log.warning("source truncated: %d of %d frames read", truncated["read"],
+                                            truncated["promised"])
                             break
                         if isinstance(item, Exception):
                             exhausted = True

@@ -46,3 +46,25 @@ def test_killing_the_source_ends_the_run_source_lost_with_valid_files(tmp_path):
     h5 = read_h5(out / "run.h5")
     assert h5["attrs"]["run_stop"]["reason"] == "source_lost"
     assert 5 <= h5["frames"]["n_images"] < 60
+
+
+def test_replaying_a_truncated_recording_records_every_readable_frame_and_says_so(tmp_path):
+    """Before: a 120-frame ImageJ TIFF cut to about 60 readable frames replayed as 1 frame, 'completed', rc 0."""
+    import numpy as np
+    import tifffile
+
+    data = np.random.default_rng(8).integers(200, 4000, (40, 48, 64), dtype=np.uint16)
+    rec = tmp_path / "cut.tif"
+    tifffile.imwrite(rec, data, imagej=True, metadata={"axes": "TYX", "finterval": 2.0})
+    raw = rec.read_bytes()
+    rec.write_bytes(raw[: len(raw) // 2])
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "gelstream", "replay", str(rec), "--out", str(out), "--max-speed"],
+                          capture_output=True, text=True, timeout=180, stdin=subprocess.DEVNULL)
+    assert proc.returncode == EXIT_EARLY, proc.stdout + proc.stderr
+    assert "source_truncated" in proc.stdout
+    h5 = read_h5(out / "run.h5")
+    doc = h5["attrs"]["run_stop"]
+    read = doc["counts"]["source_frames_read"]
+    assert doc["reason"] == "source_truncated" and doc["counts"]["source_frames_promised"] == 40
+    assert 15 <= read < 40 and h5["frames"]["n_images"] == read and doc["gaps"] == []

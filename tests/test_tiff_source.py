@@ -40,14 +40,14 @@ def _one_line_error(excinfo: pytest.ExceptionInfo[InputError], path: Path, *word
         assert w in msg, msg
 
 
-def test_multipage_tiff_is_memory_mapped_and_timed_from_scene(tmp_path):
+def test_multipage_tiff_is_read_frame_by_frame_and_timed_from_scene(tmp_path):
     data = _stack(8)
     p = tmp_path / "stack.tif"
     _imwrite(p, data)
     src = TiffSource(p, interval_s=0.5, uncaging_time_s=1.0)
     assert (src.shape, src.dtype, src.n_frames, src.interval_s) == ((12, 16), np.uint16, 8, 0.5)
     frames = list(src)
-    assert isinstance(frames[0].image, np.memmap)  # not loaded into memory
+    assert frames[0].image.base is None or frames[0].image.base.nbytes == frames[0].image.nbytes  # one frame read
     np.testing.assert_array_equal(np.stack(frames_img := [f.image for f in frames]), data)
     assert len(frames_img) == 8
     assert [f.index for f in frames] == list(range(8))
@@ -255,17 +255,20 @@ def test_file_without_read_permission(tmp_path):
     assert msg is not None and str(p) in msg and "permission" in msg.lower() and "\n" not in msg
 
 
-def test_truncated_uncompressed_tiff(tmp_path):
+def test_truncated_uncompressed_tiff_replays_every_readable_frame(tmp_path):
     p = tmp_path / "cut.tif"
-    _imwrite(p, _stack(10, shape=(64, 64)))
+    data = _stack(10, shape=(64, 64))
+    _imwrite(p, data)
     raw = p.read_bytes()
     p.write_bytes(raw[: len(raw) // 2])
-    with pytest.raises(InputError) as ei:
-        TiffSource(p, interval_s=1.0)
-    _one_line_error(ei, p, "truncated")
+    src = TiffSource(p, interval_s=1.0)
+    assert src.n_promised == 10 and 3 <= src.n_frames < 10
+    frames = _frames(src)
+    np.testing.assert_array_equal(frames, data[: len(frames)])
+    assert src.truncated == {"promised": 10, "read": len(frames)}
 
 
-def test_truncated_compressed_tiff(tmp_path):
+def test_truncated_compressed_tiff_replays_every_readable_frame(tmp_path):
     p = tmp_path / "cutz.tif"
     data = np.random.default_rng(5).integers(0, 65535, (6, 64, 64), dtype=np.uint16)
     buf = io.BytesIO()
@@ -274,11 +277,68 @@ def test_truncated_compressed_tiff(tmp_path):
             w.write(frame, compression="zlib", contiguous=False)
     raw = buf.getvalue()
     p.write_bytes(raw[: int(len(raw) * 0.6)])
+    src = TiffSource(p, interval_s=1.0)
+    frames = _frames(src)
+    assert 1 <= len(frames) < 6
+    np.testing.assert_array_equal(frames, data[: len(frames)])
+    # pages written one by one declare no total: what is promised is the pages whose entries survived
+    assert src.truncated["read"] == len(frames) < src.truncated["promised"] <= 6
+
+
+def test_truncated_imagej_hyperstack_is_not_read_as_one_frame(tmp_path):
+    """tifffile collapses a cut ImageJ file to its first page; the metadata still say how many there were."""
+    p = tmp_path / "cut_ij.tif"
+    data = _stack(40, shape=(32, 48), seed=3)
+    tifffile.imwrite(p, np.stack([data, data // 2], 1), imagej=True, metadata={"axes": "TCYX", "finterval": 20.0})
+    raw = p.read_bytes()
+    p.write_bytes(raw[: len(raw) // 2])
+    src = TiffSource(p, channel=0, uncaging_channel=1)
+    assert src.n_promised == 40 and 15 <= src.n_frames < 40
+    frames = list(src)
+    np.testing.assert_array_equal(np.stack([f.image for f in frames]), data[: len(frames)])
+    assert src.truncated["promised"] == 40 and src.truncated["read"] == len(frames) >= 15
+
+
+def test_a_file_cut_during_the_replay_ends_the_replay_without_sigbus(tmp_path):
+    p = tmp_path / "shrinks.tif"
+    data = _stack(10, shape=(64, 64), seed=2)
+    _imwrite(p, data)
+    src = TiffSource(p, interval_s=1.0)
+    got = []
+    for frame in src:
+        got.append(np.array(frame.image))
+        if len(got) == 3:
+            os.truncate(p, p.stat().st_size * 4 // 10)
+    assert 3 <= len(got) < 10
+    np.testing.assert_array_equal(np.stack(got), data[: len(got)])
+    assert src.truncated == {"promised": 10, "read": len(got)}
+
+
+def _with_declared_size(path: Path, width: int, height: int) -> None:
+    """Patch ImageWidth/ImageLength of a little-endian classic TIFF's first IFD to LONG values."""
+    import struct
+
+    raw = bytearray(path.read_bytes())
+    ifd = struct.unpack_from("<I", raw, 4)[0]
+    n = struct.unpack_from("<H", raw, ifd)[0]
+    for i in range(n):
+        at = ifd + 2 + 12 * i
+        tag = struct.unpack_from("<H", raw, at)[0]
+        if tag in (256, 257):
+            struct.pack_into("<HHII", raw, at, tag, 4, 1, width if tag == 256 else height)
+    path.write_bytes(bytes(raw))
+
+
+def test_a_tiny_file_declaring_huge_frames_is_refused_before_any_allocation(tmp_path):
+    p = tmp_path / "bomb.tif"
+    tifffile.imwrite(p, np.zeros((16, 16), np.uint16), compression="zlib")
+    _with_declared_size(p, 100_000, 100_000)
+    assert p.stat().st_size < 2000
     with pytest.raises(InputError) as ei:
-        list(TiffSource(p, interval_s=1.0))
-    msg = str(ei.value)
-    assert str(p) in msg and "\n" not in msg
-    assert "truncated" in msg or "cannot be decoded" in msg
+        TiffSource(p, interval_s=1.0)
+    _one_line_error(ei, p, "max_frame_px=16384", "100000 x 100000")
+    with pytest.raises(InputError, match="max_frame_px=64"):
+        TiffSource(tmp_path / "bomb.tif", interval_s=1.0, max_frame_px=64)
 
 
 def test_unsupported_dtype_and_rgb(tmp_path):
