@@ -199,6 +199,7 @@ class OnlineAnalysis:
         self.intermittency_snr_min = float(intermittency_snr_min)
         self.stress_tensor = bool(stress_tensor)
         self._noise_hist: list[float] = []
+        self._pre_sd: list[float] = []
         self._eps_prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.do_order, self.do_intermittency, self.do_boundary = bool(order), bool(intermittency), bool(boundary_strain)
         self.stress_params = {"G": float(G), "eta": float(eta), "zeta": float(zeta), "beta_per_s": float(beta_per_s)}
@@ -286,7 +287,7 @@ class OnlineAnalysis:
                      nematic_order_noise_floor=o.noise_floor, n_directed=float(o.n_directed),
                      n_no_direction=float(o.n_no_direction), anisotropy_floor=floor)
         if self._corr is not None:
-            m["kurtosis"] = self._intermittency(st, in_gel, lag_mask, index, step_noise)
+            m["kurtosis"] = self._intermittency(st, in_gel, lag_mask, index, step_noise, time_s)
 
         eps = self._lag.cum_field
         rate = self._lag.last_step / self.interval_s
@@ -349,8 +350,21 @@ class OnlineAnalysis:
         return noise, hencky_step_noise_sd(noise, float(np.mean(field.spacing_px)), self.k)
 
     def _intermittency(self, st, in_gel: np.ndarray | None, lag_mask: np.ndarray | None, index: int,
-                       step_noise: float) -> float:
-        """Add this pair's field to the correlation history; the kurtosis of its causal row."""
+                       step_noise: float, time_s: float) -> float:
+        """Add this pair's field to the correlation history; the kurtosis of its causal row.
+
+        The step strain noise is the larger of the one the PIV noise implies and the spatial SD of
+        the step field measured before uncaging (``time_s < 0``: nothing moves but the noise), which
+        includes what the residuals cannot see (errors shared by overlapping windows).
+        """
+        if time_s < 0 and np.isfinite(st.hencky_areal).any():
+            vals = st.hencky_areal[in_gel] if in_gel is not None and in_gel.shape == st.hencky_areal.shape \
+                else st.hencky_areal.ravel()
+            if np.isfinite(vals).sum() >= 2:
+                self._pre_sd.append(float(np.nanstd(vals)))
+        if self._pre_sd:
+            step_noise = max(step_noise, float(np.median(self._pre_sd))) if np.isfinite(step_noise) \
+                else float(np.median(self._pre_sd))
         if self.intermittency_field == "accumulated":
             # at the first pair the material points still sit on the field's nodes: its gel windows are theirs
             mask = lag_mask if lag_mask is not None else in_gel

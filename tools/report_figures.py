@@ -23,7 +23,7 @@ from .report_data import ORDER_METRICS, PHASE_NAMES, RunData, correlation
 GroupT = dict[str, list[RunData]]
 
 
-def _panels(groups: GroupT, *, height_in: float = 3.4, width_per: float = 4.2, sharey: bool = True):
+def _panels(groups: GroupT, *, height_in: float = 3.4, width_per: float = 4.6, sharey: bool = True):
     n = max(len(groups), 1)
     fig, axes = fs.figure(n, 1, width_in=max(6.5, width_per * n), height_in=height_in, sharey=sharey)
     return fig, np.atleast_1d(axes)
@@ -35,7 +35,23 @@ def _compact_legend(ax, quantities: list[tuple[str, dict]], runs: list[RunData])
     lab = [q for q, _ in quantities]
     h += [Line2D([], [], color=fs.run_color(i), lw=3) for i in range(len(runs))]
     lab += [r.label for r in runs]
-    ax.legend(h, lab, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0, fontsize=6)
+    ax.legend(h, lab, loc="upper center", bbox_to_anchor=(0.5, -0.2), borderaxespad=0.0, fontsize=6, ncol=3)
+
+
+def _mark_events(ax, runs: list[RunData], events_of) -> None:
+    """Each run's events as thin lines in its colour; one label per kind (at the median time), none colliding."""
+    by_kind: dict[str, list[float]] = {}
+    for i, r in enumerate(runs):
+        for e in events_of(r):
+            by_kind.setdefault(e["kind"], []).append(float(e["time_s"]))
+            if len(runs) > 1:
+                ax.axvline(float(e["time_s"]), color=fs.run_color(i), lw=0.7, ls=(0, (4, 2)), alpha=0.7, zorder=1)
+    if len(runs) == 1:
+        fs.event_markers(ax, events_of(runs[0]), color=fs.run_color(0))
+        return
+    labels = [{"kind": f"{fs.event_name(k)} ({len(ts)} runs, median)", "time_s": float(np.median(ts))}
+              for k, ts in by_kind.items()]
+    fs.event_markers(ax, labels, color="0.25")
 
 
 def _stall_events(run: RunData) -> list[dict[str, Any]]:
@@ -51,7 +67,7 @@ def _stall_events(run: RunData) -> list[dict[str, Any]]:
 
 def strain(groups: GroupT, out: Path, formats) -> list[Path]:
     """Accumulated field and boundary strain against time, truth dotted, stall and detachment marked."""
-    fig, axes = _panels(groups, height_in=3.8)
+    fig, axes = _panels(groups, height_in=4.6)
     for ax, (cond, runs) in zip(axes, groups.items(), strict=False):
         for i, r in enumerate(runs):
             for j, name in enumerate(("hencky_areal_cum", "boundary_hencky_cum")):
@@ -61,8 +77,7 @@ def strain(groups: GroupT, out: Path, formats) -> list[Path]:
             if "mean_areal_hencky" in r.truth:
                 ax.plot(r.time_s, np.nancumsum(r.truth["mean_areal_hencky"]), **fs.series_style(run=i, quantity=3),
                         lw=1.0, label=fs.legend_label("truth/mean_areal_hencky", r.label) + " (summed)")
-        for i, r in enumerate(runs):
-            fs.event_markers(ax, _stall_events(r), color=fs.run_color(i), suffix=r.label if len(runs) > 1 else "")
+        _mark_events(ax, runs, _stall_events)
         ax.set_title(f"{cond} (n = {len(runs)} runs)")
         fs.time_axis(ax)
         ax.set_ylabel("accumulated Hencky strain (1; contraction < 0)")
@@ -74,7 +89,7 @@ def strain(groups: GroupT, out: Path, formats) -> list[Path]:
 
 def activity(groups: GroupT, out: Path, formats) -> list[Path]:
     """Activity on a log scale with the fitted exponential decays before and after the detachment (or peak)."""
-    fig, axes = _panels(groups, height_in=3.6)
+    fig, axes = _panels(groups, height_in=4.4)
     for ax, (cond, runs) in zip(axes, groups.items(), strict=False):
         for i, r in enumerate(runs):
             a = r.metrics.get("activity")
@@ -93,8 +108,7 @@ def activity(groups: GroupT, out: Path, formats) -> list[Path]:
                 rates = ", ".join(f"{w} {f.rate_per_s:.2g}/s" for w, f in (("before", before), ("after", after))
                                   if np.isfinite(f.rate_per_s))
                 r.values.setdefault("legend_extra", rates)
-        for i, r in enumerate(runs):
-            fs.event_markers(ax, [e for e in r.events if e["kind"] == "detachment"], color=fs.run_color(i))
+        _mark_events(ax, runs, lambda r: [e for e in r.events if e["kind"] == "detachment"])
         ax.set_title(f"{cond} (n = {len(runs)} runs)")
         fs.time_axis(ax)
         ax.set_ylabel(fs.axis_label("activity"))
@@ -140,7 +154,7 @@ def order(groups: GroupT, tests: list[dict[str, Any]], out: Path, formats) -> li
 
 def kurtosis(groups: GroupT, out: Path, formats) -> list[Path]:
     """κ(t) of every run: the live causal row (line) and the offline full rows (markers)."""
-    fig, axes = _panels(groups, height_in=3.6)
+    fig, axes = _panels(groups, height_in=4.4)
     for ax, (cond, runs) in zip(axes, groups.items(), strict=False):
         for i, r in enumerate(runs):
             k = r.metrics.get("kurtosis")
@@ -280,7 +294,7 @@ def overlay(groups: GroupT, out: Path, formats) -> list[Path]:
 
 def stress(groups: GroupT, out: Path, formats) -> list[Path]:
     """ℰ_exp (the model activity from the measured strain, fitted parameters) beside ℰ_sim for runs that have it."""
-    shown = [r for rs in groups.values() for r in rs if "stress_fit" in r.values]
+    shown = [r for rs in groups.values() for r in [x for x in rs if "stress_fit" in x.values][:2]]
     if not shown:
         return []
     from gelstream.analysis.stress import activity_from_moments
@@ -295,12 +309,13 @@ def stress(groups: GroupT, out: Path, formats) -> list[Path]:
                     label="ℰ_sim = U_stretch + U_bend (simulation units)")
         ax.semilogy(r.time_s, np.where(e_exp > 0, e_exp, np.nan), **fs.series_style(run=1, quantity=1),
                     label=f"ℰ_exp, fitted: G={sf.G:.3g}, η={sf.eta:.3g} s, ζ={sf.zeta:.3g}, β={sf.beta_per_s:.3g}/s")
-        d = r.values.get("row", {}).get("activity_paper")
+        d = r.metrics.get("activity")
         if d is not None:
-            ax.semilogy(r.time_s, d, **fs.series_style(run=2, quantity=2), label="ℰ_exp, paper's parameters")
+            ax.semilogy(r.time_s, np.where(d > 0, d, np.nan), **fs.series_style(run=2, quantity=2),
+                        label="ℰ_exp, the scene's parameters (the live activity)")
         fs.event_markers(ax, [e for e in r.events if e["kind"] == "detachment"], color="0.3")
         ax.set_title(f"{r.condition}: {r.label} (fit rel. RMS {sf.rel_rms:.2f})", fontsize=7)
         fs.time_axis(ax)
-        ax.set_ylabel("energy density (model units)")
+        ax.set_ylabel("energy density (model units; ℰ_sim: simulation units)")
         fs.legend(ax, outside=False, fontsize=5.5)
     return fs.save(fig, out / "stress", formats=formats)
