@@ -124,7 +124,9 @@ class LatticeSourceConfig(_Strict):
     """The lattice active-gel simulation rendered to frames (sim/)."""
 
     kind: Literal["lattice"] = Field(description="Source kind.")
-    scene: Literal["free", "pinned", "pinned-detach"] = Field("pinned-detach", description="Named sim scene.")
+    scene: Literal["free", "pinned", "pinned-detach", "free-motors10"] = Field(
+        "pinned-detach", description="Named sim scene (free-motors10: the free control of pinned-detach, same motors)."
+    )
     size: int = Field(10, ge=4, le=200, description="Lattice side length in nodes.")
     duration_s: float = Field(600.0, gt=0, description="Simulated duration (s of experiment).")
     frames_every_s: float = Field(10.0, gt=0, description="Simulated time between rendered frames.")

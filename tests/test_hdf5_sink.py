@@ -308,3 +308,18 @@ def test_detach_time_of_a_lattice_run_becomes_the_first_frame_at_or_after_it(tmp
     h = read_h5(tmp_path / "run.h5")
     assert h["truth_attrs"]["detach_frame"] == 4
     assert json.loads(h["truth_attrs"]["truth_meta"])["depin_time_s"] == [3.1, 3.5]
+
+
+def test_offline_arrays_are_written_once_with_units(tmp_path):
+    sink = _open(tmp_path)
+    for i in range(1, 4):
+        sink.write_result(make_result(i))
+    C = np.eye(3, dtype=np.float32)
+    sink.write_offline({"correlation_matrix": C, "kurtosis_offline": np.array([1.0, np.nan, 2.0])})
+    sink.write_offline({"correlation_matrix": 2 * C})  # a name already there is kept, counted
+    sink.close({"reason": "completed"})
+    h = read_h5(tmp_path / "run.h5")
+    np.testing.assert_array_equal(h["offline"]["correlation_matrix"], C)
+    assert np.isnan(h["offline"]["kurtosis_offline"][1]) and h["attrs"]["sink_counts"]["skipped_offline"] == 1
+    with h5py.File(tmp_path / "run.h5", "r") as f:
+        assert f["offline/correlation_matrix"].attrs["units"] == "1"

@@ -173,6 +173,11 @@ def test_demo_end_to_end_follows_the_truth(tmp_path):
     assert not {"local_rupture", "global_rupture"} & set(kinds)
     summary = h5["attrs"]["run_stop"]["analysis_summary"]  # whole-run numbers at the end of the run
     assert summary["stall_time_s"] is not None and summary["rise_time_s"] > 0
+    # the whole-run correlation matrix and its full-row kurtosis, one row per analysed pair, written at close
+    off = h5["offline"]
+    assert off["correlation_matrix"].shape == (59, 59) and len(off["kurtosis_offline"]) == 59
+    np.testing.assert_array_equal(off["correlation_frames"], h5["frames"]["index"])
+    assert off["correlation_mask"].any() and not off["correlation_mask"].all()  # the gel's windows only
     rrd = read_rrd(out / "run.rrd")
     assert rrd["rows"]["/camera/image"] == 60
     series = rrd["scalars"]["/metrics/hencky_areal"]

@@ -52,6 +52,7 @@ from gelstream.stream.frame import Frame
 from gelstream.stream.results import PairResult
 from gelstream.stream.scene import Scene
 from gelstream.stream.sinks.base import claim_output, metric_value
+from gelstream.stream.sinks.outputs_table import attributes
 from gelstream.stream.sinks.truth_grid import extra_truth_scalars, truth_on_grid
 
 log = logging.getLogger(__name__)
@@ -386,7 +387,9 @@ class Hdf5Sink:
                 self.counts["skipped_offline"] += 1
                 continue
             arr = np.asarray(arr)
-            g.create_dataset(name, data=arr, compression="gzip" if arr.size >= 4096 else None)
+            ds = g.create_dataset(name, data=arr, compression="gzip" if arr.size >= 4096 else None)
+            for key, value in attributes(f"offline/{name}").items():
+                ds.attrs[key] = value
         self._f.flush()
 
     def close(self, run_stop: dict[str, Any]) -> None:
