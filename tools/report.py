@@ -83,7 +83,7 @@ def make_report(
     if not files:
         raise InputError("no run.h5 found in the arguments: give run.h5 files or their folders")
     runs = [load_run(p) for p in files]
-    groups = conditions(runs, group_by)
+    groups = dict(sorted(conditions(runs, group_by).items()))
     out.mkdir(parents=True, exist_ok=True)
     values: dict[str, dict[str, Any]] = {}
     with np.errstate(all="ignore"):

@@ -49,15 +49,15 @@ def _mark_events(ax, runs: list[RunData], events_of) -> None:
     if len(runs) == 1:
         fs.event_markers(ax, events_of(runs[0]), color=fs.run_color(0))
         return
-    labels = [{"kind": f"{fs.event_name(k)} ({len(ts)} runs, median)", "time_s": float(np.median(ts))}
+    labels = [{"kind": f"{fs.event_name(k)}, median of {len(ts)}", "time_s": float(np.median(ts))}
               for k, ts in by_kind.items()]
-    fs.event_markers(ax, labels, color="0.25")
+    fs.event_markers(ax, labels, color="0.25", min_sep=0.45)  # long labels: one row each unless far apart
 
 
 def _stall_events(run: RunData) -> list[dict[str, Any]]:
     v = run.values.get("row", {})
     out = []
-    for key, kind in (("stall_field_s", "stall (field)"), ("stall_boundary_s", "stall (boundary)")):
+    for key, kind in (("stall_field_s", "stall, field"), ("stall_boundary_s", "stall, boundary")):
         t = v.get(key, float("nan"))
         if np.isfinite(t):
             out.append({"kind": kind, "time_s": t})
@@ -133,11 +133,13 @@ def order(groups: GroupT, tests: list[dict[str, Any]], out: Path, formats) -> li
                 colors.append(fs.run_color(ci))
         fs.boxplot_n(ax, data, labels, colors=colors, ylabel=fs.axis_label(name))
         if name in ("q_abs", "nematic_order"):
-            floors = [r.metrics.get("nematic_order_noise_floor") for rs in groups.values() for r in rs]
-            fl = [np.nanmedian(f) for f in floors if f is not None and np.isfinite(f).any()]
-            if fl:
-                fs.noise_floor(ax, float(np.median(fl)), label="noise floor sqrt(π/4N), median")
-                fs.legend(ax, outside=False, loc="upper right")
+            for ci, cond in enumerate(conds):
+                floors = [r.metrics.get("nematic_order_noise_floor") for r in groups[cond]]
+                fl = [np.nanmedian(f) for f in floors if f is not None and np.isfinite(f).any()]
+                if fl:
+                    fs.noise_floor(ax, float(np.median(fl)), label=f"noise floor sqrt(π/4N), {cond} (median)",
+                                   color=fs.run_color(ci))
+            fs.legend(ax, outside=False, loc="upper left", fontsize=6)
         lines = []
         for t in tests:
             if t["metric"] != name:
@@ -192,13 +194,20 @@ def correlation_maps(groups: GroupT, out: Path, formats) -> list[Path]:
                 continue
             C, t = cor
             ext = (t[0], t[-1], t[0], t[-1]) if len(t) > 1 else None
-            im = ax.imshow(C, vmin=-1, vmax=1, cmap="RdBu_r", origin="lower", extent=ext, aspect="auto",
-                           interpolation="nearest")
+            cmap = plt.get_cmap("RdBu_r").copy()
+            cmap.set_bad("0.8")
+            im = ax.imshow(np.ma.masked_invalid(C), vmin=-1, vmax=1, cmap=cmap, origin="lower", extent=ext,
+                           aspect="auto", interpolation="nearest")
+            n_nan = int((~np.isfinite(np.diag(C))).sum())
+            if n_nan:
+                ax.text(0.02, 0.98, f"{n_nan} of {len(C)} rows: no row", transform=ax.transAxes, fontsize=6,
+                        va="top", color="0.2")
             ax.set_title(f"{cond}: {r.label}", fontsize=7)
             ax.set_xlabel("time j (s)")
             ax.set_ylabel("time i (s)")
     if im is not None:
-        fig.colorbar(im, ax=axes, label="correlation C_ij (1)", shrink=0.8)
+        fig.colorbar(im, ax=axes, label="correlation C_ij (1); grey: no row (zero variance or below the SNR guard)",
+                     shrink=0.8)
     return fs.save(fig, out / "correlation", formats=formats)
 
 
