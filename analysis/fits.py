@@ -111,7 +111,7 @@ class FrontFit:
 
 
 def front_speed(kymo: np.ndarray, t_s: np.ndarray, x_px: np.ndarray, *, level: float = 0.5, min_frames: int = 3,
-                min_r2: float = 0.8, fronts: int = 2) -> FrontFit:
+                min_r2: float = 0.8, fronts: int = 2, min_span_s: float = 0.0) -> FrontFit:
     """Speed of a strain front in a kymograph.
 
     The threshold is ``level`` times the largest |strain| of the last frame's columns (the final
@@ -126,6 +126,10 @@ def front_speed(kymo: np.ndarray, t_s: np.ndarray, x_px: np.ndarray, *, level: f
         Times (s) and column positions (px).
     fronts : int
         1 (one front crossing the gel) or 2 (two fronts moving apart from a seed, or in from both walls).
+    min_span_s : float
+        The partial frames must span at least this long (e.g. half the rise time): in a uniform
+        contraction every column crosses the threshold within a few frames of the others, which a
+        line also fits.
     """
     k = np.abs(np.asarray(kymo, dtype=np.float64))
     t = np.asarray(t_s, dtype=np.float64)
@@ -149,6 +153,10 @@ def front_speed(kymo: np.ndarray, t_s: np.ndarray, x_px: np.ndarray, *, level: f
     if n < min_frames:
         return FrontFit(False, nan, nan, n, thr, width, f"the contracted width is partial in {n} frames only "
                         f"(< {min_frames}): the gel contracts everywhere at once")
+    span = float(np.ptp(t[sel]))
+    if span < min_span_s:
+        return FrontFit(False, nan, nan, n, thr, width, f"the columns cross the threshold within {span:.3g} s "
+                        f"(< {min_span_s:.3g} s, half the rise): the gel contracts everywhere at once")
     p = np.polyfit(t[sel], width[sel], 1)
     pred = np.polyval(p, t[sel])
     ss = float(((width[sel] - width[sel].mean()) ** 2).sum())

@@ -275,8 +275,12 @@ def per_run(run: RunData) -> dict[str, Any]:
     t0 = v["detach_s"] if np.isfinite(v["detach_s"]) else (st_f.time_s if np.isfinite(st_f.time_s) else 0.0)
     fit = exponential_rise(t, field_x, t0_s=float(t0))
     span = float(np.nanmax(t) - t0) if len(t) else 0.0
+    dt = float(np.nanmedian(np.diff(t))) if len(t) > 1 else 0.0
     if np.isfinite(fit.tau_s) and not fit.tau_s < 5 * span:  # no plateau in sight: tau is not measured
         v["tau_reason"] = f"tau {fit.tau_s:.3g} s > 5x the {span:.3g} s fitted: no plateau within the run"
+        fit = type(fit)(float("nan"), float("nan"), fit.amplitude, fit.x0, fit.t0_s, fit.rel_rms, fit.n)
+    elif np.isfinite(fit.tau_s) and fit.tau_s < 2 * dt:  # a jump, not a rise: faster than the frames resolve
+        v["tau_reason"] = f"tau {fit.tau_s:.3g} s < 2 frame intervals: a jump, not an exponential rise"
         fit = type(fit)(float("nan"), float("nan"), fit.amplitude, fit.x0, fit.t0_s, fit.rel_rms, fit.n)
     v["tau_s"], v["tau_se_s"], v["tau_rel_rms"], v["tau_t0_s"] = fit.tau_s, fit.tau_se_s, fit.rel_rms, fit.t0_s
     run.values["rise_fit"] = fit
@@ -314,7 +318,8 @@ def per_run(run: RunData) -> dict[str, Any]:
     if run.cum_maps is not None and run.grid_x is not None and len(run.cum_maps) >= 2:
         mask = run.offline.get("correlation_mask")
         ky = strain_kymograph(run.cum_maps, None if mask is None else np.asarray(mask, bool))
-        fr = front_speed(ky, run.map_time_s, run.grid_x)
+        rise = v["rise_s"] if np.isfinite(v["rise_s"]) else 0.0
+        fr = front_speed(ky, run.map_time_s, run.grid_x, min_span_s=0.5 * rise)
         run.values["kymograph"] = (ky, fr)
         v["front_exists"] = bool(fr.exists)
         v["front_speed_um_per_s"] = fr.speed_px_per_s * run.pixel_size_um if fr.exists else nan

@@ -194,8 +194,7 @@ def correlation_maps(groups: GroupT, out: Path, formats) -> list[Path]:
                 continue
             C, t = cor
             ext = (t[0], t[-1], t[0], t[-1]) if len(t) > 1 else None
-            cmap = plt.get_cmap("RdBu_r").copy()
-            cmap.set_bad("0.8")
+            cmap = plt.get_cmap("RdBu_r").with_extremes(bad="0.8")
             im = ax.imshow(np.ma.masked_invalid(C), vmin=-1, vmax=1, cmap=cmap, origin="lower", extent=ext,
                            aspect="auto", interpolation="nearest")
             n_nan = int((~np.isfinite(np.diag(C))).sum())
