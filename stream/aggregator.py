@@ -343,6 +343,10 @@ class Aggregator:
             "uncaging": self.clock.summary() if self.clock is not None else {},
         }
         self._write_offline()
+        if self.start is not None:  # live consumers learn that the run is over (lossy, like every PUB message)
+            self._publish(RunStop(run_id=self.start.run_id, reason=final_reason, wall_time=doc["wall_time"],
+                                  counts={k: int(v) for k, v in counts.items()}, gaps=doc["gaps"],
+                                  expected_seqs=expected))
         for sink in self.sinks:
             try:
                 sink.close(doc)
@@ -533,7 +537,7 @@ def run_aggregator(
     finally:
         monitor.close()
         pull.close(0)
-        pub.close(0)
+        pub.close(linger=200)  # the run_stop just published reaches the viewers
         confirm.close(0)
         ctx.term()
     summary = agg.summary(doc)

@@ -12,6 +12,7 @@ stage also watches its parent pid and shuts down alone if the supervisor dies.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -177,6 +178,8 @@ class Pipeline:
         (self.run_dir / "scene.json").write_text(self.scene.model_dump_json())
         self.endpoints = default_endpoints(transport=self.transport, run_dir=self.run_dir,
                                            host=self.scene.stream.host)
+        # where a live consumer subscribes (tools/watch_events.py --out DIR), valid while the run lasts
+        (self.out_dir / "endpoints.json").write_text(json.dumps(dataclasses.asdict(self.endpoints)))
         agg_extra = ["--out", str(self.out_dir), "--run-id", self.run_id,
                      "--summary", str(self.run_dir / "summary.json")]
         if self.overwrite:

@@ -19,7 +19,7 @@ from gelstream.errors import ConfigError, InputError
 from gelstream.stream import messages as m
 from gelstream.stream.aggregator import Aggregator
 from gelstream.stream.scene import SyntheticSourceConfig, scene_from_dict
-from gelstream.stream.sinks.readback import read_h5
+from gelstream.stream.sinks.readback import read_h5, read_rrd
 
 SHAPE = (32, 40)
 
@@ -86,10 +86,11 @@ def test_folder_watch_takes_the_channels_of_each_file(tmp_path):
 
 
 # ---------------------------------------------------------------------------------- the aggregator's clock
-def _feed(tmp_path, signal: list[float], *, detect: str = "auto", uncaging_time_s: float | None = None):
-    """Run the aggregator in-process on frames carrying ``signal``; returns (read_h5, aggregator)."""
+def _feed(tmp_path, signal: list[float], *, detect: str = "auto", uncaging_time_s: float | None = None,
+          rerun: bool = False):
+    """Run the aggregator in-process on frames carrying ``signal``; returns (read_h5, aggregator, run-stop)."""
     data = {"source": {"kind": "synthetic", "channels": 2, "n_frames": len(signal)}, "interval_s": 20.0,
-            "outputs": {"rerun": False}, "uncaging_detect": detect}
+            "outputs": {"rerun": rerun}, "uncaging_detect": detect}
     if uncaging_time_s is not None:
         data["uncaging_time_s"] = uncaging_time_s
     scene = scene_from_dict(data)
@@ -124,7 +125,7 @@ def _steps(u: int, n: int = 12) -> list[float]:
 
 
 def test_t0_is_the_uncaging_step_in_the_middle_and_every_time_is_since_then(tmp_path):
-    h5, agg, doc = _feed(tmp_path, _steps(5))
+    h5, agg, doc = _feed(tmp_path, _steps(5), rerun=True)
     unc = [e for e in h5["events"] if e["kind"] == "uncaging"]
     assert len(unc) == 1 and unc[0]["frame"] == 5 and unc[0]["time_s"] == 0.0 and unc[0]["confidence"] >= 0.5
     np.testing.assert_allclose(h5["frames"]["time_s"], 20.0 * (h5["frames"]["index"] - 5))  # earlier rows shifted
@@ -134,6 +135,9 @@ def test_t0_is_the_uncaging_step_in_the_middle_and_every_time_is_since_then(tmp_
     assert agg.online.baseline_end_frame == 5
     assert agg.online.series()["time_s"][0] == pytest.approx(20.0 * (1 - 5))  # the analysis' own times too
     assert [e["kind"] for e in agg.events][:1] == ["uncaging"]
+    rrd = read_rrd(tmp_path / "out" / "run.rrd")
+    series = rrd["scalars"]["/metrics/uncaging_signal"]
+    assert sorted(series) == list(range(12)) and series[7] == pytest.approx(_steps(5)[7])  # a series per frame
 
 
 @pytest.mark.parametrize("case", ["at_frame_0", "absent"])

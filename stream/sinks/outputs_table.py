@@ -62,7 +62,9 @@ OUTPUTS: tuple[Output, ...] = (
     Output("frames/image_index", "index", "frame number of each row of /frames/image", "frame"),
     Output("frames/image_time_s", "s", "time since uncaging of each row of /frames/image", "time since uncaging"),
     Output("frames/uncaging_signal", "ADU",
-           "per-frame mean of the uncaging channel, the signal t = 0 was found from", "uncaging signal"),
+           "per-frame robust (10 % trimmed) mean of the uncaging channel (of the analysed image when there is "
+           "none), the signal t = 0 is found from; one row per frame received", "uncaging signal"),
+    Output("frames/uncaging_signal_index", "index", "frame number of each row of /frames/uncaging_signal", "frame"),
     # PIV
     Output("piv/x", "px", "column coordinate of the PIV window centres (dimension scale)", "x"),
     Output("piv/y", "px", "row coordinate of the PIV window centres (dimension scale)", "y"),
@@ -154,7 +156,7 @@ OUTPUTS: tuple[Output, ...] = (
            "correlation mask"),
     # events
     Output("events", "-", "detected events: kind, frame (when it happened, index), time_s (s since uncaging), "
-           "confidence (1, in [0, 1]), detail (text)", "event"),
+           "confidence (1, in [0, 1]), detail (text); kind uncaging: t = 0 found from the data", "event"),
     # truth (simulated sources only)
     Output("truth/u", "px", f"true displacement along columns {_STEP} at the PIV window centres", "true u"),
     Output("truth/v", "px", f"true displacement along rows {_STEP} at the PIV window centres", "true v"),
