@@ -138,6 +138,7 @@ def test_t0_is_the_uncaging_step_in_the_middle_and_every_time_is_since_then(tmp_
     rrd = read_rrd(tmp_path / "out" / "run.rrd")
     series = rrd["scalars"]["/metrics/uncaging_signal"]
     assert sorted(series) == list(range(12)) and series[7] == pytest.approx(_steps(5)[7])  # a series per frame
+    assert any(t.startswith("uncaging at frame 5") for t in rrd["text"]["/events"])
 
 
 @pytest.mark.parametrize("case", ["at_frame_0", "absent"])
