@@ -31,6 +31,7 @@ from gelstream.analysis.vectorfield import VectorField
 from .frame import Frame
 from .messages import (
     Descriptor,
+    EventDoc,
     FrameHeader,
     Heartbeat,
     Message,
@@ -266,10 +267,16 @@ class Aggregator:
     def _event(self, ev: Any) -> None:
         for sink in self.sinks:
             sink.write_event(ev)
-        doc = {"kind": ev.kind, "frame": int(ev.frame), "time_s": float(ev.time_s),
+        emitted = -1 if getattr(ev, "emitted_frame", None) is None else int(ev.emitted_frame)
+        doc = {"kind": ev.kind, "frame": int(ev.frame), "emitted_frame": emitted, "time_s": float(ev.time_s),
                "confidence": float(ev.confidence), "detail": ev.detail}
         self.events.append(doc)
-        log.info("event %s at frame %d (t=%.1f s, confidence %.2f)", ev.kind, ev.frame, ev.time_s, ev.confidence)
+        log.info("event %s at frame %d, emitted at frame %d (t=%.1f s, confidence %.2f)", ev.kind, ev.frame,
+                 emitted, ev.time_s, ev.confidence)
+        if self.start is not None:
+            self._publish(EventDoc(run_id=self.start.run_id, event=ev.kind, frame=int(ev.frame), emitted_frame=emitted,
+                                   time_s=float(ev.time_s), confidence=float(np.clip(ev.confidence, 0.0, 1.0)),
+                                   detail=ev.detail))
 
     def welcome(self) -> None:
         """Send a new subscriber the run_start and the latest update (a late viewer starts with the state)."""

@@ -192,12 +192,26 @@ class Update(_Header):
     events: list[str] = Field(default_factory=list, description="Kinds of the events detected at this pair.")
 
 
+class EventDoc(_Header):
+    """Aggregator -> viewers (PUB, lossy): one detected event, published when it is emitted."""
+
+    kind: Literal["event"] = Field("event", description="Document kind.")
+    event: str = Field(description="Event kind (stall_end, detachment, hourglass, local_rupture, ...).")
+    frame: int = Field(description="Frame index at which it happened.")
+    emitted_frame: int = Field(description="Frame at whose arrival it was emitted live (-1: unknown).")
+    time_s: float = Field(description="Time of `frame` since uncaging, s.")
+    confidence: float = Field(ge=0, le=1, description="Confidence in [0, 1] (docs/detection.md).")
+    detail: str = Field("", description="Short human-readable reason (which wall, margins).")
+
+
 Header = Annotated[
-    RunStart | Descriptor | FrameHeader | PairHeader | ResultHeader | RunStop | Heartbeat | Ready | Received | Update,
+    RunStart | Descriptor | FrameHeader | PairHeader | ResultHeader | RunStop | Heartbeat | Ready | Received | Update
+    | EventDoc,
     Field(discriminator="kind"),
 ]
 HEADER_MODELS: tuple[type[_Header], ...] = (
     RunStart, Descriptor, FrameHeader, PairHeader, ResultHeader, RunStop, Heartbeat, Ready, Received, Update,
+    EventDoc,
 )  # fmt: skip
 KINDS = tuple(m.model_fields["kind"].default for m in HEADER_MODELS)
 _ADAPTER: TypeAdapter[Any] = TypeAdapter(Header)

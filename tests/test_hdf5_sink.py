@@ -39,7 +39,8 @@ def test_layout_names_and_values_round_trip(tmp_path):
         sink.write_frame(make_frame(i))
         if i:
             sink.write_result(make_result(i))
-    sink.write_event(Event("detachment", 5, 6.0, 0.75, "both walls"))
+    sink.write_event(Event("detachment", 5, 6.0, 0.75, "both walls", emitted_frame=7))
+    sink.write_event(Event("stall_end", 3, 2.0, 0.5))  # never stamped: -1
     sink.close({"reason": "completed", "counts": {"frames": N_PAIRS + 1}})
     with h5py.File(tmp_path / "run.h5", "r") as f:
         names = set()
@@ -49,7 +50,8 @@ def test_layout_names_and_values_round_trip(tmp_path):
         assert must <= names
         assert f["frames/image"].chunks == (1, 48, 64) and f["frames/image"].compression == "lzf"
         assert f["frames/image"].shuffle
-        assert set(f["events"].dtype.names) == {"kind", "frame", "time_s", "confidence", "detail"}
+        assert set(f["events"].dtype.names) == {"kind", "frame", "emitted_frame", "time_s", "confidence",
+                                                 "detail"}
     h = read_h5(tmp_path / "run.h5")
     assert h["attrs"]["schema_version"] == HDF5_SCHEMA_VERSION and h["attrs"]["run_id"] == "run-1"
     assert scene_from_dict(h["attrs"]["scene"]) == scene
@@ -73,8 +75,10 @@ def test_layout_names_and_values_round_trip(tmp_path):
     np.testing.assert_allclose(h["metrics"]["q_abs"], 0.1 * np.arange(1, N_PAIRS + 1))
     assert all(len(v) == N_PAIRS for v in h["metrics"].values())
     assert np.isnan(h["metrics"]["kurtosis"]).all()  # never computed: NaN, with the same length
-    assert h["events"] == [{"kind": "detachment", "frame": 5, "time_s": 6.0, "confidence": 0.75,
-                            "detail": "both walls"}]  # fmt: skip
+    assert h["events"] == [{"kind": "detachment", "frame": 5, "emitted_frame": 7, "time_s": 6.0, "confidence": 0.75,
+                            "detail": "both walls"},
+                           {"kind": "stall_end", "frame": 3, "emitted_frame": -1, "time_s": 2.0, "confidence": 0.5,
+                            "detail": ""}]  # fmt: skip
 
 
 def test_missing_and_late_metrics_keep_length_t(tmp_path):

@@ -11,7 +11,8 @@ Layout (DESIGN §7; names are a contract, changed only with `HDF5_SCHEMA_VERSION
   px per pair), ``/piv/valid`` (bool), ``/piv/quality``.
 - ``/metrics/<name>`` (length T, float64, NaN where a pair has no value).
 - ``/maps/<name>`` (T x ...), per-pair maps from `PairResult.maps`.
-- ``/events``: table ``kind``, ``frame``, ``time_s``, ``confidence``, ``detail``
+- ``/events``: table ``kind``, ``frame`` (when it happened), ``emitted_frame`` (the frame at
+  whose arrival it was emitted live; -1 unknown), ``time_s``, ``confidence``, ``detail``
   (``kind`` up to 32 bytes, ``detail`` up to 256 bytes UTF-8, longer text is cut).
 - ``/truth/u``, ``/truth/v`` (true displacement at the PIV grid, T x ny x nx),
   ``/truth/mean_areal_hencky``, ``/truth/detached``, ``/truth/<key>`` for any
@@ -72,7 +73,8 @@ _COMPRESSION: dict[str, dict[str, Any]] = {
     "none": {},
 }
 EVENT_DTYPE = np.dtype(
-    [("kind", "S32"), ("frame", "<i8"), ("time_s", "<f8"), ("confidence", "<f8"), ("detail", "S256")]
+    [("kind", "S32"), ("frame", "<i8"), ("emitted_frame", "<i8"), ("time_s", "<f8"), ("confidence", "<f8"),
+     ("detail", "S256")]
 )
 
 
@@ -361,6 +363,8 @@ class Hdf5Sink:
         ds.resize(n + 1, axis=0)
         row = np.zeros((), EVENT_DTYPE)
         row["kind"], row["frame"], row["time_s"] = _utf8(event.kind, 32), event.frame, event.time_s
+        emitted = getattr(event, "emitted_frame", None)
+        row["emitted_frame"] = -1 if emitted is None else int(emitted)
         row["confidence"], row["detail"] = event.confidence, _utf8(event.detail, 256)
         ds[n] = row
         self.counts["events"] += 1

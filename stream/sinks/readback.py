@@ -50,6 +50,7 @@ def read_h5(path: str | Path, *, swmr: bool = False) -> dict[str, Any]:
             {
                 "kind": row["kind"].decode(),
                 "frame": int(row["frame"]),
+                "emitted_frame": int(row["emitted_frame"]) if "emitted_frame" in row.dtype.names else -1,
                 "time_s": float(row["time_s"]),
                 "confidence": float(row["confidence"]),
                 "detail": row["detail"].decode(),
