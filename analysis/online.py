@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import ndimage
@@ -24,22 +24,29 @@ from gelstream.errors import bad_value
 from .accumulate import LagrangianAccumulator, PaperAccumulator
 from .boundary_strain import BoundaryStrain
 from .events import EVENT_KINDS, Event
+from .frame_quality import FrameQuality
 from .intermittency import CorrelationHistory
 from .order import nematic_order
-from .pathways import MASK_EVENTS, WALL_EVENTS, PathwayDetector, WallMotionDetector
+from .pathways import MASK_EVENTS, WALL_EVENTS, PathwayDetector, WallDetachmentDetector
 from .segmentation import Segmentation, segment_gel
 from .strain import nanmean_or_nan, strain_field
 from .stress import activity, decay_rates_around, moments, stress, t_relax
-from .timing import PHASES, StallDetector, rise_time, stall_time
+from .timing import STALL_REASON_CODES, PhaseTracker, StallDetector, rise_time
 from .vectorfield import VectorField
 
 METRIC_NAMES = (
     "hencky_areal", "hencky_areal_cum", "hencky_paper", "hencky_paper_cum", "boundary_hencky_cum",
     "boundary_hencky_paper_cum", "gel_area_um2", "q_abs", "q_abs_weighted", "q_abs_noise_floor", "cos2theta",
     "n_no_direction", "kurtosis", "activity", "valid_fraction", "n_no_gradient", "n_invalid_j", "n_lost_points",
-    "phase",
+    "phase", "bad_pair",
 )
 """Every per-pair metric `OnlineAnalysis.update` returns (NaN when not computed)."""
+
+
+STEP_SD_FLOOR = 1e-5
+"""Smallest SD of the per-pair mean step strain used by the stall test (a noiseless baseline)."""
+BOUNDARY_SD_FLOOR = 1e-3
+"""Smallest SD of the boundary strain used by the stall test (segmentation is quantised to ~0.1 %)."""
 
 
 @dataclass(frozen=True)
@@ -72,8 +79,9 @@ class OnlineAnalysis:
         Frame interval, s.
     boundary : {'pinned', 'free'}
         Boundary kind; a free scene runs no wall detector. Detachment is detected from
-        the masks (the gel edge leaves a wall) and from the flow (the windows at a wall
-        start to move), whichever comes first; it is reported once.
+        the flow (the gel's normal motion at a wall, relative to the drift) and from the
+        masks (the gel edge leaves a wall), whichever comes first
+        (`pathways.WallDetachmentDetector`); it is reported once.
     walls_px : tuple of float or None
         Left and right wall columns, px (pinned only).
     events : sequence of str
@@ -81,8 +89,8 @@ class OnlineAnalysis:
     pixel_size_um : float
         Pixel size, µm (for ``gel_area_um2``).
     uncaging_time_s : float
-        Time of the flash from the first frame, s; when positive, frames with
-        ``time_s < 0`` form the stall baseline (else the first ``baseline_frames``).
+        Time of the flash from the first frame, s (recorded; the pairs with ``time_s < 0``
+        are every detector's baseline, and without any the stall is NaN with its reason).
     strain_fit_k : int
         Odd side of the gradient plane fit.
     j_min : float
@@ -104,7 +112,7 @@ class OnlineAnalysis:
     stall_m_frames : int
         Consecutive frames beyond the threshold.
     baseline_frames : int
-        Baseline frames when none precede uncaging.
+        Good frames of the mask pathways' geometric baseline (hourglass, ruptures).
     segmentation_smooth_px, segmentation_min_contrast : float
         `segmentation.segment_gel`'s ``smooth_px`` and ``min_contrast`` (a sparse network,
         such as a small rendered lattice, needs a lower contrast than a dense gel).
@@ -168,28 +176,43 @@ class OnlineAnalysis:
         self.anisotropy_floor = float(anisotropy_floor)
         self.do_order, self.do_intermittency, self.do_boundary = bool(order), bool(intermittency), bool(boundary_strain)
         self.stress_params = {"G": float(G), "eta": float(eta), "zeta": float(zeta), "beta_per_s": float(beta_per_s)}
-        self.stall_params = {"k_sd": float(stall_k_sd), "m_frames": int(stall_m_frames),
-                             "baseline_frames": int(baseline_frames)}
+        self.stall_params = {"k_sd": float(stall_k_sd), "m_frames": int(stall_m_frames)}
         self._paper = PaperAccumulator()
         self._lag = LagrangianAccumulator(compose_f=False)  # the metrics need 0.5 ln J only
         self._corr = CorrelationHistory(history_frames=history_frames) if self.do_intermittency else None
         self._bnd = BoundaryStrain()
         mask_events = tuple(e for e in events if e in MASK_EVENTS)
-        self._pathways = PathwayDetector(enabled=mask_events, walls_px=walls_px) if mask_events else None
-        self._segment = self.do_boundary or bool(mask_events)
-        self._wall_motion = (WallMotionDetector(walls_px=walls_px, baseline_frames=int(baseline_frames))
-                             if "detachment" in events else None)
-        self._stall = (StallDetector(**self.stall_params, use_pre_uncaging=self.uncaging_time_s > 0)
-                       if "stall_end" in events else None)
+        self._pathways = (PathwayDetector(enabled=mask_events, walls_px=walls_px,
+                                          baseline_frames=max(1, int(baseline_frames)))
+                          if mask_events else None)
+        self._wall = WallDetachmentDetector(walls_px=walls_px) if "detachment" in events else None
+        self._segment = self.do_boundary or bool(mask_events) or self._wall is not None
+        self._quality = FrameQuality()
+        # stall: the field strain on its per-pair step (a rate), the boundary strain on its level
+        self._stall = StallDetector(**self.stall_params, sd_floor=STEP_SD_FLOOR)
+        self._stall_boundary = StallDetector(**self.stall_params, sd_floor=BOUNDARY_SD_FLOOR)
+        self._emit_stall = "stall_end" in events
+        self._phases = PhaseTracker(m_frames=int(stall_m_frames))
         self._prev_seg: Segmentation | None = None
-        self._phase = PHASES["lag"]
-        self._rate_hist: list[float] = []
-        self._rate_peak = 0.0
-        self._series: dict[str, list[float]] = {k: [] for k in ("time_s", "hencky_areal_cum", "activity",
+        self._series: dict[str, list[float]] = {k: [] for k in ("time_s", "hencky_areal", "hencky_areal_cum",
+                                                                 "boundary_hencky_cum", "activity", "bad_pair",
                                                                  "m_ee", "m_ed", "m_dd")}
         self._fired: list[Event] = []
 
     # ------------------------------------------------------------------ update
+    def observe_frame(self, image: np.ndarray, *, index: int) -> None:
+        """Take a frame that arrives without a pair (the first frame): its quality and its mask.
+
+        The aggregator calls it for ``frame`` messages, so that a flash at the first frame
+        is judged and the first pair has the earlier frame's mask.
+        """
+        seg = None
+        if self._segment:
+            seg = segment_gel(image, walls_px=self.walls_px, smooth_px=self._seg_smooth_px,
+                              min_contrast=self._seg_min_contrast)
+            self._prev_seg = seg
+        self._quality.add_frame(image, index=index, gel_area_px=None if seg is None else seg.area_px)
+
     def update(self, field: VectorField, image: np.ndarray | None, *, index: int, time_s: float) -> OnlineUpdate:
         """Add the pair ending at frame ``index`` (time since uncaging ``time_s``) and return its metrics.
 
@@ -219,11 +242,17 @@ class OnlineAnalysis:
             seg = segment_gel(image, walls_px=self.walls_px, smooth_px=self._seg_smooth_px,
                               min_contrast=self._seg_min_contrast)
             maps["gel_mask"] = seg.upsampled(np.shape(image))
+        frame_bad = False
+        if image is not None:
+            frame_bad = self._quality.add_frame(image, index=index,
+                                                gel_area_px=None if seg is None else seg.area_px).bad
+        pair_bad, _ = self._quality.pair_bad(index, valid_fraction=field.valid_fraction)
+        m["bad_pair"] = float(pair_bad)
         # windows inside the gel: the mask of the earlier frame (the field's reference), sampled at the nodes
         ref_seg = self._prev_seg if self._prev_seg is not None else seg
         gx, gy = np.meshgrid(field.x, field.y)
-        in_gel = _sample_mask(ref_seg, gx, gy) if ref_seg is not None and ref_seg.area_px > 0 else None
-        in_gel = _interior(in_gel, self.k)
+        gel_nodes = _sample_mask(ref_seg, gx, gy) if ref_seg is not None and ref_seg.area_px > 0 else None
+        in_gel = _interior(gel_nodes, self.k)
 
         m["hencky_areal"] = nanmean_or_nan(st.hencky_areal, in_gel)
         m["hencky_paper"] = nanmean_or_nan(st.hencky_paper, in_gel)
@@ -252,33 +281,40 @@ class OnlineAnalysis:
         m["activity"] = activity(sig)
         mo = moments(np.where(np.isfinite(sig), eps, np.nan), rate)
 
+        if self._wall is not None:
+            events += self._wall.update(field.x, field.y, field.u, field.valid, seg, index=index, time_s=time_s,
+                                        in_gel=gel_nodes, pair_bad=pair_bad, frame_bad=frame_bad)
+        shift = self._wall.shift_px if self._wall is not None else 0.0
         if seg is not None:
             if self.do_boundary:
-                m["boundary_hencky_cum"] = self._bnd.add(seg.area_px)
+                m["boundary_hencky_cum"] = self._bnd.add(seg.area_px if not frame_bad else float("nan"))
                 m["boundary_hencky_paper_cum"] = self._bnd.cum_paper
                 m["gel_area_um2"] = seg.area_px * self.pixel_size_um**2
             if self._pathways is not None:
-                events += self._pathways.update(seg, index=index, time_s=time_s)
-            self._prev_seg = seg
-        if self._wall_motion is not None:
-            flow = self._wall_motion.update(field.x, field.u, field.v, index=index, time_s=time_s)
-            if flow and not self._detached():
-                events += flow
-            if any(e.kind == "detachment" for e in events) and self._pathways is not None:
-                self._pathways.fired.setdefault("detachment", next(e for e in events if e.kind == "detachment"))
+                events += self._pathways.update(seg, index=index, time_s=time_s, bad=frame_bad, shift_px=shift)
+            if not frame_bad and seg.area_px > 0:
+                self._prev_seg = seg
 
-        if self._stall is not None:
-            hit = self._stall.update(index, time_s, m["hencky_areal_cum"])
-            if hit is not None:
+        hit = self._stall.update(index, time_s, m["hencky_areal"], bad=pair_bad)
+        if hit is not None:
+            self._phases.start_contraction()
+            if self._emit_stall:
                 i, t, conf = hit
+                b = self._stall.baseline
                 events.append(Event("stall_end", int(i), float(t), conf,
-                                    f"|strain - baseline| > {self.stall_params['k_sd']} sd "
-                                    f"for {self.stall_params['m_frames']} frames"))
-        m["phase"] = float(self._update_phase(m["hencky_areal"], events))
+                                    f"field step strain left the pre-uncaging floor {b.mean:.2e} +- "
+                                    f"{self.stall_params['k_sd']:g} x {self._stall.sd:.1e} for "
+                                    f"{self.stall_params['m_frames']} good pairs"))
+        self._stall_boundary.update(index, time_s, m["boundary_hencky_cum"], bad=frame_bad)
+        phase = self._phases.update(m["hencky_areal"], bad=pair_bad)
+        m["phase"] = float(phase) if self._emit_stall else nan
 
-        for k, v in (("time_s", time_s), ("hencky_areal_cum", m["hencky_areal_cum"]), ("activity", m["activity"]),
+        for k, v in (("time_s", time_s), ("hencky_areal", m["hencky_areal"]),
+                     ("hencky_areal_cum", m["hencky_areal_cum"]), ("boundary_hencky_cum", m["boundary_hencky_cum"]),
+                     ("activity", m["activity"]), ("bad_pair", m["bad_pair"]),
                      ("m_ee", mo.ee), ("m_ed", mo.ed), ("m_dd", mo.dd)):
             self._series[k].append(float(v))
+        events = [e if e.emitted_frame is not None else replace(e, emitted_frame=int(index)) for e in events]
         self._fired += events
         maps.update(
             exx=st.exx.astype(np.float32), eyy=st.eyy.astype(np.float32), exy=st.exy.astype(np.float32),
@@ -286,22 +322,6 @@ class OnlineAnalysis:
             hencky_areal_cum_field=eps.astype(np.float32),
         )
         return OnlineUpdate(metrics=m, maps=maps, events=events)
-
-    def _detached(self) -> bool:
-        return any(e.kind == "detachment" for e in self._fired) or (
-            self._pathways is not None and "detachment" in self._pathways.fired)
-
-    def _update_phase(self, step: float, events: list[Event]) -> int:
-        if any(e.kind == "stall_end" for e in events) and self._phase == PHASES["lag"]:
-            self._phase = PHASES["contraction"]
-        if self._phase == PHASES["contraction"] and np.isfinite(step):
-            n = self.stall_params["m_frames"]
-            self._rate_hist.append(abs(step))
-            recent = float(np.mean(self._rate_hist[-n:]))
-            self._rate_peak = max(self._rate_peak, recent)
-            if len(self._rate_hist) >= 2 * n and recent < 0.1 * self._rate_peak:
-                self._phase = PHASES["stationary"]
-        return self._phase if (self._stall is not None or self._phase != PHASES["lag"]) else -1
 
     # ------------------------------------------------------------------ end of run
     def finish(self) -> list[Event]:
@@ -317,14 +337,27 @@ class OnlineAnalysis:
         return {k: np.asarray(v) for k, v in self._series.items()}
 
     def summary(self) -> dict[str, float]:
-        """Whole-run numbers: offline stall and rise times, activity decay rates around detachment, t_relax."""
+        """Whole-run numbers: stall and rise times, bad frames, activity decay rates around detachment, t_relax.
+
+        ``stall_time_s`` is the field strain's stall (its per-pair step), ``stall_time_boundary_s`` the
+        boundary strain's; each NaN with ``stall_reason_code`` / ``stall_boundary_reason_code``
+        (`timing.STALL_REASON_CODES`: 0 found, 1 no pre-uncaging frames, 2 never left the baseline).
+        The live detectors and `timing.stall_time` on `series` give the same numbers.
+        """
         s = self.series()
         out: dict[str, float] = {"t_relax": t_relax(**self.stress_params)}
+        stl, stb = self._stall.finish(), self._stall_boundary.finish()
+        out.update(stall_time_s=stl.time_s, stall_reason_code=float(STALL_REASON_CODES[stl.reason]),
+                   stall_time_boundary_s=stb.time_s,
+                   stall_boundary_reason_code=float(STALL_REASON_CODES[stb.reason]))
+        q = self._quality.counts
+        out.update(n_bad_frames=float(q["bad_frames"]), n_bad_pairs=float(q["bad_pairs"]),
+                   **{f"n_{k}": float(v) for k, v in q.items() if k.startswith("bad_") and k not in
+                      ("bad_frames", "bad_pairs")}, n_quality_reference_resets=float(q["reference_resets"]))
         if len(s["time_s"]) >= 2:
-            stl = stall_time(s["time_s"], s["hencky_areal_cum"], **self.stall_params)
             i0 = max(stl.index, 0)
             rt = rise_time(s["time_s"], s["hencky_areal_cum"], start_index=i0)
-            out.update(stall_time_s=stl.time_s, rise_time_s=rt.rise_time_s, t10_s=rt.t10_s, t90_s=rt.t90_s)
+            out.update(rise_time_s=rt.rise_time_s, t10_s=rt.t10_s, t90_s=rt.t90_s)
         det = [e for e in self._fired if e.kind == "detachment"]
         if det and len(s["time_s"]) >= 2:
             before, after = decay_rates_around(s["time_s"], s["activity"], det[0].time_s)

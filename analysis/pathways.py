@@ -1,10 +1,10 @@
-"""Stress-relaxation pathways detected from the gel masks, frame by frame.
+"""Stress-relaxation pathways, frame by frame: detachment from the flow and the masks, the others from the masks.
 
-From each `Segmentation` (the gel between the walls):
+Detachment (`WallDetachmentDetector`): the gel's normal motion at the walls, relative
+to the stage drift, and the gel edge's distance to each wall in the masks.
 
-- detachment: the gel's contact with a wall (fraction of the gel's rows that
-  reach within ``wall_tol_px`` of the wall) falls below ``contact_drop`` of its
-  baseline;
+From each `Segmentation` (the gel between the walls), `PathwayDetector`:
+
 - hourglass: the mid-gel height (rows covered in the middle column between the
   walls) shrinks below ``neck_ratio`` of its baseline and below ``neck_ratio`` of
   the heights near both walls, while both walls hold;
@@ -12,25 +12,26 @@ From each `Segmentation` (the gel between the walls):
 - global rupture: two or more components larger than ``min_piece_frac`` of the
   gel's baseline area.
 
-Each must hold for ``m_frames`` consecutive frames, fires once, at the first
-frame of the run, with a confidence in [0.5, 1] that grows with the margin.
-The baseline is the first ``baseline_frames`` frames with a gel.
-
-`WallMotionDetector` detects detachment from the flow instead (the windows at
-a wall start to move), for frames whose gel has no visible outline.
+Each must hold for ``m_frames`` consecutive good frames, fires once, at the first
+frame of the run, with `events.confidence_from_margin` of its margin over the
+threshold. The geometric baseline is the first ``baseline_frames`` good frames
+with a gel. A bad frame (flash, defocus) or one without a segmented gel is no
+evidence: it is skipped, neither extending nor breaking a run.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
 
 from gelstream.errors import bad_value
 
-from .events import Event
+from .events import Event, confidence_from_margin
 from .segmentation import Segmentation
 
-MASK_EVENTS = ("detachment", "hourglass", "local_rupture", "global_rupture")
+MASK_EVENTS = ("hourglass", "local_rupture", "global_rupture")
 WALL_EVENTS = ("detachment", "hourglass")
 
 
@@ -55,7 +56,7 @@ def column_height(mask: np.ndarray, col: int, *, half_width: int = 1) -> float:
 
 
 class PathwayDetector:
-    """Live detectors of detachment, hourglass, local and global rupture.
+    """Live detectors of hourglass, local and global rupture (detachment: `WallDetachmentDetector`).
 
     Parameters
     ----------
@@ -77,7 +78,7 @@ class PathwayDetector:
         if bad:
             raise bad_value("events", bad, f"choose mask events from {MASK_EVENTS}")
         if walls_px is None and any(e in WALL_EVENTS for e in enabled):
-            raise bad_value("walls_px", None, "give wall columns for detachment/hourglass, or run a free scene")
+            raise bad_value("walls_px", None, "give wall columns for hourglass, or run a free scene")
         self.enabled = tuple(enabled)
         self.walls_px = walls_px
         self.m_frames, self.baseline_frames = int(m_frames), int(baseline_frames)
@@ -88,12 +89,12 @@ class PathwayDetector:
         self._runs: dict[str, list[tuple[int, float, float]]] = {e: [] for e in self.enabled}
         self.fired: dict[str, Event] = {}
 
-    def _features(self, seg: Segmentation) -> dict[str, float]:
+    def _features(self, seg: Segmentation, shift_px: float = 0.0) -> dict[str, float]:
         f = seg.factor
         mask = seg.pieces if seg.pieces is not None else seg.mask
         feats = {"area": seg.area_px}
         if self.walls_px is not None:
-            lw, rw = (round(w / f) for w in self.walls_px)
+            lw, rw = (round((w + shift_px) / f) for w in self.walls_px)
             tol = max(1, round(self.wall_tol_px / f))
             feats["contact_l"] = wall_contact(mask, lw, tol=tol)
             feats["contact_r"] = wall_contact(mask, rw, tol=tol)
@@ -106,10 +107,6 @@ class PathwayDetector:
     def _condition(self, kind: str, seg: Segmentation, ft: dict[str, float]) -> float | None:
         """Margin (>= 0) if the condition holds, else None."""
         b = self.baseline
-        if kind == "detachment":
-            drops = [1 - ft[c] / b[c] for c in ("contact_l", "contact_r") if b[c] > 0]
-            worst = max(drops, default=0.0)
-            return worst if worst >= self.contact_drop else None
         if kind == "hourglass":
             holds = all(ft[c] >= self.contact_drop * b[c] for c in ("contact_l", "contact_r"))
             one_piece = sum(a >= self.min_piece_frac * b["area"] for a in seg.component_areas_px) == 1
@@ -118,7 +115,7 @@ class PathwayDetector:
             r_base = ft["h_mid"] / b["h_mid"]
             r_sides = ft["h_mid"] / max(min(ft["h_l"], ft["h_r"]), 1e-9)
             r = max(r_base, r_sides)
-            return 1 - r if r <= self.neck_ratio else None
+            return (1 - r) / (1 - self.neck_ratio) if r <= self.neck_ratio else None
         if kind == "local_rupture":
             if seg.area_px <= 0:
                 return None
@@ -127,26 +124,30 @@ class PathwayDetector:
                 return None
             biggest = np.bincount(lab.ravel())[1:].max() * seg.factor**2
             frac = biggest / seg.area_px
-            return frac if frac >= self.min_hole_frac else None
-        # global rupture
-        big = [a for a in seg.component_areas_px if a >= self.min_piece_frac * b["area"]]
-        return (len(big) - 1) / len(big) if len(big) >= 2 else None
+            return frac / self.min_hole_frac if frac >= self.min_hole_frac else None
+        # global rupture: the second-largest piece over the piece threshold
+        big = sorted((a for a in seg.component_areas_px if a >= self.min_piece_frac * b["area"]), reverse=True)
+        return big[1] / (self.min_piece_frac * b["area"]) if len(big) >= 2 else None
 
-    def update(self, seg: Segmentation, *, index: int, time_s: float) -> list[Event]:
-        """Feed one frame's segmentation; return the events that fire at it."""
+    def update(self, seg: Segmentation, *, index: int, time_s: float, bad: bool = False,
+               shift_px: float = 0.0) -> list[Event]:
+        """Feed one frame's segmentation; return the events that fire at it.
+
+        ``bad``: the frame is no evidence (skipped); ``shift_px``: the walls' drift since the start, px.
+        """
+        if bad or seg.area_px <= 0:
+            return []
         if self.baseline is None:
-            if seg.area_px > 0:
-                self._base.append(self._features(seg))
+            self._base.append(self._features(seg, shift_px))
             if len(self._base) >= self.baseline_frames:
                 self.baseline = {k: float(np.median([d[k] for d in self._base])) for k in self._base[0]}
             return []
-        ft = self._features(seg) if seg.area_px > 0 else None
+        ft = self._features(seg, shift_px)
         out: list[Event] = []
         for kind in self.enabled:
             if kind in self.fired:
                 continue
-            margin = self._condition(kind, seg, ft) if ft is not None else (
-                1.0 if kind == "detachment" and self.walls_px is not None else None)
+            margin = self._condition(kind, seg, ft)
             run = self._runs[kind]
             if margin is None:
                 run.clear()
@@ -155,83 +156,236 @@ class PathwayDetector:
             if len(run) >= self.m_frames:
                 i, t, _ = run[0]
                 m = min(r[2] for r in run)
-                conf = float(np.clip(0.5 + 0.5 * m, 0.5, 1.0))
-                ev = Event(kind, int(i), float(t), conf, f"{kind} held {self.m_frames} frames, margin {m:.2f}")
+                ev = Event(kind, int(i), float(t), confidence_from_margin(m),
+                           f"{kind} held {self.m_frames} frames, {m:.2f}x its threshold")
                 self.fired[kind] = ev
                 out.append(ev)
         return out
 
 
-class WallMotionDetector:
-    """Live detachment from the flow: the windows at a wall start to move.
+@dataclass
+class WallFlow:
+    """The flow next to the walls in one pair (px per frame, +u along columns).
 
-    While the gel is pinned, the PIV windows next to a wall barely move; when it
-    lets go they follow the contracting gel. Per wall, the speed is the median
-    displacement magnitude of the grid columns within one grid spacing of the
-    wall. After ``baseline_frames`` frames, detachment holds when a wall's speed
-    exceeds ``max(ratio * median, median + k_sd * sd, floor_px)`` of its baseline
-    for ``m_frames`` consecutive frames. Fires once, at the first frame of the run.
+    ``u_left``/``u_right``: median normal displacement of the gel's windows next to each
+    wall; ``se_left``/``se_right`` their standard errors (1.4826 MAD / sqrt(n)); ``span``:
+    ``u_left - u_right``, the shrinking of the wall-to-wall span (drift-free);
+    ``n_left``/``n_right``: windows used.
+    """
+
+    u_left: float
+    u_right: float
+    se_left: float
+    se_right: float
+    n_left: int
+    n_right: int
+
+    @property
+    def span(self) -> float:
+        return self.u_left - self.u_right
+
+    @property
+    def span_se(self) -> float:
+        return float(np.hypot(self.se_left, self.se_right))
+
+
+def wall_flow(x: np.ndarray, y: np.ndarray, u: np.ndarray, valid: np.ndarray | None, walls_px: tuple[float, float],
+              *, in_gel: np.ndarray | None = None, band_spacings: float = 1.5) -> WallFlow:
+    """Normal flow next to each wall: grid columns from half a spacing outside to ``band_spacings`` inside.
 
     Parameters
     ----------
+    x, y : numpy.ndarray
+        Grid centres, px (1-D).
+    u : numpy.ndarray
+        Displacement along columns, ``(len(y), len(x))``.
+    valid : numpy.ndarray of bool, optional
+        PIV validity per node (invalid nodes are not used).
     walls_px : (float, float)
-        Wall columns, px.
-    baseline_frames, m_frames : int
-        Baseline length and consecutive frames.
-    ratio, k_sd, floor_px : float
-        Threshold terms (see above).
+        Wall columns in this frame (drift included).
+    in_gel : numpy.ndarray of bool, optional
+        Nodes inside the gel (the earlier frame's mask); used when it leaves any node in a band.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    dx = float(np.median(np.diff(x))) if len(x) > 1 else 16.0
+    ok = np.isfinite(u)
+    if valid is not None:
+        ok &= np.asarray(valid, bool)
+    out = []
+    for side, w in zip((1.0, -1.0), walls_px, strict=True):
+        d = side * (x - w)  # distance into the gel
+        cols = (d >= -0.5 * dx) & (d <= band_spacings * dx)
+        sel = ok & cols[None, :]
+        if in_gel is not None and (sel & in_gel).sum() >= 3:
+            sel = sel & in_gel
+        vals = u[sel]
+        if vals.size == 0:
+            out.append((float("nan"), float("nan"), 0))
+            continue
+        med = float(np.median(vals))
+        se = 1.4826 * float(np.median(np.abs(vals - med))) / np.sqrt(vals.size) if vals.size > 1 else float("nan")
+        out.append((med, se, int(vals.size)))
+    (ul, sl, nl), (ur, sr, nr) = out
+    return WallFlow(ul, ur, sl, sr, nl, nr)
+
+
+def edge_gaps(seg: Segmentation, walls_px: tuple[float, float]) -> tuple[float, float]:
+    """Median distance, frame px, from each wall to the gel edge over the mask's rows (+ = gel away from the wall)."""
+    m = seg.mask
+    rows = np.flatnonzero(m.any(axis=1))
+    if rows.size == 0:
+        return float("nan"), float("nan")
+    f = seg.factor
+    sub = m[rows]
+    first = np.argmax(sub, axis=1)
+    last = sub.shape[1] - 1 - np.argmax(sub[:, ::-1], axis=1)
+    left_edge = float(np.median(first)) * f
+    right_edge = (float(np.median(last)) + 1.0) * f - 1.0
+    return left_edge - walls_px[0], walls_px[1] - right_edge
+
+
+class WallDetachmentDetector:
+    """Live detachment from the walls: the gel's normal motion at a wall, and its edge in the masks.
+
+    Flow evidence, per good pair: the wall-to-wall span shrinks, ``span = u_left - u_right``
+    (median normal displacement of the gel windows next to each wall, `wall_flow`). A stage
+    drift moves both walls' windows alike and cancels in ``span``; motion along a wall (v)
+    never enters. The span holds when it exceeds ``max(floor_px, k_sd * sd0, k_se * se)``
+    (``sd0``: its SD over the pre-uncaging pairs when there are at least 2; ``se``: its
+    standard error in this pair) for ``m_frames`` consecutive good pairs. Which wall let go:
+    each wall's normal motion relative to the drift, ``u_left - drift`` and ``drift - u_right``,
+    where the drift is the running median of ``(u_left + u_right) / 2`` over the last
+    ``drift_window`` good pairs before any excess (both walls hold: their windows move with the
+    stage only). A wall is named when its relative motion is at least ``wall_share`` of the span.
+
+    Mask evidence, per good frame: the gel edge's median distance to each wall (walls shifted
+    by the accumulated drift) has grown by more than ``mask_tol_px`` over its reference (the
+    median over pre-uncaging frames, else the first good frame) for ``m_frames`` frames.
+
+    Bad pairs/frames (flash, defocus, empty) are skipped: they neither extend nor break a run.
+    Fires once; ``frame`` is the first pair of the run that confirmed it (for the mask path,
+    the start of the flow excess above half the threshold that led up to it, if any).
     """
 
-    def __init__(self, *, walls_px: tuple[float, float], baseline_frames: int = 5, m_frames: int = 2,
-                 ratio: float = 3.0, k_sd: float = 6.0, floor_px: float = 0.02) -> None:
-        if baseline_frames < 2:
-            raise bad_value("baseline_frames", baseline_frames, "use at least 2 frames")
-        self.walls_px = walls_px
-        self.baseline_frames, self.m_frames = int(baseline_frames), int(m_frames)
-        self.ratio, self.k_sd, self.floor_px = float(ratio), float(k_sd), float(floor_px)
-        self._base: list[tuple[float, float]] = []
-        self.threshold: tuple[float, float] | None = None
-        self._run: list[tuple[int, float, float]] = []
+    def __init__(self, *, walls_px: tuple[float, float], m_frames: int = 2, k_sd: float = 4.0, k_se: float = 4.0,
+                 floor_px: float = 0.04, band_spacings: float = 1.5, mask_tol_px: float = 6.0,
+                 drift_window: int = 8, wall_share: float = 0.3) -> None:
+        if m_frames < 1:
+            raise bad_value("m_frames", m_frames, "use at least 1 pair")
+        if not floor_px > 0:
+            raise bad_value("floor_px", floor_px, "use a positive displacement floor, px per frame")
+        self.walls_px = (float(walls_px[0]), float(walls_px[1]))
+        self.m_frames, self.k_sd, self.k_se, self.floor_px = int(m_frames), float(k_sd), float(k_se), float(floor_px)
+        self.band_spacings, self.mask_tol_px = float(band_spacings), float(mask_tol_px)
+        self.drift_window, self.wall_share = int(drift_window), float(wall_share)
+        self._pre_span: list[float] = []
+        self._pre_gaps: list[tuple[float, float]] = []
+        self._gap_ref: tuple[float, float] | None = None
+        self._drifts: list[float] = []
+        self.drift_px = 0.0  # current drift rate, px per frame (along x)
+        self.shift_px = 0.0  # accumulated drift, px
+        self._flow_run: list[tuple[int, float, float, WallFlow, float]] = []
+        self._mask_run: list[tuple[int, float, float, str]] = []
+        self._history: list[tuple[int, float, float]] = []  # (index, time, span / threshold) of good pairs
         self.fired: Event | None = None
+        self.last: dict[str, float] = {}
 
-    def wall_speeds(self, x: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[float, float]:
-        """Median displacement magnitude next to the left and right wall (NaN if no column is near)."""
-        x = np.asarray(x, dtype=np.float64)
-        dx = float(x[1] - x[0]) if len(x) > 1 else np.inf
-        sp = np.hypot(np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64))
-        out = []
-        for w in self.walls_px:
-            cols = np.abs(x - w) <= dx
-            vals = sp[:, cols]
-            vals = vals[np.isfinite(vals)]
-            out.append(float(np.median(vals)) if vals.size else float("nan"))
-        return out[0], out[1]
+    def walls_now(self) -> tuple[float, float]:
+        """The wall columns in the current frame (configured + accumulated drift)."""
+        return self.walls_px[0] + self.shift_px, self.walls_px[1] + self.shift_px
 
-    def update(self, x: np.ndarray, u: np.ndarray, v: np.ndarray, *, index: int, time_s: float) -> list[Event]:
-        """Feed one pair's displacement field (grid ``x``, ``u``, ``v``); return the detachment once."""
+    def _threshold(self, flow: WallFlow) -> float:
+        terms = [self.floor_px]
+        if len(self._pre_span) >= 2:
+            terms.append(self.k_sd * float(np.std(self._pre_span, ddof=1)))
+        if np.isfinite(flow.span_se):
+            terms.append(self.k_se * flow.span_se)
+        return max(terms)
+
+    def update(self, x: np.ndarray, y: np.ndarray, u: np.ndarray, valid: np.ndarray | None,
+               seg: Segmentation | None, *, index: int, time_s: float, in_gel: np.ndarray | None = None,
+               pair_bad: bool = False, frame_bad: bool = False) -> list[Event]:
+        """Feed one pair (its field and the later frame's segmentation); return the detachment once.
+
+        ``pair_bad``: the pair is no flow evidence; ``frame_bad``: the later frame is no mask evidence.
+        """
+        walls = self.walls_now()
+        flow = wall_flow(x, y, u, valid, walls, in_gel=in_gel, band_spacings=self.band_spacings)
+        pre = time_s < 0
+        good_flow = not pair_bad and np.isfinite(flow.span)
+        ratio = float("nan")
+        if good_flow:
+            thr = self._threshold(flow)
+            ratio = flow.span / thr
+            in_excess = ratio > 1.0
+            if not in_excess and not self._flow_run:
+                self._drifts.append(0.5 * (flow.u_left + flow.u_right))
+                self._drifts = self._drifts[-self.drift_window:]
+                self.drift_px = float(np.median(self._drifts))
+            if pre:
+                self._pre_span.append(flow.span)
+        self.shift_px += self.drift_px  # the stage moves on during bad pairs too
+        self.last = {"span_px": flow.span, "u_left_px": flow.u_left, "u_right_px": flow.u_right,
+                     "drift_px": self.drift_px, "ratio": ratio}
         if self.fired is not None:
             return []
-        s = self.wall_speeds(x, u, v)
-        if self.threshold is None:
-            if all(np.isfinite(s)):
-                self._base.append(s)
-            if len(self._base) >= self.baseline_frames:
-                b = np.array(self._base)
-                med, sd = np.median(b, axis=0), b.std(axis=0, ddof=1)
-                thr = np.maximum.reduce([self.ratio * med, med + self.k_sd * sd, np.full(2, self.floor_px)])
-                self.threshold = (float(thr[0]), float(thr[1]))
-            return []
-        excess = [s[i] / self.threshold[i] for i in (0, 1) if np.isfinite(s[i])]
-        worst = max(excess, default=0.0)
-        if worst > 1.0:
-            self._run.append((index, time_s, worst))
-        else:
-            self._run = []
-        if len(self._run) >= self.m_frames:
-            i, t, _ = self._run[0]
-            m = min(r[2] for r in self._run)
-            conf = float(np.clip(0.5 + 0.5 * (1 - 1 / m), 0.5, 1.0))
-            self.fired = Event("detachment", int(i), float(t), conf,
-                               f"wall windows moving {m:.1f}x their pinned baseline for {self.m_frames} frames")
-            return [self.fired]
-        return []
+        out: list[Event] = []
+        if good_flow:
+            self._history.append((index, time_s, ratio))
+            if ratio > 1.0 and not pre:
+                self._flow_run.append((index, time_s, ratio, flow, thr))
+            else:
+                self._flow_run = []
+            if len(self._flow_run) >= self.m_frames:
+                out.append(self._fire_flow())
+        if out:
+            return out
+        if seg is not None and seg.area_px > 0 and not frame_bad:
+            gl, gr = edge_gaps(seg, self.walls_now())
+            if pre:
+                self._pre_gaps.append((gl, gr))
+            elif self._gap_ref is None:
+                self._gap_ref = ((float(np.nanmedian([g[0] for g in self._pre_gaps])),
+                                  float(np.nanmedian([g[1] for g in self._pre_gaps])))
+                                 if self._pre_gaps else (gl, gr))
+            if self._gap_ref is not None and not pre:
+                grow = (gl - self._gap_ref[0], gr - self._gap_ref[1])
+                worst = int(np.nanargmax(grow)) if np.isfinite(grow).any() else -1
+                if worst >= 0 and grow[worst] > self.mask_tol_px:
+                    walls_out = [n for n, g in zip(("left", "right"), grow, strict=True) if g > self.mask_tol_px]
+                    self._mask_run.append((index, time_s, grow[worst] / self.mask_tol_px, "+".join(walls_out)))
+                else:
+                    self._mask_run = []
+                if len(self._mask_run) >= self.m_frames:
+                    out.append(self._fire_mask())
+        return out
+
+    def _fire_flow(self) -> Event:
+        i, t = self._flow_run[0][0], self._flow_run[0][1]
+        margin = min(r[2] for r in self._flow_run)
+        flow, thr = self._flow_run[-1][3], self._flow_run[-1][4]
+        rel_l, rel_r = flow.u_left - self.drift_px, self.drift_px - flow.u_right
+        named = [n for n, a in (("left", rel_l), ("right", rel_r)) if a >= self.wall_share * flow.span]
+        wall = "both" if len(named) != 1 else named[0]
+        detail = (f"wall={wall}: span shrinking {flow.span:.3f} px/frame ({margin:.1f}x threshold {thr:.3f}) "
+                  f"for {self.m_frames} pairs; normal motion left {rel_l:+.3f}, right {rel_r:+.3f} px/frame "
+                  f"relative to drift {self.drift_px:+.3f}")
+        self.fired = Event("detachment", int(i), float(t), confidence_from_margin(margin), detail)
+        return self.fired
+
+    def _fire_mask(self) -> Event:
+        i, t = self._mask_run[0][0], self._mask_run[0][1]
+        # back to the start of the flow excess (above half the threshold) that led up to it
+        for j, tj, r in reversed(self._history):
+            if j >= i:
+                continue
+            if not r > 0.5:
+                break
+            i, t = j, tj
+        margin = min(r[2] for r in self._mask_run)
+        wall = self._mask_run[-1][3] if self._mask_run[-1][3] in ("left", "right") else "both"
+        detail = (f"wall={wall}: gel edge {margin * self.mask_tol_px:.1f} px further from the wall than at the "
+                  f"start, for {self.m_frames} frames (masks)")
+        self.fired = Event("detachment", int(i), float(t), confidence_from_margin(margin), detail)
+        return self.fired

@@ -1,16 +1,31 @@
 """Stall (lag) time, rise time and phase labels of a strain series.
 
-Stall time: the baseline is the pre-uncaging samples (``t < 0``, at least 2),
-else the first ``baseline_frames`` samples; the strain has left the baseline
-when ``|x - mean| > k_sd * sd`` for ``m_frames`` consecutive samples (a single
-sample at k = 3 fires falsely often on noise). The stall ends at the first
-sample of that run.
+Pair time stamps: a pair ``(i-1, i)`` is keyed by its later frame ``i`` (``/frames/time_s``
+is ``t_i``, since uncaging); a rate over the pair belongs to the middle of the pair,
+``t_i - interval_s / 2`` (`pair_mid_time`), and `rise_time` and the decay fits use that.
+
+Stall time (the paper's definition, Methods "Stall Time"): the first systematic deviation
+of the strain signal from the pre-activation noise floor. The baseline is the samples
+before uncaging (``t < 0``, at least 2 finite); the signal has left it when
+``|x - mean| > k_sd * max(sd, sd_floor)`` with one sign for ``m_frames`` consecutive
+samples (a single sample at k = 3 fires falsely often on noise), and the stall ends at the
+first sample of that run. Without pre-uncaging samples there is no noise floor: the result
+is NaN with ``reason = "no pre-uncaging frames"``, never a time made up from post-flash
+samples (a free gel contracting from t = 0 would read a stall of minutes). Samples flagged
+``bad`` (flash, defocus, empty frames) are skipped: they neither extend nor break a run.
+
+Which signal: the field strain is accumulated from per-pair steps, so its noise is a random
+walk and its level leaves any fixed band on a still gel; it is tested on its per-pair step
+(``hencky_areal``, a rate). The boundary strain ``0.5 ln(A0/A)`` carries per-frame
+segmentation noise, not accumulated noise, and is tested on its level. See docs/detection.md.
 
 Rise time: from 10% to 90% of a robust plateau (the median of the last samples)
 measured from the start value, with linear interpolation between samples.
 
-Phases: 0 lag (before the stall ends), 1 contraction (until the 90% time),
-2 stationary (after); -1 where undefined.
+Phases (one definition, live and offline, `PhaseTracker`): 0 lag until the stall end,
+1 contraction from there, 2 stationary once the contraction rate (the mean ``|step|`` of
+the last ``m_frames`` good pairs) has fallen below ``stationary_frac`` of its peak after at
+least ``2 m_frames`` contraction pairs; -1 where no stall detection runs.
 """
 
 from __future__ import annotations
@@ -22,6 +37,16 @@ import numpy as np
 from gelstream.errors import bad_value
 
 PHASES = {"lag": 0, "contraction": 1, "stationary": 2}
+NO_PRE_UNCAGING = "no pre-uncaging frames"
+NEVER_LEFT = "never left the baseline"
+STALL_REASON_CODES = {"": 0, NO_PRE_UNCAGING: 1, NEVER_LEFT: 2}
+"""Numeric codes of `StallResult.reason` (for float-only summaries)."""
+
+
+def pair_mid_time(time_s: float | np.ndarray, interval_s: float) -> float | np.ndarray:
+    """Middle of the pair keyed by its later frame's time ``time_s`` (the time a per-pair rate belongs to)."""
+    mid = np.asarray(time_s, dtype=np.float64) - 0.5 * float(interval_s)
+    return mid if mid.ndim else float(mid)
 
 
 @dataclass(frozen=True)
@@ -33,16 +58,14 @@ class Baseline:
     n: int
 
 
-def baseline(t_s: np.ndarray, x: np.ndarray, *, baseline_frames: int = 5) -> Baseline:
-    """Baseline of a series: pre-uncaging samples if at least 2 exist, else the first ``baseline_frames``."""
-    if baseline_frames < 2:
-        raise bad_value("baseline_frames", baseline_frames, "use at least 2 samples for a mean and an SD")
+def baseline(t_s: np.ndarray, x: np.ndarray, *, bad: np.ndarray | None = None) -> Baseline:
+    """Baseline of a series: its finite, good samples before uncaging (``t < 0``); NaN if fewer than 2."""
     t = np.asarray(t_s, dtype=np.float64)
     x = np.asarray(x, dtype=np.float64)
-    pre = np.flatnonzero(t < 0)
-    sel = pre if len(pre) >= 2 else np.arange(min(baseline_frames, len(x)))
+    sel = (t < 0) & np.isfinite(x)
+    if bad is not None:
+        sel &= ~np.asarray(bad, bool)
     vals = x[sel]
-    vals = vals[np.isfinite(vals)]
     if len(vals) < 2:
         return Baseline(float("nan"), float("nan"), len(vals))
     return Baseline(float(vals.mean()), float(vals.std(ddof=1)), len(vals))
@@ -55,14 +78,16 @@ class StallResult:
     Attributes
     ----------
     index : int
-        Sample index of the first sample of the run (-1 if never).
+        Sample index of the first sample of the run (-1 if never or undefined).
     time_s : float
-        Its time (NaN if never).
+        Its time (NaN if never or undefined).
     threshold : float
-        ``k_sd * sd``, the deviation that counts.
+        ``k_sd * max(sd, sd_floor)``, the deviation that counts (NaN without a baseline).
     baseline : Baseline
     z_min : float
-        Smallest ``|x - mean| / sd`` over the run (NaN if never).
+        Smallest ``|x - mean| / max(sd, sd_floor)`` over the run (NaN if never).
+    reason : str
+        ``""`` when found, else `NO_PRE_UNCAGING` or `NEVER_LEFT`.
     """
 
     index: int
@@ -70,120 +95,137 @@ class StallResult:
     threshold: float
     baseline: Baseline
     z_min: float
+    reason: str = ""
 
 
-def _runs_start(flags: np.ndarray, m: int) -> int:
-    if m <= 0 or len(flags) < m:
-        return -1
-    c = np.convolve(flags.astype(np.int64), np.ones(m, np.int64), mode="valid")
-    hits = np.flatnonzero(c == m)
-    return int(hits[0]) if len(hits) else -1
-
-
-def stall_time(
-    t_s: np.ndarray, x: np.ndarray, *, k_sd: float = 3.0, m_frames: int = 3, baseline_frames: int = 5
-) -> StallResult:
-    """Stall time of a strain series (offline form).
-
-    Parameters
-    ----------
-    t_s : numpy.ndarray
-        Times since uncaging, s.
-    x : numpy.ndarray
-        Strain series (e.g. ``hencky_areal_cum``); NaN samples never count as out.
-    k_sd : float
-        Threshold in baseline SDs.
-    m_frames : int
-        Consecutive samples beyond the threshold.
-    baseline_frames : int
-        Baseline length when fewer than 2 samples precede uncaging.
-
-    Returns
-    -------
-    StallResult
-        Index -1 and NaN time when the series never leaves the baseline; only
-        samples after the baseline are searched.
-    """
+def _check_stall(k_sd: float, m_frames: int) -> None:
     if not k_sd > 0:
         raise bad_value("stall_k_sd", k_sd, "use a positive number of SDs, e.g. 3")
     if m_frames < 1:
         raise bad_value("stall_m_frames", m_frames, "use at least 1 frame")
+
+
+def stall_time(
+    t_s: np.ndarray, x: np.ndarray, *, k_sd: float = 3.0, m_frames: int = 3, sd_floor: float = 0.0,
+    bad: np.ndarray | None = None,
+) -> StallResult:
+    """Stall time of a series (offline form of `StallDetector`: the same samples give the same answer).
+
+    Parameters
+    ----------
+    t_s : numpy.ndarray
+        Times since uncaging, s (``t < 0``: the pre-uncaging baseline).
+    x : numpy.ndarray
+        The signal (per-pair field step strain, or the boundary strain); NaN samples break runs.
+    k_sd : float
+        Threshold in baseline SDs (the paper: 2-3).
+    m_frames : int
+        Consecutive good samples beyond the threshold, all on one side.
+    sd_floor : float
+        Smallest SD used (a noiseless baseline would otherwise make any change count).
+    bad : numpy.ndarray of bool, optional
+        Samples that are no evidence (skipped).
+
+    Returns
+    -------
+    StallResult
+        Index -1, NaN time and the reason when there is no pre-uncaging baseline or the
+        series never leaves it; only samples at ``t >= 0`` are searched.
+    """
+    _check_stall(k_sd, m_frames)
     t = np.asarray(t_s, dtype=np.float64)
     x = np.asarray(x, dtype=np.float64)
-    b = baseline(t, x, baseline_frames=baseline_frames)
-    thr = k_sd * b.sd
-    pre = np.flatnonzero(t < 0)
-    first = len(pre) if len(pre) >= 2 else min(baseline_frames, len(x))
-    if not np.isfinite(thr):
-        return StallResult(-1, float("nan"), thr, b, float("nan"))
-    with np.errstate(invalid="ignore"):
-        out = np.abs(x - b.mean) > thr
-    out[:first] = False
-    i = _runs_start(out, m_frames)
-    if i < 0:
-        return StallResult(-1, float("nan"), thr, b, float("nan"))
-    with np.errstate(divide="ignore"):
-        z = float(np.min(np.abs(x[i : i + m_frames] - b.mean)) / b.sd) if b.sd > 0 else float("inf")
-    return StallResult(i, float(t[i]), thr, b, z)
+    det = StallDetector(k_sd=k_sd, m_frames=m_frames, sd_floor=sd_floor)
+    badv = np.zeros(len(x), bool) if bad is None else np.asarray(bad, bool)
+    for i in range(len(x)):
+        det.update(i, float(t[i]), float(x[i]), bad=bool(badv[i]))
+    return det.finish()
 
 
 class StallDetector:
-    """Live stall detection: feed samples one at a time; fires once.
+    """Live stall detection: feed samples one at a time, in order; fires once.
 
-    Parameters are those of `stall_time`; ``use_pre_uncaging`` says whether
-    samples with ``t < 0`` form the baseline (else the first ``baseline_frames``).
+    Parameters are those of `stall_time`. Samples with ``t < 0`` form the baseline; the
+    baseline is frozen at the first sample with ``t >= 0``. Without 2 finite pre-uncaging
+    samples it never fires and `finish` gives the reason.
     """
 
-    def __init__(self, *, k_sd: float = 3.0, m_frames: int = 3, baseline_frames: int = 5,
-                 use_pre_uncaging: bool = True) -> None:
-        if not k_sd > 0:
-            raise bad_value("stall_k_sd", k_sd, "use a positive number of SDs, e.g. 3")
-        if m_frames < 1:
-            raise bad_value("stall_m_frames", m_frames, "use at least 1 frame")
-        if baseline_frames < 2:
-            raise bad_value("baseline_frames", baseline_frames, "use at least 2 samples")
-        self.k_sd, self.m_frames, self.baseline_frames = float(k_sd), int(m_frames), int(baseline_frames)
-        self.use_pre = use_pre_uncaging
+    def __init__(self, *, k_sd: float = 3.0, m_frames: int = 3, sd_floor: float = 0.0) -> None:
+        _check_stall(k_sd, m_frames)
+        if not sd_floor >= 0:
+            raise bad_value("sd_floor", sd_floor, "use a non-negative SD floor")
+        self.k_sd, self.m_frames, self.sd_floor = float(k_sd), int(m_frames), float(sd_floor)
         self._base: list[float] = []
-        self._n_pre = 0
         self.baseline: Baseline | None = None
         self._run: list[tuple[int, float, float]] = []
+        self._sign = 0
         self.result: tuple[int, float, float] | None = None
+        self._z_min = float("nan")
+
+    @property
+    def sd(self) -> float:
+        """The SD used (baseline SD, at least ``sd_floor``); NaN before the baseline is frozen."""
+        if self.baseline is None or not np.isfinite(self.baseline.sd):
+            return float("nan")
+        return max(self.baseline.sd, self.sd_floor)
 
     def _freeze(self) -> None:
         v = np.array([b for b in self._base if np.isfinite(b)])
         self.baseline = (Baseline(float(v.mean()), float(v.std(ddof=1)), len(v)) if len(v) >= 2
                          else Baseline(float("nan"), float("nan"), len(v)))
 
-    def update(self, index: int, time_s: float, x: float) -> tuple[int, float, float] | None:
-        """Add a sample; return ``(index, time_s, confidence)`` of the stall end once, when it is detected."""
+    def update(self, index: int, time_s: float, x: float, *, bad: bool = False) -> tuple[int, float, float] | None:
+        """Add a sample; return ``(index, time_s, confidence)`` of the stall end once, when it is detected.
+
+        The confidence is `events.confidence_from_margin` of the smallest ``|x - mean| / threshold`` over the run.
+        """
+        from .events import confidence_from_margin
+
         if self.result is not None:
             return None
         if self.baseline is None:
-            if self.use_pre and time_s < 0:
-                self._base.append(x)
-                self._n_pre += 1
-                return None
-            if not (self.use_pre and self._n_pre >= 2 and len(self._base) == self._n_pre):
-                self._base.append(x)
-                if len(self._base) >= self.baseline_frames:
-                    self._freeze()
+            if time_s < 0:
+                if not bad:
+                    self._base.append(float(x))
                 return None
             self._freeze()
-        b = self.baseline
-        thr = self.k_sd * b.sd
-        if np.isfinite(thr) and np.isfinite(x) and abs(x - b.mean) > thr:
-            z = abs(x - b.mean) / b.sd if b.sd > 0 else np.inf
-            self._run.append((index, time_s, z))
+        if bad:
+            return None
+        sd = self.sd
+        if not np.isfinite(sd) or not np.isfinite(x):
+            self._run = []
+            return None
+        d = float(x) - self.baseline.mean
+        thr = self.k_sd * sd
+        sign = int(np.sign(d))
+        if abs(d) > thr and sd > 0 and (not self._run or sign == self._sign):
+            self._sign = sign
+            self._run.append((index, time_s, abs(d) / thr))
+        elif abs(d) > thr and sd > 0:
+            self._sign = sign
+            self._run = [(index, time_s, abs(d) / thr)]
         else:
             self._run = []
         if len(self._run) >= self.m_frames:
             i, t, _ = self._run[0]
-            zmin = min(r[2] for r in self._run)
-            conf = float(np.clip(0.5 + (zmin - self.k_sd) / (2 * self.k_sd), 0.5, 1.0))
-            self.result = (i, t, conf)
+            margin = min(r[2] for r in self._run)
+            self._z_min = margin * self.k_sd
+            self.result = (i, t, confidence_from_margin(margin))
             return self.result
         return None
+
+    def finish(self) -> StallResult:
+        """The result so far as a `StallResult` (with the reason when there is none)."""
+        if self.baseline is None:
+            self._freeze()
+        b = self.baseline
+        thr = self.k_sd * self.sd if np.isfinite(self.sd) else float("nan")
+        if b.n < 2:
+            return StallResult(-1, float("nan"), thr, b, float("nan"), NO_PRE_UNCAGING)
+        if self.result is None:
+            return StallResult(-1, float("nan"), thr, b, float("nan"), NEVER_LEFT)
+        i, t, _ = self.result
+        return StallResult(int(i), float(t), thr, b, self._z_min, "")
 
 
 @dataclass(frozen=True)
@@ -259,15 +301,59 @@ def rise_time(
     return RiseResult(t90 - t10, t10, t90, start, plateau)
 
 
-def phase_labels(t_s: np.ndarray, *, stall_time_s: float, t90_s: float) -> np.ndarray:
-    """Phase code per sample: 0 lag (t < stall end), 1 contraction (until t90), 2 stationary; -1 if undefined."""
-    t = np.asarray(t_s, dtype=np.float64)
-    out = np.full(t.shape, -1, np.int8)
-    if not np.isfinite(stall_time_s):
-        out[np.isfinite(t)] = PHASES["lag"]
-        return out
-    out[t < stall_time_s] = PHASES["lag"]
-    end = t90_s if np.isfinite(t90_s) else np.inf
-    out[(t >= stall_time_s) & (t < end)] = PHASES["contraction"]
-    out[t >= end] = PHASES["stationary"]
+class PhaseTracker:
+    """Lag / contraction / stationary, pair by pair (the one phase definition, live and offline).
+
+    Lag until the stall ends (`start_contraction`); contraction until the mean ``|step|``
+    of the last ``m_frames`` good pairs falls below ``stationary_frac`` of its running peak,
+    after at least ``2 * m_frames`` contraction pairs; then stationary for good.
+
+    Parameters
+    ----------
+    m_frames : int
+        Pairs in the rate average.
+    stationary_frac : float
+        Fraction of the peak rate below which the gel is stationary.
+    """
+
+    def __init__(self, *, m_frames: int = 3, stationary_frac: float = 0.1) -> None:
+        if m_frames < 1:
+            raise bad_value("m_frames", m_frames, "use at least 1 pair")
+        if not 0 < stationary_frac < 1:
+            raise bad_value("stationary_frac", stationary_frac, "use a fraction in (0, 1), e.g. 0.1")
+        self.m, self.frac = int(m_frames), float(stationary_frac)
+        self.phase = PHASES["lag"]
+        self._rates: list[float] = []
+        self._peak = 0.0
+
+    def start_contraction(self) -> None:
+        """The stall has ended (from the lag phase only)."""
+        if self.phase == PHASES["lag"]:
+            self.phase = PHASES["contraction"]
+
+    def update(self, step: float, *, bad: bool = False) -> int:
+        """Add one pair's step strain (after `start_contraction` if the stall ended at it); return the phase."""
+        if self.phase == PHASES["contraction"] and not bad and np.isfinite(step):
+            self._rates.append(abs(float(step)))
+            recent = float(np.mean(self._rates[-self.m :]))
+            self._peak = max(self._peak, recent)
+            if len(self._rates) >= 2 * self.m and recent < self.frac * self._peak:
+                self.phase = PHASES["stationary"]
+        return self.phase
+
+
+def phase_labels(step: np.ndarray, *, stall_index: int, m_frames: int = 3, stationary_frac: float = 0.1,
+                 bad: np.ndarray | None = None) -> np.ndarray:
+    """Phase code per pair from the per-pair step strain and the stall-end index (`PhaseTracker` offline).
+
+    ``stall_index`` < 0 (no stall end found) labels every pair lag.
+    """
+    x = np.asarray(step, dtype=np.float64)
+    badv = np.zeros(len(x), bool) if bad is None else np.asarray(bad, bool)
+    tr = PhaseTracker(m_frames=m_frames, stationary_frac=stationary_frac)
+    out = np.empty(len(x), np.int8)
+    for i in range(len(x)):
+        if i == stall_index:
+            tr.start_contraction()
+        out[i] = tr.update(float(x[i]), bad=bool(badv[i]))
     return out

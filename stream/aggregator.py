@@ -227,6 +227,11 @@ class Aggregator:
         if h.kind == "frame":
             if h.reason not in ("", "first"):
                 self.counts["frames_alone"] += 1  # recorded without analysis
+            try:  # its quality (a flash at the first frame) and its mask, for the next pair
+                self.online.observe_frame(image, index=h.index)
+            except Exception as err:
+                self.counts["analysis_errors"] += 1
+                log.error("frame %d: frame checks failed (%s: %s)", h.index, type(err).__name__, err)
             return
         if h.nonfinite_px:
             self.counts["nonfinite_pairs"] += 1

@@ -94,8 +94,8 @@ def _phases(run: RunData) -> np.ndarray:
     if x is None:
         return np.full(len(run.time_s), -1)
     st = stall_time(run.time_s, x)
-    rt = rise_time(run.time_s, x, start_index=max(st.index, 0))
-    return phase_labels(run.time_s, stall_time_s=st.time_s, t90_s=rt.t90_s)
+    step = np.diff(np.asarray(x, dtype=np.float64), prepend=np.nan)  # the per-pair step the live phases use
+    return phase_labels(step, stall_index=st.index)
 
 
 def summarise(run: RunData) -> dict[str, Any]:

@@ -1,0 +1,239 @@
+"""Bad frames: a flash, a defocused or an empty frame is no evidence for any detector.
+
+Per frame, `frame_stats` measures, on the frame block-averaged to at most
+``max_side_px``:
+
+- ``mean``: the mean intensity (a flash raises it; bleaching lowers it slowly);
+- ``contrast``: the 5-95 % percentile spread (a flash that saturates or an
+  exposure change moves it);
+- ``sharpness``: the energy of the fine band (difference of Gaussians 1-2 px)
+  over that of the coarse band (3-6 px); a defocused frame loses the fine band,
+  while a uniform offset, a gain change (flash, bleaching) or stationary camera
+  noise leave the ratio alone.
+
+`FrameQuality` keeps a running robust reference of these (the median over the
+last ``ref_frames`` good frames, so that it follows a contraction or bleaching)
+and flags a frame whose statistic leaves it by more than a relative tolerance
+or ``k_mad`` robust SDs of the last ``history`` good frames' frame-to-frame
+changes, whichever is larger (log ratios). The tolerances are one-sided where
+the artefact is: a flash is brighter (+15 %), a lost frame much darker (-40 %),
+a defocused frame loses its fine band (-30 %); a gel that shrinks fast changes
+the mean by less than that per frame. A frame whose segmentation finds no gel while the reference had
+one is ``empty``. A pair ``(i-1, i)`` is bad when either frame is bad, or when
+its PIV valid fraction falls below ``valid_drop`` of the reference pairs'
+(a flash frame therefore spoils two pairs). Three consecutive frames flagged
+alike are a new normal (an exposure change, a refocus), not an artefact: the
+reference restarts from them (counted as ``reference_resets``).
+
+Until three frames are in, the reference is the median of all frames seen,
+the current one included, so a flash among the first frames is still an outlier.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from gelstream.errors import bad_value
+
+from .segmentation import block_mean
+
+STATS = ("mean", "contrast", "sharpness")
+REASONS = ("flash", "dark", "contrast", "defocus", "empty", "piv_invalid")
+
+
+@dataclass(frozen=True)
+class FrameStats:
+    """Image statistics of one frame (see the module docstring)."""
+
+    mean: float
+    contrast: float
+    sharpness: float
+
+
+def _dog_energy(a: np.ndarray, s1: float, s2: float) -> float:
+    g1 = cv2.GaussianBlur(a, (0, 0), s1, borderType=cv2.BORDER_REFLECT)
+    g2 = cv2.GaussianBlur(a, (0, 0), s2, borderType=cv2.BORDER_REFLECT)
+    d = g1 - g2
+    return float(np.mean(d.astype(np.float64) ** 2))
+
+
+def frame_stats(image: np.ndarray, *, max_side_px: int = 512) -> FrameStats:
+    """Mean, 5-95 % contrast and fine/coarse band-energy sharpness of a frame.
+
+    Parameters
+    ----------
+    image : numpy.ndarray
+        2-D frame, any numeric dtype (NaN/inf read as 0).
+    max_side_px : int
+        Block-average until the larger side is at most this (the bands are in working px).
+
+    Returns
+    -------
+    FrameStats
+        Zero contrast and sharpness for a constant frame.
+    """
+    img = np.asarray(image)
+    if img.ndim != 2 or min(img.shape) < 4:
+        raise bad_value("image", f"shape {img.shape}", "give a 2-D frame of at least 4x4 px")
+    factor = max(1, int(np.ceil(max(img.shape) / max_side_px)))
+    a = block_mean(img, factor).astype(np.float32)
+    sub = a[::2, ::2] if a.size > 65536 else a
+    p5, p95 = np.percentile(sub, [5.0, 95.0])
+    fine = _dog_energy(a, 1.0, 2.0)
+    coarse = _dog_energy(a, 3.0, 6.0)
+    sharp = fine / coarse if coarse > 0 else 0.0
+    return FrameStats(float(a.mean()), float(p95 - p5), float(sharp))
+
+
+@dataclass
+class QualityVerdict:
+    """The verdict on one frame: ``bad`` and why (empty when good)."""
+
+    index: int
+    bad: bool
+    reasons: tuple[str, ...] = ()
+    stats: FrameStats | None = None
+
+
+@dataclass
+class FrameQuality:
+    """Running robust reference of frame statistics; flags bad frames and bad pairs.
+
+    Parameters
+    ----------
+    history : int
+        Good frames whose frame-to-frame changes set the robust scale.
+    ref_frames : int
+        Good frames whose median is the reference level.
+    k_mad : float
+        Robust SDs (1.4826 MAD of the reference's log statistics) beyond which a statistic is off.
+    flash_tol, dark_tol, contrast_tol, sharpness_tol : float
+        Smallest log-ratio tolerances: mean up (flash; bleaching of 5 %/min moves the mean
+        by < 2 % per 20 s frame), mean down, contrast either way, sharpness down (defocus).
+    valid_drop : float
+        A pair is bad when its PIV valid fraction is below this fraction of the reference pairs'.
+    """
+
+    history: int = 8
+    ref_frames: int = 3
+    k_mad: float = 6.0
+    flash_tol: float = 0.14
+    dark_tol: float = 0.5
+    contrast_tol: float = 0.5
+    sharpness_tol: float = 0.35
+    valid_drop: float = 0.6
+    _ref: deque = field(default_factory=deque, init=False, repr=False)
+    _boot: list = field(default_factory=list, init=False, repr=False)
+    _valid_ref: deque = field(default_factory=deque, init=False, repr=False)
+    _streak: list = field(default_factory=list, init=False, repr=False)
+    _had_gel: bool = field(default=False, init=False, repr=False)
+    verdicts: dict = field(default_factory=dict, init=False, repr=False)
+    counts: dict = field(default_factory=dict, init=False)
+
+    def __post_init__(self) -> None:
+        if self.history < 4:
+            raise bad_value("history", self.history, "use at least 4 frames")
+        if not 1 <= self.ref_frames <= self.history:
+            raise bad_value("ref_frames", self.ref_frames, f"use 1 ... history ({self.history}) frames")
+        if not self.k_mad > 0:
+            raise bad_value("k_mad", self.k_mad, "use a positive number of robust SDs, e.g. 6")
+        if not 0 < self.valid_drop < 1:
+            raise bad_value("valid_drop", self.valid_drop, "use a fraction in (0, 1), e.g. 0.6")
+        self.counts = {"bad_frames": 0, "bad_pairs": 0, "reference_resets": 0, **{f"bad_{r}": 0 for r in REASONS}}
+
+    # -- frames -------------------------------------------------------------------------------------
+    def _reference(self, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        rows = list(self._ref) if len(self._ref) >= 3 else [*self._boot, current]
+        logs = np.log(np.maximum(np.array(rows, dtype=np.float64), 1e-12))
+        med = np.median(logs[-self.ref_frames:] if len(self._ref) >= 3 else logs, axis=0)
+        if len(self._ref) >= 4:
+            d = np.diff(logs, axis=0)
+            scale = 1.4826 * np.median(np.abs(d - np.median(d, axis=0)), axis=0)
+        else:
+            scale = np.zeros(len(STATS))
+        return med, scale
+
+    def add_frame(self, image: np.ndarray, *, index: int, gel_area_px: float | None = None) -> QualityVerdict:
+        """Judge frame ``index`` (call once per frame, in order); returns the verdict.
+
+        ``gel_area_px`` is the segmented gel area (None: not segmented); 0 while the
+        reference frames had a gel is ``empty``.
+        """
+        st = frame_stats(image)
+        vec = np.array([st.mean, st.contrast, st.sharpness], dtype=np.float64)
+        med, mad = self._reference(vec)
+        lv = np.log(np.maximum(vec, 1e-12))
+        d = lv - med
+        reasons: list[str] = []
+        if d[0] > max(self.flash_tol, self.k_mad * mad[0]):
+            reasons.append("flash")
+        elif d[0] < -max(self.dark_tol, self.k_mad * mad[0]):
+            reasons.append("dark")
+        tol = np.maximum(np.array([0.0, self.contrast_tol, self.sharpness_tol]), self.k_mad * mad)
+        if abs(d[1]) > tol[1] and "flash" not in reasons:
+            reasons.append("contrast")
+        if d[2] < -tol[2]:
+            reasons.append("defocus")
+        if gel_area_px is not None:
+            if gel_area_px <= 0 and self._had_gel:
+                reasons.append("empty")
+            elif gel_area_px > 0 and not reasons:
+                self._had_gel = True
+        bad = bool(reasons)
+        if len(self._ref) < 3:
+            self._boot.append(vec)
+        if bad:
+            self._streak.append((index, vec, tuple(reasons)))
+            if len(self._streak) >= 3 and len({s[2] for s in self._streak[-3:]}) == 1:
+                # a new normal (exposure change, refocus): restart the reference from it
+                self._ref = deque((s[1] for s in self._streak[-3:]), maxlen=self.history)
+                self._streak.clear()
+                self.counts["reference_resets"] += 1
+                bad, reasons = False, []
+        else:
+            self._streak.clear()
+            self._ref.append(vec)
+            while len(self._ref) > self.history:
+                self._ref.popleft()
+        if bad:
+            self.counts["bad_frames"] += 1
+            for r in reasons:
+                self.counts[f"bad_{r}"] += 1
+        v = QualityVerdict(int(index), bad, tuple(reasons), st)
+        self.verdicts[int(index)] = v
+        if len(self.verdicts) > 4 * self.history:
+            for k in sorted(self.verdicts)[: len(self.verdicts) - 4 * self.history]:
+                del self.verdicts[k]
+        return v
+
+    def frame_bad(self, index: int) -> bool:
+        """True if frame ``index`` was judged bad (False when never seen)."""
+        v = self.verdicts.get(int(index))
+        return bool(v is not None and v.bad)
+
+    # -- pairs --------------------------------------------------------------------------------------
+    def pair_bad(self, index: int, *, valid_fraction: float = float("nan")) -> tuple[bool, tuple[str, ...]]:
+        """Whether the pair ``(index-1, index)`` is bad, and why (call once per pair, after `add_frame`)."""
+        reasons: list[str] = []
+        for j in (index - 1, index):
+            v = self.verdicts.get(int(j))
+            if v is not None and v.bad:
+                reasons += [f"{r}@{j}" for r in v.reasons]
+        vf = float(valid_fraction)
+        if np.isfinite(vf):
+            if len(self._valid_ref) >= 3:
+                ref = float(np.median(self._valid_ref))
+                if vf < self.valid_drop * ref:
+                    reasons.append("piv_invalid")
+                    self.counts["bad_piv_invalid"] += 1
+            if not reasons:
+                self._valid_ref.append(vf)
+                while len(self._valid_ref) > self.history:
+                    self._valid_ref.popleft()
+        if reasons:
+            self.counts["bad_pairs"] += 1
+        return bool(reasons), tuple(reasons)
