@@ -208,7 +208,7 @@ class OnlineAnalysis:
         """
         seg = None
         if self._segment:
-            seg = segment_gel(image, walls_px=self.walls_px, smooth_px=self._seg_smooth_px,
+            seg = segment_gel(image, walls_px=self._walls_now(), smooth_px=self._seg_smooth_px,
                               min_contrast=self._seg_min_contrast)
             self._prev_seg = seg
         self._quality.add_frame(image, index=index, gel_area_px=None if seg is None else seg.area_px)
@@ -239,7 +239,7 @@ class OnlineAnalysis:
 
         seg = None
         if self._segment and image is not None:
-            seg = segment_gel(image, walls_px=self.walls_px, smooth_px=self._seg_smooth_px,
+            seg = segment_gel(image, walls_px=self._walls_now(), smooth_px=self._seg_smooth_px,
                               min_contrast=self._seg_min_contrast)
             maps["gel_mask"] = seg.upsampled(np.shape(image))
         frame_bad = False
@@ -322,6 +322,10 @@ class OnlineAnalysis:
             hencky_areal_cum_field=eps.astype(np.float32),
         )
         return OnlineUpdate(metrics=m, maps=maps, events=events)
+
+    def _walls_now(self) -> tuple[float, float] | None:
+        """The wall columns in the current frame: configured, moved by the drift the wall detector measured."""
+        return self._wall.walls_now() if self._wall is not None else self.walls_px
 
     # ------------------------------------------------------------------ end of run
     def finish(self) -> list[Event]:

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from gelstream.analysis.pathways import MASK_EVENTS, PathwayDetector
+from gelstream.analysis.pathways import MASK_EVENTS, PathwayDetector, WallDetachmentDetector
 from gelstream.analysis.segmentation import segment_gel
 from gelstream.errors import ConfigError
 from gelstream.tests.gel_images import WALLS, hourglass, render, slab, split, with_hole
@@ -24,7 +24,6 @@ BASE = [slab()] * 4
 @pytest.mark.parametrize(
     ("kind", "shape"),
     [
-        ("detachment", slab(x1=170)),
         ("hourglass", hourglass()),
         ("local_rupture", with_hole()),
         ("global_rupture", split()),
@@ -46,54 +45,116 @@ def test_a_one_frame_blip_does_not_fire():
     assert _run([*BASE, with_hole(), slab(), slab()]) == []
 
 
-def test_empty_masks_read_as_detachment_on_pinned_and_nothing_on_free():
+def test_empty_and_bad_frames_are_no_evidence():
     blank = np.zeros_like(slab())
-    ev = _run([*BASE, blank, blank])
-    assert [e.kind for e in ev] == ["detachment"]
-    free = _run([*BASE, blank, blank], enabled=("local_rupture", "global_rupture"), walls=None)
-    assert free == []
+    assert _run([*BASE, blank, blank, blank]) == []  # two frames without a gel fired detachment at 1.0 before
+    det = PathwayDetector(enabled=MASK_EVENTS, walls_px=WALLS)
+    events = []
+    for i, m in enumerate([*BASE, with_hole(), with_hole(), slab()]):
+        events += det.update(segment_gel(render(m, seed=i), walls_px=WALLS), index=i, time_s=i, bad=i in (4, 5))
+    assert events == []
+    # a bad frame inside a run neither extends nor breaks it: the hole at 4 and 6 (5 bad) is a run of 2
+    det = PathwayDetector(enabled=MASK_EVENTS, walls_px=WALLS)
+    events = []
+    for i, m in enumerate([*BASE, with_hole(), slab(), with_hole()]):
+        events += det.update(segment_gel(render(m, seed=i), walls_px=WALLS), index=i, time_s=i, bad=i == 5)
+    assert [(e.kind, e.frame) for e in events] == [("local_rupture", 4)]
 
 
 def test_wall_events_need_walls():
     with pytest.raises(ConfigError, match="walls_px"):
-        PathwayDetector(enabled=("detachment",), walls_px=None)
+        PathwayDetector(enabled=("hourglass",), walls_px=None)
     with pytest.raises(ConfigError, match="events"):
         PathwayDetector(enabled=("stall_end",), walls_px=WALLS)
 
 
-def test_all_walls_letting_go_at_once_is_one_detachment():
-    events = _run([*BASE, slab(x0=70, x1=190), slab(x0=72, x1=188), slab(x0=74, x1=186)])
-    assert [e.kind for e in events] == ["detachment"] and events[0].frame == 4
-    assert events[0].confidence == pytest.approx(1.0)
+# --- detachment from the flow and the masks --------------------------------------------------------
+GRID = (np.arange(20) * 16.0 + 8.0).astype(np.float32)  # 20 x 20 nodes, 8 ... 312 px
+WALLS_F = (8.0, 312.0)
 
 
-def _contracting(s, n=20, spacing=16.0, rng=None):
-    from gelstream.tests.strain_truth import affine_field
+def _field(i, *, detach_at=None, wall="both", rate=0.004, along=0.02, drift=(0.0, 0.0), noise=0.02, rng=None):
+    """A pinned gel contracting along the walls (v only), letting go of ``wall`` at ``detach_at``.
 
-    return affine_field(np.diag([s, s]), n=n, spacing=spacing, noise_px=0.01, rng=rng)
+    While pinned, u = 0 at every node and v = -along (Y - centre): motion along the walls only. Once
+    detached, the gel contracts in x towards the wall that holds (or the centre): u = -rate (X - x_hold).
+    The stage drift is added to every node.
+    """
+    gx, gy = np.meshgrid(GRID.astype(np.float64), GRID.astype(np.float64))
+    u = np.zeros_like(gx)
+    v = -along * (gy - gy.mean())
+    if detach_at is not None and i >= detach_at:
+        hold = {"both": gx.mean(), "left": WALLS_F[1], "right": WALLS_F[0]}[wall]
+        u = -rate * (gx - hold)
+    u = u + drift[0] + rng.normal(0, noise, u.shape)
+    v = v + drift[1] + rng.normal(0, noise, v.shape)
+    return u, v
 
 
-def test_wall_motion_detector_fires_when_the_wall_windows_move():
-    from gelstream.analysis.pathways import WallMotionDetector
-
-    rng = np.random.default_rng(0)
-    walls = (8.0, 312.0)  # grid 20 x 16 px: columns 8 ... 312
-    det = WallMotionDetector(walls_px=walls, baseline_frames=5, m_frames=2)
+def _detect(n=40, pre=5, bad=(), **kw):
+    rng = np.random.default_rng(kw.pop("seed", 0))
+    det = WallDetachmentDetector(walls_px=WALLS_F)
     events = []
-    for i in range(1, 20):
-        f = _contracting(1.0 if i < 12 else 0.99, rng=rng)
-        events += det.update(f.x, f.u, f.v, index=i, time_s=float(i))
-    assert [e.kind for e in events] == ["detachment"] and events[0].frame == 12
-    assert events[0].confidence > 0.9
-    left, right = det.wall_speeds(f.x, f.u, f.v)
-    assert left == pytest.approx(0.01 * 152, rel=0.1) and right == pytest.approx(0.01 * 152, rel=0.1)
+    for i in range(1, n):
+        u, v = _field(i, rng=rng, **kw)
+        ev = det.update(GRID, GRID, u, np.ones(u.shape, bool), None, index=i, time_s=float(i - pre),
+                        pair_bad=i in bad)
+        events += [(e, i) for e in ev]
+    return events, det
 
 
-def test_wall_motion_detector_ignores_noise_and_slow_uniform_creep():
-    from gelstream.analysis.pathways import WallMotionDetector
+@pytest.mark.parametrize("drift", [(0.0, 0.0), (0.5, -0.3), (-0.5, 0.5)])
+def test_motion_along_the_walls_and_drift_are_not_detachment(drift):
+    # strong contraction along the walls (v up to 3 px/frame at the top and bottom) and 0.5 px/frame of drift
+    events, det = _detect(n=60, along=0.02, drift=drift)
+    assert events == []
+    assert det.drift_px == pytest.approx(drift[0], abs=0.02)
 
-    rng = np.random.default_rng(1)
-    det = WallMotionDetector(walls_px=(8.0, 312.0))
-    for i in range(1, 40):
-        f = _contracting(0.9999, rng=rng)
-        assert det.update(f.x, f.u, f.v, index=i, time_s=float(i)) == []
+
+@pytest.mark.parametrize(("wall", "drift"), [("both", 0.0), ("left", 0.4), ("right", -0.4), ("left", -0.5)])
+def test_detachment_from_one_or_both_walls_at_the_true_frame(wall, drift):
+    events, _ = _detect(detach_at=20, wall=wall, drift=(drift, 0.2))
+    assert len(events) == 1
+    ev, at = events[0]
+    assert ev.kind == "detachment" and ev.frame == 20 and at == 21  # confirmed by the second pair
+    assert f"wall={wall}" in ev.detail
+    assert 0.5 <= ev.confidence <= 1.0
+
+
+def test_a_slow_detachment_is_found_and_bad_pairs_are_skipped():
+    # 0.0015 /frame: the free edge moves 0.45 px/frame; a flash spoils pairs 20 and 21
+    events, _ = _detect(detach_at=20, wall="left", rate=0.0015, bad=(20, 21))
+    (ev, at), = events
+    assert ev.frame == 22 and at == 23 and "wall=left" in ev.detail
+    # one huge bad pair before (a flash, or a defocused frame's garbage field) is no evidence
+    rng = np.random.default_rng(3)
+    det = WallDetachmentDetector(walls_px=WALLS_F)
+    for i in range(1, 30):
+        u, _ = _field(i, rng=rng)
+        if i in (10, 11):
+            u = u + np.where(GRID < 160, 3.0, -3.0)[None, :]
+        assert det.update(GRID, GRID, u, None, None, index=i, time_s=i - 5.0, pair_bad=i in (10, 11)) == []
+
+
+def test_detachment_from_the_masks_follows_the_drift():
+    from gelstream.tests.gel_images import SIZE
+
+    det = WallDetachmentDetector(walls_px=WALLS)
+    x = (np.arange(16) * 16.0 + 8).astype(np.float32)
+    zero = np.zeros((16, 16))
+    events = []
+    # the stage drifts by +0.5 px/frame: the flow says so, the walls move with it, the gel stays on them
+    for i in range(1, 30):
+        shift = 0.5 * i
+        gel = slab(x0=WALLS[0] + shift, x1=min(WALLS[1] + shift, SIZE - 1))
+        seg = segment_gel(render(gel, seed=i), walls_px=det.walls_now())  # as OnlineAnalysis does
+        events += det.update(x, x, zero + 0.5, None, seg, index=i, time_s=i - 3.0)
+    assert events == [] and det.shift_px == pytest.approx(0.5 * 29, abs=0.5)
+    # no flow signal (e.g. a textureless gel), but the right edge leaves its wall by 40 px at frame 10
+    det = WallDetachmentDetector(walls_px=WALLS)
+    events = []
+    for i in range(1, 16):
+        gel = slab(x1=WALLS[1] - (40 if i >= 10 else 0))
+        seg = segment_gel(render(gel, seed=i), walls_px=WALLS)
+        events += det.update(x, x, zero, np.zeros((16, 16), bool), seg, index=i, time_s=i - 3.0)
+    assert [e.frame for e in events] == [10] and "wall=right" in events[0].detail

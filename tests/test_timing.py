@@ -3,7 +3,18 @@
 import numpy as np
 import pytest
 
-from gelstream.analysis.timing import StallDetector, baseline, phase_labels, rise_time, stall_time
+from gelstream.analysis.timing import (
+    NEVER_LEFT,
+    NO_PRE_UNCAGING,
+    PHASES,
+    PhaseTracker,
+    StallDetector,
+    baseline,
+    pair_mid_time,
+    phase_labels,
+    rise_time,
+    stall_time,
+)
 from gelstream.errors import ConfigError
 
 
@@ -23,12 +34,17 @@ def test_stall_time_on_a_noisy_ramp_uses_pre_uncaging_baseline():
     assert r.threshold == pytest.approx(3 * b.sd)
 
 
-def test_stall_time_falls_back_to_first_frames_and_never_fires_on_flat():
+def test_without_pre_uncaging_frames_the_stall_is_nan_with_the_reason():
+    # a free gel contracting from t = 0: no noise floor exists, so no stall time is made up
     t = np.arange(0, 100, 1.0)
     rng = np.random.default_rng(1)
-    x = rng.normal(0, 1e-3, t.size)
-    r = stall_time(t, x, k_sd=4, m_frames=3, baseline_frames=10)
-    assert r.index == -1 and np.isnan(r.time_s) and r.baseline.n == 10
+    x = -0.003 * (1 - np.exp(-t / 20)) + rng.normal(0, 1e-4, t.size)
+    r = stall_time(t, x, k_sd=3, m_frames=3)
+    assert r.index == -1 and np.isnan(r.time_s) and r.reason == NO_PRE_UNCAGING and r.baseline.n == 0
+    one = stall_time(np.arange(-1.0, 40.0), x[:41])  # one pre-uncaging sample: no SD
+    assert one.reason == NO_PRE_UNCAGING and one.baseline.n == 1
+    flat = stall_time(np.arange(-10.0, 60.0), rng.normal(0, 1e-3, 70), k_sd=4)
+    assert flat.index == -1 and flat.reason == NEVER_LEFT
 
 
 def test_m_consecutive_frames_suppress_false_alarms():
@@ -44,33 +60,30 @@ def test_m_consecutive_frames_suppress_false_alarms():
     assert fired3 / 300 < 0.1  # 5 baseline samples: the sd itself is noisy
 
 
-def test_live_detector_matches_offline():
+def test_live_detector_matches_offline_and_skips_bad_samples():
     rng = np.random.default_rng(3)
-    for pre in (True, False):
-        t = np.arange(-10 if pre else 0, 150, 1.0)
-        x = np.where(t < 40, 0.0, -0.001 * (t - 40)) + rng.normal(0, 2e-4, t.size)
-        off = stall_time(t, x, k_sd=3, m_frames=3, baseline_frames=8)
-        det = StallDetector(k_sd=3, m_frames=3, baseline_frames=8, use_pre_uncaging=pre)
-        hits = [h for i in range(t.size) if (h := det.update(i, t[i], x[i])) is not None]
-        assert len(hits) == 1
-        assert hits[0][0] == off.index and hits[0][1] == off.time_s
-        assert 0.5 <= hits[0][2] <= 1.0
-
-
-def test_one_pre_uncaging_sample_falls_back_to_the_first_frames():
-    t = np.arange(-1.0, 40.0)
-    rng = np.random.default_rng(7)
-    x = rng.normal(0, 1e-3, t.size)
-    x[20:] -= 0.05
-    off = stall_time(t, x, k_sd=3, m_frames=2, baseline_frames=6)
-    assert off.baseline.n == 6
-    det = StallDetector(k_sd=3, m_frames=2, baseline_frames=6, use_pre_uncaging=True)
-    hits = [h for i in range(t.size) if (h := det.update(i, t[i], x[i])) is not None]
-    assert det.baseline.n == 6 and hits[0][0] == off.index == 20
+    t = np.arange(-10, 150, 1.0)
+    x = np.where(t < 40, 0.0, -0.001 * (t - 40)) + rng.normal(0, 2e-4, t.size)
+    bad = np.zeros(t.size, bool)
+    bad[[3, 25, 60]] = True
+    x[bad] = 0.5  # a flash: garbage, flagged bad
+    off = stall_time(t, x, k_sd=3, m_frames=3, bad=bad)
+    det = StallDetector(k_sd=3, m_frames=3)
+    hits = [h for i in range(t.size) if (h := det.update(i, t[i], x[i], bad=bool(bad[i]))) is not None]
+    assert len(hits) == 1
+    assert hits[0][0] == off.index and hits[0][1] == off.time_s and off.reason == ""
+    assert 40 <= off.time_s <= 45 and off.baseline.n == 9  # the bad pre-uncaging sample is not in the floor
+    assert 0.5 <= hits[0][2] <= 1.0
+    unflagged = stall_time(t, x, k_sd=3, m_frames=3)  # a flash in the floor inflates its SD 100-fold
+    assert unflagged.baseline.sd > 100 * off.baseline.sd
+    # ... but m frames must be on one side: +, -, + is no systematic deviation
+    y = np.zeros(20)
+    y[12:15] = [1.0, -1.0, 1.0]
+    assert stall_time(np.arange(-5.0, 15.0), y + rng.normal(0, 1e-3, 20), m_frames=3).index == -1
 
 
 def test_stall_nan_samples_break_runs_and_bad_params():
-    t = np.arange(0, 20, 1.0)
+    t = np.arange(-5, 15, 1.0)
     x = np.zeros(20)
     x[:5] = [0, 1e-3, -1e-3, 0, 1e-3]
     x[10:] = 1.0
@@ -79,8 +92,8 @@ def test_stall_nan_samples_break_runs_and_bad_params():
     assert r.index == 12
     with pytest.raises(ConfigError, match="stall_k_sd"):
         stall_time(t, x, k_sd=0)
-    with pytest.raises(ConfigError, match="baseline_frames"):
-        StallDetector(baseline_frames=1)
+    with pytest.raises(ConfigError, match="sd_floor"):
+        StallDetector(sd_floor=-1.0)
 
 
 def test_stall_single_frame_and_all_nan():
@@ -110,9 +123,27 @@ def test_rise_time_undefined_cases():
         rise_time(np.arange(5.0), np.arange(5.0), low=0.9, high=0.1)
 
 
-def test_phase_labels():
-    t = np.arange(0, 10.0)
-    p = phase_labels(t, stall_time_s=3.0, t90_s=7.0)
-    np.testing.assert_array_equal(p, [0, 0, 0, 1, 1, 1, 1, 2, 2, 2])
-    np.testing.assert_array_equal(phase_labels(t, stall_time_s=np.nan, t90_s=np.nan), np.zeros(10))
-    np.testing.assert_array_equal(phase_labels(t, stall_time_s=3.0, t90_s=np.nan)[3:], np.ones(7))
+def test_phase_labels_one_definition_live_and_offline():
+    # lag (no motion), then a contraction rate that peaks and decays to 5 % of its peak
+    step = np.r_[np.zeros(10), -0.01 * np.exp(-np.arange(30) / 5.0)]
+    p = phase_labels(step, stall_index=10, m_frames=3)
+    assert (p[:10] == PHASES["lag"]).all() and p[10] == PHASES["contraction"]
+    # the 3-pair mean of |step| falls below 10 % of its peak when exp(-(k-2)/5) < 0.1... about k = 13
+    first_stat = int(np.flatnonzero(p == PHASES["stationary"])[0])
+    k = np.arange(30)
+    mean3 = np.array([np.mean(np.abs(step[10:][max(0, j - 2): j + 1])) for j in k])
+    expect = 10 + int(np.flatnonzero((mean3 < 0.1 * mean3.max()) & (k >= 5))[0])
+    assert first_stat == expect and (p[first_stat:] == PHASES["stationary"]).all()
+    live = PhaseTracker(m_frames=3)
+    got = []
+    for i, s_ in enumerate(step):
+        if i == 10:
+            live.start_contraction()
+        got.append(live.update(s_))
+    np.testing.assert_array_equal(got, p)
+    np.testing.assert_array_equal(phase_labels(step, stall_index=-1), np.zeros(40))
+
+
+def test_pair_mid_time():
+    assert pair_mid_time(10.0, 2.0) == 9.0
+    np.testing.assert_array_equal(pair_mid_time(np.array([2.0, 4.0]), 2.0), [1.0, 3.0])
