@@ -190,8 +190,9 @@ class WallFlow:
 
 
 def wall_flow(x: np.ndarray, y: np.ndarray, u: np.ndarray, valid: np.ndarray | None, walls_px: tuple[float, float],
-              *, in_gel: np.ndarray | None = None, band_spacings: float = 1.5) -> WallFlow:
-    """Normal flow next to each wall: grid columns from half a spacing outside to ``band_spacings`` inside.
+              *, in_gel: np.ndarray | None = None, band_spacings: float = 2.0,
+              inset_spacings: float = 1.0) -> WallFlow:
+    """Normal flow next to each wall: grid columns ``inset_spacings`` to ``inset + band_spacings`` spacings inside.
 
     Parameters
     ----------
@@ -204,7 +205,9 @@ def wall_flow(x: np.ndarray, y: np.ndarray, u: np.ndarray, valid: np.ndarray | N
     walls_px : (float, float)
         Wall columns in this frame (drift included).
     in_gel : numpy.ndarray of bool, optional
-        Nodes inside the gel (the earlier frame's mask); used when it leaves any node in a band.
+        Nodes inside the gel (the earlier frame's mask). The nodes on the gel's top and bottom
+        rows are left out (a window on a corner, where the edge along the wall moves, reads a
+        mirror-symmetric bias in ``u`` at the two walls); used when it leaves 3 nodes in a band.
     """
     x = np.asarray(x, dtype=np.float64)
     u = np.asarray(u, dtype=np.float64)
@@ -212,10 +215,14 @@ def wall_flow(x: np.ndarray, y: np.ndarray, u: np.ndarray, valid: np.ndarray | N
     ok = np.isfinite(u)
     if valid is not None:
         ok &= np.asarray(valid, bool)
+    if in_gel is not None:
+        in_gel = ndimage.binary_erosion(np.asarray(in_gel, bool), structure=np.ones((3, 1), bool), border_value=1)
     out = []
     for side, w in zip((1.0, -1.0), walls_px, strict=True):
         d = side * (x - w)  # distance into the gel
-        cols = (d >= -0.5 * dx) & (d <= band_spacings * dx)
+        # from one spacing inside (a window on the wall is half background, which reads a biased u under
+        # drift) to ``band_spacings`` more
+        cols = (d >= inset_spacings * dx) & (d <= (inset_spacings + band_spacings) * dx)
         sel = ok & cols[None, :]
         if in_gel is not None and (sel & in_gel).sum() >= 3:
             sel = sel & in_gel
@@ -269,7 +276,7 @@ class WallDetachmentDetector:
     """
 
     def __init__(self, *, walls_px: tuple[float, float], m_frames: int = 2, k_sd: float = 4.0, k_se: float = 4.0,
-                 floor_px: float = 0.04, band_spacings: float = 1.5, mask_tol_px: float = 6.0,
+                 floor_px: float = 0.04, band_spacings: float = 2.0, mask_tol_px: float = 6.0,
                  drift_window: int = 8, wall_share: float = 0.3) -> None:
         if m_frames < 1:
             raise bad_value("m_frames", m_frames, "use at least 1 pair")

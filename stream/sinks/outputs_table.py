@@ -114,6 +114,8 @@ OUTPUTS: tuple[Output, ...] = (
            "nodes without gradient"),
     Output("metrics/n_invalid_j", "count", "PIV nodes with det F at or below metrics.j_min (excluded)",
            "nodes with invalid det F"),
+    Output("metrics/bad_pair", "bool", "the pair is no evidence for any detector: a flash, defocused or empty "
+           "frame in it, or its PIV valid fraction dropped (docs/detection.md); 1 yes, 0 no", "bad pair"),
     Output("metrics/n_lost_points", "count", "material points lost by the accumulation (left the grid or hit an "
            "undefined displacement)", "lost material points"),
     # maps (T x ny x nx on the PIV grid unless said)
@@ -126,8 +128,9 @@ OUTPUTS: tuple[Output, ...] = (
            "reference PIV grid", "areal Hencky strain, accumulated"),
     Output("maps/gel_mask", "bool", "segmented gel on the image grid (uint8, 1 = gel)", "gel mask"),
     # events
-    Output("events", "-", "detected events: kind, frame (when it happened, index), time_s (s since uncaging), "
-           "confidence (1, in [0, 1]), detail (text)", "event"),
+    Output("events", "-", "detected events: kind, frame (when it happened, index), emitted_frame (the frame at "
+           "whose arrival it was emitted live, index; -1 unknown), time_s (s since uncaging), confidence (1, in "
+           "[0.5, 1], docs/detection.md), detail (text)", "event"),
     # truth (simulated sources only)
     Output("truth/u", "px", f"true displacement along columns {_STEP} at the PIV window centres", "true u"),
     Output("truth/v", "px", f"true displacement along rows {_STEP} at the PIV window centres", "true v"),
