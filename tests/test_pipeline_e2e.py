@@ -168,11 +168,14 @@ def test_demo_end_to_end_follows_the_truth(tmp_path):
     assert h5["metrics"]["boundary_hencky_cum"][-1] == pytest.approx(true_cum, rel=0.1)
     # the detachment is flagged live at the true frame (30), once, and no rupture is reported
     kinds = [e["kind"] for e in h5["events"]]
-    detach = [e["frame"] for e in h5["events"] if e["kind"] == "detachment"]
-    assert len(detach) == 1 and abs(detach[0] - h5["truth_attrs"]["detach_frame"]) <= 2
+    detach = [e for e in h5["events"] if e["kind"] == "detachment"]
+    assert len(detach) == 1 and detach[0]["frame"] == h5["truth_attrs"]["detach_frame"] == 30
+    assert 30 < detach[0]["emitted_frame"] <= 32 and "wall=both" in detach[0]["detail"]
     assert not {"local_rupture", "global_rupture"} & set(kinds)
     summary = h5["attrs"]["run_stop"]["analysis_summary"]  # whole-run numbers at the end of the run
-    assert summary["stall_time_s"] is not None and summary["rise_time_s"] > 0
+    # frames 0-4 precede uncaging (no motion): the stall ends when the pinned contraction starts, after frame 5
+    assert 0 < summary["stall_time_s"] <= 3 * 2.0 and summary["stall_reason_code"] == 0
+    assert summary["rise_time_s"] > 0 and summary["n_bad_frames"] == 0
     rrd = read_rrd(out / "run.rrd")
     assert rrd["rows"]["/camera/image"] == 60
     series = rrd["scalars"]["/metrics/hencky_areal"]
