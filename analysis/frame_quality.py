@@ -25,8 +25,9 @@ its PIV valid fraction falls below ``valid_drop`` of the reference pairs'
 alike are a new normal (an exposure change, a refocus), not an artefact: the
 reference restarts from them (counted as ``reference_resets``).
 
-Until three frames are in, the reference is the median of all frames seen,
-the current one included, so a flash among the first frames is still an outlier.
+Until the reference holds three good frames, the reference is the median of
+all frames seen, the current one included, and the first frames are re-judged
+as each arrives, so a flash among the first frames is still the outlier.
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ from gelstream.errors import bad_value
 from .segmentation import block_mean
 
 STATS = ("mean", "contrast", "sharpness")
+KEEP_VERDICTS = 100_000
+"""Verdicts kept (the oldest are dropped beyond this)."""
 REASONS = ("flash", "dark", "contrast", "defocus", "empty", "piv_invalid")
 
 
@@ -146,69 +149,85 @@ class FrameQuality:
         self.counts = {"bad_frames": 0, "bad_pairs": 0, "reference_resets": 0, **{f"bad_{r}": 0 for r in REASONS}}
 
     # -- frames -------------------------------------------------------------------------------------
-    def _reference(self, current: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        rows = list(self._ref) if len(self._ref) >= 3 else [*self._boot, current]
-        logs = np.log(np.maximum(np.array(rows, dtype=np.float64), 1e-12))
-        med = np.median(logs[-self.ref_frames:] if len(self._ref) >= 3 else logs, axis=0)
-        if len(self._ref) >= 4:
-            d = np.diff(logs, axis=0)
-            scale = 1.4826 * np.median(np.abs(d - np.median(d, axis=0)), axis=0)
-        else:
-            scale = np.zeros(len(STATS))
-        return med, scale
+    def _scale(self) -> np.ndarray:
+        """Robust SD of the reference frames' frame-to-frame log changes (0 with fewer than 4)."""
+        if len(self._ref) < 4:
+            return np.zeros(len(STATS))
+        d = np.diff(np.log(np.maximum(np.array(self._ref, dtype=np.float64), 1e-12)), axis=0)
+        return 1.4826 * np.median(np.abs(d - np.median(d, axis=0)), axis=0)
+
+    def _reasons(self, vec: np.ndarray, med: np.ndarray, scale: np.ndarray, gel_area_px: float | None) -> list[str]:
+        d = np.log(np.maximum(vec, 1e-12)) - med
+        reasons: list[str] = []
+        if d[0] > max(self.flash_tol, self.k_mad * scale[0]):
+            reasons.append("flash")
+        elif d[0] < -max(self.dark_tol, self.k_mad * scale[0]):
+            reasons.append("dark")
+        if abs(d[1]) > max(self.contrast_tol, self.k_mad * scale[1]) and "flash" not in reasons:
+            reasons.append("contrast")
+        if d[2] < -max(self.sharpness_tol, self.k_mad * scale[2]):
+            reasons.append("defocus")
+        if gel_area_px is not None and gel_area_px <= 0 and self._had_gel:
+            reasons.append("empty")
+        return reasons
+
+    def _set(self, index: int, vec: np.ndarray, reasons: list[str], gel_area_px: float | None) -> QualityVerdict:
+        old = self.verdicts.get(int(index))
+        if old is not None and old.bad:  # a re-judged frame: undo its counts
+            self.counts["bad_frames"] -= 1
+            for r in old.reasons:
+                self.counts[f"bad_{r}"] -= 1
+        if reasons:
+            self.counts["bad_frames"] += 1
+            for r in reasons:
+                self.counts[f"bad_{r}"] += 1
+        elif gel_area_px is not None and gel_area_px > 0:
+            self._had_gel = True
+        v = QualityVerdict(int(index), bool(reasons), tuple(reasons), FrameStats(*map(float, vec)))
+        self.verdicts[int(index)] = v
+        if len(self.verdicts) > KEEP_VERDICTS:  # bounded memory on endless runs
+            del self.verdicts[min(self.verdicts)]
+        return v
 
     def add_frame(self, image: np.ndarray, *, index: int, gel_area_px: float | None = None) -> QualityVerdict:
         """Judge frame ``index`` (call once per frame, in order); returns the verdict.
 
-        ``gel_area_px`` is the segmented gel area (None: not segmented); 0 while the
-        reference frames had a gel is ``empty``.
+        ``gel_area_px`` is the segmented gel area (None: not segmented); 0 while earlier
+        good frames had a gel is ``empty``. Until the reference holds 3 good frames, every
+        frame so far is re-judged against the median of all of them (an early flash is the
+        outlier, not its neighbours), so a verdict on one of the first frames can change.
         """
         st = frame_stats(image)
         vec = np.array([st.mean, st.contrast, st.sharpness], dtype=np.float64)
-        med, mad = self._reference(vec)
-        lv = np.log(np.maximum(vec, 1e-12))
-        d = lv - med
-        reasons: list[str] = []
-        if d[0] > max(self.flash_tol, self.k_mad * mad[0]):
-            reasons.append("flash")
-        elif d[0] < -max(self.dark_tol, self.k_mad * mad[0]):
-            reasons.append("dark")
-        tol = np.maximum(np.array([0.0, self.contrast_tol, self.sharpness_tol]), self.k_mad * mad)
-        if abs(d[1]) > tol[1] and "flash" not in reasons:
-            reasons.append("contrast")
-        if d[2] < -tol[2]:
-            reasons.append("defocus")
-        if gel_area_px is not None:
-            if gel_area_px <= 0 and self._had_gel:
-                reasons.append("empty")
-            elif gel_area_px > 0 and not reasons:
-                self._had_gel = True
-        bad = bool(reasons)
         if len(self._ref) < 3:
-            self._boot.append(vec)
-        if bad:
+            self._boot.append((int(index), vec, gel_area_px))
+            med = np.median(np.log(np.maximum(np.array([b[1] for b in self._boot]), 1e-12)), axis=0)
+            zero = np.zeros(len(STATS))
+            if len(self._boot) < 3:
+                return self._set(index, vec, self._reasons(vec, med, zero, gel_area_px), gel_area_px)
+            for j, vj, gj in self._boot:
+                self._set(j, vj, self._reasons(vj, med, zero, gj), gj)
+            good = [vj for j, vj, _ in self._boot if not self.verdicts[j].bad]
+            if len(good) >= 3 or len(self._boot) >= self.history:
+                self._ref = deque((good if len(good) >= 3 else [b[1] for b in self._boot])[-self.history:])
+                self._boot = []
+            return self.verdicts[int(index)]
+        med = np.median(np.log(np.maximum(np.array(list(self._ref)[-self.ref_frames:]), 1e-12)), axis=0)
+        reasons = self._reasons(vec, med, self._scale(), gel_area_px)
+        if reasons:
             self._streak.append((index, vec, tuple(reasons)))
             if len(self._streak) >= 3 and len({s[2] for s in self._streak[-3:]}) == 1:
                 # a new normal (exposure change, refocus): restart the reference from it
                 self._ref = deque((s[1] for s in self._streak[-3:]), maxlen=self.history)
                 self._streak.clear()
                 self.counts["reference_resets"] += 1
-                bad, reasons = False, []
+                reasons = []
         else:
             self._streak.clear()
             self._ref.append(vec)
             while len(self._ref) > self.history:
                 self._ref.popleft()
-        if bad:
-            self.counts["bad_frames"] += 1
-            for r in reasons:
-                self.counts[f"bad_{r}"] += 1
-        v = QualityVerdict(int(index), bad, tuple(reasons), st)
-        self.verdicts[int(index)] = v
-        if len(self.verdicts) > 4 * self.history:
-            for k in sorted(self.verdicts)[: len(self.verdicts) - 4 * self.history]:
-                del self.verdicts[k]
-        return v
+        return self._set(index, vec, reasons, gel_area_px)
 
     def frame_bad(self, index: int) -> bool:
         """True if frame ``index`` was judged bad (False when never seen)."""

@@ -7,12 +7,16 @@ is ``t_i``, since uncaging); a rate over the pair belongs to the middle of the p
 Stall time (the paper's definition, Methods "Stall Time"): the first systematic deviation
 of the strain signal from the pre-activation noise floor. The baseline is the samples
 before uncaging (``t < 0``, at least 2 finite); the signal has left it when
-``|x - mean| > k_sd * max(sd, sd_floor)`` with one sign for ``m_frames`` consecutive
-samples (a single sample at k = 3 fires falsely often on noise), and the stall ends at the
-first sample of that run. Without pre-uncaging samples there is no noise floor: the result
-is NaN with ``reason = "no pre-uncaging frames"``, never a time made up from post-flash
-samples (a free gel contracting from t = 0 would read a stall of minutes). Samples flagged
-``bad`` (flash, defocus, empty frames) are skipped: they neither extend nor break a run.
+``|x - mean| > k_sd * sd`` with one sign for ``m_frames`` consecutive samples (a single
+sample at k = 3 fires falsely often on noise), and the stall ends at the first sample of
+that run. ``sd`` is the largest of the baseline SD, ``sd_floor`` and the noise read from the
+successive differences of all good samples so far (1.4826 MAD / sqrt 2, once there are 4:
+a smooth contraction barely moves it, and it keeps a floor measured on 3-5 pre-uncaging
+samples, often half the true noise, from firing on a still gel). Without pre-uncaging
+samples there is no noise floor: the result is NaN with ``reason = "no pre-uncaging frames"``,
+never a time made up from post-flash samples (a free gel contracting from t = 0 would read
+a stall of minutes). Samples flagged ``bad`` (flash, defocus, empty frames) are skipped: they
+neither extend nor break a run.
 
 Which signal: the field strain is accumulated from per-pair steps, so its noise is a random
 walk and its level leaves any fixed band on a still gel; it is tested on its per-pair step
@@ -36,6 +40,8 @@ import numpy as np
 
 from gelstream.errors import bad_value
 
+NOISE_WINDOW = 200
+"""Successive differences (the latest) from which `StallDetector` reads the noise."""
 PHASES = {"lag": 0, "contraction": 1, "stationary": 2}
 NO_PRE_UNCAGING = "no pre-uncaging frames"
 NEVER_LEFT = "never left the baseline"
@@ -156,6 +162,8 @@ class StallDetector:
             raise bad_value("sd_floor", sd_floor, "use a non-negative SD floor")
         self.k_sd, self.m_frames, self.sd_floor = float(k_sd), int(m_frames), float(sd_floor)
         self._base: list[float] = []
+        self._last: float | None = None
+        self._diffs: list[float] = []
         self.baseline: Baseline | None = None
         self._run: list[tuple[int, float, float]] = []
         self._sign = 0
@@ -164,10 +172,17 @@ class StallDetector:
 
     @property
     def sd(self) -> float:
-        """The SD used (baseline SD, at least ``sd_floor``); NaN before the baseline is frozen."""
+        """The SD used: the baseline SD, ``sd_floor`` or the successive-difference noise, the largest.
+
+        NaN before the baseline is frozen or without one.
+        """
         if self.baseline is None or not np.isfinite(self.baseline.sd):
             return float("nan")
-        return max(self.baseline.sd, self.sd_floor)
+        out = max(self.baseline.sd, self.sd_floor)
+        if len(self._diffs) >= 4:
+            d = np.asarray(self._diffs)
+            out = max(out, 1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2.0))
+        return out
 
     def _freeze(self) -> None:
         v = np.array([b for b in self._base if np.isfinite(b)])
@@ -183,6 +198,11 @@ class StallDetector:
 
         if self.result is not None:
             return None
+        if not bad and np.isfinite(x):
+            if self._last is not None:
+                self._diffs.append(float(x) - self._last)
+                del self._diffs[:-NOISE_WINDOW]
+            self._last = float(x)
         if self.baseline is None:
             if time_s < 0:
                 if not bad:

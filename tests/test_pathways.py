@@ -96,7 +96,7 @@ def _detect(n=40, pre=5, bad=(), **kw):
     det = WallDetachmentDetector(walls_px=WALLS_F)
     events = []
     for i in range(1, n):
-        u, v = _field(i, rng=rng, **kw)
+        u, _ = _field(i, rng=rng, **kw)
         ev = det.update(GRID, GRID, u, np.ones(u.shape, bool), None, index=i, time_s=float(i - pre),
                         pair_bad=i in bad)
         events += [(e, i) for e in ev]
