@@ -1,8 +1,9 @@
 """Stall (lag) time, rise time and phase labels of a strain series.
 
 Pair time stamps: a pair ``(i-1, i)`` is keyed by its later frame ``i`` (``/frames/time_s``
-is ``t_i``, since uncaging); a rate over the pair belongs to the middle of the pair,
-``t_i - interval_s / 2`` (`pair_mid_time`), and `rise_time` and the decay fits use that.
+is ``t_i``, since uncaging, and an event's ``frame`` is ``i``); a level reached at the end of
+the pair (``hencky_areal_cum``, the boundary strain) belongs to ``t_i``, a rate over the pair
+(``hencky_areal / interval_s``) to its middle, ``t_i - interval_s / 2`` (`pair_mid_time`).
 
 Stall time (the paper's definition, Methods "Stall Time"): the first systematic deviation
 of the strain signal from the pre-activation noise floor. The baseline is the samples
