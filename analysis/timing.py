@@ -217,14 +217,15 @@ class StallDetector:
             self._run = []
             return None
         d = float(x) - self.baseline.mean
-        thr = self.k_sd * sd
+        thr = self.k_sd * sd  # 0 for a noiseless series (a truth): any change counts
         sign = int(np.sign(d))
-        if abs(d) > thr and sd > 0 and (not self._run or sign == self._sign):
+        ratio = abs(d) / thr if thr > 0 else float("inf")
+        if abs(d) > thr and (not self._run or sign == self._sign):
             self._sign = sign
-            self._run.append((index, time_s, abs(d) / thr))
-        elif abs(d) > thr and sd > 0:
+            self._run.append((index, time_s, ratio))
+        elif abs(d) > thr:
             self._sign = sign
-            self._run = [(index, time_s, abs(d) / thr)]
+            self._run = [(index, time_s, ratio)]
         else:
             self._run = []
         if len(self._run) >= self.m_frames:
