@@ -30,6 +30,7 @@ from gelstream import PARENT_PACKAGE_ENV
 from gelstream.errors import GelstreamError, OutputExistsError
 
 from .messages import decode
+from .out_folder import OutputLock, prepare_out_dir
 from .scene import Scene
 from .sockets import Endpoints, default_endpoints
 from .stage import new_run_id
@@ -148,6 +149,7 @@ class Pipeline:
         self.endpoints: Endpoints | None = None
         self.log_path = self.out_dir / "run.log"
         self._stop_reason: str | None = None
+        self._lock: OutputLock | None = None
 
     # --- processes ----------------------------------------------------------------------------------
     def _spawn(self, stage: str, name: str, extra: list[str]) -> None:
@@ -166,8 +168,9 @@ class Pipeline:
 
     def start(self) -> None:
         """Check outputs, choose endpoints, start aggregator, source and workers."""
+        prepare_out_dir(self.out_dir)
+        self._lock = OutputLock(self.out_dir).acquire()  # before anything in the folder is looked at or removed
         check_outputs(self.out_dir, overwrite=self.overwrite)
-        self.out_dir.mkdir(parents=True, exist_ok=True)
         if self.overwrite and self.log_path.exists():
             self.log_path.unlink()
         self.run_dir = Path(tempfile.mkdtemp(prefix="gs-"))
@@ -239,6 +242,7 @@ class Pipeline:
         sub.setsockopt(zmq.RCVHWM, 64)
         sub.setsockopt(zmq.SUBSCRIBE, b"update")
         sub.connect(self.endpoints.events)
+        source_gone_at: float | None = None
         try:
             while True:
                 if self._stop_reason is not None:
@@ -265,19 +269,32 @@ class Pipeline:
                         raise GelstreamError(f"aggregator: {msg} (see {self.log_path})")
                     break
                 if src is not None and src != 0:
+                    msg = _last_error(self.log_path, "source")
+                    if msg is None:  # killed or crashed without a word: the aggregator closes it 'source_lost'
+                        source_gone_at = source_gone_at or self._note_source_gone(src)
+                        if time.monotonic() - source_gone_at < self.scene.stream.peer_timeout_s + SHUTDOWN_S:
+                            continue
                     self._signal_all(list(self.procs), signal.SIGTERM)
                     self._reap(deadline=time.monotonic() + SHUTDOWN_S)
-                    msg = _last_error(self.log_path, "source") or f"exited with status {src}"
+                    msg = msg or f"exited with status {src}"
                     raise GelstreamError(f"source: {msg} (see {self.log_path})")
         finally:
             self.progress.close()
             sub.close(0)
             ctx.term()
             self._reap(deadline=time.monotonic() + SHUTDOWN_S)
+            if self._lock is not None:
+                self._lock.release()
         summary_path = self.run_dir / "summary.json"
         summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
         shutil.rmtree(self.run_dir, ignore_errors=True)
         return summary
+
+    def _note_source_gone(self, status: int) -> float:
+        with open(self.log_path, "a") as f:
+            f.write(f"[pipeline] the source ended with status {status} and no message: the aggregator will close "
+                    "the run as source_lost once it has taken what arrived\n")
+        return time.monotonic()
 
     def run(self, *, handle_signals: bool = True) -> dict[str, Any]:
         """`start` then `wait`, turning SIGINT/SIGTERM into an orderly stop."""
@@ -294,6 +311,8 @@ class Pipeline:
             for p in self.procs.values():
                 if p.poll() is None:
                     p.kill()
+            if self._lock is not None:
+                self._lock.release()
 
 
 def _getpid() -> int:
