@@ -83,8 +83,9 @@ def test_report_recovers_known_stall_rise_tau_and_decay(tmp_path):
 def test_conditions_are_compared_on_runs_and_pooled_frames_get_a_block_bootstrap(tmp_path):
     # 3 "free" runs with C(t) sd 0.05 and stall at 20 s, 3 "pinned" runs with sd 0.3 and stall at 40 s
     for s in range(3):
-        _write_run(tmp_path / f"free{s}", seed=s, name="free", c_sd=0.05, detach=False)
-        _write_run(tmp_path / f"pin{s}", seed=10 + s, name="pinned", c_sd=0.3, t0_s=40.0)
+        # the onsets differ by a frame or two between runs (the step test finds each at its first frame)
+        _write_run(tmp_path / f"free{s}", seed=s, name="free", c_sd=0.05, detach=False, t0_s=T0_S + 1.5 * s)
+        _write_run(tmp_path / f"pin{s}", seed=10 + s, name="pinned", c_sd=0.3, t0_s=40.0 + 1.5 * s)
     # a folder of run folders
     summary = make_report([tmp_path], tmp_path / "rep", group_by="name", n_boot=300, figures=False)
     assert {c: len(p) for c, p in summary["conditions"].items()} == {"free": 3, "pinned": 3}

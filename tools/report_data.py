@@ -215,7 +215,7 @@ def phases(run: RunData) -> np.ndarray:
 def _field_step(m: dict[str, np.ndarray], n: int) -> tuple[np.ndarray, np.ndarray]:
     """The per-pair field step strain (the live stall and phase signal) and the bad-pair flags."""
     step = m.get("hencky_areal")
-    if step is None:
+    if step is None or not np.isfinite(step).any():
         step = np.diff(m.get("hencky_areal_cum", np.full(n, np.nan)), prepend=np.nan)
     bad = np.nan_to_num(m.get("bad_pair", np.zeros(n)), nan=0.0) > 0
     return np.asarray(step, np.float64), bad
