@@ -234,6 +234,17 @@ class OnlineAnalysis:
                                                                  "boundary_hencky_cum", "activity", "bad_pair",
                                                                  "m_ee", "m_ed", "m_dd")}
         self._fired: list[Event] = []
+        self.baseline_end_frame: int | None = None  # the uncaging frame once found from the data (set_uncaging)
+
+    def set_uncaging(self, frame: int, offset_s: float) -> None:
+        """The uncaging frame was found from the data (`analysis.uncaging`) at the arrival of a later frame.
+
+        Frames before ``frame`` are the baseline (``baseline_end_frame``); the times given so far were
+        since the first frame: they are shifted by ``-offset_s`` so that every stored time is since uncaging,
+        as are the times of the updates that follow.
+        """
+        self.baseline_end_frame = int(frame)
+        self._series["time_s"] = [t - float(offset_s) for t in self._series["time_s"]]
 
     # ------------------------------------------------------------------ update
     def observe_frame(self, image: np.ndarray, *, index: int) -> None:
