@@ -234,6 +234,7 @@ class OnlineAnalysis:
                                                                  "boundary_hencky_cum", "activity", "bad_pair",
                                                                  "m_ee", "m_ed", "m_dd")}
         self._fired: list[Event] = []
+        self._pending: list[Event] = []  # found at a late t = 0 (set_uncaging), emitted at the next update
         self.baseline_end_frame: int | None = None  # the uncaging frame once found from the data (set_uncaging)
 
     def set_uncaging(self, frame: int, offset_s: float) -> None:
@@ -245,6 +246,15 @@ class OnlineAnalysis:
         """
         self.baseline_end_frame = int(frame)
         self._series["time_s"] = [t - float(offset_s) for t in self._series["time_s"]]
+        # the detectors' baselines: the pairs before the uncaging; a stall end already passed is emitted next
+        hit = self._stall.rebase(offset_s)
+        self._stall_boundary.rebase(offset_s)
+        if self._wall is not None:
+            self._wall.set_baseline_end(frame)
+        if hit is not None:
+            self._phases.start_contraction()
+            if self._emit_stall:
+                self._pending.append(self._stall_event(hit))
 
     # ------------------------------------------------------------------ update
     def observe_frame(self, image: np.ndarray, *, index: int) -> None:
@@ -280,7 +290,8 @@ class OnlineAnalysis:
         """
         nan = float("nan")
         m: dict[str, float] = dict.fromkeys(METRIC_NAMES, nan)
-        events: list[Event] = []
+        events: list[Event] = self._pending
+        self._pending = []
         maps: dict[str, np.ndarray] = {}
         st = strain_field(field, k=self.k, j_min=self.j_min)
 
@@ -358,12 +369,7 @@ class OnlineAnalysis:
         if hit is not None:
             self._phases.start_contraction()
             if self._emit_stall:
-                i, t, conf = hit
-                b = self._stall.baseline
-                events.append(Event("stall_end", int(i), float(t), conf,
-                                    f"field step strain left the pre-uncaging floor {b.mean:.2e} +- "
-                                    f"{self.stall_params['k_sd']:g} x {self._stall.sd:.1e} for "
-                                    f"{self.stall_params['m_frames']} good pairs"))
+                events.append(self._stall_event(hit))
         self._stall_boundary.update(index, time_s, m["boundary_hencky_cum"], bad=frame_bad)
         phase = self._phases.update(m["hencky_areal"], bad=pair_bad)
         m["phase"] = float(phase) if self._emit_stall else nan
@@ -382,6 +388,13 @@ class OnlineAnalysis:
             hencky_areal_cum_field=eps.astype(np.float32),
         )
         return OnlineUpdate(metrics=m, maps=maps, events=events)
+
+    def _stall_event(self, hit: tuple[int, float, float]) -> Event:
+        i, t, conf = hit
+        b = self._stall.baseline
+        return Event("stall_end", int(i), float(t), conf,
+                     f"field step strain left the pre-uncaging floor {b.mean:.2e} +- {self.stall_params['k_sd']:g} x "
+                     f"{self._stall.sd:.1e} for {self.stall_params['m_frames']} good pairs")
 
     def _walls_now(self) -> tuple[float, float] | None:
         """The wall columns in the current frame: configured, moved by the drift the wall detector measured."""

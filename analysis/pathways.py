@@ -33,6 +33,8 @@ from .segmentation import Segmentation
 
 MASK_EVENTS = ("hourglass", "local_rupture", "global_rupture")
 WALL_EVENTS = ("detachment", "hourglass")
+MAX_HISTORY = 10_000
+"""Good pairs `WallDetachmentDetector` remembers (for the mask path's onset and a late t = 0)."""
 
 
 def wall_contact(mask: np.ndarray, col: int, *, tol: int) -> float:
@@ -298,6 +300,11 @@ class WallDetachmentDetector:
         self.fired: Event | None = None
         self.last: dict[str, float] = {}
 
+    def set_baseline_end(self, frame: int) -> None:
+        """t = 0 was found from the data at ``frame``: the good pairs before it are the span's baseline."""
+        self._pre_span = [h[3] for h in self._history if h[0] < frame and np.isfinite(h[3])]
+        self._flow_run = [r for r in self._flow_run if r[0] >= frame]
+
     def walls_now(self) -> tuple[float, float]:
         """The wall columns in the current frame (configured + accumulated drift)."""
         return self.walls_px[0] + self.shift_px, self.walls_px[1] + self.shift_px
@@ -339,7 +346,8 @@ class WallDetachmentDetector:
             return []
         out: list[Event] = []
         if good_flow:
-            self._history.append((index, time_s, ratio))
+            self._history.append((index, time_s, ratio, flow.span))
+            del self._history[:-MAX_HISTORY]
             if ratio > 1.0 and not pre:
                 self._flow_run.append((index, time_s, ratio, flow, thr))
             else:
@@ -384,7 +392,7 @@ class WallDetachmentDetector:
     def _fire_mask(self) -> Event:
         i, t = self._mask_run[0][0], self._mask_run[0][1]
         # back to the start of the flow excess (above half the threshold) that led up to it
-        for j, tj, r in reversed(self._history):
+        for j, tj, r, _ in reversed(self._history):
             if j >= i:
                 continue
             if not r > 0.5:

@@ -41,6 +41,8 @@ import numpy as np
 
 from gelstream.errors import bad_value
 
+MAX_REPLAY = 100_000
+"""Samples `StallDetector` keeps for `StallDetector.rebase` (t = 0 found from the data later)."""
 NOISE_WINDOW = 200
 """Successive differences (the latest) from which `StallDetector` reads the noise."""
 PHASES = {"lag": 0, "contraction": 1, "stationary": 2}
@@ -170,6 +172,7 @@ class StallDetector:
         self._sign = 0
         self.result: tuple[int, float, float] | None = None
         self._z_min = float("nan")
+        self._samples: list[tuple[int, float, float, bool]] = []  # kept for `rebase` until the stall is found
 
     @property
     def sd(self) -> float:
@@ -199,6 +202,8 @@ class StallDetector:
 
         if self.result is not None:
             return None
+        if len(self._samples) < MAX_REPLAY:
+            self._samples.append((int(index), float(time_s), float(x), bool(bad)))
         if not bad and np.isfinite(x):
             if self._last is not None:
                 self._diffs.append(float(x) - self._last)
@@ -235,6 +240,20 @@ class StallDetector:
             self.result = (i, t, confidence_from_margin(margin))
             return self.result
         return None
+
+    def rebase(self, offset_s: float) -> tuple[int, float, float] | None:
+        """t = 0 was found from the data: every time so far moves by ``-offset_s`` and the samples now
+        before uncaging become the baseline; the samples after it are searched again.
+
+        Returns the stall end if it lies among the samples already seen (else None, and the
+        search goes on with the next `update`).
+        """
+        samples, self.result = self._samples, None
+        self.__init__(k_sd=self.k_sd, m_frames=self.m_frames, sd_floor=self.sd_floor)
+        hit = None
+        for i, t, x, bad in samples:
+            hit = self.update(i, t - float(offset_s), x, bad=bad) or hit
+        return hit
 
     def finish(self) -> StallResult:
         """The result so far as a `StallResult` (with the reason when there is none)."""

@@ -235,3 +235,22 @@ def test_kurtosis_is_on_the_accumulated_field_and_noise_rows_are_nan_and_counted
     assert C.shape == (20, 20) and np.nanmin(C) > 0.95  # one pattern growing: configurations stay correlated
     with pytest.raises(ConfigError, match="intermittency_field"):
         OnlineAnalysis(interval_s=1.0, intermittency_field="cum")
+
+
+def test_set_uncaging_gives_the_detectors_their_baseline_and_emits_a_passed_stall_end():
+    from gelstream.tests.strain_truth import affine_field
+
+    rng = np.random.default_rng(4)
+    oa = OnlineAnalysis(interval_s=1.0, events=("stall_end",), boundary_strain=False, order=False,
+                        intermittency=False)
+    events = []
+    for i in range(1, 20):  # provisional times (since frame 0); the gel contracts from frame 8 on
+        s = 1.0 if i < 8 else 0.995
+        up = oa.update(affine_field(np.diag([s, s]), noise_px=0.005, rng=rng), None, index=i, time_s=float(i))
+        events += up.events
+    assert events == [] and oa.summary()["stall_reason_code"] == 1  # no pre-uncaging frames known yet
+    oa.set_uncaging(6, 6.0)  # found at the arrival of frame 20: uncaging at frame 6
+    up = oa.update(affine_field(np.diag([0.995, 0.995]), noise_px=0.005, rng=rng), None, index=20, time_s=14.0)
+    (ev,) = [e for e in up.events if e.kind == "stall_end"]
+    assert ev.frame == 8 and ev.emitted_frame == 20 and ev.time_s == pytest.approx(2.0)
+    assert oa.summary()["stall_time_s"] == pytest.approx(2.0)

@@ -147,3 +147,23 @@ def test_phase_labels_one_definition_live_and_offline():
 def test_pair_mid_time():
     assert pair_mid_time(10.0, 2.0) == 9.0
     np.testing.assert_array_equal(pair_mid_time(np.array([2.0, 4.0]), 2.0), [1.0, 3.0])
+
+
+def test_a_late_t0_rebases_the_live_detector_onto_the_pre_uncaging_samples():
+    # t = 0 found from the data at frame 12 (arrival of frame 13): until then the times were since frame 0
+    rng = np.random.default_rng(5)
+    t_true = np.arange(-10.0, 40.0)
+    x = np.where(t_true < 5, 0.0, -0.002 * (t_true - 5)) + rng.normal(0, 2e-4, t_true.size)
+    off = stall_time(t_true, x, k_sd=3, m_frames=3)
+    det = StallDetector(k_sd=3, m_frames=3)
+    provisional = t_true + 10.0  # every time >= 0: no baseline known yet
+    for i in range(13):
+        assert det.update(i, provisional[i], x[i]) is None
+    assert det.rebase(10.0) is None  # the stall (t = 5 s, sample 15) is still ahead
+    hits = [h for i in range(13, t_true.size) if (h := det.update(i, t_true[i], x[i])) is not None]
+    assert hits[0][:2] == (off.index, off.time_s) and off.time_s >= 5
+    # found later than the stall end: the replay finds it among the samples already seen
+    det = StallDetector(k_sd=3, m_frames=3)
+    for i in range(30):
+        det.update(i, provisional[i], x[i])
+    assert det.rebase(10.0)[:2] == (off.index, off.time_s)
