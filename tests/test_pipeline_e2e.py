@@ -176,6 +176,11 @@ def test_demo_end_to_end_follows_the_truth(tmp_path):
     # frames 0-4 precede uncaging (no motion): the stall ends when the pinned contraction starts, after frame 5
     assert 0 < summary["stall_time_s"] <= 3 * 2.0 and summary["stall_reason_code"] == 0
     assert summary["rise_time_s"] > 0 and summary["n_bad_frames"] == 0
+    # the whole-run correlation matrix and its full-row kurtosis, one row per analysed pair, written at close
+    off = h5["offline"]
+    assert off["correlation_matrix"].shape == (59, 59) and len(off["kurtosis_offline"]) == 59
+    np.testing.assert_array_equal(off["correlation_frames"], h5["frames"]["index"])
+    assert off["correlation_mask"].any() and not off["correlation_mask"].all()  # the gel's windows only
     rrd = read_rrd(out / "run.rrd")
     assert rrd["rows"]["/camera/image"] == 60
     series = rrd["scalars"]["/metrics/hencky_areal"]
