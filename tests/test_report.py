@@ -156,3 +156,14 @@ def test_exponential_rise_and_front_fits_against_known_curves():
     uniform = np.repeat(np.linspace(0, -0.1, len(T))[:, None, None], 3, axis=1) * np.ones((1, 3, len(cols)))
     none = front_speed(strain_kymograph(uniform), T, cols)
     assert not none.exists and "everywhere at once" in none.reason
+
+
+def test_count_bursts_finds_jumps_above_the_earlier_rows_only():
+    from gelstream.tools.report_data import count_bursts
+
+    smooth = 3.0 + 0.05 * np.sin(np.arange(40))
+    assert count_bursts(smooth) == 0
+    burst = smooth.copy()
+    burst[[15, 16, 30]] = [9.0, 8.0, 12.0]  # two bursts (15-16 is one), the decay of a free gel is none
+    assert count_bursts(burst) == 2
+    assert count_bursts(np.linspace(10, 2, 40)) == 0

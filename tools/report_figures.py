@@ -166,6 +166,14 @@ def kurtosis(groups: GroupT, out: Path, formats) -> list[Path]:
             if ko is not None:
                 ax.plot(ko[0], ko[1], ls="none", marker="o", ms=2.5, color=fs.run_color(i))
         ax.axhline(3.0, color="0.45", lw=0.8, ls=(0, (2, 2)))
+        empty = [r for r in runs if not np.isfinite(r.metrics.get("kurtosis", np.full(1, np.nan))).any()]
+        if empty:
+            lines = [f"{r.label}: no row has a kurtosis ({_low_snr(r)})" for r in empty]
+            ax.text(0.02, 0.97, "\n".join(lines), transform=ax.transAxes, va="top", fontsize=6.5, color="0.25")
+        tmin = min(float(np.nanmin(r.time_s)) for r in runs)
+        tmax = max(float(np.nanmax(r.time_s)) for r in runs)
+        if tmax > tmin:
+            ax.set_xlim(tmin, tmax)
         ax.set_title(f"{cond} (n = {len(runs)} runs)")
         fs.time_axis(ax)
         ax.set_ylabel(fs.axis_label("kurtosis"))
@@ -173,6 +181,17 @@ def kurtosis(groups: GroupT, out: Path, formats) -> list[Path]:
                              ("offline: full row", {"ls": "none", "marker": "o", "ms": 3}),
                              ("Gaussian (3)", {"ls": (0, (2, 2)), "lw": 0.8})], runs)
     return fs.save(fig, out / "kurtosis", formats=formats)
+
+
+def _low_snr(run: RunData) -> str:
+    n = run.summary.get("n_low_snr_rows")
+    z = run.summary.get("n_zero_variance_rows")
+    parts = []
+    if n:
+        parts.append(f"{int(n)} of {len(run.time_s)} fields below the SNR guard")
+    if z:
+        parts.append(f"{int(z)} of zero variance")
+    return ", ".join(parts) or "intermittency off or too few frames"
 
 
 def correlation_maps(groups: GroupT, out: Path, formats) -> list[Path]:
