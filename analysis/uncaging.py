@@ -19,8 +19,8 @@ Flash (`find_flash`): frame ``k`` is a flash when it stands above the level of i
 frames before it and the one after) by more than ``max(flash_k_sd * noise, flash_min_rel * |level|)``
 and the next frame is back below half of that excess. Frame 0 can be a flash (judged on frame 1).
 
-Confidence: ``0.5 + 0.5 min(1, (margin - 1) / 2)`` with ``margin`` the smallest excess over the
-threshold among the confirming frames, as a multiple of the threshold: 0.5 just at the threshold,
+Confidence: `analysis.events.confidence_from_margin` (the same for every event) of ``margin``, the
+smallest rise among the confirming frames as a multiple of the threshold: 0.5 just at the threshold,
 1 at three times it.
 
 `UncagingClock` applies the same tests online: fed one frame at a time, it decides once, at the arrival
@@ -37,6 +37,7 @@ from typing import Literal
 
 import numpy as np
 
+from gelstream.analysis.events import confidence_from_margin
 from gelstream.errors import bad_value
 
 STEP_MIN_REL = 0.05
@@ -87,10 +88,6 @@ def noise_sd(x: Sequence[float] | np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(2.0))
 
 
-def _confidence(margin: float) -> float:
-    return float(min(1.0, max(0.5, 0.5 + 0.5 * (margin - 1.0) / 2.0)))
-
-
 def _step_at(x: np.ndarray, s: int, *, min_rel: float, k_sd: float, confirm: int) -> UncagingResult | None:
     """Is position ``s`` a step (``x`` holds at least ``s + confirm`` values)?"""
     pre = x[max(0, s - WINDOW) : s]
@@ -103,7 +100,7 @@ def _step_at(x: np.ndarray, s: int, *, min_rel: float, k_sd: float, confirm: int
     excess = float(np.min(post - level))
     if not (threshold > 0 and excess > threshold):
         return None
-    return UncagingResult(s, s + confirm - 1, _confidence(excess / threshold), excess, threshold, "channel")
+    return UncagingResult(s, s + confirm - 1, confidence_from_margin(excess / threshold), excess, threshold, "channel")
 
 
 def _flash_at(x: np.ndarray, k: int, *, min_rel: float, k_sd: float) -> UncagingResult | None:
@@ -119,7 +116,7 @@ def _flash_at(x: np.ndarray, k: int, *, min_rel: float, k_sd: float) -> Uncaging
         return None
     if pre.size and x[k + 1] - float(np.median(pre[-LEVEL_FRAMES:])) > 0.5 * excess:
         return None  # it stays up: a step, not a flash
-    return UncagingResult(k, k + 1, _confidence(excess / threshold), excess, threshold, "flash")
+    return UncagingResult(k, k + 1, confidence_from_margin(excess / threshold), excess, threshold, "flash")
 
 
 def find_step(

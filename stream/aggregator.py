@@ -296,11 +296,7 @@ class Aggregator:
             set_uncaging(c.frame, c.offset_s)
         detail = (f"{found.method}: rise {found.excess:.4g} over threshold {found.threshold:.4g}, "
                   f"emitted at frame {c.emitted_frame}")
-        fields = {"kind": "uncaging", "frame": c.frame, "time_s": 0.0, "confidence": found.confidence,
-                  "detail": detail}
-        if "emitted_frame" in getattr(Event, "__dataclass_fields__", {}):
-            fields["emitted_frame"] = c.emitted_frame
-        self._event(Event(**fields))
+        self._event(Event("uncaging", c.frame, 0.0, found.confidence, detail, emitted_frame=c.emitted_frame))
 
     def _event(self, ev: Any) -> None:
         for sink in self.sinks:
