@@ -184,7 +184,8 @@ class Aggregator:
         self.start = start
         self.scene = scene_from_dict(start.scene, origin=f"run_start {start.run_id}")
         self.sinks = open_sinks(self.out_dir, self.scene, run_id=start.run_id, versions=start.versions,
-                                overwrite=self.overwrite, has_truth=start.has_truth)
+                                overwrite=self.overwrite, has_truth=start.has_truth,
+                                frame_shape=tuple(start.shape), frame_dtype=start.dtype)
         self.online = online_from_scene(self.scene, interval_s=start.interval_s)
         log.info("run %s: %s %s frames of %s %s -> %s", start.run_id, start.n_frames, self.scene.source.kind,
                  start.dtype, tuple(start.shape), self.out_dir)

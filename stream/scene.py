@@ -195,9 +195,9 @@ class OutputsConfig(_Strict):
         True, description="Store raw frames in run.h5 (/frames/image) so a run can be re-analysed."
     )
     frames_compression: Literal["lzf", "gzip", "none"] = Field(
-        "lzf",
-        description="Compression of /frames/image (with byte shuffle): lzf is fast, gzip (level 1) smaller, "
-        "none fastest (see tools/bench_sinks.py).",
+        "gzip",
+        description="Compression of /frames/image (with byte shuffle): gzip level 1 (every HDF5 tool reads it), "
+        "lzf (faster, needs h5py's filter to read), none (see tools/bench_sinks.py).",
     )
 
 

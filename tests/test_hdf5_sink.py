@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import h5py
 import numpy as np
@@ -14,11 +15,11 @@ import pytest
 
 from gelstream.acquisition import open_source
 from gelstream.analysis.events import Event
-from gelstream.errors import ConfigError, OutputExistsError
+from gelstream.errors import ConfigError, InputError, OutputExistsError
 from gelstream.stream.scene import scene_from_dict
 from gelstream.stream.sinks import HDF5_SCHEMA_VERSION, open_sinks
 from gelstream.stream.sinks.hdf5_sink import KNOWN_METRICS
-from gelstream.stream.sinks.readback import read_h5
+from gelstream.stream.sinks.readback import open_live, read_h5
 from gelstream.stream.sinks.truth_grid import truth_on_grid
 from gelstream.tests.sink_helpers import GRID_X, GRID_Y, expected_u, make_frame, make_result, make_scene
 
@@ -47,7 +48,7 @@ def test_layout_names_and_values_round_trip(tmp_path):
         must = {"frames/index", "frames/time_s", "frames/image", "piv/x", "piv/y", "piv/u", "piv/v", "piv/valid",
                 "events", *(f"metrics/{m}" for m in KNOWN_METRICS), "maps/strain_xx", "maps/mask"}  # fmt: skip
         assert must <= names
-        assert f["frames/image"].chunks == (1, 48, 64) and f["frames/image"].compression == "lzf"
+        assert f["frames/image"].chunks == (1, 48, 64) and f["frames/image"].compression == "gzip"
         assert f["frames/image"].shuffle
         assert set(f["events"].dtype.names) == {"kind", "frame", "time_s", "confidence", "detail"}
     h = read_h5(tmp_path / "run.h5")
@@ -195,6 +196,40 @@ print(json.dumps({{"seen": seen, "ok": ok}}))
     assert result["seen"][-1] == n
     assert len([k for k in result["seen"] if 0 < k < n]) >= 3  # read while it was being written
     assert writer.returncode == 0
+
+
+def test_open_live_reads_from_the_moment_the_writer_starts(tmp_path):
+    """No BlockingIOError window: the reader opens before the first pair and sees the rows arrive."""
+    go = tmp_path / "go"
+    cmd = [sys.executable, "-m", "gelstream.tests.sink_helpers", str(tmp_path), "6", "0.02", str(go)]
+    writer = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    try:
+        with open_live(tmp_path / "run.h5", timeout_s=60) as f:  # waits for the file to appear, then opens at once
+            idx = f["frames/index"]
+            q = f["metrics/q_abs"]
+            assert q.attrs["units"] == "1"
+            first = idx.shape[0]
+            go.touch()
+            assert writer.stdout.readline().strip() == "pair 1"
+            deadline = time.monotonic() + 30
+            while idx.shape[0] < 6 and time.monotonic() < deadline:
+                time.sleep(0.02)
+                idx.refresh()
+                q.refresh()
+            assert first <= 1 and idx.shape[0] == 6 and q.shape[0] == 6
+            np.testing.assert_allclose(q[()], 0.1 * np.arange(1, 7))
+        writer.wait(timeout=60)
+    finally:
+        if writer.poll() is None:
+            os.kill(writer.pid, signal.SIGKILL)
+            writer.wait(timeout=10)
+        writer.stdout.close()
+    assert writer.returncode == 0
+
+
+def test_open_live_names_a_file_that_never_appears(tmp_path):
+    with pytest.raises(InputError, match=r"run\.h5 does not exist \(yet\) after 0\.2 s"):
+        open_live(tmp_path / "run.h5", timeout_s=0.2)
 
 
 def test_killed_writer_loses_nothing_flushed(tmp_path):

@@ -20,7 +20,8 @@ RERUN_NAME = "run.rrd"
 
 
 def open_sinks(
-    out_dir: Path, scene: Scene, *, run_id: str, versions: dict[str, str], overwrite: bool, has_truth: bool
+    out_dir: Path, scene: Scene, *, run_id: str, versions: dict[str, str], overwrite: bool, has_truth: bool,
+    frame_shape: tuple[int, ...] | None = None, frame_dtype: str | None = None,
 ) -> list[Sink]:
     """Create the sinks of a run in ``out_dir`` per ``scene.outputs``.
 
@@ -38,6 +39,9 @@ def open_sinks(
         Replace existing files (``--overwrite``).
     has_truth : bool
         The source carries ground truth: ``run.h5`` gets ``/truth``.
+    frame_shape, frame_dtype : optional
+        The frames' shape and dtype from the run start: ``run.h5`` is then complete
+        for SWMR readers from its creation.
 
     Returns
     -------
@@ -70,6 +74,8 @@ def open_sinks(
                     versions=versions,
                     overwrite=overwrite,
                     has_truth=has_truth,
+                    frame_shape=frame_shape,
+                    frame_dtype=frame_dtype,
                 )
             )
         if scene.outputs.rerun:

@@ -5,7 +5,7 @@ Layout (DESIGN §7; names are a contract, changed only with `HDF5_SCHEMA_VERSION
 - ``/frames/index``, ``/frames/time_s``: one entry per analysed pair (i-1, i),
   keyed by the later frame ``i``.
 - ``/frames/image`` (N x rows x cols, the raw frames, one chunk per frame,
-  ``outputs.frames_compression``: lzf (default), gzip or none, with byte shuffle),
+  ``outputs.frames_compression``: gzip level 1 (default), lzf or none, with byte shuffle),
   ``/frames/image_index``, ``/frames/image_time_s``: when ``outputs.keep_frames``.
 - ``/piv/x``, ``/piv/y`` (grid centres, px), ``/piv/u``, ``/piv/v`` (T x ny x nx,
   px per pair), ``/piv/valid`` (bool), ``/piv/quality``.
@@ -18,20 +18,29 @@ Layout (DESIGN §7; names are a contract, changed only with `HDF5_SCHEMA_VERSION
   other scalar in the frames' truth; attribute ``detach_frame``
   (-1: none) and ``truth_meta`` (JSON). Only for simulated sources.
 - Attributes on ``/``: ``scene``, ``versions`` (JSON), ``schema_version``,
-  ``run_id``; at close ``run_stop`` (JSON) and ``sink_counts`` (JSON).
+  ``run_id``, ``pixel_size_um``, ``interval_s``, ``uncaging_time_s``,
+  ``uncaging_time_from``, ``piv_settings`` (JSON), ``hdf5_library``, ``git_commit`` (when the
+  package runs from a git checkout); at close ``run_stop`` (JSON),
+  ``sink_counts`` (JSON) and ``piv_settings_used`` (JSON, the first pair's).
 
-SWMR: every dataset a reader needs is created at the first result (the
-frame datasets at the first frame), then SWMR mode starts and each write is
-flushed, so a reader opening with ``swmr=True`` sees every finished pair. A
-metric or map whose name first appears after SWMR started is kept in memory
-and written at close (NaN-padded to length T): readers see it once the run
-ends. Data problems (a map of another shape, a frame of another shape, a
+Every dataset has ``units`` and ``description`` attributes from the one
+outputs table (`gelstream.stream.sinks.outputs_table`); axis 0 of every
+per-pair dataset has ``/frames/time_s`` as its dimension scale, the grid axes
+``/piv/y`` and ``/piv/x``. The file is written with libver ``("v110", "v110")``
+so that the HDF5 1.10 tools (h5ls, h5dump) read it.
+
+SWMR: the file enters SWMR mode as soon as it is created (with the frame and
+metric series of the outputs table already there), so a reader can open it at
+any moment (`readback.open_live`). The datasets whose shape comes with the
+first pair (PIV grid, maps, truth) are created then: a reader that opened
+earlier sees them after reopening. A metric or map whose name first appears
+after the first pair is kept in memory and written at close (NaN-padded to
+length T). Data problems (a map of another shape, a frame of another shape, a
 changed PIV grid) are logged and counted in ``sink_counts``, never raised.
 
 A run whose writer was killed leaves every flushed pair readable, but the file
-is still flagged open for writing: open it with ``h5py.File(path, "r",
-libver="latest", swmr=True)`` (as `readback.read_h5` does) or clear the flag
-with ``h5clear -s run.h5``.
+is still flagged open for writing: open it with `readback.open_live` (SWMR
+read, as `readback.read_h5` does) or clear the flag with ``h5clear -s run.h5``.
 """
 
 from __future__ import annotations
@@ -49,11 +58,14 @@ from gelstream.stream.frame import Frame
 from gelstream.stream.results import PairResult
 from gelstream.stream.scene import Scene
 from gelstream.stream.sinks.base import claim_output, metric_value
+from gelstream.stream.sinks.outputs_table import OUTPUTS, attributes
 from gelstream.stream.sinks.truth_grid import extra_truth_scalars, truth_on_grid
 
 log = logging.getLogger(__name__)
 
-HDF5_SCHEMA_VERSION = 1
+HDF5_SCHEMA_VERSION = 2
+"""2: libver v110, units/description attributes, dimension scales, root attributes of the scene's physics."""
+LIBVER = ("v110", "v110")
 KNOWN_METRICS = (
     "hencky_areal",
     "hencky_areal_cum",
@@ -66,6 +78,7 @@ KNOWN_METRICS = (
     "activity",
     "valid_fraction",
 )
+TABLE_METRICS = tuple(o.name for o in OUTPUTS if o.path.startswith("metrics/"))
 _COMPRESSION: dict[str, dict[str, Any]] = {
     "lzf": {"compression": "lzf", "shuffle": True},
     "gzip": {"compression": "gzip", "compression_opts": 1, "shuffle": True},
@@ -74,6 +87,80 @@ _COMPRESSION: dict[str, dict[str, Any]] = {
 EVENT_DTYPE = np.dtype(
     [("kind", "S32"), ("frame", "<i8"), ("time_s", "<f8"), ("confidence", "<f8"), ("detail", "S256")]
 )
+
+
+def git_commit() -> str | None:
+    """The commit of the checkout this package runs from (``+dirty`` when modified), else None."""
+    import subprocess
+
+    here = Path(__file__).resolve().parent
+    try:
+        sha = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
+                             timeout=5, check=True).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5, check=True).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return f"{sha}+dirty" if dirty else sha or None
+
+
+def _piv_settings(scene: Scene) -> dict[str, Any]:
+    from dataclasses import asdict
+
+    from gelstream.analysis.piv_presets import resolve_settings
+
+    p = scene.piv
+    try:
+        s = asdict(resolve_settings(p.preset, p.window_px, engine=p.engine))
+    except Exception as err:  # the workers raise the real error; the archive still opens
+        return {"preset": p.preset, "error": str(err)}
+    return {"preset": p.preset, "use_predictor": p.use_predictor, **s}
+
+
+def attach_scales(path: Path) -> int:
+    """Tie every dataset's axes to its dimension scales (``frames/time_s``, ``piv/y``, ``piv/x``); the count.
+
+    Run on the closed file: attaching a scale in SWMR mode can hang HDF5, so
+    the sink does it once the run is over (a killed run has no scales; its data
+    are all there). Axis 0 of a per-pair dataset gets ``frames/time_s``, of the
+    raw-frame datasets ``frames/image_time_s``; the two grid axes of a field on
+    the PIV grid get ``piv/y`` and ``piv/x``.
+    """
+    try:
+        f = h5py.File(path, "r+", libver=LIBVER)
+    except OSError as err:  # a reader holds a lock: the data are complete, only the scales are missing
+        log.warning("%s: dimension scales not attached (%s)", path, err)
+        return 0
+    n = 0
+    with f:
+        scales = {}
+        for name, label in (("frames/time_s", "time since uncaging (s)"), ("frames/image_time_s",
+                            "time since uncaging (s)"), ("piv/y", "y (px)"), ("piv/x", "x (px)")):  # fmt: skip
+            if name in f:
+                f[name].make_scale(label)
+                scales[name] = f[name]
+        t_pairs = f["frames/time_s"].shape[0] if "frames/time_s" in f else -1
+        grid = (f["piv/y"].shape[0], f["piv/x"].shape[0]) if "piv/x" in f and "piv/y" in f else None
+        datasets: list[h5py.Dataset] = []
+        f.visititems(lambda _, obj: datasets.append(obj) if isinstance(obj, h5py.Dataset) else None)
+        for ds in datasets:
+            key = ds.name.lstrip("/")
+            if key in scales or ds.ndim == 0 or key == "events":
+                continue
+            time_scale = "frames/image_time_s" if key in ("frames/image", "frames/image_index") else "frames/time_s"
+            if time_scale in scales and ds.shape[0] == scales[time_scale].shape[0] and (
+                time_scale != "frames/time_s" or ds.shape[0] == t_pairs
+            ):
+                ds.dims[0].attach_scale(scales[time_scale])
+                ds.dims[0].label = "time"
+                n += 1
+            if grid is not None and ds.ndim == 3 and ds.shape[1:] == grid and key.split("/")[0] != "frames":
+                ds.dims[1].attach_scale(scales["piv/y"])
+                ds.dims[1].label = "y"
+                ds.dims[2].attach_scale(scales["piv/x"])
+                ds.dims[2].label = "x"
+                n += 2
+    return n
 
 
 def _utf8(text: str, n: int) -> bytes:
@@ -98,10 +185,14 @@ class Hdf5Sink:
         Replace an existing file.
     has_truth : bool
         Create ``/truth`` (simulated sources).
+    frame_shape, frame_dtype : optional
+        The frames' shape and dtype (the run-start document has them): ``/frames/image``
+        is created with the file; without them, at the first frame.
     """
 
     def __init__(
-        self, path: Path, scene: Scene, *, run_id: str, versions: dict[str, str], overwrite: bool, has_truth: bool
+        self, path: Path, scene: Scene, *, run_id: str, versions: dict[str, str], overwrite: bool, has_truth: bool,
+        frame_shape: tuple[int, ...] | None = None, frame_dtype: str | None = None,
     ) -> None:
         self.path = claim_output(Path(path), overwrite=overwrite)
         self.keep_frames = scene.outputs.keep_frames
@@ -124,21 +215,40 @@ class Hdf5Sink:
         self._late: dict[str, dict[int, Any]] = {}
         self._grid: tuple[np.ndarray, np.ndarray] | None = None
         self._closed = False
-        f = h5py.File(self.path, "w", libver="latest")
+        self._laid_out = False  # the datasets of the first pair exist
+        self._settings_used: dict[str, Any] | None = None
+        f = h5py.File(self.path, "w", libver=LIBVER)
         self._f = f
         f.attrs["scene"] = scene.model_dump_json()
         f.attrs["versions"] = json.dumps(versions, sort_keys=True)
         f.attrs["schema_version"] = HDF5_SCHEMA_VERSION
         f.attrs["run_id"] = run_id
+        f.attrs["pixel_size_um"] = float(scene.pixel_size_um)
+        f.attrs["interval_s"] = float(scene.interval_s) if scene.interval_s is not None else np.nan
+        f.attrs["uncaging_time_s"] = float(scene.uncaging_time_s)
+        f.attrs["uncaging_time_from"] = "scene: uncaging_time_s (s from the first frame)"
+        f.attrs["piv_settings"] = json.dumps(_piv_settings(scene), sort_keys=True, default=str)
+        f.attrs["hdf5_library"] = h5py.version.hdf5_version
+        commit = git_commit()
+        if commit:
+            f.attrs["git_commit"] = commit
         for g in ("frames", "piv", "metrics", "maps"):
             f.create_group(g)
         self._ds: dict[str, h5py.Dataset] = {}  # open handles: looking names up costs more than writing
         self._pair: list[h5py.Dataset] = []  # datasets with one row per pair
         self._series("frames/index", (), "<i8", 0, 0)
         self._series("frames/time_s", (), "<f8", np.nan, 0)
-        f.create_dataset("events", (0,), maxshape=(None,), chunks=(64,), dtype=EVENT_DTYPE)
+        for name in dict.fromkeys((*KNOWN_METRICS, *TABLE_METRICS)):
+            self._series(f"metrics/{name}", (), np.float64, np.nan, 0)
+        ev = f.create_dataset("events", (0,), maxshape=(None,), chunks=(64,), dtype=EVENT_DTYPE)
+        ev.attrs.update(attributes("events"))
         if has_truth:
             f.create_group("truth")
+            self._series("truth/mean_areal_hencky", (), np.float64, np.nan, 0)
+            self._series("truth/detached", (), np.int8, -1, 0)
+        if self.keep_frames and frame_shape is not None and frame_dtype is not None:
+            self._create_image_datasets(tuple(int(d) for d in frame_shape), np.dtype(frame_dtype))
+        f.swmr_mode = True  # readers may open from now on
         f.flush()
 
     # -- helpers ------------------------------------------------------------------------
@@ -146,16 +256,6 @@ class Hdf5Sink:
     def swmr(self) -> bool:
         """True once SWMR mode has started."""
         return bool(self._f.swmr_mode) if not self._closed else False
-
-    def _start_swmr(self) -> None:
-        if self._f.swmr_mode:
-            return
-        if self.keep_frames and "frames/image" not in self._f:
-            return  # wait for the first frame so /frames/image exists before SWMR starts
-        if "piv/u" not in self._ds:
-            return
-        self._f.swmr_mode = True
-        log.debug("%s: SWMR mode on", self.path)
 
     def _d(self, key: str) -> h5py.Dataset:
         ds = self._ds.get(key)
@@ -166,7 +266,7 @@ class Hdf5Sink:
     def _series(
         self, name: str, shape: tuple[int, ...], dtype: Any, fill: Any, length: int, *, compress: bool = False
     ) -> h5py.Dataset:
-        """Create a per-pair dataset (rows grow with the pairs) and register its handle."""
+        """Create a per-pair dataset (rows grow with the pairs), describe it, register its handle."""
         ds = self._ds[name] = self._f.create_dataset(
             name,
             (length, *shape),
@@ -175,10 +275,26 @@ class Hdf5Sink:
             chunks=(1, *(max(d, 1) for d in shape)) if shape else (256,),
             dtype=dtype,
             fillvalue=fill,
-            compression="lzf" if compress else None,
+            **(_COMPRESSION["gzip"] if compress else {}),
         )
+        self._describe(ds)
         self._pair.append(ds)
         return ds
+
+    def _describe(self, ds: h5py.Dataset) -> None:
+        attrs = attributes(ds.name)
+        if attrs["units"] == "unknown":
+            log.info("%s: %s is not in the outputs table (stream/sinks/outputs_table.py)", self.path, ds.name)
+        ds.attrs.update(attrs)
+
+    def _create_image_datasets(self, shape: tuple[int, ...], dtype: np.dtype) -> None:
+        f = self._f
+        f.create_dataset("frames/image", (0, *shape), maxshape=(None, *shape), chunks=(1, *shape), dtype=dtype,
+                         **_COMPRESSION[self.frames_compression])  # fmt: skip
+        for name, dt in (("frames/image_index", "<i8"), ("frames/image_time_s", "<f8")):
+            f.create_dataset(name, (0,), maxshape=(None,), chunks=(256,), dtype=dt)
+        for name in ("frames/image", "frames/image_index", "frames/image_time_s"):
+            self._describe(f[name])
 
     @staticmethod
     def _map_kind(arr: np.ndarray) -> tuple[Any, Any]:
@@ -189,26 +305,29 @@ class Hdf5Sink:
         return (np.float32, np.nan)
 
     def _create_pair_datasets(self, r: PairResult) -> None:
+        """The datasets whose shape or name the first pair tells (PIV grid, maps, new metrics, truth)."""
         f, fld = self._f, r.field
         ny, nx = fld.shape
-        f.create_dataset("piv/x", data=np.asarray(fld.x, np.float64))
-        f.create_dataset("piv/y", data=np.asarray(fld.y, np.float64))
+        for axis, values in (("x", fld.x), ("y", fld.y)):
+            self._describe(f.create_dataset(f"piv/{axis}", data=np.asarray(values, np.float64)))
         for name in ("u", "v", "quality"):
             self._series(f"piv/{name}", (ny, nx), np.float32, np.nan, 0)
         self._series("piv/valid", (ny, nx), np.bool_, False, 0)
-        for name in dict.fromkeys((*KNOWN_METRICS, *r.metrics)):
-            self._series(f"metrics/{name}", (), np.float64, np.nan, 0)
+        for name in r.metrics:
+            if f"metrics/{name}" not in self._ds:
+                self._series(f"metrics/{name}", (), np.float64, np.nan, 0)
         for name, arr in r.maps.items():
             arr = np.asarray(arr)
             self._series(f"maps/{name}", arr.shape, *self._map_kind(arr), 0, compress=arr.size >= 65536)
         if self.has_truth:
             for name in ("u", "v"):
                 self._series(f"truth/{name}", (ny, nx), np.float32, np.nan, 0)
-            self._series("truth/mean_areal_hencky", (), np.float64, np.nan, 0)
-            self._series("truth/detached", (), np.int8, -1, 0)
             for key in extra_truth_scalars(r.truth):
-                self._series(f"truth/{key}", (), np.float64, np.nan, 0)
+                if f"truth/{key}" not in self._ds:
+                    self._series(f"truth/{key}", (), np.float64, np.nan, 0)
         self._grid = (np.asarray(fld.x), np.asarray(fld.y))
+        self._settings_used = dict(fld.settings or {})
+        self._laid_out = True
 
     # -- Sink API -----------------------------------------------------------------------
     def write_frame(self, frame: Frame) -> None:
@@ -218,19 +337,7 @@ class Hdf5Sink:
         img = np.asarray(frame.image)
         f = self._f
         if "frames/image" not in f:
-            if f.swmr_mode:
-                self.counts["skipped_frames"] += 1
-                return
-            f.create_dataset(
-                "frames/image",
-                (0, *img.shape),
-                maxshape=(None, *img.shape),
-                chunks=(1, *img.shape),
-                dtype=img.dtype,
-                **_COMPRESSION[self.frames_compression],
-            )
-            f.create_dataset("frames/image_index", (0,), maxshape=(None,), chunks=(256,), dtype="<i8")
-            f.create_dataset("frames/image_time_s", (0,), maxshape=(None,), chunks=(256,), dtype="<f8")
+            self._create_image_datasets(img.shape, img.dtype)  # the run start gave no frame shape
         ds = f["frames/image"]
         if img.shape != ds.shape[1:] or img.dtype != ds.dtype:
             self.counts["skipped_frames"] += 1
@@ -251,7 +358,6 @@ class Hdf5Sink:
         f["frames/image_index"][n] = frame.index
         f["frames/image_time_s"][n] = frame.time_s
         self.counts["frames"] += 1
-        self._start_swmr()
         f.flush()
 
     def write_result(self, result: PairResult) -> None:
@@ -259,7 +365,7 @@ class Hdf5Sink:
         if self._closed:
             return
         f, r = self._f, result
-        if "piv/u" not in self._ds:
+        if not self._laid_out:
             self._create_pair_datasets(r)
         t = self._d("frames/index").shape[0]
         for ds in self._pair:
@@ -293,8 +399,6 @@ class Hdf5Sink:
                 continue
             if key in self._ds:
                 self._ds[key][t] = value
-            elif not f.swmr_mode:
-                self._series(key, (), np.float64, np.nan, t + 1)[t] = value
             else:
                 self._late_value(key, t, value)
         for name, arr in r.maps.items():
@@ -302,22 +406,19 @@ class Hdf5Sink:
         if self.has_truth and r.truth:
             self._write_truth(r, t)
         self.counts["results"] += 1
-        self._start_swmr()
         f.flush()
 
     def _late_value(self, key: str, t: int, value: Any) -> None:
         if key not in self._late:
             self.counts["late_metrics"] += 1
-            log.info("%s: %s first appears at row %d after SWMR start: written at close", self.path, key, t)
+            log.info("%s: %s first appears at row %d, after the first pair: written at close", self.path, key, t)
         self._late.setdefault(key, {})[t] = value
 
     def _write_map(self, name: str, arr: np.ndarray, t: int, index: int) -> None:
-        f, key = self._f, f"maps/{name}"
+        key = f"maps/{name}"
         if key not in self._ds:
-            if f.swmr_mode:
-                self._late_value(key, t, arr.copy())
-                return
-            self._series(key, arr.shape, *self._map_kind(arr), t + 1)
+            self._late_value(key, t, arr.copy())
+            return
         ds = self._ds[key]
         if arr.shape != ds.shape[1:]:
             self.counts["skipped_maps"] += 1
@@ -347,8 +448,6 @@ class Hdf5Sink:
             name = f"truth/{key}"
             if name in self._ds:
                 self._ds[name][t] = value
-            elif not self._f.swmr_mode:
-                self._series(name, (), np.float64, np.nan, t + 1)[t] = value
             else:
                 self._late_value(name, t, value)
 
@@ -393,8 +492,11 @@ class Hdf5Sink:
                     int(meta["detach_frame"]) if meta.get("detach_frame") is not None else -1
                 )
                 f["truth"].attrs["truth_meta"] = json.dumps(meta, default=str)
+            if self._settings_used:
+                f.attrs["piv_settings_used"] = json.dumps(self._settings_used, sort_keys=True, default=str)
             f.attrs["run_stop"] = json.dumps(run_stop, default=str)
             f.attrs["sink_counts"] = json.dumps(self.counts)
             f.flush()
         finally:
             f.close()
+        attach_scales(self.path)
