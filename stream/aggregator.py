@@ -66,6 +66,8 @@ def online_from_scene(scene: Scene, *, interval_s: float) -> OnlineAnalysis:
         baseline_frames=m.baseline_frames, pixel_size_um=scene.pixel_size_um,
         uncaging_time_s=scene.uncaging_time_s, segmentation_smooth_px=m.segmentation_smooth_px,
         segmentation_min_contrast=m.segmentation_min_contrast,
+        anisotropy_floor_noise_sd=m.anisotropy_floor_noise_sd, intermittency_field=m.intermittency_field,
+        intermittency_snr_min=m.intermittency_snr_min, stress_tensor=m.stress_model.tensor,
     )
 
 
@@ -147,6 +149,7 @@ class Aggregator:
                 self.counts["duplicate_seq"] += 1
                 return
             self.pending[h.seq] = msg
+            self.counts["pending_peak"] = max(self.counts["pending_peak"], len(self.pending))
             return
         self._bad("bad_unexpected_kind", f"{h.kind} message on the collect socket dropped")
 
@@ -310,12 +313,27 @@ class Aggregator:
             "truth_meta": dict(src.truth_meta) if src is not None else {},
             "analysis_summary": self._analysis_summary(),
         }
+        self._write_offline()
         for sink in self.sinks:
             try:
                 sink.close(doc)
             except Exception as err:  # one failing sink must not keep the others open
                 log.error("closing %s failed: %s", getattr(sink, "path", sink), err)
         return doc
+
+    def _write_offline(self) -> None:
+        """Whole-run arrays (the offline correlation matrix and its kurtosis) to sinks that keep them."""
+        if self.online is None:
+            return
+        try:
+            arrays = self.online.offline_arrays()
+        except Exception as err:  # the files must close whatever the offline analysis does
+            log.error("end-of-run offline arrays failed: %s", err)
+            self.counts["analysis_summary_errors"] += 1
+            return
+        for sink in self.sinks:
+            if arrays and hasattr(sink, "write_offline"):
+                sink.write_offline(arrays)
 
     def _analysis_summary(self) -> dict[str, float | None]:
         """Whole-run numbers of the analysis (offline stall and rise times, activity decay rates, t_relax)."""
@@ -358,6 +376,21 @@ def _confirm(sock: zmq.Socket, agg: Aggregator, heartbeat: Ticker) -> None:
                                 flags=zmq.NOBLOCK)
     except zmq.Again:  # the source is gone or slow: confirmations wait for the next turn
         pass
+
+
+SUBSCRIPTIONS_PER_TURN = 64
+"""Most subscription messages taken from the viewers' socket per loop turn: a flood cannot stall the lossless path."""
+
+
+def _take_subscriptions(pub: zmq.Socket, agg: Aggregator) -> None:
+    """Read at most `SUBSCRIPTIONS_PER_TURN` (un)subscriptions; welcome new viewers once per turn, however many."""
+    subscribed = False
+    for _ in range(SUBSCRIPTIONS_PER_TURN):
+        if not pub.poll(0):
+            break
+        subscribed |= pub.recv()[:1] == b"\x01"
+    if subscribed:  # a viewer subscribed: welcome it with the current state
+        agg.welcome()
 
 
 def _count_handshakes(monitor: HandshakeMonitor, agg: Aggregator) -> None:
@@ -420,12 +453,13 @@ def run_aggregator(
                     agg.stop_doc is not None and agg.next_seq >= (agg.stop_doc.expected_seqs or 0))):
                 reason = stop.reason or "interrupted"
                 break
-            while pub.poll(0):
-                if pub.recv()[:1] == b"\x01":  # a viewer subscribed: welcome it with the current state
-                    agg.welcome()
+            _take_subscriptions(pub, agg)
             _count_handshakes(monitor, agg)
             n = 0
-            while n < 32 and pull.poll(0 if n else 100):
+            # bounded intake: past MAX_PENDING held messages the PULL is left to fill, so its high-water
+            # mark pushes back on the workers and the source (and a slow aggregator's memory stays flat);
+            # one more than MAX_PENDING still lets `release` give up a missing seq
+            while n < 32 and len(agg.pending) <= MAX_PENDING and pull.poll(0 if n else 100):
                 m = decode_counted(pull.recv_multipart(copy=False), agg.counts, log, where="collect")
                 n += 1
                 if m is None:

@@ -17,10 +17,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from gelstream.errors import ConfigError
 
 SCENE_SCHEMA_VERSION = 1
+MAX_TIME_S = 1e7
+"""Largest |time| a scene may give, s (116 days): beyond it, a typo, and float arithmetic on it overflows."""
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class TiffSourceConfig(_Strict):
@@ -56,10 +58,11 @@ class FolderWatchSourceConfig(_Strict):
 
 
 class SyntheticSourceConfig(_Strict):
-    """Simulated camera: a fluorescence-like texture moved by a known displacement sequence."""
+    """Simulated camera: a fluorescence-like texture moved by a known displacement sequence, with the
+    artefacts of a real uncaging experiment (see acquisition.synthetic)."""
 
     kind: Literal["synthetic"] = Field(description="Source kind.")
-    motion: Literal["still", "free", "pinned-detach"] = Field(
+    motion: Literal["still", "free", "pinned-detach", "pinned-holds", "hourglass"] = Field(
         "pinned-detach", description="Known displacement sequence (see acquisition.synthetic)."
     )
     n_frames: int = Field(60, ge=2, le=100_000, description="Number of frames to produce.")
@@ -69,7 +72,31 @@ class SyntheticSourceConfig(_Strict):
     strain_rate_per_frame: float = Field(
         0.004, ge=0, le=0.1, description="Peak areal contraction rate per frame (dimensionless)."
     )
-    detach_frame: int = Field(30, ge=1, description="Frame at which the gel lets go (pinned-detach).")
+    detach_frame: int = Field(
+        30, ge=1, description="Frame at which the gel lets go (pinned-detach; absolute index, > uncaging_frame)."
+    )
+    detach_wall: Literal["both", "left", "right"] = Field(
+        "both", description="Which wall lets go (pinned-detach): one wall moves the gel edge away from it only."
+    )
+    uncaging_frame: int = Field(
+        0, ge=0, description="Frame of the UV uncaging: before it no motion, the uncaging channel steps up at it."
+    )
+    channels: Literal[1, 2] = Field(
+        1, description="2 adds channel 1, the dim uncaging (NADH/DAPI-like) channel that steps up at uncaging_frame."
+    )
+    flash_frames: list[int] = Field(
+        default_factory=list, description="UV-flash frames: abnormally bright analysed channel, may saturate."
+    )
+    defocus_frames: list[int] = Field(default_factory=list, description="Defocused frames: blurred, lower contrast.")
+    bleach_per_min: float = Field(
+        0.0, ge=0, lt=100, description="Photobleaching, % of the signal lost per minute (at the scene interval)."
+    )
+    drift_px_per_frame: tuple[float, float] = Field(
+        (0.0, 0.0), description="Rigid stage drift (dx, dy) per frame, px; part of the true displacement."
+    )
+    texture: Literal["blobs", "particles", "filaments", "photo"] = Field(
+        "blobs", description="Texture: blobs and short filaments, PIV particles, long fibres, or a photograph."
+    )
     gel_width_px: int | None = Field(
         None, ge=4, description="Width of a finite gel body in frame 0, px (None: the gel extends past the frame)."
     )
@@ -78,6 +105,21 @@ class SyntheticSourceConfig(_Strict):
     )
     noise_rel: float = Field(0.02, ge=0, le=1, description="Camera noise relative to the signal range.")
     pacing: Literal["realtime", "max"] = Field("max", description="Pace at the interval or as fast as consumed.")
+
+    @model_validator(mode="after")
+    def _timeline(self) -> SyntheticSourceConfig:
+        if self.motion == "pinned-detach" and not self.detach_frame > self.uncaging_frame:
+            raise ValueError(
+                f"source.detach_frame={self.detach_frame} must be > source.uncaging_frame={self.uncaging_frame} "
+                "(the gel lets go after uncaging): raise detach_frame or lower uncaging_frame"
+            )
+        for name in ("flash_frames", "defocus_frames"):
+            bad = [i for i in getattr(self, name) if not 0 <= i < self.n_frames]
+            if bad:
+                raise ValueError(
+                    f"source.{name}={bad} outside the run: give frame indices 0..{self.n_frames - 1}"
+                )
+        return self
 
 
 class LatticeSourceConfig(_Strict):
@@ -142,9 +184,16 @@ class StressModelConfig(_Strict):
     """Parameters of sigma = G eps + eta d(eps)/dt + zeta exp(-beta t) eps (paper defaults)."""
 
     G: float = Field(1.0, description="Elastic modulus (model units).")
-    eta: float = Field(250.0, description="Viscosity (model units x s).")
+    eta: float = Field(250.0, description="Viscosity, model units x s (the strain rate is per s).")
     zeta: float = Field(10.0, description="Active modulus amplitude (model units).")
-    beta_per_s: float = Field(0.01, description="Decay rate of activity, 1/s.")
+    beta_per_s: float = Field(
+        0.01, description="Decay rate of the active term, 1/s (exp(-beta t) with t in s since uncaging)."
+    )
+    tensor: bool = Field(
+        False,
+        description="Use the strain tensor: sigma_ij = (G + zeta e^(-beta t)) eps_ij + eta d(eps_ij)/dt with eps the "
+        "accumulated Green-Lagrange tensor; activity = <sigma:sigma>. False: the scalar areal Hencky strain.",
+    )
 
 
 class MetricsConfig(_Strict):
@@ -154,11 +203,25 @@ class MetricsConfig(_Strict):
         3, ge=3, le=15, description="Neighbourhood (k x k, k odd) of the gradient plane fit."
     )
     j_min: float = Field(0.05, gt=0, lt=1, description="det F at or below this is invalid (counted).")
-    order: bool = Field(True, description="Compute q_abs and cos2theta.")
+    order: bool = Field(True, description="Compute cos2theta, q_abs and nematic_order.")
     anisotropy_floor: float = Field(
-        1e-4, ge=0, description="Windows with strain anisotropy below this have no direction."
+        1e-6, ge=0, description="Absolute lower bound of the anisotropy floor (strain; float32 roundoff of a PIV "
+        "field is ~1e-8, PIV noise gives ~1e-4); the floor used is the "
+        "larger of this and anisotropy_floor_noise_sd times the anisotropy of the measured PIV noise."
+    )
+    anisotropy_floor_noise_sd: float = Field(
+        2.0, ge=0, description="Windows whose strain anisotropy is below this many noise scales (Rayleigh scale "
+        "of the anisotropy that the measured PIV noise gives) have no direction (excluded, counted)."
     )
     intermittency: bool = Field(True, description="Compute the correlation-matrix kurtosis.")
+    intermittency_field: Literal["accumulated", "step"] = Field(
+        "accumulated", description="Strain field correlated: the accumulated areal Hencky field of each "
+        "configuration (on the reference's material points, the paper's) or the per-step field."
+    )
+    intermittency_snr_min: float = Field(
+        2.0, ge=0, description="A field whose spatial SD over the gel is below this many times its SD from the "
+        "measured PIV noise has no correlation row (NaN, counted); 0 turns the check off."
+    )
     intermittency_history_frames: int = Field(500, ge=2, description="Bounded history of strain fields.")
     boundary_strain: bool = Field(True, description="Segment the gel and compute boundary_hencky_cum.")
     segmentation_smooth_px: float = Field(
@@ -223,7 +286,9 @@ class Scene(_Strict):
     interval_s: float | None = Field(
         None, gt=0, description="Frame interval, s (None: from the file's metadata, else an error)."
     )
-    uncaging_time_s: float = Field(0.0, description="Acquisition time of the UV flash, s from the first frame.")
+    uncaging_time_s: float = Field(
+        0.0, ge=-MAX_TIME_S, le=MAX_TIME_S, description="Acquisition time of the UV flash, s from the first frame."
+    )
     boundary: BoundaryConfig = Field(default_factory=BoundaryConfig, description="Boundary condition.")
     roi: RoiConfig | None = Field(None, description="Region analysed (None: the whole frame).")
     piv: PivConfig = Field(default_factory=PivConfig, description="PIV settings.")
@@ -239,6 +304,37 @@ class Scene(_Strict):
         if self.boundary.kind == "pinned":
             events += ["detachment", "hourglass"]
         return events
+
+
+def check_scene_fits_frame(scene: Scene, shape: tuple[int, ...]) -> None:
+    """Check the scene's ROI and walls against the frame size the source delivers.
+
+    Raises
+    ------
+    ConfigError
+        Naming the key, its value, the frame size and the fix (an ROI or a wall outside the frame would
+        run to the end with an empty grid or a detector that can never fire).
+    """
+    height, width = int(shape[-2]), int(shape[-1])
+    size = f"the frames are {width} px wide and {height} px high"
+    roi = scene.roi
+    if roi is not None:
+        x1 = roi.x1_px if roi.x1_px is not None else width
+        y1 = roi.y1_px if roi.y1_px is not None else height
+        for key, value, limit in (("roi.x1_px", x1, width), ("roi.y1_px", y1, height)):
+            if not 0 < value <= limit:
+                raise ConfigError(f"{key}={value} is outside the frame ({size}): give a value in 1..{limit}")
+        for key, lo, hi in (("roi.x0_px", roi.x0_px, x1), ("roi.y0_px", roi.y0_px, y1)):
+            if not lo < hi:
+                raise ConfigError(f"{key}={lo} must be below {key[:-5]}1_px={hi} ({size}): the ROI would be empty")
+    b = scene.boundary
+    if b.kind == "pinned":
+        for key, value in (("boundary.left_wall_px", b.left_wall_px), ("boundary.right_wall_px", b.right_wall_px)):
+            if not 0 <= float(value) <= width - 1:
+                raise ConfigError(
+                    f"{key}={value} is outside the frame ({size}): give a column in 0..{width - 1}, where the wall "
+                    "is seen in the image"
+                )
 
 
 def _format_validation_error(err: ValidationError, origin: str) -> str:

@@ -45,12 +45,14 @@ from .messages import (
     encode,
     json_scalars,
 )
-from .scene import Scene
+from .scene import Scene, check_scene_fits_frame
 from .sockets import Endpoints, Liveness, Ticker, make_socket
 from .stage import UNCONFIRMED_WINDOW, StopFlag, decode_counted, package_versions, send_or_stop, stage_logger
 
 log = stage_logger("source")
 _END = object()
+CONTROL_MESSAGES_PER_TURN = 256
+"""Most messages taken from the work socket per loop turn (credit, acks, heartbeats, or a flood of junk)."""
 
 
 def _reader(source: Any, out: queue.Queue, stop: threading.Event, spill: list) -> None:
@@ -133,6 +135,7 @@ def run_source(
         from gelstream.acquisition import open_source
 
         source = open_source(scene)
+    check_scene_fits_frame(scene, tuple(source.shape))
     ctx = zmq.Context()
     router = make_socket(ctx, zmq.ROUTER, hwm=max(cfg.hwm_messages, 8), bind=endpoints.work)
     push = make_socket(ctx, zmq.PUSH, hwm=cfg.hwm_messages, connect=endpoints.collect)
@@ -184,7 +187,9 @@ def run_source(
                 break
             now = time.monotonic()
             # incoming: credit, acks, heartbeats
-            while router.poll(0):
+            for _ in range(CONTROL_MESSAGES_PER_TURN):  # bounded: a flood cannot stop the frames
+                if not router.poll(0):
+                    break
                 ident, *parts = router.recv_multipart(copy=False)
                 ident = bytes(ident.buffer)
                 msg = decode_counted(parts, counts, log, where="work socket")
