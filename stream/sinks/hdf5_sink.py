@@ -377,10 +377,11 @@ class Hdf5Sink:
         f, r = self._f, result
         if not self._laid_out:
             self._create_pair_datasets(r)
-        t = self._d("frames/index").shape[0]
+        index = self._d("frames/index")
+        t = index.shape[0]
         for ds in self._pair:
-            ds.resize(t + 1, axis=0)
-        self._d("frames/index")[t] = r.index
+            if ds is not index:
+                ds.resize(t + 1, axis=0)
         self._d("frames/time_s")[t] = r.time_s
         fld = r.field
         gx, gy = self._grid if self._grid is not None else (self._d("piv/x")[()], self._d("piv/y")[()])
@@ -416,6 +417,10 @@ class Hdf5Sink:
         if self.has_truth and r.truth:
             self._write_truth(r, t)
         self.counts["results"] += 1
+        f.flush()
+        # /frames/index grows last: a SWMR reader that sees row t finds it in every other dataset too
+        index.resize(t + 1, axis=0)
+        index[t] = r.index
         f.flush()
 
     def _late_value(self, key: str, t: int, value: Any) -> None:
