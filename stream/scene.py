@@ -25,6 +25,14 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
+def _check_channels(channel: int | None, uncaging_channel: int | None) -> None:
+    if uncaging_channel is not None and uncaging_channel == (channel or 0):
+        raise ValueError(
+            f"source.uncaging_channel={uncaging_channel} is the analysed channel (source.channel={channel}): "
+            "give the other channel, or drop uncaging_channel"
+        )
+
+
 class TiffSourceConfig(_Strict):
     """Replay of a recorded TIFF: multi-page, ImageJ hyperstack, OME-TIFF or a folder."""
 
@@ -42,7 +50,17 @@ class TiffSourceConfig(_Strict):
         "plain multi-page TIFF).",
     )
     channel: int | None = Field(None, ge=0, description="Channel (C index) to replay from a multi-channel file.")
+    uncaging_channel: int | None = Field(
+        None, ge=0, description="Channel (C index) whose step up marks the uncaging (NADH/DAPI); only its "
+        "per-frame robust mean is used (None: none)."
+    )
     z_index: int | None = Field(None, ge=0, description="Z slice to replay from a file with several slices.")
+
+
+    @model_validator(mode="after")
+    def _channels(self) -> TiffSourceConfig:
+        _check_channels(self.channel, self.uncaging_channel)
+        return self
 
 
 class FolderWatchSourceConfig(_Strict):
@@ -55,6 +73,17 @@ class FolderWatchSourceConfig(_Strict):
     timeout_s: float = Field(60.0, gt=0, description="End the run when no new file arrives for this long.")
     settle_s: float = Field(0.5, ge=0, description="A file counts as complete once its size is stable this long.")
     poll_s: float = Field(0.1, gt=0, description="Polling period of the folder.")
+    channel: int | None = Field(None, ge=0, description="Channel (C index) to analyse from multi-channel files.")
+    uncaging_channel: int | None = Field(
+        None, ge=0, description="Channel (C index) whose step up marks the uncaging; only its per-frame robust "
+        "mean is used (None: none)."
+    )
+
+
+    @model_validator(mode="after")
+    def _channels(self) -> FolderWatchSourceConfig:
+        _check_channels(self.channel, self.uncaging_channel)
+        return self
 
 
 class SyntheticSourceConfig(_Strict):
@@ -273,6 +302,35 @@ class StreamConfig(_Strict):
     hwm_messages: int = Field(4, ge=1, le=1000, description="High-water mark in messages (a frame may be MiBs).")
     heartbeat_s: float = Field(1.0, gt=0, description="Heartbeat period.")
     peer_timeout_s: float = Field(10.0, gt=0, description="A peer silent this long is considered dead.")
+    curve: bool | None = Field(
+        None, description="CURVE-authenticate tcp sockets (None: on for tcp unless insecure; ipc needs none)."
+    )
+    keys_dir: Path | None = Field(
+        None, description="Keys folder from `gelstream keys DIR`, for stages on several hosts (None: a run on one "
+        "host makes ephemeral keys in its private run folder)."
+    )
+    insecure: bool = Field(
+        False, description="Plain tcp without CURVE: any process that reaches the ports can talk to the run "
+        "(a warning is printed)."
+    )
+
+    @model_validator(mode="after")
+    def _security(self) -> StreamConfig:
+        if self.curve and self.insecure:
+            raise ValueError("stream.curve=true and stream.insecure=true contradict each other: keep one")
+        loopback = self.host in ("127.0.0.1", "localhost", "::1")
+        if self.transport == "tcp" and not loopback and not self.insecure and self.keys_dir is None:
+            raise ValueError(
+                f"stream.host={self.host!r} binds beyond loopback: give stream.keys_dir (made with "
+                "`gelstream keys DIR`, copied to every host) for CURVE, or set stream.insecure = true"
+            )
+        return self
+
+    def uses_curve(self, transport: str | None = None) -> bool:
+        """Whether this stream's tcp sockets are CURVE-authenticated (``transport`` overrides the scene's)."""
+        if (transport or self.transport) != "tcp" or self.insecure:
+            return False
+        return self.curve is not False
 
 
 class Scene(_Strict):
@@ -286,8 +344,18 @@ class Scene(_Strict):
     interval_s: float | None = Field(
         None, gt=0, description="Frame interval, s (None: from the file's metadata, else an error)."
     )
-    uncaging_time_s: float = Field(
-        0.0, ge=-MAX_TIME_S, le=MAX_TIME_S, description="Acquisition time of the UV flash, s from the first frame."
+    uncaging_time_s: float | None = Field(
+        None,
+        ge=-MAX_TIME_S,
+        le=MAX_TIME_S,
+        description="Acquisition time of the UV flash, s from the first frame (None: found from the data, see "
+        "uncaging_detect; t = 0 at the first frame when it is not found).",
+    )
+    uncaging_detect: Literal["auto", "flash", "off"] = Field(
+        "auto",
+        description="When uncaging_time_s is not given: auto finds the step up of source.uncaging_channel "
+        "(a synthetic source with channels = 2 has one); flash finds a one-frame flash in the analysed "
+        "channel; off keeps t = 0 at the first frame.",
     )
     boundary: BoundaryConfig = Field(default_factory=BoundaryConfig, description="Boundary condition.")
     roi: RoiConfig | None = Field(None, description="Region analysed (None: the whole frame).")
@@ -295,6 +363,21 @@ class Scene(_Strict):
     metrics: MetricsConfig = Field(default_factory=MetricsConfig, description="Metrics settings.")
     outputs: OutputsConfig = Field(default_factory=OutputsConfig, description="Outputs.")
     stream: StreamConfig = Field(default_factory=StreamConfig, description="Sockets and processes.")
+
+    @property
+    def uncaging_offset_s(self) -> float:
+        """The uncaging time the sources subtract, s (0 when it is to be found from the data)."""
+        return float(self.uncaging_time_s) if self.uncaging_time_s is not None else 0.0
+
+    def uncaging_method(self) -> Literal["scene", "channel", "flash", "none"]:
+        """How t = 0 is set: the scene's time, the uncaging channel's step, a flash, or the first frame."""
+        if self.uncaging_time_s is not None:
+            return "scene"
+        if self.uncaging_detect == "flash":
+            return "flash"
+        src = self.source
+        has_channel = getattr(src, "uncaging_channel", None) is not None or getattr(src, "channels", 1) == 2
+        return "channel" if self.uncaging_detect == "auto" and has_channel else "none"
 
     def enabled_events(self) -> list[str]:
         """Event detectors this scene runs: a free scene runs no wall detector."""

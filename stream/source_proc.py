@@ -30,6 +30,7 @@ import zmq
 
 from gelstream.errors import GelstreamError
 
+from .curve import CurveKeys, start_authenticator
 from .frame import Frame
 from .messages import (
     DataKey,
@@ -73,12 +74,20 @@ def _reader(source: Any, out: queue.Queue, stop: threading.Event, spill: list) -
         out.put(err)
 
 
+def _signal(frame: Frame) -> float | None:
+    """The frame's uncaging signal: the source's, else the robust mean of its image (None when not finite)."""
+    from gelstream.acquisition.checks import robust_mean
+
+    value = frame.uncaging_signal if frame.uncaging_signal is not None else robust_mean(frame.image)
+    return float(value) if np.isfinite(value) else None
+
+
 def _frame_parts(run_id: str, seq: int, frame: Frame, *, reason: str) -> list[Any]:
     scalars, truth_arrays = json_scalars(frame.truth)
     named = [("image", frame.image), *truth_arrays]
     header = FrameHeader(
         run_id=run_id, seq=seq, index=frame.index, time_s=frame.time_s, wall_time=frame.wall_time or time.time(),
-        truth=scalars, reason=reason, buffers=buffer_specs(named),
+        truth=scalars, reason=reason, buffers=buffer_specs(named), uncaging_signal=_signal(frame),
     )
     return encode(header, [a for _, a in named])
 
@@ -89,6 +98,7 @@ def _pair_parts(run_id: str, seq: int, prev: Frame, cur: Frame) -> list[Any]:
     header = PairHeader(
         run_id=run_id, seq=seq, index=cur.index, time_s=cur.time_s, wall_time=cur.wall_time or time.time(),
         truth=scalars, buffers=buffer_specs(named), prev_index=prev.index, prev_time_s=prev.time_s,
+        uncaging_signal=_signal(cur),
     )
     return encode(header, [a for _, a in named])
 
@@ -106,6 +116,7 @@ def run_source(
     source: Any = None,
     stop: StopFlag | None = None,
     worker_wait_s: float = 60.0,
+    keys: CurveKeys | None = None,
 ) -> dict[str, Any]:
     """Run the source stage until the frames end, the workers are lost, or ``stop`` is set.
 
@@ -137,8 +148,9 @@ def run_source(
         source = open_source(scene)
     check_scene_fits_frame(scene, tuple(source.shape))
     ctx = zmq.Context()
-    router = make_socket(ctx, zmq.ROUTER, hwm=max(cfg.hwm_messages, 8), bind=endpoints.work)
-    push = make_socket(ctx, zmq.PUSH, hwm=cfg.hwm_messages, connect=endpoints.collect)
+    auth = start_authenticator(ctx, keys)  # with keys: only the run's peers get through the handshake
+    router = make_socket(ctx, zmq.ROUTER, hwm=max(cfg.hwm_messages, 8), bind=endpoints.work, keys=keys)
+    push = make_socket(ctx, zmq.PUSH, hwm=cfg.hwm_messages, connect=endpoints.collect, keys=keys)
     counts: Counter = Counter()
     frames_q: queue.Queue = queue.Queue(maxsize=2)
     reader_stop = threading.Event()
@@ -362,6 +374,8 @@ def run_source(
         log.warning("closing the source failed: %s", err)
     push.close(linger=2000)  # deliver the run-stop
     router.close(linger=500)
+    if auth is not None:
+        auth.stop()
     ctx.term()
     log.info("run %s stopped: %s (%s)", run_id, reason, dict(counts))
     return stop_doc.model_dump(mode="json")

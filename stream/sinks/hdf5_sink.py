@@ -7,6 +7,8 @@ Layout (DESIGN §7; names are a contract, changed only with `HDF5_SCHEMA_VERSION
 - ``/frames/image`` (N x rows x cols, the raw frames, one chunk per frame,
   ``outputs.frames_compression``: gzip level 1 (default), lzf or none, with byte shuffle),
   ``/frames/image_index``, ``/frames/image_time_s``: when ``outputs.keep_frames``.
+- ``/frames/uncaging_signal``, ``/frames/uncaging_signal_index``: one entry per frame received, the
+  robust mean of the uncaging channel (of the analysed image when there is none), and the frame index.
 - ``/piv/x``, ``/piv/y`` (grid centres, px), ``/piv/u``, ``/piv/v`` (T x ny x nx,
   px per pair), ``/piv/valid`` (bool), ``/piv/quality``.
 - ``/metrics/<name>`` (length T, float64, NaN where a pair has no value).
@@ -235,8 +237,14 @@ class Hdf5Sink:
         f.attrs["run_id"] = run_id
         f.attrs["pixel_size_um"] = float(scene.pixel_size_um)
         f.attrs["interval_s"] = float(scene.interval_s) if scene.interval_s is not None else np.nan
-        f.attrs["uncaging_time_s"] = float(scene.uncaging_time_s)
-        f.attrs["uncaging_time_from"] = "scene: uncaging_time_s (s from the first frame)"
+        f.attrs["uncaging_time_s"] = float(scene.uncaging_time_s) if scene.uncaging_time_s is not None else np.nan
+        method = scene.uncaging_method()
+        f.attrs["uncaging_time_from"] = {
+            "scene": "scene: uncaging_time_s (s from the first frame)",
+            "channel": "to be found from the uncaging channel's step (see run_stop)",
+            "flash": "to be found from a flash in the analysed channel (see run_stop)",
+            "none": "no uncaging search: t = 0 at the first frame",
+        }.get(method, method)
         f.attrs["piv_settings"] = json.dumps(_piv_settings(scene), sort_keys=True, default=str)
         f.attrs["hdf5_library"] = h5py.version.hdf5_version
         commit = git_commit()
@@ -252,6 +260,8 @@ class Hdf5Sink:
             self._series(f"metrics/{name}", (), np.float64, np.nan, 0)
         ev = f.create_dataset("events", (0,), maxshape=(None,), chunks=(64,), dtype=EVENT_DTYPE)
         ev.attrs.update(attributes("events"))
+        for name, dt in (("frames/uncaging_signal", "<f8"), ("frames/uncaging_signal_index", "<i8")):
+            self._describe(f.create_dataset(name, (0,), maxshape=(None,), chunks=(256,), dtype=dt))
         if has_truth:
             f.create_group("truth")
             self._series("truth/mean_areal_hencky", (), np.float64, np.nan, 0)
@@ -340,9 +350,33 @@ class Hdf5Sink:
         self._laid_out = True
 
     # -- Sink API -----------------------------------------------------------------------
+    def set_time_origin(self, offset_s: float) -> None:
+        """The uncaging was found ``offset_s`` after the old t = 0: shift every time written so far."""
+        if self._closed:
+            return
+        for name in ("frames/time_s", "frames/image_time_s"):
+            if name in self._f and self._f[name].shape[0]:
+                ds = self._f[name]
+                ds[:] = ds[:] - offset_s
+        ev = self._f["events"]
+        if ev.shape[0]:
+            rows = ev[:]
+            rows["time_s"] -= offset_s
+            ev[:] = rows
+        self._f.flush()
+
     def write_frame(self, frame: Frame) -> None:
-        """Store the raw frame in ``/frames/image`` (when ``keep_frames``) and flush."""
-        if self._closed or not self.keep_frames:
+        """Store the frame's uncaging signal, and the raw frame in ``/frames/image`` (when ``keep_frames``); flush."""
+        if self._closed:
+            return
+        sig, sig_index = self._f["frames/uncaging_signal"], self._f["frames/uncaging_signal_index"]
+        n = sig.shape[0]
+        sig.resize(n + 1, axis=0)
+        sig_index.resize(n + 1, axis=0)
+        sig[n] = np.nan if frame.uncaging_signal is None else float(frame.uncaging_signal)
+        sig_index[n] = frame.index
+        if not self.keep_frames:
+            self._f.flush()
             return
         img = np.asarray(frame.image)
         f = self._f
@@ -521,6 +555,13 @@ class Hdf5Sink:
                     int(meta["detach_frame"]) if meta.get("detach_frame") is not None else -1
                 )
                 f["truth"].attrs["truth_meta"] = json.dumps(meta, default=str)
+            unc = run_stop.get("uncaging") or {}
+            if unc.get("note"):
+                f.attrs["uncaging_time_from"] = str(unc["note"])
+            if unc.get("found") and unc.get("frame") is not None:
+                f.attrs["uncaging_frame"] = int(unc["frame"])
+                if unc.get("method") != "scene" and unc.get("offset_s") is not None:
+                    f.attrs["uncaging_time_s"] = float(unc["offset_s"])
             if self._settings_used:
                 f.attrs["piv_settings_used"] = json.dumps(self._settings_used, sort_keys=True, default=str)
             f.attrs["run_stop"] = json.dumps(run_stop, default=str)

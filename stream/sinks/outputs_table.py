@@ -61,8 +61,10 @@ OUTPUTS: tuple[Output, ...] = (
     Output("frames/image", "ADU", "the raw frames as the camera gave them (outputs.keep_frames)", "raw frame"),
     Output("frames/image_index", "index", "frame number of each row of /frames/image", "frame"),
     Output("frames/image_time_s", "s", "time since uncaging of each row of /frames/image", "time since uncaging"),
-    Output("frames/uncaging_signal", "ADU",
-           "per-frame mean of the uncaging channel, the signal t = 0 was found from", "uncaging signal"),
+    Output("frames/uncaging_signal", "ADU", "one entry per frame received: robust mean of the uncaging channel "
+           "(of the analysed image when there is none), the signal t = 0 is found from", "uncaging signal"),
+    Output("frames/uncaging_signal_index", "index", "frame number of each entry of /frames/uncaging_signal",
+           "frame"),
     # PIV
     Output("piv/x", "px", "column coordinate of the PIV window centres (dimension scale)", "x"),
     Output("piv/y", "px", "row coordinate of the PIV window centres (dimension scale)", "y"),
