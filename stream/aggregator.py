@@ -34,6 +34,7 @@ from .curve import CurveKeys, start_authenticator
 from .frame import Frame
 from .messages import (
     Descriptor,
+    EventDoc,
     FrameHeader,
     Heartbeat,
     Message,
@@ -240,6 +241,11 @@ class Aggregator:
         if h.kind == "frame":
             if h.reason not in ("", "first"):
                 self.counts["frames_alone"] += 1  # recorded without analysis
+            try:  # its quality (a flash at the first frame) and its mask, for the next pair
+                self.online.observe_frame(image, index=h.index)
+            except Exception as err:
+                self.counts["analysis_errors"] += 1
+                log.error("frame %d: frame checks failed (%s: %s)", h.index, type(err).__name__, err)
             return
         if h.nonfinite_px:
             self.counts["nonfinite_pairs"] += 1
@@ -300,10 +306,16 @@ class Aggregator:
     def _event(self, ev: Any) -> None:
         for sink in self.sinks:
             sink.write_event(ev)
-        doc = {"kind": ev.kind, "frame": int(ev.frame), "time_s": float(ev.time_s),
+        emitted = -1 if getattr(ev, "emitted_frame", None) is None else int(ev.emitted_frame)
+        doc = {"kind": ev.kind, "frame": int(ev.frame), "emitted_frame": emitted, "time_s": float(ev.time_s),
                "confidence": float(ev.confidence), "detail": ev.detail}
         self.events.append(doc)
-        log.info("event %s at frame %d (t=%.1f s, confidence %.2f)", ev.kind, ev.frame, ev.time_s, ev.confidence)
+        log.info("event %s at frame %d, emitted at frame %d (t=%.1f s, confidence %.2f)", ev.kind, ev.frame,
+                 emitted, ev.time_s, ev.confidence)
+        if self.start is not None:
+            self._publish(EventDoc(run_id=self.start.run_id, event=ev.kind, frame=int(ev.frame), emitted_frame=emitted,
+                                   time_s=float(ev.time_s), confidence=float(np.clip(ev.confidence, 0.0, 1.0)),
+                                   detail=ev.detail))
 
     def welcome(self) -> None:
         """Send a new subscriber the run_start and the latest update (a late viewer starts with the state)."""
@@ -345,6 +357,10 @@ class Aggregator:
             "uncaging": self.clock.summary() if self.clock is not None else {},
         }
         self._write_offline()
+        if self.start is not None:  # live consumers learn that the run is over (lossy, like every PUB message)
+            self._publish(RunStop(run_id=self.start.run_id, reason=final_reason, wall_time=doc["wall_time"],
+                                  counts={k: int(v) for k, v in counts.items()}, gaps=doc["gaps"],
+                                  expected_seqs=expected))
         for sink in self.sinks:
             try:
                 sink.close(doc)
@@ -537,7 +553,7 @@ def run_aggregator(
     finally:
         monitor.close()
         pull.close(0)
-        pub.close(0)
+        pub.close(linger=200)  # the run_stop just published reaches the viewers
         confirm.close(0)
         if auth is not None:
             auth.stop()

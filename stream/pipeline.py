@@ -12,6 +12,7 @@ stage also watches its parent pid and shuts down alone if the supervisor dies.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -181,6 +182,8 @@ class Pipeline:
         self.keys_dir = self._keys_folder()
         self.endpoints = default_endpoints(transport=self.transport, run_dir=self.run_dir,
                                            host=self.scene.stream.host)
+        # where a live consumer subscribes (tools/watch_events.py --out DIR), valid while the run lasts
+        (self.out_dir / "endpoints.json").write_text(json.dumps(dataclasses.asdict(self.endpoints)))
         agg_extra = ["--out", str(self.out_dir), "--run-id", self.run_id,
                      "--summary", str(self.run_dir / "summary.json")]
         if self.overwrite:
