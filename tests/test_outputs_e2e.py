@@ -62,7 +62,7 @@ def test_root_attributes_carry_the_physics_and_the_software(demo_run):
     with h5py.File(demo_run / "run.h5", "r") as f:
         a = f.attrs
         assert a["schema_version"] == HDF5_SCHEMA_VERSION
-        assert a["pixel_size_um"] == 0.65 and a["interval_s"] == 2.0 and a["uncaging_time_s"] == 4.0
+        assert a["pixel_size_um"] == 0.65 and a["interval_s"] == 2.0 and a["uncaging_time_s"] == 10.0  # demo.toml
         assert "scene" in a["uncaging_time_from"]
         piv = json.loads(a["piv_settings"])
         assert piv["preset"] == "balanced" and piv["windows"]
