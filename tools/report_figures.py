@@ -219,7 +219,7 @@ def correlation_maps(groups: GroupT, out: Path, formats) -> list[Path]:
             n_nan = int((~np.isfinite(np.diag(C))).sum())
             if n_nan:
                 ax.text(0.02, 0.98, f"{n_nan} of {len(C)} rows: no row", transform=ax.transAxes, fontsize=6,
-                        va="top", color="0.2")
+                        va="top", color="0.1", bbox={"fc": "white", "ec": "none", "alpha": 0.8, "pad": 1})
             ax.set_title(f"{cond}: {r.label}", fontsize=7)
             ax.set_xlabel("time j (s)")
             ax.set_ylabel("time i (s)")
