@@ -55,19 +55,41 @@ def median_residuals(u: np.ndarray, valid: np.ndarray | None = None, *, min_neig
     return np.where(ok & enough, a - med, np.nan)
 
 
+MAX_NODES = 4096
+"""At most this many nodes (a regular subsample) enter the noise estimate: a scalar needs no more."""
+
+
+def _full_residuals(u: np.ndarray, valid: np.ndarray | None) -> np.ndarray:
+    """Residuals of the valid nodes whose 8 neighbours are all valid (plain median: no NaN to skip)."""
+    u = np.asarray(u, dtype=np.float64)
+    ok = np.isfinite(u) if valid is None else (np.asarray(valid, bool) & np.isfinite(u))
+    ny, nx = u.shape
+    if ny < 3 or nx < 3:
+        return np.zeros(0)
+    p = np.pad(ok, 1, constant_values=False)
+    full = ok.copy()
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            full &= p[1 + dy : 1 + dy + ny, 1 + dx : 1 + dx + nx]
+    iy, ix = np.nonzero(full)
+    if len(iy) > MAX_NODES:
+        keep = np.linspace(0, len(iy) - 1, MAX_NODES).astype(np.intp)
+        iy, ix = iy[keep], ix[keep]
+    nb = np.stack([u[iy + dy, ix + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1) if (dy, dx) != (0, 0)])
+    return u[iy, ix] - np.median(nb, axis=0)
+
+
 def piv_noise_px(u: np.ndarray, v: np.ndarray, valid: np.ndarray | None = None) -> float:
     """Displacement noise SD (px) of one PIV field from its median-test residuals (NaN if < 8 residuals).
 
     Only nodes with all 8 neighbours valid count (the constant 1.083 is for those); with fewer than 8
     such residuals, nodes with at least 3 valid neighbours are used.
     """
-    r = np.zeros(0)
-    for need in (8, 3):
-        r = np.concatenate([median_residuals(u, valid, min_neighbours=need).ravel(),
-                            median_residuals(v, valid, min_neighbours=need).ravel()])
+    r = np.concatenate([_full_residuals(u, valid), _full_residuals(v, valid)])
+    if len(r) < 8:
+        r = np.concatenate([median_residuals(u, valid, min_neighbours=3).ravel(),
+                            median_residuals(v, valid, min_neighbours=3).ravel()])
         r = r[np.isfinite(r)]
-        if len(r) >= 8:
-            break
     if len(r) < 8:
         return float("nan")
     return float(1.4826 * np.median(np.abs(r)) / MEDIAN_RESIDUAL_SD)
