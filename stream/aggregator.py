@@ -30,9 +30,11 @@ from gelstream.analysis.online import OnlineAnalysis
 from gelstream.analysis.uncaging import UncagingClock, UncagingResult
 from gelstream.analysis.vectorfield import VectorField
 
+from .curve import CurveKeys, start_authenticator
 from .frame import Frame
 from .messages import (
     Descriptor,
+    EventDoc,
     FrameHeader,
     Heartbeat,
     Message,
@@ -190,7 +192,8 @@ class Aggregator:
         self.start = start
         self.scene = scene_from_dict(start.scene, origin=f"run_start {start.run_id}")
         self.sinks = open_sinks(self.out_dir, self.scene, run_id=start.run_id, versions=start.versions,
-                                overwrite=self.overwrite, has_truth=start.has_truth)
+                                overwrite=self.overwrite, has_truth=start.has_truth,
+                                frame_shape=tuple(start.shape), frame_dtype=start.dtype)
         self.online = online_from_scene(self.scene, interval_s=start.interval_s)
         self.clock = UncagingClock(self.scene.uncaging_method())
         log.info("run %s: %s %s frames of %s %s -> %s", start.run_id, start.n_frames, self.scene.source.kind,
@@ -238,6 +241,11 @@ class Aggregator:
         if h.kind == "frame":
             if h.reason not in ("", "first"):
                 self.counts["frames_alone"] += 1  # recorded without analysis
+            try:  # its quality (a flash at the first frame) and its mask, for the next pair
+                self.online.observe_frame(image, index=h.index)
+            except Exception as err:
+                self.counts["analysis_errors"] += 1
+                log.error("frame %d: frame checks failed (%s: %s)", h.index, type(err).__name__, err)
             return
         if h.nonfinite_px:
             self.counts["nonfinite_pairs"] += 1
@@ -289,19 +297,21 @@ class Aggregator:
             set_uncaging(c.frame, c.offset_s)
         detail = (f"{found.method}: rise {found.excess:.4g} over threshold {found.threshold:.4g}, "
                   f"emitted at frame {c.emitted_frame}")
-        fields = {"kind": "uncaging", "frame": c.frame, "time_s": 0.0, "confidence": found.confidence,
-                  "detail": detail}
-        if "emitted_frame" in getattr(Event, "__dataclass_fields__", {}):
-            fields["emitted_frame"] = c.emitted_frame
-        self._event(Event(**fields))
+        self._event(Event("uncaging", c.frame, 0.0, found.confidence, detail, emitted_frame=c.emitted_frame))
 
     def _event(self, ev: Any) -> None:
         for sink in self.sinks:
             sink.write_event(ev)
-        doc = {"kind": ev.kind, "frame": int(ev.frame), "time_s": float(ev.time_s),
+        emitted = -1 if getattr(ev, "emitted_frame", None) is None else int(ev.emitted_frame)
+        doc = {"kind": ev.kind, "frame": int(ev.frame), "emitted_frame": emitted, "time_s": float(ev.time_s),
                "confidence": float(ev.confidence), "detail": ev.detail}
         self.events.append(doc)
-        log.info("event %s at frame %d (t=%.1f s, confidence %.2f)", ev.kind, ev.frame, ev.time_s, ev.confidence)
+        log.info("event %s at frame %d, emitted at frame %d (t=%.1f s, confidence %.2f)", ev.kind, ev.frame,
+                 emitted, ev.time_s, ev.confidence)
+        if self.start is not None:
+            self._publish(EventDoc(run_id=self.start.run_id, event=ev.kind, frame=int(ev.frame), emitted_frame=emitted,
+                                   time_s=float(ev.time_s), confidence=float(np.clip(ev.confidence, 0.0, 1.0)),
+                                   detail=ev.detail))
 
     def welcome(self) -> None:
         """Send a new subscriber the run_start and the latest update (a late viewer starts with the state)."""
@@ -343,6 +353,10 @@ class Aggregator:
             "uncaging": self.clock.summary() if self.clock is not None else {},
         }
         self._write_offline()
+        if self.start is not None:  # live consumers learn that the run is over (lossy, like every PUB message)
+            self._publish(RunStop(run_id=self.start.run_id, reason=final_reason, wall_time=doc["wall_time"],
+                                  counts={k: int(v) for k, v in counts.items()}, gaps=doc["gaps"],
+                                  expected_seqs=expected))
         for sink in self.sinks:
             try:
                 sink.close(doc)
@@ -439,6 +453,7 @@ def run_aggregator(
     first_contact_s: float = 120.0,
     summary_path: Path | None = None,
     run_id: str | None = None,
+    keys: CurveKeys | None = None,
 ) -> dict[str, Any]:
     """Run the aggregator until the run ends; returns the summary (and writes it to ``summary_path``).
 
@@ -459,9 +474,10 @@ def run_aggregator(
     """
     stop = stop if stop is not None else StopFlag()
     ctx = zmq.Context()
-    pull = make_socket(ctx, zmq.PULL, hwm=8, bind=endpoints.collect)
-    pub = make_socket(ctx, zmq.XPUB, hwm=64, bind=endpoints.events)
-    confirm = make_socket(ctx, zmq.DEALER, hwm=64, connect=endpoints.work, identity=b"aggregator")
+    auth = start_authenticator(ctx, keys)  # with keys: only the run's peers get through the handshake
+    pull = make_socket(ctx, zmq.PULL, hwm=8, bind=endpoints.collect, keys=keys)
+    pub = make_socket(ctx, zmq.XPUB, hwm=64, bind=endpoints.events, keys=keys)
+    confirm = make_socket(ctx, zmq.DEALER, hwm=64, connect=endpoints.work, identity=b"aggregator", keys=keys)
     heartbeat = Ticker(1.0)
     pub.setsockopt(zmq.XPUB_VERBOSE, 1)
     monitor = HandshakeMonitor(pull)
@@ -533,8 +549,10 @@ def run_aggregator(
     finally:
         monitor.close()
         pull.close(0)
-        pub.close(0)
+        pub.close(linger=200)  # the run_stop just published reaches the viewers
         confirm.close(0)
+        if auth is not None:
+            auth.stop()
         ctx.term()
     summary = agg.summary(doc)
     if summary_path is not None:

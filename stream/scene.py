@@ -55,6 +55,10 @@ class TiffSourceConfig(_Strict):
         "per-frame robust mean is used (None: none)."
     )
     z_index: int | None = Field(None, ge=0, description="Z slice to replay from a file with several slices.")
+    max_frame_px: int = Field(
+        16384, ge=16, le=1 << 20, description="Frames of more than max_frame_px squared pixels are refused before "
+        "anything is allocated (a damaged header can declare any size)."
+    )
 
 
     @model_validator(mode="after")
@@ -155,7 +159,9 @@ class LatticeSourceConfig(_Strict):
     """The lattice active-gel simulation rendered to frames (sim/)."""
 
     kind: Literal["lattice"] = Field(description="Source kind.")
-    scene: Literal["free", "pinned", "pinned-detach"] = Field("pinned-detach", description="Named sim scene.")
+    scene: Literal["free", "pinned", "pinned-detach", "free-motors10"] = Field(
+        "pinned-detach", description="Named sim scene (free-motors10: the free control of pinned-detach, same motors)."
+    )
     size: int = Field(10, ge=4, le=200, description="Lattice side length in nodes.")
     duration_s: float = Field(600.0, gt=0, description="Simulated duration (s of experiment).")
     frames_every_s: float = Field(10.0, gt=0, description="Simulated time between rendered frames.")
@@ -287,9 +293,9 @@ class OutputsConfig(_Strict):
         True, description="Store raw frames in run.h5 (/frames/image) so a run can be re-analysed."
     )
     frames_compression: Literal["lzf", "gzip", "none"] = Field(
-        "lzf",
-        description="Compression of /frames/image (with byte shuffle): lzf is fast, gzip (level 1) smaller, "
-        "none fastest (see tools/bench_sinks.py).",
+        "gzip",
+        description="Compression of /frames/image (with byte shuffle): gzip level 1 (every HDF5 tool reads it), "
+        "lzf (faster, needs h5py's filter to read), none (see tools/bench_sinks.py).",
     )
 
 
@@ -302,6 +308,35 @@ class StreamConfig(_Strict):
     hwm_messages: int = Field(4, ge=1, le=1000, description="High-water mark in messages (a frame may be MiBs).")
     heartbeat_s: float = Field(1.0, gt=0, description="Heartbeat period.")
     peer_timeout_s: float = Field(10.0, gt=0, description="A peer silent this long is considered dead.")
+    curve: bool | None = Field(
+        None, description="CURVE-authenticate tcp sockets (None: on for tcp unless insecure; ipc needs none)."
+    )
+    keys_dir: Path | None = Field(
+        None, description="Keys folder from `gelstream keys DIR`, for stages on several hosts (None: a run on one "
+        "host makes ephemeral keys in its private run folder)."
+    )
+    insecure: bool = Field(
+        False, description="Plain tcp without CURVE: any process that reaches the ports can talk to the run "
+        "(a warning is printed)."
+    )
+
+    @model_validator(mode="after")
+    def _security(self) -> StreamConfig:
+        if self.curve and self.insecure:
+            raise ValueError("stream.curve=true and stream.insecure=true contradict each other: keep one")
+        loopback = self.host in ("127.0.0.1", "localhost", "::1")
+        if self.transport == "tcp" and not loopback and not self.insecure and self.keys_dir is None:
+            raise ValueError(
+                f"stream.host={self.host!r} binds beyond loopback: give stream.keys_dir (made with "
+                "`gelstream keys DIR`, copied to every host) for CURVE, or set stream.insecure = true"
+            )
+        return self
+
+    def uses_curve(self, transport: str | None = None) -> bool:
+        """Whether this stream's tcp sockets are CURVE-authenticated (``transport`` overrides the scene's)."""
+        if (transport or self.transport) != "tcp" or self.insecure:
+            return False
+        return self.curve is not False
 
 
 class Scene(_Strict):

@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 
 import h5py
 import numpy as np
@@ -14,11 +15,11 @@ import pytest
 
 from gelstream.acquisition import open_source
 from gelstream.analysis.events import Event
-from gelstream.errors import ConfigError, OutputExistsError
+from gelstream.errors import ConfigError, InputError, OutputExistsError
 from gelstream.stream.scene import scene_from_dict
 from gelstream.stream.sinks import HDF5_SCHEMA_VERSION, open_sinks
 from gelstream.stream.sinks.hdf5_sink import KNOWN_METRICS
-from gelstream.stream.sinks.readback import read_h5
+from gelstream.stream.sinks.readback import open_live, read_h5
 from gelstream.stream.sinks.truth_grid import truth_on_grid
 from gelstream.tests.sink_helpers import GRID_X, GRID_Y, expected_u, make_frame, make_result, make_scene
 
@@ -39,7 +40,8 @@ def test_layout_names_and_values_round_trip(tmp_path):
         sink.write_frame(make_frame(i))
         if i:
             sink.write_result(make_result(i))
-    sink.write_event(Event("detachment", 5, 6.0, 0.75, "both walls"))
+    sink.write_event(Event("detachment", 5, 6.0, 0.75, "both walls", emitted_frame=7))
+    sink.write_event(Event("stall_end", 3, 2.0, 0.5))  # never stamped: -1
     sink.close({"reason": "completed", "counts": {"frames": N_PAIRS + 1}})
     with h5py.File(tmp_path / "run.h5", "r") as f:
         names = set()
@@ -47,9 +49,10 @@ def test_layout_names_and_values_round_trip(tmp_path):
         must = {"frames/index", "frames/time_s", "frames/image", "piv/x", "piv/y", "piv/u", "piv/v", "piv/valid",
                 "events", *(f"metrics/{m}" for m in KNOWN_METRICS), "maps/strain_xx", "maps/mask"}  # fmt: skip
         assert must <= names
-        assert f["frames/image"].chunks == (1, 48, 64) and f["frames/image"].compression == "lzf"
+        assert f["frames/image"].chunks == (1, 48, 64) and f["frames/image"].compression == "gzip"
         assert f["frames/image"].shuffle
-        assert set(f["events"].dtype.names) == {"kind", "frame", "time_s", "confidence", "detail"}
+        assert set(f["events"].dtype.names) == {"kind", "frame", "emitted_frame", "time_s", "confidence",
+                                                 "detail"}
     h = read_h5(tmp_path / "run.h5")
     assert h["attrs"]["schema_version"] == HDF5_SCHEMA_VERSION and h["attrs"]["run_id"] == "run-1"
     assert scene_from_dict(h["attrs"]["scene"]) == scene
@@ -73,8 +76,10 @@ def test_layout_names_and_values_round_trip(tmp_path):
     np.testing.assert_allclose(h["metrics"]["q_abs"], 0.1 * np.arange(1, N_PAIRS + 1))
     assert all(len(v) == N_PAIRS for v in h["metrics"].values())
     assert np.isnan(h["metrics"]["kurtosis"]).all()  # never computed: NaN, with the same length
-    assert h["events"] == [{"kind": "detachment", "frame": 5, "time_s": 6.0, "confidence": 0.75,
-                            "detail": "both walls"}]  # fmt: skip
+    assert h["events"] == [{"kind": "detachment", "frame": 5, "emitted_frame": 7, "time_s": 6.0, "confidence": 0.75,
+                            "detail": "both walls"},
+                           {"kind": "stall_end", "frame": 3, "emitted_frame": -1, "time_s": 2.0, "confidence": 0.5,
+                            "detail": ""}]  # fmt: skip
 
 
 def test_missing_and_late_metrics_keep_length_t(tmp_path):
@@ -197,6 +202,40 @@ print(json.dumps({{"seen": seen, "ok": ok}}))
     assert writer.returncode == 0
 
 
+def test_open_live_reads_from_the_moment_the_writer_starts(tmp_path):
+    """No BlockingIOError window: the reader opens before the first pair and sees the rows arrive."""
+    go = tmp_path / "go"
+    cmd = [sys.executable, "-m", "gelstream.tests.sink_helpers", str(tmp_path), "6", "0.02", str(go)]
+    writer = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    try:
+        with open_live(tmp_path / "run.h5", timeout_s=60) as f:  # waits for the file to appear, then opens at once
+            idx = f["frames/index"]
+            q = f["metrics/q_abs"]
+            assert q.attrs["units"] == "1"
+            first = idx.shape[0]
+            go.touch()
+            assert writer.stdout.readline().strip() == "pair 1"
+            deadline = time.monotonic() + 30
+            while idx.shape[0] < 6 and time.monotonic() < deadline:
+                time.sleep(0.02)
+                idx.refresh()
+                q.refresh()
+            assert first <= 1 and idx.shape[0] == 6 and q.shape[0] == 6
+            np.testing.assert_allclose(q[()], 0.1 * np.arange(1, 7))
+        writer.wait(timeout=60)
+    finally:
+        if writer.poll() is None:
+            os.kill(writer.pid, signal.SIGKILL)
+            writer.wait(timeout=10)
+        writer.stdout.close()
+    assert writer.returncode == 0
+
+
+def test_open_live_names_a_file_that_never_appears(tmp_path):
+    with pytest.raises(InputError, match=r"run\.h5 does not exist \(yet\) after 0\.2 s"):
+        open_live(tmp_path / "run.h5", timeout_s=0.2)
+
+
 def test_killed_writer_loses_nothing_flushed(tmp_path):
     writer = subprocess.Popen([sys.executable, "-m", "gelstream.tests.sink_helpers", str(tmp_path), "50", "0.05"],
                               stdout=subprocess.PIPE, text=True)  # fmt: skip
@@ -308,3 +347,18 @@ def test_detach_time_of_a_lattice_run_becomes_the_first_frame_at_or_after_it(tmp
     h = read_h5(tmp_path / "run.h5")
     assert h["truth_attrs"]["detach_frame"] == 4
     assert json.loads(h["truth_attrs"]["truth_meta"])["depin_time_s"] == [3.1, 3.5]
+
+
+def test_offline_arrays_are_written_once_with_units(tmp_path):
+    sink = _open(tmp_path)
+    for i in range(1, 4):
+        sink.write_result(make_result(i))
+    C = np.eye(3, dtype=np.float32)
+    sink.write_offline({"correlation_matrix": C, "kurtosis_offline": np.array([1.0, np.nan, 2.0])})
+    sink.write_offline({"correlation_matrix": 2 * C})  # a name already there is kept, counted
+    sink.close({"reason": "completed"})
+    h = read_h5(tmp_path / "run.h5")
+    np.testing.assert_array_equal(h["offline"]["correlation_matrix"], C)
+    assert np.isnan(h["offline"]["kurtosis_offline"][1]) and h["attrs"]["sink_counts"]["skipped_offline"] == 1
+    with h5py.File(tmp_path / "run.h5", "r") as f:
+        assert f["offline/correlation_matrix"].attrs["units"] == "1"

@@ -12,7 +12,6 @@ kurtosis and the stress-model fit where the run has ℰ_sim.
 from __future__ import annotations
 
 import csv
-import inspect
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -208,17 +207,22 @@ def phases(run: RunData) -> np.ndarray:
     ph = run.metrics.get("phase")
     if ph is not None and np.isfinite(ph).any():
         return np.nan_to_num(ph, nan=-1).astype(int)
-    x = run.metrics.get("hencky_areal_cum", np.full(len(run.time_s), np.nan))
-    st = _stall(run.time_s, x)
-    rt = timing.rise_time(run.time_s, x, start_index=max(st.index, 0))
-    params = inspect.signature(timing.phase_labels).parameters
-    if "x" in params:  # issue 8b's one definition takes the series
-        return np.asarray(timing.phase_labels(run.time_s, x, stall_time_s=st.time_s), int)
-    return np.asarray(timing.phase_labels(run.time_s, stall_time_s=st.time_s, t90_s=rt.t90_s), int)
+    step, bad = _field_step(run.metrics, len(run.time_s))
+    st = timing.stall_time(run.time_s, step, bad=bad)
+    return np.asarray(timing.phase_labels(step, stall_index=st.index, bad=bad), int)
 
 
-def _stall(t: np.ndarray, x: np.ndarray) -> timing.StallResult:
-    return timing.stall_time(t, x)
+def _field_step(m: dict[str, np.ndarray], n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The per-pair field step strain (the live stall and phase signal) and the bad-pair flags."""
+    step = m.get("hencky_areal")
+    if step is None or not np.isfinite(step).any():
+        step = np.diff(m.get("hencky_areal_cum", np.full(n, np.nan)), prepend=np.nan)
+    bad = np.nan_to_num(m.get("bad_pair", np.zeros(n)), nan=0.0) > 0
+    return np.asarray(step, np.float64), bad
+
+
+def _stall(t: np.ndarray, x: np.ndarray, bad: np.ndarray | None = None) -> timing.StallResult:
+    return timing.stall_time(t, x, bad=bad)
 
 
 def _last_finite(x: np.ndarray | None) -> float:
@@ -248,8 +252,9 @@ def per_run(run: RunData) -> dict[str, Any]:
     nan = float("nan")
     field_x = m.get("hencky_areal_cum", np.full(len(t), nan))
     bnd_x = m.get("boundary_hencky_cum")
-    st_f = _stall(t, field_x)
-    st_b = _stall(t, bnd_x) if bnd_x is not None and np.isfinite(bnd_x).any() else None
+    step, bad = _field_step(m, len(t))
+    st_f = _stall(t, step, bad)  # the field strain on its per-pair step, the boundary strain on its level
+    st_b = _stall(t, bnd_x, bad) if bnd_x is not None and np.isfinite(bnd_x).any() else None
     rt = timing.rise_time(t, field_x, start_index=max(st_f.index, 0))
     v: dict[str, Any] = {
         "run": run.label, "condition": run.condition, "boundary": run.boundary, "name": run.name,
@@ -265,7 +270,7 @@ def per_run(run: RunData) -> dict[str, Any]:
     if "mean_areal_hencky" in run.truth:
         tr = np.asarray(run.truth["mean_areal_hencky"], np.float64)
         v["final_truth"] = float(np.nansum(tr))
-        st_t = _stall(t, np.nancumsum(tr))
+        st_t = _stall(t, tr)
         v["stall_truth_s"] = st_t.time_s
     det = [e for e in run.events if e["kind"] == "detachment"]
     v["detach_s"] = float(det[0]["time_s"]) if det else nan
@@ -275,8 +280,12 @@ def per_run(run: RunData) -> dict[str, Any]:
     t0 = v["detach_s"] if np.isfinite(v["detach_s"]) else (st_f.time_s if np.isfinite(st_f.time_s) else 0.0)
     fit = exponential_rise(t, field_x, t0_s=float(t0))
     span = float(np.nanmax(t) - t0) if len(t) else 0.0
+    dt = float(np.nanmedian(np.diff(t))) if len(t) > 1 else 0.0
     if np.isfinite(fit.tau_s) and not fit.tau_s < 5 * span:  # no plateau in sight: tau is not measured
         v["tau_reason"] = f"tau {fit.tau_s:.3g} s > 5x the {span:.3g} s fitted: no plateau within the run"
+        fit = type(fit)(float("nan"), float("nan"), fit.amplitude, fit.x0, fit.t0_s, fit.rel_rms, fit.n)
+    elif np.isfinite(fit.tau_s) and fit.tau_s < 2 * dt:  # a jump, not a rise: faster than the frames resolve
+        v["tau_reason"] = f"tau {fit.tau_s:.3g} s < 2 frame intervals: a jump, not an exponential rise"
         fit = type(fit)(float("nan"), float("nan"), fit.amplitude, fit.x0, fit.t0_s, fit.rel_rms, fit.n)
     v["tau_s"], v["tau_se_s"], v["tau_rel_rms"], v["tau_t0_s"] = fit.tau_s, fit.tau_se_s, fit.rel_rms, fit.t0_s
     run.values["rise_fit"] = fit
@@ -314,7 +323,8 @@ def per_run(run: RunData) -> dict[str, Any]:
     if run.cum_maps is not None and run.grid_x is not None and len(run.cum_maps) >= 2:
         mask = run.offline.get("correlation_mask")
         ky = strain_kymograph(run.cum_maps, None if mask is None else np.asarray(mask, bool))
-        fr = front_speed(ky, run.map_time_s, run.grid_x)
+        rise = v["rise_s"] if np.isfinite(v["rise_s"]) else 0.0
+        fr = front_speed(ky, run.map_time_s, run.grid_x, min_span_s=0.5 * rise)
         run.values["kymograph"] = (ky, fr)
         v["front_exists"] = bool(fr.exists)
         v["front_speed_um_per_s"] = fr.speed_px_per_s * run.pixel_size_um if fr.exists else nan

@@ -62,7 +62,9 @@ OUTPUTS: tuple[Output, ...] = (
     Output("frames/image_index", "index", "frame number of each row of /frames/image", "frame"),
     Output("frames/image_time_s", "s", "time since uncaging of each row of /frames/image", "time since uncaging"),
     Output("frames/uncaging_signal", "ADU",
-           "per-frame mean of the uncaging channel, the signal t = 0 was found from", "uncaging signal"),
+           "per-frame robust (10 % trimmed) mean of the uncaging channel (of the analysed image when there is "
+           "none), the signal t = 0 is found from; one row per frame received", "uncaging signal"),
+    Output("frames/uncaging_signal_index", "index", "frame number of each row of /frames/uncaging_signal", "frame"),
     # PIV
     Output("piv/x", "px", "column coordinate of the PIV window centres (dimension scale)", "x"),
     Output("piv/y", "px", "row coordinate of the PIV window centres (dimension scale)", "y"),
@@ -133,6 +135,8 @@ OUTPUTS: tuple[Output, ...] = (
            "nodes without gradient"),
     Output("metrics/n_invalid_j", "count", "PIV nodes with det F at or below metrics.j_min (excluded)",
            "nodes with invalid det F"),
+    Output("metrics/bad_pair", "bool", "the pair is no evidence for any detector: a flash, defocused or empty "
+           "frame in it, or its PIV valid fraction dropped (docs/detection.md); 1 yes, 0 no", "bad pair"),
     Output("metrics/n_lost_points", "count", "material points lost by the accumulation (left the grid or hit an "
            "undefined displacement)", "lost material points"),
     # maps (T x ny x nx on the PIV grid unless said)
@@ -153,8 +157,9 @@ OUTPUTS: tuple[Output, ...] = (
     Output("offline/correlation_mask", "bool", "windows correlated (uint8 on the PIV grid, 1 = used)",
            "correlation mask"),
     # events
-    Output("events", "-", "detected events: kind, frame (when it happened, index), time_s (s since uncaging), "
-           "confidence (1, in [0, 1]), detail (text)", "event"),
+    Output("events", "-", "detected events: kind, frame (when it happened, index), emitted_frame (the frame at "
+           "whose arrival it was emitted live, index; -1 unknown), time_s (s since uncaging), confidence (1, in "
+           "[0.5, 1], docs/detection.md), detail (text); kind uncaging: t = 0 found from the data", "event"),
     # truth (simulated sources only)
     Output("truth/u", "px", f"true displacement along columns {_STEP} at the PIV window centres", "true u"),
     Output("truth/v", "px", f"true displacement along rows {_STEP} at the PIV window centres", "true v"),
