@@ -185,6 +185,7 @@ class Pipeline:
         # where a live consumer subscribes (tools/watch_events.py --out DIR), valid while the run lasts
         (self.out_dir / "endpoints.json").write_text(json.dumps(dataclasses.asdict(self.endpoints)))
         agg_extra = ["--out", str(self.out_dir), "--run-id", self.run_id,
+                     "--first-contact-s", str(self.scene.first_contact_s()),
                      "--summary", str(self.run_dir / "summary.json")]
         if self.overwrite:
             agg_extra.append("--overwrite")
@@ -198,7 +199,8 @@ class Pipeline:
         if self.worker_delay_s:
             time.sleep(self.worker_delay_s)
         for i in range(self.n_workers):
-            self._spawn("worker", f"worker-{i}", ["--worker-id", f"worker-{i}-{self.run_id[-8:]}"])
+            self._spawn("worker", f"worker-{i}", ["--worker-id", f"worker-{i}-{self.run_id[-8:]}",
+                                                  "--first-contact-s", str(self.scene.first_contact_s())])
 
     def request_stop(self, reason: str = "interrupted") -> None:
         """Ask for an orderly shutdown (safe from a signal handler)."""

@@ -17,6 +17,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from gelstream.errors import ConfigError
 
 SCENE_SCHEMA_VERSION = 1
+START_UP_S = 120.0
+"""Time a source other than a folder watch may take to start (open a file, compile the simulator), s."""
 MAX_TIME_S = 1e7
 """Largest |time| a scene may give, s (116 days): beyond it, a typo, and float arithmetic on it overflows."""
 
@@ -384,6 +386,16 @@ class Scene(_Strict):
         src = self.source
         has_channel = getattr(src, "uncaging_channel", None) is not None or getattr(src, "channels", 1) == 2
         return "channel" if self.uncaging_detect == "auto" and has_channel else "none"
+
+    def first_contact_s(self) -> float:
+        """How long workers and the aggregator wait for the source's first message, s.
+
+        A folder watch may wait ``timeout_s`` for the microscope's first file before its source can
+        start, so the others wait that long plus two peer timeouts; any other source starts within
+        `START_UP_S`.
+        """
+        wait = float(self.source.timeout_s) if self.source.kind == "folder_watch" else 0.0
+        return wait + 2 * self.stream.peer_timeout_s + START_UP_S
 
     def enabled_events(self) -> list[str]:
         """Event detectors this scene runs: a free scene runs no wall detector."""

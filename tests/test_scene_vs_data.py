@@ -86,3 +86,43 @@ def test_the_cli_refuses_an_absurd_uncaging_time_with_one_line(tmp_path):
     path.write_text(path.read_text().replace("uncaging_time_s = 0.0", "uncaging_time_s = -1e300"))
     line = _one_line(_run(path, tmp_path / "out"))
     assert "uncaging_time_s" in line
+
+
+def test_waits_for_the_source_follow_a_folder_watchs_timeout():
+    """Before: workers and the aggregator gave up after a fixed 120 s whatever the folder watch's timeout_s said."""
+    watch = scene_from_dict({"interval_s": 1.0, "source": {"kind": "folder_watch", "path": "x", "timeout_s": 600},
+                             "stream": {"peer_timeout_s": 5}})
+    assert watch.first_contact_s() >= 600 + 10
+    other = scene_from_dict(_scene())
+    assert other.first_contact_s() < watch.first_contact_s()
+
+
+def test_the_pipeline_gives_its_stages_the_scenes_wait(tmp_path):
+    import re
+    import time
+    from pathlib import Path
+
+    from gelstream.tests.stream_helpers import stop, wait_for
+
+    watch = tmp_path / "incoming"
+    watch.mkdir()
+    scene = tmp_path / "watch.toml"
+    scene.write_text(f'interval_s = 1.0\n[source]\nkind = "folder_watch"\npath = "{watch}"\ntimeout_s = 400\n'
+                     '[outputs]\nrerun = false\n')
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "gelstream", "run", str(scene), "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True)
+    try:
+        log = out / "run.log"
+        wait_for(lambda: log.exists() and "started worker-0 pid" in log.read_text(), timeout_s=60, what="stages")
+        waits = {}
+        for name in ("aggregator", "worker-0"):
+            pid = int(re.search(rf"started {name} pid (\d+)", log.read_text()).group(1))
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+            waits[name] = float(cmd[cmd.index(b"--first-contact-s") + 1])
+        assert all(w >= 400 for w in waits.values()), waits
+        (watch / "STOP").write_text("")
+        time.sleep(0.2)
+    finally:
+        stop(proc)
+        proc.stdout.close()

@@ -17,7 +17,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     p.add_argument("--run-id", default=None, help="accept only this run")
     p.add_argument("--summary", type=Path, default=None, help="write the run summary (JSON) here")
-    p.add_argument("--first-contact-s", type=float, default=120.0, help="give up when no run starts, s")
+    p.add_argument("--first-contact-s", type=float, default=None,
+                   help="give up when no run starts, s"
+                   " (default: the scene's folder-watch timeout_s + 2 peer timeouts + 120 s)")
     p.set_defaults(func=run)
 
 
@@ -28,6 +30,7 @@ def run(args: argparse.Namespace) -> int:
         from gelstream.stream.aggregator import run_aggregator
         from gelstream.stream.out_folder import OutputLock, prepare_out_dir
         from gelstream.stream.pipeline import check_outputs
+        from gelstream.stream.scene import START_UP_S
         from gelstream.stream.sockets import Endpoints
         from gelstream.stream.stage import StopFlag
 
@@ -36,12 +39,15 @@ def run(args: argparse.Namespace) -> int:
         scene = load_any_scene(args.scene) if args.scene else None
         timeout = scene.stream.peer_timeout_s if scene is not None else None
         keys = stage_keys(args, scene, binder=True)
+        wait_s = args.first_contact_s
+        if wait_s is None:
+            wait_s = scene.first_contact_s() if scene is not None else START_UP_S
         prepare_out_dir(args.out)
         # started by a pipeline (--parent-pid), the supervisor holds the folder; alone, this stage holds it
         with nullcontext() if args.parent_pid is not None else OutputLock(args.out):
             check_outputs(args.out, overwrite=args.overwrite)
             run_aggregator(Endpoints.parse(args.endpoints), out_dir=args.out, overwrite=args.overwrite, stop=stop,
-                           peer_timeout_s=timeout, first_contact_s=args.first_contact_s,
+                           peer_timeout_s=timeout, first_contact_s=wait_s,
                            summary_path=args.summary, run_id=args.run_id, keys=keys)
         return 0
 

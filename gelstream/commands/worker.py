@@ -13,7 +13,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     add_stage_options(p)
     p.add_argument("--worker-id", default=None, help="identity (default: worker-HOST-PID)")
     p.add_argument("--credit", type=int, default=2, help="pairs the worker may hold at once (prefetch)")
-    p.add_argument("--first-contact-s", type=float, default=120.0, help="give up when no source answers, s")
+    p.add_argument("--first-contact-s", type=float, default=None,
+                   help="give up when no source answers, s"
+                   " (default: the scene's folder-watch timeout_s + 2 peer timeouts + 120 s)")
     p.set_defaults(func=run)
 
 
@@ -31,8 +33,9 @@ def run(args: argparse.Namespace) -> int:
         stop = StopFlag(parent_pid=args.parent_pid)
         stop.install()
         scene = load_any_scene(args.scene)
+        wait_s = args.first_contact_s if args.first_contact_s is not None else scene.first_contact_s()
         run_worker(scene, Endpoints.parse(args.endpoints), worker_id=args.worker_id, credit=args.credit,
-                   stop=stop, first_contact_s=args.first_contact_s, keys=stage_keys(args, scene, binder=False))
+                   stop=stop, first_contact_s=wait_s, keys=stage_keys(args, scene, binder=False))
         return 0
 
     return guarded(args, body)
