@@ -6,10 +6,13 @@ Per frame, `frame_stats` measures, on the frame block-averaged to at most
 - ``mean``: the mean intensity (a flash raises it; bleaching lowers it slowly);
 - ``contrast``: the 5-95 % percentile spread (a flash that saturates or an
   exposure change moves it);
-- ``sharpness``: the energy of the fine band (difference of Gaussians 1-2 px)
-  over that of the coarse band (3-6 px); a defocused frame loses the fine band,
+- ``sharpness``: the energy of a fine band (difference of Gaussians 1.5-3 px)
+  over that of a coarse band (4-8 px); a defocused frame loses the fine band,
   while a uniform offset, a gain change (flash, bleaching) or stationary camera
-  noise leave the ratio alone.
+  noise leave the ratio alone. (A 1-2 px band is dominated by camera noise once
+  the frame is blurred: on a noisy photo texture it read a defocused frame
+  sharper than its neighbours; the 1.5-3 px band read it at 0.23-0.47 of them
+  on every texture.)
 
 `FrameQuality` keeps a running robust reference of these (the median over the
 last ``ref_frames`` good frames, so that it follows a contraction or bleaching)
@@ -86,8 +89,8 @@ def frame_stats(image: np.ndarray, *, max_side_px: int = 512) -> FrameStats:
     a = block_mean(img, factor).astype(np.float32)
     sub = a[::2, ::2] if a.size > 65536 else a
     p5, p95 = np.percentile(sub, [5.0, 95.0])
-    fine = _dog_energy(a, 1.0, 2.0)
-    coarse = _dog_energy(a, 3.0, 6.0)
+    fine = _dog_energy(a, 1.5, 3.0)
+    coarse = _dog_energy(a, 4.0, 8.0)
     sharp = fine / coarse if coarse > 0 else 0.0
     return FrameStats(float(a.mean()), float(p95 - p5), float(sharp))
 
