@@ -314,6 +314,11 @@ class OnlineAnalysis:
         in_gel = _interior(gel_nodes, self.k)
 
         m["hencky_areal"] = nanmean_or_nan(st.hencky_areal, in_gel)
+        # the stall's field signal: the median step over the gel's interior (windows at a moving edge are outliers)
+        vals = st.hencky_areal[in_gel] if in_gel is not None and in_gel.shape == st.hencky_areal.shape \
+            else np.ravel(st.hencky_areal)
+        vals = vals[np.isfinite(vals)]
+        stall_signal = float(np.median(vals)) if vals.size else nan
         m["hencky_paper"] = nanmean_or_nan(st.hencky_paper, in_gel)
         m["hencky_paper_cum"] = self._paper.add(m["hencky_paper"])
         lag_mask = None
@@ -366,7 +371,7 @@ class OnlineAnalysis:
             if not frame_bad and seg.area_px > 0:
                 self._prev_seg = seg
 
-        hit = self._stall.update(index, time_s, m["hencky_areal"], bad=pair_bad)
+        hit = self._stall.update(index, time_s, stall_signal, bad=pair_bad)
         if hit is not None:
             self._phases.start_contraction()
             if self._emit_stall:

@@ -233,7 +233,10 @@ def wall_flow(x: np.ndarray, y: np.ndarray, u: np.ndarray, valid: np.ndarray | N
             out.append((float("nan"), float("nan"), 0))
             continue
         med = float(np.median(vals))
-        se = 1.4826 * float(np.median(np.abs(vals - med))) / np.sqrt(vals.size) if vals.size > 1 else float("nan")
+        # the noise from the scatter about each column's median (a gel contracting towards a wall has a
+        # gradient across the band: that is signal, not noise)
+        resid = np.concatenate([u[sel[:, j], j] - np.median(u[sel[:, j], j]) for j in np.flatnonzero(sel.any(0))])
+        se = 1.4826 * float(np.median(np.abs(resid))) / np.sqrt(vals.size) if vals.size > 1 else float("nan")
         out.append((med, se, int(vals.size)))
     (ul, sl, nl), (ur, sr, nr) = out
     return WallFlow(ul, ur, sl, sr, nl, nr)
