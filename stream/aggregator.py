@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import zmq
 
+from gelstream.acquisition.checks import robust_mean
 from gelstream.analysis.events import Event
 from gelstream.analysis.online import OnlineAnalysis
 from gelstream.analysis.uncaging import UncagingClock, UncagingResult
@@ -228,7 +229,9 @@ class Aggregator:
         t0 = time.perf_counter()
         image = np.asarray(msg.arrays["image"])
         truth = truth_from(msg)
-        found = self.clock.update(h.index, h.uncaging_signal, h.time_s)
+        # a flash is seen in the analysed channel; a step in the uncaging channel (the source's signal)
+        signal = robust_mean(image) if self.clock.method == "flash" and self.clock.searching else h.uncaging_signal
+        found = self.clock.update(h.index, signal, h.time_s)
         if found is not None:
             self._uncaging(found)
         time_s = self.clock.time_s(h.time_s)

@@ -87,7 +87,7 @@ def test_folder_watch_takes_the_channels_of_each_file(tmp_path):
 
 # ---------------------------------------------------------------------------------- the aggregator's clock
 def _feed(tmp_path, signal: list[float], *, detect: str = "auto", uncaging_time_s: float | None = None,
-          rerun: bool = False):
+          rerun: bool = False, flash_at: int | None = None):
     """Run the aggregator in-process on frames carrying ``signal``; returns (read_h5, aggregator, run-stop)."""
     data = {"source": {"kind": "synthetic", "channels": 2, "n_frames": len(signal)}, "interval_s": 20.0,
             "outputs": {"rerun": rerun}, "uncaging_detect": detect}
@@ -104,6 +104,8 @@ def _feed(tmp_path, signal: list[float], *, detect: str = "auto", uncaging_time_
     t_src = -(uncaging_time_s or 0.0)
     for i, s in enumerate(signal):
         img = rng.integers(100, 4000, SHAPE, dtype=np.uint16)
+        if i == flash_at:
+            img = img * 4 + 30000  # the UV flash in the analysed image
         common = {"run_id": "R", "seq": i, "index": i, "time_s": 20.0 * i + t_src, "wall_time": time.time(),
                   "uncaging_signal": s}
         if i == 0:
@@ -152,9 +154,7 @@ def test_without_a_step_t0_stays_at_the_first_frame_and_the_summary_says_so(tmp_
 
 
 def test_a_flash_marks_t0_when_the_scene_asks_and_a_scene_time_wins(tmp_path):
-    sig = [1000.0 - i for i in range(10)]
-    sig[3] = 2500.0
-    h5, _, doc = _feed(tmp_path / "a", sig, detect="flash")
+    h5, _, doc = _feed(tmp_path / "a", _steps(99, 10), detect="flash", flash_at=3)  # not in the uncaging channel
     assert doc["uncaging"]["frame"] == 3 and doc["uncaging"]["emitted_frame"] == 4
     np.testing.assert_allclose(h5["frames"]["time_s"], 20.0 * (h5["frames"]["index"] - 3))
     h5, _, doc = _feed(tmp_path / "b", _steps(5), uncaging_time_s=40.0)
