@@ -55,6 +55,10 @@ class TiffSourceConfig(_Strict):
         "per-frame robust mean is used (None: none)."
     )
     z_index: int | None = Field(None, ge=0, description="Z slice to replay from a file with several slices.")
+    max_frame_px: int = Field(
+        16384, ge=16, le=1 << 20, description="Frames of more than max_frame_px squared pixels are refused before "
+        "anything is allocated (a damaged header can declare any size)."
+    )
 
 
     @model_validator(mode="after")
@@ -289,9 +293,9 @@ class OutputsConfig(_Strict):
         True, description="Store raw frames in run.h5 (/frames/image) so a run can be re-analysed."
     )
     frames_compression: Literal["lzf", "gzip", "none"] = Field(
-        "lzf",
-        description="Compression of /frames/image (with byte shuffle): lzf is fast, gzip (level 1) smaller, "
-        "none fastest (see tools/bench_sinks.py).",
+        "gzip",
+        description="Compression of /frames/image (with byte shuffle): gzip level 1 (every HDF5 tool reads it), "
+        "lzf (faster, needs h5py's filter to read), none (see tools/bench_sinks.py).",
     )
 
 
