@@ -136,7 +136,7 @@ def analyse_recording(rec: Recording, *, scene_path: str | None = None, interval
                            transport=transport, pacing=pacing, progress=False,
                            label=rec.name).run(handle_signals=False)
     except GelstreamError as err:  # the recording's own fault: a row, not a traceback in the worker's log
-        return {**failed_row(rec, err), "wall_s": time.monotonic() - t0}
+        return {**failed_row(rec, err, on_worker=True), "wall_s": time.monotonic() - t0}
     stop = summary.get("run_stop", {})
     return {
         **asdict(rec), "status": stop.get("reason", "unknown"), "error": None,
@@ -147,13 +147,14 @@ def analyse_recording(rec: Recording, *, scene_path: str | None = None, interval
     }
 
 
-def failed_row(rec: Recording, err: BaseException) -> dict[str, Any]:
-    """The result row of a recording whose task raised."""
+def failed_row(rec: Recording, err: BaseException, *, on_worker: bool = False) -> dict[str, Any]:
+    """The result row of a recording whose task raised (``host``/``pid`` known only ``on_worker``)."""
     text = str(err) or type(err).__name__
     if not isinstance(err, GelstreamError):
         text = f"{type(err).__name__}: {text}"
     return {**asdict(rec), "status": "failed", "error": text.splitlines()[0], "frames": 0, "pairs": 0,
-            "gaps": [], "events": [], "files": [], "wall_s": None, "host": socket.gethostname(), "pid": os.getpid(),
+            "gaps": [], "events": [], "files": [], "wall_s": None,
+            "host": socket.gethostname() if on_worker else None, "pid": os.getpid() if on_worker else None,
             "daemonic_worker": None}
 
 
