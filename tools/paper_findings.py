@@ -106,6 +106,14 @@ def findings(summary: dict[str, Any], kurt: dict[str, dict[str, Any]]) -> list[d
                        bootstrap_p_runs=t["bootstrap_p_runs"])
         ok = np.isfinite(mw.p_value) and np.nanmean(b) > np.nanmean(a) and mw.p_value < 0.05
         row["reproduced"] = bool(ok)
+        # the same over the 10-90 % rise window (needs no stall end), per run
+        ra = np.array([_get(v, f"{metric}_rise_{stat}") for v in fr])
+        rb = np.array([_get(v, f"{metric}_rise_{stat}") for v in pi])
+        mr = mann_whitney(ra, rb)
+        row.update({"rise window free (per-run)": _ms(ra), "rise window pinned (per-run)": _ms(rb),
+                    "rise window mann_whitney_p_runs": mr.p_value,
+                    "rise window reproduced": bool(np.isfinite(mr.p_value) and np.nanmean(rb) > np.nanmean(ra)
+                                                   and mr.p_value < 0.05)})
         out.append(row)
     for field, kd in kurt.items():
         a = [kd[v["path"]] for v in fr if v["path"] in kd]

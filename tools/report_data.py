@@ -305,6 +305,14 @@ def per_run(run: RunData) -> dict[str, Any]:
             sel = x[(ph == code) & np.isfinite(x)] if x is not None else np.zeros(0)
             v[f"{name}_{pname}_mean"] = float(sel.mean()) if len(sel) else nan
             v[f"{name}_{pname}_var"] = float(sel.var(ddof=1)) if len(sel) >= 2 else nan
+    # the same over the 10-90 % rise of the field strain: a window that needs no stall end (runs without
+    # pre-uncaging frames have no phases beyond "lag"), reported beside the phases, never instead of them
+    rise_sel = (t >= rt.t10_s) & (t <= rt.t90_s) if np.isfinite(rt.t10_s) and np.isfinite(rt.t90_s) else None
+    for name in ORDER_METRICS:
+        x = m.get(name)
+        sel = x[rise_sel & np.isfinite(x)] if x is not None and rise_sel is not None else np.zeros(0)
+        v[f"{name}_rise_mean"] = float(sel.mean()) if len(sel) else nan
+        v[f"{name}_rise_var"] = float(sel.var(ddof=1)) if len(sel) >= 2 else nan
     # kurtosis: live causal rows and offline full rows
     k = m.get("kurtosis")
     v["kurtosis_live_max"] = float(np.nanmax(k)) if k is not None and np.isfinite(k).any() else nan

@@ -34,8 +34,8 @@ def per_run_tests(groups: dict[str, list[RunData]], values: dict[str, dict[str, 
     """Welch and Mann-Whitney between every pair of conditions for each per-run value (the runs are the units)."""
     out = []
     for a, b in _pairs(groups):
-        for key in PER_RUN_TESTED + tuple(f"{m}_{p}_{s}" for m in ORDER_METRICS for p in PHASE_NAMES.values()
-                                          for s in ("var", "mean")):
+        for key in PER_RUN_TESTED + tuple(f"{m}_{p}_{s}" for m in ORDER_METRICS
+                                          for p in (*PHASE_NAMES.values(), "rise") for s in ("var", "mean")):
             xa = np.array([_num(values[str(r.path)].get(key)) for r in groups[a]])
             xb = np.array([_num(values[str(r.path)].get(key)) for r in groups[b]])
             if not (np.isfinite(xa).any() or np.isfinite(xb).any()):
