@@ -107,3 +107,19 @@ def test_hdf5_tools_read_every_dataset(demo_run):
     assert dump.returncode == 0 and "error" not in dump.stderr.lower(), dump.stderr[-2000:]
     one = subprocess.run(["h5dump", "-d", "/metrics/q_abs", "-A", path], capture_output=True, text=True, timeout=60)
     assert one.returncode == 0 and 'ATTRIBUTE "units"' in one.stdout
+
+
+def test_recording_is_compact_and_its_series_equal_the_archive(demo_run):
+    from rerun.chunk import RrdReader
+
+    from gelstream.stream.sinks.readback import read_h5, read_rrd
+
+    reader = RrdReader(str(demo_run / "run.rrd"))
+    chunks = list(reader.stream())
+    assert len(chunks) <= 60, len(chunks)  # + the blueprint's ~40: the whole file stays under 100
+    h5, rrd = read_h5(demo_run / "run.h5"), read_rrd(demo_run / "run.rrd")
+    index = h5["frames"]["index"]
+    for name in ("hencky_areal_cum", "q_abs", "cos2theta", "valid_fraction", "gel_area_um2"):
+        series = rrd["scalars"][f"/metrics/{name}"]
+        np.testing.assert_allclose([series[int(i)] for i in index], h5["metrics"][name], rtol=1e-6, equal_nan=True)
+    assert rrd["rows"]["/camera/image/gel_outline"] == N_FRAMES - 1

@@ -12,8 +12,16 @@ from gelstream.analysis.events import Event
 from gelstream.errors import OutputExistsError
 from gelstream.stream.sinks import open_sinks
 from gelstream.stream.sinks.readback import read_rrd
-from gelstream.stream.sinks.rerun_sink import downsample
-from gelstream.tests.sink_helpers import make_frame, make_result, make_scene
+from gelstream.stream.sinks.rerun_sink import (
+    ARROW_SCALE,
+    MAP_VIEWS,
+    SERIES_VIEWS,
+    blueprint,
+    colormap,
+    downsample,
+    outline_strips,
+)
+from gelstream.tests.sink_helpers import expected_u, make_frame, make_result, make_scene
 
 N_FRAMES = 7
 
@@ -42,7 +50,7 @@ def test_recording_reads_back_with_counts_series_events_and_timelines(tmp_path):
     assert rrd["scalars"]["/metrics/hencky_areal"] == pytest.approx({i: -0.001 * i for i in pairs})
     assert rrd["scalars"]["/metrics/q_abs"] == pytest.approx({i: 0.1 * i for i in pairs})
     assert rrd["time_since_uncaging_s"]["/metrics/hencky_areal"] == pytest.approx({i: 2.0 * i - 4.0 for i in pairs})
-    assert rrd["rows"]["/strain/strain_xx"] == N_FRAMES - 1
+    assert rrd["image_shapes"]["/strain/strain_xx"] == [(3, 4)] * (N_FRAMES - 1)  # on the PIV grid, colour-mapped
     assert any("detachment at frame 5" in t for t in rrd["text"]["/events"])
     assert any("run stopped: completed" in t for t in rrd["text"]["/events"])
     for path in ("/camera/image", "/metrics/hencky_areal", "/events"):
@@ -50,17 +58,114 @@ def test_recording_reads_back_with_counts_series_events_and_timelines(tmp_path):
     assert rrd["n_blueprints"] == 1
 
 
-def test_full_resolution_maps_are_downsampled_like_the_frame(tmp_path):
+def test_gel_mask_becomes_an_outline_on_the_logged_frames_grid(tmp_path):
     (sink,) = open_sinks(tmp_path, make_scene(hdf5=False, rerun_image_downsample=4), run_id="m", versions={},
                          overwrite=False, has_truth=False)  # fmt: skip
     sink.write_frame(make_frame(0))
     sink.write_frame(make_frame(1))
-    full = {"gel_mask": np.ones((48, 64), bool), "strain_xx": np.zeros((3, 4), np.float32)}
+    mask = np.zeros((48, 64), bool)
+    mask[8:40, 16:48] = True  # 32 x 32 px -> rows 2..9, cols 4..11 of the 12 x 16 logged image
+    full = {"gel_mask": mask, "strain_xx": np.zeros((3, 4), np.float32)}
     sink.write_result(make_result(1, maps=full))
     sink.close({"reason": "completed"})
-    shapes = read_rrd(tmp_path / "run.rrd")["image_shapes"]
-    assert shapes["/strain/gel_mask"] == [(12, 16)]  # on the logged frame's grid
-    assert shapes["/strain/strain_xx"] == [(3, 4)]  # PIV-grid maps as they are
+    rrd = read_rrd(tmp_path / "run.rrd")
+    assert "/strain/gel_mask" not in rrd["image_shapes"]  # no black slab
+    assert rrd["rows"]["/camera/image/gel_outline"] == 1
+    assert rrd["image_shapes"]["/strain/strain_xx"] == [(3, 4)]
+
+
+def test_outline_of_a_rectangle_is_its_pixel_centre_corners():
+    mask = np.zeros((10, 12), np.uint8)
+    mask[2:6, 3:9] = 1
+    (strip,) = outline_strips(mask)
+    assert np.array_equal(strip[0], strip[-1])  # closed
+    corners = {tuple(p) for p in strip.tolist()}
+    assert corners == {(3.5, 2.5), (8.5, 2.5), (8.5, 5.5), (3.5, 5.5)}
+    assert outline_strips(np.zeros((4, 4), bool)) == []
+
+
+def test_colormap_is_symmetric_white_at_zero_and_nan_transparent():
+    rgba = colormap(np.array([[-0.02, 0.0, 0.02, np.nan, 0.5]]), 0.02)[0]
+    assert tuple(rgba[1, :3]) == (247, 247, 247) and rgba[1, 3] > 0
+    assert tuple(rgba[0, :3]) == (33, 102, 172)  # the range's ends: blue, red
+    assert tuple(rgba[2, :3]) == (178, 24, 43)
+    assert rgba[3, 3] == 0  # NaN: transparent
+    assert tuple(rgba[4, :3]) == (178, 24, 43)  # beyond the range: the end colour
+    mid = colormap(np.array([-0.01, 0.01]), 0.02)
+    assert mid[0, 2] > mid[0, 0] and mid[1, 0] > mid[1, 2]  # bluish below zero, reddish above
+
+
+def test_arrows_show_valid_vectors_scaled_and_rejected_ones_faint(tmp_path):
+    (sink,) = open_sinks(tmp_path, make_scene(hdf5=False, rerun_image_downsample=2), run_id="a", versions={},
+                         overwrite=False, has_truth=False)  # fmt: skip
+    sink.write_frame(make_frame(0))
+    sink.write_result(make_result(3))  # make_result: vector (0, 3 % 4) is rejected
+    sink.close({"reason": "completed"})
+    from rerun.chunk import RrdReader
+
+    (chunk,) = [c for c in RrdReader(str(tmp_path / "run.rrd")).stream() if c.entity_path == "/camera/image/piv"]
+    batch = chunk.to_record_batch()
+    vectors = np.array(batch.column("Arrows2D:vectors").to_pylist()[0])
+    colors = np.array(batch.column("Arrows2D:colors").to_pylist()[0], dtype=np.uint64)
+    u = expected_u(3)
+    np.testing.assert_allclose(vectors[:, 0], u.ravel() * ARROW_SCALE / 2, rtol=1e-6)
+    alpha = colors & 0xFF
+    assert (alpha == 255).sum() == u.size - 1 and alpha[3] < 128  # row-major: (0, 3) is the 4th vector
+
+
+def test_blueprint_groups_series_by_kind_and_scale():
+    bp = blueprint()
+    views = {}
+
+    def walk(node):
+        for child in getattr(node, "contents", []):
+            if hasattr(child, "origin"):
+                views[str(child.name)] = child
+            else:
+                walk(child)
+
+    walk(bp.root_container)
+    frame = next(v for n, v in views.items() if n.startswith("frame"))
+    assert f"×{ARROW_SCALE:g}" in str(frame.name)
+    assert set(frame.contents) == {"camera/image", "camera/image/piv", "camera/image/gel_outline"}
+    for name, metrics, _ in SERIES_VIEWS:
+        v = views[name]
+        assert {f"metrics/{m}" for m in metrics} <= set(v.contents)
+    strain = views[SERIES_VIEWS[0][0]]
+    assert "markers/**" in strain.contents and "metrics/gel_area_um2" not in strain.contents
+    area = next(v for n, v in views.items() if n.startswith("gel area"))
+    assert area.contents == ["metrics/gel_area_um2"]  # the gel area alone: never beside a strain
+    order = views["order (1)"]
+    assert {"metrics/q_abs", "metrics/cos2theta", "metrics/nematic_order", "metrics/nematic_order_noise_floor"} <= set(
+        order.contents)  # fmt: skip
+    grouped = {m for _, ms, _ in SERIES_VIEWS for m in ms}
+    assert len(grouped) == sum(len(ms) for _, ms, _ in SERIES_VIEWS)  # each series in one view
+    maps = [v for n, v in views.items() if v.contents and str(v.contents[0]).startswith("strain/")]
+    assert [str(v.contents[0]).split("/")[1] for v in maps] == list(MAP_VIEWS)
+    assert all("camera/image/gel_outline" in v.contents and "blue -" in str(v.name) for v in maps)
+    assert any(str(v.origin) == "events" for v in views.values())
+    assert any(str(v.origin) == "description" for v in views.values())
+
+
+def test_a_run_is_tens_of_chunks_not_one_per_row(tmp_path):
+    (sink,) = open_sinks(tmp_path, make_scene(hdf5=False, n_frames=40), run_id="c", versions={}, overwrite=False,
+                         has_truth=False)  # fmt: skip
+    for i in range(40):
+        sink.write_frame(make_frame(i))
+        if i:
+            sink.write_result(make_result(i, metrics={"hencky_areal": -0.001 * i, "hencky_areal_cum": -0.001 * i}))
+    sink.write_event(Event("detachment", 5, 6.0, 0.8, "left wall"))
+    sink.close({"reason": "completed"})
+    from rerun.chunk import RrdReader
+
+    chunks = list(RrdReader(str(tmp_path / "run.rrd")).stream())
+    per_entity: dict[str, int] = {}
+    for c in chunks:
+        per_entity[c.entity_path] = per_entity.get(c.entity_path, 0) + 1
+    assert per_entity["/camera/image"] <= 2 and per_entity["/metrics/hencky_areal"] <= 2, per_entity
+    assert len(chunks) < 40, per_entity  # one chunk per row would be > 40 x 8
+    rrd = read_rrd(tmp_path / "run.rrd")
+    assert rrd["scalars"]["/markers/detachment"] == pytest.approx({5: -0.005})  # on the strain curve
 
 
 def test_downsample_is_a_block_mean():

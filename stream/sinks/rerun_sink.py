@@ -3,21 +3,30 @@
 Entity paths mirror the pipeline:
 
 - ``camera/image``: the frame, block-averaged by ``outputs.rerun_image_downsample``
-  (its pixel grid is the downsampled one);
-- ``camera/image/piv``: the PIV vectors as ``Arrows2D`` in that grid, lengths
-  multiplied by `ARROW_SCALE` so that sub-pixel motion is visible;
-- ``strain/<name>``: per-pair maps (``PairResult.maps``) as images (maps of
-  the frame's shape downsampled like the frame; masks as 0/255);
-- ``metrics/<name>``: every scalar metric as ``Scalars``;
-- ``events``: detected events as ``TextLog``.
+  (the logged image's pixel grid; everything spatial is drawn on it);
+- ``camera/image/piv``: the valid PIV vectors as ``Arrows2D``, lengths multiplied
+  by `ARROW_SCALE` (stated in the view's name); rejected (replaced) vectors are
+  drawn faint and thin;
+- ``camera/image/gel_outline``: the outline of the segmented gel (``LineStrips2D``);
+- ``strain/<name>``: each per-pair map on the PIV grid, colour-mapped (blue - white -
+  red, a fixed symmetric range `MAP_RANGES` stated in the view's name) and placed
+  on the frame's pixel grid by a static ``Transform3D``; ``gel_mask`` is drawn as
+  the outline, not as an image;
+- ``metrics/<name>``: every scalar metric as ``Scalars`` (and ``truth_*`` for a
+  simulated source), named and coloured by a static ``SeriesLines``;
+- ``markers/<kind>``: each event as a point on the accumulated strain curve;
+- ``events``: the event log (``TextLog``); ``description``: the run (``TextDocument``).
 
 Timelines: ``frame`` (sequence, the frame index) and ``time_since_uncaging``
-(duration, s). The blueprint (image with arrows, metric time series, event
-log) is built in code (`blueprint`). ``outputs.rerun_serve`` also serves the
-recording to a live viewer over gRPC, bound to 127.0.0.1 only
-(``rerun+http://127.0.0.1:PORT/proxy``). This sink never spawns the viewer;
-the ``rerun`` viewer application records usage analytics unless ``rerun
-analytics disable`` has been run (DESIGN §7).
+(duration, s). The blueprint (`blueprint`) groups the series by kind and scale
+(`SERIES_VIEWS`). Chunks: the scalar series are kept in memory and sent as one
+column each at close, and the batcher flushes the images every `FLUSH_TICK_S`,
+so a run has tens of chunks, not one per row (the web viewer loads it in
+seconds). With ``outputs.rerun_serve`` the series are logged live instead, and
+the recording is also served to a live viewer over gRPC, bound to 127.0.0.1 only
+(``rerun+http://127.0.0.1:PORT/proxy``). This sink never spawns the viewer; the
+``rerun`` viewer application records usage analytics unless ``rerun analytics
+disable`` has been run (DESIGN §7).
 """
 
 from __future__ import annotations
@@ -27,6 +36,7 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
@@ -37,11 +47,45 @@ from gelstream.stream.frame import Frame
 from gelstream.stream.results import PairResult
 from gelstream.stream.scene import Scene
 from gelstream.stream.sinks.base import claim_output, metric_value
+from gelstream.stream.sinks.outputs_table import describe, label
 
 log = logging.getLogger(__name__)
 
 ARROW_SCALE = 10.0
 APPLICATION_ID = "gelstream"
+FLUSH_TICK_S = 10.0
+"""The batcher gathers rows this long (or 64 MiB) before it writes a chunk."""
+PALETTE = ((0, 114, 178), (213, 94, 0), (0, 158, 115), (204, 121, 167), (230, 159, 0), (86, 180, 233),
+           (0, 0, 0))  # fmt: skip
+"""Okabe-Ito, as in `gelstream.tools.figstyle`."""
+NOISE_GREY = (150, 150, 150)
+OUTLINE_COLOR = (255, 215, 0)
+MAP_RANGES = {"hencky_areal_cum_field": 0.25}
+"""Symmetric colour range of each map (+- value, units of the map); every other map: `MAP_RANGE_DEFAULT`."""
+MAP_RANGE_DEFAULT = 0.02
+SERIES_VIEWS: tuple[tuple[str, tuple[str, ...], tuple[float, float] | None], ...] = (
+    ("strain, accumulated (1; contraction < 0)",
+     ("hencky_areal_cum", "hencky_paper_cum", "boundary_hencky_cum", "boundary_hencky_paper_cum",
+      "truth_hencky_areal_cum"), None),
+    ("order (1)", ("cos2theta", "q_abs", "q_abs_noise_floor", "nematic_order", "nematic_order_noise_floor"),
+     (-1.0, 1.0)),
+    ("kurtosis (1; Gaussian = 3)", ("kurtosis",), None),
+    ("activity <sigma^2> (model units)", ("activity",), None),
+    ("strain per step (1)", ("hencky_areal", "hencky_paper", "linear_contractility", "truth_mean_areal_hencky"),
+     None),
+    ("PIV valid fraction (1)", ("valid_fraction",), (0.0, 1.0)),
+    ("excluded windows (count)", ("n_no_direction", "n_no_gradient", "n_invalid_j", "n_lost_points"), None),
+    ("gel area (um^2)", ("gel_area_um2",), None),
+    ("uncaging signal (ADU)", ("uncaging_signal",), None),
+)  # fmt: skip
+"""Time-series views: name (kind and unit), the metrics in it, a fixed y range or None."""
+MAIN_SERIES_VIEWS = 4
+"""The first views are shown side by side; the others are tabs."""
+MAP_VIEWS = ("hencky_areal_cum_field", "hencky_areal", "exx", "eyy", "exy")
+EVENT_MARKERS = {"uncaging": "Diamond", "stall_end": "Circle", "detachment": "Cross", "hourglass": "Square",
+                 "local_rupture": "Asterisk", "global_rupture": "Plus"}  # fmt: skip
+_EXTRA_LABELS = {"truth_hencky_areal_cum": "true areal Hencky strain, accumulated",
+                 "truth_mean_areal_hencky": "true areal Hencky strain per step"}  # fmt: skip
 
 
 def downsample(image: np.ndarray, factor: int) -> np.ndarray:
@@ -61,23 +105,111 @@ def downsample(image: np.ndarray, factor: int) -> np.ndarray:
     return np.rint(mean).astype(img.dtype) if img.dtype.kind in "ui" else mean
 
 
+def series_label(name: str) -> str:
+    """The words a series is shown with (from the outputs table)."""
+    return _EXTRA_LABELS.get(name) or label(f"metrics/{name}")
+
+
+def series_style(name: str) -> tuple[str, tuple[int, int, int], float]:
+    """Name, colour and width of a series: Okabe-Ito by its place in its view, noise floors grey and thin."""
+    group = next((ms for _, ms, _ in SERIES_VIEWS if name in ms), ())
+    i = group.index(name) if name in group else 0
+    noise = name.endswith("noise_floor")
+    color = NOISE_GREY if noise else (90, 90, 90) if name.startswith("truth_") else PALETTE[i % len(PALETTE)]
+    return series_label(name), color, 1.0 if noise else 2.0
+
+
+GROUPED = frozenset(m for _, ms, _ in SERIES_VIEWS for m in ms)
+OTHER_ENTITY = "metrics/other"
+"""The diagnostics in no view of their own: one entity, one series each (all are in run.h5)."""
+
+
+def map_view_name(name: str) -> str:
+    """``"Exx (1), blue -0.02 ... red +0.02"``: the map, its unit and its fixed colour range."""
+    r = MAP_RANGES.get(name, MAP_RANGE_DEFAULT)
+    units = describe(f"maps/{name}").units
+    return f"{label(f'maps/{name}')} ({units}): blue -{r:g} … red +{r:g}"
+
+
+def frame_view_name() -> str:
+    """The frame view's name, with the arrow scale."""
+    return f"frame · valid PIV vectors ×{ARROW_SCALE:g} (faint: rejected) · gel outline"
+
+
+def _series_view(
+    name: str, metrics: tuple[str, ...], y_range: tuple[float, float] | None, *, legend: bool = False
+) -> rrb.TimeSeriesView:
+    return rrb.TimeSeriesView(
+        name=name, origin="/", contents=[f"metrics/{m}" for m in metrics] + (
+            ["markers/**"] if metrics[0] == "hencky_areal_cum" else []),
+        axis_y=rrb.ScalarAxis(range=y_range, zoom_lock=False) if y_range else None,
+        plot_legend=rrb.PlotLegend(rrb.Corner2D.LeftBottom, visible=True) if legend else None,
+    )  # fmt: skip
+
+
 def blueprint() -> rrb.Blueprint:
-    """The default layout: frame with PIV arrows, metric time series, event log, strain maps."""
+    """The default layout, built from `SERIES_VIEWS` and `MAP_VIEWS`.
+
+    Left: the frame with valid PIV arrows and the gel outline above one view per
+    strain map. Right: accumulated strain (with event markers), order, kurtosis
+    and activity side by side, the other series in tabs, the event log and the
+    run description.
+    """
+    other = rrb.TimeSeriesView(name="other diagnostics (mixed units, see run.h5)", origin="/",
+                               contents=[OTHER_ENTITY])  # fmt: skip
+    maps = [rrb.Spatial2DView(name=map_view_name(m), origin="/", contents=[f"strain/{m}", "camera/image/gel_outline"])
+            for m in MAP_VIEWS]  # fmt: skip
+    main = [_series_view(*v, legend=len(v[1]) > 1) for v in SERIES_VIEWS[:MAIN_SERIES_VIEWS]]
+    tabs = [_series_view(*v) for v in SERIES_VIEWS[MAIN_SERIES_VIEWS:]] + [other]
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial2DView(name="frame + PIV", origin="camera/image"),
-                rrb.Spatial2DView(name="strain maps", origin="strain"),
+                rrb.Spatial2DView(name=frame_view_name(), origin="/",
+                                  contents=["camera/image", "camera/image/piv", "camera/image/gel_outline"]),
+                rrb.Grid(*maps),
+                row_shares=[3, 2],
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(name="metrics", origin="metrics"),
-                rrb.TextLogView(name="events", origin="events"),
-                row_shares=[3, 1],
+                rrb.Grid(*main, grid_columns=2),
+                rrb.Tabs(*tabs),
+                rrb.Tabs(rrb.TextLogView(name="events", origin="events"),
+                         rrb.TextDocumentView(name="run description", origin="description")),
+                row_shares=[4, 2, 1],
             ),
-            column_shares=[3, 2],
+            column_shares=[2, 3],
         ),
         collapse_panels=True,
-    )
+    )  # fmt: skip
+
+
+def colormap(values: np.ndarray, half_range: float) -> np.ndarray:
+    """RGBA uint8 of ``values`` on a blue - white - red scale over ``[-half_range, +half_range]``; NaN transparent.
+
+    Values beyond the range take the end colour (the range is the view's, the data are not clipped).
+    """
+    v = np.asarray(values, np.float64)
+    t = np.clip((v / half_range + 1.0) / 2.0, 0.0, 1.0)
+    t = np.nan_to_num(t, nan=0.5)
+    blue, white, red = np.array([33, 102, 172.0]), np.array([247, 247, 247.0]), np.array([178, 24, 43.0])
+    lo = t[..., None] < 0.5
+    a = np.where(lo, t[..., None] * 2, (t[..., None] - 0.5) * 2)
+    rgb = np.where(lo, blue + (white - blue) * a, white + (red - white) * a)
+    alpha = np.where(np.isfinite(v), 230, 0)[..., None]
+    return np.concatenate([np.rint(rgb), alpha], axis=-1).astype(np.uint8)
+
+
+def outline_strips(mask: np.ndarray) -> list[np.ndarray]:
+    """The outer contours of a mask as closed line strips in pixel coordinates (pixel centres at +0.5)."""
+    m = (np.asarray(mask) > 0).astype(np.uint8)
+    if not m.any():
+        return []
+    contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    strips = []
+    for c in contours:
+        pts = c[:, 0, :].astype(np.float32) + 0.5
+        if len(pts) >= 2:
+            strips.append(np.vstack([pts, pts[:1]]))
+    return strips
 
 
 class RerunSink:
@@ -98,23 +230,49 @@ class RerunSink:
     def __init__(self, path: Path, scene: Scene, *, run_id: str, overwrite: bool) -> None:
         self.path = claim_output(Path(path), overwrite=overwrite)
         self.downsample = scene.outputs.rerun_image_downsample
+        self.live = bool(scene.outputs.rerun_serve)
         self.counts: dict[str, int] = {"frames": 0, "results": 0, "events": 0}
         self._closed = False
         self._frame_shape: tuple[int, ...] | None = None
-        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id)
+        self._series: dict[str, tuple[list[int], list[float], list[float]]] = {}
+        self._styled: set[str] = set()
+        self._truth_cum = 0.0
+        self._events: list[Event] = []
+        batcher = rr.ChunkBatcherConfig.LOW_LATENCY() if self.live else rr.ChunkBatcherConfig(
+            flush_tick=FLUSH_TICK_S, flush_num_bytes=64 * 2**20, flush_num_rows=1_000_000)  # fmt: skip
+        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id, batcher_config=batcher)
         sinks: list[Any] = [rr.FileSink(str(self.path))]
         self.server_uri: str | None = None
-        if scene.outputs.rerun_serve:
+        if self.live:
             server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=scene.outputs.rerun_serve_port)
             self.server_uri = server.uri
             sinks.append(server)
             log.info("rerun live viewer: rerun --connect %s", self.server_uri)
         self.rec.set_sinks(*sinks, default_blueprint=blueprint())
-        self.rec.log("description", rr.TextDocument(f"{scene.name}: {scene.description}"), static=True)
+        self.rec.log("description", rr.TextDocument(_description(scene), media_type="text/markdown"), static=True)
+        if self.live:
+            for kind, marker in EVENT_MARKERS.items():
+                style = rr.SeriesPoints(names=kind.replace("_", " "), markers=marker, colors=(0, 0, 0),
+                                        marker_sizes=6.0)  # fmt: skip
+                self.rec.log(f"markers/{kind}", style, static=True)
 
     def _time(self, index: int, time_s: float) -> None:
         self.rec.set_time("frame", sequence=int(index))
         self.rec.set_time("time_since_uncaging", duration=float(time_s))
+
+    def _scalar(self, name: str, index: int, time_s: float, value: float) -> None:
+        if self.live:
+            if name not in self._styled:
+                self._styled.add(name)
+                label_, color, width = series_style(name)
+                style = rr.SeriesLines(names=label_, colors=color, widths=width)
+                self.rec.log(f"metrics/{name}", style, static=True)
+            self.rec.log(f"metrics/{name}", rr.Scalars(value))
+            return
+        frames, times, values = self._series.setdefault(name, ([], [], []))
+        frames.append(int(index))
+        times.append(float(time_s))
+        values.append(float(value))
 
     def write_frame(self, frame: Frame) -> None:
         """Log the downsampled frame at ``camera/image`` and its uncaging signal at ``metrics/uncaging_signal``."""
@@ -124,11 +282,20 @@ class RerunSink:
         self._frame_shape = tuple(np.shape(frame.image))
         self.rec.log("camera/image", rr.Image(downsample(frame.image, self.downsample)))
         if frame.uncaging_signal is not None and np.isfinite(frame.uncaging_signal):
-            self.rec.log("metrics/uncaging_signal", rr.Scalars(float(frame.uncaging_signal)))
+            self._scalar("uncaging_signal", frame.index, frame.time_s, float(frame.uncaging_signal))
         self.counts["frames"] += 1
 
+    def _place(self, x: np.ndarray, y: np.ndarray) -> rr.Transform3D:
+        """The transform that lays a PIV-grid map's cells onto the logged frame's pixel grid."""
+        k = float(self.downsample)
+        dx = float(x[1] - x[0]) if len(x) > 1 else 1.0
+        dy = float(y[1] - y[0]) if len(y) > 1 else 1.0
+        sx, sy = dx / k, dy / k
+        tx, ty = (float(x[0]) + 0.5) / k - sx / 2, (float(y[0]) + 0.5) / k - sy / 2
+        return rr.Transform3D(translation=[tx, ty, 0.0], scale=[sx, sy, 1.0])
+
     def write_result(self, result: PairResult) -> None:
-        """Log the PIV arrows, the maps and every metric of one pair."""
+        """Log the PIV arrows, the gel outline, the colour-mapped maps and every metric of one pair."""
         if self._closed:
             return
         r, k = result, float(self.downsample)
@@ -136,49 +303,143 @@ class RerunSink:
         fld = r.field
         xx, yy = np.meshgrid(np.asarray(fld.x, np.float32), np.asarray(fld.y, np.float32))
         ok = np.isfinite(fld.u) & np.isfinite(fld.v)
-        origins = np.c_[xx[ok], yy[ok]] / k
+        valid = ok & np.asarray(fld.valid, bool)
+        origins = (np.c_[xx[ok], yy[ok]] + 0.5) / k
         vectors = np.c_[fld.u[ok], fld.v[ok]].astype(np.float32) * (ARROW_SCALE / k)
-        colors = np.where(fld.valid[ok][:, None], [[80, 220, 80]], [[230, 120, 40]]).astype(np.uint8)
-        self.rec.log("camera/image/piv", rr.Arrows2D(origins=origins, vectors=vectors, colors=colors))
+        good = valid[ok]
+        colors = np.where(good[:, None], [[60, 230, 60, 255]], [[200, 200, 200, 70]]).astype(np.uint8)
+        radii = np.where(good, 0.5, 0.2).astype(np.float32)
+        self.rec.log("camera/image/piv", rr.Arrows2D(origins=origins, vectors=vectors, colors=colors, radii=radii))
         for name, arr in r.maps.items():
             arr = np.asarray(arr)
-            if arr.dtype == np.bool_:
-                arr = arr.astype(np.uint8) * 255
-            if arr.shape == self._frame_shape:  # a full-resolution map: onto the logged image's grid
-                arr = downsample(arr, self.downsample)
-            self.rec.log(f"strain/{name}", rr.Image(arr if arr.dtype == np.uint8 else arr.astype(np.float32)))
+            if name == "gel_mask" or arr.dtype == np.bool_ or arr.dtype.kind in "ui":
+                if arr.shape == self._frame_shape:
+                    arr = downsample(arr.astype(np.uint8), self.downsample)
+                    strips = outline_strips(arr)
+                    self.rec.log("camera/image/gel_outline", rr.LineStrips2D(strips, colors=OUTLINE_COLOR,
+                                                                             radii=0.6))  # fmt: skip
+                continue
+            if arr.ndim != 2 or arr.shape != fld.shape or 0 in arr.shape:
+                continue  # not on the PIV grid: the archive has it
+            # the transform rides in the image's row: one chunk per map, not two
+            self.rec.log(f"strain/{name}", rr.Image(colormap(arr, MAP_RANGES.get(name, MAP_RANGE_DEFAULT))),
+                         self._place(np.asarray(fld.x), np.asarray(fld.y)))  # fmt: skip
         for name, raw in r.metrics.items():
             try:
                 value = metric_value(raw)
             except TypeError:
                 continue  # counted by the HDF5 sink, the archive
-            self.rec.log(f"metrics/{name}", rr.Scalars(value))
+            self._scalar(name, r.index, r.time_s, value)
         if "mean_areal_hencky" in r.truth:
-            self.rec.log("metrics/truth_mean_areal_hencky", rr.Scalars(float(r.truth["mean_areal_hencky"])))
+            step = float(r.truth["mean_areal_hencky"])
+            self._truth_cum += step if np.isfinite(step) else 0.0
+            self._scalar("truth_mean_areal_hencky", r.index, r.time_s, step)
+            self._scalar("truth_hencky_areal_cum", r.index, r.time_s, self._truth_cum)
         self.counts["results"] += 1
 
+    def set_time_origin(self, offset_s: float) -> None:
+        """The uncaging was found ``offset_s`` after the old t = 0: shift the series not yet sent."""
+        for _, times, _ in self._series.values():
+            times[:] = [t - offset_s for t in times]
+
     def write_event(self, event: Event) -> None:
-        """Log one event line at ``events``."""
+        """Log one event line at ``events`` (and, live, its marker on the strain curve)."""
         if self._closed:
             return
         self._time(event.frame, event.time_s)
         text = f"{event.kind} at frame {event.frame} (t={event.time_s:.3g} s, confidence {event.confidence:.2f})"
+        emitted = getattr(event, "emitted_frame", None)
+        if emitted is not None and emitted != event.frame:
+            text += f", emitted at frame {emitted}"
         if event.detail:
             text += f": {event.detail}"
         self.rec.log("events", rr.TextLog(text, level="WARN" if "rupture" in event.kind else "INFO"))
+        self._events.append(event)
         self.counts["events"] += 1
 
+    def _send_columns(self) -> None:
+        """The buffered series, one column each, and the event markers on the accumulated strain."""
+        other = sorted(n for n in self._series if n not in GROUPED)
+        for name, (frames, times, values) in self._series.items():
+            if name in other:
+                continue
+            label_, color, width = series_style(name)
+            n = len(values)
+            self.rec.send_columns(
+                f"metrics/{name}",
+                indexes=[rr.TimeColumn("frame", sequence=frames), rr.TimeColumn("time_since_uncaging", duration=times)],
+                columns=[*rr.Scalars.columns(scalars=values),  # the style rides along: no static chunk per series
+                         *rr.SeriesLines.columns(names=[label_] * n, colors=[color] * n, widths=[width] * n)],
+            )  # fmt: skip
+        if other:
+            self._send_other(other)
+        frames, times, values = self._series.get("hencky_areal_cum", ([], [], []))
+        at = dict(zip(frames, zip(times, values, strict=True), strict=True))
+        marks: dict[str, tuple[list[int], list[float], list[float]]] = defaultdict(lambda: ([], [], []))
+        for ev in self._events:
+            if ev.frame in at and np.isfinite(at[ev.frame][1]):
+                f_, t_, v_ = marks[ev.kind if ev.kind in EVENT_MARKERS else "stall_end"]
+                f_.append(int(ev.frame))
+                t_.append(at[ev.frame][0])
+                v_.append(at[ev.frame][1])
+        for kind, (f_, t_, v_) in marks.items():
+            n = len(v_)
+            self.rec.send_columns(
+                f"markers/{kind}",
+                indexes=[rr.TimeColumn("frame", sequence=f_), rr.TimeColumn("time_since_uncaging", duration=t_)],
+                columns=[*rr.Scalars.columns(scalars=v_),
+                         *rr.SeriesPoints.columns(names=[kind.replace("_", " ")] * n, markers=[EVENT_MARKERS[kind]] * n,
+                                                  colors=[(0, 0, 0)] * n, marker_sizes=[6.0] * n)],
+            )  # fmt: skip
+
+    def _send_other(self, names: list[str]) -> None:
+        """The diagnostics in no view: one entity, one series per name, rows on the union of their frames."""
+        rows = sorted({(f, t) for n in names for f, t in zip(self._series[n][0], self._series[n][1], strict=True)})
+        at = {f: i for i, (f, _) in enumerate(rows)}
+        table = np.full((len(rows), len(names)), np.nan)
+        for j, n in enumerate(names):
+            for f, v in zip(self._series[n][0], self._series[n][2], strict=True):
+                table[at[f], j] = v
+        m, t = len(names), len(rows)
+        colors = np.array([PALETTE[j % len(PALETTE)] for j in range(m)], np.uint8)
+        self.rec.send_columns(
+            OTHER_ENTITY,
+            indexes=[rr.TimeColumn("frame", sequence=[f for f, _ in rows]),
+                     rr.TimeColumn("time_since_uncaging", duration=[x for _, x in rows])],
+            columns=[*rr.Scalars.columns(scalars=table.ravel()).partition([m] * t),
+                     *rr.SeriesLines.columns(names=np.tile([series_label(n) for n in names], t),
+                                             colors=np.tile(colors, (t, 1))).partition([m] * t)],
+        )  # fmt: skip
+
     def close(self, run_stop: dict[str, Any]) -> None:
-        """Log the run-stop summary, flush and end the recording (idempotent)."""
+        """Send the series, log the run-stop summary, flush and end the recording (idempotent)."""
         if self._closed:
             return
         self._closed = True
         try:
+            if not self.live:
+                self._send_columns()
             reason = run_stop.get("reason", "")
             self.rec.log("events", rr.TextLog(f"run stopped: {reason}", level="INFO"))
             self.rec.flush(timeout_sec=30.0)
         finally:
             self.rec.disconnect()
+
+
+def _description(scene: Scene) -> str:
+    """The run description shown in the viewer (markdown)."""
+    unc = f"{scene.uncaging_time_s:g} s" if scene.uncaging_time_s is not None else "found from the data"
+    lines = [
+        f"# {scene.name}", "", scene.description or "(no description)", "",
+        f"- source: {scene.source.kind}; boundary: {scene.boundary.kind}",
+        f"- pixel size {scene.pixel_size_um:g} µm, frame interval "
+        + (f"{scene.interval_s:g} s" if scene.interval_s is not None else "from the file"),
+        f"- uncaging: {unc}; PIV preset {scene.piv.preset}",
+        f"- arrows: valid PIV vectors × {ARROW_SCALE:g} (displacement per frame pair); faint: rejected",
+        "- maps: blue = contraction, red = dilation, fixed range in each view's name",
+        "- signs as measured: contraction is negative strain",
+    ]  # fmt: skip
+    return "\n".join(lines)
 
 
 def read_rrd(path: str | Path) -> dict[str, Any]:
