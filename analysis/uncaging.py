@@ -23,8 +23,11 @@ Confidence: `analysis.events.confidence_from_margin` (the same for every event) 
 smallest rise among the confirming frames as a multiple of the threshold: 0.5 just at the threshold,
 1 at three times it.
 
-`UncagingClock` applies the same tests online: fed one frame at a time, it decides once, at the arrival
-of the last confirming frame (``emitted_frame``), and maps the source's times to times since uncaging.
+The uncaging channel (method ``'channel'``) is searched for a step or, failing that, a one-frame flash
+(the UV flash excites it; the level may fall back after it); the analysed channel (``'flash'``) for a
+flash only. `UncagingClock` applies the same tests online (`find_uncaging` is its offline twin): fed one
+frame at a time, it decides once, at the arrival of the last confirming frame (``emitted_frame``), and
+maps the source's times to times since uncaging.
 """
 
 from __future__ import annotations
@@ -165,6 +168,42 @@ def find_flash(
     return None
 
 
+def _decide(x: np.ndarray, method: str, confirm: int) -> UncagingResult | None:
+    """What the arrival of the last value of ``x`` decides (positions relative to ``x``).
+
+    ``'channel'``: a step confirmed now, else a flash of the uncaging channel that has just fallen back
+    (the UV flash itself excites it); ``'flash'``: a flash of the analysed channel.
+    """
+    if method == "channel":
+        s = x.size - confirm  # the one step candidate this frame can newly confirm
+        hit = _step_at(x, s, min_rel=STEP_MIN_REL, k_sd=STEP_K_SD, confirm=confirm) if s >= 1 else None
+        if hit is not None:
+            return hit
+    k = x.size - 2
+    return _flash_at(x, k, min_rel=FLASH_MIN_REL, k_sd=FLASH_K_SD) if k >= 0 else None
+
+
+def find_uncaging(
+    signal: Sequence[float] | np.ndarray, *, method: str = "channel", confirm: int = STEP_CONFIRM
+) -> UncagingResult | None:
+    """The uncaging frame as `UncagingClock` finds it online, from the whole series at once.
+
+    ``method='channel'``: the first step up (`find_step`) or one-frame flash (`find_flash`) of the
+    uncaging channel's signal, whichever is decided first; ``'flash'``: the first flash.
+    """
+    if method not in ("channel", "flash"):
+        raise bad_value("method", method, "choose 'channel' or 'flash'")
+    _check(min_rel=STEP_MIN_REL, k_sd=STEP_K_SD, confirm=confirm)
+    x = np.asarray(signal, np.float64).ravel()
+    keep = WINDOW + confirm + 1
+    for p in range(1, x.size):
+        lo = max(0, p + 1 - keep)
+        hit = _decide(x[lo : p + 1], method, confirm)
+        if hit is not None:
+            return UncagingResult(lo + hit.frame, p, hit.confidence, hit.excess, hit.threshold, hit.method)
+    return None
+
+
 def _check(*, min_rel: float, k_sd: float, confirm: int) -> None:
     if not min_rel > 0:
         raise bad_value("min_rel", min_rel, "give the smallest relative rise, > 0 (e.g. 0.05)")
@@ -180,7 +219,8 @@ class UncagingClock:
     Parameters
     ----------
     method : {'scene', 'channel', 'flash', 'none'}
-        ``'channel'``: `find_step` on the uncaging signal; ``'flash'``: `find_flash`; ``'scene'`` and
+        ``'channel'``: a step (`find_step`) or a flash (`find_flash`) of the uncaging signal;
+        ``'flash'``: a flash (`find_flash`) of the analysed channel's signal; ``'scene'`` and
         ``'none'``: no search (the source's times are kept: the scene's uncaging time, or t = 0 at the
         first frame).
     confirm : int
@@ -240,12 +280,7 @@ class UncagingClock:
         self._time.append(float(time_s))
         x = np.asarray(self._x)
         base = pos - (x.size - 1)  # feeding position of x[0]
-        if self.method == "channel":
-            s = x.size - self.confirm  # the one candidate this frame can newly confirm
-            hit = _step_at(x, s, min_rel=STEP_MIN_REL, k_sd=STEP_K_SD, confirm=self.confirm) if s >= 1 else None
-        else:
-            k = x.size - 2
-            hit = _flash_at(x, k, min_rel=FLASH_MIN_REL, k_sd=FLASH_K_SD) if k >= 0 else None
+        hit = _decide(x, self.method, self.confirm)
         if hit is None:
             return None
         at = hit.frame
@@ -265,12 +300,15 @@ class UncagingClock:
         if self.method == "scene":
             note = "t = 0 from the scene's uncaging_time_s"
         elif r is not None:
-            note = (f"uncaging found at frame {self.frame} ({r.method}), emitted at frame {self.emitted_frame}; "
-                    f"t = 0 there")
+            how = {"channel": "step of the uncaging channel", "flash": "flash"}[r.method]
+            if r.method == "flash" and self.method == "channel":
+                how = "flash in the uncaging channel"
+            note = f"uncaging found at frame {self.frame} ({how}), emitted at frame {self.emitted_frame}; t = 0 there"
         elif self.method == "none":
             note = "no uncaging search (no uncaging channel, uncaging_detect): t = 0 at the first frame"
         else:
-            note = f"no uncaging {'step' if self.method == 'channel' else 'flash'} found: t = 0 at the first frame"
+            what = "step or flash in the uncaging channel" if self.method == "channel" else "flash in the image"
+            note = f"no uncaging found (no {what}): t = 0 at the first frame"
         return {
             "method": self.method,
             "found": r is not None,

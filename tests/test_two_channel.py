@@ -149,7 +149,8 @@ def test_without_a_step_t0_stays_at_the_first_frame_and_the_summary_says_so(tmp_
     assert not [e for e in h5["events"] if e["kind"] == "uncaging"]
     np.testing.assert_allclose(h5["frames"]["time_s"], 20.0 * h5["frames"]["index"])
     assert doc["uncaging"]["found"] is False and doc["uncaging"]["method"] == "channel"
-    assert "no uncaging step found: t = 0 at the first frame" in doc["uncaging"]["note"]
+    note = doc["uncaging"]["note"]
+    assert note == "no uncaging found (no step or flash in the uncaging channel): t = 0 at the first frame"
     assert agg.online.baseline_end_frame is None
 
 
@@ -188,7 +189,7 @@ def test_two_channel_replay_from_the_cli_with_a_scene(tmp_path):
                      '[outputs]\nrerun = false\n')
     proc = _gelstream("replay", str(path), "--scene", str(scene), "--out", str(tmp_path / "o"))
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "t = 0: no uncaging step found: t = 0 at the first frame" in proc.stdout  # the step is at frame 0
+    assert "t = 0: no uncaging found (no step or flash in the uncaging channel)" in proc.stdout  # step at frame 0
     h5 = read_h5(tmp_path / "o" / "run.h5")
     assert h5["attrs"]["scene"]["source"]["channel"] == 0
     np.testing.assert_allclose(h5["frames"]["time_s"], 20.0 * h5["frames"]["index"])

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gelstream.acquisition import SyntheticSource
-from gelstream.analysis.uncaging import UncagingClock, find_flash, find_step, noise_sd
+from gelstream.analysis.uncaging import UncagingClock, find_flash, find_step, find_uncaging, noise_sd
 from gelstream.stream.scene import SyntheticSourceConfig
 
 
@@ -43,18 +43,24 @@ def test_no_false_step_when_it_is_at_frame_0_or_absent(case):
     assert find_step(x) is None
     clock = _online(x)
     assert clock.frame is None and clock.offset_s == 0.0 and clock.time_s(40.0) == 40.0  # t = 0 at the first frame
-    assert clock.summary()["found"] is False and "t = 0 at the first frame" in clock.summary()["note"]
+    assert clock.summary()["found"] is False and "no uncaging found" in clock.summary()["note"]
 
 
-def test_a_flash_or_a_dip_in_the_uncaging_channel_is_not_a_step():
+def test_a_flash_in_the_uncaging_channel_is_no_step_but_marks_the_uncaging_and_a_dip_is_nothing():
     rng = np.random.default_rng(0)
     x = 1000.0 * 0.99 ** np.arange(30) + rng.normal(0, 2.0, 30)
     flashy = x.copy()
-    flashy[10] *= 3.0  # one bright frame, back at once
+    flashy[10] *= 3.0  # one bright frame (the UV flash excites the channel), back at once
     dip = x.copy()
     dip[15:] *= 0.8
     assert find_step(flashy) is None and find_step(dip) is None
-    assert _online(flashy).frame is None
+    clock = _online(flashy)
+    assert clock.frame == 10 and clock.emitted_frame == 11 and clock.result.method == "flash"
+    assert "flash in the uncaging channel" in clock.summary()["note"]
+    assert _online(dip).frame is None and find_uncaging(dip) is None
+    both = flashy.copy()
+    both[10:] += 200.0  # flash and step at once: the step
+    assert _online(both).frame == 10 and _online(both).result.method == "channel"
 
 
 def test_noise_sets_the_threshold_of_a_small_step():
@@ -72,7 +78,9 @@ def test_online_and_offline_agree_on_random_series():
         n, s = 30, int(rng.integers(1, 40))
         x = 500.0 + rng.normal(0, rng.uniform(0.5, 20.0), n) - np.arange(n) * rng.uniform(0, 3.0)
         x[s:] += rng.uniform(0, 150.0)
-        off = find_step(x)
+        if trial % 3 == 0:
+            x[int(rng.integers(0, n))] *= rng.uniform(1.0, 3.0)  # a flash, sometimes
+        off = find_uncaging(x)
         clock = _online(x)
         assert (off.frame if off else None) == clock.frame, trial
         assert (off.emitted_at if off else None) == clock.emitted_frame, trial
@@ -83,6 +91,7 @@ def test_a_flash_in_the_analysed_channel_marks_the_uncaging(flash):
     x = _signals(flash, channels=1, flash_frames=[flash], bleach_per_min=5.0)
     hit = find_flash(x)
     assert hit is not None and hit.frame == flash and hit.emitted_at == flash + 1
+    assert find_uncaging(x, method="flash").frame == flash
     clock = _online(x, "flash")
     assert clock.frame == flash and clock.emitted_frame == flash + 1
     assert find_flash(_signals(0, channels=1, bleach_per_min=5.0)) is None  # none without a flash
