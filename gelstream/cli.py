@@ -14,7 +14,7 @@ import sys
 from gelstream import __version__
 from gelstream.errors import GelstreamError
 
-COMMANDS = ["demo", "run", "replay", "batch", "sim", "report", "source", "worker", "aggregator", "keys"]
+COMMANDS = ["demo", "run", "scenes", "replay", "batch", "sim", "report", "source", "worker", "aggregator", "keys"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,7 +33,16 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.add_parser(sub)
+        p = sub.choices.get(name)
+        if p is not None and not p.description:
+            p.description = _description(module)
     return parser
+
+
+def _description(module: object) -> str:
+    """A subcommand's ``--help`` description: its module docstring (first paragraph, markup removed)."""
+    doc = (getattr(module, "__doc__", None) or "").strip().split("\n\n")[0]
+    return " ".join(doc.replace("``", "").split())
 
 
 def main(argv: list[str] | None = None) -> int:

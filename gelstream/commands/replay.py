@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from gelstream.commands._summary import exit_status, print_summary
-from gelstream.commands.run import add_pipeline_options
+from gelstream.commands.run import add_pipeline_options, check_pipeline_options, starting
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -78,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
     from gelstream.errors import bad_value
     from gelstream.stream.pipeline import run_pipeline
 
+    check_pipeline_options(args)
     if args.speed is not None and args.speed <= 0:
         raise bad_value("--speed", args.speed, "give a positive multiplier (e.g. 2 for twice real time)")
     if args.interval_s is not None and args.interval_s <= 0:
@@ -85,8 +86,10 @@ def run(args: argparse.Namespace) -> int:
     scene = replay_scene(args.path, scene_path=args.scene, interval_s=args.interval_s, channel=args.channel,
                          uncaging_channel=args.uncaging_channel)
     pacing = "speed" if args.speed is not None else ("max" if args.max_speed else None)
+    label = f"replay {args.path.name}"
+    progress = starting(args, label)
     summary = run_pipeline(scene, args.out, overwrite=args.overwrite, n_workers=args.workers,
-                           transport=args.transport, pacing=pacing, speed=args.speed, progress=True,
-                           label=f"replay {args.path.name}", debug=args.debug)
+                           transport=args.transport, pacing=pacing, speed=args.speed, progress=progress,
+                           label=label, debug=args.debug)
     print_summary(summary, title=f"gelstream replay {args.path}")
     return exit_status(summary)

@@ -31,11 +31,19 @@ def _fmt(x: float | None) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Write the report and print a short summary."""
+    import shutil
+
     from gelstream.tools.report import make_report
 
     formats = tuple(f for f in args.formats.split(",") if f) if args.formats else None
-    summary = make_report(args.runs, args.out, group_by=args.group_by, overwrite=args.overwrite,
-                          levene_center=args.levene_center, formats=formats, figures=not args.no_figures)
+    created = not args.out.exists()
+    try:
+        summary = make_report(args.runs, args.out, group_by=args.group_by, overwrite=args.overwrite,
+                              levene_center=args.levene_center, formats=formats, figures=not args.no_figures)
+    except BaseException:
+        if created and args.out.is_dir():
+            shutil.rmtree(args.out)  # nothing is left behind by a report that failed
+        raise
     for path, s in summary["runs"].items():
         print(f"{path} [{s['condition']}]: {s['pairs']} pairs, stall field {_fmt(s['stall_field_s'])}, "
               f"boundary {_fmt(s['stall_boundary_s'])}, rise {_fmt(s['rise_s'])}", file=sys.stdout)
