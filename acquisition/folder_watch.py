@@ -9,6 +9,12 @@ after settling, wrong shape or dtype) is skipped, logged and counted in
 stream survives it. The run ends when the
 stop file appears (after every complete file has been taken) or when no new
 file has arrived for ``timeout_s``.
+
+A multi-page stack that the microscope appends to is followed page by page:
+a taken file that grows is looked at again once it settles, and only its new
+frames are yielded. A file whose newest frame is still all zeros (space
+preallocated, pixels not written yet) is waited for, up to
+``PREALLOCATED_WAIT_S`` or ``10 * settle_s``, before it is taken as it is.
 """
 
 from __future__ import annotations
@@ -28,6 +34,9 @@ from gelstream.errors import InputError
 from gelstream.stream.frame import Frame
 
 log = logging.getLogger(__name__)
+
+PREALLOCATED_WAIT_S = 10.0
+"""How long a file whose newest frame is all zeros is given for its pixels to arrive, at least, s."""
 
 
 class FolderWatchSource:
@@ -94,7 +103,9 @@ class FolderWatchSource:
         self._bad: dict[str, tuple[int, int]] = {}  # skipped file -> (size, mtime_ns) when skipped
         self._taken: set[str] = set()
         self._seen: dict[str, tuple[int, int, float]] = {}  # name -> (size, mtime_ns, stable since)
-        self._ready: list[TiffLayout] = []
+        self._ready: list[tuple[TiffLayout, int]] = []  # (layout, first frame not yet yielded)
+        self._done_frames: dict[str, int] = {}  # taken file -> frames queued from it so far
+        self._taken_sig: dict[str, tuple[int, int]] = {}  # taken file -> (size, mtime_ns) when last taken
         self._first: TiffLayout | None = None
         self._last_new = time.monotonic()
         self._stopped = False
@@ -143,7 +154,7 @@ class FolderWatchSource:
             if lay.n_frames < lay.n_promised:  # still being written: every declared frame must be there
                 raise InputError(f"{path}: {lay.n_frames} of the {lay.n_promised} frames it declares are written")
             with TiffFrameReader(lay) as reader:
-                reader.read(lay.n_frames - 1)  # decodes: a half-written page fails here
+                last = reader.read(lay.n_frames - 1)  # decodes: a half-written page fails here
             if self.uncaging_channel is not None:
                 from gelstream.acquisition.tiff import uncaging_layouts
 
@@ -153,6 +164,8 @@ class FolderWatchSource:
                 self._uncaging_of[lay.path] = ulay
         except InputError as err:
             return _Unusable(str(err))  # type: ignore[return-value]
+        if not np.any(last):  # preallocated and not written yet, or a truly black frame: wait a while
+            return _Waiting(lay)  # type: ignore[return-value]
         return lay
 
     def _poll(self) -> bool:
@@ -167,13 +180,14 @@ class FolderWatchSource:
             name = p.name
             if name == self.stop_file or not fnmatch.fnmatch(name.lower(), self.pattern.lower()):
                 continue
-            if name in self._taken and name not in self._bad:
-                continue
             try:
                 st = p.stat()
             except OSError:
                 continue
             sig = (st.st_size, st.st_mtime_ns)
+            if name in self._taken and name not in self._bad:
+                if self._taken_sig.get(name) == sig:
+                    continue  # taken and unchanged; a taken file that changes is followed (it grows)
             if name in self._bad:
                 if self._bad[name] == sig:
                     continue
@@ -188,7 +202,18 @@ class FolderWatchSource:
             if now - prev[2] < self.settle_s or st.st_size == 0:
                 continue
             lay = self._complete(p)
+            if isinstance(lay, _Waiting):
+                if now - prev[2] < max(PREALLOCATED_WAIT_S, 10 * self.settle_s) and not stop:
+                    continue
+                lay = lay.layout  # waited long enough: the zeros are the data
             if isinstance(lay, _Unusable):
+                if name in self._taken:  # a followed file mid-append: wait, bounded like any file
+                    if stop or now - prev[2] > 4 * self.settle_s + 1.0:
+                        self._seen.pop(name, None)
+                        self._taken_sig[name] = sig
+                        log.warning("%s changed after it was taken but cannot be read again (%s): its new frames "
+                                    "are not taken", p, lay.reason)
+                    continue
                 # the writer is done, or the file has not changed for long: skip it until it changes
                 if stop or now - prev[2] > 4 * self.settle_s + 1.0:
                     self._skip(name, sig, lay.reason)
@@ -201,10 +226,16 @@ class FolderWatchSource:
                     f"{self._first.shape} {self._first.dtype}",
                 )
                 continue
+            start = self._done_frames.get(name, 0)
             self._taken.add(name)
+            self._taken_sig[name] = sig
             self._seen.pop(name, None)
             self._first = self._first or lay
-            self._ready.append(lay)
+            if lay.n_frames > start:
+                if start:
+                    log.info("%s grew to %d frames: taking frames %d..", p, lay.n_frames, start)
+                self._ready.append((lay, start))
+                self._done_frames[name] = lay.n_frames
         return stop
 
     def _skip(self, name: str, sig: tuple[int, int], reason: str) -> None:
@@ -218,14 +249,14 @@ class FolderWatchSource:
         while True:
             stop = self._poll()
             while self._ready:
-                lay = self._ready.pop(0)
-                try:  # read the whole file first: it may be moved away or damaged meanwhile
+                lay, start = self._ready.pop(0)
+                try:  # read the new frames first: the file may be moved away or damaged meanwhile
                     with TiffFrameReader(lay) as reader:
-                        images = [np.array(reader.read(k)) for k in range(lay.n_frames)]
+                        images = [np.array(reader.read(k)) for k in range(start, lay.n_frames)]
                     ulay = self._uncaging_of.pop(lay.path, None)
                     if ulay is not None:
                         with TiffFrameReader(ulay) as reader:
-                            signals = [robust_mean(reader.read(k)) for k in range(ulay.n_frames)]
+                            signals = [robust_mean(reader.read(k)) for k in range(start, ulay.n_frames)]
                     else:
                         signals = [robust_mean(im) for im in images]
                 except (InputError, OSError) as err:
@@ -244,7 +275,7 @@ class FolderWatchSource:
                     index += 1
             if stop:
                 # a file that is still settling when STOP appears is waited for, bounded by settle_s
-                if not any(n not in self._taken for n in self._seen):
+                if not any(n not in self._bad for n in self._seen):
                     log.info("%s: stop file %s seen, %d frames", self.folder, self.stop_file, index)
                     return
             if time.monotonic() - self._last_new > self.timeout_s:
@@ -259,3 +290,8 @@ class FolderWatchSource:
 class _Unusable:
     def __init__(self, reason: str) -> None:
         self.reason = reason
+
+
+class _Waiting:
+    def __init__(self, layout: TiffLayout) -> None:
+        self.layout = layout

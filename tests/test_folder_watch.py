@@ -151,3 +151,56 @@ def test_a_file_removed_after_it_was_taken_is_counted_not_fatal(tmp_path):
     (tmp_path / "STOP").write_text("")
     assert [int(f.image[0, 0]) for f in src] == [2]
     assert src.counts["unreadable_files"] == 1
+
+
+def _take_all(src: FolderWatchSource, limit_s: float = 60.0) -> list[np.ndarray]:
+    got, t_end = [], time.monotonic() + limit_s
+    for frame in src:
+        got.append(np.array(frame.image))
+        assert time.monotonic() < t_end, "the watch did not end"
+    return got
+
+
+def test_a_stack_the_microscope_appends_to_is_followed_page_by_page(tmp_path):
+    """Before: a multi-page file appended page by page kept only its first page (1 of 8 frames)."""
+    frames = [_image(i) for i in range(8)]
+    stack = tmp_path / "stack.tif"
+
+    def write() -> None:
+        for k, img in enumerate(frames):
+            tifffile.imwrite(stack, img, photometric="minisblack", append=k > 0)
+            time.sleep(0.35)  # longer than settle_s: the watch sees a finished file between pages
+        (tmp_path / "STOP").write_text("")
+
+    writer = threading.Thread(target=write, daemon=True)
+    src = FolderWatchSource(tmp_path, interval_s=1.0, settle_s=0.15, poll_s=0.03, timeout_s=20)
+    writer.start()
+    got = _take_all(src)
+    writer.join(timeout=10)
+    assert len(got) == 8
+    np.testing.assert_array_equal(np.stack(got), np.stack(frames))
+
+
+def test_a_preallocated_file_is_read_once_its_pixels_arrive(tmp_path):
+    """Before: a file written at full size with zeros, pixels filled in later, was recorded as zeros."""
+    img = _image(3)
+    path = tmp_path / "prealloc.tif"
+    tifffile.imwrite(path, np.zeros_like(img), photometric="minisblack")
+    with tifffile.TiffFile(path) as tif:
+        offset = tif.pages[0].dataoffsets[0]
+
+    def fill() -> None:
+        time.sleep(1.5)  # several settle periods of an unchanged, all-zero file
+        with open(path, "r+b") as f:
+            f.seek(offset)
+            f.write(img.tobytes())
+        time.sleep(0.5)
+        (tmp_path / "STOP").write_text("")
+
+    writer = threading.Thread(target=fill, daemon=True)
+    src = FolderWatchSource(tmp_path, interval_s=1.0, settle_s=0.1, poll_s=0.03, timeout_s=20)
+    writer.start()
+    got = _take_all(src)
+    writer.join(timeout=10)
+    assert len(got) == 1
+    np.testing.assert_array_equal(got[0], img)
