@@ -70,7 +70,7 @@ def test_a_run_says_at_once_that_stages_are_starting(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "gelstream", "run", str(scene), "--out", str(tmp_path / "o")],
                           capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
-    assert proc.stderr.splitlines()[0].endswith("starting stages…")
+    assert proc.stdout.splitlines()[0].endswith("starting stages…")  # stdout: an error stays one line on stderr
     cmd = [sys.executable, "-m", "gelstream", "run", str(scene), "--out", str(tmp_path / "q"), "--no-progress"]
     quiet = subprocess.run(cmd, capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
-    assert quiet.returncode == 0 and "starting stages" not in quiet.stderr
+    assert quiet.returncode == 0 and "starting stages" not in quiet.stdout + quiet.stderr

@@ -35,12 +35,16 @@ def check_pipeline_options(args: argparse.Namespace) -> None:
 
 
 def starting(args: argparse.Namespace, label: str) -> bool:
-    """Say at once that the stages are starting (their start-up takes seconds); True when progress is shown."""
-    import sys
+    """Say at once that the stages are starting (their start-up takes seconds); True when progress is shown.
+
+    The line goes to stdout, so that an error stays the one line on stderr.
+    """
+    from gelstream.stream.pipeline import check_outputs
 
     if args.no_progress:
         return False
-    print(f"{label}: starting stages…", file=sys.stderr, flush=True)
+    check_outputs(args.out, overwrite=args.overwrite)  # an existing output is refused before the line
+    print(f"{label}: starting stages…", flush=True)
     return True
 
 
