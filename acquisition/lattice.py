@@ -17,6 +17,14 @@ Each `Frame.truth` holds:
   (the gel edge has left a wall; False for free scenes); ``released_fraction``:
   the fraction of all wall nodes that have let go.
 - ``energy``: E_sim = U_stretch + U_bend; ``n_pinned``: wall nodes still held.
+- ``hencky_window_cum`` (float32, on ``window_x_px`` x ``window_y_px``, the
+  PIV grid of the scene's preset in the first frame): 0.5 ln det of the
+  deformation gradient averaged over each PIV window, first frame to this one
+  (`sim.truth.window_hencky`): the window-scale truth of the Lagrangian
+  ``hencky_areal_cum``; ``hencky_window_cum_mean``: its mean over the finite
+  windows.
+- ``area_hencky_cum``: 0.5 ln(A / A_0) of the network's material area
+  (`sim.truth.ReferenceMap.material_area`): the truth of the boundary strain.
 
 ``truth_meta`` holds ``depin_time_s`` (the time each wall node that let go
 did so, s, sorted; grows during the run), ``detach_time_s`` (when half of
@@ -39,11 +47,27 @@ from gelstream.sim.integrators import make_integrator
 from gelstream.sim.render import Renderer, mean_areal_hencky, true_displacement
 from gelstream.sim.scenes import TIME_UNIT_S, get_scene
 from gelstream.sim.simulate import simulate
+from gelstream.sim.truth import ReferenceMap, window_hencky
 from gelstream.sim.walls import detach_time
 from gelstream.stream.frame import Frame
 from gelstream.stream.scene import LatticeSourceConfig, Scene
 
 _DONE = object()
+
+
+def piv_grid(scene: Scene, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, int]:
+    """Window centres (x, y, px, full frame) and side of the last PIV pass the scene's preset runs on ``shape``."""
+    from gelstream.analysis.piv_correlation import make_grid
+    from gelstream.analysis.piv_presets import resolve_settings
+
+    st = resolve_settings(scene.piv.preset, scene.piv.window_px)
+    w = int(st.windows[-1])
+    roi = scene.roi
+    r0, c0 = (0, 0) if roi is None else (roi.y0_px, roi.x0_px)
+    r1 = shape[0] if roi is None or roi.y1_px is None else roi.y1_px
+    c1 = shape[1] if roi is None or roi.x1_px is None else roi.x1_px
+    g = make_grid((r1 - r0, c1 - c0), w, max(1, round(w * (1 - st.overlap))))
+    return np.asarray(g.x, np.float64) + c0, np.asarray(g.y, np.float64) + r0, w
 
 
 class LatticeSource:
@@ -89,6 +113,8 @@ class LatticeSource:
             "wall_columns_px": walls,
             "scene": self.sim_scene.name,
         }
+        self.window_x_px, self.window_y_px, self.window_px = piv_grid(scene, self.shape)
+        self._rmap = ReferenceMap(self.renderer.to_px(self._x0[self._nodes]), max_edge_px=1.5 * self.renderer.scale)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
@@ -156,6 +182,9 @@ class LatticeSource:
                     prev, snap.x, self.renderer, step_px=self.truth_step_px, nodes=self._nodes
                 )
                 hencky = mean_areal_hencky(prev, snap.x, nodes=self._nodes)
+            cur_px = self.renderer.to_px(snap.x[self._nodes])
+            win = window_hencky(self._rmap, cur_px, self.window_x_px, self.window_y_px, self.window_px)
+            area_ratio = self._rmap.material_area(cur_px) / self._rmap.area0
             gone = np.isfinite(depin)
             self.truth_meta["depin_time_s"] = sorted((depin[gone] * TIME_UNIT_S).tolist())
             td = detach_time(depin, self._walls)
@@ -171,6 +200,11 @@ class LatticeSource:
                 "released_fraction": float(gone.sum() / n_wall) if n_wall else 0.0,
                 "energy": snap.energy_stretch + snap.energy_bend,
                 "n_pinned": snap.n_pinned,
+                "hencky_window_cum": win.astype(np.float32),
+                "window_x_px": self.window_x_px.astype(np.float32),
+                "window_y_px": self.window_y_px.astype(np.float32),
+                "hencky_window_cum_mean": float(np.nanmean(win)) if np.isfinite(win).any() else float("nan"),
+                "area_hencky_cum": 0.5 * float(np.log(area_ratio)),
             }
             yield Frame(index=index, time_s=snap.t * TIME_UNIT_S, image=image, wall_time=time.time(), truth=truth)
             prev = snap.x

@@ -24,6 +24,8 @@ from gelstream.sim.integrators.base import IntegrationError, Integrator
 from gelstream.sim.system import System
 
 
+
+
 class _Implicit(Integrator):
     """Shared Newton machinery; subclasses define `_step_coefficients`."""
 
@@ -36,7 +38,10 @@ class _Implicit(Integrator):
         dt: float,
         newton_tol: float = 2e-5,
         max_iter: int = 20,
-        slow_rate: float = 0.9,
+        slow_rate: float = 1.5,
+        max_refactor: int = 2,
+        anderson: int = 3,
+        predict_across_events: bool = True,
         dt_min: float = 1e-6,
         predictor: bool = True,
         dt_max: float | None = None,
@@ -55,6 +60,11 @@ class _Implicit(Integrator):
         self.newton_tol = float(newton_tol)
         self.max_iter = int(max_iter)
         self.slow_rate = float(slow_rate)
+        self.max_refactor = int(max_refactor)
+        self.anderson = int(anderson)
+        self.predict_across_events = bool(predict_across_events)
+        self._x_last = None  # last accepted step, for the predictor of backward Euler
+        self._h_last = None
         self.dt_min = float(dt_min)
         self.predictor = bool(predictor)
         self.stats.update(factorisations=0, solves=0, halvings=0, newton_failures=0, singular=0)
@@ -115,6 +125,17 @@ class _Implicit(Integrator):
         corrections), is below ``newton_tol`` lattice units (Hairer & Wanner's
         criterion), or when the first correction is already below
         ``newton_tol / 10``.
+
+        The chord iteration (the factorisation of an earlier iterate or
+        step) is accelerated by Anderson mixing over the last ``anderson``
+        corrections: a stale factorisation after motor events contracts at
+        0.5-0.9 per iteration on its own, and the mixing restores fast
+        convergence without refactorising. The factorisation is redone at the
+        current iterate (at most ``max_refactor`` times per solve) when the
+        corrections grow by more than ``slow_rate``; the solve fails (the step
+        is halved) only when they still grow by more than 2x with a fresh one.
+        A single large correction between small ones (one node snapping
+        through in the max norm) is therefore no longer a failure.
         """
         s = self.system
         free = self._free
@@ -133,7 +154,12 @@ class _Implicit(Integrator):
         yf = y.reshape(-1)
         bf = b.reshape(-1)
         prev = None
-        for _ in range(self.max_iter):
+        refactored = 0
+        m = self.anderson
+        hist_f: list[np.ndarray] = []  # Anderson: differences of the corrections and of the iterates
+        hist_y: list[np.ndarray] = []
+        f_last = y_last = None
+        for it in range(self.max_iter):
             v = s.rhs(y)
             self.stats["rhs_evals"] += 1
             g = (yf - bf - c * v.reshape(-1))[free]
@@ -142,16 +168,41 @@ class _Implicit(Integrator):
             norm = float(np.max(np.abs(delta)))
             if not np.isfinite(norm):
                 return None
-            if prev is not None and norm > self.slow_rate * prev:
-                if fresh and norm > 2.0 * prev:
-                    return None  # diverging even with a fresh Jacobian (buckling): halve the step
-                if not fresh:  # a stale factorisation: refactorise here and redo this correction
+            if prev is not None:
+                rho = norm / prev
+                slow = rho > self.slow_rate
+                if slow and refactored < self.max_refactor:
+                    # a stale (or far) factorisation: refactorise here and redo this correction
                     if not self._factorise(y, c):
                         return None
+                    refactored += 1
                     fresh = True
                     prev = None
+                    hist_f.clear()
+                    hist_y.clear()
+                    f_last = None
                     continue
-            yf[free] -= delta
+                if fresh and rho > 2.0:
+                    return None  # diverging even with a fresh Jacobian (buckling): halve the step
+            if m:
+                yfree = yf[free]
+                step = -delta
+                if f_last is not None:
+                    hist_f.append(step - f_last)
+                    hist_y.append(yfree - y_last)
+                    if len(hist_f) > m:
+                        hist_f.pop(0)
+                        hist_y.pop(0)
+                f_last, y_last = step, yfree
+                if hist_f:
+                    df = np.stack(hist_f, 1)
+                    gram = df.T @ df
+                    gram[np.diag_indices_from(gram)] += 1e-12 * np.trace(gram) + 1e-300
+                    gamma = np.linalg.solve(gram, df.T @ step)
+                    step = step - (np.stack(hist_y, 1) + df) @ gamma
+                yf[free] = yfree + step
+            else:
+                yf[free] -= delta
             if prev is None:
                 if norm < 0.1 * self.newton_tol:
                     return y
@@ -175,6 +226,8 @@ class _Implicit(Integrator):
             # motor events since the last call: the trajectory has a kink, drop the history
             self._rest_seen = s.rest.copy()
             self._x_prev = None
+            if not self.predict_across_events:
+                self._x_last = None
             self._h_next = self.dt
         h_try = self._h_next
         while t1 - t > 1e-12 * max(1.0, abs(t1)):
@@ -197,6 +250,7 @@ class _Implicit(Integrator):
                 continue
             had_history = self._x_prev is not None and self.predictor
             self._x_prev, self._h_prev = x, h
+            self._x_last, self._h_last = x, h
             x = y
             t = t + h if t1 - (t + h) > 1e-12 * max(1.0, abs(t1)) else t1
             self.stats["steps"] += 1
@@ -224,8 +278,8 @@ class BackwardEuler(_Implicit):
 
     def _step_coefficients(self, x, h):
         guess = x
-        if self.predictor and self._x_prev is not None:
-            guess = x + (h / self._h_prev) * (x - self._x_prev)
+        if self.predictor and self._x_last is not None:
+            guess = x + (h / self._h_last) * (x - self._x_last)
             guess[self.system.pinned] = x[self.system.pinned]
         return x, h, guess
 

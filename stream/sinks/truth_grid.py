@@ -7,7 +7,8 @@ from typing import Any
 import numpy as np
 from scipy.ndimage import map_coordinates
 
-_TRUTH_KEYS = {"u_px", "v_px", "truth_x_px", "truth_y_px", "mean_areal_hencky", "detached", "detach_frame"}
+_TRUTH_KEYS = {"u_px", "v_px", "truth_x_px", "truth_y_px", "mean_areal_hencky", "detached", "detach_frame",
+               "hencky_window_cum", "window_x_px", "window_y_px"}
 
 
 def extra_truth_scalars(truth: dict[str, Any]) -> dict[str, float]:
@@ -21,16 +22,27 @@ def extra_truth_scalars(truth: dict[str, Any]) -> dict[str, float]:
     return out
 
 
-def truth_on_grid(truth: dict[str, Any], key: str, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+def truth_on_grid(
+    truth: dict[str, Any],
+    key: str,
+    x: np.ndarray,
+    y: np.ndarray,
+    *,
+    coords: tuple[str, str] = ("truth_x_px", "truth_y_px"),
+) -> np.ndarray:
     """Sample a truth field (``u_px``/``v_px``) at PIV grid centres, bilinear, float32.
 
     The field is on the frame's pixel grid (pixel centres at integer px), or on
-    ``truth_x_px``/``truth_y_px`` when the truth gives them.
+    the grid named by ``coords`` (default ``truth_x_px``/``truth_y_px``) when the truth gives it
+    (where it is the PIV grid itself, the values come back unchanged).
     """
     field = np.asarray(truth[key], dtype=np.float64)
     yy, xx = np.meshgrid(np.asarray(y, np.float64), np.asarray(x, np.float64), indexing="ij")
-    if "truth_x_px" in truth and "truth_y_px" in truth:
-        tx, ty = np.asarray(truth["truth_x_px"], np.float64), np.asarray(truth["truth_y_px"], np.float64)
+    if coords[0] in truth and coords[1] in truth:
+        tx, ty = np.asarray(truth[coords[0]], np.float64), np.asarray(truth[coords[1]], np.float64)
+        same = tx.size == np.size(x) and ty.size == np.size(y)
+        if same and np.allclose(tx, x, atol=1e-3) and np.allclose(ty, y, atol=1e-3) and field.shape == yy.shape:
+            return field.astype(np.float32)  # already on the PIV grid (NaN kept where it is, not smeared)
         xx = np.interp(xx, tx, np.arange(tx.size))
         yy = np.interp(yy, ty, np.arange(ty.size))
     return map_coordinates(field, [yy, xx], order=1, mode="nearest").astype(np.float32)

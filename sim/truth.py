@@ -1,0 +1,127 @@
+"""Ground truth of the lattice at the scale the pipeline measures: PIV windows and the gel's outline.
+
+The network's nodes define a piecewise-linear map from their reference
+positions (the first frame) to their current ones (linear on each Delaunay
+triangle of the reference nodes). Two measures of it:
+
+- `window_hencky`: for each PIV window (a square of side ``window`` centred on
+  a grid point, in the reference frame), the deformation gradient averaged
+  over the window, F_w = (1/A) integral of grad(phi) dA = (1/A) closed integral
+  of phi n ds (Green), and 0.5 ln det F_w. PIV measures the displacement of a
+  window's texture, not of its single triangles, so this is what a
+  window-scale measurement should reproduce; the area-weighted mean of
+  0.5 ln J over the triangles (`render.mean_areal_hencky`) is a mean of logs
+  of small elements and is more negative wherever the contraction is
+  heterogeneous (Jensen).
+- `material_area`: the current area of the material region, the union of the
+  reference Delaunay triangles whose edges are all shorter than
+  ``max_edge`` (the holes of the diluted lattice inside it count, the
+  concave bays of its outline do not): the truth of the boundary strain,
+  0.5 ln(A / A_0).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import Delaunay
+
+from gelstream.errors import bad_value
+
+
+class ReferenceMap:
+    """The piecewise-linear map from reference to current node positions (pixels).
+
+    Parameters
+    ----------
+    ref_px : ndarray (n, 2)
+        Reference positions (x = column, y = row), px.
+    max_edge_px : float
+        Triangles with a longer edge are outside the material (`material_area`).
+    """
+
+    def __init__(self, ref_px: np.ndarray, *, max_edge_px: float) -> None:
+        ref = np.asarray(ref_px, dtype=np.float64)
+        if ref.ndim != 2 or ref.shape[1] != 2 or ref.shape[0] < 3:
+            raise bad_value("ref_px", getattr(ref, "shape", None), "give (n >= 3, 2) node positions")
+        self.ref = ref
+        self.tri = Delaunay(ref)
+        s = self.tri.simplices
+        edges = np.stack([ref[s[:, 1]] - ref[s[:, 0]], ref[s[:, 2]] - ref[s[:, 1]], ref[s[:, 0]] - ref[s[:, 2]]], 1)
+        self.material = np.all(np.hypot(edges[..., 0], edges[..., 1]) < max_edge_px, axis=1)
+        self.area0 = float(np.sum(np.abs(_areas(ref, s[self.material]))))
+
+    def apply(self, cur_px: np.ndarray, pts: np.ndarray) -> np.ndarray:
+        """Current positions of reference points ``pts`` (..., 2); NaN outside the reference hull."""
+        cur = np.asarray(cur_px, dtype=np.float64)
+        flat = pts.reshape(-1, 2)
+        simp = self.tri.find_simplex(flat)
+        ok = simp >= 0
+        out = np.full(flat.shape, np.nan)
+        t = self.tri.transform[simp[ok]]
+        bary2 = np.einsum("nij,nj->ni", t[:, :2], flat[ok] - t[:, 2])
+        bary = np.column_stack([bary2, 1.0 - bary2.sum(1)])
+        verts = self.tri.simplices[simp[ok]]
+        out[ok] = np.einsum("ni,nij->nj", bary, cur[verts])
+        return out.reshape(pts.shape)
+
+    def material_area(self, cur_px: np.ndarray) -> float:
+        """Current area (px^2) of the reference material triangles."""
+        return float(np.sum(np.abs(_areas(np.asarray(cur_px, np.float64), self.tri.simplices[self.material]))))
+
+
+def _areas(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    u = p[tri[:, 1]] - p[tri[:, 0]]
+    v = p[tri[:, 2]] - p[tri[:, 0]]
+    return 0.5 * (u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0])
+
+
+def window_hencky(
+    rmap: ReferenceMap, cur_px: np.ndarray, x: np.ndarray, y: np.ndarray, window: float, *, per_side: int = 16
+) -> np.ndarray:
+    """0.5 ln det of the window-averaged deformation gradient at each grid point.
+
+    Parameters
+    ----------
+    rmap : ReferenceMap
+    cur_px : ndarray (n, 2)
+        Current node positions, px.
+    x, y : 1-D arrays
+        Window centres (reference frame), px.
+    window : float
+        Window side, px.
+    per_side : int
+        Midpoint samples of phi on each side of the window (the map is
+        piecewise linear, so the boundary integral converges quickly).
+
+    Returns
+    -------
+    ndarray (len(y), len(x))
+        NaN where part of a window's outline lies outside the reference hull or det <= 0.
+    """
+    if not window > 0:
+        raise bad_value("window", window, "give a window side > 0 px")
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    h = window / 2.0
+    u = (np.arange(per_side) + 0.5) / per_side * window - h  # midpoints along a side
+    ds = window / per_side
+    # counter-clockwise in (x, y): bottom (y = -h, n = -y), right (+x), top (+y), left (-x)
+    sides = [
+        (np.column_stack([u, np.full_like(u, -h)]), (0.0, -1.0)),
+        (np.column_stack([np.full_like(u, h), u]), (1.0, 0.0)),
+        (np.column_stack([u, np.full_like(u, h)]), (0.0, 1.0)),
+        (np.column_stack([np.full_like(u, -h), u]), (-1.0, 0.0)),
+    ]
+    offs = np.concatenate([s for s, _ in sides])  # (4 per_side, 2)
+    normals = np.repeat(np.array([n for _, n in sides]), per_side, axis=0)
+    cy, cx = np.meshgrid(y, x, indexing="ij")
+    centres = np.stack([cx, cy], -1)  # (ny, nx, 2)
+    pts = centres[:, :, None, :] + offs[None, None]  # (ny, nx, m, 2)
+    phi = rmap.apply(cur_px, pts)
+    area = window * window
+    # F_ab = (1/A) sum phi_a n_b ds
+    f = np.einsum("yxma,mb->yxab", phi, normals) * ds / area
+    det = f[..., 0, 0] * f[..., 1, 1] - f[..., 0, 1] * f[..., 1, 0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = 0.5 * np.log(np.where(det > 0, det, np.nan))
+    return out

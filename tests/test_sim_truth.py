@@ -1,0 +1,49 @@
+"""Window-scale and area truth of the lattice (`sim.truth`) against analytic maps."""
+
+import numpy as np
+import pytest
+
+from gelstream.sim.truth import ReferenceMap, window_hencky
+
+
+def _grid_nodes(n=41, span=200.0):
+    g = np.linspace(0.0, span, n)
+    xx, yy = np.meshgrid(g, g)
+    return np.column_stack([xx.ravel(), yy.ravel()])
+
+
+def test_affine_map_gives_half_log_det_everywhere_and_the_area_ratio():
+    ref = _grid_nodes()
+    a = np.array([[0.9, 0.05], [-0.02, 0.8]])
+    cur = ref @ a.T + np.array([3.0, -2.0])
+    rmap = ReferenceMap(ref, max_edge_px=8.0)
+    x = y = np.arange(30.0, 171.0, 16.0)
+    h = window_hencky(rmap, cur, x, y, 32.0)
+    np.testing.assert_allclose(h, 0.5 * np.log(np.linalg.det(a)), atol=1e-9)
+    assert rmap.material_area(cur) / rmap.area0 == pytest.approx(np.linalg.det(a), rel=1e-12)
+    # a window reaching outside the network is NaN, not extrapolated
+    assert np.isnan(window_hencky(rmap, cur, np.array([5.0]), np.array([100.0]), 32.0)).all()
+
+
+def test_window_average_of_a_sinusoidal_map_is_log_of_the_mean_not_the_mean_of_logs():
+    ref = _grid_nodes(n=121)
+    eps, k = 0.4, 2 * np.pi / 40.0
+    cur = ref.copy()
+    cur[:, 0] = ref[:, 0] + eps / k * np.sin(k * ref[:, 0])  # F_xx = 1 + eps cos(kx)
+    rmap = ReferenceMap(ref, max_edge_px=3.0)
+    c, w = np.array([60.0, 75.0, 100.0]), 32.0
+    h = window_hencky(rmap, cur, c, np.array([100.0]), w)[0]
+    fxx = 1 + eps / k * (np.sin(k * (c + w / 2)) - np.sin(k * (c - w / 2))) / w  # exact window mean
+    np.testing.assert_allclose(h, 0.5 * np.log(fxx), atol=1e-3)  # nodes every 1.7 px: linear interpolation
+    # the mean of the local 0.5 ln J over the same window differs (Jensen): the scale matters
+    xs = np.linspace(c[0] - w / 2, c[0] + w / 2, 4001)
+    local = np.mean(0.5 * np.log(1 + eps * np.cos(k * xs)))
+    assert local < h[0] - 0.01
+
+
+def test_material_area_leaves_out_long_boundary_triangles():
+    # an L-shaped set of nodes: the hull's bay is not material
+    ref = np.array([(i, j) for i in range(11) for j in range(11) if i <= 4 or j <= 4], float) * 10.0
+    rmap = ReferenceMap(ref, max_edge_px=15.0)
+    # the L is 6400 px^2; its hull 8200; only the re-entrant corner's short triangle (50 px^2) may join
+    assert 6400 <= rmap.area0 <= 6450
