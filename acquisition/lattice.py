@@ -22,7 +22,8 @@ Each `Frame.truth` holds:
   deformation gradient averaged over each PIV window, first frame to this one
   (`sim.truth.window_hencky`): the window-scale truth of the Lagrangian
   ``hencky_areal_cum``; ``hencky_window_cum_mean``: its mean over the finite
-  windows.
+  windows. ``hencky_stencil_cum``: the same over the square the strain fit
+  of a node sees (window + (k - 1) step, k = ``metrics.strain_fit_k``).
 - ``area_hencky_cum``: 0.5 ln(A / A_0) of the network's material area
   (`sim.truth.ReferenceMap.material_area`): the truth of the boundary strain.
 
@@ -55,8 +56,8 @@ from gelstream.stream.scene import LatticeSourceConfig, Scene
 _DONE = object()
 
 
-def piv_grid(scene: Scene, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, int]:
-    """Window centres (x, y, px, full frame) and side of the last PIV pass the scene's preset runs on ``shape``."""
+def piv_grid(scene: Scene, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Window centres (x, y; full-frame px), side and step of the last PIV pass of the scene on ``shape``."""
     from gelstream.analysis.piv_correlation import make_grid
     from gelstream.analysis.piv_presets import resolve_settings
 
@@ -66,8 +67,9 @@ def piv_grid(scene: Scene, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarr
     r0, c0 = (0, 0) if roi is None else (roi.y0_px, roi.x0_px)
     r1 = shape[0] if roi is None or roi.y1_px is None else roi.y1_px
     c1 = shape[1] if roi is None or roi.x1_px is None else roi.x1_px
-    g = make_grid((r1 - r0, c1 - c0), w, max(1, round(w * (1 - st.overlap))))
-    return np.asarray(g.x, np.float64) + c0, np.asarray(g.y, np.float64) + r0, w
+    step = max(1, round(w * (1 - st.overlap)))
+    g = make_grid((r1 - r0, c1 - c0), w, step)
+    return np.asarray(g.x, np.float64) + c0, np.asarray(g.y, np.float64) + r0, w, step
 
 
 class LatticeSource:
@@ -113,7 +115,9 @@ class LatticeSource:
             "wall_columns_px": walls,
             "scene": self.sim_scene.name,
         }
-        self.window_x_px, self.window_y_px, self.window_px = piv_grid(scene, self.shape)
+        self.window_x_px, self.window_y_px, self.window_px, step = piv_grid(scene, self.shape)
+        # the strain at a node is a plane fit over k x k nodes: it sees window + (k - 1) step px
+        self.stencil_px = self.window_px + (scene.metrics.strain_fit_k - 1) * step
         self._rmap = ReferenceMap(self.renderer.to_px(self._x0[self._nodes]), max_edge_px=1.5 * self.renderer.scale)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -184,6 +188,7 @@ class LatticeSource:
                 hencky = mean_areal_hencky(prev, snap.x, nodes=self._nodes)
             cur_px = self.renderer.to_px(snap.x[self._nodes])
             win = window_hencky(self._rmap, cur_px, self.window_x_px, self.window_y_px, self.window_px)
+            sten = window_hencky(self._rmap, cur_px, self.window_x_px, self.window_y_px, self.stencil_px)
             area_ratio = self._rmap.material_area(cur_px) / self._rmap.area0
             gone = np.isfinite(depin)
             self.truth_meta["depin_time_s"] = sorted((depin[gone] * TIME_UNIT_S).tolist())
@@ -204,6 +209,7 @@ class LatticeSource:
                 "window_x_px": self.window_x_px.astype(np.float32),
                 "window_y_px": self.window_y_px.astype(np.float32),
                 "hencky_window_cum_mean": float(np.nanmean(win)) if np.isfinite(win).any() else float("nan"),
+                "hencky_stencil_cum": sten.astype(np.float32),
                 "area_hencky_cum": 0.5 * float(np.log(area_ratio)),
             }
             yield Frame(index=index, time_s=snap.t * TIME_UNIT_S, image=image, wall_time=time.time(), truth=truth)

@@ -67,7 +67,15 @@ def run_to_h5(
     tmp = path.with_suffix(".h5.part")
     from tqdm import tqdm
 
-    bar = tqdm(total=scene.duration, unit="tu", disable=not progress, desc=scene.name, leave=False)
+    # the bar counts simulated seconds of experiment (1 time unit = TIME_UNIT_S s)
+    bar = tqdm(
+        total=round(scene.duration * TIME_UNIT_S, 3),
+        unit="sim-s",
+        disable=not progress,
+        desc=scene.name,
+        leave=False,
+        bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} simulated s [{elapsed}<{remaining}]",
+    )
     with h5py.File(tmp, "w") as f:
         f.attrs["scene"] = scene_json(scene)
         f.attrs["time_unit_s"] = TIME_UNIT_S
@@ -118,7 +126,7 @@ def run_to_h5(
                 img.resize(i + 1, axis=0)
                 img[i] = renderer.render(snap.x)
             f.flush()
-            bar.update(snap.t - t_last)
+            bar.update((snap.t - t_last) * TIME_UNIT_S)
             t_last = snap.t
         gone = np.flatnonzero(np.isfinite(system.depin_time))
         t = f.create_group("truth")

@@ -12,7 +12,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from gelstream.errors import ConfigError
 
@@ -84,13 +84,22 @@ class LatticeSourceConfig(_Strict):
     """The lattice active-gel simulation rendered to frames (sim/)."""
 
     kind: Literal["lattice"] = Field(description="Source kind.")
-    scene: Literal["free", "pinned", "pinned-detach"] = Field("pinned-detach", description="Named sim scene.")
+    scene: str = Field("pinned-detach", description="Named sim scene (any of gelstream.sim.scenes.SCENES).")
     size: int = Field(10, ge=4, le=200, description="Lattice side length in nodes.")
     duration_s: float = Field(600.0, gt=0, description="Simulated duration (s of experiment).")
     frames_every_s: float = Field(10.0, gt=0, description="Simulated time between rendered frames.")
     render_px: int = Field(256, ge=32, le=4096, description="Rendered frame side in px.")
     seed: int = Field(0, description="Seed of lattice, motors and camera noise.")
     integrator: str = Field("backward_euler", description="Integrator name (sim registry).")
+
+    @field_validator("scene")
+    @classmethod
+    def _known_scene(cls, v: str) -> str:
+        from gelstream.sim.scenes import SCENES  # only lattice scenes pay for importing the simulator
+
+        if v not in SCENES:
+            raise ValueError(f"source.scene={v!r} is not a sim scene: use one of {sorted(SCENES)}")
+        return v
 
 
 SourceConfig = Annotated[

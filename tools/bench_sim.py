@@ -17,6 +17,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
+import subprocess
+import sys
+import tempfile
 import time
 from collections import deque
 
@@ -40,26 +44,30 @@ ROWS = [
 ]
 
 
-def _run(system0, x0, sched, span, method, dt, opts):
+def _run(system0, x0, sched, span, method, dt, opts, motors=None):
     s = system0.copy()
     integ = make_integrator(method, s, dt=dt, **opts)
     t = time.perf_counter()
-    snaps = list(simulate(s, x0, sched, t_end=span, record_every=1.0, integrator=integ))
+    snaps = list(simulate(s, x0, sched, t_end=span, record_every=1.0, integrator=integ, motors=motors))
     wall = time.perf_counter() - t
     return np.array([a.x for a in snaps]), np.array([a.energy_stretch + a.energy_bend for a in snaps]), wall, integ
 
 
-def integrator_table(size: int, warm: float, span: float, seed: int) -> list[dict]:
-    sc = get_scene("pinned", size=size, duration=warm + span, seed=seed)
+def integrator_table(size: int, warm: float, span: float, seed: int, scene: str = "pinned") -> list[dict]:
+    sc = get_scene(scene, size=size, duration=warm + span, seed=seed)
     system, x0, sched = sc.build()
-    pre = list(simulate(system, x0, sched, t_end=warm, record_every=warm, integrator="backward_euler", dt=0.125))
+    pre = list(
+        simulate(
+            system, x0, sched, t_end=warm, record_every=warm, integrator="backward_euler", dt=0.125, motors=sc.motors
+        )
+    )
     xw = pre[-1].x
     m = sched.times >= warm
     short = MotorSchedule(sched.times[m] - warm, sched.edges[m])
     rows = []
     xr = er = None
     for method, dt, opts in ROWS:
-        x, e, wall, integ = _run(system, xw, short, span, method, dt, opts)
+        x, e, wall, integ = _run(system, xw, short, span, method, dt, opts, sc.motors)
         if xr is None:
             xr, er, ref_cost = x, e, wall / span
         disp = np.sqrt(np.mean(np.sum((xr[-1] - xw) ** 2, 1)))
@@ -114,6 +122,21 @@ def long_run(size: int, duration: float, seed: int, scene: str) -> dict:
     }
 
 
+def cli_run(scene: str, duration_s: float | None) -> dict:
+    """Time ``gelstream sim SCENE --out TMP`` itself (defaults unless ``duration_s``): wall and CPU seconds."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "gelstream", "sim", scene, "--out", tmp, "--no-progress"]
+        if duration_s is not None:
+            cmd += ["--duration-s", str(duration_s)]
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t = time.perf_counter()
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        wall = time.perf_counter() - t
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return {"scene": scene, "duration_s": duration_s, "wall_s": wall, "cpu_s": cpu, "cmd": " ".join(cmd[1:])}
+
+
 def render_fps(size: int, px: int, n: int = 30) -> dict:
     sc = get_scene("pinned", size=size)
     system, x0, _ = sc.build()
@@ -133,19 +156,24 @@ def main(argv=None) -> int:
     ap.add_argument("--span", type=float, default=20.0, help="compared span, time units")
     ap.add_argument("--long-duration", type=float, default=15000.0)
     ap.add_argument("--skip-long", action="store_true")
+    ap.add_argument("--table-scenes", default="pinned", help="comma-separated scenes of the integrator table")
+    ap.add_argument("--cli", action="store_true", help="also time `gelstream sim pinned-detach` (the CLI path)")
+    ap.add_argument("--cli-duration-s", type=float, default=None, help="its --duration-s (default: the scene's)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", default=None, help="write the results here")
     a = ap.parse_args(argv)
     out = {}
-    print(
-        f"integrators, {a.size}x{a.size} pinned, span {a.span:g} after {a.warm:g} units "
-        "(reference: explicit_euler dt=1e-4)"
-    )
-    print(
-        f"{'method':30s} {'dt':>8s} {'s/unit':>12s} {'pos_err':>9s} {'E_err':>9s} {'speed':>9s} {'steps':>7s}"
-        f" {'facts':>6s}"
-    )
-    out["integrators"] = integrator_table(a.size, a.warm, a.span, a.seed)
+    for scene in a.table_scenes.split(","):
+        print(
+            f"integrators, {a.size}x{a.size} {scene}, span {a.span:g} after {a.warm:g} units "
+            "(reference: explicit_euler dt=1e-4)"
+        )
+        print(
+            f"{'method':30s} {'dt':>8s} {'s/unit':>12s} {'pos_err':>9s} {'E_err':>9s} {'speed':>9s} {'steps':>7s}"
+            f" {'facts':>6s}"
+        )
+        rows = integrator_table(a.size, a.warm, a.span, a.seed, scene)
+        out["integrators" if scene == "pinned" else f"integrators_{scene}"] = rows
     fps = render_fps(a.size, 1024)
     out["render"] = fps
     print(f"render {fps['px']}^2: {fps['fps']:.1f} frames/s")
@@ -159,6 +187,10 @@ def main(argv=None) -> int:
                 f"{lr['released']} wall nodes released, first at t={lr['first_release_t']})",
                 flush=True,
             )
+    if a.cli:
+        c = cli_run("pinned-detach", a.cli_duration_s)
+        out["cli"] = c
+        print(f"cli `{c['cmd']}`: {c['wall_s']:.1f} s wall, {c['cpu_s']:.1f} s CPU", flush=True)
     if a.json:
         with open(a.json, "w") as f:
             json.dump(out, f, indent=2)

@@ -24,8 +24,6 @@ from gelstream.sim.integrators.base import IntegrationError, Integrator
 from gelstream.sim.system import System
 
 
-
-
 class _Implicit(Integrator):
     """Shared Newton machinery; subclasses define `_step_coefficients`."""
 
@@ -159,7 +157,7 @@ class _Implicit(Integrator):
         hist_f: list[np.ndarray] = []  # Anderson: differences of the corrections and of the iterates
         hist_y: list[np.ndarray] = []
         f_last = y_last = None
-        for it in range(self.max_iter):
+        for _ in range(self.max_iter):
             v = s.rhs(y)
             self.stats["rhs_evals"] += 1
             g = (yf - bf - c * v.reshape(-1))[free]

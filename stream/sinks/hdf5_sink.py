@@ -16,7 +16,8 @@ Layout (DESIGN §7; names are a contract, changed only with `HDF5_SCHEMA_VERSION
 - ``/truth/u``, ``/truth/v`` (true displacement at the PIV grid, T x ny x nx),
   ``/truth/mean_areal_hencky``, ``/truth/detached``, ``/truth/hencky_window_cum``
   (lattice: 0.5 ln det of the window-averaged deformation gradient since the
-  first frame, T x ny x nx on the reference PIV grid), ``/truth/<key>`` for any
+  first frame, T x ny x nx on the reference PIV grid) and ``/truth/hencky_stencil_cum``
+  (the same over the strain fit's square), ``/truth/<key>`` for any
   other scalar in the frames' truth; attribute ``detach_frame``
   (-1: none) and ``truth_meta`` (JSON). Only for simulated sources.
 - Attributes on ``/``: ``scene``, ``versions`` (JSON), ``schema_version``,
@@ -206,8 +207,9 @@ class Hdf5Sink:
         if self.has_truth:
             for name in ("u", "v"):
                 self._series(f"truth/{name}", (ny, nx), np.float32, np.nan, 0)
-            if "hencky_window_cum" in r.truth:
-                self._series("truth/hencky_window_cum", (ny, nx), np.float32, np.nan, 0)
+            for name in ("hencky_window_cum", "hencky_stencil_cum"):
+                if name in r.truth:
+                    self._series(f"truth/{name}", (ny, nx), np.float32, np.nan, 0)
             self._series("truth/mean_areal_hencky", (), np.float64, np.nan, 0)
             self._series("truth/detached", (), np.int8, -1, 0)
             for key in extra_truth_scalars(r.truth):
@@ -341,10 +343,11 @@ class Hdf5Sink:
         if "u_px" in truth and "v_px" in truth:
             self._d("truth/u")[t] = truth_on_grid(truth, "u_px", r.field.x, r.field.y)
             self._d("truth/v")[t] = truth_on_grid(truth, "v_px", r.field.x, r.field.y)
-        if "hencky_window_cum" in truth and "truth/hencky_window_cum" in self._ds:
-            self._d("truth/hencky_window_cum")[t] = truth_on_grid(
-                truth, "hencky_window_cum", r.field.x, r.field.y, coords=("window_x_px", "window_y_px")
-            )
+        for name in ("hencky_window_cum", "hencky_stencil_cum"):
+            if name in truth and f"truth/{name}" in self._ds:
+                self._d(f"truth/{name}")[t] = truth_on_grid(
+                    truth, name, r.field.x, r.field.y, coords=("window_x_px", "window_y_px")
+                )
         if "mean_areal_hencky" in truth:
             self._d("truth/mean_areal_hencky")[t] = float(truth["mean_areal_hencky"])
         if "detached" in truth:

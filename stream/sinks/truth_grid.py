@@ -8,7 +8,7 @@ import numpy as np
 from scipy.ndimage import map_coordinates
 
 _TRUTH_KEYS = {"u_px", "v_px", "truth_x_px", "truth_y_px", "mean_areal_hencky", "detached", "detach_frame",
-               "hencky_window_cum", "window_x_px", "window_y_px"}
+               "hencky_window_cum", "hencky_stencil_cum", "window_x_px", "window_y_px"}
 
 
 def extra_truth_scalars(truth: dict[str, Any]) -> dict[str, float]:
