@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import ndimage
@@ -24,22 +24,33 @@ from gelstream.errors import bad_value
 from .accumulate import LagrangianAccumulator, PaperAccumulator
 from .boundary_strain import BoundaryStrain
 from .events import EVENT_KINDS, Event
+from .frame_quality import FrameQuality
 from .intermittency import CorrelationHistory
-from .order import nematic_order
-from .pathways import MASK_EVENTS, WALL_EVENTS, PathwayDetector, WallMotionDetector
+from .noise import anisotropy_floor as noise_anisotropy_floor
+from .noise import hencky_step_noise_sd, piv_noise_px
+from .order import strain_order
+from .pathways import MASK_EVENTS, WALL_EVENTS, PathwayDetector, WallDetachmentDetector
 from .segmentation import Segmentation, segment_gel
 from .strain import nanmean_or_nan, strain_field
-from .stress import activity, decay_rates_around, moments, stress, t_relax
-from .timing import PHASES, StallDetector, rise_time, stall_time
+from .stress import activity, decay_rates_around, moments, stress, t_relax, tensor_activity_and_moments
+from .timing import STALL_REASON_CODES, PhaseTracker, StallDetector, rise_time
 from .vectorfield import VectorField
 
 METRIC_NAMES = (
     "hencky_areal", "hencky_areal_cum", "hencky_paper", "hencky_paper_cum", "boundary_hencky_cum",
-    "boundary_hencky_paper_cum", "gel_area_um2", "q_abs", "q_abs_weighted", "q_abs_noise_floor", "cos2theta",
-    "n_no_direction", "kurtosis", "activity", "valid_fraction", "n_no_gradient", "n_invalid_j", "n_lost_points",
-    "phase",
+    "boundary_hencky_paper_cum", "gel_area_um2", "cos2theta", "q_abs", "q_abs_noise_floor", "nematic_order",
+    "nematic_order_weighted", "nematic_order_noise_floor", "n_directed", "n_no_direction", "anisotropy_floor",
+    "piv_noise_px", "linear_contractility", "kurtosis", "activity", "stress_m_ee", "stress_m_ed", "stress_m_dd",
+    "valid_fraction", "n_no_gradient", "n_invalid_j", "n_lost_points", "phase",
+    "bad_pair",
 )
 """Every per-pair metric `OnlineAnalysis.update` returns (NaN when not computed)."""
+
+
+STEP_SD_FLOOR = 1e-5
+"""Smallest SD of the per-pair mean step strain used by the stall test (a noiseless baseline)."""
+BOUNDARY_SD_FLOOR = 1e-3
+"""Smallest SD of the boundary strain used by the stall test (segmentation is quantised to ~0.1 %)."""
 
 
 @dataclass(frozen=True)
@@ -72,8 +83,9 @@ class OnlineAnalysis:
         Frame interval, s.
     boundary : {'pinned', 'free'}
         Boundary kind; a free scene runs no wall detector. Detachment is detected from
-        the masks (the gel edge leaves a wall) and from the flow (the windows at a wall
-        start to move), whichever comes first; it is reported once.
+        the flow (the gel's normal motion at a wall, relative to the drift) and from the
+        masks (the gel edge leaves a wall), whichever comes first
+        (`pathways.WallDetachmentDetector`); it is reported once.
     walls_px : tuple of float or None
         Left and right wall columns, px (pinned only).
     events : sequence of str
@@ -81,20 +93,35 @@ class OnlineAnalysis:
     pixel_size_um : float
         Pixel size, µm (for ``gel_area_um2``).
     uncaging_time_s : float
-        Time of the flash from the first frame, s; when positive, frames with
-        ``time_s < 0`` form the stall baseline (else the first ``baseline_frames``).
+        Time of the flash from the first frame, s (recorded; the pairs with ``time_s < 0``
+        are every detector's baseline, and without any the stall is NaN with its reason).
     strain_fit_k : int
         Odd side of the gradient plane fit.
     j_min : float
         ``det F`` at or below this is invalid (counted in ``n_invalid_j``).
     anisotropy_floor : float
-        Windows with strain anisotropy below this have no direction.
+        Absolute lower bound of the anisotropy floor (strain; 1e-6 is below any PIV noise and above
+        the float32 roundoff of a field).
+    anisotropy_floor_noise_sd : float
+        The floor is the larger of ``anisotropy_floor`` and this many Rayleigh scales of the
+        anisotropy that the measured PIV noise gives (`noise.anisotropy_floor`); the noise is
+        the running median of the pairs' median-test residual estimates inside the gel.
     order : bool
-        Compute ``q_abs``, ``cos2theta``.
+        Compute ``cos2theta``, ``q_abs`` and ``nematic_order``.
     intermittency : bool
-        Compute ``kurtosis`` (live row of the correlation matrix).
+        Compute ``kurtosis`` (live: the causal row of the correlation matrix).
     history_frames : int
         Bounded history of the correlation matrix.
+    intermittency_field : {'accumulated', 'step'}
+        Correlate the accumulated areal Hencky field of each configuration (material points of
+        the reference grid that start inside the gel) or the per-step field (the first pair's gel
+        windows).
+    intermittency_snr_min : float
+        Rows whose field SD over the mask is below this many times its SD from noise alone are NaN
+        (counted in ``n_low_snr_rows``); 0 turns the check off.
+    stress_tensor : bool
+        The stress model on the accumulated Green-Lagrange tensor (``activity = <sigma:sigma>``)
+        instead of the scalar areal Hencky strain.
     boundary_strain : bool
         Segment the gel and compute ``boundary_hencky_cum``.
     G, eta, zeta, beta_per_s : float
@@ -104,7 +131,7 @@ class OnlineAnalysis:
     stall_m_frames : int
         Consecutive frames beyond the threshold.
     baseline_frames : int
-        Baseline frames when none precede uncaging.
+        Good frames of the mask pathways' geometric baseline (hourglass, ruptures).
     segmentation_smooth_px, segmentation_min_contrast : float
         `segmentation.segment_gel`'s ``smooth_px`` and ``min_contrast`` (a sparse network,
         such as a small rendered lattice, needs a lower contrast than a dense gel).
@@ -121,10 +148,14 @@ class OnlineAnalysis:
         uncaging_time_s: float = 0.0,
         strain_fit_k: int = 3,
         j_min: float = 0.05,
-        anisotropy_floor: float = 1e-4,
+        anisotropy_floor: float = 1e-6,
+        anisotropy_floor_noise_sd: float = 2.0,
         order: bool = True,
         intermittency: bool = True,
         history_frames: int = 500,
+        intermittency_field: str = "accumulated",
+        intermittency_snr_min: float = 2.0,
+        stress_tensor: bool = False,
         boundary_strain: bool = True,
         G: float = 1.0,
         eta: float = 250.0,
@@ -166,30 +197,80 @@ class OnlineAnalysis:
         self.uncaging_time_s = float(uncaging_time_s)
         self.k, self.j_min = int(strain_fit_k), float(j_min)
         self.anisotropy_floor = float(anisotropy_floor)
+        if not anisotropy_floor_noise_sd >= 0:
+            raise bad_value("anisotropy_floor_noise_sd", anisotropy_floor_noise_sd, "use a non-negative number, e.g. 2")
+        self.anisotropy_floor_noise_sd = float(anisotropy_floor_noise_sd)
+        if intermittency_field not in ("accumulated", "step"):
+            raise bad_value("intermittency_field", intermittency_field, "choose 'accumulated' or 'step'")
+        if not intermittency_snr_min >= 0:
+            raise bad_value("intermittency_snr_min", intermittency_snr_min, "use a non-negative ratio, e.g. 2")
+        self.intermittency_field = intermittency_field
+        self.intermittency_snr_min = float(intermittency_snr_min)
+        self.stress_tensor = bool(stress_tensor)
+        self._noise_hist: list[float] = []
+        self._pre_sd: list[float] = []
+        self._eps_prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.do_order, self.do_intermittency, self.do_boundary = bool(order), bool(intermittency), bool(boundary_strain)
         self.stress_params = {"G": float(G), "eta": float(eta), "zeta": float(zeta), "beta_per_s": float(beta_per_s)}
-        self.stall_params = {"k_sd": float(stall_k_sd), "m_frames": int(stall_m_frames),
-                             "baseline_frames": int(baseline_frames)}
+        self.stall_params = {"k_sd": float(stall_k_sd), "m_frames": int(stall_m_frames)}
         self._paper = PaperAccumulator()
-        self._lag = LagrangianAccumulator(compose_f=False)  # the metrics need 0.5 ln J only
+        # the scalar metrics need 0.5 ln J only; the tensor stress model needs the composed F
+        self._lag = LagrangianAccumulator(compose_f=self.stress_tensor)
         self._corr = CorrelationHistory(history_frames=history_frames) if self.do_intermittency else None
         self._bnd = BoundaryStrain()
         mask_events = tuple(e for e in events if e in MASK_EVENTS)
-        self._pathways = PathwayDetector(enabled=mask_events, walls_px=walls_px) if mask_events else None
-        self._segment = self.do_boundary or bool(mask_events)
-        self._wall_motion = (WallMotionDetector(walls_px=walls_px, baseline_frames=int(baseline_frames))
-                             if "detachment" in events else None)
-        self._stall = (StallDetector(**self.stall_params, use_pre_uncaging=self.uncaging_time_s > 0)
-                       if "stall_end" in events else None)
+        self._pathways = (PathwayDetector(enabled=mask_events, walls_px=walls_px,
+                                          baseline_frames=max(1, int(baseline_frames)))
+                          if mask_events else None)
+        self._wall = WallDetachmentDetector(walls_px=walls_px) if "detachment" in events else None
+        self._segment = self.do_boundary or bool(mask_events) or self._wall is not None
+        self._quality = FrameQuality()
+        # stall: the field strain on its per-pair step (a rate), the boundary strain on its level
+        self._stall = StallDetector(**self.stall_params, sd_floor=STEP_SD_FLOOR)
+        self._stall_boundary = StallDetector(**self.stall_params, sd_floor=BOUNDARY_SD_FLOOR)
+        self._emit_stall = "stall_end" in events
+        self._phases = PhaseTracker(m_frames=int(stall_m_frames))
         self._prev_seg: Segmentation | None = None
-        self._phase = PHASES["lag"]
-        self._rate_hist: list[float] = []
-        self._rate_peak = 0.0
-        self._series: dict[str, list[float]] = {k: [] for k in ("time_s", "hencky_areal_cum", "activity",
+        self._series: dict[str, list[float]] = {k: [] for k in ("time_s", "hencky_areal", "hencky_areal_cum",
+                                                                 "boundary_hencky_cum", "activity", "bad_pair",
                                                                  "m_ee", "m_ed", "m_dd")}
         self._fired: list[Event] = []
+        self._pending: list[Event] = []  # found at a late t = 0 (set_uncaging), emitted at the next update
+        self.baseline_end_frame: int | None = None  # the uncaging frame once found from the data (set_uncaging)
+
+    def set_uncaging(self, frame: int, offset_s: float) -> None:
+        """The uncaging frame was found from the data (`analysis.uncaging`) at the arrival of a later frame.
+
+        Frames before ``frame`` are the baseline (``baseline_end_frame``); the times given so far were
+        since the first frame: they are shifted by ``-offset_s`` so that every stored time is since uncaging,
+        as are the times of the updates that follow.
+        """
+        self.baseline_end_frame = int(frame)
+        self._series["time_s"] = [t - float(offset_s) for t in self._series["time_s"]]
+        # the detectors' baselines: the pairs before the uncaging; a stall end already passed is emitted next
+        hit = self._stall.rebase(offset_s)
+        self._stall_boundary.rebase(offset_s)
+        if self._wall is not None:
+            self._wall.set_baseline_end(frame)
+        if hit is not None:
+            self._phases.start_contraction()
+            if self._emit_stall:
+                self._pending.append(self._stall_event(hit))
 
     # ------------------------------------------------------------------ update
+    def observe_frame(self, image: np.ndarray, *, index: int) -> None:
+        """Take a frame that arrives without a pair (the first frame): its quality and its mask.
+
+        The aggregator calls it for ``frame`` messages, so that a flash at the first frame
+        is judged and the first pair has the earlier frame's mask.
+        """
+        seg = None
+        if self._segment:
+            seg = segment_gel(image, walls_px=self._walls_now(), smooth_px=self._seg_smooth_px,
+                              min_contrast=self._seg_min_contrast)
+            self._prev_seg = seg
+        self._quality.add_frame(image, index=index, gel_area_px=None if seg is None else seg.area_px)
+
     def update(self, field: VectorField, image: np.ndarray | None, *, index: int, time_s: float) -> OnlineUpdate:
         """Add the pair ending at frame ``index`` (time since uncaging ``time_s``) and return its metrics.
 
@@ -210,22 +291,34 @@ class OnlineAnalysis:
         """
         nan = float("nan")
         m: dict[str, float] = dict.fromkeys(METRIC_NAMES, nan)
-        events: list[Event] = []
+        events: list[Event] = self._pending
+        self._pending = []
         maps: dict[str, np.ndarray] = {}
         st = strain_field(field, k=self.k, j_min=self.j_min)
 
         seg = None
         if self._segment and image is not None:
-            seg = segment_gel(image, walls_px=self.walls_px, smooth_px=self._seg_smooth_px,
+            seg = segment_gel(image, walls_px=self._walls_now(), smooth_px=self._seg_smooth_px,
                               min_contrast=self._seg_min_contrast)
             maps["gel_mask"] = seg.upsampled(np.shape(image))
+        frame_bad = False
+        if image is not None:
+            frame_bad = self._quality.add_frame(image, index=index,
+                                                gel_area_px=None if seg is None else seg.area_px).bad
+        pair_bad, _ = self._quality.pair_bad(index, valid_fraction=field.valid_fraction)
+        m["bad_pair"] = float(pair_bad)
         # windows inside the gel: the mask of the earlier frame (the field's reference), sampled at the nodes
         ref_seg = self._prev_seg if self._prev_seg is not None else seg
         gx, gy = np.meshgrid(field.x, field.y)
-        in_gel = _sample_mask(ref_seg, gx, gy) if ref_seg is not None and ref_seg.area_px > 0 else None
-        in_gel = _interior(in_gel, self.k)
+        gel_nodes = _sample_mask(ref_seg, gx, gy) if ref_seg is not None and ref_seg.area_px > 0 else None
+        in_gel = _interior(gel_nodes, self.k)
 
         m["hencky_areal"] = nanmean_or_nan(st.hencky_areal, in_gel)
+        # the stall's field signal: the median step over the gel's interior (windows at a moving edge are outliers)
+        vals = st.hencky_areal[in_gel] if in_gel is not None and in_gel.shape == st.hencky_areal.shape \
+            else np.ravel(st.hencky_areal)
+        vals = vals[np.isfinite(vals)]
+        stall_signal = float(np.median(vals)) if vals.size else nan
         m["hencky_paper"] = nanmean_or_nan(st.hencky_paper, in_gel)
         m["hencky_paper_cum"] = self._paper.add(m["hencky_paper"])
         lag_mask = None
@@ -237,48 +330,63 @@ class OnlineAnalysis:
         m["n_no_gradient"] = float(st.n_no_gradient)
         m["n_invalid_j"] = float(st.n_invalid_j)
 
+        m["linear_contractility"] = nanmean_or_nan(st.exx + st.eyy, in_gel)
+        noise_px, step_noise = self._noise(field, in_gel)
+        m["piv_noise_px"] = self._noise_hist[-1] if self._noise_hist else nan
         if self.do_order:
-            o = nematic_order(st.exx, st.eyy, st.exy, anisotropy_floor=self.anisotropy_floor, mask=in_gel)
-            m.update(q_abs=o.q_abs, q_abs_weighted=o.q_abs_weighted, cos2theta=o.cos2theta,
-                     n_no_direction=float(o.n_no_direction), q_abs_noise_floor=o.q_abs_noise_floor)
+            floor = self.anisotropy_floor
+            if np.isfinite(noise_px) and min(field.shape) >= 2:
+                floor = max(floor, noise_anisotropy_floor(noise_px, float(np.mean(field.spacing_px)), self.k,
+                                                          n_sd=self.anisotropy_floor_noise_sd))
+            o = strain_order(st.exx, st.eyy, st.exy, anisotropy_floor=floor, mask=in_gel)
+            m.update(cos2theta=o.cos2theta, q_abs=o.q_abs, q_abs_noise_floor=o.noise_floor,
+                     nematic_order=o.nematic_order, nematic_order_weighted=o.nematic_order_weighted,
+                     nematic_order_noise_floor=o.noise_floor, n_directed=float(o.n_directed),
+                     n_no_direction=float(o.n_no_direction), anisotropy_floor=floor)
         if self._corr is not None:
-            m["kurtosis"] = self._corr.add(st.hencky_areal, frame=index)
+            m["kurtosis"] = self._intermittency(st, in_gel, lag_mask, index, step_noise, time_s)
 
         eps = self._lag.cum_field
         rate = self._lag.last_step / self.interval_s
-        sig = stress(eps, rate, time_s, **self.stress_params)
-        if lag_mask is not None:
-            sig = np.where(lag_mask, sig, np.nan)
-        m["activity"] = activity(sig)
-        mo = moments(np.where(np.isfinite(sig), eps, np.nan), rate)
+        if self.stress_tensor:
+            m["activity"], mo = self._tensor_stress(lag_mask, time_s)
+        else:
+            sig = stress(eps, rate, time_s, **self.stress_params)
+            if lag_mask is not None:
+                sig = np.where(lag_mask, sig, np.nan)
+            m["activity"] = activity(sig)
+            mo = moments(np.where(np.isfinite(sig), eps, np.nan), rate)
 
+        if self._wall is not None:
+            events += self._wall.update(field.x, field.y, field.u, field.valid, seg, index=index, time_s=time_s,
+                                        in_gel=gel_nodes, pair_bad=pair_bad, frame_bad=frame_bad)
+        shift = self._wall.shift_px if self._wall is not None else 0.0
         if seg is not None:
             if self.do_boundary:
-                m["boundary_hencky_cum"] = self._bnd.add(seg.area_px)
+                m["boundary_hencky_cum"] = self._bnd.add(seg.area_px if not frame_bad else float("nan"))
                 m["boundary_hencky_paper_cum"] = self._bnd.cum_paper
                 m["gel_area_um2"] = seg.area_px * self.pixel_size_um**2
             if self._pathways is not None:
-                events += self._pathways.update(seg, index=index, time_s=time_s)
-            self._prev_seg = seg
-        if self._wall_motion is not None:
-            flow = self._wall_motion.update(field.x, field.u, field.v, index=index, time_s=time_s)
-            if flow and not self._detached():
-                events += flow
-            if any(e.kind == "detachment" for e in events) and self._pathways is not None:
-                self._pathways.fired.setdefault("detachment", next(e for e in events if e.kind == "detachment"))
+                events += self._pathways.update(seg, index=index, time_s=time_s, bad=frame_bad, shift_px=shift)
+            if not frame_bad and seg.area_px > 0:
+                self._prev_seg = seg
 
-        if self._stall is not None:
-            hit = self._stall.update(index, time_s, m["hencky_areal_cum"])
-            if hit is not None:
-                i, t, conf = hit
-                events.append(Event("stall_end", int(i), float(t), conf,
-                                    f"|strain - baseline| > {self.stall_params['k_sd']} sd "
-                                    f"for {self.stall_params['m_frames']} frames"))
-        m["phase"] = float(self._update_phase(m["hencky_areal"], events))
+        hit = self._stall.update(index, time_s, stall_signal, bad=pair_bad)
+        if hit is not None:
+            self._phases.start_contraction()
+            if self._emit_stall:
+                events.append(self._stall_event(hit))
+        self._stall_boundary.update(index, time_s, m["boundary_hencky_cum"], bad=frame_bad)
+        phase = self._phases.update(m["hencky_areal"], bad=pair_bad)
+        m["phase"] = float(phase) if self._emit_stall else nan
 
-        for k, v in (("time_s", time_s), ("hencky_areal_cum", m["hencky_areal_cum"]), ("activity", m["activity"]),
+        m.update(stress_m_ee=mo.ee, stress_m_ed=mo.ed, stress_m_dd=mo.dd)
+        for k, v in (("time_s", time_s), ("hencky_areal", m["hencky_areal"]),
+                     ("hencky_areal_cum", m["hencky_areal_cum"]), ("boundary_hencky_cum", m["boundary_hencky_cum"]),
+                     ("activity", m["activity"]), ("bad_pair", m["bad_pair"]),
                      ("m_ee", mo.ee), ("m_ed", mo.ed), ("m_dd", mo.dd)):
             self._series[k].append(float(v))
+        events = [e if e.emitted_frame is not None else replace(e, emitted_frame=int(index)) for e in events]
         self._fired += events
         maps.update(
             exx=st.exx.astype(np.float32), eyy=st.eyy.astype(np.float32), exy=st.exy.astype(np.float32),
@@ -287,21 +395,69 @@ class OnlineAnalysis:
         )
         return OnlineUpdate(metrics=m, maps=maps, events=events)
 
-    def _detached(self) -> bool:
-        return any(e.kind == "detachment" for e in self._fired) or (
-            self._pathways is not None and "detachment" in self._pathways.fired)
+    def _stall_event(self, hit: tuple[int, float, float]) -> Event:
+        i, t, conf = hit
+        b = self._stall.baseline
+        return Event("stall_end", int(i), float(t), conf,
+                     f"field step strain left the pre-uncaging floor {b.mean:.2e} +- {self.stall_params['k_sd']:g} x "
+                     f"{self._stall.sd:.1e} for {self.stall_params['m_frames']} good pairs")
 
-    def _update_phase(self, step: float, events: list[Event]) -> int:
-        if any(e.kind == "stall_end" for e in events) and self._phase == PHASES["lag"]:
-            self._phase = PHASES["contraction"]
-        if self._phase == PHASES["contraction"] and np.isfinite(step):
-            n = self.stall_params["m_frames"]
-            self._rate_hist.append(abs(step))
-            recent = float(np.mean(self._rate_hist[-n:]))
-            self._rate_peak = max(self._rate_peak, recent)
-            if len(self._rate_hist) >= 2 * n and recent < 0.1 * self._rate_peak:
-                self._phase = PHASES["stationary"]
-        return self._phase if (self._stall is not None or self._phase != PHASES["lag"]) else -1
+    def _walls_now(self) -> tuple[float, float] | None:
+        """The wall columns in the current frame: configured, moved by the drift the wall detector measured."""
+        return self._wall.walls_now() if self._wall is not None else self.walls_px
+
+    def _noise(self, field: VectorField, in_gel: np.ndarray | None) -> tuple[float, float]:
+        """Running median PIV noise (px) inside the gel and the step Hencky noise SD it implies (NaN if unknown)."""
+        valid = np.asarray(field.valid, bool) if in_gel is None else (np.asarray(field.valid, bool) & in_gel)
+        est = piv_noise_px(field.u, field.v, valid) if min(field.shape) >= 3 else float("nan")
+        if np.isfinite(est):
+            self._noise_hist.append(est)
+        elif self._noise_hist:
+            self._noise_hist.append(self._noise_hist[-1])
+        if not self._noise_hist:
+            return float("nan"), float("nan")
+        noise = float(np.median(self._noise_hist))
+        return noise, hencky_step_noise_sd(noise, float(np.mean(field.spacing_px)), self.k)
+
+    def _intermittency(self, st, in_gel: np.ndarray | None, lag_mask: np.ndarray | None, index: int,
+                       step_noise: float, time_s: float) -> float:
+        """Add this pair's field to the correlation history; the kurtosis of its causal row.
+
+        The step strain noise is the larger of the one the PIV noise implies and the spatial SD of
+        the step field measured before uncaging (``time_s < 0``: nothing moves but the noise), which
+        includes what the residuals cannot see (errors shared by overlapping windows).
+        """
+        if time_s < 0 and np.isfinite(st.hencky_areal).any():
+            vals = st.hencky_areal[in_gel] if in_gel is not None and in_gel.shape == st.hencky_areal.shape \
+                else st.hencky_areal.ravel()
+            if np.isfinite(vals).sum() >= 2:
+                self._pre_sd.append(float(np.nanstd(vals)))
+        if self._pre_sd:
+            step_noise = max(step_noise, float(np.median(self._pre_sd))) if np.isfinite(step_noise) \
+                else float(np.median(self._pre_sd))
+        if self.intermittency_field == "accumulated":
+            # at the first pair the material points still sit on the field's nodes: its gel windows are theirs
+            mask = lag_mask if lag_mask is not None else in_gel
+            fld, noise_sd = self._lag.cum_field, step_noise * math.sqrt(max(self._lag.n_steps, 1))
+        else:
+            fld, mask, noise_sd = st.hencky_areal, in_gel, step_noise
+        if self._corr.n_added == 0 and self._corr.mask is None and mask is not None and fld.shape == mask.shape:
+            self._corr.mask = np.asarray(mask, bool)  # the first pair's gel windows: one mask for every row
+        if fld.size == 0:
+            return float("nan")
+        return self._corr.add(fld, frame=index, noise_sd=noise_sd, snr_min=self.intermittency_snr_min)
+
+    def _tensor_stress(self, lag_mask: np.ndarray | None, time_s: float):
+        """Activity ``<sigma:sigma>`` and moments of the tensor model on the accumulated Green-Lagrange tensor."""
+        if self._lag.shape is None:
+            return float("nan"), moments(np.zeros(0), np.zeros(0))
+        eps = self._lag.green_lagrange()
+        prev = self._eps_prev if self._eps_prev is not None else tuple(np.zeros_like(e) for e in eps)
+        self._eps_prev = eps
+        rate = tuple((e - p) / self.interval_s for e, p in zip(eps, prev, strict=True))
+        if lag_mask is not None:
+            eps = tuple(np.where(lag_mask, e, np.nan) for e in eps)
+        return tensor_activity_and_moments(eps, rate, time_s, **self.stress_params)
 
     # ------------------------------------------------------------------ end of run
     def finish(self) -> list[Event]:
@@ -317,20 +473,51 @@ class OnlineAnalysis:
         return {k: np.asarray(v) for k, v in self._series.items()}
 
     def summary(self) -> dict[str, float]:
-        """Whole-run numbers: offline stall and rise times, activity decay rates around detachment, t_relax."""
+        """Whole-run numbers: stall and rise times, bad frames, activity decay rates around detachment, t_relax.
+
+        ``stall_time_s`` is the field strain's stall (its per-pair step), ``stall_time_boundary_s`` the
+        boundary strain's; each NaN with ``stall_reason_code`` / ``stall_boundary_reason_code``
+        (`timing.STALL_REASON_CODES`: 0 found, 1 no pre-uncaging frames, 2 never left the baseline).
+        The live detectors and `timing.stall_time` on `series` give the same numbers.
+        """
         s = self.series()
         out: dict[str, float] = {"t_relax": t_relax(**self.stress_params)}
+        stl, stb = self._stall.finish(), self._stall_boundary.finish()
+        out.update(stall_time_s=stl.time_s, stall_reason_code=float(STALL_REASON_CODES[stl.reason]),
+                   stall_time_boundary_s=stb.time_s,
+                   stall_boundary_reason_code=float(STALL_REASON_CODES[stb.reason]))
+        q = self._quality.counts
+        out.update(n_bad_frames=float(q["bad_frames"]), n_bad_pairs=float(q["bad_pairs"]),
+                   **{f"n_{k}": float(v) for k, v in q.items() if k.startswith("bad_") and k not in
+                      ("bad_frames", "bad_pairs")}, n_quality_reference_resets=float(q["reference_resets"]))
         if len(s["time_s"]) >= 2:
-            stl = stall_time(s["time_s"], s["hencky_areal_cum"], **self.stall_params)
             i0 = max(stl.index, 0)
             rt = rise_time(s["time_s"], s["hencky_areal_cum"], start_index=i0)
-            out.update(stall_time_s=stl.time_s, rise_time_s=rt.rise_time_s, t10_s=rt.t10_s, t90_s=rt.t90_s)
+            out.update(rise_time_s=rt.rise_time_s, t10_s=rt.t10_s, t90_s=rt.t90_s)
         det = [e for e in self._fired if e.kind == "detachment"]
         if det and len(s["time_s"]) >= 2:
             before, after = decay_rates_around(s["time_s"], s["activity"], det[0].time_s)
             out.update(decay_rate_before_per_s=before.rate_per_s, decay_rate_after_per_s=after.rate_per_s)
         if self._corr is not None:
             out["n_zero_variance_rows"] = float(self._corr.n_zero_variance)
+            out["n_low_snr_rows"] = float(self._corr.n_low_snr)
+            out["n_filled_entries"] = float(self._corr.n_filled)
+            k_off, _ = self._corr.offline_kurtosis()
+            out["kurtosis_offline_max"] = float(np.nanmax(k_off)) if np.isfinite(k_off).any() else float("nan")
+        if self._noise_hist:
+            out["piv_noise_px"] = float(np.median(self._noise_hist))
+        return out
+
+    def offline_arrays(self) -> dict[str, np.ndarray]:
+        """Whole-run arrays for ``/offline`` in run.h5: the correlation matrix, its rows' kurtosis, the mask."""
+        if self._corr is None or self._corr.n_added == 0:
+            return {}
+        C, frames = self._corr.matrix()
+        k_off, _ = self._corr.offline_kurtosis()
+        out = {"correlation_matrix": C.astype(np.float32), "correlation_frames": frames.astype(np.int64),
+               "kurtosis_offline": np.asarray(k_off, np.float64)}
+        if self._corr.mask is not None:
+            out["correlation_mask"] = self._corr.mask.astype(np.uint8)
         return out
 
     def correlation(self) -> tuple[np.ndarray, np.ndarray] | None:

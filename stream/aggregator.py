@@ -25,12 +25,17 @@ from typing import Any
 import numpy as np
 import zmq
 
+from gelstream.acquisition.checks import robust_mean
+from gelstream.analysis.events import Event
 from gelstream.analysis.online import OnlineAnalysis
+from gelstream.analysis.uncaging import UncagingClock, UncagingResult
 from gelstream.analysis.vectorfield import VectorField
 
+from .curve import CurveKeys, start_authenticator
 from .frame import Frame
 from .messages import (
     Descriptor,
+    EventDoc,
     FrameHeader,
     Heartbeat,
     Message,
@@ -64,8 +69,10 @@ def online_from_scene(scene: Scene, *, interval_s: float) -> OnlineAnalysis:
         boundary_strain=m.boundary_strain, G=m.stress_model.G, eta=m.stress_model.eta, zeta=m.stress_model.zeta,
         beta_per_s=m.stress_model.beta_per_s, stall_k_sd=m.stall_k_sd, stall_m_frames=m.stall_m_frames,
         baseline_frames=m.baseline_frames, pixel_size_um=scene.pixel_size_um,
-        uncaging_time_s=scene.uncaging_time_s, segmentation_smooth_px=m.segmentation_smooth_px,
+        uncaging_time_s=scene.uncaging_offset_s, segmentation_smooth_px=m.segmentation_smooth_px,
         segmentation_min_contrast=m.segmentation_min_contrast,
+        anisotropy_floor_noise_sd=m.anisotropy_floor_noise_sd, intermittency_field=m.intermittency_field,
+        intermittency_snr_min=m.intermittency_snr_min, stress_tensor=m.stress_model.tensor,
     )
 
 
@@ -91,6 +98,7 @@ class Aggregator:
         self.scene: Scene | None = None
         self.sinks: list[Any] = []
         self.online: OnlineAnalysis | None = None
+        self.clock: UncagingClock | None = None  # t = 0: the scene's, or found from the uncaging signal
         self.pending: dict[int, Message] = {}
         self.early: list[Message] = []
         self.next_seq = 0
@@ -147,6 +155,7 @@ class Aggregator:
                 self.counts["duplicate_seq"] += 1
                 return
             self.pending[h.seq] = msg
+            self.counts["pending_peak"] = max(self.counts["pending_peak"], len(self.pending))
             return
         self._bad("bad_unexpected_kind", f"{h.kind} message on the collect socket dropped")
 
@@ -184,8 +193,10 @@ class Aggregator:
         self.start = start
         self.scene = scene_from_dict(start.scene, origin=f"run_start {start.run_id}")
         self.sinks = open_sinks(self.out_dir, self.scene, run_id=start.run_id, versions=start.versions,
-                                overwrite=self.overwrite, has_truth=start.has_truth)
+                                overwrite=self.overwrite, has_truth=start.has_truth,
+                                frame_shape=tuple(start.shape), frame_dtype=start.dtype)
         self.online = online_from_scene(self.scene, interval_s=start.interval_s)
+        self.clock = UncagingClock(self.scene.uncaging_method())
         log.info("run %s: %s %s frames of %s %s -> %s", start.run_id, start.n_frames, self.scene.source.kind,
                  start.dtype, tuple(start.shape), self.out_dir)
 
@@ -218,7 +229,14 @@ class Aggregator:
         t0 = time.perf_counter()
         image = np.asarray(msg.arrays["image"])
         truth = truth_from(msg)
-        frame = Frame(index=h.index, time_s=h.time_s, image=image, wall_time=h.wall_time, truth=truth)
+        # a flash is seen in the analysed channel; a step in the uncaging channel (the source's signal)
+        signal = robust_mean(image) if self.clock.method == "flash" and self.clock.searching else h.uncaging_signal
+        found = self.clock.update(h.index, signal, h.time_s)
+        if found is not None:
+            self._uncaging(found)
+        time_s = self.clock.time_s(h.time_s)
+        frame = Frame(index=h.index, time_s=time_s, image=image, wall_time=h.wall_time, truth=truth,
+                      uncaging_signal=h.uncaging_signal)
         self.seen.add(h.seq)
         for sink in self.sinks:
             sink.write_frame(frame)
@@ -226,6 +244,11 @@ class Aggregator:
         if h.kind == "frame":
             if h.reason not in ("", "first"):
                 self.counts["frames_alone"] += 1  # recorded without analysis
+            try:  # its quality (a flash at the first frame) and its mask, for the next pair
+                self.online.observe_frame(image, index=h.index)
+            except Exception as err:
+                self.counts["analysis_errors"] += 1
+                log.error("frame %d: frame checks failed (%s: %s)", h.index, type(err).__name__, err)
             return
         if h.nonfinite_px:
             self.counts["nonfinite_pairs"] += 1
@@ -238,7 +261,7 @@ class Aggregator:
                             valid=np.array(a["valid"]), quality=np.array(a["quality"]), settings=dict(h.settings))
         t1 = time.perf_counter()
         try:
-            upd = self.online.update(field, image, index=h.index, time_s=h.time_s)
+            upd = self.online.update(field, image, index=h.index, time_s=time_s)
         except Exception as err:  # one pair the metrics cannot digest must not end the run
             self.counts["analysis_errors"] += 1
             log.error("frame %d: metrics failed (%s: %s): frame recorded, pair skipped", h.index,
@@ -246,7 +269,7 @@ class Aggregator:
             return
         t2 = time.perf_counter()
         timings = {**h.timings_s, "analysis_s": t2 - t1}
-        result = PairResult(index=h.index, time_s=h.time_s, field=field, metrics=dict(upd.metrics),
+        result = PairResult(index=h.index, time_s=time_s, field=field, metrics=dict(upd.metrics),
                             maps=dict(upd.maps), timings_s=timings, truth=truth)
         for sink in self.sinks:
             sink.write_result(result)
@@ -259,17 +282,39 @@ class Aggregator:
         self.counts["results"] += 1
         metrics = _finite_or_none(upd.metrics)
         self.metrics_log.append(metrics)
-        self.last_update = Update(run_id=self.start.run_id, seq=h.seq, index=h.index, time_s=h.time_s,
+        self.last_update = Update(run_id=self.start.run_id, seq=h.seq, index=h.index, time_s=time_s,
                                   metrics=metrics, events=[e.kind for e in upd.events], n_frames=self.start.n_frames)
         self._publish(self.last_update)
+
+    def _uncaging(self, found: UncagingResult) -> None:
+        """The uncaging frame is found: times become times since it, earlier records are shifted to match."""
+        c = self.clock
+        for sink in self.sinks:
+            shift = getattr(sink, "set_time_origin", None)
+            if shift is not None:
+                shift(c.offset_s)
+        for doc in self.events:
+            doc["time_s"] -= c.offset_s
+        set_uncaging = getattr(self.online, "set_uncaging", None)
+        if set_uncaging is not None:
+            set_uncaging(c.frame, c.offset_s)
+        detail = (f"{found.method}: rise {found.excess:.4g} over threshold {found.threshold:.4g}, "
+                  f"emitted at frame {c.emitted_frame}")
+        self._event(Event("uncaging", c.frame, 0.0, found.confidence, detail, emitted_frame=c.emitted_frame))
 
     def _event(self, ev: Any) -> None:
         for sink in self.sinks:
             sink.write_event(ev)
-        doc = {"kind": ev.kind, "frame": int(ev.frame), "time_s": float(ev.time_s),
+        emitted = -1 if getattr(ev, "emitted_frame", None) is None else int(ev.emitted_frame)
+        doc = {"kind": ev.kind, "frame": int(ev.frame), "emitted_frame": emitted, "time_s": float(ev.time_s),
                "confidence": float(ev.confidence), "detail": ev.detail}
         self.events.append(doc)
-        log.info("event %s at frame %d (t=%.1f s, confidence %.2f)", ev.kind, ev.frame, ev.time_s, ev.confidence)
+        log.info("event %s at frame %d, emitted at frame %d (t=%.1f s, confidence %.2f)", ev.kind, ev.frame,
+                 emitted, ev.time_s, ev.confidence)
+        if self.start is not None:
+            self._publish(EventDoc(run_id=self.start.run_id, event=ev.kind, frame=int(ev.frame), emitted_frame=emitted,
+                                   time_s=float(ev.time_s), confidence=float(np.clip(ev.confidence, 0.0, 1.0)),
+                                   detail=ev.detail))
 
     def welcome(self) -> None:
         """Send a new subscriber the run_start and the latest update (a late viewer starts with the state)."""
@@ -308,13 +353,33 @@ class Aggregator:
             "gaps": gaps(self.seen, expected), "expected_seqs": expected,
             "truth_meta": dict(src.truth_meta) if src is not None else {},
             "analysis_summary": self._analysis_summary(),
+            "uncaging": self.clock.summary() if self.clock is not None else {},
         }
+        self._write_offline()
+        if self.start is not None:  # live consumers learn that the run is over (lossy, like every PUB message)
+            self._publish(RunStop(run_id=self.start.run_id, reason=final_reason, wall_time=doc["wall_time"],
+                                  counts={k: int(v) for k, v in counts.items()}, gaps=doc["gaps"],
+                                  expected_seqs=expected))
         for sink in self.sinks:
             try:
                 sink.close(doc)
             except Exception as err:  # one failing sink must not keep the others open
                 log.error("closing %s failed: %s", getattr(sink, "path", sink), err)
         return doc
+
+    def _write_offline(self) -> None:
+        """Whole-run arrays (the offline correlation matrix and its kurtosis) to sinks that keep them."""
+        if self.online is None:
+            return
+        try:
+            arrays = self.online.offline_arrays()
+        except Exception as err:  # the files must close whatever the offline analysis does
+            log.error("end-of-run offline arrays failed: %s", err)
+            self.counts["analysis_summary_errors"] += 1
+            return
+        for sink in self.sinks:
+            if arrays and hasattr(sink, "write_offline"):
+                sink.write_offline(arrays)
 
     def _analysis_summary(self) -> dict[str, float | None]:
         """Whole-run numbers of the analysis (offline stall and rise times, activity decay rates, t_relax)."""
@@ -359,6 +424,21 @@ def _confirm(sock: zmq.Socket, agg: Aggregator, heartbeat: Ticker) -> None:
         pass
 
 
+SUBSCRIPTIONS_PER_TURN = 64
+"""Most subscription messages taken from the viewers' socket per loop turn: a flood cannot stall the lossless path."""
+
+
+def _take_subscriptions(pub: zmq.Socket, agg: Aggregator) -> None:
+    """Read at most `SUBSCRIPTIONS_PER_TURN` (un)subscriptions; welcome new viewers once per turn, however many."""
+    subscribed = False
+    for _ in range(SUBSCRIPTIONS_PER_TURN):
+        if not pub.poll(0):
+            break
+        subscribed |= pub.recv()[:1] == b"\x01"
+    if subscribed:  # a viewer subscribed: welcome it with the current state
+        agg.welcome()
+
+
 def _count_handshakes(monitor: HandshakeMonitor, agg: Aggregator) -> None:
     for line in monitor.poll():
         agg.counts["bad_handshakes"] += 1
@@ -376,6 +456,7 @@ def run_aggregator(
     first_contact_s: float = 120.0,
     summary_path: Path | None = None,
     run_id: str | None = None,
+    keys: CurveKeys | None = None,
 ) -> dict[str, Any]:
     """Run the aggregator until the run ends; returns the summary (and writes it to ``summary_path``).
 
@@ -396,9 +477,10 @@ def run_aggregator(
     """
     stop = stop if stop is not None else StopFlag()
     ctx = zmq.Context()
-    pull = make_socket(ctx, zmq.PULL, hwm=8, bind=endpoints.collect)
-    pub = make_socket(ctx, zmq.XPUB, hwm=64, bind=endpoints.events)
-    confirm = make_socket(ctx, zmq.DEALER, hwm=64, connect=endpoints.work, identity=b"aggregator")
+    auth = start_authenticator(ctx, keys)  # with keys: only the run's peers get through the handshake
+    pull = make_socket(ctx, zmq.PULL, hwm=8, bind=endpoints.collect, keys=keys)
+    pub = make_socket(ctx, zmq.XPUB, hwm=64, bind=endpoints.events, keys=keys)
+    confirm = make_socket(ctx, zmq.DEALER, hwm=64, connect=endpoints.work, identity=b"aggregator", keys=keys)
     heartbeat = Ticker(1.0)
     pub.setsockopt(zmq.XPUB_VERBOSE, 1)
     monitor = HandshakeMonitor(pull)
@@ -419,12 +501,13 @@ def run_aggregator(
                     agg.stop_doc is not None and agg.next_seq >= (agg.stop_doc.expected_seqs or 0))):
                 reason = stop.reason or "interrupted"
                 break
-            while pub.poll(0):
-                if pub.recv()[:1] == b"\x01":  # a viewer subscribed: welcome it with the current state
-                    agg.welcome()
+            _take_subscriptions(pub, agg)
             _count_handshakes(monitor, agg)
             n = 0
-            while n < 32 and pull.poll(0 if n else 100):
+            # bounded intake: past MAX_PENDING held messages the PULL is left to fill, so its high-water
+            # mark pushes back on the workers and the source (and a slow aggregator's memory stays flat);
+            # one more than MAX_PENDING still lets `release` give up a missing seq
+            while n < 32 and len(agg.pending) <= MAX_PENDING and pull.poll(0 if n else 100):
                 m = decode_counted(pull.recv_multipart(copy=False), agg.counts, log, where="collect")
                 n += 1
                 if m is None:
@@ -469,8 +552,10 @@ def run_aggregator(
     finally:
         monitor.close()
         pull.close(0)
-        pub.close(0)
+        pub.close(linger=200)  # the run_stop just published reaches the viewers
         confirm.close(0)
+        if auth is not None:
+            auth.stop()
         ctx.term()
     summary = agg.summary(doc)
     if summary_path is not None:

@@ -30,6 +30,7 @@ import zmq
 
 from gelstream.errors import GelstreamError
 
+from .curve import CurveKeys, start_authenticator
 from .frame import Frame
 from .messages import (
     DataKey,
@@ -45,12 +46,14 @@ from .messages import (
     encode,
     json_scalars,
 )
-from .scene import Scene
+from .scene import Scene, check_scene_fits_frame
 from .sockets import Endpoints, Liveness, Ticker, make_socket
 from .stage import UNCONFIRMED_WINDOW, StopFlag, decode_counted, package_versions, send_or_stop, stage_logger
 
 log = stage_logger("source")
 _END = object()
+CONTROL_MESSAGES_PER_TURN = 256
+"""Most messages taken from the work socket per loop turn (credit, acks, heartbeats, or a flood of junk)."""
 
 
 def _reader(source: Any, out: queue.Queue, stop: threading.Event, spill: list) -> None:
@@ -71,12 +74,20 @@ def _reader(source: Any, out: queue.Queue, stop: threading.Event, spill: list) -
         out.put(err)
 
 
+def _signal(frame: Frame) -> float | None:
+    """The frame's uncaging signal: the source's, else the robust mean of its image (None when not finite)."""
+    from gelstream.acquisition.checks import robust_mean
+
+    value = frame.uncaging_signal if frame.uncaging_signal is not None else robust_mean(frame.image)
+    return float(value) if np.isfinite(value) else None
+
+
 def _frame_parts(run_id: str, seq: int, frame: Frame, *, reason: str) -> list[Any]:
     scalars, truth_arrays = json_scalars(frame.truth)
     named = [("image", frame.image), *truth_arrays]
     header = FrameHeader(
         run_id=run_id, seq=seq, index=frame.index, time_s=frame.time_s, wall_time=frame.wall_time or time.time(),
-        truth=scalars, reason=reason, buffers=buffer_specs(named),
+        truth=scalars, reason=reason, buffers=buffer_specs(named), uncaging_signal=_signal(frame),
     )
     return encode(header, [a for _, a in named])
 
@@ -87,6 +98,7 @@ def _pair_parts(run_id: str, seq: int, prev: Frame, cur: Frame) -> list[Any]:
     header = PairHeader(
         run_id=run_id, seq=seq, index=cur.index, time_s=cur.time_s, wall_time=cur.wall_time or time.time(),
         truth=scalars, buffers=buffer_specs(named), prev_index=prev.index, prev_time_s=prev.time_s,
+        uncaging_signal=_signal(cur),
     )
     return encode(header, [a for _, a in named])
 
@@ -104,6 +116,7 @@ def run_source(
     source: Any = None,
     stop: StopFlag | None = None,
     worker_wait_s: float = 60.0,
+    keys: CurveKeys | None = None,
 ) -> dict[str, Any]:
     """Run the source stage until the frames end, the workers are lost, or ``stop`` is set.
 
@@ -133,9 +146,11 @@ def run_source(
         from gelstream.acquisition import open_source
 
         source = open_source(scene)
+    check_scene_fits_frame(scene, tuple(source.shape))
     ctx = zmq.Context()
-    router = make_socket(ctx, zmq.ROUTER, hwm=max(cfg.hwm_messages, 8), bind=endpoints.work)
-    push = make_socket(ctx, zmq.PUSH, hwm=cfg.hwm_messages, connect=endpoints.collect)
+    auth = start_authenticator(ctx, keys)  # with keys: only the run's peers get through the handshake
+    router = make_socket(ctx, zmq.ROUTER, hwm=max(cfg.hwm_messages, 8), bind=endpoints.work, keys=keys)
+    push = make_socket(ctx, zmq.PUSH, hwm=cfg.hwm_messages, connect=endpoints.collect, keys=keys)
     counts: Counter = Counter()
     frames_q: queue.Queue = queue.Queue(maxsize=2)
     reader_stop = threading.Event()
@@ -184,7 +199,9 @@ def run_source(
                 break
             now = time.monotonic()
             # incoming: credit, acks, heartbeats
-            while router.poll(0):
+            for _ in range(CONTROL_MESSAGES_PER_TURN):  # bounded: a flood cannot stop the frames
+                if not router.poll(0):
+                    break
                 ident, *parts = router.recv_multipart(copy=False)
                 ident = bytes(ident.buffer)
                 msg = decode_counted(parts, counts, log, where="work socket")
@@ -259,6 +276,13 @@ def run_source(
                             break
                         if item is _END:
                             exhausted = True
+                            truncated = getattr(source, "truncated", None)
+                            if truncated:  # every readable frame was sent; the file promised more
+                                reason = "source_truncated"
+                                counts["source_frames_promised"] = int(truncated["promised"])
+                                counts["source_frames_read"] = int(truncated["read"])
+                                log.warning("source truncated: %d of %d frames read", truncated["read"],
+                                            truncated["promised"])
                             break
                         if isinstance(item, Exception):
                             exhausted = True
@@ -357,6 +381,8 @@ def run_source(
         log.warning("closing the source failed: %s", err)
     push.close(linger=2000)  # deliver the run-stop
     router.close(linger=500)
+    if auth is not None:
+        auth.stop()
     ctx.term()
     log.info("run %s stopped: %s (%s)", run_id, reason, dict(counts))
     return stop_doc.model_dump(mode="json")
