@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import zmq
 
+from gelstream.acquisition.checks import robust_mean
 from gelstream.analysis.events import Event
 from gelstream.analysis.online import OnlineAnalysis
 from gelstream.analysis.uncaging import UncagingClock, UncagingResult
@@ -192,7 +193,8 @@ class Aggregator:
         self.start = start
         self.scene = scene_from_dict(start.scene, origin=f"run_start {start.run_id}")
         self.sinks = open_sinks(self.out_dir, self.scene, run_id=start.run_id, versions=start.versions,
-                                overwrite=self.overwrite, has_truth=start.has_truth)
+                                overwrite=self.overwrite, has_truth=start.has_truth,
+                                frame_shape=tuple(start.shape), frame_dtype=start.dtype)
         self.online = online_from_scene(self.scene, interval_s=start.interval_s)
         self.clock = UncagingClock(self.scene.uncaging_method())
         log.info("run %s: %s %s frames of %s %s -> %s", start.run_id, start.n_frames, self.scene.source.kind,
@@ -227,7 +229,9 @@ class Aggregator:
         t0 = time.perf_counter()
         image = np.asarray(msg.arrays["image"])
         truth = truth_from(msg)
-        found = self.clock.update(h.index, h.uncaging_signal, h.time_s)
+        # a flash is seen in the analysed channel; a step in the uncaging channel (the source's signal)
+        signal = robust_mean(image) if self.clock.method == "flash" and self.clock.searching else h.uncaging_signal
+        found = self.clock.update(h.index, signal, h.time_s)
         if found is not None:
             self._uncaging(found)
         time_s = self.clock.time_s(h.time_s)
@@ -296,11 +300,7 @@ class Aggregator:
             set_uncaging(c.frame, c.offset_s)
         detail = (f"{found.method}: rise {found.excess:.4g} over threshold {found.threshold:.4g}, "
                   f"emitted at frame {c.emitted_frame}")
-        fields = {"kind": "uncaging", "frame": c.frame, "time_s": 0.0, "confidence": found.confidence,
-                  "detail": detail}
-        if "emitted_frame" in getattr(Event, "__dataclass_fields__", {}):
-            fields["emitted_frame"] = c.emitted_frame
-        self._event(Event(**fields))
+        self._event(Event("uncaging", c.frame, 0.0, found.confidence, detail, emitted_frame=c.emitted_frame))
 
     def _event(self, ev: Any) -> None:
         for sink in self.sinks:
