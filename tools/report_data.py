@@ -308,6 +308,7 @@ def per_run(run: RunData) -> dict[str, Any]:
     # the same over the 10-90 % rise of the field strain: a window that needs no stall end (runs without
     # pre-uncaging frames have no phases beyond "lag"), reported beside the phases, never instead of them
     rise_sel = (t >= rt.t10_s) & (t <= rt.t90_s) if np.isfinite(rt.t10_s) and np.isfinite(rt.t90_s) else None
+    run.values["rise_sel"] = rise_sel if rise_sel is not None else np.zeros(len(t), bool)
     for name in ORDER_METRICS:
         x = m.get(name)
         sel = x[rise_sel & np.isfinite(x)] if x is not None and rise_sel is not None else np.zeros(0)

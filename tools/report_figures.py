@@ -124,9 +124,10 @@ def order(groups: GroupT, tests: list[dict[str, Any]], out: Path, formats) -> li
     fig, axes = fs.figure(1, 3, width_in=max(7.0, 1.3 * len(conds) * 3), height_in=9.5)
     for ax, name in zip(np.atleast_1d(axes), ORDER_METRICS, strict=True):
         data, labels, colors = [], [], []
-        for code, pname in PHASE_NAMES.items():
+        for code, pname in (*PHASE_NAMES.items(), (None, "rise 10-90 %")):
             for ci, cond in enumerate(conds):
-                vals = [r.metrics[name][(r.values["phases"] == code) & np.isfinite(r.metrics[name])]
+                vals = [r.metrics[name][(r.values["rise_sel"] if code is None else r.values["phases"] == code)
+                                        & np.isfinite(r.metrics[name])]
                         for r in groups[cond] if name in r.metrics]
                 data.append(np.concatenate(vals) if vals else np.zeros(0))
                 labels.append(f"{pname} {cond}")

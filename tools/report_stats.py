@@ -54,7 +54,7 @@ def phase_tests(
     out = []
     for a, b in _pairs(groups):
         for name in ORDER_METRICS:
-            for code, pname in PHASE_NAMES.items():
+            for code, pname in (*PHASE_NAMES.items(), (RISE, "rise 10-90 %")):
                 ra = [_phase_values(r, name, code) for r in groups[a]]
                 rb = [_phase_values(r, name, code) for r in groups[b]]
                 pa, pb = np.concatenate(ra) if ra else np.zeros(0), np.concatenate(rb) if rb else np.zeros(0)
@@ -73,12 +73,16 @@ def phase_tests(
     return out
 
 
+RISE = -99
+"""Pseudo-phase: the 10-90 % rise of the field strain (exists without a stall end)."""
+
+
 def _phase_values(run: RunData, name: str, code: int) -> np.ndarray:
     x = run.metrics.get(name)
-    ph = run.values.get("phases")
-    if x is None or ph is None:
+    sel = run.values.get("rise_sel") if code == RISE else run.values.get("phases")
+    if x is None or sel is None:
         return np.zeros(0)
-    return x[(ph == code) & np.isfinite(x)]
+    return x[(sel if code == RISE else sel == code) & np.isfinite(x)]
 
 
 def _num(x: Any) -> float:
