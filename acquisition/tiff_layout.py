@@ -226,6 +226,12 @@ def _choose_axes(
             t_ax = None
         elif len(big) == 1 and big[0] in _GENERIC_AXES:
             t_ax = big[0]
+        elif len(big) == 1 and big[0] in ("C", "Z"):  # one frame of several channels (or slices)
+            key = "channel" if big[0] == "C" else "z_index"
+            raise InputError(
+                f"{path}: axes {axes} have {big[0]}={sizes[big[0]]} and no time axis: set source.{key} "
+                f"(0..{sizes[big[0]] - 1}) to pick one (or source.time_axis = {big[0]!r} if it holds the time points)"
+            )
         else:
             desc = ", ".join(f"{a}={sizes[a]}" for a in big)
             raise InputError(

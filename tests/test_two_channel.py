@@ -85,6 +85,19 @@ def test_folder_watch_takes_the_channels_of_each_file(tmp_path):
     assert [f.uncaging_signal for f in frames] == pytest.approx([robust_mean(data[i, 1]) for i in range(5)])
 
 
+def test_a_folder_of_one_cyx_file_per_frame_replays_with_both_channels(tmp_path):
+    _, data = _rec(tmp_path, n=4, uncaging_frame=2)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in range(4):
+        tifffile.imwrite(folder / f"t{i}.tif", data[i], imagej=True, metadata={"axes": "CYX"})
+    frames = list(TiffSource(folder, interval_s=20.0, channel=0, uncaging_channel=1))
+    assert [np.array_equal(f.image, data[i, 0]) for i, f in enumerate(frames)] == [True] * 4
+    assert frames[3].uncaging_signal == pytest.approx(robust_mean(data[3, 1]))
+    with pytest.raises(InputError, match=r"axes CYX have C=2 and no time axis: set source\.channel \(0\.\.1\)"):
+        TiffSource(folder, interval_s=20.0)  # which channel: asked, not guessed
+
+
 # ---------------------------------------------------------------------------------- the aggregator's clock
 def _feed(tmp_path, signal: list[float], *, detect: str = "auto", uncaging_time_s: float | None = None,
           rerun: bool = False, flash_at: int | None = None):
