@@ -57,16 +57,31 @@ def table_checks(summary: dict[str, Any]) -> list[dict[str, Any]]:
             idx = f["frames/index"][:]
             last = float(cum[np.isfinite(cum)][-1])
             df = int(f["truth"].attrs.get("detach_frame", -1)) if "truth" in f else -1
+            win = _last(f, "truth/hencky_window_cum_mean")  # lattice: the window-scale truth of the field strain
+            area = _last(f, "truth/area_hencky_cum")  # lattice: the material-area truth of the boundary strain
+            bnd = _last(f, "metrics/boundary_hencky_cum")
         row = {"run": v["run"], "condition": v["condition"], "final_field_table": _get(v, "final_field"),
                "final_field_h5": last, "table_equals_h5": bool(_get(v, "final_field") == last),
                "final_truth": _get(v, "final_truth")}
         row["field_vs_truth_rel"] = abs(last - row["final_truth"]) / abs(row["final_truth"]) \
             if np.isfinite(row["final_truth"]) and row["final_truth"] != 0 else float("nan")
+        row["final_truth_window"], row["final_boundary"], row["final_truth_area"] = win, bnd, area
+        row["field_vs_window_truth_rel"] = abs(last - win) / abs(win) if np.isfinite(win) and win else float("nan")
+        row["boundary_vs_area_truth_rel"] = abs(bnd - area) / abs(area) if np.isfinite(area) and area \
+            else float("nan")
         det_t = float(t[np.searchsorted(idx, df)]) if df >= 0 and df <= idx[-1] else float("nan")
         row["detach_s"], row["detach_truth_s"] = _get(v, "detach_s"), det_t
         row["stall_field_s"], row["stall_truth_s"] = _get(v, "stall_field_s"), _get(v, "stall_truth_s")
         out.append(row)
     return out
+
+
+def _last(f: h5py.File, key: str) -> float:
+    if key not in f:
+        return float("nan")
+    x = f[key][:]
+    x = x[np.isfinite(x)]
+    return float(x[-1]) if len(x) else float("nan")
 
 
 def _runs(summary: dict[str, Any], cond: str) -> list[dict[str, Any]]:
