@@ -286,7 +286,9 @@ class SyntheticCamera:
         y = self.centre[1] + np.exp(self._log_sy(i, X)) * (Y - self.centre[1]) + self.drift_y[i]
         return x, y
 
-    def reference_coords(self, i: int, x: np.ndarray | None = None, y: np.ndarray | None = None):
+    def reference_coords(
+        self, i: int, x: np.ndarray | None = None, y: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Frame-0 coordinates ``(X, Y)`` of points ``(x, y)`` of frame ``i`` (default: its pixel centres)."""
         x = self._xx if x is None else x
         y = self._yy if y is None else y
@@ -314,9 +316,12 @@ class SyntheticCamera:
         clipped = int(np.count_nonzero((counts < 0) | (counts > 65535)))
         return np.clip(counts, 0, 65535).astype(np.uint16), clipped
 
-    def image(self, i: int) -> tuple[np.ndarray, int]:
-        """Camera frame ``i`` of the analysed channel (uint16) and the number of pixels clipped to uint16."""
-        clean = self._optics(i, self.clean(i))
+    def image(self, i: int, clean: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+        """Camera frame ``i`` of the analysed channel (uint16) and the number of pixels clipped to uint16.
+
+        ``clean``: `clean` (i), when the caller has it already.
+        """
+        clean = self._optics(i, self.clean(i) if clean is None else clean)
         counts = BACKGROUND_COUNTS + SIGNAL_COUNTS * float(self.bleach[i]) * clean.astype(np.float64)
         if self.config.noise_rel > 0:
             rng = np.random.default_rng([self.config.seed, 1, i])
@@ -341,9 +346,10 @@ class SyntheticCamera:
 
     def channels(self, i: int) -> list[np.ndarray]:
         """All channels of frame ``i`` (``config.channels`` uint16 images; channel 0 is analysed)."""
-        out = [self.image(i)[0]]
+        clean = self.clean(i)
+        out = [self.image(i, clean)[0]]
         if self.config.channels == 2:
-            out.append(self.uncaging_image(i))
+            out.append(self.uncaging_image(i, clean))
         return out
 
     def truth(self, i: int) -> dict[str, Any]:
@@ -435,7 +441,8 @@ class SyntheticSource:
     def __iter__(self) -> Iterator[Frame]:
         cam = self.camera
         for i in range(cam.n_frames):
-            image, clipped = cam.image(i)
+            clean = cam.clean(i)
+            image, clipped = cam.image(i, clean)
             if i in cam.config.flash_frames:
                 self.saturated_pixels += clipped
             elif clipped:
@@ -446,7 +453,7 @@ class SyntheticSource:
                         clipped,
                     )
                 self.clipped_pixels += clipped
-            signal = robust_mean(cam.uncaging_image(i) if cam.config.channels == 2 else image)
+            signal = robust_mean(cam.uncaging_image(i, clean) if cam.config.channels == 2 else image)
             self._counter.see(i, image)
             self._pacer.wait(i)
             yield Frame(
