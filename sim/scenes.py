@@ -9,6 +9,13 @@
 - ``free-motors10``: ``free`` with that motor budget (its control).
 - ``pinned-weak``: the other reading: the table's motors kept, both
   thresholds x WEAK_SCALE (0.15).
+- ``pinned-long``: ``pinned-detach`` with the top and bottom rows held in y
+  (mirror planes: a gel that continues along the walls, as in a long
+  chamber seen through a smaller field of view); the smallest change that
+  makes the area strain wait for the walls (see docs/sim.md).
+- ``hourglass``: strong adhesion, the motors of ``pinned-detach`` and the
+  thresholds x HOURGLASS_SCALE (10): the walls hold and the gel necks at its
+  centre (the paper: necking whose stability grows with the adhesion).
 - ``ci-free``, ``ci-pinned``, ``ci-pinned-detach``: the same on an 8 x 8
   lattice over a short span, with motors 20x faster and thresholds scaled
   to match, for tests (seconds).
@@ -69,6 +76,7 @@ from gelstream.sim.walls import WallParams
 TIME_UNIT_S = 0.12  # one simulation time unit in seconds of experiment (paper table)
 WEAK_SCALE = 0.15
 DETACH_MOTOR_FRACTION = 1.0
+HOURGLASS_SCALE = 10.0
 
 
 @dataclass(frozen=True)
@@ -133,6 +141,20 @@ SCENES: dict[str, SimScene] = {
     # the other reading: keep the table's adhesion, give the motors the budget its thresholds assume
     "free-motors10": SimScene(
         "free-motors10", motors=MotorParams(fraction=DETACH_MOTOR_FRACTION), walls=WallParams(pinned=False)
+    ),
+    # strong adhesion: the motors of pinned-detach, thresholds x HOURGLASS_SCALE: the walls hold, the free
+    # top and bottom edges are pulled in most far from the walls, the gel necks at its centre
+    "hourglass": SimScene(
+        "hourglass",
+        motors=MotorParams(fraction=DETACH_MOTOR_FRACTION),
+        walls=WallParams(f_depin_h=148.0 * HOURGLASS_SCALE, f_depin_v=74.0 * HOURGLASS_SCALE),
+    ),
+    # the smallest change for the paper's stall: the gel continues along the walls (the chamber is long; the field of
+    # view sees a section), modelled by mirror planes at the top and bottom rows (they keep their y, never "release")
+    "pinned-long": SimScene(
+        "pinned-long",
+        motors=MotorParams(fraction=DETACH_MOTOR_FRACTION),
+        walls=WallParams(f_depin_h=148.0, f_depin_v=74.0, mirror_rows=True),
     ),
     "ci-free": SimScene("ci-free", size=8, duration=300.0, motors=_CI_MOTORS, walls=WallParams(pinned=False)),
     "ci-pinned": SimScene("ci-pinned", size=8, duration=300.0, motors=_CI_MOTORS, walls=_TABLE_WALLS),

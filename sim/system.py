@@ -94,6 +94,7 @@ class System:
         if self.depin_time is None:
             self.depin_time = np.full(self.net.n_nodes, np.nan)
         self.was_pinned = self.pinned.copy()
+        self.y_fixed = walls.initial_y_fixed(self.net.site, self.net.size, self.walls)
         # the force on a wall node needs only the elements touching wall nodes
         wall = self.was_pinned
         self._wall_e = np.flatnonzero(wall[self.edges].any(1)) if self.edges.size else np.zeros(0, np.int64)
@@ -129,6 +130,7 @@ class System:
         kernels.velocity_and_force(x, self.edges, self.rest, self.hinges, ks, al, kb, gp, gq, self._v, self._f)
         v = self._v.copy()
         v[self.pinned] = 0.0
+        v[self.y_fixed, 1] = 0.0
         return v
 
     def force(self, x: np.ndarray) -> np.ndarray:
@@ -158,7 +160,16 @@ class System:
     def free_dofs(self) -> np.ndarray:
         """Indices of the dofs of nodes not pinned."""
         free = np.flatnonzero(~self.pinned)
-        return np.stack([2 * free, 2 * free + 1], 1).reshape(-1)
+        dofs = np.stack([2 * free, 2 * free + 1], 1).reshape(-1)
+        if self.y_fixed.any():
+            dofs = dofs[~np.repeat(self.y_fixed[free], 2) | (dofs % 2 == 0)]
+        return dofs
+
+    def hold(self, guess: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """``guess`` with the held coordinates (pinned nodes, held y) taken from ``x``, in place."""
+        guess[self.pinned] = x[self.pinned]
+        guess[self.y_fixed, 1] = x[self.y_fixed, 1]
+        return guess
 
     def release_walls(self, x: np.ndarray, t: float) -> int:
         """Release pinned nodes whose force exceeds a threshold at time t; returns how many.

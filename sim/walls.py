@@ -24,6 +24,8 @@ class WallParams:
     f_depin_h: float = 148.0
     f_depin_v: float = 74.0
     pinned: bool = True
+    # the top and bottom rows keep their y (mirror planes of a gel that continues along the walls); never released
+    mirror_rows: bool = False
 
     def __post_init__(self) -> None:
         for name in ("f_depin_h", "f_depin_v"):
@@ -37,6 +39,13 @@ def initial_pinned(site: np.ndarray, size: int, walls: WallParams) -> np.ndarray
     if not walls.pinned:
         return np.zeros(site.shape[0], dtype=bool)
     return (site[:, 0] == 0) | (site[:, 0] == size - 1)
+
+
+def initial_y_fixed(site: np.ndarray, size: int, walls: WallParams) -> np.ndarray:
+    """Nodes whose y is held: the top and bottom lattice rows when ``walls.mirror_rows`` (else none)."""
+    if not walls.mirror_rows:
+        return np.zeros(site.shape[0], dtype=bool)
+    return (site[:, 1] == 0) | (site[:, 1] == size - 1)
 
 
 def release(force: np.ndarray, pinned: np.ndarray, walls: WallParams, t: float, depin_time: np.ndarray) -> int:

@@ -5,8 +5,10 @@ import pytest
 
 from gelstream.sim import motors as mot
 from gelstream.sim import walls
+from gelstream.sim.integrators import IntegrationError, make_integrator
 from gelstream.sim.motors import MotorParams, MotorSchedule
 from gelstream.sim.network import build_network
+from gelstream.sim.scenes import get_scene
 from gelstream.sim.simulate import simulate
 from gelstream.sim.system import System
 from gelstream.sim.walls import WallParams
@@ -136,3 +138,18 @@ def test_snapshots_land_on_every_interval_and_the_end_despite_rounding():
     assert len(snaps) == 7 and snaps[-1].t == 500.0
     np.testing.assert_allclose([a.t for a in snaps], np.linspace(0, 500, 7), atol=1e-9)
     assert len(list(simulate(s, net.positions, empty, t_end=0.0, record_every=1.0))) == 1
+
+
+def test_mirror_rows_keep_their_y_and_move_in_x():
+    sc = get_scene("ci-free", walls=WallParams(pinned=False, mirror_rows=True), duration=60.0)
+    system, x0, sched = sc.build()
+    held = system.y_fixed
+    assert held.any() and not system.pinned.any()
+    assert not np.isin(np.flatnonzero(held) * 2 + 1, system.free_dofs()).any()
+    last = list(simulate(system, x0, sched, t_end=60.0, record_every=60.0, integrator="backward_euler",
+                         dt=0.25, motors=sc.motors))[-1]
+    assert np.array_equal(last.x[held, 1], x0[held, 1])
+    assert np.max(np.abs(last.x[held, 0] - x0[held, 0])) > 1e-3
+    assert np.max(np.abs(last.x[~held, 1] - x0[~held, 1])) > 1e-3
+    with pytest.raises(IntegrationError, match="mirror_rows"):
+        make_integrator("explicit_euler", system, dt=1e-4).advance(last.x, 60.0, 60.1)

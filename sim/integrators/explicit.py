@@ -62,6 +62,10 @@ class ExplicitEuler(Integrator):
                     f"explicit_euler: dt={self.dt:g} is above the stability limit {limit:.3g} "
                     "(2/lambda_max): use a smaller dt or an implicit integrator"
                 )
+        if s.y_fixed.any():
+            raise IntegrationError(
+                "explicit_euler: held y coordinates (walls.mirror_rows) are not supported: use an implicit integrator"
+            )
         span = t1 - t0
         n_full = int(np.floor(span / self.dt * (1 + 1e-12)))
         rest_dt = span - n_full * self.dt

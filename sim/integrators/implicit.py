@@ -278,7 +278,7 @@ class BackwardEuler(_Implicit):
         guess = x
         if self.predictor and self._x_last is not None:
             guess = x + (h / self._h_last) * (x - self._x_last)
-            guess[self.system.pinned] = x[self.system.pinned]
+            self.system.hold(guess, x)
         return x, h, guess
 
 
@@ -298,5 +298,5 @@ class BDF2(_Implicit):
         b = ((1 + w) ** 2 * x - w**2 * self._x_prev) / (1 + 2 * w)
         c = h * (1 + w) / (1 + 2 * w)
         guess = x + w * (x - self._x_prev) if self.predictor else x
-        guess[self.system.pinned] = x[self.system.pinned]
+        self.system.hold(guess, x)
         return b, c, guess
