@@ -167,6 +167,17 @@ OUTPUTS: tuple[Output, ...] = (
            "true areal Hencky strain per step"),
     Output("truth/detached", "code", "the simulated gel has let go of a wall: 1 yes, 0 no, -1 unknown",
            "detached (truth)"),
+    Output("truth/hencky_window_cum", "1", "lattice: 0.5 ln det of the deformation gradient averaged over each PIV "
+           "window, first frame to the later frame (reference grid; window-scale truth of hencky_areal_cum_field)",
+           "true window Hencky strain (cum.)"),
+    Output("truth/hencky_stencil_cum", "1", "lattice: the same over the square the strain plane fit sees "
+           "(window + (k-1) step)", "true stencil Hencky strain (cum.)"),
+    Output("truth/hencky_window_cum_mean", "1", "lattice: mean of truth/hencky_window_cum over its finite windows",
+           "true window Hencky strain (cum., mean)"),
+    Output("truth/area_hencky_cum", "1", "lattice: 0.5 ln(A/A0) of the network's material area "
+           "(truth of boundary_hencky_cum)", "true boundary strain (cum.)"),
+    Output("truth/energy", "1", "lattice: E_sim = U_stretch + U_bend at the later frame (model units; the paper's "
+           "ℰ_sim)", "E_sim"),
 )
 
 TABLE: dict[str, Output] = {o.path: o for o in OUTPUTS}
