@@ -48,11 +48,11 @@ FIGURES = ("strain", "activity", "order", "kurtosis", "correlation", "timing", "
 CSV_COLUMNS = (
     "run", "condition", "boundary", "name", "pairs", "stall_field_s", "stall_boundary_s", "stall_truth_s",
     "stall_reason", "rise_s", "t10_s", "t90_s", "final_field", "final_boundary", "final_paper", "final_truth",
-    "final_linear_contractility_sum", "detach_s", "detach_truth_frame", "tau_s", "tau_se_s", "decay_before_per_s",
-    "decay_after_per_s", "cos2theta_contraction_var", "cos2theta_stationary_var", "q_abs_contraction_mean",
-    "nematic_order_contraction_mean", "kurtosis_live_max", "kurtosis_offline_max", "kurtosis_offline_median",
-    "kurtosis_bursts", "n_low_snr_rows", "front_exists", "front_speed_um_per_s", "fit_G", "fit_eta", "fit_zeta",
-    "fit_beta_per_s", "fit_rel_rms", "path",
+    "final_truth_window", "final_linear_contractility_sum", "detach_s", "detach_truth_frame", "tau_s", "tau_se_s",
+    "decay_before_per_s", "decay_after_per_s", "cos2theta_contraction_var", "cos2theta_stationary_var",
+    "q_abs_contraction_mean", "nematic_order_contraction_mean", "kurtosis_live_max", "kurtosis_offline_max",
+    "kurtosis_offline_median", "kurtosis_bursts", "n_low_snr_rows", "front_exists", "front_speed_um_per_s", "fit_G",
+    "fit_eta", "fit_zeta", "fit_beta_per_s", "fit_rel_rms", "path",
 )
 
 

@@ -272,6 +272,8 @@ def per_run(run: RunData) -> dict[str, Any]:
         v["final_truth"] = float(np.nansum(tr))
         st_t = _stall(t, tr)
         v["stall_truth_s"] = st_t.time_s
+    if "hencky_window_cum_mean" in run.truth:
+        v["final_truth_window"] = _last_finite(np.asarray(run.truth["hencky_window_cum_mean"], np.float64))
     det = [e for e in run.events if e["kind"] == "detachment"]
     v["detach_s"] = float(det[0]["time_s"]) if det else nan
     df = run.truth_attrs.get("detach_frame")

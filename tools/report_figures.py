@@ -66,7 +66,8 @@ def _stall_events(run: RunData) -> list[dict[str, Any]]:
 
 
 def strain(groups: GroupT, out: Path, formats) -> list[Path]:
-    """Accumulated field and boundary strain against time, truth dotted, stall and detachment marked."""
+    """Accumulated field and boundary strain against time, stall and detachment marked, truth dotted (a lattice
+    run's window-scale truth of the field strain where it has one, else the summed true mean step strain)."""
     fig, axes = _panels(groups, height_in=4.6)
     for ax, (cond, runs) in zip(axes, groups.items(), strict=False):
         for i, r in enumerate(runs):
@@ -74,16 +75,18 @@ def strain(groups: GroupT, out: Path, formats) -> list[Path]:
                 if name in r.metrics and np.isfinite(r.metrics[name]).any():
                     ax.plot(r.time_s, r.metrics[name], **fs.series_style(run=i, quantity=j),
                             label=fs.legend_label(name, r.label))
-            if "mean_areal_hencky" in r.truth:
+            if "hencky_window_cum_mean" in r.truth:  # lattice: the window-scale truth of the field strain
+                ax.plot(r.time_s, r.truth["hencky_window_cum_mean"], **fs.series_style(run=i, quantity=3), lw=1.0)
+            elif "mean_areal_hencky" in r.truth:
                 ax.plot(r.time_s, np.nancumsum(r.truth["mean_areal_hencky"]), **fs.series_style(run=i, quantity=3),
-                        lw=1.0, label=fs.legend_label("truth/mean_areal_hencky", r.label) + " (summed)")
+                        lw=1.0)
         _mark_events(ax, runs, _stall_events)
         ax.set_title(f"{cond} (n = {len(runs)} runs)")
         fs.time_axis(ax)
         ax.set_ylabel("accumulated Hencky strain (1; contraction < 0)")
         _compact_legend(ax, [(fs.label("hencky_areal_cum"), fs.quantity_style(0)),
                              (fs.label("boundary_hencky_cum"), fs.quantity_style(1)),
-                             ("truth, summed", {**fs.quantity_style(3), "lw": 1.0})], runs)
+                             ("truth", {**fs.quantity_style(3), "lw": 1.0})], runs)
     return fs.save(fig, out / "strain", formats=formats)
 
 
