@@ -85,6 +85,19 @@ def test_folder_watch_takes_the_channels_of_each_file(tmp_path):
     assert [f.uncaging_signal for f in frames] == pytest.approx([robust_mean(data[i, 1]) for i in range(5)])
 
 
+def test_a_folder_of_one_cyx_file_per_frame_replays_with_both_channels(tmp_path):
+    _, data = _rec(tmp_path, n=4, uncaging_frame=2)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i in range(4):
+        tifffile.imwrite(folder / f"t{i}.tif", data[i], imagej=True, metadata={"axes": "CYX"})
+    frames = list(TiffSource(folder, interval_s=20.0, channel=0, uncaging_channel=1))
+    assert [np.array_equal(f.image, data[i, 0]) for i, f in enumerate(frames)] == [True] * 4
+    assert frames[3].uncaging_signal == pytest.approx(robust_mean(data[3, 1]))
+    with pytest.raises(InputError, match=r"axes CYX have C=2 and no time axis: set source\.channel \(0\.\.1\)"):
+        TiffSource(folder, interval_s=20.0)  # which channel: asked, not guessed
+
+
 # ---------------------------------------------------------------------------------- the aggregator's clock
 def _feed(tmp_path, signal: list[float], *, detect: str = "auto", uncaging_time_s: float | None = None,
           rerun: bool = False, flash_at: int | None = None):
@@ -149,7 +162,8 @@ def test_without_a_step_t0_stays_at_the_first_frame_and_the_summary_says_so(tmp_
     assert not [e for e in h5["events"] if e["kind"] == "uncaging"]
     np.testing.assert_allclose(h5["frames"]["time_s"], 20.0 * h5["frames"]["index"])
     assert doc["uncaging"]["found"] is False and doc["uncaging"]["method"] == "channel"
-    assert "no uncaging step found: t = 0 at the first frame" in doc["uncaging"]["note"]
+    note = doc["uncaging"]["note"]
+    assert note == "no uncaging found (no step or flash in the uncaging channel): t = 0 at the first frame"
     assert agg.online.baseline_end_frame is None
 
 
@@ -188,7 +202,7 @@ def test_two_channel_replay_from_the_cli_with_a_scene(tmp_path):
                      '[outputs]\nrerun = false\n')
     proc = _gelstream("replay", str(path), "--scene", str(scene), "--out", str(tmp_path / "o"))
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "t = 0: no uncaging step found: t = 0 at the first frame" in proc.stdout  # the step is at frame 0
+    assert "t = 0: no uncaging found (no step or flash in the uncaging channel)" in proc.stdout  # step at frame 0
     h5 = read_h5(tmp_path / "o" / "run.h5")
     assert h5["attrs"]["scene"]["source"]["channel"] == 0
     np.testing.assert_allclose(h5["frames"]["time_s"], 20.0 * h5["frames"]["index"])
