@@ -68,6 +68,26 @@ def one_run(scene: str, size: int, seed: int, duration_s: float, every_s: float)
     return out
 
 
+def energy_peak(t: np.ndarray, e: np.ndarray, td: float, window_s: float, drop: float = 0.05) -> dict:
+    """E_sim around detachment: the largest local maximum within ``window_s`` of ``td`` that is followed,
+    within ``window_s``, by a fall of at least ``drop`` (relative); and the time of the steepest fall overall."""
+    rel_fall = (e[:-1] - e[1:]) / np.maximum(np.abs(e[:-1]), 1e-300)
+    k_fall = int(np.argmax(rel_fall)) if rel_fall.size else 0
+    best = None
+    for i in range(1, e.size - 1):
+        if abs(t[i] - td) > window_s or not (e[i] >= e[i - 1] and e[i] >= e[i + 1]):
+            continue
+        after = e[(t > t[i]) & (t <= t[i] + window_s)]
+        fall = (e[i] - after.min()) / abs(e[i]) if after.size else 0.0
+        if fall >= drop and (best is None or e[i] > e[best[0]]):
+            best = (i, fall)
+    return {"steepest_fall_s": float(t[k_fall + 1]) if rel_fall.size else float("nan"),
+            "steepest_fall_rel": float(rel_fall[k_fall]) if rel_fall.size else float("nan"),
+            "local_peak_s": None if best is None else float(t[best[0]]),
+            "local_peak_fall": None if best is None else float(best[1]),
+            "local_peak_at_detach": best is not None}
+
+
 def summarise(r: dict, peak_window_s: float) -> dict:
     t = np.asarray(r["t_s"])
     eps = np.asarray(r["area_strain"])
@@ -83,6 +103,7 @@ def summarise(r: dict, peak_window_s: float) -> dict:
         s["strain_at_detach"] = float(eps[min(i, eps.size - 1)])
         s["strain_at_first_release"] = float(np.interp(r["first_release_s"], t, eps))
         s["e_peak_at_detach"] = bool(abs(t[k] - td) <= peak_window_s)
+        s.update(energy_peak(t, e, td, peak_window_s))
         # rates: mean |d strain/dt| before detachment and in the 60 s after it
         before = (t <= td) & (t > 0)
         after = (t > td) & (t <= td + 60)
