@@ -224,6 +224,11 @@ def score(results: list[RunResult]) -> dict[str, Any]:
         row.update(false_stall_end=false_stall, stall_delay=_stats(s_delay), runs_without_baseline=no_base,
                    stall_nan_with_reason=sum(1 for r in rs if r.uncaging_frame <= 1
                                              and r.summary.get("stall_reason_code") == 1.0))
+        bnd = [r.summary.get("stall_time_boundary_s", np.nan) / INTERVAL_S + r.uncaging_frame - r.truth_detach
+               for r in rs if r.truth_detach is not None]
+        bnd = [round(x) for x in bnd if np.isfinite(x)]
+        row.update(boundary_stall_minus_detach=_stats(bnd),
+                   hourglass_events=sum(_first(r, "hourglass") is not None for r in rs))
         tb = sum(len(r.truth_bad) for r in rs)
         hit = sum(len(set(r.truth_bad) & set(r.flagged_bad)) for r in rs)
         extra = sum(len(set(r.flagged_bad) - set(r.truth_bad)) for r in rs)
@@ -258,6 +263,10 @@ def table(scored: dict[str, Any]) -> str:
             f"{f(r['stall_delay']['median'])} / {f(r['stall_delay']['max'])} | "
             f"{r['runs_without_baseline']} ({r['stall_nan_with_reason']}) | "
             f"{r['bad_frames_found']} / {r['bad_frames_truth']} (+{r['bad_frames_extra']}) |")
+    lines += ["", "| kind | boundary stall - detach, frames, med / max | hourglass events |", "|---|---|---|"]
+    for kind, r in scored["kinds"].items():
+        b = r["boundary_stall_minus_detach"]
+        lines.append(f"| {kind} | {f(b['median'])} / {f(b['max'])} | {r['hourglass_events']} |")
     lines += ["", "| confidence | detachment events | correct |", "|---|---|---|"]
     for c in scored["calibration"]:
         share = "-" if c["correct"] is None else f"{100 * c['correct']:.0f} %"
@@ -273,7 +282,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", default="balanced", help="PIV preset (the demo's: balanced)")
     p.add_argument("--json", default=None, help="write the per-run results and the tables here")
     p.add_argument("--max-minutes", type=float, default=60.0, help="stop starting new runs after this long")
+    p.add_argument("--rescore", default=None, help="print the tables of an earlier --json file (no runs)")
     a = p.parse_args(argv)
+    if a.rescore:
+        with open(a.rescore) as fh:
+            runs = [RunResult(**{k: v for k, v in r.items()}) for r in json.load(fh)["runs"]]
+        print(table(score(runs)))
+        return 0
     kinds = [k for k in a.kinds.split(",") if k]
     bad = [k for k in kinds if k not in KINDS]
     if bad:
