@@ -121,7 +121,8 @@ class FrameQuality:
         Smallest log-ratio tolerances: mean up (flash; bleaching of 5 %/min moves the mean
         by < 2 % per 20 s frame), mean down, contrast either way, sharpness down (defocus).
     valid_drop : float
-        A pair is bad when its PIV valid fraction is below this fraction of the reference pairs'.
+        A pair is bad when its PIV valid fraction is below this fraction of the reference pairs' (a
+        collapse: a fast real motion lowers it too, to ~0.6 of the reference, and must stay evidence).
     """
 
     history: int = 8
@@ -131,7 +132,7 @@ class FrameQuality:
     dark_tol: float = 0.5
     contrast_tol: float = 0.5
     sharpness_tol: float = 0.35
-    valid_drop: float = 0.6
+    valid_drop: float = 0.35
     _ref: deque = field(default_factory=deque, init=False, repr=False)
     _boot: list = field(default_factory=list, init=False, repr=False)
     _valid_ref: deque = field(default_factory=deque, init=False, repr=False)
@@ -148,7 +149,7 @@ class FrameQuality:
         if not self.k_mad > 0:
             raise bad_value("k_mad", self.k_mad, "use a positive number of robust SDs, e.g. 6")
         if not 0 < self.valid_drop < 1:
-            raise bad_value("valid_drop", self.valid_drop, "use a fraction in (0, 1), e.g. 0.6")
+            raise bad_value("valid_drop", self.valid_drop, "use a fraction in (0, 1), e.g. 0.35")
         self.counts = {"bad_frames": 0, "bad_pairs": 0, "reference_resets": 0, **{f"bad_{r}": 0 for r in REASONS}}
 
     # -- frames -------------------------------------------------------------------------------------

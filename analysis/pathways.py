@@ -33,6 +33,8 @@ from .segmentation import Segmentation
 
 MASK_EVENTS = ("hourglass", "local_rupture", "global_rupture")
 WALL_EVENTS = ("detachment", "hourglass")
+NOISE_PAIRS = 50
+"""Latest good pairs (before any excess) whose successive span differences give the span's noise."""
 MAX_HISTORY = 10_000
 """Good pairs `WallDetachmentDetector` remembers (for the mask path's onset and a late t = 0)."""
 
@@ -264,8 +266,11 @@ class WallDetachmentDetector:
     (median normal displacement of the gel windows next to each wall, `wall_flow`). A stage
     drift moves both walls' windows alike and cancels in ``span``; motion along a wall (v)
     never enters. The span holds when it exceeds ``max(floor_px, k_sd * sd0, k_se * se)``
-    (``sd0``: its SD over the pre-uncaging pairs when there are at least 2; ``se``: its
-    standard error in this pair) for ``m_frames`` consecutive good pairs. Which wall let go:
+    (``sd0``: its SD over the pre-uncaging pairs when there are at least 2, and its noise from
+    the successive differences of the good pairs so far; ``se``: its standard error in this
+    pair) for ``m_frames`` consecutive good pairs, or on one pair at ``strong_ratio`` times the
+    threshold (a bad frame right after the onset then costs no delay). A marginal first pair
+    (under half the next one's ratio) is dropped from the run's start. Which wall let go:
     each wall's normal motion relative to the drift, ``u_left - drift`` and ``drift - u_right``,
     where the drift is the running median of ``(u_left + u_right) / 2`` over the last
     ``drift_window`` good pairs before any excess (both walls hold: their windows move with the
@@ -280,9 +285,9 @@ class WallDetachmentDetector:
     the start of the flow excess above half the threshold that led up to it, if any).
     """
 
-    def __init__(self, *, walls_px: tuple[float, float], m_frames: int = 2, k_sd: float = 4.0, k_se: float = 4.0,
-                 floor_px: float = 0.04, band_spacings: float = 2.0, mask_tol_px: float = 6.0,
-                 drift_window: int = 8, wall_share: float = 0.3) -> None:
+    def __init__(self, *, walls_px: tuple[float, float], m_frames: int = 2, k_sd: float = 5.0, k_se: float = 6.0,
+                 floor_px: float = 0.05, band_spacings: float = 2.0, mask_tol_px: float = 6.0,
+                 drift_window: int = 8, wall_share: float = 0.3, strong_ratio: float = 2.0) -> None:
         if m_frames < 1:
             raise bad_value("m_frames", m_frames, "use at least 1 pair")
         if not floor_px > 0:
@@ -291,6 +296,8 @@ class WallDetachmentDetector:
         self.m_frames, self.k_sd, self.k_se, self.floor_px = int(m_frames), float(k_sd), float(k_se), float(floor_px)
         self.band_spacings, self.mask_tol_px = float(band_spacings), float(mask_tol_px)
         self.drift_window, self.wall_share = int(drift_window), float(wall_share)
+        self.strong_ratio = float(strong_ratio)
+        self._spans: list[float] = []  # good pairs' spans before any excess (their noise, from differences)
         self._pre_span: list[float] = []
         self._pre_gaps: list[tuple[float, float]] = []
         self._gap_ref: tuple[float, float] | None = None
@@ -316,6 +323,9 @@ class WallDetachmentDetector:
         terms = [self.floor_px]
         if len(self._pre_span) >= 2:
             terms.append(self.k_sd * float(np.std(self._pre_span, ddof=1)))
+        if len(self._spans) >= 5:
+            d = np.diff(self._spans[-NOISE_PAIRS:])
+            terms.append(self.k_sd * 1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2.0))
         if np.isfinite(flow.span_se):
             terms.append(self.k_se * flow.span_se)
         return max(terms)
@@ -337,6 +347,8 @@ class WallDetachmentDetector:
             ratio = flow.span / thr
             in_excess = ratio > 1.0
             if not in_excess and not self._flow_run:
+                self._spans.append(flow.span)
+                del self._spans[:-NOISE_PAIRS]
                 self._drifts.append(0.5 * (flow.u_left + flow.u_right))
                 self._drifts = self._drifts[-self.drift_window:]
                 self.drift_px = float(np.median(self._drifts))
@@ -355,7 +367,7 @@ class WallDetachmentDetector:
                 self._flow_run.append((index, time_s, ratio, flow, thr))
             else:
                 self._flow_run = []
-            if len(self._flow_run) >= self.m_frames:
+            if len(self._flow_run) >= self.m_frames or (self._flow_run and ratio >= self.strong_ratio):
                 out.append(self._fire_flow())
         if out:
             return out
@@ -380,14 +392,17 @@ class WallDetachmentDetector:
         return out
 
     def _fire_flow(self) -> Event:
-        i, t = self._flow_run[0][0], self._flow_run[0][1]
-        margin = min(r[2] for r in self._flow_run)
+        run = self._flow_run
+        while len(run) > 1 and run[0][2] < 0.5 * run[1][2]:  # a marginal pair just before the real onset
+            run = run[1:]
+        i, t = run[0][0], run[0][1]
+        margin = min(r[2] for r in run)
         flow, thr = self._flow_run[-1][3], self._flow_run[-1][4]
         rel_l, rel_r = flow.u_left - self.drift_px, self.drift_px - flow.u_right
         named = [n for n, a in (("left", rel_l), ("right", rel_r)) if a >= self.wall_share * flow.span]
         wall = "both" if len(named) != 1 else named[0]
         detail = (f"wall={wall}: span shrinking {flow.span:.3f} px/frame ({margin:.1f}x threshold {thr:.3f}) "
-                  f"for {self.m_frames} pairs; normal motion left {rel_l:+.3f}, right {rel_r:+.3f} px/frame "
+                  f"for {len(run)} pair(s); normal motion left {rel_l:+.3f}, right {rel_r:+.3f} px/frame "
                   f"relative to drift {self.drift_px:+.3f}")
         self.fired = Event("detachment", int(i), float(t), confidence_from_margin(margin), detail)
         return self.fired

@@ -116,7 +116,7 @@ def test_detachment_from_one_or_both_walls_at_the_true_frame(wall, drift):
     events, _ = _detect(detach_at=20, wall=wall, drift=(drift, 0.2))
     assert len(events) == 1
     ev, at = events[0]
-    assert ev.kind == "detachment" and ev.frame == 20 and at == 21  # confirmed by the second pair
+    assert ev.kind == "detachment" and ev.frame == 20 and at == 20  # many times the threshold: at once
     assert f"wall={wall}" in ev.detail
     assert 0.5 <= ev.confidence <= 1.0
 
@@ -125,7 +125,11 @@ def test_a_slow_detachment_is_found_and_bad_pairs_are_skipped():
     # 0.0015 /frame: the free edge moves 0.45 px/frame; a flash spoils pairs 20 and 21
     events, _ = _detect(detach_at=20, wall="left", rate=0.0015, bad=(20, 21))
     (ev, at), = events
-    assert ev.frame == 22 and at == 23 and "wall=left" in ev.detail
+    assert ev.frame == 22 and at == 22 and "wall=left" in ev.detail
+    # just over the threshold (~2x): a second pair must confirm it
+    events, _ = _detect(detach_at=20, wall="both", rate=0.0003, noise=0.005)
+    (ev, at), = events
+    assert ev.frame == 20 and at == 21 and ev.confidence < 0.9
     # one huge bad pair before (a flash, or a defocused frame's garbage field) is no evidence
     rng = np.random.default_rng(3)
     det = WallDetachmentDetector(walls_px=WALLS_F)

@@ -282,6 +282,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", default="balanced", help="PIV preset (the demo's: balanced)")
     p.add_argument("--json", default=None, help="write the per-run results and the tables here")
     p.add_argument("--max-minutes", type=float, default=60.0, help="stop starting new runs after this long")
+    p.add_argument("--seeds", default=None, help="comma-separated kind:seed runs only (e.g. still:17,detach-mid:6)")
     p.add_argument("--rescore", default=None, help="print the tables of an earlier --json file (no runs)")
     a = p.parse_args(argv)
     if a.rescore:
@@ -289,19 +290,24 @@ def main(argv: list[str] | None = None) -> int:
             runs = [RunResult(**{k: v for k, v in r.items()}) for r in json.load(fh)["runs"]]
         print(table(score(runs)))
         return 0
+    if a.seeds:
+        results = [run_chain(make_spec(k, int(sd)), preset=a.preset)
+                   for k, sd in (x.split(":") for x in a.seeds.split(","))]
+        print(table(score(results)))
+        return 0
     kinds = [k for k in a.kinds.split(",") if k]
     bad = [k for k in kinds if k not in KINDS]
     if bad:
         p.error(f"--kinds {bad}: choose from {','.join(KINDS)}")
     t_end = time.monotonic() + 60 * a.max_minutes
     results: list[RunResult] = []
-    for kind in kinds:
-        for seed in range(a.runs):
-            if time.monotonic() > t_end:
-                print(f"stopped after {a.max_minutes} min: {len(results)} runs", file=sys.stderr)
-                break
+    for seed in range(a.runs):  # seed-major: a run stopped by --max-minutes has every kind alike
+        if time.monotonic() > t_end:
+            print(f"stopped after {a.max_minutes} min: {len(results)} runs", file=sys.stderr)
+            break
+        for kind in kinds:
             results.append(run_chain(make_spec(kind, seed), preset=a.preset))
-        print(f"{kind}: {sum(r.kind == kind for r in results)} runs done", file=sys.stderr, flush=True)
+        print(f"seed {seed}: {len(results)} runs done", file=sys.stderr, flush=True)
     scored = score(results)
     print(table(scored))
     if a.json:
