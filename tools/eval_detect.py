@@ -308,13 +308,18 @@ def main(argv: list[str] | None = None) -> int:
         for kind in kinds:
             results.append(run_chain(make_spec(kind, seed), preset=a.preset))
         print(f"seed {seed}: {len(results)} runs done", file=sys.stderr, flush=True)
-    scored = score(results)
-    print(table(scored))
+        if a.json:  # after every seed: a run cut short keeps what it has
+            _dump(a, results)
+    print(table(score(results)))
     if a.json:
-        with open(a.json, "w") as fh:
-            json.dump({"preset": a.preset, "runs_per_kind": a.runs, "interval_s": INTERVAL_S, **scored,
-                       "runs": [r.__dict__ for r in results]}, fh, indent=1, default=str)
+        _dump(a, results)
     return 0
+
+
+def _dump(a: argparse.Namespace, results: list[RunResult]) -> None:
+    with open(a.json, "w") as fh:
+        json.dump({"preset": a.preset, "runs_per_kind": a.runs, "interval_s": INTERVAL_S, **score(results),
+                   "runs": [r.__dict__ for r in results]}, fh, indent=1, default=str)
 
 
 if __name__ == "__main__":
