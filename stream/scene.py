@@ -12,11 +12,13 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from gelstream.errors import ConfigError
 
 SCENE_SCHEMA_VERSION = 1
+START_UP_S = 120.0
+"""Time a source other than a folder watch may take to start (open a file, compile the simulator), s."""
 MAX_TIME_S = 1e7
 """Largest |time| a scene may give, s (116 days): beyond it, a typo, and float arithmetic on it overflows."""
 
@@ -159,15 +161,22 @@ class LatticeSourceConfig(_Strict):
     """The lattice active-gel simulation rendered to frames (sim/)."""
 
     kind: Literal["lattice"] = Field(description="Source kind.")
-    scene: Literal["free", "pinned", "pinned-detach", "free-motors10"] = Field(
-        "pinned-detach", description="Named sim scene (free-motors10: the free control of pinned-detach, same motors)."
-    )
+    scene: str = Field("pinned-detach", description="Named sim scene (any of gelstream.sim.scenes.SCENES).")
     size: int = Field(10, ge=4, le=200, description="Lattice side length in nodes.")
     duration_s: float = Field(600.0, gt=0, description="Simulated duration (s of experiment).")
     frames_every_s: float = Field(10.0, gt=0, description="Simulated time between rendered frames.")
     render_px: int = Field(256, ge=32, le=4096, description="Rendered frame side in px.")
     seed: int = Field(0, description="Seed of lattice, motors and camera noise.")
     integrator: str = Field("backward_euler", description="Integrator name (sim registry).")
+
+    @field_validator("scene")
+    @classmethod
+    def _known_scene(cls, v: str) -> str:
+        from gelstream.sim.scenes import SCENES  # only lattice scenes pay for importing the simulator
+
+        if v not in SCENES:
+            raise ValueError(f"source.scene={v!r} is not a sim scene: use one of {sorted(SCENES)}")
+        return v
 
 
 SourceConfig = Annotated[
@@ -384,6 +393,16 @@ class Scene(_Strict):
         src = self.source
         has_channel = getattr(src, "uncaging_channel", None) is not None or getattr(src, "channels", 1) == 2
         return "channel" if self.uncaging_detect == "auto" and has_channel else "none"
+
+    def first_contact_s(self) -> float:
+        """How long workers and the aggregator wait for the source's first message, s.
+
+        A folder watch may wait ``timeout_s`` for the microscope's first file before its source can
+        start, so the others wait that long plus two peer timeouts; any other source starts within
+        `START_UP_S`.
+        """
+        wait = float(self.source.timeout_s) if self.source.kind == "folder_watch" else 0.0
+        return wait + 2 * self.stream.peer_timeout_s + START_UP_S
 
     def enabled_events(self) -> list[str]:
         """Event detectors this scene runs: a free scene runs no wall detector."""
