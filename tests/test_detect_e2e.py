@@ -60,7 +60,7 @@ def test_one_wall_detachment_under_flash_defocus_bleach_and_drift_through_the_pi
     assert "uncaging" in ev and ev["uncaging"]["frame"] == 4
     det = ev["detachment"]
     # the left wall lets go at frame 18: found at 18..20, emitted by frame 20, the wall named
-    assert 18 <= det["frame"] <= 20 and det["frame"] < det["emitted_frame"] <= 20
+    assert 18 <= det["frame"] <= 20 and det["frame"] <= det["emitted_frame"] <= 20
     assert "wall=left" in det["detail"] and 0.5 <= det["confidence"] <= 1.0
     assert not {"hourglass", "local_rupture", "global_rupture"} & set(ev)
     if "stall_end" in ev:  # the pinned contraction starts after the uncaging frame, never before

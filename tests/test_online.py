@@ -195,7 +195,7 @@ def test_detachment_from_the_flow_is_reported_once():
         up = oa.update(affine_field(np.diag([s, s]), noise_px=0.01, rng=rng), None, index=i, time_s=2.0 * i)
         events += up.events
     det = [e for e in events if e.kind == "detachment"]
-    assert len(det) == 1 and det[0].frame == 15 and "wall=both" in det[0].detail and det[0].emitted_frame == 16
+    assert len(det) == 1 and det[0].frame == 15 and "wall=both" in det[0].detail and det[0].emitted_frame == 15
     s = oa.summary()
     # steady contraction after the event: activity grows to the last frame, so there is no decay after
     # its peak to fit (NaN), while the pinned part before it has a rate

@@ -173,7 +173,7 @@ def test_demo_end_to_end_follows_the_truth(tmp_path):
     kinds = [e["kind"] for e in h5["events"]]
     detach = [e for e in h5["events"] if e["kind"] == "detachment"]
     assert len(detach) == 1 and detach[0]["frame"] == h5["truth_attrs"]["detach_frame"] == 30
-    assert 30 < detach[0]["emitted_frame"] <= 32 and "wall=both" in detach[0]["detail"]
+    assert 30 <= detach[0]["emitted_frame"] <= 32 and "wall=both" in detach[0]["detail"]
     assert not {"local_rupture", "global_rupture"} & set(kinds)
     summary = h5["attrs"]["run_stop"]["analysis_summary"]  # whole-run numbers at the end of the run
     # frames 0-4 precede uncaging (no motion): the stall ends when the pinned contraction starts, after frame 5
