@@ -142,7 +142,7 @@ def test_blueprint_groups_series_by_kind_and_scale():
     assert len(grouped) == sum(len(ms) for _, ms, _ in SERIES_VIEWS)  # each series in one view
     maps = [v for n, v in views.items() if v.contents and str(v.contents[0]).startswith("strain/")]
     assert [str(v.contents[0]).split("/")[1] for v in maps] == list(MAP_VIEWS)
-    assert all("camera/image/gel_outline" in v.contents and "blue -" in str(v.name) for v in maps)
+    assert all("camera/image/gel_outline" in v.contents and " ±0." in str(v.name) for v in maps)
     assert any(str(v.origin) == "events" for v in views.values())
     assert any(str(v.origin) == "description" for v in views.values())
 

@@ -25,6 +25,7 @@ import argparse
 import contextlib
 import io
 import json
+import sys
 import time
 import warnings
 from collections.abc import Callable
@@ -249,34 +250,59 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def plot(results: list[dict[str, Any]], path: str) -> None:
-    """Seconds per pair against RMS error, largest size, uniform shift and a = 0.01 contraction."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def plot(results: list[dict[str, Any]], path: str, *, formats: tuple[str, ...] | None = None) -> list:
+    """Seconds per pair against RMS error, largest size, uniform shift and a = 0.01 contraction (shared style)."""
     import matplotlib.ticker
+    from matplotlib.lines import Line2D
+
+    from gelstream.tools import figstyle as fs
 
     n = max(r["size"] for r in results)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5), sharey=False)
+    fig, axes = fs.figure(2, 1, width_in=11, height_in=4.5)
+    families = (("gelstream", fs.run_color(0)), ("OpenPIV", fs.run_color(1)))
+    textures = (("particles", "o"), ("filaments", "s"))
     for ax, field in zip(axes, ("uniform", "contract_0.01"), strict=True):
-        for tex, marker in (("particles", "o"), ("filaments", "s")):
+        named = []
+        for tex, marker in textures:
             for r in results:
                 if r["size"] == n and r["field"] == field and r["texture"] == tex and np.isfinite(r["rms_px"]):
-                    color = "tab:red" if r["engine"].startswith("openpiv") else "tab:blue"
-                    ax.scatter(r["s_per_pair"], r["rms_px"], marker=marker, color=color)
-                    ax.annotate(f"{r['engine']}", (r["s_per_pair"], r["rms_px"]), fontsize=7, alpha=0.8)
+                    color = families[1][1] if r["engine"].startswith("openpiv") else families[0][1]
+                    ax.scatter(r["s_per_pair"], r["rms_px"], marker=marker, color=color, s=28, zorder=3)
+                    if tex == "particles":  # one name per engine (particles); the filament point is its square
+                        named.append((r["s_per_pair"], r["rms_px"], r["engine"]))
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.autoscale_view()
+        placed: list[tuple[float, float]] = []
+        for x, y, name in sorted(named):
+            px, py = ax.transData.transform((x, y))
+            dy = 3
+            while any(abs(px - qx) < 70 and abs(py + dy - qy) < 9 for qx, qy in placed):
+                dy -= 10  # the next free line below: labels never overlap
+            placed.append((px, py + dy))
+            ax.annotate(name, (x, y), xytext=(4, dy), textcoords="offset points", fontsize=6.5, color="0.25",
+                        arrowprops={"arrowstyle": "-", "color": "0.6", "lw": 0.5} if dy < 0 else None)  # fmt: skip
         ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.xaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
-        ax.set_xlabel("seconds per pair (2 cores)")
-        ax.set_ylabel("RMS error, px")
-        ax.set_title(f"{n}² {field} (o particles, s filaments; red OpenPIV)")
-        ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+        ax.set_xlabel("time per frame pair (s, 2 cores)")
+        ax.set_ylabel("RMS displacement error (px)")
+        what = "uniform shift" if field == "uniform" else "contraction, a = 0.01 per frame"
+        ax.set_title(f"{n} × {n} px frames, {what}")
+        ax.grid(True, which="both", alpha=0.25)
+    handles = [Line2D([], [], ls="", marker="o", color=c, label=f"{name} engines") for name, c in families]
+    handles += [Line2D([], [], ls="", marker=m, color="0.4", label=f"{t} texture") for t, m in textures]
+    axes[1].legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    return fs.save(fig, path, formats=formats)
+
+
+def replot(json_path: str, path: str, formats: tuple[str, ...] | None = None) -> list:
+    """Redraw the figure from a ``--json`` file of an earlier run (no new measurement)."""
+    with open(json_path) as fh:
+        return plot(json.load(fh)["results"], path, formats=formats)
 
 
 if __name__ == "__main__":
+    if len(sys.argv) > 1 and sys.argv[1] == "--replot":  # --replot BENCH.json OUT.png [pdf,svg]
+        replot(sys.argv[2], sys.argv[3], tuple(sys.argv[4].split(",")) if len(sys.argv) > 4 else None)
+        raise SystemExit(0)
     raise SystemExit(main())

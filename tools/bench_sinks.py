@@ -1,11 +1,16 @@
-"""Cost of the sinks per frame pair: run.h5 (raw frame lzf + PIV + metrics, flushed) and run.rrd.
+"""Cost of the sinks per frame pair: run.h5 (raw frame gzip or lzf + PIV + metrics, flushed) and run.rrd.
 
 Usage::
 
-    flock /tmp/gelstream-bench.lock .venv/bin/python tools/bench_sinks.py [--frames N] [--json OUT.json]
+    flock /tmp/gelstream-bench.lock .venv/bin/python -m gelstream.tools.bench_sinks [--frames N] \
+        [--json OUT.json] [--plot OUT.png]
 
-Prints a table: per-pair time (median, p95) and MiB written per pair, for
-512² and 2048² uint16 frames, each sink alone and both, measured in one run.
+Prints a table: per-pair time (median, p95), close time, MiB written per pair
+and the frames' compression ratio, for 512² and 2048² uint16 camera-like
+frames, each sink alone and both, gzip (level 1 + shuffle, the default: every
+HDF5 tool reads it) side by side with lzf (faster, needs h5py's filter) and no
+compression, measured in one run. ``--plot`` draws time and size per pair in
+the shared figure style.
 """
 
 from __future__ import annotations
@@ -36,7 +41,7 @@ def _frames(side: int, rng: np.random.Generator) -> list[np.ndarray]:
     return out
 
 
-def _run(side: int, n: int, *, hdf5: bool, rerun: bool, compression: str = "lzf") -> dict[str, float]:
+def _run(side: int, n: int, *, hdf5: bool, rerun: bool, compression: str = "gzip") -> dict[str, float]:
     outputs = {"hdf5": hdf5, "rerun": rerun, "rerun_image_downsample": 4, "frames_compression": compression}
     scene = scene_from_dict({"source": {"kind": "synthetic"}, "outputs": outputs})
     rng = np.random.default_rng(0)
@@ -73,24 +78,60 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=40, help="Frames per case.")
     ap.add_argument("--json", type=Path, default=None, help="Also write the rows as JSON here.")
+    ap.add_argument("--plot", type=Path, default=None, help="Also draw the table (PNG, shared figure style).")
     args = ap.parse_args()
     rows = []
-    print(f"{'frame':>6} {'sinks':>10} {'p50 ms':>8} {'p95 ms':>8} {'close s':>8} {'MiB/pair':>9}")
+    print(f"{'frame':>6} {'sinks':>10} {'p50 ms':>8} {'p95 ms':>8} {'close s':>8} {'MiB/pair':>9} {'ratio':>6}")
     for side in (512, 2048):
         cases = (
-            ("hdf5 lzf", True, False, "lzf"),
             ("hdf5 gzip", True, False, "gzip"),
+            ("hdf5 lzf", True, False, "lzf"),
             ("hdf5 none", True, False, "none"),
-            ("rerun", False, True, "lzf"),
-            ("both lzf", True, True, "lzf"),
+            ("rerun", False, True, "gzip"),
+            ("both gzip", True, True, "gzip"),
         )
+        raw = None
         for name, h5, rrd, comp in cases:
             r = _run(side, args.frames, hdf5=h5, rerun=rrd, compression=comp)
+            if name == "hdf5 none":
+                raw = r["mib_per_pair"]
             rows.append({"side_px": side, "sinks": name, **r})
-            print(f"{side:>5}² {name:>10} {r['p50_ms']:8.2f} {r['p95_ms']:8.2f} {r['close_s']:8.2f} "
-                  f"{r['mib_per_pair']:9.2f}")  # fmt: skip
+        for r in rows[-len(cases):]:
+            r["ratio_vs_none"] = raw / r["mib_per_pair"] if raw and r["sinks"].startswith("hdf5") else None
+            ratio = f"{r['ratio_vs_none']:6.2f}" if r["ratio_vs_none"] else f"{'':6}"
+            print(f"{side:>5}² {r['sinks']:>10} {r['p50_ms']:8.2f} {r['p95_ms']:8.2f} {r['close_s']:8.2f} "
+                  f"{r['mib_per_pair']:9.2f} {ratio}")  # fmt: skip
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))
+    if args.plot:
+        plot(rows, args.plot)
+
+
+def plot(rows: list[dict], path: Path, formats: tuple[str, ...] | None = None) -> list[Path]:
+    """Time and size per pair of each case, per frame size (shared figure style)."""
+    from gelstream.tools import figstyle as fs
+
+    fig, (ax_t, ax_s) = fs.figure(2, 1, width_in=10, height_in=3.8)
+    names = list(dict.fromkeys(r["sinks"] for r in rows))
+    sides = sorted({r["side_px"] for r in rows})
+    width = 0.8 / len(sides)
+    for k, side in enumerate(sides):
+        sel = {r["sinks"]: r for r in rows if r["side_px"] == side}
+        x = np.arange(len(names)) + (k - (len(sides) - 1) / 2) * width
+        style = {"color": fs.run_color(k), "width": width, "label": f"{side} × {side} px uint16 frames"}
+        ax_t.bar(x, [sel[n]["p50_ms"] for n in names], **style)
+        ax_t.errorbar(x, [sel[n]["p50_ms"] for n in names],
+                      yerr=[[0] * len(names), [sel[n]["p95_ms"] - sel[n]["p50_ms"] for n in names]],
+                      fmt="none", ecolor="0.3", capsize=2, lw=0.8)  # fmt: skip
+        ax_s.bar(x, [sel[n]["mib_per_pair"] for n in names], **style)
+    for ax in (ax_t, ax_s):
+        ax.set_xticks(np.arange(len(names)), [fs.wrap(n, 10) for n in names])
+        ax.set_yscale("log")
+        ax.set_xlabel("sinks (HDF5 frame compression)")
+    ax_t.set_ylabel("time per frame pair (ms; bar: median, whisker: p95)")
+    ax_s.set_ylabel("written per frame pair (MiB)")
+    fs.legend(ax_s, outside=False, loc="upper left")
+    return fs.save(fig, path, formats=formats)
 
 
 if __name__ == "__main__":

@@ -51,7 +51,8 @@ from gelstream.stream.sinks.outputs_table import describe, label
 
 log = logging.getLogger(__name__)
 
-ARROW_SCALE = 10.0
+ARROW_SCALE = 30.0
+"""Arrow length per pixel of displacement (sub-pixel motion made visible; stated in the frame view's name)."""
 APPLICATION_ID = "gelstream"
 FLUSH_TICK_S = 10.0
 """The batcher gathers rows this long (or 64 MiB) before it writes a chunk."""
@@ -124,11 +125,15 @@ OTHER_ENTITY = "metrics/other"
 """The diagnostics in no view of their own: one entity, one series each (all are in run.h5)."""
 
 
+MAP_SHORT = {"hencky_areal_cum_field": "areal strain, accum.", "hencky_areal": "areal strain/step",
+             "exx": "Exx/step", "eyy": "Eyy/step", "exy": "Exy/step"}  # fmt: skip
+
+
 def map_view_name(name: str) -> str:
-    """``"Exx (1), blue -0.02 ... red +0.02"``: the map, its unit and its fixed colour range."""
+    """``"Exx/step ±0.02 (1)"``: the map, its fixed colour range (blue -, red +) and its unit, short enough to read."""
     r = MAP_RANGES.get(name, MAP_RANGE_DEFAULT)
     units = describe(f"maps/{name}").units
-    return f"{label(f'maps/{name}')} ({units}): blue -{r:g} … red +{r:g}"
+    return f"{MAP_SHORT.get(name, label(f'maps/{name}'))} ±{r:g} ({units})"
 
 
 def frame_view_name() -> str:
