@@ -125,8 +125,8 @@ OTHER_ENTITY = "metrics/other"
 """The diagnostics in no view of their own: one entity, one series each (all are in run.h5)."""
 
 
-MAP_SHORT = {"hencky_areal_cum_field": "areal strain, accum.", "hencky_areal": "areal strain/step",
-             "exx": "Exx/step", "eyy": "Eyy/step", "exy": "Exy/step"}  # fmt: skip
+MAP_SHORT = {"hencky_areal_cum_field": "accum. areal", "hencky_areal": "areal/step", "exx": "Exx/step",
+             "eyy": "Eyy/step", "exy": "Exy/step"}  # fmt: skip
 
 
 def map_view_name(name: str) -> str:
@@ -142,13 +142,16 @@ def frame_view_name() -> str:
 
 
 def _series_view(
-    name: str, metrics: tuple[str, ...], y_range: tuple[float, float] | None, *, legend: bool = False
+    name: str, metrics: tuple[str, ...], y_range: tuple[float, float] | None, *, main: bool = False
 ) -> rrb.TimeSeriesView:
+    whole_run = rrb.TimeRange(start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite())
     return rrb.TimeSeriesView(
         name=name, origin="/", contents=[f"metrics/{m}" for m in metrics] + (
             ["markers/**"] if metrics[0] == "hencky_areal_cum" else []),
         axis_y=rrb.ScalarAxis(range=y_range, zoom_lock=False) if y_range else None,
-        plot_legend=rrb.PlotLegend(rrb.Corner2D.LeftBottom, visible=True) if legend else None,
+        # the main views show the whole run, not the window that follows the time cursor
+        axis_x=rrb.TimeAxis(view_range=whole_run) if main else None,
+        plot_legend=rrb.PlotLegend(rrb.Corner2D.LeftBottom, visible=True) if main and len(metrics) > 1 else None,
     )  # fmt: skip
 
 
@@ -164,7 +167,7 @@ def blueprint() -> rrb.Blueprint:
                                contents=[OTHER_ENTITY])  # fmt: skip
     maps = [rrb.Spatial2DView(name=map_view_name(m), origin="/", contents=[f"strain/{m}", "camera/image/gel_outline"])
             for m in MAP_VIEWS]  # fmt: skip
-    main = [_series_view(*v, legend=len(v[1]) > 1) for v in SERIES_VIEWS[:MAIN_SERIES_VIEWS]]
+    main = [_series_view(*v, main=True) for v in SERIES_VIEWS[:MAIN_SERIES_VIEWS]]
     tabs = [_series_view(*v) for v in SERIES_VIEWS[MAIN_SERIES_VIEWS:]] + [other]
     return rrb.Blueprint(
         rrb.Horizontal(
@@ -181,7 +184,7 @@ def blueprint() -> rrb.Blueprint:
                          rrb.TextDocumentView(name="run description", origin="description")),
                 row_shares=[4, 2, 1],
             ),
-            column_shares=[2, 3],
+            column_shares=[1, 1],
         ),
         collapse_panels=True,
     )  # fmt: skip
