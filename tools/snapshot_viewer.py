@@ -142,14 +142,15 @@ def snapshot(rrd: Path, out: Path, *, width: int = 1600, height: int = 1000, tim
         procs.append(subprocess.Popen([_rerun_cli(), str(rrd), "--web-viewer", "--bind", "127.0.0.1",
                                        "--web-viewer-port", str(web), "--port", str(grpc)],
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                      env={**os.environ, "BROWSER": "true"}))  # fmt: skip
+                                      env={**os.environ, "BROWSER": "true"},
+                                      start_new_session=True))  # fmt: skip
         _wait_port(web, 30)
         flags = [*CHROMIUM_FLAGS, f"--window-size={width},{height}", f"--remote-debugging-port={devtools}",
                  "--remote-debugging-address=127.0.0.1", f"--user-data-dir={profile}"]  # fmt: skip
         if os.geteuid() == 0:
             flags.append("--no-sandbox")
         procs.append(subprocess.Popen([_chromium(), *flags, "about:blank"], stdout=subprocess.DEVNULL,
-                                      stderr=subprocess.DEVNULL))  # fmt: skip
+                                      stderr=subprocess.DEVNULL, start_new_session=True))  # fmt: skip
         _wait_port(devtools, 30)
         targets = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{devtools}/json/list", timeout=10).read())
         page = _Page(next(t for t in targets if t["type"] == "page")["webSocketDebuggerUrl"])
@@ -181,13 +182,17 @@ def snapshot(rrd: Path, out: Path, *, width: int = 1600, height: int = 1000, tim
         return {"first_content_s": round(first_s or load_s, 1), "settled_s": round(load_s, 1), "width": width,
                 "height": height}  # fmt: skip
     finally:
-        for p in reversed(procs):
-            p.terminate()
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(timeout=10)
+        for p in reversed(procs):  # each in its own session: the rerun wrapper and Chromium start children
+            for sig in (15, 9):
+                try:
+                    os.killpg(p.pid, sig)
+                except ProcessLookupError:
+                    break
+                try:
+                    p.wait(timeout=10)
+                    break
+                except subprocess.TimeoutExpired:
+                    continue
         shutil.rmtree(profile, ignore_errors=True)
 
 
