@@ -224,6 +224,11 @@ def score(results: list[RunResult]) -> dict[str, Any]:
         row.update(false_stall_end=false_stall, stall_delay=_stats(s_delay), runs_without_baseline=no_base,
                    stall_nan_with_reason=sum(1 for r in rs if r.uncaging_frame <= 1
                                              and r.summary.get("stall_reason_code") == 1.0))
+        bnd = [r.summary.get("stall_time_boundary_s", np.nan) / INTERVAL_S + r.uncaging_frame - r.truth_detach
+               for r in rs if r.truth_detach is not None]
+        bnd = [round(x) for x in bnd if np.isfinite(x)]
+        row.update(boundary_stall_minus_detach=_stats(bnd),
+                   hourglass_events=sum(_first(r, "hourglass") is not None for r in rs))
         tb = sum(len(r.truth_bad) for r in rs)
         hit = sum(len(set(r.truth_bad) & set(r.flagged_bad)) for r in rs)
         extra = sum(len(set(r.flagged_bad) - set(r.truth_bad)) for r in rs)
@@ -258,6 +263,10 @@ def table(scored: dict[str, Any]) -> str:
             f"{f(r['stall_delay']['median'])} / {f(r['stall_delay']['max'])} | "
             f"{r['runs_without_baseline']} ({r['stall_nan_with_reason']}) | "
             f"{r['bad_frames_found']} / {r['bad_frames_truth']} (+{r['bad_frames_extra']}) |")
+    lines += ["", "| kind | boundary stall - detach, frames, med / max | hourglass events |", "|---|---|---|"]
+    for kind, r in scored["kinds"].items():
+        b = r["boundary_stall_minus_detach"]
+        lines.append(f"| {kind} | {f(b['median'])} / {f(b['max'])} | {r['hourglass_events']} |")
     lines += ["", "| confidence | detachment events | correct |", "|---|---|---|"]
     for c in scored["calibration"]:
         share = "-" if c["correct"] is None else f"{100 * c['correct']:.0f} %"
@@ -273,27 +282,44 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--preset", default="balanced", help="PIV preset (the demo's: balanced)")
     p.add_argument("--json", default=None, help="write the per-run results and the tables here")
     p.add_argument("--max-minutes", type=float, default=60.0, help="stop starting new runs after this long")
+    p.add_argument("--seeds", default=None, help="comma-separated kind:seed runs only (e.g. still:17,detach-mid:6)")
+    p.add_argument("--rescore", default=None, help="print the tables of an earlier --json file (no runs)")
     a = p.parse_args(argv)
+    if a.rescore:
+        with open(a.rescore) as fh:
+            runs = [RunResult(**{k: v for k, v in r.items()}) for r in json.load(fh)["runs"]]
+        print(table(score(runs)))
+        return 0
+    if a.seeds:
+        results = [run_chain(make_spec(k, int(sd)), preset=a.preset)
+                   for k, sd in (x.split(":") for x in a.seeds.split(","))]
+        print(table(score(results)))
+        return 0
     kinds = [k for k in a.kinds.split(",") if k]
     bad = [k for k in kinds if k not in KINDS]
     if bad:
         p.error(f"--kinds {bad}: choose from {','.join(KINDS)}")
     t_end = time.monotonic() + 60 * a.max_minutes
     results: list[RunResult] = []
-    for kind in kinds:
-        for seed in range(a.runs):
-            if time.monotonic() > t_end:
-                print(f"stopped after {a.max_minutes} min: {len(results)} runs", file=sys.stderr)
-                break
+    for seed in range(a.runs):  # seed-major: a run stopped by --max-minutes has every kind alike
+        if time.monotonic() > t_end:
+            print(f"stopped after {a.max_minutes} min: {len(results)} runs", file=sys.stderr)
+            break
+        for kind in kinds:
             results.append(run_chain(make_spec(kind, seed), preset=a.preset))
-        print(f"{kind}: {sum(r.kind == kind for r in results)} runs done", file=sys.stderr, flush=True)
-    scored = score(results)
-    print(table(scored))
+        print(f"seed {seed}: {len(results)} runs done", file=sys.stderr, flush=True)
+        if a.json:  # after every seed: a run cut short keeps what it has
+            _dump(a, results)
+    print(table(score(results)))
     if a.json:
-        with open(a.json, "w") as fh:
-            json.dump({"preset": a.preset, "runs_per_kind": a.runs, "interval_s": INTERVAL_S, **scored,
-                       "runs": [r.__dict__ for r in results]}, fh, indent=1, default=str)
+        _dump(a, results)
     return 0
+
+
+def _dump(a: argparse.Namespace, results: list[RunResult]) -> None:
+    with open(a.json, "w") as fh:
+        json.dump({"preset": a.preset, "runs_per_kind": a.runs, "interval_s": INTERVAL_S, **score(results),
+                   "runs": [r.__dict__ for r in results]}, fh, indent=1, default=str)
 
 
 if __name__ == "__main__":
