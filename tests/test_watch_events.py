@@ -42,7 +42,6 @@ def _messages(signal: list[float]) -> list[list]:
     return out
 
 
-@pytest.mark.skipif("event" not in m.KINDS, reason="the PUB 'event' document (issue 8b) is not in messages yet")
 def test_watcher_prints_each_event_as_it_is_published_and_ends_at_run_stop(tmp_path):
     endpoint = f"tcp://127.0.0.1:{free_tcp_port()}"
     ctx = zmq.Context()
