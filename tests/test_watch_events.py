@@ -8,7 +8,6 @@ import sys
 import time
 
 import numpy as np
-import pytest
 import zmq
 
 from gelstream.analysis.events import Event
