@@ -102,3 +102,17 @@ def pid_alive(pid: int) -> bool:
             return f.read().split(")")[-1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def stage_arg(log: Path, stage: str, flag: str) -> str:
+    """The value of ``flag`` on the command line of a pipeline's ``stage`` (pid from ``run.log``, Linux /proc)."""
+    import re
+
+    pid = int(re.search(rf"started {stage} pid (\d+)", Path(log).read_text()).group(1))
+    cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    return cmd[cmd.index(flag.encode()) + 1].decode()
+
+
+def stage_endpoints(log: Path) -> dict[str, str]:
+    """The endpoints a running pipeline gave its aggregator, by name."""
+    return dict(kv.split("=", 1) for kv in stage_arg(log, "aggregator", "--endpoints").split(","))

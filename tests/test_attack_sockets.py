@@ -8,7 +8,6 @@ killed the aggregator or the source at about frame 14 of 120).
 from __future__ import annotations
 
 import json
-import re
 import subprocess
 import sys
 import time
@@ -17,7 +16,7 @@ from pathlib import Path
 import zmq
 
 from gelstream.stream.sinks.readback import read_h5
-from gelstream.tests.stream_helpers import stop, wait_for, write_scene
+from gelstream.tests.stream_helpers import stage_endpoints, stop, wait_for, write_scene
 
 
 def _attacks() -> list[list[bytes]]:
@@ -47,12 +46,6 @@ def _insecure(scene: Path) -> Path:
     return scene
 
 
-def _stage_endpoints(log: Path) -> dict[str, str]:
-    pid = int(re.search(r"started aggregator pid (\d+)", log.read_text()).group(1))
-    cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-    arg = cmd[cmd.index(b"--endpoints") + 1].decode()
-    return dict(kv.split("=", 1) for kv in arg.split(","))
-
 
 def test_hostile_messages_on_every_port_are_counted_and_the_run_completes(tmp_path):
     scene = _insecure(write_scene(tmp_path, n_frames=24, pacing="realtime", interval_s=0.15, transport="tcp",
@@ -66,7 +59,7 @@ def test_hostile_messages_on_every_port_are_counted_and_the_run_completes(tmp_pa
         log = out / "run.log"
         wait_for(lambda: log.exists() and "started aggregator pid" in log.read_text() and "listening"
                  in log.read_text(), timeout_s=60, what="the aggregator to bind")
-        eps = _stage_endpoints(log)
+        eps = stage_endpoints(log)
         wait_for(lambda: "first worker" in log.read_text(), timeout_s=60, what="a worker to start")
         push = ctx.socket(zmq.PUSH)  # to the aggregator's collect socket
         dealer = ctx.socket(zmq.DEALER)  # to the source's work socket, as a rogue worker would
@@ -135,7 +128,7 @@ def test_a_subscription_flood_on_the_viewers_socket_does_not_stall_the_run(tmp_p
     try:
         log = out / "run.log"
         wait_for(lambda: log.exists() and "listening" in log.read_text(), timeout_s=60, what="the aggregator")
-        thread = threading.Thread(target=flood, args=(_stage_endpoints(log)["events"],), daemon=True)
+        thread = threading.Thread(target=flood, args=(stage_endpoints(log)["events"],), daemon=True)
         t0 = time.monotonic()
         thread.start()
         output, _ = proc.communicate(timeout=120)

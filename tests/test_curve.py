@@ -12,7 +12,6 @@ import stat
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 import zmq
@@ -23,7 +22,7 @@ from gelstream.stream import messages as m
 from gelstream.stream.curve import create_keys, load_keys
 from gelstream.stream.scene import scene_from_dict
 from gelstream.stream.sinks.readback import read_h5
-from gelstream.tests.stream_helpers import stop, wait_for, write_scene
+from gelstream.tests.stream_helpers import stage_endpoints, stop, wait_for, write_scene
 
 
 def test_a_keys_folder_has_the_documented_layout_and_private_secrets(tmp_path):
@@ -57,11 +56,6 @@ def test_binding_beyond_loopback_needs_keys_or_an_explicit_insecure():
     assert not scene_from_dict(base).stream.uses_curve()  # ipc: the socket files are private to the run folder
 
 
-def _endpoints(log: Path) -> dict[str, str]:
-    pid = int(re.search(r"started aggregator pid (\d+)", log.read_text()).group(1))
-    cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
-    return dict(kv.split("=", 1) for kv in cmd[cmd.index(b"--endpoints") + 1].decode().split(","))
-
 
 def test_peers_without_the_runs_keys_get_nothing_and_inject_nothing(tmp_path):
     scene = write_scene(tmp_path, n_frames=30, pacing="realtime", interval_s=0.15, transport="tcp", rerun=False,
@@ -76,7 +70,7 @@ def test_peers_without_the_runs_keys_get_nothing_and_inject_nothing(tmp_path):
     try:
         log = out / "run.log"
         wait_for(lambda: log.exists() and "first worker" in log.read_text(), timeout_s=60, what="the run to start")
-        eps = _endpoints(log)
+        eps = stage_endpoints(log)
         run_id = re.search(r"run (\d{8}T\d{6}Z-[0-9a-f]+)", log.read_text())
         run_id = run_id.group(1) if run_id else "x"
         plain_dealer = ctx.socket(zmq.DEALER)  # no CURVE at all
