@@ -14,8 +14,8 @@ from gelstream.acquisition.folder_watch import FolderWatchSource
 from gelstream.acquisition.pacing import PACING_MODES, Pacer
 from gelstream.acquisition.synthetic import SyntheticSource
 from gelstream.acquisition.tiff import TiffInfo, TiffSource, probe_tiff
+from gelstream.contract.scene import Scene
 from gelstream.errors import bad_value
-from gelstream.stream.scene import Scene
 
 __all__ = [
     "PACING_MODES",

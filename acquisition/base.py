@@ -7,7 +7,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from gelstream.stream.frame import Frame
+from gelstream.contract.frame import Frame
 
 
 @runtime_checkable

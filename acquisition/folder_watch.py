@@ -30,8 +30,8 @@ import numpy as np
 
 from gelstream.acquisition.checks import FrameCounter, natural_key, robust_mean
 from gelstream.acquisition.tiff_layout import TiffFrameReader, TiffLayout, inspect_tiff_file
+from gelstream.contract.frame import Frame
 from gelstream.errors import InputError
-from gelstream.stream.frame import Frame
 
 log = logging.getLogger(__name__)
 

@@ -43,6 +43,8 @@ from typing import Any
 
 import numpy as np
 
+from gelstream.contract.frame import Frame
+from gelstream.contract.scene import LatticeSourceConfig, Scene
 from gelstream.errors import ConfigError
 from gelstream.sim.integrators import make_integrator
 from gelstream.sim.render import Renderer, mean_areal_hencky, true_displacement
@@ -50,8 +52,6 @@ from gelstream.sim.scenes import TIME_UNIT_S, get_scene
 from gelstream.sim.simulate import simulate
 from gelstream.sim.truth import ReferenceMap, window_hencky
 from gelstream.sim.walls import detach_time
-from gelstream.stream.frame import Frame
-from gelstream.stream.scene import LatticeSourceConfig, Scene
 
 _DONE = object()
 

@@ -17,8 +17,8 @@ import numpy as np
 import tifffile
 
 from gelstream.acquisition.synthetic import SyntheticSource
+from gelstream.contract.scene import SyntheticSourceConfig
 from gelstream.errors import OutputExistsError, bad_value
-from gelstream.stream.scene import SyntheticSourceConfig
 
 
 def truth_path(path: str | Path) -> Path:

@@ -62,9 +62,9 @@ import numpy as np
 
 from gelstream.acquisition.checks import FrameCounter, robust_mean
 from gelstream.acquisition.pacing import Pacer
+from gelstream.contract.frame import Frame
+from gelstream.contract.scene import SyntheticSourceConfig
 from gelstream.errors import bad_value
-from gelstream.stream.frame import Frame
-from gelstream.stream.scene import SyntheticSourceConfig
 
 log = logging.getLogger(__name__)
 

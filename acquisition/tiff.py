@@ -29,8 +29,8 @@ from gelstream.acquisition.tiff_layout import (
     TiffTruncatedError,
     inspect_tiff_file,
 )
+from gelstream.contract.frame import Frame
 from gelstream.errors import InputError
-from gelstream.stream.frame import Frame
 
 log = logging.getLogger(__name__)
 

@@ -30,9 +30,11 @@ from gelstream.analysis.events import Event
 from gelstream.analysis.online import OnlineAnalysis
 from gelstream.analysis.uncaging import UncagingClock, UncagingResult
 from gelstream.analysis.vectorfield import VectorField
+from gelstream.contract.frame import Frame
+from gelstream.contract.results import PairResult
+from gelstream.contract.scene import Scene, scene_from_dict
 
 from .curve import CurveKeys, start_authenticator
-from .frame import Frame
 from .messages import (
     Descriptor,
     EventDoc,
@@ -47,8 +49,6 @@ from .messages import (
     encode,
     truth_from,
 )
-from .results import PairResult
-from .scene import Scene, scene_from_dict
 from .sockets import Endpoints, HandshakeMonitor, Liveness, Ticker, gaps, make_socket
 from .stage import MAX_PENDING, StopFlag, decode_counted, stage_logger
 

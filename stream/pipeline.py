@@ -28,12 +28,12 @@ import zmq
 
 import gelstream
 from gelstream import PARENT_PACKAGE_ENV
+from gelstream.contract.scene import Scene
 from gelstream.errors import GelstreamError, OutputExistsError
 
 from .curve import create_keys, load_keys, secure
 from .messages import decode
 from .out_folder import OutputLock, prepare_out_dir
-from .scene import Scene
 from .sockets import Endpoints, default_endpoints
 from .stage import new_run_id
 

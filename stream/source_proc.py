@@ -28,10 +28,11 @@ from typing import Any
 import numpy as np
 import zmq
 
+from gelstream.contract.frame import Frame
+from gelstream.contract.scene import Scene, check_scene_fits_frame
 from gelstream.errors import GelstreamError
 
 from .curve import CurveKeys, start_authenticator
-from .frame import Frame
 from .messages import (
     DataKey,
     Descriptor,
@@ -46,7 +47,6 @@ from .messages import (
     encode,
     json_scalars,
 )
-from .scene import Scene, check_scene_fits_frame
 from .sockets import Endpoints, Liveness, Ticker, make_socket
 from .stage import UNCONFIRMED_WINDOW, StopFlag, decode_counted, package_versions, send_or_stop, stage_logger
 

@@ -23,6 +23,7 @@ import zmq
 
 from gelstream.analysis.piv import piv
 from gelstream.analysis.vectorfield import VectorField
+from gelstream.contract.scene import Scene
 
 from .curve import CurveKeys
 from .messages import (
@@ -36,7 +37,6 @@ from .messages import (
     buffer_specs,
     encode,
 )
-from .scene import Scene
 from .sockets import Endpoints, Liveness, make_socket
 from .stage import StopFlag, decode_counted, send_or_stop, stage_logger
 
