@@ -29,15 +29,15 @@ from gelstream.acquisition.checks import robust_mean
 from gelstream.analysis.events import Event
 from gelstream.analysis.online import OnlineAnalysis
 from gelstream.analysis.uncaging import UncagingClock, UncagingResult
-from gelstream.analysis.vectorfield import VectorField
 from gelstream.contract.frame import Frame
 from gelstream.contract.results import PairResult
-from gelstream.contract.scene import Scene, scene_from_dict
+from gelstream.contract.scene import Scene, StreamConfig, scene_from_dict
+from gelstream.errors import ProtocolError
 
+from .codec import FieldResult, event_doc, field_from, frame_from
 from .curve import CurveKeys, start_authenticator
 from .messages import (
     Descriptor,
-    EventDoc,
     FrameHeader,
     Heartbeat,
     Message,
@@ -47,10 +47,10 @@ from .messages import (
     RunStop,
     Update,
     encode,
-    truth_from,
 )
+from .reorder import ReorderBuffer
 from .sockets import Endpoints, HandshakeMonitor, Liveness, Ticker, gaps, make_socket
-from .stage import MAX_PENDING, StopFlag, decode_counted, stage_logger
+from .stage import MAX_PENDING, StopFlag, count_bad, decode_counted, stage_logger
 
 log = stage_logger("aggregator")
 
@@ -88,7 +88,7 @@ def _finite_or_none(d: dict[str, Any]) -> dict[str, float | None]:
 
 
 class Aggregator:
-    """State of one run at the aggregator (sinks, reorder buffer, counters)."""
+    """State of one run at the aggregator: sinks, the `ReorderBuffer`, the online analysis, counters."""
 
     def __init__(self, *, out_dir: Path, overwrite: bool, expected_run_id: str | None = None) -> None:
         self.out_dir = Path(out_dir)
@@ -99,10 +99,8 @@ class Aggregator:
         self.sinks: list[Any] = []
         self.online: OnlineAnalysis | None = None
         self.clock: UncagingClock | None = None  # t = 0: the scene's, or found from the uncaging signal
-        self.pending: dict[int, Message] = {}
+        self.buffer: ReorderBuffer[tuple[FrameHeader, Frame], FieldResult] = ReorderBuffer(max_pending=MAX_PENDING)
         self.early: list[Message] = []
-        self.next_seq = 0
-        self.seen: set[int] = set()
         self.counts: Counter = Counter()
         self.stop_doc: RunStop | None = None
         self.events: list[dict[str, Any]] = []
@@ -110,9 +108,12 @@ class Aggregator:
         self.timings: list[dict[str, float]] = []
         self.pub: zmq.Socket | None = None
         self.last_update: Update | None = None
-        self.received: list[int] = []  # seqs taken in, not yet confirmed to the source
-        self.stalled_since: float | None = None  # when the next seq was first found missing
-        self.skip_after_s = 21.0  # a missing seq is given up after this (re-sends take a peer timeout)
+        self.received: list[int] = []  # result seqs taken in, not yet confirmed to the source
+
+    @property
+    def stream(self) -> StreamConfig:
+        """The run's stream settings (defaults before the run starts)."""
+        return self.scene.stream if self.scene is not None else StreamConfig()
 
     # --- intake -------------------------------------------------------------------------------------
     def accept(self, msg: Message) -> None:
@@ -121,16 +122,7 @@ class Aggregator:
         if isinstance(h, Heartbeat):
             return
         if isinstance(h, RunStart):
-            if self.start is not None:
-                self._bad("bad_duplicate_run_start", f"second run_start (run_id={h.run_id}) dropped")
-                return
-            if self.expected_run_id and h.run_id != self.expected_run_id:
-                self._bad("bad_run_id", f"run_start for run_id={h.run_id}, expected {self.expected_run_id}")
-                return
-            self._open(h)
-            for m in self.early:
-                self.accept(m)
-            self.early.clear()
+            self._run_start(h)
             return
         if self.start is None:
             if len(self.early) < MAX_PENDING:
@@ -140,47 +132,48 @@ class Aggregator:
             return
         if h.run_id != self.start.run_id:
             self._bad("bad_run_id", f"{h.kind} of run_id={h.run_id!r} in run {self.start.run_id} dropped")
-            return
-        if isinstance(h, Descriptor):
-            return
-        if isinstance(h, RunStop):
+        elif isinstance(h, RunStop):
             if self.stop_doc is None:
                 self.stop_doc = h
-            return
-        if isinstance(h, (FrameHeader, ResultHeader)) and h.kind in ("frame", "result"):
-            if not self._check_shapes(msg):
-                return
-            self.received.append(h.seq)
-            if h.seq < self.next_seq or (h.seq in self.pending and not self._better(msg, self.pending[h.seq])):
-                self.counts["duplicate_seq"] += 1
-                return
-            self.pending[h.seq] = msg
-            self.counts["pending_peak"] = max(self.counts["pending_peak"], len(self.pending))
-            return
-        self._bad("bad_unexpected_kind", f"{h.kind} message on the collect socket dropped")
+                self.buffer.mark_alone([s for a, b in h.unanalysed for s in range(a, b + 1)])
+        elif isinstance(h, FrameHeader):
+            self._frame(msg)
+        elif isinstance(h, ResultHeader):
+            self._result(msg)
+        elif not isinstance(h, Descriptor):
+            self._bad("bad_unexpected_kind", f"{h.kind} message on the collect socket dropped")
 
-    @staticmethod
-    def _better(new: Message, old: Message) -> bool:
-        return new.kind == "result" and old.kind == "frame"
+    def _run_start(self, h: RunStart) -> None:
+        if self.start is not None:
+            self._bad("bad_duplicate_run_start", f"second run_start (run_id={h.run_id}) dropped")
+        elif self.expected_run_id and h.run_id != self.expected_run_id:
+            self._bad("bad_run_id", f"run_start for run_id={h.run_id}, expected {self.expected_run_id}")
+        else:
+            self._open(h)
+            self.buffer.gap_wait_s = self.stream.gap_wait()
+            for m in self.early:
+                self.accept(m)
+            self.early.clear()
 
-    def _check_shapes(self, msg: Message) -> bool:
-        h = msg.header
+    def _frame(self, msg: Message) -> None:
+        h: FrameHeader = msg.header
         img = msg.arrays.get("image")
         shape, dtype = tuple(self.start.shape), np.dtype(self.start.dtype)
         if img is None or img.shape != shape or img.dtype != dtype:
             got = "none" if img is None else f"{img.dtype}{img.shape}"
-            self._bad("bad_frame_shape", f"{h.kind} seq={h.seq} frame {h.index}: image {got}, expected {dtype}{shape}")
-            return False
-        if h.kind == "result":
-            need = ("x", "y", "u", "v", "valid", "quality")
-            if any(k not in msg.arrays for k in need):
-                self._bad("bad_result_buffers", f"result seq={h.seq} lacks one of {need}")
-                return False
-            grid = (msg.arrays["y"].size, msg.arrays["x"].size)
-            if any(msg.arrays[k].shape != grid for k in ("u", "v", "valid", "quality")):
-                self._bad("bad_result_buffers", f"result seq={h.seq}: field arrays disagree with grid {grid}")
-                return False
-        return True
+            self._bad("bad_frame_shape", f"frame seq={h.seq} frame {h.index}: image {got}, expected {dtype}{shape}")
+            return
+        seq, frame = frame_from(msg)
+        self.buffer.add_frame(seq, (h, frame), alone=h.reason not in ("", "first"))
+
+    def _result(self, msg: Message) -> None:
+        try:
+            result = field_from(msg)
+        except ProtocolError as err:
+            count_bad(err, self.counts, log, where="collect")
+            return
+        self.received.append(result.seq)
+        self.buffer.add_result(result.seq, result)
 
     def _bad(self, key: str, text: str) -> None:
         self.counts[key] += 1
@@ -201,82 +194,67 @@ class Aggregator:
                  start.dtype, tuple(start.shape), self.out_dir)
 
     # --- release in order ---------------------------------------------------------------------------
-    def release(self, *, force: bool = False, budget_s: float | None = None) -> int:
-        """Process pending messages in seq order; returns how many.
+    def release(self, *, force: bool = False) -> int:
+        """Record the frames that are in order, then analyse the pairs that are; returns how many seqs."""
+        if self.start is None:
+            return 0
+        for _seq, (h, frame) in self.buffer.frames_out(time.monotonic(), force=force):
+            self._record(h, frame)
+        done = self.buffer.pairs_out(force=force)
+        for item in done:
+            self._analyse(item.frame[0], item.frame[1], item.result)
+        return len(done)
 
-        ``force`` skips over missing seqs; ``budget_s`` stops after that much time, so the
-        receive loop turns often (heartbeats, confirmations) even with a backlog.
-        """
-        n = 0
-        t_end = None if budget_s is None else time.monotonic() + budget_s
-        while self.pending and (t_end is None or time.monotonic() < t_end):
-            if self.next_seq not in self.pending:
-                now = time.monotonic()
-                self.stalled_since = self.stalled_since or now
-                if not (force or len(self.pending) > MAX_PENDING or now - self.stalled_since > self.skip_after_s):
-                    break
-                log.warning("seq %d..%d missing: skipped (reported as a gap)", self.next_seq, min(self.pending) - 1)
-                self.next_seq = min(self.pending)
-            self.stalled_since = None
-            msg = self.pending.pop(self.next_seq)
-            self.next_seq += 1
-            self._process(msg)
-            n += 1
-        return n
-
-    def _process(self, msg: Message) -> None:
-        h = msg.header
-        t0 = time.perf_counter()
-        image = np.asarray(msg.arrays["image"])
-        truth = truth_from(msg)
+    def _record(self, h: FrameHeader, frame: Frame) -> None:
+        """A frame, in seq order: t = 0 (the uncaging clock), then every sink."""
         # a flash is seen in the analysed channel; a step in the uncaging channel (the source's signal)
-        signal = robust_mean(image) if self.clock.method == "flash" and self.clock.searching else h.uncaging_signal
+        searching_flash = self.clock.method == "flash" and self.clock.searching
+        signal = robust_mean(np.asarray(frame.image)) if searching_flash else h.uncaging_signal
         found = self.clock.update(h.index, signal, h.time_s)
         if found is not None:
             self._uncaging(found)
-        time_s = self.clock.time_s(h.time_s)
-        frame = Frame(index=h.index, time_s=time_s, image=image, wall_time=h.wall_time, truth=truth,
-                      uncaging_signal=h.uncaging_signal)
-        self.seen.add(h.seq)
+        rec = Frame(index=h.index, time_s=self.clock.time_s(h.time_s), image=np.asarray(frame.image),
+                    wall_time=h.wall_time, truth=frame.truth, uncaging_signal=h.uncaging_signal)
         for sink in self.sinks:
-            sink.write_frame(frame)
+            sink.write_frame(rec)
         self.counts["frames_recorded"] += 1
-        if h.kind == "frame":
-            if h.reason not in ("", "first"):
-                self.counts["frames_alone"] += 1  # recorded without analysis
+
+    def _analyse(self, h: FrameHeader, frame: Frame, result: FieldResult | None) -> None:
+        """A seq, in order: the metrics of its pair, or (no field) the frame's own checks."""
+        image = np.asarray(frame.image)
+        if result is None or result.field is None:
+            if h.seq != 0:
+                self.counts["frames_alone"] += 1  # recorded, not analysed
             try:  # its quality (a flash at the first frame) and its mask, for the next pair
                 self.online.observe_frame(image, index=h.index)
             except Exception as err:
                 self.counts["analysis_errors"] += 1
                 log.error("frame %d: frame checks failed (%s: %s)", h.index, type(err).__name__, err)
             return
-        if h.nonfinite_px:
+        if result.nonfinite_px:
             self.counts["nonfinite_pairs"] += 1
-            log.warning("frame %d: %d non-finite pixel(s) in the pair (zeroed for PIV)", h.index, h.nonfinite_px)
-        if h.blank:
+            log.warning("frame %d: %d non-finite pixel(s) in the pair (zeroed for PIV)", h.index, result.nonfinite_px)
+        if result.blank:
             self.counts["blank_pairs"] += 1
             log.warning("frame %d: a frame of the pair is blank (no texture): field invalid", h.index)
-        a = msg.arrays
-        field = VectorField(x=np.array(a["x"]), y=np.array(a["y"]), u=np.array(a["u"]), v=np.array(a["v"]),
-                            valid=np.array(a["valid"]), quality=np.array(a["quality"]), settings=dict(h.settings))
+        time_s = self.clock.time_s(h.time_s)
         t1 = time.perf_counter()
         try:
-            upd = self.online.update(field, image, index=h.index, time_s=time_s)
+            upd = self.online.update(result.field, image, index=h.index, time_s=time_s)
         except Exception as err:  # one pair the metrics cannot digest must not end the run
             self.counts["analysis_errors"] += 1
             log.error("frame %d: metrics failed (%s: %s): frame recorded, pair skipped", h.index,
                       type(err).__name__, err)
             return
         t2 = time.perf_counter()
-        timings = {**h.timings_s, "analysis_s": t2 - t1}
-        result = PairResult(index=h.index, time_s=time_s, field=field, metrics=dict(upd.metrics),
-                            maps=dict(upd.maps), timings_s=timings, truth=truth)
+        timings = {**result.timings_s, "analysis_s": t2 - t1}
+        pair = PairResult(index=h.index, time_s=time_s, field=result.field, metrics=dict(upd.metrics),
+                          maps=dict(upd.maps), timings_s=timings, truth=frame.truth)
         for sink in self.sinks:
-            sink.write_result(result)
+            sink.write_result(pair)
         for ev in upd.events:
             self._event(ev)
-        timings["sinks_s"] = time.perf_counter() - t2 - 0.0
-        timings["aggregator_s"] = time.perf_counter() - t0
+        timings["sinks_s"] = time.perf_counter() - t2
         timings["latency_s"] = time.time() - h.wall_time
         self.timings.append(timings)
         self.counts["results"] += 1
@@ -305,16 +283,13 @@ class Aggregator:
     def _event(self, ev: Any) -> None:
         for sink in self.sinks:
             sink.write_event(ev)
-        emitted = -1 if getattr(ev, "emitted_frame", None) is None else int(ev.emitted_frame)
-        doc = {"kind": ev.kind, "frame": int(ev.frame), "emitted_frame": emitted, "time_s": float(ev.time_s),
-               "confidence": float(ev.confidence), "detail": ev.detail}
-        self.events.append(doc)
+        doc = event_doc(self.start.run_id if self.start is not None else "", ev)
+        self.events.append({"kind": doc.event, "frame": doc.frame, "emitted_frame": doc.emitted_frame,
+                            "time_s": doc.time_s, "confidence": float(ev.confidence), "detail": doc.detail})
         log.info("event %s at frame %d, emitted at frame %d (t=%.1f s, confidence %.2f)", ev.kind, ev.frame,
-                 emitted, ev.time_s, ev.confidence)
+                 doc.emitted_frame, ev.time_s, ev.confidence)
         if self.start is not None:
-            self._publish(EventDoc(run_id=self.start.run_id, event=ev.kind, frame=int(ev.frame), emitted_frame=emitted,
-                                   time_s=float(ev.time_s), confidence=float(np.clip(ev.confidence, 0.0, 1.0)),
-                                   detail=ev.detail))
+            self._publish(doc)
 
     def welcome(self) -> None:
         """Send a new subscriber the run_start and the latest update (a late viewer starts with the state)."""
@@ -341,25 +316,29 @@ class Aggregator:
         if self.online is not None:
             for ev in self.online.finish():
                 self._event(ev)
+        for k, v in self.buffer.counts.items():
+            self.counts[k] = max(self.counts[k], v) if k == "pending_peak" else self.counts[k] + v
+        self.buffer.counts.clear()
         src = self.stop_doc
         counts = Counter(src.counts if src is not None else {})
         for k, v in self.counts.items():
             counts[k if k not in counts else f"aggregator_{k}"] += v
         expected = src.expected_seqs if src is not None and src.expected_seqs is not None else None
-        final_reason = src.reason if src is not None and reason == "completed" else reason
-        doc = {
-            "schema_version": 1, "run_id": self.start.run_id if self.start else "", "kind": "run_stop",
-            "reason": final_reason, "wall_time": time.time(), "counts": dict(counts),
-            "gaps": gaps(self.seen, expected), "expected_seqs": expected,
-            "truth_meta": dict(src.truth_meta) if src is not None else {},
-            "analysis_summary": self._analysis_summary(),
-            "uncaging": self.clock.summary() if self.clock is not None else {},
-        }
+        stop = RunStop(
+            run_id=self.start.run_id if self.start else "", wall_time=time.time(),
+            reason=src.reason if src is not None and reason == "completed" else reason,
+            counts={k: int(v) for k, v in counts.items()}, gaps=gaps(self.buffer.seen, expected),
+            expected_seqs=expected, truth_meta=dict(src.truth_meta) if src is not None else {},
+            unanalysed=list(src.unanalysed) if src is not None else [],
+            stage_counts={"source": dict(src.counts) if src is not None else {},
+                          "aggregator": {k: int(v) for k, v in self.counts.items()}},
+            analysis_summary=self._analysis_summary(),
+            uncaging=self.clock.summary() if self.clock is not None else {},
+        )
         self._write_offline()
         if self.start is not None:  # live consumers learn that the run is over (lossy, like every PUB message)
-            self._publish(RunStop(run_id=self.start.run_id, reason=final_reason, wall_time=doc["wall_time"],
-                                  counts={k: int(v) for k, v in counts.items()}, gaps=doc["gaps"],
-                                  expected_seqs=expected))
+            self._publish(stop)
+        doc = stop.model_dump(mode="json")
         for sink in self.sinks:
             try:
                 sink.close(doc)
@@ -453,7 +432,7 @@ def run_aggregator(
     overwrite: bool = False,
     stop: StopFlag | None = None,
     peer_timeout_s: float | None = None,
-    first_contact_s: float = 120.0,
+    first_contact_s: float | None = None,
     summary_path: Path | None = None,
     run_id: str | None = None,
     keys: CurveKeys | None = None,
@@ -469,97 +448,128 @@ def run_aggregator(
     overwrite : bool
         Replace existing outputs.
     peer_timeout_s : float, optional
-        Silence of the source after which the run is closed (default: the scene's).
-    first_contact_s : float
-        How long to wait for a run_start, s.
+        Silence of the source after which the run is closed (default: the run's ``stream.peer_timeout_s``).
+    first_contact_s : float, optional
+        How long to wait for a run_start, s (default: ``StreamConfig().start_up_s`` + 2 peer timeouts).
     run_id : str, optional
         Accept only this run.
     """
-    stop = stop if stop is not None else StopFlag()
-    ctx = zmq.Context()
-    auth = start_authenticator(ctx, keys)  # with keys: only the run's peers get through the handshake
-    pull = make_socket(ctx, zmq.PULL, hwm=8, bind=endpoints.collect, keys=keys)
-    pub = make_socket(ctx, zmq.XPUB, hwm=64, bind=endpoints.events, keys=keys)
-    confirm = make_socket(ctx, zmq.DEALER, hwm=64, connect=endpoints.work, identity=b"aggregator", keys=keys)
-    heartbeat = Ticker(1.0)
-    pub.setsockopt(zmq.XPUB_VERBOSE, 1)
-    monitor = HandshakeMonitor(pull)
-    log.info("listening: collect=%s events=%s -> %s", endpoints.collect, endpoints.events, out_dir)
-    agg = Aggregator(out_dir=out_dir, overwrite=overwrite, expected_run_id=run_id)
-    agg.pub = pub
-    liveness = Liveness(peer_timeout_s or 10.0)
-    agg.skip_after_s = 2 * liveness.timeout_s + 1.0
-    started = time.monotonic()
-    reason = "completed"
-    stop_seen_at: float | None = None
-    stopped_at: float | None = None
+    stage = _AggregatorStage(endpoints, out_dir=out_dir, overwrite=overwrite, stop=stop, run_id=run_id, keys=keys,
+                             peer_timeout_s=peer_timeout_s, first_contact_s=first_contact_s)
     try:
-        while True:
-            if stop and stopped_at is None:
-                stopped_at = time.monotonic()  # keep taking what is in flight, briefly
-            if stopped_at is not None and (time.monotonic() - stopped_at > INTERRUPT_DRAIN_S or (
-                    agg.stop_doc is not None and agg.next_seq >= (agg.stop_doc.expected_seqs or 0))):
-                reason = stop.reason or "interrupted"
-                break
-            _take_subscriptions(pub, agg)
-            _count_handshakes(monitor, agg)
-            n = 0
-            # bounded intake: past MAX_PENDING held messages the PULL is left to fill, so its high-water
-            # mark pushes back on the workers and the source (and a slow aggregator's memory stays flat);
-            # one more than MAX_PENDING still lets `release` give up a missing seq
-            while n < 32 and len(agg.pending) <= MAX_PENDING and pull.poll(0 if n else 100):
-                m = decode_counted(pull.recv_multipart(copy=False), agg.counts, log, where="collect")
-                n += 1
-                if m is None:
-                    continue
-                if m.kind in ("run_start", "heartbeat", "run_stop", "frame", "descriptor"):
-                    liveness.saw("source")
-                if m.kind == "run_start" and peer_timeout_s is None:
-                    liveness.timeout_s = float(m.header.scene.get("stream", {}).get("peer_timeout_s", 10.0))
-                    agg.skip_after_s = 2 * liveness.timeout_s + 1.0
-                agg.accept(m)
-            _confirm(confirm, agg, heartbeat)
-            agg.release(budget_s=0.2)
-            now = time.monotonic()
-            backlog = agg.next_seq in agg.pending or bool(pull.poll(0))  # not silent: we are behind
-            if agg.stop_doc is not None:
-                if stop_seen_at is None:
-                    stop_seen_at = now
-                expected = agg.stop_doc.expected_seqs or 0
-                if agg.next_seq >= expected and not agg.pending and stopped_at is None:
-                    break
-                if now - stop_seen_at > liveness.timeout_s and not backlog:
-                    log.warning("run_stop seen but seq %d.. missing after %.1f s: closing", agg.next_seq,
-                                liveness.timeout_s)
-                    break
-            elif agg.start is not None and liveness.dead(now) and not backlog:
-                reason = "source_lost"
-                log.warning("source silent for %.1f s: closing the run", liveness.timeout_s)
-                break
-            elif agg.start is None and now - started > first_contact_s:
-                reason = "no_source"
-                break
+        reason = stage.loop()
         time.sleep(0.05)
-        _count_handshakes(monitor, agg)
-        doc = agg.finish(reason)
+        _count_handshakes(stage.monitor, stage.agg)
+        doc = stage.agg.finish(reason)
     except BaseException as err:  # a failing sink or metric: close what was written, then report
         log.error("aggregator failed: %s: %s: closing the outputs", type(err).__name__, err)
         try:
-            agg.finish(f"aggregator_error: {type(err).__name__}: {err}")
+            stage.agg.finish(f"aggregator_error: {type(err).__name__}: {err}")
         except Exception as err2:
             log.error("closing after the failure failed too: %s", err2)
         raise
     finally:
-        monitor.close()
-        pull.close(0)
-        pub.close(linger=200)  # the run_stop just published reaches the viewers
-        confirm.close(0)
-        if auth is not None:
-            auth.stop()
-        ctx.term()
-    summary = agg.summary(doc)
+        stage.close()
+    summary = stage.agg.summary(doc)
     if summary_path is not None:
         Path(summary_path).write_text(json.dumps(summary, indent=1))
     log.info("run %s closed: %s; %d frames, %d results; counts %s", doc["run_id"], doc["reason"],
              summary["frames"], summary["results"], doc["counts"])
     return summary
+
+
+class _AggregatorStage:
+    """The sockets and the receive loop of the aggregator."""
+
+    def __init__(self, endpoints: Endpoints, *, out_dir: Path, overwrite: bool, stop: StopFlag | None,
+                 run_id: str | None, keys: CurveKeys | None, peer_timeout_s: float | None,
+                 first_contact_s: float | None) -> None:
+        self.stop = stop if stop is not None else StopFlag()
+        defaults = StreamConfig()
+        self.ctx = zmq.Context()
+        self.auth = start_authenticator(self.ctx, keys)  # with keys: only the run's peers get through the handshake
+        self.pull = make_socket(self.ctx, zmq.PULL, hwm=8, bind=endpoints.collect, keys=keys)
+        self.pub = make_socket(self.ctx, zmq.XPUB, hwm=64, bind=endpoints.events, keys=keys)
+        self.confirm = make_socket(self.ctx, zmq.DEALER, hwm=64, connect=endpoints.work, identity=b"aggregator",
+                                   keys=keys)
+        self.pub.setsockopt(zmq.XPUB_VERBOSE, 1)
+        self.monitor = HandshakeMonitor(self.pull)
+        log.info("listening: collect=%s events=%s -> %s", endpoints.collect, endpoints.events, out_dir)
+        self.agg = Aggregator(out_dir=out_dir, overwrite=overwrite, expected_run_id=run_id)
+        self.agg.pub = self.pub
+        self.peer_timeout_s = peer_timeout_s  # None: the run's
+        self.liveness = Liveness(peer_timeout_s or defaults.peer_timeout_s)
+        self.heartbeat = Ticker(defaults.heartbeat_s)
+        self.first_contact_s = first_contact_s if first_contact_s is not None else (
+            defaults.start_up_s + 2 * defaults.peer_timeout_s)
+
+    def loop(self) -> str:
+        """Take messages, confirm them, release in order, until the run ends; returns the reason."""
+        started = time.monotonic()
+        stop_seen_at: float | None = None
+        stopped_at: float | None = None
+        agg = self.agg
+        while True:
+            if self.stop and stopped_at is None:
+                stopped_at = time.monotonic()  # keep taking what is in flight, briefly
+            if stopped_at is not None and (time.monotonic() - stopped_at > INTERRUPT_DRAIN_S or self._all_in()):
+                return self.stop.reason or "interrupted"
+            _take_subscriptions(self.pub, agg)
+            _count_handshakes(self.monitor, agg)
+            self._intake()
+            _confirm(self.confirm, agg, self.heartbeat)
+            agg.release()
+            now = time.monotonic()
+            backlog = bool(self.pull.poll(0))  # not silent: we are behind
+            if agg.stop_doc is not None:
+                stop_seen_at = stop_seen_at if stop_seen_at is not None else now
+                if self._all_in() and stopped_at is None:
+                    return "completed"
+                if now - stop_seen_at > self.liveness.timeout_s and not backlog:
+                    log.warning("run_stop seen but seq %d.. missing after %.1f s: closing", agg.buffer.next_pair,
+                                self.liveness.timeout_s)
+                    return "completed"
+            elif agg.start is not None and self.liveness.dead(now) and not backlog:
+                log.warning("source silent for %.1f s: closing the run", self.liveness.timeout_s)
+                return "source_lost"
+            elif agg.start is None and now - started > self.first_contact_s:
+                return "no_source"
+
+    def _all_in(self) -> bool:
+        """Every seq the source announced is recorded and analysed."""
+        agg = self.agg
+        return agg.stop_doc is not None and agg.buffer.next_pair >= (agg.stop_doc.expected_seqs or 0) and \
+            not agg.buffer.held()
+
+    def _intake(self) -> None:
+        """Read at most 32 messages; none while more than MAX_PENDING seqs are held.
+
+        Bounded intake: the PULL is left to fill, so its high-water mark pushes back on the workers and the
+        source (and a slow aggregator's memory stays flat); one more than MAX_PENDING still lets the
+        buffer give up a missing seq.
+        """
+        agg = self.agg
+        n = 0
+        while n < 32 and agg.buffer.held() <= MAX_PENDING and self.pull.poll(0 if n else 100):
+            m = decode_counted(self.pull.recv_multipart(copy=False), agg.counts, log, where="collect")
+            n += 1
+            if m is None:
+                continue
+            if m.kind in ("run_start", "heartbeat", "run_stop", "frame", "descriptor"):
+                self.liveness.saw("source")
+            had_start = agg.start is not None
+            agg.accept(m)
+            if agg.start is not None and not had_start:  # the run's own stream settings from now on
+                if self.peer_timeout_s is None:
+                    self.liveness.timeout_s = agg.stream.peer_timeout_s
+                self.heartbeat = Ticker(agg.stream.heartbeat_s)
+
+    def close(self) -> None:
+        """Close the sockets (the run_stop just published reaches the viewers)."""
+        self.monitor.close()
+        self.pull.close(0)
+        self.pub.close(linger=200)
+        self.confirm.close(0)
+        if self.auth is not None:
+            self.auth.stop()
+        self.ctx.term()

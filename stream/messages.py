@@ -27,8 +27,9 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError
 
 from gelstream.errors import ProtocolError
 
-SCHEMA_VERSION = 1
-"""Version of the wire contract; bumped whenever a header or a name changes."""
+SCHEMA_VERSION = 2
+"""Version of the wire contract; bumped whenever a header or a name changes (2: each frame crosses once,
+pairs without truth and with an optional ``prev_image``, results without the image)."""
 
 ALLOWED_DTYPES = (
     "uint8", "uint16", "uint32", "uint64", "int8", "int16", "int32", "int64",
@@ -52,7 +53,7 @@ MAX_DIM = 1 << 20
 class _Header(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    schema_version: Literal[1] = Field(SCHEMA_VERSION, description="Wire contract version.")
+    schema_version: Literal[2] = Field(SCHEMA_VERSION, description="Wire contract version.")
     run_id: str = Field(description="Identifier of the run this message belongs to.")
 
 
@@ -104,7 +105,7 @@ class Descriptor(_Header):
 
 
 class FrameHeader(_Header):
-    """One raw frame (the first frame of a run, or a frame no worker could analyse)."""
+    """One raw frame, source -> aggregator: every frame of the run travels once, for recording and analysis."""
 
     kind: Literal["frame"] = Field("frame", description="Document kind.")
     seq: int = Field(ge=0, description="Sequence number in the run (0-based, no gaps unless reported).")
@@ -112,7 +113,7 @@ class FrameHeader(_Header):
     time_s: float = Field(description="Acquisition time since uncaging, s.")
     wall_time: float = Field(description="Unix time the source produced the frame, s.")
     truth: dict[str, Any] = Field(default_factory=dict, description="Scalar ground truth (arrays travel as buffers).")
-    reason: str = Field("", description="Why the frame travels alone ('first', 'worker_lost', ...).")
+    reason: str = Field("", description="A note from the source ('' normally).")
     uncaging_signal: float | None = Field(
         None, description="Robust mean of the uncaging channel in this frame (else of the image); only "
         "the analysed channel's image travels."
@@ -120,16 +121,29 @@ class FrameHeader(_Header):
     buffers: list[BufferSpec] = Field(description="The buffers that follow: 'image', then 'truth.<key>' arrays.")
 
 
-class PairHeader(FrameHeader):
-    """A unit of work: frames (index_prev, index), sent from the source to one worker."""
+class PairHeader(_Header):
+    """A unit of work, source -> one worker: the pair (seq - 1, seq), keyed by its later frame.
 
-    kind: Literal["pair"] = Field("pair", description="Document kind.")  # type: ignore[assignment]
+    It carries ``image`` (frame ``seq``) and, unless the worker already holds frame ``seq - 1`` (the
+    ``image`` of the pair it was sent just before), ``prev_image``. No truth travels to a worker.
+    """
+
+    kind: Literal["pair"] = Field("pair", description="Document kind.")
+    seq: int = Field(ge=1, description="Sequence number of the later frame.")
+    index: int = Field(description="The source's index of the later frame.")
+    time_s: float = Field(description="Acquisition time of the later frame since uncaging, s.")
+    wall_time: float = Field(description="Unix time the source produced the later frame, s.")
     prev_index: int = Field(description="The source's index of the earlier frame.")
     prev_time_s: float = Field(description="Acquisition time of the earlier frame, s.")
+    use_predictor: bool = Field(
+        False, description="Seed the PIV with this worker's field of pair seq - 1 (it was sent that pair just "
+        "before); False for the first pair of a block, so results do not depend on how pairs were shared out."
+    )
+    buffers: list[BufferSpec] = Field(description="'image', and 'prev_image' unless the worker holds it.")
 
 
 class ResultHeader(_Header):
-    """The displacement field of one pair, with the later frame's image (worker -> aggregator)."""
+    """The displacement field of one pair and its diagnostics (worker -> aggregator); no image travels back."""
 
     kind: Literal["result"] = Field("result", description="Document kind.")
     seq: int = Field(ge=0, description="Sequence number of the later frame.")
@@ -141,12 +155,9 @@ class ResultHeader(_Header):
     timings_s: dict[str, float] = Field(default_factory=dict, description="Per-stage wall times, s.")
     nonfinite_px: int = Field(0, ge=0, description="Non-finite pixels in the two frames (zeroed for PIV).")
     blank: bool = Field(False, description="One of the two frames is constant (no texture to correlate).")
-    truth: dict[str, Any] = Field(default_factory=dict, description="Scalar ground truth of the later frame.")
-    uncaging_signal: float | None = Field(
-        None, description="Robust mean of the uncaging channel in the later frame (else of its image)."
-    )
+    error: str = Field("", description="Why the pair has no field ('' when it has one; then no buffers follow).")
     buffers: list[BufferSpec] = Field(
-        description="'image', 'x', 'y', 'u', 'v', 'valid', 'quality', then 'truth.<key>' arrays."
+        default_factory=list, description="'x', 'y', 'u', 'v', 'valid', 'quality' (none when `error` is set)."
     )
 
 
@@ -169,6 +180,21 @@ class RunStop(_Header):
     truth_meta: dict[str, Any] = Field(
         default_factory=dict,
         description="Run-level ground truth of a simulated source as it stands at the end (e.g. depin_time_s).",
+    )
+    unanalysed: list[list[int]] = Field(
+        default_factory=list, description="Sequence ranges [first, last] whose pair no worker analysed (the source's "
+        "word: their frames are recorded without a field, as `frames_alone`)."
+    )
+    stage_counts: dict[str, dict[str, int]] = Field(
+        default_factory=dict, description="The counters of each stage by stage ('source', 'aggregator'); `counts` "
+        "holds them merged (an aggregator counter the source also has as 'aggregator_<name>')."
+    )
+    analysis_summary: dict[str, float | None] = Field(
+        default_factory=dict, description="Whole-run numbers of the analysis (offline stall and rise times, "
+        "activity decay rates, t_relax); set by the aggregator."
+    )
+    uncaging: dict[str, Any] = Field(
+        default_factory=dict, description="How t = 0 was set (method, frame, offset_s, note); set by the aggregator."
     )
 
 

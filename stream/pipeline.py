@@ -178,7 +178,9 @@ class Pipeline:
         if self.overwrite and self.log_path.exists():
             self.log_path.unlink()
         self.run_dir = Path(tempfile.mkdtemp(prefix="gs-"))
-        (self.run_dir / "scene.json").write_text(self.scene.model_dump_json())
+        # the stages' scene says how many workers this run has (the source waits for them, run.h5 records it)
+        stream = self.scene.stream.model_copy(update={"n_workers": self.n_workers})
+        (self.run_dir / "scene.json").write_text(self.scene.model_copy(update={"stream": stream}).model_dump_json())
         self.keys_dir = self._keys_folder()
         self.endpoints = default_endpoints(transport=self.transport, run_dir=self.run_dir,
                                            host=self.scene.stream.host)

@@ -1,20 +1,17 @@
-"""The source stage: reads frames, hands out pairs to workers with credit, tells the aggregator.
+"""The source stage: reads frames, sends each once to the aggregator, deals pairs to workers with credit.
 
-Work unit: the source sends each pair (i-1, i) whole — both images — to one
-worker, so workers are stateless and any number of them can share a run
-(each frame travels twice; measured in ``tools/bench_stream.py``). The first
-frame has no pair: it goes straight to the aggregator as a ``frame`` document.
+Every frame goes once to the aggregator (``frame``), for recording and analysis, as soon as it is
+read: recording never waits for analysis. Every frame after the first also makes the pair
+(seq - 1, seq), dealt to one worker by the `Dispatcher` (stream/dispatch.py: credit, blocks of
+consecutive pairs, outstanding until the aggregator confirms the result, re-sent when a worker dies or
+stalls, flow control). A worker gets the run's ``run_start`` before its first pair (the PIV settings).
 
-Handshake and losslessness: a worker announces itself with ``ready`` and a
-credit; a pair goes only to a worker holding credit, so a late worker loses
-nothing (the source waits ``worker_wait_s`` for the first one) and nothing
-waits in a socket queue beyond the credit. A worker returns one credit per
-finished pair. A pair stays the source's until the aggregator confirms it has
-it (``received``, sent by the aggregator to this ROUTER): a worker silent for
-``peer_timeout_s`` is dead, and every pair it held that the aggregator has not
-confirmed (results still queued in its socket included) goes to another
-worker; if none is left the run ends, reason ``worker_lost``, and those frames
-go to the aggregator alone so that every frame read so far is recorded.
+Workers gone: when no worker is left (dead, or stalled: heartbeats but no result for
+``stream.result_timeout_s``), the source keeps reading for ``peer_timeout_s``: frames past the flow
+window go to the aggregator alone (recorded, not analysed), and a worker that (re)joins in that time
+gets the pairs still pending. Then the run ends, reason ``worker_lost`` (``no_worker`` when none ever
+came within ``worker_wait_s``); every frame read is recorded, the pairs never analysed are listed in
+the run-stop's ``unanalysed``.
 """
 
 from __future__ import annotations
@@ -32,19 +29,17 @@ from gelstream.contract.frame import Frame
 from gelstream.contract.scene import Scene, check_scene_fits_frame
 from gelstream.errors import GelstreamError
 
+from .codec import doc_parts, frame_parts, pair_parts
 from .curve import CurveKeys, start_authenticator
+from .dispatch import Dispatcher, Send, ranges
 from .messages import (
     DataKey,
     Descriptor,
-    FrameHeader,
     Heartbeat,
-    PairHeader,
     Ready,
     Received,
     RunStart,
     RunStop,
-    buffer_specs,
-    encode,
     json_scalars,
 )
 from .sockets import Endpoints, Liveness, Ticker, make_socket
@@ -80,27 +75,6 @@ def _signal(frame: Frame) -> float | None:
 
     value = frame.uncaging_signal if frame.uncaging_signal is not None else robust_mean(frame.image)
     return float(value) if np.isfinite(value) else None
-
-
-def _frame_parts(run_id: str, seq: int, frame: Frame, *, reason: str) -> list[Any]:
-    scalars, truth_arrays = json_scalars(frame.truth)
-    named = [("image", frame.image), *truth_arrays]
-    header = FrameHeader(
-        run_id=run_id, seq=seq, index=frame.index, time_s=frame.time_s, wall_time=frame.wall_time or time.time(),
-        truth=scalars, reason=reason, buffers=buffer_specs(named), uncaging_signal=_signal(frame),
-    )
-    return encode(header, [a for _, a in named])
-
-
-def _pair_parts(run_id: str, seq: int, prev: Frame, cur: Frame) -> list[Any]:
-    scalars, truth_arrays = json_scalars(cur.truth)
-    named = [("image", cur.image), ("prev_image", prev.image), *truth_arrays]
-    header = PairHeader(
-        run_id=run_id, seq=seq, index=cur.index, time_s=cur.time_s, wall_time=cur.wall_time or time.time(),
-        truth=scalars, buffers=buffer_specs(named), prev_index=prev.index, prev_time_s=prev.time_s,
-        uncaging_signal=_signal(cur),
-    )
-    return encode(header, [a for _, a in named])
 
 
 def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
@@ -141,251 +115,288 @@ def run_source(
         The run-stop document sent to the aggregator.
     """
     stop = stop if stop is not None else StopFlag()
-    cfg = scene.stream
     if source is None:
         from gelstream.acquisition import open_source
 
         source = open_source(scene)
     check_scene_fits_frame(scene, tuple(source.shape))
-    ctx = zmq.Context()
-    auth = start_authenticator(ctx, keys)  # with keys: only the run's peers get through the handshake
-    router = make_socket(ctx, zmq.ROUTER, hwm=max(cfg.hwm_messages, 8), bind=endpoints.work, keys=keys)
-    push = make_socket(ctx, zmq.PUSH, hwm=cfg.hwm_messages, connect=endpoints.collect, keys=keys)
-    counts: Counter = Counter()
-    frames_q: queue.Queue = queue.Queue(maxsize=2)
-    reader_stop = threading.Event()
-    spill: list[Frame] = []
-    reader = threading.Thread(target=_reader, args=(source, frames_q, reader_stop, spill), daemon=True,
-                              name="frames")
-    credit: dict[bytes, int] = {}
-    outstanding: dict[bytes, dict[int, tuple[Frame, Frame]]] = {}
-    names: dict[bytes, str] = {}
-    requeue: deque[tuple[int, Frame, Frame]] = deque()
-    held_by: dict[int, bytes] = {}  # seq -> worker holding it, until the aggregator confirms it
-    liveness = Liveness(cfg.peer_timeout_s)
-    heartbeat = Ticker(cfg.heartbeat_s)
-    shape, dtype = tuple(source.shape), np.dtype(source.dtype)
-    reason = "completed"
-    seq = 0
-    prev: Frame | None = None
+    stage = _SourceStage(scene, endpoints, run_id=run_id, source=source, stop=stop, worker_wait_s=worker_wait_s,
+                         keys=keys)
     try:
-        has_truth = bool(source.truth_meta) or scene.source.kind in ("synthetic", "lattice")
-        start = RunStart(
-            run_id=run_id, scene=scene.model_dump(mode="json"), versions=package_versions(), wall_time=time.time(),
-            shape=list(shape), dtype=dtype.name, interval_s=float(source.interval_s), n_frames=source.n_frames,
-            has_truth=has_truth, truth_meta=_jsonable(dict(source.truth_meta)),
-        )
-        desc = Descriptor(
-            run_id=run_id, stream="frames",
-            keys={
-                "image": DataKey(dtype=dtype.name, shape=list(shape), units="counts", description="Raw frame."),
-                "time_s": DataKey(dtype="number", shape=[], units="s", description="Time since uncaging."),
-                "index": DataKey(dtype="number", shape=[], description="Source frame index."),
-            },
-        )
-        for doc in (start, desc):
-            if not send_or_stop(push, encode(doc), stop):
-                raise _Stopped
-        reader.start()
-        exhausted = False
-        started = time.monotonic()
-        last_agg = started
-        agg_ever = False
-
-        ever_had_worker = False
-        while True:
-            if stop:
-                reason = stop.reason or "interrupted"
-                break
-            now = time.monotonic()
-            # incoming: credit, acks, heartbeats
-            for _ in range(CONTROL_MESSAGES_PER_TURN):  # bounded: a flood cannot stop the frames
-                if not router.poll(0):
-                    break
-                ident, *parts = router.recv_multipart(copy=False)
-                ident = bytes(ident.buffer)
-                msg = decode_counted(parts, counts, log, where="work socket")
-                if msg is None:
-                    continue
-                h = msg.header
-                if isinstance(h, Received):  # the aggregator has these: no longer ours to re-send
-                    last_agg, agg_ever = now, True
-                    for s in h.seqs:
-                        holder = held_by.pop(s, None)
-                        if holder is not None and outstanding.get(holder, {}).pop(s, None) is not None:
-                            counts["pairs_confirmed"] += 1
-                    if requeue and h.seqs:
-                        got = set(h.seqs)
-                        requeue = deque(t for t in requeue if t[0] not in got)
-                    continue
-                if isinstance(h, Heartbeat) and h.sender == "aggregator":
-                    last_agg, agg_ever = now, True
-                    continue
-                if isinstance(h, Ready):
-                    worker = ident
-                    names[worker] = h.worker
-                    credit[worker] = credit.get(worker, 0) + h.credit
-                    outstanding.setdefault(worker, {})
-                    if h.done_seq is not None:
-                        counts["pairs_done"] += 1
-                    liveness.saw(h.worker, now)
-                    if not ever_had_worker:
-                        log.info("first worker %s ready after %.2f s", h.worker, now - started)
-                    ever_had_worker = True
-                elif isinstance(h, Heartbeat):
-                    liveness.saw(h.sender, now)
-                else:
-                    counts["bad_unexpected_kind"] += 1
-                    log.warning("unexpected %s message from a worker dropped", h.kind)
-            # dead workers: re-send their pairs
-            for name in liveness.dead(now):
-                liveness.forget(name)
-                for ident in [i for i, n in names.items() if n == name]:
-                    lost = outstanding.pop(ident, {})
-                    for s in lost:
-                        held_by.pop(s, None)
-                    credit.pop(ident, None)
-                    names.pop(ident, None)
-                    for s, (a, b) in sorted(lost.items()):
-                        requeue.append((s, a, b))
-                    counts["workers_lost"] += 1
-                    log.warning("worker %s silent for %.1f s: declared dead, %d pair(s) to re-send",
-                                name, cfg.peer_timeout_s, len(lost))
-            if ever_had_worker and not credit and not any(outstanding.values()) and not names:
-                reason = "worker_lost"
-                break
-            if not ever_had_worker and now - started > worker_wait_s:
-                reason = "no_worker"
-                break
-            # hand out work to workers holding credit
-            sent_any = False
-            for ident in sorted(credit, key=lambda i: -credit[i]):
-                while credit.get(ident, 0) > 0:
-                    if requeue:
-                        s, a, b = requeue.popleft()
-                        counts["resent_pairs"] += 1
-                    else:
-                        if exhausted:
-                            break
-                        oldest = min(min(held_by, default=seq), min((t[0] for t in requeue), default=seq))
-                        if seq - oldest >= UNCONFIRMED_WINDOW:
-                            break  # flow control: wait for the aggregator to confirm the oldest pairs
-                        try:
-                            item = frames_q.get_nowait()
-                        except queue.Empty:
-                            break
-                        if item is _END:
-                            exhausted = True
-                            truncated = getattr(source, "truncated", None)
-                            if truncated:  # every readable frame was sent; the file promised more
-                                reason = "source_truncated"
-                                counts["source_frames_promised"] = int(truncated["promised"])
-                                counts["source_frames_read"] = int(truncated["read"])
-                                log.warning("source truncated: %d of %d frames read", truncated["read"],
-                                            truncated["promised"])
-                            break
-                        if isinstance(item, Exception):
-                            exhausted = True
-                            counts["source_errors"] += 1
-                            reason = f"source_error: {item}"
-                            log.error("source failed at frame %d: %s", seq, item)
-                            break
-                        frame: Frame = item
-                        if tuple(frame.image.shape) != shape or frame.image.dtype != dtype:
-                            counts["bad_frame_shape"] += 1
-                            log.warning("frame %d has %s%s, expected %s%s: skipped", frame.index,
-                                        frame.image.dtype, frame.image.shape, dtype, shape)
-                            continue
-                        if prev is None:
-                            if not send_or_stop(push, _frame_parts(run_id, seq, frame, reason="first"), stop):
-                                raise _Stopped
-                            counts["frames_sent"] += 1
-                            prev, seq = frame, seq + 1
-                            continue
-                        s, a, b = seq, prev, frame
-                        prev, seq = frame, seq + 1
-                        counts["frames_sent"] += 1
-                        counts["pairs_dispatched"] += 1
-                    try:
-                        router.send_multipart([ident, *_pair_parts(run_id, s, a, b)], copy=False)
-                    except zmq.ZMQError:  # EHOSTUNREACH: the worker is gone
-                        requeue.appendleft((s, a, b))
-                        credit[ident] = 0
-                        break
-                    credit[ident] -= 1
-                    outstanding[ident][s] = (a, b)
-                    held_by[s] = ident
-                    sent_any = True
-            if exhausted and not requeue and not any(outstanding.values()):
-                break
-            if now - last_agg > 3 * cfg.peer_timeout_s + (0.0 if agg_ever else worker_wait_s) and (
-                    exhausted or any(outstanding.values())):
-                reason = "aggregator_lost"
-                log.warning("the aggregator has been silent for %.1f s: stopping", now - last_agg)
-                break
-            if heartbeat.due():
-                hb = encode(Heartbeat(run_id=run_id, sender="source", wall_time=time.time()))
-                for ident in list(names):
-                    try:
-                        router.send_multipart([ident, *hb], copy=False, flags=zmq.NOBLOCK)
-                    except zmq.ZMQError:
-                        pass
-                try:
-                    push.send_multipart(hb, copy=False, flags=zmq.NOBLOCK)
-                except zmq.Again:
-                    pass
-            if not sent_any:
-                router.poll(20)
+        reason = stage.loop()
     except _Stopped:
         reason = stop.reason or "interrupted"
     finally:
-        reader_stop.set()
-        if reader.is_alive():
-            reader.join(timeout=0.3)
-    # frames read but not analysed travel alone, so they are recorded
-    leftovers = sorted([*requeue, *((s, a, b) for d in outstanding.values() for s, (a, b) in d.items())],
-                       key=lambda t: t[0])
-    unsent = [b for _s, _a, b in leftovers]
-    seqs = [s for s, _a, _b in leftovers]
-    while True:  # frames already read from the source but not yet handed out
+        stage.reader_stop.set()
+        if stage.reader.is_alive():
+            stage.reader.join(timeout=0.3)
+    return stage.finish(reason)
+
+
+class _SourceStage:
+    """The sockets, the frame reader and the `Dispatcher` of one run's source."""
+
+    def __init__(self, scene: Scene, endpoints: Endpoints, *, run_id: str, source: Any, stop: StopFlag,
+                 worker_wait_s: float, keys: CurveKeys | None) -> None:
+        self.scene, self.cfg, self.run_id, self.source, self.stop = scene, scene.stream, run_id, source, stop
+        self.worker_wait_s = worker_wait_s
+        self.ctx = zmq.Context()
+        self.auth = start_authenticator(self.ctx, keys)  # with keys: only the run's peers get through
+        self.router = make_socket(self.ctx, zmq.ROUTER, hwm=max(self.cfg.hwm_messages, 8), bind=endpoints.work,
+                                  keys=keys)
+        self.push = make_socket(self.ctx, zmq.PUSH, hwm=self.cfg.hwm_messages, connect=endpoints.collect, keys=keys)
+        self.counts: Counter = Counter()
+        self.frames_q: queue.Queue = queue.Queue(maxsize=2)
+        self.reader_stop = threading.Event()
+        self.spill: list[Frame] = []
+        self.reader = threading.Thread(target=_reader, args=(source, self.frames_q, self.reader_stop, self.spill),
+                                       daemon=True, name="frames")
+        self.dispatch: Dispatcher[Frame, bytes] = Dispatcher(block_pairs=self.cfg.block_pairs,
+                                                             window=UNCONFIRMED_WINDOW)
+        self.names: dict[bytes, str] = {}
+        self.liveness = Liveness(self.cfg.peer_timeout_s)
+        self.heartbeat = Ticker(self.cfg.heartbeat_s)
+        self.outbox: deque[list[Any]] = deque()  # frames for the aggregator, in seq order
+        self.shape, self.dtype = tuple(source.shape), np.dtype(source.dtype)
+        self.start_parts: list[Any] = []
+        self.exhausted = False
+        self.end_reason = "completed"
+        self.started = self.last_agg = time.monotonic()
+        self.agg_ever = False
+        self.ever_had_worker = False
+        self.gone_since: float | None = None
+        self.first_worker_at = float("inf")
+
+    # --- the loop -------------------------------------------------------------------------------
+    def loop(self) -> str:
+        """Turn until the run ends; returns its reason."""
+        self._announce()
+        self.reader.start()
+        while True:
+            if self.stop:
+                return self.stop.reason or "interrupted"
+            now = time.monotonic()
+            self._control(now)
+            self._dead_or_stalled(now)
+            gone = self._workers_gone(now)
+            if gone:
+                return gone
+            self._read_frames(alone=self.gone_since is not None)
+            sent = self._send_pairs(now)
+            self._flush_outbox()
+            if self.exhausted and self.dispatch.idle() and not self.outbox:
+                return self.end_reason
+            if now - self.last_agg > self.cfg.aggregator_timeout() + (0.0 if self.agg_ever else self.worker_wait_s) \
+                    and (self.exhausted or not self.dispatch.idle()):
+                log.warning("the aggregator has been silent for %.1f s: stopping", now - self.last_agg)
+                return "aggregator_lost"
+            self._heartbeats()
+            if not sent:
+                self.router.poll(20)
+
+    def _announce(self) -> None:
+        src = self.source
+        has_truth = bool(src.truth_meta) or self.scene.source.kind in ("synthetic", "lattice")
+        start = RunStart(
+            run_id=self.run_id, scene=self.scene.model_dump(mode="json"), versions=package_versions(),
+            wall_time=time.time(), shape=list(self.shape), dtype=self.dtype.name, interval_s=float(src.interval_s),
+            n_frames=src.n_frames, has_truth=has_truth, truth_meta=_jsonable(dict(src.truth_meta)),
+        )
+        desc = Descriptor(run_id=self.run_id, stream="frames", keys={
+            "image": DataKey(dtype=self.dtype.name, shape=list(self.shape), units="counts", description="Raw frame."),
+            "time_s": DataKey(dtype="number", shape=[], units="s", description="Time since uncaging."),
+            "index": DataKey(dtype="number", shape=[], description="Source frame index."),
+        })
+        self.start_parts = doc_parts(start)
+        for doc in (start, desc):
+            if not send_or_stop(self.push, doc_parts(doc), self.stop):
+                raise _Stopped
+
+    def _control(self, now: float) -> None:
+        """Credit, confirmations and heartbeats from the work socket (bounded: a flood cannot stop the frames)."""
+        for _ in range(CONTROL_MESSAGES_PER_TURN):
+            if not self.router.poll(0):
+                return
+            ident, *parts = self.router.recv_multipart(copy=False)
+            ident = bytes(ident.buffer)
+            msg = decode_counted(parts, self.counts, log, where="work socket")
+            if msg is None:
+                continue
+            h = msg.header
+            if isinstance(h, Received):  # the aggregator has these results: no longer ours to re-send
+                self.last_agg, self.agg_ever = now, True
+                self.dispatch.confirm(h.seqs)
+            elif isinstance(h, Heartbeat) and h.sender == "aggregator":
+                self.last_agg, self.agg_ever = now, True
+            elif isinstance(h, Ready):
+                self._ready(ident, h, now)
+            elif isinstance(h, Heartbeat):
+                self.liveness.saw(h.sender, now)
+            else:
+                self.counts["bad_unexpected_kind"] += 1
+                log.warning("unexpected %s message from a worker dropped", h.kind)
+
+    def _ready(self, ident: bytes, h: Ready, now: float) -> None:
+        self.names[ident] = h.worker
+        self.liveness.saw(h.worker, now)
+        if self.dispatch.ready(ident, h.credit, now, done_seq=h.done_seq):
+            try:  # the run's settings before its first pair
+                self.router.send_multipart([ident, *self.start_parts], copy=False)
+            except zmq.ZMQError:
+                pass
+            if not self.ever_had_worker:
+                self.first_worker_at = now
+                log.info("first worker %s ready after %.2f s", h.worker, now - self.started)
+            elif self.gone_since is not None:
+                log.info("worker %s joined after %.1f s without workers", h.worker, now - self.gone_since)
+            self.ever_had_worker = True
+
+    def _dead_or_stalled(self, now: float) -> None:
+        for name in self.liveness.dead(now):
+            self.liveness.forget(name)
+            for ident in [i for i, n in self.names.items() if n == name]:
+                self.names.pop(ident)
+                lost = self.dispatch.lost(ident)
+                log.warning("worker %s silent for %.1f s: declared dead, %d pair(s) to re-send", name,
+                            self.cfg.peer_timeout_s, lost)
+        for ident, n in self.dispatch.stalled(now, self.cfg.result_timeout_s):
+            log.warning("worker %s returned no result for %.1f s (alive): stalled, %d pair(s) to re-send",
+                        self.names.get(ident, ident), self.cfg.result_timeout_s, n)
+
+    def _workers_gone(self, now: float) -> str | None:
+        """The reason to end once workers have been gone for ``peer_timeout_s`` (none came: ``worker_wait_s``)."""
+        if not self.ever_had_worker:
+            return "no_worker" if now - self.started > self.worker_wait_s else None
+        if self.dispatch.active():
+            self.gone_since = None
+            return None
+        if self.gone_since is None:
+            self.gone_since = now
+            log.warning("no worker left: reading on for %.1f s, frames recorded alone", self.cfg.peer_timeout_s)
+        return "worker_lost" if now - self.gone_since > self.cfg.peer_timeout_s else None
+
+    # --- frames and pairs -----------------------------------------------------------------------
+    def _read_frames(self, *, alone: bool) -> None:
+        """Take frames while the flow window allows (all of them, sent alone, while no worker is left)."""
+        while not self.exhausted and not self.outbox and (alone or self.dispatch.has_room()):
+            try:
+                item = self.frames_q.get_nowait()
+            except queue.Empty:
+                return
+            self._take(item, alone=alone and not self.dispatch.has_room())
+
+    def _take(self, item: Any, *, alone: bool) -> None:
+        if item is _END:
+            self.exhausted = True
+            truncated = getattr(self.source, "truncated", None)
+            if truncated:  # every readable frame was sent; the file promised more
+                self.end_reason = "source_truncated"
+                self.counts["source_frames_promised"] = int(truncated["promised"])
+                self.counts["source_frames_read"] = int(truncated["read"])
+                log.warning("source truncated: %d of %d frames read", truncated["read"], truncated["promised"])
+        elif isinstance(item, Exception):
+            self.exhausted = True
+            self.counts["source_errors"] += 1
+            self.end_reason = f"source_error: {item}"
+            log.error("source failed at frame %d: %s", self.dispatch.next_seq, item)
+        elif tuple(item.image.shape) != self.shape or item.image.dtype != self.dtype:
+            self.counts["bad_frame_shape"] += 1
+            log.warning("frame %d has %s%s, expected %s%s: skipped", item.index, item.image.dtype, item.image.shape,
+                        self.dtype, self.shape)
+        else:
+            self._send_frame(item, reason="no_worker" if alone else "")
+
+    def _send_frame(self, frame: Frame, *, reason: str) -> None:
+        seq = self.dispatch.add_frame(frame, pair=not reason)
+        self.outbox.append(frame_parts(self.run_id, seq, frame, uncaging_signal=_signal(frame), reason=reason))
+        self.counts["frames_sent"] += 1
+        if reason:
+            self.counts["frames_unanalysed"] += 1
+
+    def _flush_outbox(self) -> None:
+        while self.outbox:
+            try:
+                self.push.send_multipart(self.outbox[0], flags=zmq.NOBLOCK, copy=False)
+            except zmq.Again:  # the aggregator is behind: no new frame is read until it takes these
+                return
+            self.outbox.popleft()
+
+    def _send_pairs(self, now: float) -> bool:
+        if len(self.dispatch.workers) < self.cfg.n_workers and now - self.first_worker_at < self.cfg.join_wait_s:
+            return False  # the run's other workers are starting: let them share the first blocks
+        sent = False
+        for s in self.dispatch.sends(now):
+            parts = pair_parts(self.run_id, s.seq, s.prev, s.cur, send_prev=s.send_prev,
+                               use_predictor=s.use_predictor)
+            try:
+                self.router.send_multipart([s.worker, *parts], copy=False)
+            except zmq.ZMQError:  # EHOSTUNREACH: the worker is gone
+                self._unsent(s)
+                continue
+            sent = True
+        return sent
+
+    def _unsent(self, s: Send[Frame, bytes]) -> None:
+        self.dispatch.unsent(s)
+
+    def _heartbeats(self) -> None:
+        if not self.heartbeat.due():
+            return
+        hb = doc_parts(Heartbeat(run_id=self.run_id, sender="source", wall_time=time.time()))
+        for ident in list(self.names):
+            try:
+                self.router.send_multipart([ident, *hb], copy=False, flags=zmq.NOBLOCK)
+            except zmq.ZMQError:
+                pass
         try:
-            item = frames_q.get_nowait()
-        except queue.Empty:
-            if not spill:
-                break
-            item = spill.pop(0)
-        if isinstance(item, Frame) and tuple(item.image.shape) == shape and item.image.dtype == dtype:
-            unsent.append(item)
-            seqs.append(seq)
-            seq += 1
-            counts["frames_sent"] += 1
-    for s, b in zip(seqs, unsent, strict=True):
-        if send_or_stop(push, _frame_parts(run_id, s, b, reason=reason), StopFlag(), timeout_s=2.0):
-            counts["frames_unanalysed"] += 1
-    for key, value in dict(getattr(source, "counts", None) or {}).items():
-        counts[f"source_{key}"] += int(value)
-    stop_doc = RunStop(
-        run_id=run_id, reason=reason, wall_time=time.time(), counts=dict(counts), expected_seqs=seq,
-        truth_meta=_jsonable(dict(getattr(source, "truth_meta", None) or {})),
-    )
-    send_or_stop(push, encode(stop_doc), StopFlag(), timeout_s=2.0)
-    bye = encode(stop_doc)
-    for ident in list(names):
-        try:
-            router.send_multipart([ident, *bye], copy=False, flags=zmq.NOBLOCK)
-        except zmq.ZMQError:
+            self.push.send_multipart(hb, copy=False, flags=zmq.NOBLOCK)
+        except zmq.Again:
             pass
-    try:
-        source.close()
-    except Exception as err:  # closing a source must not lose the run-stop
-        log.warning("closing the source failed: %s", err)
-    push.close(linger=2000)  # deliver the run-stop
-    router.close(linger=500)
-    if auth is not None:
-        auth.stop()
-    ctx.term()
-    log.info("run %s stopped: %s (%s)", run_id, reason, dict(counts))
-    return stop_doc.model_dump(mode="json")
+
+    # --- the end --------------------------------------------------------------------------------
+    def finish(self, reason: str) -> dict[str, Any]:
+        """Record every frame read, tell the aggregator and the workers why the run stopped, close."""
+        unanalysed = self.dispatch.abandon()
+        while True:  # frames already read from the source but not yet sent: recorded alone
+            try:
+                item = self.frames_q.get_nowait()
+            except queue.Empty:
+                if not self.spill:
+                    break
+                item = self.spill.pop(0)
+            if isinstance(item, Frame) and tuple(item.image.shape) == self.shape and item.image.dtype == self.dtype:
+                self._send_frame(item, reason=reason)
+        for parts in self.outbox:
+            send_or_stop(self.push, parts, StopFlag(), timeout_s=2.0)
+        self.outbox.clear()
+        self.counts["frames_unanalysed"] += len(unanalysed)
+        for key, value in self.dispatch.counts.items():
+            self.counts[key] += value
+        for key, value in dict(getattr(self.source, "counts", None) or {}).items():
+            self.counts[f"source_{key}"] += int(value)
+        stop_doc = RunStop(
+            run_id=self.run_id, reason=reason, wall_time=time.time(), counts=dict(self.counts),
+            expected_seqs=self.dispatch.next_seq, unanalysed=ranges(unanalysed),
+            truth_meta=_jsonable(dict(getattr(self.source, "truth_meta", None) or {})),
+        )
+        bye = doc_parts(stop_doc)
+        send_or_stop(self.push, bye, StopFlag(), timeout_s=2.0)
+        for ident in list(self.names):
+            try:
+                self.router.send_multipart([ident, *bye], copy=False, flags=zmq.NOBLOCK)
+            except zmq.ZMQError:
+                pass
+        try:
+            self.source.close()
+        except Exception as err:  # closing a source must not lose the run-stop
+            log.warning("closing the source failed: %s", err)
+        self.push.close(linger=2000)  # deliver the run-stop
+        self.router.close(linger=500)
+        if self.auth is not None:
+            self.auth.stop()
+        self.ctx.term()
+        log.info("run %s stopped: %s (%s)", self.run_id, reason, dict(self.counts))
+        return stop_doc.model_dump(mode="json")
 
 
 class _Stopped(GelstreamError):

@@ -127,6 +127,9 @@ BAD_KEYS = {
 
 def classify(err: ProtocolError) -> str:
     """The run-stop counter name of a protocol error."""
+    key = getattr(err, "key", None)  # a codec rule names its own counter
+    if key:
+        return key
     text = str(err)
     for key, name in BAD_KEYS.items():
         if key in text:
@@ -144,8 +147,13 @@ def decode_counted(parts: list[Any], counts: Counter, log: logging.Logger, *, wh
     try:
         return decode(parts)
     except ProtocolError as err:
-        key = classify(err)
-        counts[key] += 1
-        counts["bad_messages"] += 1
-        log.warning("bad message on %s dropped (%s): %s", where, key, err)
+        count_bad(err, counts, log, where=where)
         return None
+
+
+def count_bad(err: ProtocolError, counts: Counter, log: logging.Logger, *, where: str) -> None:
+    """Log a bad message in one line and count it (its `classify` key and ``bad_messages``)."""
+    key = classify(err)
+    counts[key] += 1
+    counts["bad_messages"] += 1
+    log.warning("bad message on %s dropped (%s): %s", where, key, err)

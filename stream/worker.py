@@ -1,9 +1,13 @@
 """The worker stage: PIV of each pair it is given, result pushed to the aggregator.
 
 A worker connects a DEALER to the source's ``work`` endpoint and announces a
-credit with ``ready``; after each pair it pushes the result (the field plus
-the later frame's image, so the aggregator can record the frame and segment
-the gel) and returns one credit with the pair's ``seq`` as acknowledgement.
+credit with ``ready``. The source answers with the run's ``run_start`` (the PIV
+settings and ROI of the run, whatever this worker's own scene says), then pairs.
+After each pair it pushes the result (only the field and its diagnostics: the
+aggregator has the frames from the source) and returns one credit with the
+pair's ``seq`` as acknowledgement. It keeps the later image and the field of
+the pair it did last: the source sends the next pair of a block without
+``prev_image``, and with ``use_predictor`` (see `stream.dispatch`).
 Heartbeats go from a thread on their own socket, so a long PIV never makes a
 live worker look dead. A worker exits on the source's run-stop, when the
 source is silent for ``peer_timeout_s``, or on SIGINT/SIGTERM.
@@ -23,22 +27,14 @@ import zmq
 
 from gelstream.analysis.piv import piv
 from gelstream.analysis.vectorfield import VectorField
-from gelstream.contract.scene import Scene
+from gelstream.contract.scene import Scene, StreamConfig, scene_from_dict
+from gelstream.errors import GelstreamError, ProtocolError
 
+from .codec import Pair, doc_parts, field_parts, pair_from
 from .curve import CurveKeys
-from .messages import (
-    FrameHeader,
-    Heartbeat,
-    Message,
-    PairHeader,
-    Ready,
-    ResultHeader,
-    RunStop,
-    buffer_specs,
-    encode,
-)
+from .messages import Heartbeat, Message, PairHeader, Ready, RunStart, RunStop, encode
 from .sockets import Endpoints, Liveness, make_socket
-from .stage import StopFlag, decode_counted, send_or_stop, stage_logger
+from .stage import StopFlag, count_bad, decode_counted, send_or_stop, stage_logger
 
 log = stage_logger("worker")
 
@@ -97,32 +93,38 @@ def analyse_pair(
     return field, nonfinite, bool(blank)
 
 
-def _result_parts(msg: Message, field: VectorField, *, worker: str, timings: dict[str, float],
-                  nonfinite: int, blank: bool) -> list[Any]:
-    h: PairHeader = msg.header
-    truth_arrays = [(n, a) for n, a in msg.arrays.items() if n.startswith("truth.")]
-    named = [
-        ("image", msg.arrays["image"]), ("x", np.asarray(field.x, np.float32)), ("y", np.asarray(field.y, np.float32)),
-        ("u", np.asarray(field.u, np.float32)), ("v", np.asarray(field.v, np.float32)),
-        ("valid", np.asarray(field.valid, bool)), ("quality", np.asarray(field.quality, np.float32)), *truth_arrays,
-    ]
-    settings = {k: v for k, v in field.settings.items() if isinstance(v, (str, int, float, bool)) or v is None}
-    header = ResultHeader(
-        run_id=h.run_id, seq=h.seq, index=h.index, time_s=h.time_s, wall_time=h.wall_time, worker=worker,
-        settings=settings, timings_s=timings, nonfinite_px=nonfinite, blank=blank, truth=h.truth,
-        uncaging_signal=h.uncaging_signal,
-        buffers=buffer_specs(named, units={"x": "px", "y": "px", "u": "px/frame", "v": "px/frame"}),
-    )
-    return encode(header, [a for _, a in named])
+class PairAnalyser:
+    """PIV of each pair with the run's settings, keeping the later image and the field of the pair done last.
 
+    A pair that follows the last one on this worker comes without ``prev_image`` (the image kept is
+    used) and, off a block start, with ``use_predictor`` (the field kept seeds the PIV).
+    """
 
-def _frame_only_parts(msg: Message, *, reason: str) -> list[Any]:
-    h: PairHeader = msg.header
-    named = [(n, a) for n, a in msg.arrays.items() if n == "image" or n.startswith("truth.")]
-    header = FrameHeader(run_id=h.run_id, seq=h.seq, index=h.index, time_s=h.time_s, wall_time=h.wall_time,
-                         truth=h.truth, reason=reason, buffers=buffer_specs(named),
-                         uncaging_signal=h.uncaging_signal)
-    return encode(header, [a for _, a in named])
+    def __init__(self, scene: Scene) -> None:
+        self.scene = scene
+        self.last_image: tuple[int, np.ndarray] | None = None
+        self.last_field: tuple[int, VectorField] | None = None
+
+    def analyse(self, pair: Pair) -> tuple[VectorField | None, dict[str, Any]]:
+        """The field of a pair (None when it fails) and the result's diagnostics (``nonfinite_px``, ``blank``,
+        ``error``)."""
+        prev = pair.prev_image
+        if prev is None and self.last_image is not None and self.last_image[0] == pair.seq - 1:
+            prev = self.last_image[1]
+        self.last_image = (pair.seq, pair.image)
+        if prev is None:
+            self.last_field = None
+            return None, {"error": f"missing_prev_image: this worker does not hold frame seq={pair.seq - 1}"}
+        predictor = None
+        if pair.use_predictor and self.last_field is not None and self.last_field[0] == pair.seq - 1:
+            predictor = self.last_field[1]
+        try:
+            field, nonfinite, blank = analyse_pair(prev, pair.image, scene=self.scene, predictor=predictor)
+        except Exception as err:  # one bad pair must not stop the run: its frame is recorded without a field
+            self.last_field = None
+            return None, {"error": f"piv_error: {type(err).__name__}: {err}"}
+        self.last_field = (pair.seq, field)
+        return field, {"nonfinite_px": nonfinite, "blank": blank}
 
 
 def _heartbeats(ctx: zmq.Context, endpoint: str, worker: str, period_s: float, done: threading.Event,
@@ -142,107 +144,146 @@ def _heartbeats(ctx: zmq.Context, endpoint: str, worker: str, period_s: float, d
 
 
 def run_worker(
-    scene: Scene,
+    scene: Scene | None,
     endpoints: Endpoints,
     *,
     worker_id: str | None = None,
-    credit: int = 2,
+    credit: int | None = None,
     stop: StopFlag | None = None,
-    first_contact_s: float = 120.0,
+    first_contact_s: float | None = None,
     keys: CurveKeys | None = None,
 ) -> dict[str, int]:
     """Run a worker until the source says stop, goes silent, or ``stop`` is set.
 
     Parameters
     ----------
-    scene : Scene
-        PIV settings, ROI, stream settings.
+    scene : Scene, optional
+        Only its stream settings are used before the run starts (default: `StreamConfig()`); the PIV
+        settings and the ROI come from the run's ``run_start``, which the source sends first.
     endpoints : Endpoints
         ``work`` and ``collect`` are connected.
     worker_id : str, optional
         Identity (default ``worker-<host>-<pid>``).
-    credit : int
-        Pairs the worker may hold at once (prefetch).
-    first_contact_s : float
-        How long to wait for the source before giving up, s.
+    credit : int, optional
+        Pairs the worker may hold at once (default: ``stream.worker_credit``).
+    first_contact_s : float, optional
+        How long to wait for the source before giving up, s (default: the scene's `Scene.first_contact_s`).
 
     Returns
     -------
     dict
         Counters (pairs done, bad messages).
     """
-    stop = stop if stop is not None else StopFlag()
-    worker = worker_id or default_worker_id()
-    cfg = scene.stream
-    ctx = zmq.Context()
-    dealer = make_socket(ctx, zmq.DEALER, hwm=max(cfg.hwm_messages, credit + 2), connect=endpoints.work,
-                         identity=worker.encode(), keys=keys)
-    push = make_socket(ctx, zmq.PUSH, hwm=cfg.hwm_messages, connect=endpoints.collect, keys=keys)
-    run_id = [""]
-    done = threading.Event()
-    hb = threading.Thread(target=_heartbeats, args=(ctx, endpoints.work, worker, cfg.heartbeat_s, done, run_id, keys),
-                          daemon=True, name="heartbeat")
-    hb.start()
-    counts: Counter = Counter()
-    liveness = Liveness(cfg.peer_timeout_s)
-    started = time.monotonic()
-    contact = False
-    last_field: tuple[int, VectorField] | None = None
-    graceful = False
-    dealer.send_multipart(encode(Ready(run_id="", worker=worker, credit=credit)))
+    stage = _WorkerStage(scene, endpoints, worker_id=worker_id, credit=credit, stop=stop, keys=keys,
+                         first_contact_s=first_contact_s)
     try:
-        while not stop:
-            if not dealer.poll(100):
+        stage.loop()
+    finally:
+        stage.close()
+    return dict(stage.counts)
+
+
+class _WorkerStage:
+    """The sockets and the receive loop of one worker."""
+
+    def __init__(self, scene: Scene | None, endpoints: Endpoints, *, worker_id: str | None, credit: int | None,
+                 stop: StopFlag | None, keys: CurveKeys | None, first_contact_s: float | None) -> None:
+        self.stop = stop if stop is not None else StopFlag()
+        self.worker = worker_id or default_worker_id()
+        self.cfg = scene.stream if scene is not None else StreamConfig()
+        self.credit = credit or self.cfg.worker_credit
+        self.first_contact_s = first_contact_s if first_contact_s is not None else (
+            scene.first_contact_s() if scene is not None else self.cfg.start_up_s + 2 * self.cfg.peer_timeout_s)
+        self.ctx = zmq.Context()
+        self.dealer = make_socket(self.ctx, zmq.DEALER, hwm=max(self.cfg.hwm_messages, self.credit + 2),
+                                  connect=endpoints.work, identity=self.worker.encode(), keys=keys)
+        self.push = make_socket(self.ctx, zmq.PUSH, hwm=self.cfg.hwm_messages, connect=endpoints.collect, keys=keys)
+        self.run_id = [""]
+        self.done = threading.Event()
+        self.hb = threading.Thread(target=_heartbeats, daemon=True, name="heartbeat", args=(
+            self.ctx, endpoints.work, self.worker, self.cfg.heartbeat_s, self.done, self.run_id, keys))
+        self.counts: Counter = Counter()
+        self.analyser: PairAnalyser | None = None
+        self.graceful = False
+
+    def loop(self) -> None:
+        """Announce the credit, then take documents until the run stops or the source is gone."""
+        self.hb.start()
+        liveness = Liveness(self.cfg.peer_timeout_s)
+        started, contact = time.monotonic(), False
+        self.dealer.send_multipart(doc_parts(Ready(run_id="", worker=self.worker, credit=self.credit)))
+        while not self.stop:
+            if not self.dealer.poll(100):
                 now = time.monotonic()
                 if contact and liveness.dead(now):
-                    log.warning("%s: source silent for %.1f s: exiting", worker, cfg.peer_timeout_s)
-                    break
-                if not contact and now - started > first_contact_s:
-                    log.warning("%s: no source after %.0f s: exiting", worker, first_contact_s)
-                    break
+                    log.warning("%s: source silent for %.1f s: exiting", self.worker, self.cfg.peer_timeout_s)
+                    return
+                if not contact and now - started > self.first_contact_s:
+                    log.warning("%s: no source after %.0f s: exiting", self.worker, self.first_contact_s)
+                    return
                 continue
-            msg = decode_counted(dealer.recv_multipart(copy=False), counts, log, where=f"{worker} work socket")
+            msg = decode_counted(self.dealer.recv_multipart(copy=False), self.counts, log,
+                                 where=f"{self.worker} work socket")
             liveness.saw("source")
             contact = True
             if msg is None:
                 continue
             h = msg.header
-            run_id[0] = h.run_id
-            if isinstance(h, RunStop):
-                graceful = True
-                break
-            if not isinstance(h, PairHeader):
-                continue
-            t0 = time.perf_counter()
-            predictor = last_field[1] if last_field is not None and last_field[0] == h.seq - 1 else None
-            try:
-                field, nonfinite, blank = analyse_pair(msg.arrays["prev_image"], msg.arrays["image"],
-                                                       scene=scene, predictor=predictor)
-            except Exception as err:  # one bad pair must not stop the run: the frame goes on alone, recorded
-                counts["piv_errors"] += 1
-                log.error("%s: PIV of pair seq=%d (frame %d) failed: %s: %s", worker, h.seq, h.index,
-                          type(err).__name__, err)
-                if not send_or_stop(push, _frame_only_parts(msg, reason="piv_error"), stop,
-                                    timeout_s=max(30.0, 3 * cfg.peer_timeout_s)):
-                    break
-                dealer.send_multipart(encode(Ready(run_id=h.run_id, worker=worker, credit=1, done_seq=h.seq)))
-                continue
-            t_piv = time.perf_counter() - t0
-            last_field = (h.seq, field)
-            parts = _result_parts(msg, field, worker=worker, nonfinite=nonfinite, blank=blank,
-                                  timings={"piv_s": t_piv, "queue_s": max(0.0, time.time() - h.wall_time - t_piv)})
-            if not send_or_stop(push, parts, stop, timeout_s=max(30.0, 3 * cfg.peer_timeout_s)):
-                if not stop:
-                    log.error("%s: the aggregator took no result for %.0f s: exiting", worker,
-                              max(30.0, 3 * cfg.peer_timeout_s))
-                break
-            counts["pairs_done"] += 1
-            dealer.send_multipart(encode(Ready(run_id=h.run_id, worker=worker, credit=1, done_seq=h.seq)))
-    finally:
-        done.set()
-        hb.join(timeout=2)
-        push.close(linger=2000 if graceful else 500)  # deliver the last results, briefly if stopped
-        dealer.close(0)
-        ctx.term()
-    log.info("%s stopped (%s): %s", worker, "run stop" if graceful else (stop.reason or "source gone"), dict(counts))
-    return dict(counts)
+            self.run_id[0] = h.run_id
+            if isinstance(h, RunStart):
+                self._start(h)
+            elif isinstance(h, RunStop):
+                self.graceful = True
+                return
+            elif isinstance(h, PairHeader) and not self._pair(msg):
+                return
+
+    def _start(self, start: RunStart) -> None:
+        try:
+            scene = scene_from_dict(start.scene, origin=f"run_start {start.run_id}")
+        except GelstreamError as err:
+            self.counts["bad_run_start"] += 1
+            log.error("%s: the run's scene is not valid here: %s", self.worker, err)
+            return
+        self.analyser = PairAnalyser(scene)
+        log.info("%s: run %s, PIV %s", self.worker, start.run_id, piv_options(scene))
+
+    def _pair(self, msg: Message) -> bool:
+        """Analyse one pair, push its result, return a credit; False when the aggregator takes nothing."""
+        try:
+            pair = pair_from(msg)
+        except ProtocolError as err:
+            count_bad(err, self.counts, log, where=f"{self.worker} work socket")
+            return True
+        t0 = time.perf_counter()
+        if self.analyser is None:
+            field, diag = None, {"error": "no_run_start: the pair came before the run's settings"}
+        else:
+            field, diag = self.analyser.analyse(pair)
+        t_piv = time.perf_counter() - t0
+        if field is None:
+            self.counts["piv_errors"] += 1
+            log.error("%s: PIV of pair seq=%d (frame %d) failed: %s", self.worker, pair.seq, pair.index,
+                      diag["error"])
+        timings = {"piv_s": t_piv, "queue_s": max(0.0, time.time() - pair.wall_time - t_piv)}
+        parts = field_parts(self.run_id[0], pair, field, worker=self.worker, timings_s=timings, **diag)
+        if not send_or_stop(self.push, parts, self.stop, timeout_s=self.cfg.send_timeout()):
+            if not self.stop:
+                log.error("%s: the aggregator took no result for %.0f s: exiting", self.worker,
+                          self.cfg.send_timeout())
+            return False
+        self.counts["pairs_done"] += field is not None
+        self.dealer.send_multipart(doc_parts(Ready(run_id=self.run_id[0], worker=self.worker, credit=1,
+                                                   done_seq=pair.seq)))
+        return True
+
+    def close(self) -> None:
+        """Stop the heartbeats, deliver the last results (briefly when stopped), close the sockets."""
+        self.done.set()
+        if self.hb.is_alive():
+            self.hb.join(timeout=2)
+        self.push.close(linger=2000 if self.graceful else 500)
+        self.dealer.close(0)
+        self.ctx.term()
+        how = "run stop" if self.graceful else (self.stop.reason or "source gone")
+        log.info("%s stopped (%s): %s", self.worker, how, dict(self.counts))

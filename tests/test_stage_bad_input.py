@@ -25,10 +25,11 @@ def _frame(run_id: str, seq: int, image: np.ndarray, *, reason: str = "") -> lis
 
 
 def _result(run_id: str, seq: int, image: np.ndarray, *, grid=(3, 4), u_shape=None, **flags) -> list:
+    """A worker's result (wire v2: the field only; the frame itself comes from the source, see `_frame`)."""
     ny, nx = grid
     x, y = np.arange(nx, dtype=np.float32) * 8 + 8, np.arange(ny, dtype=np.float32) * 8 + 8
     u = np.zeros(u_shape or grid, np.float32)
-    named = [("image", image), ("x", x), ("y", y), ("u", u), ("v", np.zeros(grid, np.float32)),
+    named = [("x", x), ("y", y), ("u", u), ("v", np.zeros(grid, np.float32)),
              ("valid", np.ones(grid, bool)), ("quality", np.ones(grid, np.float32))]
     h = m.ResultHeader(run_id=run_id, seq=seq, index=seq, time_s=float(seq), wall_time=time.time(), worker="t",
                        buffers=m.buffer_specs(named), **flags)
@@ -74,8 +75,8 @@ def test_aggregator_survives_and_counts_every_kind_of_bad_message(tmp_path):
             time.sleep(0.3)
         time.sleep(0.3)
         nan_img = img.copy()
-        for parts in (good0, _result("R", 1, img, nonfinite_px=5), _result("R", 2, nan_img, blank=True),
-                      _frame("R", 3, img, reason="worker_lost")):
+        for parts in (good0, _frame("R", 1, img), _result("R", 1, img, nonfinite_px=5), _frame("R", 2, nan_img),
+                      _result("R", 2, nan_img, blank=True), _frame("R", 3, img, reason="worker_lost")):
             push.send_multipart(parts, copy=False)
         # a late viewer is welcomed with the run_start and the latest update, with nothing new produced
         time.sleep(1.0)  # the aggregator has published updates 1 and 2 to nobody
@@ -152,6 +153,10 @@ def test_worker_survives_bad_messages_and_counts_nan_and_blank_frames(tmp_path):
         b[5, 7] = np.nan
         router.send_multipart([ident, b"junk"])
         router.send_multipart([ident, b"pair", b'{"schema_version": 1, "kind": "pair"'])
+        start = m.RunStart(run_id="R", scene=load_scene(scene_path).model_dump(mode="json"), versions={},
+                           wall_time=0.0, shape=[64, 80], dtype="float32", interval_s=1.0, n_frames=4,
+                           has_truth=False)
+        router.send_multipart([ident, *m.encode(start)])  # the source sends the run's settings first
         for seq, (prev, cur) in enumerate([(a, b), (np.zeros_like(a), a), (a[:32, :40].copy(), a)], start=1):
             named = [("image", cur), ("prev_image", prev)]
             h = m.PairHeader(run_id="R", seq=seq, index=seq, time_s=0.0, wall_time=time.time(),
@@ -173,9 +178,9 @@ def test_worker_survives_bad_messages_and_counts_nan_and_blank_frames(tmp_path):
     assert (r1.seq, r1.nonfinite_px, r1.blank) == (1, 1, False)
     assert (r2.seq, r2.nonfinite_px, r2.blank) == (2, 0, True)
     assert not results[1].arrays["valid"].any() or np.isfinite(results[0].arrays["u"]).any()
-    # a pair PIV cannot take (frames of two shapes): its later frame goes on alone, acknowledged
-    assert (r3.kind, r3.seq, r3.reason) == ("frame", 3, "piv_error")
-    np.testing.assert_array_equal(results[2].arrays["image"], a)
+    # a pair PIV cannot take (frames of two shapes): reported without a field, acknowledged (wire v2: the
+    # frame itself went to the aggregator from the source, nothing travels back)
+    assert (r3.kind, r3.seq, r3.error.split(":")[0]) == ("result", 3, "piv_error") and not results[2].arrays
     assert sorted(ack.done_seq for ack in acks) == [1, 2, 3] and all(ack.credit == 1 for ack in acks)
     text = log.read_text()
     assert text.count("bad message on w9 work socket dropped") == 2
@@ -257,7 +262,8 @@ def test_a_missing_seq_is_skipped_after_a_while_and_reported_as_a_gap(tmp_path):
                            shape=list(SHAPE), dtype="uint16", interval_s=1.0, n_frames=4, has_truth=False)
         push.send_multipart(m.encode(start))
         t0 = time.monotonic()
-        for parts in (_frame("G", 0, img), _result("G", 2, img), _result("G", 3, img)):
+        for parts in (_frame("G", 0, img), _frame("G", 2, img), _result("G", 2, img), _frame("G", 3, img),
+                      _result("G", 3, img)):
             push.send_multipart(parts, copy=False)
         hb = m.encode(m.Heartbeat(run_id="G", sender="source", wall_time=0.0))
         got = None

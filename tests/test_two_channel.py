@@ -121,14 +121,15 @@ def _feed(tmp_path, signal: list[float], *, detect: str = "auto", uncaging_time_
             img = img * 4 + 30000  # the UV flash in the analysed image
         common = {"run_id": "R", "seq": i, "index": i, "time_s": 20.0 * i + t_src, "wall_time": time.time(),
                   "uncaging_signal": s}
-        if i == 0:
-            parts = m.encode(m.FrameHeader(**common, reason="first", buffers=m.buffer_specs([("image", img)])), [img])
-        else:
-            named = [("image", img), ("x", x), ("y", y), ("u", np.zeros(grid, np.float32)),
+        # wire v2: every frame from the source, then (after the first) the worker's field alone
+        agg.accept(m.decode(m.encode(m.FrameHeader(**common, buffers=m.buffer_specs([("image", img)])), [img])))
+        if i > 0:
+            named = [("x", x), ("y", y), ("u", np.zeros(grid, np.float32)),
                      ("v", np.zeros(grid, np.float32)), ("valid", np.ones(grid, bool)),
                      ("quality", np.ones(grid, np.float32))]
+            common.pop("uncaging_signal")
             parts = m.encode(m.ResultHeader(**common, worker="t", buffers=m.buffer_specs(named)), [a for _, a in named])
-        agg.accept(m.decode(parts))
+            agg.accept(m.decode(parts))
         agg.release()
     doc = agg.finish("completed")
     return read_h5(tmp_path / "out" / "run.h5"), agg, doc

@@ -29,13 +29,13 @@ def _messages(signal: list[float]) -> list[list]:
         img = rng.integers(100, 4000, SHAPE, dtype=np.uint16)
         common = {"run_id": "R", "seq": i, "index": i, "time_s": 20.0 * i, "wall_time": time.time(),
                   "uncaging_signal": s}
-        if i == 0:
-            out.append(m.encode(m.FrameHeader(**common, reason="first", buffers=m.buffer_specs([("image", img)])),
-                                [img]))
-        else:
-            named = [("image", img), ("x", x), ("y", y), ("u", np.zeros(grid, np.float32)),
+        # wire v2: every frame from the source, then (after the first) the worker's field alone
+        out.append(m.encode(m.FrameHeader(**common, buffers=m.buffer_specs([("image", img)])), [img]))
+        if i > 0:
+            named = [("x", x), ("y", y), ("u", np.zeros(grid, np.float32)),
                      ("v", np.zeros(grid, np.float32)), ("valid", np.ones(grid, bool)),
                      ("quality", np.ones(grid, np.float32))]
+            common.pop("uncaging_signal")
             out.append(m.encode(m.ResultHeader(**common, worker="t", buffers=m.buffer_specs(named)),
                                 [a for _, a in named]))
     return out

@@ -10,9 +10,10 @@ from gelstream.commands._stage import add_stage_options, guarded, load_any_scene
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     """Register ``gelstream worker``."""
     p = subparsers.add_parser("worker", help="run one PIV worker (pairs in, fields out)")
-    add_stage_options(p)
+    add_stage_options(p, scene_required=False)
     p.add_argument("--worker-id", default=None, help="identity (default: worker-HOST-PID)")
-    p.add_argument("--credit", type=int, default=2, help="pairs the worker may hold at once (prefetch)")
+    p.add_argument("--credit", type=int, default=None,
+                   help="pairs the worker may hold at once (prefetch; default: the scene's stream.worker_credit, 2)")
     p.add_argument("--first-contact-s", type=float, default=None,
                    help="give up when no source answers, s"
                    " (default: the scene's folder-watch timeout_s + 2 peer timeouts + 120 s)")
@@ -28,12 +29,12 @@ def run(args: argparse.Namespace) -> int:
         from gelstream.stream.stage import StopFlag
         from gelstream.stream.worker import run_worker
 
-        if args.credit < 1:
+        if args.credit is not None and args.credit < 1:
             raise bad_value("--credit", args.credit, "give at least 1")
         stop = StopFlag(parent_pid=args.parent_pid)
         stop.install()
-        scene = load_any_scene(args.scene)
-        wait_s = args.first_contact_s if args.first_contact_s is not None else scene.first_contact_s()
+        scene = load_any_scene(args.scene) if args.scene else None  # its stream settings; PIV comes with the run
+        wait_s = args.first_contact_s
         run_worker(scene, Endpoints.parse(args.endpoints), worker_id=args.worker_id, credit=args.credit,
                    stop=stop, first_contact_s=wait_s, keys=stage_keys(args, scene, binder=False))
         return 0

@@ -18,7 +18,7 @@ from gelstream.errors import ConfigError
 
 SCENE_SCHEMA_VERSION = 1
 START_UP_S = 120.0
-"""Time a source other than a folder watch may take to start (open a file, compile the simulator), s."""
+"""Default of `StreamConfig.start_up_s`."""
 MAX_TIME_S = 1e7
 """Largest |time| a scene may give, s (116 days): beyond it, a typo, and float arithmetic on it overflows."""
 
@@ -328,6 +328,43 @@ class StreamConfig(_Strict):
         False, description="Plain tcp without CURVE: any process that reaches the ports can talk to the run "
         "(a warning is printed)."
     )
+    block_pairs: int = Field(
+        8, ge=1, le=10_000, description="Consecutive pairs dealt to one worker; the first of each block runs "
+        "without predictor, so the results are the same with 1 or N workers."
+    )
+    worker_credit: int = Field(2, ge=1, le=64, description="Pairs a worker may hold at once (prefetch).")
+    join_wait_s: float = Field(
+        2.0, ge=0, description="Once the first worker is ready, how long the source waits for n_workers of them "
+        "before it deals the first pairs, s (so that the first blocks are shared out)."
+    )
+    result_timeout_s: float = Field(
+        60.0, gt=0, description="A worker that holds pairs but returns none for this long (while its heartbeats "
+        "go on) is stalled: its pairs go to others; it rejoins when it answers again."
+    )
+    gap_wait_s: float | None = Field(
+        None, gt=0, description="How long the aggregator waits for a missing frame before it reports a gap and "
+        "goes on, s (None: 2 x peer_timeout_s + 1, time for a dead worker's pairs to be re-sent)."
+    )
+    send_timeout_s: float | None = Field(
+        None, gt=0, description="How long a stage waits for room to send a result or a frame before it gives "
+        "the peer up, s (None: max(30, 3 x peer_timeout_s))."
+    )
+    start_up_s: float = Field(
+        START_UP_S, gt=0, description="Time a source other than a folder watch may take to start (open a file, "
+        "compile the simulator), s; workers and the aggregator wait this long plus 2 peer timeouts."
+    )
+
+    def gap_wait(self) -> float:
+        """`gap_wait_s`, or its default 2 x `peer_timeout_s` + 1 s."""
+        return float(self.gap_wait_s) if self.gap_wait_s is not None else 2 * self.peer_timeout_s + 1.0
+
+    def send_timeout(self) -> float:
+        """`send_timeout_s`, or its default max(30 s, 3 x `peer_timeout_s`)."""
+        return float(self.send_timeout_s) if self.send_timeout_s is not None else max(30.0, 3 * self.peer_timeout_s)
+
+    def aggregator_timeout(self) -> float:
+        """Silence of the aggregator after which the source gives the run up, s (3 x `peer_timeout_s`)."""
+        return 3 * self.peer_timeout_s
 
     @model_validator(mode="after")
     def _security(self) -> StreamConfig:
@@ -402,7 +439,7 @@ class Scene(_Strict):
         `START_UP_S`.
         """
         wait = float(self.source.timeout_s) if self.source.kind == "folder_watch" else 0.0
-        return wait + 2 * self.stream.peer_timeout_s + START_UP_S
+        return wait + 2 * self.stream.peer_timeout_s + self.stream.start_up_s
 
     def enabled_events(self) -> list[str]:
         """Event detectors this scene runs: a free scene runs no wall detector."""
