@@ -341,6 +341,8 @@ class Aggregator:
         if self.online is not None:
             for ev in self.online.finish():
                 self._event(ev)
+        for sink in self.sinks:  # a sink behind a queue (rerun) reports the images it dropped
+            self.counts.update(getattr(sink, "run_stop_counts", dict)())
         src = self.stop_doc
         counts = Counter(src.counts if src is not None else {})
         for k, v in self.counts.items():

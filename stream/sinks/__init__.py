@@ -6,17 +6,21 @@ rerun, and it is imported only when the scene wants a recording.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from gelstream.errors import bad_value
 from gelstream.stream.scene import Scene
+from gelstream.stream.sinks.background import BackgroundSink
 from gelstream.stream.sinks.base import Sink, claim_output
 from gelstream.stream.sinks.hdf5_sink import HDF5_SCHEMA_VERSION, Hdf5Sink
 
-__all__ = ["HDF5_SCHEMA_VERSION", "Hdf5Sink", "Sink", "claim_output", "open_sinks"]
+__all__ = ["HDF5_SCHEMA_VERSION", "BackgroundSink", "Hdf5Sink", "Sink", "claim_output", "open_sinks"]
 
 HDF5_NAME = "run.h5"
 RERUN_NAME = "run.rrd"
+RERUN_DELAY_ENV = "GELSTREAM_RERUN_SINK_DELAY_S"
+"""Seconds the rerun sink sleeps per image set: a slow sink on purpose (tests, benchmarks); unset in real runs."""
 
 
 def open_sinks(
@@ -46,7 +50,8 @@ def open_sinks(
     Returns
     -------
     list[Sink]
-        In the order HDF5, rerun.
+        In the order HDF5 (inline: the archive is never dropped from), rerun (a `BackgroundSink`:
+        its own thread, images dropped and counted when it falls behind, numbers never).
 
     Raises
     ------
@@ -81,7 +86,10 @@ def open_sinks(
         if scene.outputs.rerun:
             from gelstream.stream.sinks.rerun_sink import RerunSink
 
-            sinks.append(RerunSink(out_dir / RERUN_NAME, scene, run_id=run_id, overwrite=overwrite))
+            # behind a bounded queue in its own thread: a slow recording or viewer never stalls the analysis
+            delay_s = float(os.environ.get(RERUN_DELAY_ENV, "0") or 0)
+            sinks.append(BackgroundSink(RerunSink(out_dir / RERUN_NAME, scene, run_id=run_id, overwrite=overwrite,
+                                                  delay_s=delay_s), name="rerun"))  # fmt: skip
     except BaseException:
         for sink in sinks:
             sink.close({"reason": "error", "detail": "a sink could not be opened"})

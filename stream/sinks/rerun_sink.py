@@ -32,6 +32,8 @@ disable`` has been run (DESIGN §7).
 from __future__ import annotations
 
 import logging
+import time
+from array import array
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -235,16 +237,20 @@ class RerunSink:
         The recording id.
     overwrite : bool
         Replace an existing file.
+    delay_s : float
+        Sleep this long before logging each image set (a frame, a pair's arrows and maps): a slow
+        sink on purpose, for the tests and benchmarks of `BackgroundSink`. 0 in real runs.
     """
 
-    def __init__(self, path: Path, scene: Scene, *, run_id: str, overwrite: bool) -> None:
+    def __init__(self, path: Path, scene: Scene, *, run_id: str, overwrite: bool, delay_s: float = 0.0) -> None:
         self.path = claim_output(Path(path), overwrite=overwrite)
+        self.delay_s = float(delay_s)
         self.downsample = scene.outputs.rerun_image_downsample
         self.live = bool(scene.outputs.rerun_serve)
         self.counts: dict[str, int] = {"frames": 0, "results": 0, "events": 0}
         self._closed = False
         self._frame_shape: tuple[int, ...] | None = None
-        self._series: dict[str, tuple[list[int], list[float], list[float]]] = {}
+        self._series: dict[str, tuple[array, array, array]] = {}  # compact: 24 bytes per point
         self._styled: set[str] = set()
         self._truth_cum = 0.0
         self._events: list[Event] = []
@@ -279,7 +285,7 @@ class RerunSink:
                 self.rec.log(f"metrics/{name}", style, static=True)
             self.rec.log(f"metrics/{name}", rr.Scalars(value))
             return
-        frames, times, values = self._series.setdefault(name, ([], [], []))
+        frames, times, values = self._series.setdefault(name, (array("q"), array("d"), array("d")))
         frames.append(int(index))
         times.append(float(time_s))
         values.append(float(value))
@@ -288,12 +294,23 @@ class RerunSink:
         """Log the downsampled frame at ``camera/image`` and its uncaging signal at ``metrics/uncaging_signal``."""
         if self._closed:
             return
+        self._slow()
         self._time(frame.index, frame.time_s)
         self._frame_shape = tuple(np.shape(frame.image))
         self.rec.log("camera/image", rr.Image(downsample(frame.image, self.downsample)))
+        self.write_frame_scalars(frame)
+
+    def write_frame_scalars(self, frame: Any) -> None:
+        """Only the frame's numbers (its uncaging signal): what is kept when its image is dropped."""
+        if self._closed:
+            return
         if frame.uncaging_signal is not None and np.isfinite(frame.uncaging_signal):
             self._scalar("uncaging_signal", frame.index, frame.time_s, float(frame.uncaging_signal))
         self.counts["frames"] += 1
+
+    def _slow(self) -> None:
+        if self.delay_s > 0:
+            time.sleep(self.delay_s)
 
     def _place(self, x: np.ndarray, y: np.ndarray) -> rr.Transform3D:
         """The transform that lays a PIV-grid map's cells onto the logged frame's pixel grid."""
@@ -308,6 +325,7 @@ class RerunSink:
         """Log the PIV arrows, the gel outline, the colour-mapped maps and every metric of one pair."""
         if self._closed:
             return
+        self._slow()
         r, k = result, float(self.downsample)
         self._time(r.index, r.time_s)
         fld = r.field
@@ -334,6 +352,13 @@ class RerunSink:
             # the transform rides in the image's row: one chunk per map, not two
             self.rec.log(f"strain/{name}", rr.Image(colormap(arr, MAP_RANGES.get(name, MAP_RANGE_DEFAULT))),
                          self._place(np.asarray(fld.x), np.asarray(fld.y)))  # fmt: skip
+        self.write_result_scalars(r)
+
+    def write_result_scalars(self, result: PairResult) -> None:
+        """Only the pair's metrics and scalar truth: what is kept when its images are dropped (never less)."""
+        if self._closed:
+            return
+        r = result
         for name, raw in r.metrics.items():
             try:
                 value = metric_value(raw)
@@ -350,7 +375,8 @@ class RerunSink:
     def set_time_origin(self, offset_s: float) -> None:
         """The uncaging was found ``offset_s`` after the old t = 0: shift the series not yet sent."""
         for _, times, _ in self._series.values():
-            times[:] = [t - offset_s for t in times]
+            shifted = np.frombuffer(times, np.float64) - offset_s
+            times[:] = array("d", shifted.tobytes())
 
     def write_event(self, event: Event) -> None:
         """Log one event line at ``events`` (and, live, its marker on the strain curve)."""
@@ -377,8 +403,9 @@ class RerunSink:
             n = len(values)
             self.rec.send_columns(
                 f"metrics/{name}",
-                indexes=[rr.TimeColumn("frame", sequence=frames), rr.TimeColumn("time_since_uncaging", duration=times)],
-                columns=[*rr.Scalars.columns(scalars=values),  # the style rides along: no static chunk per series
+                indexes=[rr.TimeColumn("frame", sequence=np.asarray(frames)),
+                         rr.TimeColumn("time_since_uncaging", duration=np.asarray(times))],
+                columns=[*rr.Scalars.columns(scalars=np.asarray(values)),  # the style rides along: no static chunk
                          *rr.SeriesLines.columns(names=[label_] * n, colors=[color] * n, widths=[width] * n)],
             )  # fmt: skip
         if other:

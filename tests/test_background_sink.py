@@ -1,0 +1,106 @@
+"""The rerun sink behind a bounded queue (`BackgroundSink`): a slow sink never slows the analysis.
+
+The sink is the real `RerunSink`, slowed by its ``delay_s`` (a sleep before each image set), and the
+recording is read back with rerun's own reader.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from gelstream.analysis.events import Event
+from gelstream.stream.sinks.background import BackgroundSink
+from gelstream.stream.sinks.rerun_sink import RerunSink, read_rrd
+from gelstream.tests.sink_helpers import make_frame, make_result, make_scene
+
+N_PAIRS = 30
+DELAY_S = 0.1
+PACE_S = 0.01
+"""The analysis produces a pair every 10 ms; the slowed sink needs 2 x 100 ms per pair."""
+
+
+def _feed(sink, n_pairs: int, pace_s: float) -> list[float]:
+    """Frames and results at the analysis' pace; returns how long each pair's calls took."""
+    took = []
+    sink.write_frame(make_frame(0))
+    for i in range(1, n_pairs + 1):
+        t0 = time.perf_counter()
+        sink.write_frame(make_frame(i))
+        sink.write_result(make_result(i))
+        if i == 5:
+            sink.write_event(Event("detachment", 5, 6.0, 0.8, "left wall"))
+        took.append(time.perf_counter() - t0)
+        time.sleep(pace_s)
+    return took
+
+
+def test_a_slowed_rerun_sink_keeps_the_analysis_pace_and_every_metric(tmp_path):
+    inner = RerunSink(tmp_path / "run.rrd", make_scene(hdf5=False), run_id="slow", overwrite=False, delay_s=DELAY_S)
+    sink = BackgroundSink(inner, max_images=4)
+    t0 = time.perf_counter()
+    took = _feed(sink, N_PAIRS, PACE_S)
+    fed_s = time.perf_counter() - t0
+    counts = sink.run_stop_counts(drain_s=0.5)
+    sink.close({"reason": "completed"})
+    # inline, the sink would need >= 2 * N_PAIRS * DELAY_S = 6 s; behind the queue the pairs keep their pace
+    assert fed_s < 0.5 * 2 * N_PAIRS * DELAY_S, fed_s
+    assert max(took) < DELAY_S, max(took)  # no call ever waited for an image to be logged
+    rrd = read_rrd(tmp_path / "run.rrd")
+    pairs = range(1, N_PAIRS + 1)
+    # every result's metrics are in the recording, whatever was dropped
+    assert rrd["scalars"]["/metrics/hencky_areal"] == pytest.approx({i: -0.001 * i for i in pairs})
+    assert rrd["scalars"]["/metrics/q_abs"] == pytest.approx({i: 0.1 * i for i in pairs})
+    assert any("detachment at frame 5" in t for t in rrd["text"]["/events"])
+    assert any("run stopped: completed" in t for t in rrd["text"]["/events"])
+    # images were dropped, and every dropped one is counted
+    frames_logged = rrd["rows"].get("/camera/image", 0)
+    pairs_logged = rrd["rows"].get("/camera/image/piv", 0)
+    assert counts["rerun_frames_dropped"] > 0 and counts["rerun_pair_images_dropped"] > 0
+    assert frames_logged + counts["rerun_frames_dropped"] == N_PAIRS + 1
+    assert pairs_logged + counts["rerun_pair_images_dropped"] == N_PAIRS
+    assert counts["rerun_queue_peak"] <= 4
+    assert "rerun_sink_errors" not in counts
+
+
+def test_a_fast_sink_drops_nothing_and_keeps_the_order(tmp_path):
+    inner = RerunSink(tmp_path / "run.rrd", make_scene(hdf5=False), run_id="fast", overwrite=False)
+    sink = BackgroundSink(inner)
+    _feed(sink, 8, 0.0)
+    sink.set_time_origin(1.0)  # queued after every record: shifts them all
+    counts = sink.run_stop_counts()
+    sink.close({"reason": "completed"})
+    sink.close({"reason": "completed"})  # idempotent
+    assert not any(k.endswith("_dropped") for k in counts)
+    rrd = read_rrd(tmp_path / "run.rrd")
+    assert rrd["rows"]["/camera/image"] == 9 and rrd["rows"]["/camera/image/piv"] == 8
+    # make_result's time_s is 2 i - 4; the origin moved 1 s later
+    times = rrd["time_since_uncaging_s"]["/metrics/hencky_areal"]
+    assert times == pytest.approx({i: 2.0 * i - 5.0 for i in range(1, 9)})
+
+
+def test_a_failing_record_is_counted_and_its_numbers_still_written(tmp_path):
+    inner = RerunSink(tmp_path / "run.rrd", make_scene(hdf5=False), run_id="bad", overwrite=False)
+    sink = BackgroundSink(inner)
+    sink.write_frame(make_frame(0))
+    bad = make_result(1, maps={"strain_xx": np.zeros((3, 4), np.float32)})
+    object.__setattr__(bad, "field", None)  # the sink cannot draw arrows from this one
+    sink.write_result(bad)
+    sink.write_result(make_result(2))
+    counts = sink.run_stop_counts()
+    sink.close({"reason": "completed"})
+    assert counts["rerun_sink_errors"] == 1
+    rrd = read_rrd(tmp_path / "run.rrd")
+    assert rrd["scalars"]["/metrics/q_abs"] == pytest.approx({1: 0.1, 2: 0.2})
+    assert rrd["rows"]["/camera/image/piv"] == 1  # pair 2's arrows; pair 1 had none to draw
+
+
+def test_bounds_are_checked(tmp_path):
+    inner = RerunSink(tmp_path / "run.rrd", make_scene(hdf5=False), run_id="b", overwrite=False)
+    try:
+        with pytest.raises(ValueError, match="max_images=0"):
+            BackgroundSink(inner, max_images=0)
+    finally:
+        inner.close({"reason": "completed"})
