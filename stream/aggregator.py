@@ -49,7 +49,7 @@ from .messages import (
 )
 from .results import PairResult
 from .scene import Scene, scene_from_dict
-from .sockets import Endpoints, HandshakeMonitor, Liveness, Ticker, gaps, make_socket
+from .sockets import Endpoints, HandshakeMonitor, LazySocket, Liveness, Ticker, gaps, make_socket
 from .stage import MAX_PENDING, StopFlag, decode_counted, stage_logger
 
 log = stage_logger("aggregator")
@@ -482,7 +482,9 @@ def run_aggregator(
     auth = start_authenticator(ctx, keys)  # with keys: only the run's peers get through the handshake
     pull = make_socket(ctx, zmq.PULL, hwm=8, bind=endpoints.collect, keys=keys)
     pub = make_socket(ctx, zmq.XPUB, hwm=64, bind=endpoints.events, keys=keys)
-    confirm = make_socket(ctx, zmq.DEALER, hwm=64, connect=endpoints.work, identity=b"aggregator", keys=keys)
+    endpoints = endpoints.bound("collect", pull).bound("events", pub)  # port 0: report the ports got
+    # the source's port is known once it has bound it: connected at the first confirmation
+    confirm = LazySocket(ctx, zmq.DEALER, hwm=64, endpoints=endpoints, name="work", identity=b"aggregator", keys=keys)
     heartbeat = Ticker(1.0)
     pub.setsockopt(zmq.XPUB_VERBOSE, 1)
     monitor = HandshakeMonitor(pull)

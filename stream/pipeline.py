@@ -34,7 +34,7 @@ from .curve import create_keys, load_keys, secure
 from .messages import decode
 from .out_folder import OutputLock, prepare_out_dir
 from .scene import Scene
-from .sockets import Endpoints, default_endpoints
+from .sockets import Endpoints, check_port_free, default_endpoints
 from .stage import new_run_id
 
 OUTPUT_NAMES = ("run.h5", "run.rrd")
@@ -177,13 +177,14 @@ class Pipeline:
         check_outputs(self.out_dir, overwrite=self.overwrite)
         if self.overwrite and self.log_path.exists():
             self.log_path.unlink()
+        out = self.scene.outputs
+        if out.rerun and out.rerun_serve:  # refused here, before any stage starts
+            check_port_free("127.0.0.1", out.rerun_serve_port, name="outputs.rerun_serve_port")
         self.run_dir = Path(tempfile.mkdtemp(prefix="gs-"))
         (self.run_dir / "scene.json").write_text(self.scene.model_dump_json())
         self.keys_dir = self._keys_folder()
         self.endpoints = default_endpoints(transport=self.transport, run_dir=self.run_dir,
                                            host=self.scene.stream.host)
-        # where a live consumer subscribes (tools/watch_events.py --out DIR), valid while the run lasts
-        (self.out_dir / "endpoints.json").write_text(json.dumps(dataclasses.asdict(self.endpoints)))
         agg_extra = ["--out", str(self.out_dir), "--run-id", self.run_id,
                      "--first-contact-s", str(self.scene.first_contact_s()),
                      "--summary", str(self.run_dir / "summary.json")]
@@ -201,6 +202,23 @@ class Pipeline:
         for i in range(self.n_workers):
             self._spawn("worker", f"worker-{i}", ["--worker-id", f"worker-{i}-{self.run_id[-8:]}",
                                                   "--first-contact-s", str(self.scene.first_contact_s())])
+        self._learn_endpoints()
+
+    def _learn_endpoints(self) -> None:
+        """Wait for the ports the binders got (tcp port 0), then tell live consumers where to subscribe."""
+        dead = _FirstExit(self.procs)
+        try:
+            self.endpoints = self.endpoints.resolved(timeout_s=self.scene.first_contact_s(), stop=dead)
+        except GelstreamError:
+            if dead.name is None:
+                raise
+            msg = _last_error(self.log_path, dead.name) or f"exited with status {dead.status} before binding"
+            raise GelstreamError(f"{dead.name}: {msg} (see {self.log_path})") from None
+        with open(self.log_path, "a") as f:
+            f.write(f"[pipeline] endpoints: {self.endpoints.as_arg()}\n")
+        # where a live consumer subscribes (tools/watch_events.py --out DIR), valid while the run lasts
+        eps = {k: v for k, v in dataclasses.asdict(self.endpoints).items() if k != "bound_dir"}
+        (self.out_dir / "endpoints.json").write_text(json.dumps(eps))
 
     def request_stop(self, reason: str = "interrupted") -> None:
         """Ask for an orderly shutdown (safe from a signal handler)."""
@@ -334,6 +352,22 @@ class Pipeline:
                     p.kill()
             if self._lock is not None:
                 self._lock.release()
+
+
+class _FirstExit:
+    """True once any of the stages has exited (a stage waiting on a peer's port stops waiting)."""
+
+    def __init__(self, procs: dict[str, subprocess.Popen]) -> None:
+        self.procs = procs
+        self.name: str | None = None
+        self.status: int | None = None
+
+    def __bool__(self) -> bool:
+        for name, p in self.procs.items():
+            if p.poll() is not None:
+                self.name, self.status = name, p.returncode
+                return True
+        return False
 
 
 def _getpid() -> int:

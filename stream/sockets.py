@@ -24,7 +24,7 @@ import socket as pysocket
 import tempfile
 import time
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import zmq
@@ -41,6 +41,11 @@ _log = logging.getLogger("gelstream.sockets")
 class Endpoints:
     """The three endpoints of a pipeline.
 
+    A tcp endpoint with port 0 (``tcp://127.0.0.1:0``) is bound on a port the kernel picks at the
+    moment of binding (no port is chosen first and bound later, so none can be taken in between).
+    Its binder reports the endpoint it got (`bound`) into ``bound_dir``, and a stage that connects
+    to it waits for that report (`resolve`).
+
     Attributes
     ----------
     work : str
@@ -49,15 +54,79 @@ class Endpoints:
         Bound by the aggregator's PULL; source and workers connect their PUSH.
     events : str
         Bound by the aggregator's PUB for viewers.
+    bound_dir : str, optional
+        Folder where binders of port-0 endpoints write the endpoint they got, one file per name.
     """
 
     work: str
     collect: str
     events: str
+    bound_dir: str | None = None
 
     def as_arg(self) -> str:
-        """Command-line form ``work=...,collect=...,events=...``."""
-        return ",".join(f"{n}={getattr(self, n)}" for n in ENDPOINT_NAMES)
+        """Command-line form ``work=...,collect=...,events=...[,bound=DIR]``."""
+        text = ",".join(f"{n}={getattr(self, n)}" for n in ENDPOINT_NAMES)
+        return text + (f",bound={self.bound_dir}" if self.bound_dir else "")
+
+    def bound(self, name: str, sock: zmq.Socket) -> Endpoints:
+        """After binding ``name``: the endpoints with the port it really got, reported to ``bound_dir``.
+
+        Returns ``self`` unchanged when ``name`` was not a port-0 endpoint.
+        """
+        if not random_port(getattr(self, name)):
+            return self
+        real = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        if self.bound_dir is not None:
+            folder = Path(self.bound_dir)
+            folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+            tmp = folder / f".{name}.{os.getpid()}"
+            tmp.write_text(real)
+            tmp.replace(folder / name)  # atomic: a reader sees the whole endpoint or nothing
+        return replace(self, **{name: real})
+
+    def resolve(self, name: str, *, timeout_s: float = 120.0, stop: object = None) -> str:
+        """The endpoint to connect to for ``name``: as given, or, for port 0, the port its binder reported.
+
+        Parameters
+        ----------
+        timeout_s : float
+            How long to wait for the binder's report.
+        stop : optional
+            Anything that turns true when the stage is asked to stop (a `StopFlag`): the wait ends.
+
+        Raises
+        ------
+        ConfigError
+            Port 0 without ``bound_dir``, no report within ``timeout_s``, or stopped while waiting.
+        """
+        ep = getattr(self, name)
+        if not random_port(ep):
+            return ep
+        if self.bound_dir is None:
+            raise bad_value(f"--endpoints {name}", ep, "give the port the binder reported (port 0 needs bound=DIR)")
+        path = Path(self.bound_dir) / name
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if path.exists():
+                got = path.read_text().strip()
+                return check_endpoint(got, name=f"{path} ({name})")
+            if stop or time.monotonic() > deadline:
+                why = "stopped" if stop else f"not reported within {timeout_s:g} s"
+                raise ConfigError(f"--endpoints {name}={ep}: the port its binder got was {why} "
+                                  f"(no {path}): start the stage that binds {name} first")
+            time.sleep(0.02)
+
+    def reported(self, name: str) -> str | None:
+        """The endpoint for ``name`` if it is known now (given, or reported by its binder), else None."""
+        ep = getattr(self, name)
+        if not random_port(ep):
+            return ep
+        path = Path(self.bound_dir) / name if self.bound_dir is not None else None
+        return check_endpoint(path.read_text().strip(), name=name) if path is not None and path.exists() else None
+
+    def resolved(self, *, timeout_s: float = 120.0, stop: object = None) -> Endpoints:
+        """Every endpoint resolved (see `resolve`)."""
+        return replace(self, **{n: self.resolve(n, timeout_s=timeout_s, stop=stop) for n in ENDPOINT_NAMES})
 
     @classmethod
     def parse(cls, text: str) -> Endpoints:
@@ -71,6 +140,9 @@ class Endpoints:
         found: dict[str, str] = {}
         for item in filter(None, (p.strip() for p in text.split(","))):
             name, sep, ep = item.partition("=")
+            if name == "bound" and sep and ep:
+                found[name] = ep
+                continue
             if not sep or name not in ENDPOINT_NAMES:
                 raise bad_value("--endpoints", text, f"give {','.join(n + '=URL' for n in ENDPOINT_NAMES)}")
             check_endpoint(ep, name=f"--endpoints {name}")
@@ -78,7 +150,12 @@ class Endpoints:
         missing = [n for n in ENDPOINT_NAMES if n not in found]
         if missing:
             raise bad_value("--endpoints", text, f"add {', '.join(m + '=URL' for m in missing)}")
-        return cls(**found)
+        return cls(**{n: found[n] for n in ENDPOINT_NAMES}, bound_dir=found.get("bound"))
+
+
+def random_port(endpoint: str) -> bool:
+    """Whether ``endpoint`` is ``tcp://HOST:0``: bind on whatever port is free at that moment."""
+    return endpoint.startswith("tcp://") and endpoint.rsplit(":", 1)[-1] == "0"
 
 
 def check_endpoint(endpoint: str, *, name: str = "endpoint", allow_remote: bool = True) -> str:
@@ -95,10 +172,27 @@ def check_endpoint(endpoint: str, *, name: str = "endpoint", allow_remote: bool 
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
-    """A port on ``host`` that is free right now (for endpoints chosen before the binders start)."""
+    """A port on ``host`` that is free right now (tests and tools only: a pipeline binds port 0, `Endpoints`)."""
     with pysocket.socket(pysocket.AF_INET, pysocket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
+
+
+def check_port_free(host: str, port: int, *, name: str) -> None:
+    """Refuse a fixed tcp port another process holds (for servers that do not report a failed bind).
+
+    Raises
+    ------
+    ConfigError
+        ``host:port`` is bound by someone else; the message names the option ``name``.
+    """
+    with pysocket.socket(pysocket.AF_INET, pysocket.SOCK_STREAM) as s:
+        s.setsockopt(pysocket.SOL_SOCKET, pysocket.SO_REUSEADDR, 1)  # as servers do: TIME_WAIT is no user
+        try:
+            s.bind((host, int(port)))
+        except OSError as err:
+            raise bad_value(name, port, f"{host}:{port} is already in use ({err.strerror}): choose another port "
+                                        "or stop the process that holds it") from None
 
 
 def default_endpoints(
@@ -111,9 +205,11 @@ def default_endpoints(
     transport : {'ipc', 'tcp'}
         ipc sockets in ``run_dir`` (a fresh temporary folder if None), or tcp on ``host``.
     run_dir : path, optional
-        Folder for the ipc socket files (kept short: ipc paths are limited to ~100 bytes).
+        Folder for the ipc socket files (kept short: ipc paths are limited to ~100 bytes), and for the
+        reports of the tcp ports bound (``bound/``).
     host : str
-        tcp bind host, loopback by default.
+        tcp bind host, loopback by default. tcp endpoints are port 0: each binder takes a free port
+        when it binds and reports it (`Endpoints.bound`).
     """
     if transport == "ipc":
         folder = Path(run_dir) if run_dir is not None else Path(tempfile.mkdtemp(prefix="gs-"))
@@ -124,7 +220,8 @@ def default_endpoints(
             eps = {n: f"ipc://{folder / n}.sock" for n in ENDPOINT_NAMES}
         return Endpoints(**eps)
     if transport == "tcp":
-        return Endpoints(**{n: f"tcp://{host}:{free_tcp_port(host)}" for n in ENDPOINT_NAMES})
+        folder = Path(run_dir) if run_dir is not None else Path(tempfile.mkdtemp(prefix="gs-"))
+        return Endpoints(**{n: f"tcp://{host}:0" for n in ENDPOINT_NAMES}, bound_dir=str(folder / "bound"))
     raise bad_value("stream.transport", transport, "use 'ipc' or 'tcp'")
 
 
@@ -171,13 +268,46 @@ def make_socket(
             if os.path.exists(path):
                 os.unlink(path)  # a stale socket file from a killed run
         try:
-            sock.bind(bind)
+            # port 0: the kernel picks a free port as the socket binds (read it with Endpoints.bound)
+            sock.bind(bind[:-1] + "*" if random_port(bind) else bind)
         except zmq.ZMQError as err:
             sock.close(0)
             raise ConfigError(f"cannot bind {bind}: {err}: choose another endpoint or stop its user") from None
     else:
         sock.connect(connect)
     return sock
+
+
+class LazySocket:
+    """A connecting socket whose peer's port may be reported later (port 0, `Endpoints`).
+
+    Until the binder of ``name`` has reported its endpoint, sends raise ``zmq.Again`` (as a full
+    socket would); the first send after the report connects. For a stage that needs its peer only
+    once the peer has spoken (the aggregator's confirmations to the source).
+    """
+
+    def __init__(self, ctx: zmq.Context, kind: int, *, endpoints: Endpoints, name: str, **options: object) -> None:
+        self._ctx, self._kind, self._endpoints, self._name, self._options = ctx, kind, endpoints, name, options
+        self.socket: zmq.Socket | None = None
+
+    def _connected(self) -> zmq.Socket | None:
+        if self.socket is None:
+            ep = self._endpoints.reported(self._name)
+            if ep is not None:
+                self.socket = make_socket(self._ctx, self._kind, connect=ep, **self._options)  # type: ignore[arg-type]
+        return self.socket
+
+    def send_multipart(self, parts: list, flags: int = 0) -> None:
+        """Send on the connected socket; ``zmq.Again`` while the peer's endpoint is unknown."""
+        sock = self._connected()
+        if sock is None:
+            raise zmq.Again()
+        sock.send_multipart(parts, flags=flags)
+
+    def close(self, linger: int | None = None) -> None:
+        """Close the socket if it was ever connected."""
+        if self.socket is not None:
+            self.socket.close(linger)
 
 
 class HandshakeMonitor:

@@ -150,7 +150,10 @@ def run_source(
     ctx = zmq.Context()
     auth = start_authenticator(ctx, keys)  # with keys: only the run's peers get through the handshake
     router = make_socket(ctx, zmq.ROUTER, hwm=max(cfg.hwm_messages, 8), bind=endpoints.work, keys=keys)
-    push = make_socket(ctx, zmq.PUSH, hwm=cfg.hwm_messages, connect=endpoints.collect, keys=keys)
+    endpoints = endpoints.bound("work", router)  # port 0: report the port got
+    log.info("listening: work=%s", endpoints.work)
+    push = make_socket(ctx, zmq.PUSH, hwm=cfg.hwm_messages, connect=endpoints.resolve("collect", stop=stop),
+                       keys=keys)  # fmt: skip
     counts: Counter = Counter()
     frames_q: queue.Queue = queue.Queue(maxsize=2)
     reader_stop = threading.Event()

@@ -174,6 +174,7 @@ def run_worker(
     stop = stop if stop is not None else StopFlag()
     worker = worker_id or default_worker_id()
     cfg = scene.stream
+    endpoints = endpoints.resolved(timeout_s=first_contact_s, stop=stop)  # port 0: the ports the binders got
     ctx = zmq.Context()
     dealer = make_socket(ctx, zmq.DEALER, hwm=max(cfg.hwm_messages, credit + 2), connect=endpoints.work,
                          identity=worker.encode(), keys=keys)

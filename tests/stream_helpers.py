@@ -113,6 +113,13 @@ def stage_arg(log: Path, stage: str, flag: str) -> str:
     return cmd[cmd.index(flag.encode()) + 1].decode()
 
 
-def stage_endpoints(log: Path) -> dict[str, str]:
-    """The endpoints a running pipeline gave its aggregator, by name."""
-    return dict(kv.split("=", 1) for kv in stage_arg(log, "aggregator", "--endpoints").split(","))
+def stage_endpoints(log: Path, timeout_s: float = 60.0) -> dict[str, str]:
+    """The endpoints a running pipeline's stages bound, by name (``endpoints.json`` next to ``run.log``).
+
+    tcp ports are bound at port 0 and reported, so a stage's command line holds no port to read.
+    """
+    import json
+
+    path = Path(log).parent / "endpoints.json"
+    wait_for(path.exists, timeout_s=timeout_s, what=str(path))
+    return json.loads(path.read_text())

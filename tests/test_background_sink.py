@@ -104,3 +104,34 @@ def test_bounds_are_checked(tmp_path):
             BackgroundSink(inner, max_images=0)
     finally:
         inner.close({"reason": "completed"})
+
+
+def test_a_slowed_rerun_sink_in_a_real_pipeline_keeps_the_pace_and_loses_no_result(tmp_path, monkeypatch):
+    """The whole pipeline with the rerun sink slowed to 1 s per image set (inline: >= 31 s of sink work)."""
+    from gelstream.stream.pipeline import Pipeline
+    from gelstream.stream.scene import load_scene
+    from gelstream.stream.sinks import RERUN_DELAY_ENV
+    from gelstream.stream.sinks.readback import read_h5
+    from gelstream.tests.stream_helpers import write_scene
+
+    n = 16
+    monkeypatch.setenv(RERUN_DELAY_ENV, "1.0")  # the aggregator stage inherits it
+    scene = load_scene(write_scene(tmp_path, n_frames=n, height=64, width=96))
+    out = tmp_path / "out"
+    summary = Pipeline(scene, out).run(handle_signals=False)
+    doc = summary["run_stop"]
+    assert doc["reason"] == "completed" and doc["gaps"] == []
+    # the metrics kept the analysis' pace: a pair waited well under one slowed image set for its metrics
+    assert summary["timings"]["latency_median_s"] < 1.0, summary["timings"]
+    h5 = read_h5(out / "run.h5")
+    assert h5["frames"]["n_images"] == n  # the archive lost nothing
+    rrd = read_rrd(out / "run.rrd")
+    got = rrd["scalars"]["/metrics/hencky_areal"]
+    assert sorted(got) == list(range(1, n))  # every result in the recording
+    np.testing.assert_allclose([got[i] for i in range(1, n)], h5["metrics"]["hencky_areal"], rtol=1e-5,
+                               equal_nan=True)  # fmt: skip
+    counts = doc["counts"]
+    dropped = counts.get("rerun_frames_dropped", 0) + counts.get("rerun_pair_images_dropped", 0)
+    assert dropped > 0  # 2 x 15 + 1 image sets cannot be logged in the run's few seconds plus the drain
+    assert rrd["rows"].get("/camera/image", 0) + counts.get("rerun_frames_dropped", 0) == n
+    assert h5["attrs"]["run_stop"]["counts"]["rerun_frames_dropped"] == counts.get("rerun_frames_dropped", 0)

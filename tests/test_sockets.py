@@ -34,15 +34,45 @@ def test_endpoints_round_trip_and_refuse_bad_forms():
 def test_default_endpoints_are_ipc_in_the_run_folder_or_loopback_tcp(tmp_path):
     ipc = default_endpoints(transport="ipc", run_dir=tmp_path)
     assert all(getattr(ipc, n).startswith(f"ipc://{tmp_path}") for n in ("work", "collect", "events"))
-    tcp = default_endpoints(transport="tcp")
-    ports = set()
-    for n in ("work", "collect", "events"):
-        ep = getattr(tcp, n)
-        assert ep.startswith("tcp://127.0.0.1:")
-        ports.add(ep.rsplit(":", 1)[1])
-    assert len(ports) == 3
+    tcp = default_endpoints(transport="tcp", run_dir=tmp_path)
+    # no port is chosen in advance: each binder takes one as it binds and reports it in the run folder
+    assert [getattr(tcp, n) for n in ("work", "collect", "events")] == ["tcp://127.0.0.1:0"] * 3
+    assert tcp.bound_dir == str(tmp_path / "bound")
+    assert Endpoints.parse(tcp.as_arg()) == tcp
     with pytest.raises(ConfigError, match=r"stream\.transport"):
         default_endpoints(transport="udp")
+
+
+def test_port_zero_is_bound_at_once_reported_and_resolved_by_the_peers(tmp_path):
+    """A binder of tcp://127.0.0.1:0 gets its port from the kernel as it binds; connecting stages read its report."""
+    eps = default_endpoints(transport="tcp", run_dir=tmp_path)
+    ctx = zmq.Context()
+    try:
+        pull = make_socket(ctx, zmq.PULL, hwm=2, bind=eps.collect)
+        got = eps.bound("collect", pull)
+        port = int(got.collect.rsplit(":", 1)[1])
+        assert port > 0 and got.work == eps.work  # only the bound one changes
+        assert (tmp_path / "bound" / "collect").read_text() == got.collect
+        # the socket really listens there, on loopback only
+        with pysocket.create_connection(("127.0.0.1", port), timeout=2):
+            pass
+        # a peer started with the port-0 endpoints connects to the reported port and its message arrives
+        push = make_socket(ctx, zmq.PUSH, hwm=2, connect=eps.resolve("collect", timeout_s=1))
+        push.send(b"hello")
+        assert pull.poll(5000) and pull.recv() == b"hello"
+        # the other ports have no binder yet: a peer waits, then says which stage to start
+        with pytest.raises(ConfigError, match="start the stage that binds work"):
+            eps.resolve("work", timeout_s=0.2)
+        with pytest.raises(ConfigError, match="stopped"):
+            eps.resolve("work", timeout_s=30, stop=True)
+        # port 0 without a report folder cannot be connected to
+        bare = Endpoints(work="tcp://127.0.0.1:0", collect="tcp://127.0.0.1:0", events="tcp://127.0.0.1:0")
+        with pytest.raises(ConfigError, match="bound=DIR"):
+            bare.resolve("work")
+        push.close(0)
+        pull.close(0)
+    finally:
+        ctx.term()
 
 
 def test_sockets_have_small_explicit_hwm_and_linger_zero(tmp_path):

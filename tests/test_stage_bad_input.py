@@ -47,7 +47,7 @@ def test_aggregator_survives_and_counts_every_kind_of_bad_message(tmp_path):
     ctx = zmq.Context()
     push = ctx.socket(zmq.PUSH)
     push.setsockopt(zmq.LINGER, 0)
-    push.connect(eps.collect)
+    push.connect(eps.resolve("collect", timeout_s=30))  # the port the aggregator bound (port 0)
     rng = np.random.default_rng(5)
     img = rng.integers(100, 4000, SHAPE, dtype=np.uint16)
     try:
@@ -68,7 +68,7 @@ def test_aggregator_survives_and_counts_every_kind_of_bad_message(tmp_path):
         ]
         for parts in bad:
             push.send_multipart(parts, copy=False)
-        port = int(eps.collect.rsplit(":", 1)[1])
+        port = int(eps.resolve("collect").rsplit(":", 1)[1])
         with pysocket.create_connection(("127.0.0.1", port), timeout=2) as raw:
             raw.sendall(b"\x00\x01garbage" * 50)
             time.sleep(0.3)
@@ -82,7 +82,7 @@ def test_aggregator_survives_and_counts_every_kind_of_bad_message(tmp_path):
         sub = ctx.socket(zmq.SUB)
         sub.setsockopt(zmq.LINGER, 0)
         sub.setsockopt(zmq.SUBSCRIBE, b"")
-        sub.connect(eps.events)
+        sub.connect(eps.resolve("events"))
         welcome = []
         t_end = time.monotonic() + 10
         while time.monotonic() < t_end and not (len(welcome) >= 2 and welcome[-2].kind == "run_start"):
@@ -249,7 +249,7 @@ def test_a_missing_seq_is_skipped_after_a_while_and_reported_as_a_gap(tmp_path):
     for sock in (push, sub):
         sock.setsockopt(zmq.LINGER, 0)
     sub.setsockopt(zmq.SUBSCRIBE, b"update")
-    push.connect(eps.collect)
+    push.connect(eps.resolve("collect", timeout_s=30))  # the port the aggregator bound (port 0)
     sub.connect(eps.events)
     img = np.random.default_rng(3).integers(100, 4000, SHAPE, dtype=np.uint16)
     try:

@@ -50,6 +50,7 @@ from gelstream.stream.results import PairResult
 from gelstream.stream.scene import Scene
 from gelstream.stream.sinks.base import claim_output, metric_value
 from gelstream.stream.sinks.outputs_table import describe, label
+from gelstream.stream.sockets import check_port_free
 
 log = logging.getLogger(__name__)
 
@@ -260,6 +261,8 @@ class RerunSink:
         sinks: list[Any] = [rr.FileSink(str(self.path))]
         self.server_uri: str | None = None
         if self.live:
+            # rerun's server only logs a failed bind (and a viewer would then reach someone else's server)
+            check_port_free("127.0.0.1", scene.outputs.rerun_serve_port, name="outputs.rerun_serve_port")
             server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=scene.outputs.rerun_serve_port)
             self.server_uri = server.uri
             sinks.append(server)
