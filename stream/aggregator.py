@@ -399,7 +399,7 @@ class Aggregator:
         h = [m.get("hencky_areal") for m in self.metrics_log]
         h = [x for x in h if x is not None]
         tim: dict[str, float] = {}
-        for key in ("piv_s", "analysis_s", "latency_s"):
+        for key in ("piv_s", "analysis_s", "sinks_s", "latency_s"):
             vals = [t[key] for t in self.timings if key in t]
             if vals:
                 tim[f"{key[:-2]}_median_s"] = float(np.median(vals))

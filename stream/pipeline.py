@@ -6,7 +6,8 @@ stops the stages in order), with its stderr appended to ``OUT/run.log``. The
 supervisor follows progress on the aggregator's PUB topic and, on SIGINT or
 SIGTERM, stops source and workers first (the source sends the run-stop with
 reason ``interrupted`` and the frames still in flight), then the aggregator,
-which closes its files; anything still alive after 4.5 s is killed. Every
+which closes its files; anything still alive after 4.5 s is killed (the aggregator gets longer when
+it has much to close: `Pipeline.close_wait_s`). Every
 stage also watches its parent pid and shuts down alone if the supervisor dies.
 """
 
@@ -39,6 +40,12 @@ from .stage import new_run_id
 
 OUTPUT_NAMES = ("run.h5", "run.rrd")
 SHUTDOWN_S = 4.5
+"""How long a stage may take to stop once asked, s (the aggregator: plus `CLOSE_S_PER_GIB` of its outputs)."""
+RERUN_DRAIN_S = 2.0
+"""`gelstream.stream.sinks.background.DRAIN_S` (not imported: the supervisor needs no sink modules)."""
+CLOSE_S_PER_GIB = 60.0
+"""Extra seconds the aggregator gets to close per GiB already written (attaching scales re-reads run.h5;
+a 2 GB file on a busy disk needs tens of seconds). It still exits as soon as its files are closed."""
 WORKER_GRACE_S = 3.0
 
 
@@ -63,31 +70,81 @@ def _last_error(log_path: Path, stage: str) -> str | None:
 
 
 class Progress:
-    """A tqdm bar on a terminal, else a line every 10 % (or 10 s) on stderr."""
+    """Progress from the command's start: a tqdm bar on a terminal, else a line per phase and every 10 % (or 10 s).
+
+    Off a terminal the phase lines go to stdout and the frame counts to stderr (as before).
+
+    Phases: ``starting stages`` (at once), ``waiting for the source`` (every stage started, the first
+    frame not yet analysed: stage start-up, JIT compiles, a folder watch's first file), ``analysing``
+    (frames counted), ``closing files``. The bar exists from the first phase on and shows the time
+    elapsed, so nothing is silent while the stages start.
+    """
+
+    LINE_EVERY_S = 10.0
 
     def __init__(self, *, enabled: bool, label: str) -> None:
         self.enabled = enabled
         self.label = label
         self.bar: Any = None
         self.done = 0
+        self.phase_name: str | None = None
+        self.phases: list[str] = []
+        self._t0 = time.monotonic()
         self._last_line = 0.0
         self._last_pct = -10
+        self._tty = sys.stderr.isatty()
+
+    def _the_bar(self, total: int | None = None) -> Any:
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc=self.label, unit="frame", file=sys.stderr)
+        return self.bar
+
+    def phase(self, name: str) -> None:
+        """Enter a phase (shown at once: next to the bar, or as one line)."""
+        if not self.enabled or name == self.phase_name:
+            return
+        self.phase_name = name
+        self.phases.append(name)
+        if self._tty:
+            self._the_bar().set_postfix_str(name)
+            return
+        self._last_line = time.monotonic()
+        if name != "starting stages":  # the command has said that one already (gelstream.commands.run.starting)
+            self._line(f"{self.label}: {name}… ({self._last_line - self._t0:.0f} s)")
+
+    @staticmethod
+    def _line(text: str) -> None:
+        # off a terminal the phases go to stdout: an error stays the one line on stderr
+        print(text, flush=True)
+
+    def tick(self) -> None:
+        """Called while nothing else happens: keeps the elapsed time moving (a line every 10 s off a terminal)."""
+        if not self.enabled or self.phase_name is None:
+            return
+        now = time.monotonic()
+        if self._tty:
+            self._the_bar().refresh()
+        elif self.phase_name != "analysing" and now - self._last_line > self.LINE_EVERY_S:
+            self._last_line = now
+            self._line(f"{self.label}: {self.phase_name}… ({now - self._t0:.0f} s)")
 
     def update(self, index: int, total: int | None) -> None:
         """The aggregator has analysed up to frame ``index`` (of ``total``)."""
         if not self.enabled:
             return
+        self.phase("analysing")
         self.done = max(self.done, index + 1)
-        if sys.stderr.isatty():
-            if self.bar is None:
-                from tqdm import tqdm
-
-                self.bar = tqdm(total=total, desc=self.label, unit="frame", file=sys.stderr)
-            self.bar.update(self.done - self.bar.n)
+        if self._tty:
+            bar = self._the_bar(total)
+            if bar.total is None and total:
+                bar.total = total
+            bar.update(self.done - bar.n)
             return
         pct = int(100 * self.done / total) if total else -1
         now = time.monotonic()
-        if (total and pct >= self._last_pct + 10) or now - self._last_line > 10:
+        if (total and pct >= self._last_pct + 10) or now - self._last_line > self.LINE_EVERY_S:
             self._last_pct, self._last_line = pct - pct % 10, now
             of = f"/{total} ({pct}%)" if total else ""
             print(f"{self.label}: {self.done}{of} frames", file=sys.stderr, flush=True)
@@ -172,6 +229,7 @@ class Pipeline:
 
     def start(self) -> None:
         """Check outputs, choose endpoints, start aggregator, source and workers."""
+        self.progress.phase("starting stages")
         prepare_out_dir(self.out_dir)
         self._lock = OutputLock(self.out_dir).acquire()  # before anything in the folder is looked at or removed
         check_outputs(self.out_dir, overwrite=self.overwrite)
@@ -203,6 +261,7 @@ class Pipeline:
             self._spawn("worker", f"worker-{i}", ["--worker-id", f"worker-{i}-{self.run_id[-8:]}",
                                                   "--first-contact-s", str(self.scene.first_contact_s())])
         self._learn_endpoints()
+        self.progress.phase("waiting for the source")
 
     def _learn_endpoints(self) -> None:
         """Wait for the ports the binders got (tcp port 0), then tell live consumers where to subscribe."""
@@ -242,7 +301,18 @@ class Pipeline:
         # it holds no output and the source has already sent its pairs' frames on, so it may be killed
         workers = [n for n in self.procs if n.startswith("worker")]
         self._reap(deadline=t0 + WORKER_GRACE_S, names=workers)
-        self._reap(deadline=t0 + SHUTDOWN_S)
+        self._reap_all(t0)
+
+    def close_wait_s(self) -> float:
+        """How long the aggregator may take to close: `SHUTDOWN_S`, the rerun queue's drain, and per GiB written."""
+        size = sum((self.out_dir / n).stat().st_size for n in OUTPUT_NAMES if (self.out_dir / n).exists())
+        return SHUTDOWN_S + RERUN_DRAIN_S + CLOSE_S_PER_GIB * size / 2**30
+
+    def _reap_all(self, t0: float) -> None:
+        """Source and workers get `SHUTDOWN_S`, the aggregator `close_wait_s` (from ``t0``)."""
+        others = [n for n in self.procs if n != "aggregator"]
+        self._reap(deadline=t0 + SHUTDOWN_S, names=others)
+        self._reap(deadline=t0 + self.close_wait_s())
 
     def _reap(self, *, deadline: float, names: list[str] | None = None) -> None:
         procs = {n: p for n, p in self.procs.items() if names is None or n in names}
@@ -268,6 +338,7 @@ class Pipeline:
         sub.setsockopt(zmq.LINGER, 0)
         sub.setsockopt(zmq.RCVHWM, 64)
         sub.setsockopt(zmq.SUBSCRIBE, b"update")
+        sub.setsockopt(zmq.SUBSCRIBE, b"run_stop")  # the aggregator is closing its files
         secure(sub, load_keys(self.keys_dir, binder=False) if self.keys_dir is not None else None, binder=False)
         sub.connect(self.endpoints.events)
         source_gone_at: float | None = None
@@ -285,13 +356,16 @@ class Pipeline:
                         continue
                     if msg.kind == "update":
                         self.progress.update(msg.header.index, msg.header.n_frames)
+                    elif msg.kind == "run_stop":
+                        self.progress.phase("closing files")
+                self.progress.tick()
                 agg = self.procs["aggregator"].poll()
                 src = self.procs["source"].poll()
                 if agg is not None:
                     t0 = time.monotonic()
                     self._reap(deadline=t0 + 2.0)  # source and workers end on the run-stop
                     self._signal_all(list(self.procs), signal.SIGTERM)
-                    self._reap(deadline=t0 + SHUTDOWN_S)
+                    self._reap_all(t0)
                     if agg != 0:
                         msg = _last_error(self.log_path, "aggregator") or f"exited with status {agg}"
                         raise GelstreamError(f"aggregator: {msg} (see {self.log_path})")
@@ -303,14 +377,14 @@ class Pipeline:
                         if time.monotonic() - source_gone_at < self.scene.stream.peer_timeout_s + SHUTDOWN_S:
                             continue
                     self._signal_all(list(self.procs), signal.SIGTERM)
-                    self._reap(deadline=time.monotonic() + SHUTDOWN_S)
+                    self._reap_all(time.monotonic())
                     msg = msg or f"exited with status {src}"
                     raise GelstreamError(f"source: {msg} (see {self.log_path})")
         finally:
             self.progress.close()
             sub.close(0)
             ctx.term()
-            self._reap(deadline=time.monotonic() + SHUTDOWN_S)
+            self._reap_all(time.monotonic())
             if self._lock is not None:
                 self._lock.release()
         summary_path = self.run_dir / "summary.json"

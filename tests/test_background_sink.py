@@ -121,8 +121,9 @@ def test_a_slowed_rerun_sink_in_a_real_pipeline_keeps_the_pace_and_loses_no_resu
     summary = Pipeline(scene, out).run(handle_signals=False)
     doc = summary["run_stop"]
     assert doc["reason"] == "completed" and doc["gaps"] == []
-    # the metrics kept the analysis' pace: a pair waited well under one slowed image set for its metrics
-    assert summary["timings"]["latency_median_s"] < 1.0, summary["timings"]
+    # the metrics kept the analysis' pace: handing a pair to the sinks took a small fraction of one slowed
+    # image set (inline it would take >= 1 s each)
+    assert summary["timings"]["sinks_median_s"] < 0.1, summary["timings"]
     h5 = read_h5(out / "run.h5")
     assert h5["frames"]["n_images"] == n  # the archive lost nothing
     rrd = read_rrd(out / "run.rrd")
@@ -135,3 +136,17 @@ def test_a_slowed_rerun_sink_in_a_real_pipeline_keeps_the_pace_and_loses_no_resu
     assert dropped > 0  # 2 x 15 + 1 image sets cannot be logged in the run's few seconds plus the drain
     assert rrd["rows"].get("/camera/image", 0) + counts.get("rerun_frames_dropped", 0) == n
     assert h5["attrs"]["run_stop"]["counts"]["rerun_frames_dropped"] == counts.get("rerun_frames_dropped", 0)
+
+
+def test_the_supervisor_waits_for_the_drain_and_for_big_files_to_close(tmp_path):
+    from gelstream.stream import pipeline
+    from gelstream.stream.sinks import background
+
+    assert pipeline.RERUN_DRAIN_S == background.DRAIN_S
+    scene = make_scene()
+    p = pipeline.Pipeline(scene, tmp_path)
+    base = p.close_wait_s()
+    assert base == pytest.approx(pipeline.SHUTDOWN_S + background.DRAIN_S)
+    with open(tmp_path / "run.h5", "wb") as f:  # a sparse 2 GiB run.h5: the aggregator gets 2 minutes more
+        f.truncate(2 * 2**30)
+    assert p.close_wait_s() == pytest.approx(base + 2 * pipeline.CLOSE_S_PER_GIB)

@@ -40,7 +40,7 @@ MAX_BYTES = 64 * 2**20
 """... and the bytes of their arrays (a 2048² uint16 frame is 8 MiB: 8 of them)."""
 MAX_ITEMS = 100_000
 """Past this many waiting items of any kind (the numbers of ~4 000 pairs) a call waits: results are never dropped."""
-DRAIN_S = 5.0
+DRAIN_S = 2.0
 """At the end of a run, how long the images still queued may take before the rest are dropped (counted)."""
 CLOSE_TIMEOUT_S = 120.0
 """Longest `close` waits for the queue to drain and the wrapped sink to close."""
