@@ -82,6 +82,12 @@ class FrameClock:
         self.pairs_seen += 1
         self.done = max(self.done, index + 1)
 
+    def phase(self, name: str) -> None:
+        """The pipeline's phases (starting stages, waiting for the source, …): not shown here."""
+
+    def tick(self) -> None:
+        """Nothing to refresh."""
+
     def close(self) -> None:
         """Nothing to close."""
 
