@@ -27,7 +27,9 @@ constant ``tau = clip((n_frames - u) / 4, 3, 25)`` frames; ``h_i`` is the true a
 - ``pinned-detach``: the walls (left and right) hold the gel, ``h_i = -r/10`` for ``u < i < detach_frame``,
   all of it along the rows' normal (``ln sy`` steps by ``2 h_i``, ``sx`` stays 1: the edges stay on the
   walls); then it lets go, ``h_i = -r exp(-(i-detach_frame)/tau)`` isotropically, and the edges leave the
-  walls (``detach_wall='left'``/``'right'``: only that edge, the other stays on its wall);
+  walls (``detach_wall='left'``/``'right'``: only that edge, the other stays on its wall); with
+  ``detach_ramp_frames = q > 0`` the speed builds up gradually, ``h_i`` times ``1 - exp(-(i-detach_frame+1)/q)``
+  (the first detached step has ``1 - exp(-1/q)`` of the full rate);
 - ``pinned-holds``: the free timeline, all of it along the walls (``ln sy`` steps by ``2 h_i``); it never
   lets go;
 - ``hourglass``: both walls hold and the gel necks: ``ln sy_i(X) = w(X) sum_k 2 h_k`` with the free
@@ -87,7 +89,8 @@ UNCAGING_SMOOTH_PX = 4.0
 
 
 def step_hencky(
-    motion: str, *, n_frames: int, rate: float, detach_frame: int, uncaging_frame: int = 0
+    motion: str, *, n_frames: int, rate: float, detach_frame: int, uncaging_frame: int = 0,
+    detach_ramp_frames: float = 0.0,
 ) -> np.ndarray:
     """True per-step areal Hencky strain ``h[i]`` of step ``i-1 -> i`` (``h[i] = 0`` for ``i <= uncaging_frame``).
 
@@ -103,6 +106,8 @@ def step_hencky(
         First frame of the fast contraction (pinned-detach), absolute index.
     uncaging_frame : int
         Frame of the uncaging; no motion up to it.
+    detach_ramp_frames : float
+        Build-up time constant of the detached contraction, frames (pinned-detach; 0: at once).
 
     Returns
     -------
@@ -117,7 +122,10 @@ def step_hencky(
     elif motion in ("free", "pinned-holds", "hourglass"):
         h = -rate * np.exp(-(i - u - 1.0) / tau)
     elif motion == "pinned-detach":
-        h = np.where(i < detach_frame, -0.1 * rate, -rate * np.exp(-(i - detach_frame) / tau))
+        after = -rate * np.exp(-(i - detach_frame) / tau)
+        if detach_ramp_frames > 0:
+            after = after * (1.0 - np.exp(-np.maximum(i - detach_frame + 1.0, 0.0) / detach_ramp_frames))
+        h = np.where(i < detach_frame, -0.1 * rate, after)
     else:
         raise bad_value("source.motion", motion, f"choose one of {list(MOTIONS)}")
     h[: u + 1] = 0.0
@@ -221,6 +229,7 @@ class SyntheticCamera:
             rate=config.strain_rate_per_frame,
             detach_frame=config.detach_frame,
             uncaging_frame=config.uncaging_frame,
+            detach_ramp_frames=config.detach_ramp_frames,
         )
         lx, ly = step_log_scales(config.motion, self.h, detach_frame=config.detach_frame)
         self.log_sx, self.log_sy = np.cumsum(lx), np.cumsum(ly)  # of frame i vs frame 0 (sy: at the mid column)

@@ -34,7 +34,11 @@ from .segmentation import Segmentation
 MASK_EVENTS = ("hourglass", "local_rupture", "global_rupture")
 WALL_EVENTS = ("detachment", "hourglass")
 NOISE_PAIRS = 50
-"""Latest good pairs (before any excess) whose successive span differences give the span's noise."""
+"""Latest quiet good pairs whose successive span differences give the span's noise."""
+NOISE_MIN_PAIRS = 6
+"""Quiet good pairs needed before the span's noise is read from their differences."""
+NOISE_TRUST_PAIRS = 15
+"""Quiet good pairs from which on the differences alone give the noise (before: also the windows' scatter)."""
 MAX_HISTORY = 10_000
 """Good pairs `WallDetachmentDetector` remembers (for the mask path's onset and a late t = 0)."""
 
@@ -265,69 +269,103 @@ class WallDetachmentDetector:
     Flow evidence, per good pair: the wall-to-wall span shrinks, ``span = u_left - u_right``
     (median normal displacement of the gel windows next to each wall, `wall_flow`). A stage
     drift moves both walls' windows alike and cancels in ``span``; motion along a wall (v)
-    never enters. The span holds when it exceeds ``max(floor_px, k_sd * sd0, k_se * se)``
-    (``sd0``: its SD over the pre-uncaging pairs when there are at least 2, and its noise from
-    the successive differences of the good pairs so far; ``se``: its standard error in this
-    pair) for ``m_frames`` consecutive good pairs, or on one pair at ``strong_ratio`` times the
-    threshold (a bad frame right after the onset then costs no delay). A marginal first pair
-    (under half the next one's ratio) is dropped from the run's start. Which wall let go:
-    each wall's normal motion relative to the drift, ``u_left - drift`` and ``drift - u_right``,
-    where the drift is the running median of ``(u_left + u_right) / 2`` over the last
-    ``drift_window`` good pairs before any excess (both walls hold: their windows move with the
-    stage only). A wall is named when its relative motion is at least ``wall_share`` of the span.
+    never enters. A pinned gel's span is zero plus PIV noise; a detaching gel's span is the
+    rate at which its edges leave the walls, which may build up over a few frames. The
+    evidence is accumulated by a one-sided CUSUM of the span in units of its noise,
+    ``z = span / sd``::
+
+        S_i = max(0, S_{i-1} + z_i - k_ref)          (good pairs after uncaging only)
+
+    and the detachment fires when ``S >= h`` (``k_ref`` and ``h`` in noise SDs): a strong onset
+    (``z >= h + k_ref``) at its first pair, a slower one after the few pairs whose excess adds
+    up to ``h``, a gradual one when its speed has built up. ``sd``, the span's noise, is read
+    from the data: the robust SD of the successive differences of the good pairs before any
+    excess (the pre-uncaging pairs and the quiet ones after; `NOISE_MIN_PAIRS` of them), and
+    until there are enough, ``se_factor`` times the median per-pair standard error (from the
+    scatter of the windows; neighbouring windows overlap, so the true scatter of the span is
+    about twice the naive standard error), never below ``sd_floor_px``. ``frame`` is the first
+    pair of the excursion (since ``S`` last was 0) whose ``z >= onset_z``.
+
+    Which wall let go: each wall's normal motion relative to the drift, ``u_left - drift`` and
+    ``drift - u_right``, where the drift is the running median of ``(u_left + u_right) / 2``
+    over the last ``drift_window`` good pairs before any excess (both walls hold: their windows
+    move with the stage only). A wall is named when its relative motion is at least
+    ``wall_share`` of the span over the excursion.
 
     Mask evidence, per good frame: the gel edge's median distance to each wall (walls shifted
     by the accumulated drift) has grown by more than ``mask_tol_px`` over its reference (the
     median over pre-uncaging frames, else the first good frame) for ``m_frames`` frames.
 
-    Bad pairs/frames (flash, defocus, empty) are skipped: they neither extend nor break a run.
-    Fires once; ``frame`` is the first pair of the run that confirmed it (for the mask path,
-    the start of the flow excess above half the threshold that led up to it, if any).
+    Bad pairs/frames (flash, defocus, empty) are skipped: they neither add to nor reset the
+    evidence. Fires once. Confidence: `events.confidence_from_margin` of ``S / h`` at the
+    firing pair (calibrated in docs/detection.md).
     """
 
-    def __init__(self, *, walls_px: tuple[float, float], m_frames: int = 2, k_sd: float = 5.0, k_se: float = 6.0,
-                 floor_px: float = 0.05, band_spacings: float = 2.0, mask_tol_px: float = 6.0,
-                 drift_window: int = 8, wall_share: float = 0.3, strong_ratio: float = 2.0) -> None:
+    def __init__(self, *, walls_px: tuple[float, float], m_frames: int = 2, k_ref: float = 1.0, h: float = 6.0,
+                 min_speed_px: float = 0.05, sd_floor_px: float = 0.015, se_factor: float = 2.5,
+                 band_spacings: float = 2.0, mask_tol_px: float = 6.0, drift_window: int = 8,
+                 wall_share: float = 0.3) -> None:
         if m_frames < 1:
-            raise bad_value("m_frames", m_frames, "use at least 1 pair")
-        if not floor_px > 0:
-            raise bad_value("floor_px", floor_px, "use a positive displacement floor, px per frame")
+            raise bad_value("m_frames", m_frames, "use at least 1 frame")
+        if not sd_floor_px > 0:
+            raise bad_value("sd_floor_px", sd_floor_px, "use a positive noise floor, px per frame")
+        if not h > 0 or not k_ref >= 0:
+            raise bad_value("h, k_ref", (h, k_ref), "use a positive CUSUM threshold h and a reference k_ref >= 0")
         self.walls_px = (float(walls_px[0]), float(walls_px[1]))
-        self.m_frames, self.k_sd, self.k_se, self.floor_px = int(m_frames), float(k_sd), float(k_se), float(floor_px)
+        self.m_frames, self.k_ref, self.h = int(m_frames), float(k_ref), float(h)
+        self.min_speed_px = float(min_speed_px)
+        self.sd_floor_px, self.se_factor = float(sd_floor_px), float(se_factor)
         self.band_spacings, self.mask_tol_px = float(band_spacings), float(mask_tol_px)
         self.drift_window, self.wall_share = int(drift_window), float(wall_share)
-        self.strong_ratio = float(strong_ratio)
-        self._spans: list[float] = []  # good pairs' spans before any excess (their noise, from differences)
-        self._pre_span: list[float] = []
+        self._spans: list[float] = []  # good pairs' spans outside any excursion (their noise, from differences)
+        self._ses: list[float] = []
         self._pre_gaps: list[tuple[float, float]] = []
         self._gap_ref: tuple[float, float] | None = None
         self._drifts: list[float] = []
         self.drift_px = 0.0  # current drift rate, px per frame (along x)
         self.shift_px = 0.0  # accumulated drift, px
-        self._flow_run: list[tuple[int, float, float, WallFlow, float]] = []
+        self.cusum = 0.0
+        self._excursion: list[tuple[int, float, float, WallFlow, float]] = []  # (index, time, z, flow, k) since S > 0
         self._mask_run: list[tuple[int, float, float, str]] = []
-        self._history: list[tuple[int, float, float]] = []  # (index, time, span / threshold) of good pairs
+        self._history: list[tuple[int, float, float, float]] = []  # (index, time, z, span) of good pairs
         self.fired: Event | None = None
         self.last: dict[str, float] = {}
 
     def set_baseline_end(self, frame: int) -> None:
-        """t = 0 was found from the data at ``frame``: the good pairs before it are the span's baseline."""
-        self._pre_span = [h[3] for h in self._history if h[0] < frame and np.isfinite(h[3])]
-        self._flow_run = [r for r in self._flow_run if r[0] >= frame]
+        """t = 0 was found from the data at ``frame``: the pairs before it are baseline (noise), not evidence."""
+        run, self._excursion, self.cusum = self._excursion, [], 0.0
+        for r in run:
+            if r[0] < frame:
+                self._quiet(r[3])
+                continue
+            self.cusum = max(0.0, self.cusum + r[2] - r[4])
+            self._excursion = [*self._excursion, r] if self.cusum > 0 else []
+
+    def _quiet(self, flow: WallFlow) -> None:
+        """A pair without evidence: it measures the span's noise and the drift."""
+        self._spans.append(flow.span)
+        del self._spans[:-NOISE_PAIRS]
+        if np.isfinite(flow.span_se):
+            self._ses.append(flow.span_se)
+            del self._ses[:-NOISE_PAIRS]
+        self._drifts.append(0.5 * (flow.u_left + flow.u_right))
+        self._drifts = self._drifts[-self.drift_window:]
+        self.drift_px = float(np.median(self._drifts))
 
     def walls_now(self) -> tuple[float, float]:
         """The wall columns in the current frame (configured + accumulated drift)."""
         return self.walls_px[0] + self.shift_px, self.walls_px[1] + self.shift_px
 
-    def _threshold(self, flow: WallFlow) -> float:
-        terms = [self.floor_px]
-        if len(self._pre_span) >= 2:
-            terms.append(self.k_sd * float(np.std(self._pre_span, ddof=1)))
-        if len(self._spans) >= 5:
+    def noise_sd(self) -> float:
+        """The span's noise SD, px per frame, as the detector uses it now (see the class docstring)."""
+        terms = [self.sd_floor_px]
+        if len(self._spans) >= NOISE_MIN_PAIRS:
             d = np.diff(self._spans[-NOISE_PAIRS:])
-            terms.append(self.k_sd * 1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2.0))
-        if np.isfinite(flow.span_se):
-            terms.append(self.k_se * flow.span_se)
+            # mean absolute deviation (x 1.2533 = SD for Gaussian noise): efficient on the few pairs of an
+            # early detachment, and an outlier makes it larger, never smaller
+            terms.append(1.2533 * float(np.mean(np.abs(d - np.median(d)))) / np.sqrt(2.0))
+        if len(self._spans) < NOISE_TRUST_PAIRS and self._ses:
+            terms.append(self.se_factor * float(np.median(self._ses)))
         return max(terms)
 
     def update(self, x: np.ndarray, y: np.ndarray, u: np.ndarray, valid: np.ndarray | None,
@@ -341,34 +379,32 @@ class WallDetachmentDetector:
         flow = wall_flow(x, y, u, valid, walls, in_gel=in_gel, band_spacings=self.band_spacings)
         pre = time_s < 0
         good_flow = not pair_bad and np.isfinite(flow.span)
-        ratio = float("nan")
-        if good_flow:
-            thr = self._threshold(flow)
-            ratio = flow.span / thr
-            in_excess = ratio > 1.0
-            if not in_excess and not self._flow_run:
-                self._spans.append(flow.span)
-                del self._spans[:-NOISE_PAIRS]
-                self._drifts.append(0.5 * (flow.u_left + flow.u_right))
-                self._drifts = self._drifts[-self.drift_window:]
-                self.drift_px = float(np.median(self._drifts))
-            if pre:
-                self._pre_span.append(flow.span)
-        self.shift_px += self.drift_px  # the stage moves on during bad pairs too
-        self.last = {"span_px": flow.span, "u_left_px": flow.u_left, "u_right_px": flow.u_right,
-                     "drift_px": self.drift_px, "ratio": ratio}
-        if self.fired is not None:
-            return []
+        z = float("nan")
         out: list[Event] = []
         if good_flow:
-            self._history.append((index, time_s, ratio, flow.span))
+            sd = self.noise_sd()
+            z = flow.span / sd
+            k = max(self.k_ref, self.min_speed_px / sd)
+            self._history.append((index, time_s, z, flow.span))
             del self._history[:-MAX_HISTORY]
-            if ratio > 1.0 and not pre:
-                self._flow_run.append((index, time_s, ratio, flow, thr))
-            else:
-                self._flow_run = []
-            if len(self._flow_run) >= self.m_frames or (self._flow_run and ratio >= self.strong_ratio):
-                out.append(self._fire_flow())
+            if pre:
+                self._quiet(flow)
+            elif self.fired is None:
+                self.cusum = max(0.0, self.cusum + z - k)
+                if self.cusum > 0:
+                    self._excursion.append((index, time_s, z, flow, k))
+                else:  # the excursion died out: it was noise
+                    for r in self._excursion:
+                        self._quiet(r[3])
+                    self._quiet(flow)
+                    self._excursion = []
+                if self.cusum >= self.h:
+                    out.append(self._fire_flow())
+        self.shift_px += self.drift_px  # the stage moves on during bad pairs too
+        self.last = {"span_px": flow.span, "u_left_px": flow.u_left, "u_right_px": flow.u_right,
+                     "drift_px": self.drift_px, "z": z, "cusum": self.cusum}
+        if self.fired is not None and not out:
+            return []
         if out:
             return out
         if seg is not None and seg.area_px > 0 and not frame_bad:
@@ -392,28 +428,33 @@ class WallDetachmentDetector:
         return out
 
     def _fire_flow(self) -> Event:
-        run = self._flow_run
-        while len(run) > 1 and run[0][2] < 0.5 * run[1][2]:  # a marginal pair just before the real onset
-            run = run[1:]
-        i, t = run[0][0], run[0][1]
-        margin = min(r[2] for r in run)
-        flow, thr = self._flow_run[-1][3], self._flow_run[-1][4]
-        rel_l, rel_r = flow.u_left - self.drift_px, self.drift_px - flow.u_right
-        named = [n for n, a in (("left", rel_l), ("right", rel_r)) if a >= self.wall_share * flow.span]
+        run = self._excursion
+        # the change point: the start that maximises the likelihood ratio of a mean shift, (sum z)^2 / n
+        zs = np.array([r[2] for r in run])
+        tail = np.cumsum(zs[::-1])[::-1]
+        start = int(np.argmax(np.where(tail > 0, tail**2, 0.0) / np.arange(len(zs), 0, -1)))
+        i, t = run[start][0], run[start][1]
+        flows = [r[3] for r in run[start:]]
+        span = float(np.mean([f.span for f in flows]))
+        rel_l = float(np.mean([f.u_left for f in flows])) - self.drift_px
+        rel_r = self.drift_px - float(np.mean([f.u_right for f in flows]))
+        named = [n for n, a in (("left", rel_l), ("right", rel_r)) if a >= self.wall_share * span]
         wall = "both" if len(named) != 1 else named[0]
-        detail = (f"wall={wall}: span shrinking {flow.span:.3f} px/frame ({margin:.1f}x threshold {thr:.3f}) "
-                  f"for {len(run)} pair(s); normal motion left {rel_l:+.3f}, right {rel_r:+.3f} px/frame "
-                  f"relative to drift {self.drift_px:+.3f}")
+        margin = self.cusum / self.h
+        detail = (f"wall={wall}: span shrinking {span:.3f} px/frame over {len(flows)} pair(s), CUSUM "
+                  f"{self.cusum:.1f} noise SDs ({margin:.1f}x threshold {self.h:g}, SD {self.noise_sd():.3f} px); "
+                  f"normal motion left {rel_l:+.3f}, right {rel_r:+.3f} px/frame relative to drift "
+                  f"{self.drift_px:+.3f}")
         self.fired = Event("detachment", int(i), float(t), confidence_from_margin(margin), detail)
         return self.fired
 
     def _fire_mask(self) -> Event:
         i, t = self._mask_run[0][0], self._mask_run[0][1]
-        # back to the start of the flow excess (above half the threshold) that led up to it
-        for j, tj, r, _ in reversed(self._history):
+        # back to the start of the flow excess (over 2 SDs and min_speed_px) that led up to it
+        for j, tj, z, span in reversed(self._history):
             if j >= i:
                 continue
-            if not r > 0.5:
+            if not (z >= 2.0 and span >= self.min_speed_px):
                 break
             i, t = j, tj
         margin = min(r[2] for r in self._mask_run)

@@ -113,6 +113,10 @@ class SyntheticSourceConfig(_Strict):
     detach_wall: Literal["both", "left", "right"] = Field(
         "both", description="Which wall lets go (pinned-detach): one wall moves the gel edge away from it only."
     )
+    detach_ramp_frames: float = Field(
+        0.0, ge=0, le=100, description="Time constant, frames, over which the detaching gel's speed builds up "
+        "(pinned-detach; 0: at once)."
+    )
     uncaging_frame: int = Field(
         0, ge=0, description="Frame of the UV uncaging: before it no motion, the uncaging channel steps up at it."
     )

@@ -126,8 +126,8 @@ def test_a_slow_detachment_is_found_and_bad_pairs_are_skipped():
     events, _ = _detect(detach_at=20, wall="left", rate=0.0015, bad=(20, 21))
     (ev, at), = events
     assert ev.frame == 22 and at == 22 and "wall=left" in ev.detail
-    # just over the threshold (~2x): a second pair must confirm it
-    events, _ = _detect(detach_at=20, wall="both", rate=0.0003, noise=0.005)
+    # 0.11 px/frame of span, 7 noise SDs: one pair is short of the CUSUM threshold, a second confirms it
+    events, _ = _detect(detach_at=20, wall="both", rate=0.00045, noise=0.005)
     (ev, at), = events
     assert ev.frame == 20 and at == 21 and ev.confidence < 0.9
     # one huge bad pair before (a flash, or a defocused frame's garbage field) is no evidence
@@ -162,3 +162,29 @@ def test_detachment_from_the_masks_follows_the_drift():
         seg = segment_gel(render(gel, seed=i), walls_px=WALLS)
         events += det.update(x, x, zero, np.zeros((16, 16), bool), seg, index=i, time_s=i - 3.0)
     assert [e.frame for e in events] == [10] and "wall=right" in events[0].detail
+
+
+def test_a_detachment_whose_speed_builds_up_is_found_within_two_frames():
+    # the edge speed grows as 1 - exp(-(i - 19) / 2): 0.39, 0.63, 0.78, ... of 0.3 px/frame at the free edge
+    rng = np.random.default_rng(5)
+    det = WallDetachmentDetector(walls_px=WALLS_F)
+    events = []
+    for i in range(1, 40):
+        u, _ = _field(i, rng=rng, noise=0.05, drift=(0.3, -0.2))
+        if i >= 20:
+            u = u - 0.001 * (1 - np.exp(-(i - 19) / 2.0)) * (GRID[None, :] - GRID.mean())
+        events += [(e, i) for e in det.update(GRID, GRID, u, None, None, index=i, time_s=i - 5.0)]
+    (ev, at), = events
+    assert 20 <= ev.frame <= 22 and at <= 22 and "wall=both" in ev.detail
+
+
+def test_a_persistent_piv_bias_below_the_slowest_detachment_is_not_detachment():
+    # PIV reads the span 0.03 px/frame too short on every pair (2 noise SDs): a CUSUM with a reference of
+    # 1 SD would add it up; the reference of at least min_speed_px (0.05 px/frame) does not
+    rng = np.random.default_rng(6)
+    det = WallDetachmentDetector(walls_px=WALLS_F)
+    for i in range(1, 120):
+        u, _ = _field(i, rng=rng, noise=0.06)
+        u = u + np.where(GRID < 160, 0.015, -0.015)[None, :]
+        assert det.update(GRID, GRID, u, None, None, index=i, time_s=i - 5.0) == []
+    assert det.noise_sd() < 0.03

@@ -23,7 +23,8 @@ pre-uncaging baseline), the stall delay, and the bad-frame recall against the
 camera's flash/defocus truth. Confidence calibration: the share of correct
 detachment events per confidence bin over all runs.
 
-    python -m gelstream.tools.eval_detect [--runs 20] [--kinds detach-mid,still] [--json out.json]
+    python -m gelstream.tools.eval_detect [--runs 20] [--first-seed 0] [--kinds detach-mid,still] [--json out.json]
+    python -m gelstream.tools.eval_detect --merge a.json b.json --json all.json     # chunks -> one table
 """
 
 from __future__ import annotations
@@ -77,6 +78,8 @@ class RunResult:
     summary: dict[str, float] = field(default_factory=dict)
     flagged_bad: list[int] = field(default_factory=list)
     seconds: float = 0.0
+    peak_evidence: float | None = None
+    """Largest detachment evidence (CUSUM / its threshold) reached before any detachment fired (pinned runs)."""
 
     @property
     def uncaging_frame(self) -> int:
@@ -105,8 +108,10 @@ def make_spec(kind: str, seed: int) -> RunSpec:
         detach = n - int(rng.integers(6, 11))
     elif kind in ("detach-mid", "detach-slow", "detach-fast", "detach-one-wall"):
         detach = int(rng.integers(u + 10, max(u + 11, n - 12)))
-    if kind == "detach-slow":
+    ramp = 0.0
+    if kind == "detach-slow":  # slow, and its speed builds up over a frame or two
         rate = float(rng.uniform(0.0015, 0.0025))
+        ramp = float(rng.uniform(0.5, 2.0))
     elif kind == "detach-fast":
         rate = float(rng.uniform(0.02, 0.04))
     elif kind == "detach-one-wall":
@@ -121,7 +126,8 @@ def make_spec(kind: str, seed: int) -> RunSpec:
     mag = float(rng.uniform(0.0, 0.5))
     source = dict(
         kind="synthetic", motion=motion, n_frames=n, height_px=h, width_px=w, seed=int(1000 * KINDS.index(kind) + seed),
-        strain_rate_per_frame=rate, detach_frame=int(detach), detach_wall=wall, uncaging_frame=u,
+        strain_rate_per_frame=rate, detach_frame=int(detach), detach_wall=wall, detach_ramp_frames=round(ramp, 3),
+        uncaging_frame=u,
         flash_frames=sorted(set(flashes)), defocus_frames=defocus, bleach_per_min=float(rng.uniform(0.0, 5.0)),
         drift_px_per_frame=(round(mag * np.cos(ang), 3), round(mag * np.sin(ang), 3)),
         noise_rel=float(rng.uniform(0.01, 0.05)), texture=texture, gel_width_px=gel_w, gel_height_px=gel_h,
@@ -148,13 +154,17 @@ def run_chain(spec: RunSpec, *, preset: str = "balanced") -> RunResult:
     prev = cam.image(0)[0]
     oa.observe_frame(prev, index=0)
     events = []
+    wall = oa._wall
+    peak = 0.0 if wall is not None else None
     for i in range(1, cam.n_frames):
         img = cam.image(i)[0]
         up = oa.update(piv(prev, img, preset=preset), img, index=i, time_s=(i - u0) * INTERVAL_S)
         events += [{"kind": e.kind, "frame": e.frame, "emitted_frame": e.emitted_frame,
                     "confidence": round(e.confidence, 4), "detail": e.detail} for e in up.events]
+        if wall is not None and wall.fired is None:
+            peak = max(peak, wall.cusum / wall.h)
         prev = img
-    truth_bad = [i for i in range(cam.n_frames) if cam.truth(i).get("flash") or cam.truth(i).get("defocus")]
+    truth_bad = sorted(set(cfg.flash_frames) | set(cfg.defocus_frames))
     flagged = [i for i in range(cam.n_frames) if oa._quality.frame_bad(i)]
     motion = spec.source["motion"]
     return RunResult(
@@ -163,7 +173,7 @@ def run_chain(spec: RunSpec, *, preset: str = "balanced") -> RunResult:
         truth_wall=spec.source["detach_wall"] if motion == "pinned-detach" else None,
         truth_onset=None if motion == "still" else u0 + 1, truth_bad=truth_bad, events=events,
         summary={k: float(v) for k, v in oa.summary().items()}, flagged_bad=flagged,
-        seconds=time.perf_counter() - t0,
+        seconds=time.perf_counter() - t0, peak_evidence=None if peak is None else round(float(peak), 3),
     )
 
 
@@ -210,6 +220,8 @@ def score(results: list[RunResult]) -> dict[str, Any]:
             row.update(frame_delay=_stats(d_frame), emitted_delay=_stats(d_emit), within_target=ok / len(rs),
                        misses=misses, wall_named=wall_ok)
         row["false_detachments"] = false_det
+        peaks = [r.peak_evidence for r in rs if r.truth_detach is None and r.peak_evidence is not None]
+        row["peak_evidence_max"] = float(max(peaks)) if peaks else None
         s_delay, false_stall, no_base = [], 0, 0
         for r in rs:
             st = _first(r, "stall_end")
@@ -274,26 +286,59 @@ def table(scored: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def load_runs(path: str) -> list[RunResult]:
+    """The per-run results of an earlier ``--json`` file."""
+    with open(path) as fh:
+        doc = json.load(fh)
+    names = set(RunResult.__dataclass_fields__)
+    return [RunResult(**{k: v for k, v in r.items() if k in names}) for r in doc["runs"]]
+
+
+def merge_runs(*groups: list[RunResult]) -> list[RunResult]:
+    """Runs of several files in one list, in kind order then seed order; a (kind, seed) run given twice is
+    an error (two evaluations of different code must not be mixed silently)."""
+    seen: dict[tuple[str, int], RunResult] = {}
+    for runs in groups:
+        for r in runs:
+            key = (r.kind, int(r.seed))
+            if key in seen:
+                raise SystemExit(f"--merge: run {r.kind}:{r.seed} is in two files; merge disjoint seed ranges")
+            seen[key] = r
+    order = {k: i for i, k in enumerate(KINDS)}
+    return sorted(seen.values(), key=lambda r: (order.get(r.kind, len(order)), r.seed))
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the evaluation; print the tables; write JSON with ``--json``."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--runs", type=int, default=20, help="runs per kind (default 20)")
+    p.add_argument("--first-seed", type=int, default=0,
+                   help="seed of the first run: seeds first-seed .. first-seed + runs - 1 (to run in chunks)")
     p.add_argument("--kinds", default=",".join(KINDS), help=f"comma-separated subset of {','.join(KINDS)}")
     p.add_argument("--preset", default="balanced", help="PIV preset (the demo's: balanced)")
     p.add_argument("--json", default=None, help="write the per-run results and the tables here")
     p.add_argument("--max-minutes", type=float, default=60.0, help="stop starting new runs after this long")
     p.add_argument("--seeds", default=None, help="comma-separated kind:seed runs only (e.g. still:17,detach-mid:6)")
     p.add_argument("--rescore", default=None, help="print the tables of an earlier --json file (no runs)")
+    p.add_argument("--merge", nargs="+", default=None, metavar="JSON",
+                   help="merge the runs of these --json files (disjoint kinds/seeds), print the tables, and "
+                        "write them all to --json")
     a = p.parse_args(argv)
     if a.rescore:
-        with open(a.rescore) as fh:
-            runs = [RunResult(**{k: v for k, v in r.items()}) for r in json.load(fh)["runs"]]
-        print(table(score(runs)))
+        print(table(score(load_runs(a.rescore))))
+        return 0
+    if a.merge:
+        results = merge_runs(*(load_runs(f) for f in a.merge))
+        print(table(score(results)))
+        if a.json:
+            _dump(a, results)
         return 0
     if a.seeds:
         results = [run_chain(make_spec(k, int(sd)), preset=a.preset)
                    for k, sd in (x.split(":") for x in a.seeds.split(","))]
         print(table(score(results)))
+        if a.json:
+            _dump(a, results)
         return 0
     kinds = [k for k in a.kinds.split(",") if k]
     bad = [k for k in kinds if k not in KINDS]
@@ -301,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--kinds {bad}: choose from {','.join(KINDS)}")
     t_end = time.monotonic() + 60 * a.max_minutes
     results: list[RunResult] = []
-    for seed in range(a.runs):  # seed-major: a run stopped by --max-minutes has every kind alike
+    for seed in range(a.first_seed, a.first_seed + a.runs):  # seed-major: a cut-short run has every kind alike
         if time.monotonic() > t_end:
             print(f"stopped after {a.max_minutes} min: {len(results)} runs", file=sys.stderr)
             break
@@ -318,7 +363,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _dump(a: argparse.Namespace, results: list[RunResult]) -> None:
     with open(a.json, "w") as fh:
-        json.dump({"preset": a.preset, "runs_per_kind": a.runs, "interval_s": INTERVAL_S, **score(results),
+        per_kind = {k: sum(r.kind == k for r in results) for k in dict.fromkeys(r.kind for r in results)}
+        json.dump({"preset": a.preset, "runs_per_kind": per_kind, "interval_s": INTERVAL_S, **score(results),
                    "runs": [r.__dict__ for r in results]}, fh, indent=1, default=str)
 
 

@@ -225,6 +225,25 @@ def _stall(t: np.ndarray, x: np.ndarray, bad: np.ndarray | None = None) -> timin
     return timing.stall_time(t, x, bad=bad)
 
 
+def _live_stall(t: np.ndarray, summary: dict[str, Any], key: str, code_key: str) -> tuple[float, int, str] | None:
+    """The stall the live analysis found (run_stop's ``analysis_summary``): (time, index into ``t``, reason).
+
+    The live field stall is tested on the median step over the gel interior, which run.h5 does not keep
+    (``/metrics/hencky_areal`` is the mean): the report takes the live value where the run has one, so that
+    it and the live event agree. None when the run has no summary (a run that was killed).
+    """
+    if key not in summary or code_key not in summary:
+        return None
+    ts, code = summary[key], summary[code_key]
+    ts = float("nan") if ts is None else float(ts)
+    reasons = {float(v): k for k, v in timing.STALL_REASON_CODES.items()}
+    reason = reasons.get(float("nan") if code is None else float(code), "")
+    if not np.isfinite(ts):
+        return float("nan"), -1, reason or timing.NEVER_LEFT
+    at = np.flatnonzero(np.isclose(t, ts, rtol=0, atol=1e-6))
+    return ts, int(at[0]) if at.size else int(np.searchsorted(t, ts)), ""
+
+
 def _last_finite(x: np.ndarray | None) -> float:
     if x is None:
         return float("nan")
@@ -253,14 +272,24 @@ def per_run(run: RunData) -> dict[str, Any]:
     field_x = m.get("hencky_areal_cum", np.full(len(t), nan))
     bnd_x = m.get("boundary_hencky_cum")
     step, bad = _field_step(m, len(t))
-    st_f = _stall(t, step, bad)  # the field strain on its per-pair step, the boundary strain on its level
+    # the field strain on its per-pair step, the boundary strain on its level; the live values where present
+    st_f = _stall(t, step, bad)
+    f_time, f_index, f_reason = st_f.time_s, st_f.index, getattr(st_f, "reason", "") or (
+        "" if st_f.index >= 0 else timing.NEVER_LEFT)
+    live = _live_stall(t, run.summary, "stall_time_s", "stall_reason_code")
+    if live is not None:
+        f_time, f_index, f_reason = live
     st_b = _stall(t, bnd_x, bad) if bnd_x is not None and np.isfinite(bnd_x).any() else None
-    rt = timing.rise_time(t, field_x, start_index=max(st_f.index, 0))
+    b_time = st_b.time_s if st_b is not None else nan
+    live_b = _live_stall(t, run.summary, "stall_time_boundary_s", "stall_boundary_reason_code")
+    if live_b is not None:
+        b_time = live_b[0]
+    rt = timing.rise_time(t, field_x, start_index=max(f_index, 0))
     v: dict[str, Any] = {
         "run": run.label, "condition": run.condition, "boundary": run.boundary, "name": run.name,
         "path": str(run.path), "pairs": len(t),
-        "stall_field_s": st_f.time_s, "stall_boundary_s": st_b.time_s if st_b is not None else nan,
-        "stall_reason": getattr(st_f, "reason", "") or ("" if st_f.index >= 0 else "never left the baseline"),
+        "stall_field_s": f_time, "stall_boundary_s": b_time,
+        "stall_reason": f_reason,
         "rise_s": rt.rise_time_s, "t10_s": rt.t10_s, "t90_s": rt.t90_s,
         "final_field": _last_finite(field_x), "final_boundary": _last_finite(bnd_x),
         "final_paper": _last_finite(m.get("hencky_paper_cum")),
@@ -279,7 +308,7 @@ def per_run(run: RunData) -> dict[str, Any]:
     df = run.truth_attrs.get("detach_frame")
     v["detach_truth_frame"] = int(df) if df is not None and int(df) >= 0 else None
     # exponential rise: free gels from the stall end (t = 0 without one), pinned gels from the detachment
-    t0 = v["detach_s"] if np.isfinite(v["detach_s"]) else (st_f.time_s if np.isfinite(st_f.time_s) else 0.0)
+    t0 = v["detach_s"] if np.isfinite(v["detach_s"]) else (f_time if np.isfinite(f_time) else 0.0)
     fit = exponential_rise(t, field_x, t0_s=float(t0))
     span = float(np.nanmax(t) - t0) if len(t) else 0.0
     dt = float(np.nanmedian(np.diff(t))) if len(t) > 1 else 0.0
