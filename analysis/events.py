@@ -8,9 +8,10 @@ EVENT_KINDS = ("stall_end", "detachment", "hourglass", "local_rupture", "global_
 
 CONFIDENCE_MEANING = (
     "confidence in [0.5, 1]: 0.5 + 0.5 * min(1, (margin - 1) / 2), where margin is the evidence over its "
-    "threshold (the smallest over the frames that confirmed it); 0.5 = just at threshold, 1 = at 3x the "
-    "threshold or more. Calibrated in docs/detection.md: the fraction of true events among those emitted "
-    "at each confidence bin."
+    "threshold (a detachment from the flow: the CUSUM of the wall-to-wall span rate at the firing pair over "
+    "its threshold, in noise SDs; otherwise the smallest ratio over the frames that confirmed it); 0.5 = just "
+    "at threshold, 1 = at 3x the threshold or more. Calibrated in docs/detection.md: the fraction of true "
+    "events among those emitted at each confidence bin."
 )
 """What an event's ``confidence`` means (the same for every detector)."""
 

@@ -80,7 +80,7 @@ class PathwayDetector:
 
     def __init__(self, *, enabled: tuple[str, ...], walls_px: tuple[float, float] | None = None,
                  m_frames: int = 2, baseline_frames: int = 3, wall_tol_px: float = 12.0,
-                 contact_drop: float = 0.5, neck_ratio: float = 0.8, min_hole_frac: float = 0.01,
+                 contact_drop: float = 0.5, neck_ratio: float = 0.9, min_hole_frac: float = 0.01,
                  min_piece_frac: float = 0.1) -> None:
         bad = [e for e in enabled if e not in MASK_EVENTS]
         if bad:

@@ -188,3 +188,13 @@ def test_a_persistent_piv_bias_below_the_slowest_detachment_is_not_detachment():
         u = u + np.where(GRID < 160, 0.015, -0.015)[None, :]
         assert det.update(GRID, GRID, u, None, None, index=i, time_s=i - 5.0) == []
     assert det.noise_sd() < 0.03
+
+
+def test_a_mild_neck_is_an_hourglass_a_uniformly_thinning_pinned_gel_is_not():
+    # a neck 12 % narrower than the gel near both walls (the synthetic hourglass's late depth) fires
+    neck = hourglass(neck=0.87)
+    assert neck[:, 128].sum() / neck[:, 40].sum() == pytest.approx(0.88, abs=0.02)
+    assert [e.kind for e in _run([*BASE, neck, neck, neck])] == ["hourglass"]
+    # a pinned gel thinning by 25 % everywhere (contracting along the walls, no neck) does not
+    thin = slab(y0=70 + 15, y1=186 - 14)
+    assert _run([*BASE, thin, thin, thin]) == []
