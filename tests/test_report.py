@@ -22,7 +22,7 @@ T0_S, TAU_S, AMP, DT_S = 20.0, 15.0, 0.08, 1.0
 
 
 def _write_run(out_dir, *, seed: int, n: int = 120, name: str = "run", c_sd: float = 0.1, t0_s: float = T0_S,
-               detach: bool = True) -> None:
+               detach: bool = True, summary: dict | None = None) -> None:
     """A run whose accumulated strain is 0 until t0 then -AMP (1 - exp(-(t-t0)/TAU)), plus small noise.
 
     ``cos2theta`` is N(0, c_sd) per frame, ``q_abs`` uniform, activity exp(-0.05 t) after a detachment at 25 s.
@@ -53,7 +53,7 @@ def _write_run(out_dir, *, seed: int, n: int = 120, name: str = "run", c_sd: flo
     for s in sinks:
         if detach:
             s.write_event(Event("detachment", 30, 25.0, 0.9, "test"))
-        s.close({"reason": "completed"})
+        s.close({"reason": "completed", **({"analysis_summary": summary} if summary else {})})
 
 
 def test_report_recovers_known_stall_rise_tau_and_decay(tmp_path):
@@ -168,3 +168,21 @@ def test_count_bursts_finds_jumps_above_the_earlier_rows_only():
     burst[[15, 16, 30]] = [9.0, 8.0, 12.0]  # two bursts (15-16 is one), the decay of a free gel is none
     assert count_bursts(burst) == 2
     assert count_bursts(np.linspace(10, 2, 40)) == 0
+
+
+def test_the_report_takes_the_stall_the_live_analysis_found(tmp_path):
+    # live, the field stall is tested on the median step over the gel interior (not in run.h5): the report
+    # must give the live value where the run's run_stop has it, and its own only for a run without one
+    from gelstream.tools.report_data import load_run, per_run
+
+    live = {"stall_time_s": 29.0, "stall_reason_code": 0.0, "stall_time_boundary_s": 31.0,
+            "stall_boundary_reason_code": 0.0}
+    _write_run(tmp_path / "live", seed=1, summary=live)
+    v = per_run(load_run(tmp_path / "live" / "run.h5"))
+    assert v["stall_field_s"] == 29.0 and v["stall_boundary_s"] == 31.0 and v["stall_reason"] == ""
+    _write_run(tmp_path / "nan", seed=1, summary={**live, "stall_time_s": float("nan"), "stall_reason_code": 1.0})
+    v = per_run(load_run(tmp_path / "nan" / "run.h5"))
+    assert np.isnan(v["stall_field_s"]) and v["stall_reason"] == "no pre-uncaging frames"
+    _write_run(tmp_path / "none", seed=1)
+    v = per_run(load_run(tmp_path / "none" / "run.h5"))
+    assert T0_S <= v["stall_field_s"] <= T0_S + 4 * DT_S  # recomputed from the stored steps
