@@ -49,7 +49,7 @@ from .messages import (
     encode,
 )
 from .reorder import ReorderBuffer
-from .sockets import Endpoints, HandshakeMonitor, Liveness, Ticker, gaps, make_socket
+from .sockets import Endpoints, HandshakeMonitor, LazySocket, Liveness, Ticker, gaps, make_socket
 from .stage import MAX_PENDING, StopFlag, count_bad, decode_counted, stage_logger
 
 log = stage_logger("aggregator")
@@ -316,6 +316,8 @@ class Aggregator:
         if self.online is not None:
             for ev in self.online.finish():
                 self._event(ev)
+        for sink in self.sinks:  # a sink behind a queue (rerun) reports the images it dropped
+            self.counts.update(getattr(sink, "run_stop_counts", dict)())
         for k, v in self.buffer.counts.items():
             self.counts[k] = max(self.counts[k], v) if k == "pending_peak" else self.counts[k] + v
         self.buffer.counts.clear()
@@ -376,7 +378,7 @@ class Aggregator:
         h = [m.get("hencky_areal") for m in self.metrics_log]
         h = [x for x in h if x is not None]
         tim: dict[str, float] = {}
-        for key in ("piv_s", "analysis_s", "latency_s"):
+        for key in ("piv_s", "analysis_s", "sinks_s", "latency_s"):
             vals = [t[key] for t in self.timings if key in t]
             if vals:
                 tim[f"{key[:-2]}_median_s"] = float(np.median(vals))
@@ -490,8 +492,10 @@ class _AggregatorStage:
         self.auth = start_authenticator(self.ctx, keys)  # with keys: only the run's peers get through the handshake
         self.pull = make_socket(self.ctx, zmq.PULL, hwm=8, bind=endpoints.collect, keys=keys)
         self.pub = make_socket(self.ctx, zmq.XPUB, hwm=64, bind=endpoints.events, keys=keys)
-        self.confirm = make_socket(self.ctx, zmq.DEALER, hwm=64, connect=endpoints.work, identity=b"aggregator",
-                                   keys=keys)
+        endpoints = endpoints.bound("collect", self.pull).bound("events", self.pub)  # port 0: report the ports got
+        # the source's port is known once it has bound it: connected at the first confirmation
+        self.confirm = LazySocket(self.ctx, zmq.DEALER, hwm=64, endpoints=endpoints, name="work",
+                                  identity=b"aggregator", keys=keys)
         self.pub.setsockopt(zmq.XPUB_VERBOSE, 1)
         self.monitor = HandshakeMonitor(self.pull)
         log.info("listening: collect=%s events=%s -> %s", endpoints.collect, endpoints.events, out_dir)

@@ -144,7 +144,10 @@ class _SourceStage:
         self.auth = start_authenticator(self.ctx, keys)  # with keys: only the run's peers get through
         self.router = make_socket(self.ctx, zmq.ROUTER, hwm=max(self.cfg.hwm_messages, 8), bind=endpoints.work,
                                   keys=keys)
-        self.push = make_socket(self.ctx, zmq.PUSH, hwm=self.cfg.hwm_messages, connect=endpoints.collect, keys=keys)
+        endpoints = endpoints.bound("work", self.router)  # port 0: report the port got
+        log.info("listening: work=%s", endpoints.work)
+        self.push = make_socket(self.ctx, zmq.PUSH, hwm=self.cfg.hwm_messages,
+                                connect=endpoints.resolve("collect", stop=stop), keys=keys)
         self.counts: Counter = Counter()
         self.frames_q: queue.Queue = queue.Queue(maxsize=2)
         self.reader_stop = threading.Event()

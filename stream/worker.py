@@ -194,6 +194,8 @@ class _WorkerStage:
         self.credit = credit or self.cfg.worker_credit
         self.first_contact_s = first_contact_s if first_contact_s is not None else (
             scene.first_contact_s() if scene is not None else self.cfg.start_up_s + 2 * self.cfg.peer_timeout_s)
+        # port 0: the ports the binders got
+        endpoints = endpoints.resolved(timeout_s=self.first_contact_s, stop=self.stop)
         self.ctx = zmq.Context()
         self.dealer = make_socket(self.ctx, zmq.DEALER, hwm=max(self.cfg.hwm_messages, self.credit + 2),
                                   connect=endpoints.work, identity=self.worker.encode(), keys=keys)
