@@ -15,6 +15,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from operator import attrgetter
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
@@ -74,8 +76,26 @@ class OnlineUpdate:
     events: list[Event] = field(default_factory=list)
 
 
+CONFIG_KEYS: dict[str, str] = {
+    "strain_fit_k": "strain_fit_k", "j_min": "j_min", "anisotropy_floor": "anisotropy_floor",
+    "anisotropy_floor_noise_sd": "anisotropy_floor_noise_sd", "order": "order", "intermittency": "intermittency",
+    "history_frames": "intermittency_history_frames", "intermittency_field": "intermittency_field",
+    "intermittency_snr_min": "intermittency_snr_min", "boundary_strain": "boundary_strain",
+    "segmentation_smooth_px": "segmentation_smooth_px", "segmentation_min_contrast": "segmentation_min_contrast",
+    "stall_k_sd": "stall_k_sd", "stall_m_frames": "stall_m_frames", "baseline_frames": "baseline_frames",
+    "G": "stress_model.G", "eta": "stress_model.eta", "zeta": "stress_model.zeta",
+    "beta_per_s": "stress_model.beta_per_s", "stress_tensor": "stress_model.tensor",
+}  # fmt: skip
+"""Keyword argument of `OnlineAnalysis` -> the attribute path of the scene's ``metrics`` (`MetricsConfig`) that
+sets it: the one place the two meet (`OnlineAnalysis.from_config`; tests check that every field is here and
+that the defaults agree)."""
+
+
 class OnlineAnalysis:
     """Per-pair metrics with the state they need, configured once per run.
+
+    A run builds it with `from_config` from the scene's ``metrics`` (`gelstream.contract.scene.MetricsConfig`);
+    the keyword arguments below are the same knobs for direct use.
 
     Parameters
     ----------
@@ -136,6 +156,31 @@ class OnlineAnalysis:
         `segmentation.segment_gel`'s ``smooth_px`` and ``min_contrast`` (a sparse network,
         such as a small rendered lattice, needs a lower contrast than a dense gel).
     """
+
+    @classmethod
+    def from_config(
+        cls,
+        metrics: Any,
+        *,
+        interval_s: float,
+        boundary: str = "free",
+        walls_px: tuple[float, float] | None = None,
+        events: Sequence[str] = (),
+        pixel_size_um: float = 1.0,
+        uncaging_time_s: float = 0.0,
+    ) -> OnlineAnalysis:
+        """The analysis a scene's ``metrics`` section asks for (every knob read through `CONFIG_KEYS`).
+
+        Parameters
+        ----------
+        metrics : MetricsConfig
+            The scene's ``metrics`` (any object with its attributes).
+        interval_s, boundary, walls_px, events, pixel_size_um, uncaging_time_s
+            The run's own parameters (as for the constructor).
+        """
+        knobs = {key: attrgetter(path)(metrics) for key, path in CONFIG_KEYS.items()}
+        return cls(interval_s=interval_s, boundary=boundary, walls_px=walls_px, events=events,
+                   pixel_size_um=pixel_size_um, uncaging_time_s=uncaging_time_s, **knobs)
 
     def __init__(
         self,

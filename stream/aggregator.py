@@ -59,20 +59,12 @@ INTERRUPT_DRAIN_S = 1.5
 
 
 def online_from_scene(scene: Scene, *, interval_s: float) -> OnlineAnalysis:
-    """The `OnlineAnalysis` a scene asks for, every option passed by keyword."""
-    m, b = scene.metrics, scene.boundary
-    walls = (b.left_wall_px, b.right_wall_px) if b.kind == "pinned" else None
-    return OnlineAnalysis(
-        interval_s=interval_s, boundary=b.kind, walls_px=walls, events=scene.enabled_events(),
-        strain_fit_k=m.strain_fit_k, j_min=m.j_min, anisotropy_floor=m.anisotropy_floor, order=m.order,
-        intermittency=m.intermittency, history_frames=m.intermittency_history_frames,
-        boundary_strain=m.boundary_strain, G=m.stress_model.G, eta=m.stress_model.eta, zeta=m.stress_model.zeta,
-        beta_per_s=m.stress_model.beta_per_s, stall_k_sd=m.stall_k_sd, stall_m_frames=m.stall_m_frames,
-        baseline_frames=m.baseline_frames, pixel_size_um=scene.pixel_size_um,
-        uncaging_time_s=scene.uncaging_offset_s, segmentation_smooth_px=m.segmentation_smooth_px,
-        segmentation_min_contrast=m.segmentation_min_contrast,
-        anisotropy_floor_noise_sd=m.anisotropy_floor_noise_sd, intermittency_field=m.intermittency_field,
-        intermittency_snr_min=m.intermittency_snr_min, stress_tensor=m.stress_model.tensor,
+    """The `OnlineAnalysis` a scene asks for: its ``metrics`` section, boundary, events, pixel size, t = 0."""
+    b = scene.boundary
+    return OnlineAnalysis.from_config(
+        scene.metrics, interval_s=interval_s, boundary=b.kind, events=scene.enabled_events(),
+        walls_px=(b.left_wall_px, b.right_wall_px) if b.kind == "pinned" else None,
+        pixel_size_um=scene.pixel_size_um, uncaging_time_s=scene.uncaging_offset_s,
     )
 
 
@@ -173,6 +165,7 @@ class Aggregator:
             count_bad(err, self.counts, log, where="collect")
             return
         self.received.append(result.seq)
+        self.counts["wire_bytes_results"] += sum(a.nbytes for a in msg.arrays.values())
         self.buffer.add_result(result.seq, result)
 
     def _bad(self, key: str, text: str) -> None:

@@ -90,6 +90,11 @@ class FieldResult:
         return dict(self.field.settings) if self.field is not None else {}
 
 
+def payload_nbytes(parts: list[Any]) -> int:
+    """Bytes of a message's buffers (its parts after topic and header): what the wire counters add up."""
+    return sum(memoryview(p).nbytes if not hasattr(p, "buffer") else p.buffer.nbytes for p in parts[2:])
+
+
 def doc_parts(doc: Any) -> list[Any]:
     """The parts of a document without buffers (run_start, run_stop, ready, received, heartbeat, update)."""
     return encode(doc)
@@ -220,5 +225,5 @@ def event_from(msg: Message) -> Event:
 
 __all__ = [
     "FIELD_KEYS", "CodecError", "FieldResult", "Pair", "doc_parts", "event_doc", "event_from", "event_parts",
-    "field_from", "field_parts", "frame_from", "frame_parts", "pair_from", "pair_parts",
+    "field_from", "field_parts", "frame_from", "frame_parts", "pair_from", "pair_parts", "payload_nbytes",
 ]

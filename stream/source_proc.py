@@ -29,7 +29,7 @@ from gelstream.contract.frame import Frame
 from gelstream.contract.scene import Scene, check_scene_fits_frame
 from gelstream.errors import GelstreamError
 
-from .codec import doc_parts, frame_parts, pair_parts
+from .codec import doc_parts, frame_parts, pair_parts, payload_nbytes
 from .curve import CurveKeys, start_authenticator
 from .dispatch import Dispatcher, Send, ranges
 from .messages import (
@@ -311,8 +311,10 @@ class _SourceStage:
 
     def _send_frame(self, frame: Frame, *, reason: str) -> None:
         seq = self.dispatch.add_frame(frame, pair=not reason)
-        self.outbox.append(frame_parts(self.run_id, seq, frame, uncaging_signal=_signal(frame), reason=reason))
+        parts = frame_parts(self.run_id, seq, frame, uncaging_signal=_signal(frame), reason=reason)
+        self.outbox.append(parts)
         self.counts["frames_sent"] += 1
+        self.counts["wire_bytes_frames"] += payload_nbytes(parts)
         if reason:
             self.counts["frames_unanalysed"] += 1
 
@@ -336,6 +338,7 @@ class _SourceStage:
             except zmq.ZMQError:  # EHOSTUNREACH: the worker is gone
                 self._unsent(s)
                 continue
+            self.counts["wire_bytes_pairs"] += payload_nbytes(parts)
             sent = True
         return sent
 
