@@ -80,6 +80,8 @@ accumulated field over the gel with a noise guard, ``/offline`` is new, ``/event
 libver v110, gzip frames, ``units``/``description`` attributes, dimension scales, root attributes of the
 scene's physics, SWMR from creation."""
 LIBVER = ("v110", "v110")
+TIME_ORIGIN = "frames/time_origin_s"
+"""Scalar: the source time of t = 0 (0 until t = 0 is found from the data); what a resume adds back."""
 KNOWN_METRICS = (
     "hencky_areal",
     "hencky_areal_cum",
@@ -212,28 +214,7 @@ class Hdf5Sink:
         frame_shape: tuple[int, ...] | None = None, frame_dtype: str | None = None,
     ) -> None:
         self.path = claim_output(Path(path), overwrite=overwrite)
-        self.keep_frames = scene.outputs.keep_frames
-        self.frames_compression = scene.outputs.frames_compression
-        self.has_truth = has_truth
-        self.counts: dict[str, int] = {
-            "frames": 0,
-            "results": 0,
-            "events": 0,
-            "skipped_frames": 0,
-            "skipped_maps": 0,
-            "skipped_metrics": 0,
-            "piv_grid_changes": 0,
-            "late_metrics": 0,
-        }
-        self._truth_meta: dict[str, Any] = {}
-        src = scene.source
-        if src.kind == "synthetic" and src.motion == "pinned-detach" and src.detach_frame < src.n_frames:
-            self._truth_meta["detach_frame"] = int(src.detach_frame)
-        self._late: dict[str, dict[int, Any]] = {}
-        self._grid: tuple[np.ndarray, np.ndarray] | None = None
-        self._closed = False
-        self._laid_out = False  # the datasets of the first pair exist
-        self._settings_used: dict[str, Any] | None = None
+        self._init_state(scene, has_truth)
         f = h5py.File(self.path, "w", libver=LIBVER)
         self._f = f
         f.attrs["scene"] = scene.model_dump_json()
@@ -267,6 +248,7 @@ class Hdf5Sink:
         ev.attrs.update(attributes("events"))
         for name, dt in (("frames/uncaging_signal", "<f8"), ("frames/uncaging_signal_index", "<i8")):
             self._describe(f.create_dataset(name, (0,), maxshape=(None,), chunks=(256,), dtype=dt))
+        self._describe(f.create_dataset(TIME_ORIGIN, data=0.0))
         if has_truth:
             f.create_group("truth")
             self._series("truth/mean_areal_hencky", (), np.float64, np.nan, 0)
@@ -275,6 +257,72 @@ class Hdf5Sink:
             self._create_image_datasets(tuple(int(d) for d in frame_shape), np.dtype(frame_dtype))
         f.swmr_mode = True  # readers may open from now on
         f.flush()
+
+    def _init_state(self, scene: Scene, has_truth: bool) -> None:
+        self.keep_frames = scene.outputs.keep_frames
+        self.frames_compression = scene.outputs.frames_compression
+        self.has_truth = has_truth
+        self.counts: dict[str, int] = {
+            "frames": 0,
+            "results": 0,
+            "events": 0,
+            "skipped_frames": 0,
+            "skipped_maps": 0,
+            "skipped_metrics": 0,
+            "piv_grid_changes": 0,
+            "late_metrics": 0,
+        }
+        self._truth_meta: dict[str, Any] = {}
+        src = scene.source
+        if src.kind == "synthetic" and src.motion == "pinned-detach" and src.detach_frame < src.n_frames:
+            self._truth_meta["detach_frame"] = int(src.detach_frame)
+        self._late: dict[str, dict[int, Any]] = {}
+        self._grid: tuple[np.ndarray, np.ndarray] | None = None
+        self._closed = False
+        self._laid_out = False  # the datasets of the first pair exist
+        self._settings_used: dict[str, Any] | None = None
+
+    @classmethod
+    def reopen(cls, path: Path, scene: Scene, *, has_truth: bool) -> Hdf5Sink:
+        """Go on writing a ``run.h5`` that `gelstream.stream.resume.prepare_resume` made ready (append mode).
+
+        Every per-pair and per-frame dataset keeps its rows; the writes that follow append after
+        them, exactly as the live sink does, and the file enters SWMR mode again.
+
+        Parameters
+        ----------
+        path : Path
+            The prepared file (writable: not flagged open by a dead writer).
+        scene : Scene
+            The run's scene (as recorded).
+        has_truth : bool
+            The source carries ground truth.
+        """
+        from gelstream.stream.resume import pair_datasets
+
+        self = cls.__new__(cls)
+        self.path = Path(path)
+        self._init_state(scene, has_truth)
+        f = self._f = h5py.File(self.path, "r+", libver=LIBVER)
+        self._ds = {}
+        self._pair = []
+        for name in pair_datasets(f):
+            self._ds[name] = f[name]
+            self._pair.append(f[name])
+        if "piv/u" in f:
+            self._laid_out = True
+            self._grid = (f["piv/x"][()], f["piv/y"][()])
+        if "piv_settings_used" in f.attrs:
+            self._settings_used = json.loads(f.attrs["piv_settings_used"])
+        if TIME_ORIGIN not in f:
+            f.create_dataset(TIME_ORIGIN, data=0.0)
+            self._describe(f[TIME_ORIGIN])
+        self.counts["frames"] = int(f["frames/image"].shape[0]) if "frames/image" in f else 0
+        self.counts["results"] = int(f["frames/index"].shape[0])
+        self.counts["events"] = int(f["events"].shape[0])
+        f.swmr_mode = True
+        f.flush()
+        return self
 
     # -- helpers ------------------------------------------------------------------------
     @property
@@ -371,6 +419,9 @@ class Hdf5Sink:
             rows = ev[:]
             rows["time_s"] -= offset_s
             ev[:] = rows
+        if TIME_ORIGIN in self._f:  # a resume needs the source's own times back (root attributes come at close)
+            origin = self._f[TIME_ORIGIN]
+            origin[()] = float(origin[()]) + float(offset_s)
         self._f.flush()
 
     def write_frame(self, frame: Frame) -> None:
@@ -419,6 +470,8 @@ class Hdf5Sink:
         f, r = self._f, result
         if not self._laid_out:
             self._create_pair_datasets(r)
+        elif self._settings_used is None:  # a resumed file whose first writer died before closing
+            self._settings_used = dict(r.field.settings or {})
         index = self._d("frames/index")
         t = index.shape[0]
         for ds in self._pair:

@@ -65,6 +65,9 @@ OUTPUTS: tuple[Output, ...] = (
            "per-frame robust (10 % trimmed) mean of the uncaging channel (of the analysed image when there is "
            "none), the signal t = 0 is found from; one row per frame received", "uncaging signal"),
     Output("frames/uncaging_signal_index", "index", "frame number of each row of /frames/uncaging_signal", "frame"),
+    Output("frames/time_origin_s", "s", "source time of t = 0: 0 until t = 0 is found from the data, then the "
+           "uncaging frame's source time (time_s = source time - this); kept live so that a resume (--resume) "
+           "recovers the source's own times", "source time of t = 0"),
     # PIV
     Output("piv/x", "px", "column coordinate of the PIV window centres (dimension scale)", "x"),
     Output("piv/y", "px", "row coordinate of the PIV window centres (dimension scale)", "y"),
