@@ -438,9 +438,12 @@ class SyntheticSource:
         return {**self._counter.counts, "clipped_pixels": self.clipped_pixels,
                 "saturated_pixels": self.saturated_pixels}
 
+    start_index: int = 0
+    """Frames before this index are not made (a resumed run, `gelstream.stream.resume`)."""
+
     def __iter__(self) -> Iterator[Frame]:
         cam = self.camera
-        for i in range(cam.n_frames):
+        for i in range(self.start_index, cam.n_frames):
             clean = cam.clean(i)
             image, clipped = cam.image(i, clean)
             if i in cam.config.flash_frames:
@@ -455,7 +458,7 @@ class SyntheticSource:
                 self.clipped_pixels += clipped
             signal = robust_mean(cam.uncaging_image(i, clean) if cam.config.channels == 2 else image)
             self._counter.see(i, image)
-            self._pacer.wait(i)
+            self._pacer.wait(i - self.start_index)
             yield Frame(
                 index=i,
                 time_s=i * self.interval_s - self.uncaging_time_s,

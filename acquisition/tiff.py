@@ -259,6 +259,9 @@ class TiffSource:
         """Frames yielded and flagged so far."""
         return dict(self._counter.counts)
 
+    start_index: int = 0
+    """Frames before this index are neither read nor yielded (a resumed replay, `gelstream.stream.resume`)."""
+
     def __iter__(self) -> Iterator[Frame]:
         index = 0
         for n, lay in enumerate(self._layouts):
@@ -267,6 +270,9 @@ class TiffSource:
             n_readable = lay.n_frames if not self._uncaging else min(lay.n_frames, self._uncaging[n].n_frames)
             try:
                 for k in range(n_readable):
+                    if index < self.start_index:
+                        index += 1
+                        continue
                     try:
                         image = self._reader.read(k)
                         signal = robust_mean(self._uncaging_reader.read(k) if self._uncaging_reader else image)
@@ -276,7 +282,7 @@ class TiffSource:
                         return
                     where = f" ({lay.path.name} #{k})" if len(self._layouts) > 1 else ""
                     self._counter.see(index, image, where=where)
-                    self._pacer.wait(index)
+                    self._pacer.wait(index - self.start_index)
                     t = (
                         lay.plane_times_s[k]
                         if lay.plane_times_s and len(self._layouts) == 1

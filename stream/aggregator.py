@@ -90,9 +90,11 @@ def _finite_or_none(d: dict[str, Any]) -> dict[str, float | None]:
 class Aggregator:
     """State of one run at the aggregator (sinks, reorder buffer, counters)."""
 
-    def __init__(self, *, out_dir: Path, overwrite: bool, expected_run_id: str | None = None) -> None:
+    def __init__(self, *, out_dir: Path, overwrite: bool, expected_run_id: str | None = None,
+                 resume: bool = False) -> None:
         self.out_dir = Path(out_dir)
         self.overwrite = overwrite
+        self.resume = resume  # continue the run.h5 in out_dir (gelstream.stream.resume)
         self.expected_run_id = expected_run_id
         self.start: RunStart | None = None
         self.scene: Scene | None = None
@@ -190,6 +192,11 @@ class Aggregator:
     def _open(self, start: RunStart) -> None:
         from gelstream.stream.sinks import open_sinks
 
+        if self.resume:
+            from .resume import resume_aggregator
+
+            resume_aggregator(self, start)
+            return
         self.start = start
         self.scene = scene_from_dict(start.scene, origin=f"run_start {start.run_id}")
         self.sinks = open_sinks(self.out_dir, self.scene, run_id=start.run_id, versions=start.versions,
@@ -457,6 +464,7 @@ def run_aggregator(
     summary_path: Path | None = None,
     run_id: str | None = None,
     keys: CurveKeys | None = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Run the aggregator until the run ends; returns the summary (and writes it to ``summary_path``).
 
@@ -474,6 +482,8 @@ def run_aggregator(
         How long to wait for a run_start, s.
     run_id : str, optional
         Accept only this run.
+    resume : bool
+        Continue the run whose run.h5 is in ``out_dir`` (`gelstream.stream.resume`).
     """
     stop = stop if stop is not None else StopFlag()
     ctx = zmq.Context()
@@ -485,7 +495,7 @@ def run_aggregator(
     pub.setsockopt(zmq.XPUB_VERBOSE, 1)
     monitor = HandshakeMonitor(pull)
     log.info("listening: collect=%s events=%s -> %s", endpoints.collect, endpoints.events, out_dir)
-    agg = Aggregator(out_dir=out_dir, overwrite=overwrite, expected_run_id=run_id)
+    agg = Aggregator(out_dir=out_dir, overwrite=overwrite, expected_run_id=run_id, resume=resume)
     agg.pub = pub
     liveness = Liveness(peer_timeout_s or 10.0)
     agg.skip_after_s = 2 * liveness.timeout_s + 1.0

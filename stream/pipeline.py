@@ -119,6 +119,9 @@ class Pipeline:
         Show progress on stderr.
     worker_delay_s : float
         Start the workers this long after the source (tests of late joining).
+    resume : bool
+        Continue the run whose ``run.h5`` is in ``out_dir`` (`gelstream.stream.resume`): refused when
+        the scene differs from the recorded one or the run is complete.
     """
 
     def __init__(
@@ -135,6 +138,7 @@ class Pipeline:
         label: str = "run",
         worker_delay_s: float = 0.0,
         debug: bool = False,
+        resume: bool = False,
     ) -> None:
         self.scene = scene
         self.out_dir = Path(out_dir)
@@ -145,6 +149,7 @@ class Pipeline:
         self.progress = Progress(enabled=progress, label=label)
         self.worker_delay_s = worker_delay_s
         self.debug = debug
+        self.resume = resume
         self.run_id = new_run_id()
         self.procs: dict[str, subprocess.Popen] = {}
         self.run_dir: Path | None = None
@@ -174,10 +179,12 @@ class Pipeline:
         """Check outputs, choose endpoints, start aggregator, source and workers."""
         prepare_out_dir(self.out_dir)
         self._lock = OutputLock(self.out_dir).acquire()  # before anything in the folder is looked at or removed
-        check_outputs(self.out_dir, overwrite=self.overwrite)
+        if not self.resume:
+            check_outputs(self.out_dir, overwrite=self.overwrite)
         if self.overwrite and self.log_path.exists():
             self.log_path.unlink()
         self.run_dir = Path(tempfile.mkdtemp(prefix="gs-"))
+        resume_file = self._prepare_resume() if self.resume else None
         (self.run_dir / "scene.json").write_text(self.scene.model_dump_json())
         self.keys_dir = self._keys_folder()
         self.endpoints = default_endpoints(transport=self.transport, run_dir=self.run_dir,
@@ -189,8 +196,12 @@ class Pipeline:
                      "--summary", str(self.run_dir / "summary.json")]
         if self.overwrite:
             agg_extra.append("--overwrite")
+        if resume_file is not None:
+            agg_extra.append("--resume")
         self._spawn("aggregator", "aggregator", agg_extra)
         src_extra = ["--run-id", self.run_id]
+        if resume_file is not None:
+            src_extra += ["--resume-from", str(resume_file)]
         if self.pacing:
             src_extra += ["--pacing", self.pacing]
         if self.speed:
@@ -201,6 +212,22 @@ class Pipeline:
         for i in range(self.n_workers):
             self._spawn("worker", f"worker-{i}", ["--worker-id", f"worker-{i}-{self.run_id[-8:]}",
                                                   "--first-contact-s", str(self.scene.first_contact_s())])
+
+    def _prepare_resume(self) -> Path:
+        """Check and prepare the recorded run.h5; write the source's resume point; return its path."""
+        from .resume import check_resumable, inspect_run, prepare_resume, resume_point, save_resume_point
+
+        try:
+            rec = inspect_run(self.out_dir / "run.h5")
+            check_resumable(rec, self.scene)
+            rec = prepare_resume(rec.cut_to_block(getattr(self.scene.stream, "block_pairs", 1)), run_id=self.run_id)
+        except BaseException:
+            shutil.rmtree(self.run_dir, ignore_errors=True)
+            raise
+        with open(self.log_path, "a") as f:
+            f.write(f"[pipeline] resuming run.h5 after frame {rec.last_frame}: {rec.frame_rows} frame(s), "
+                    f"{rec.pair_rows} pair(s), {rec.event_rows} event(s) kept; run {self.run_id}\n")
+        return save_resume_point(resume_point(rec), self.run_dir / "resume.npz")
 
     def request_stop(self, reason: str = "interrupted") -> None:
         """Ask for an orderly shutdown (safe from a signal handler)."""

@@ -40,7 +40,7 @@ import logging
 import os
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -113,6 +113,7 @@ class Recorded:
     event_rows: int
     found: dict[str, int]
     time_origin_s: float | None
+    event_at: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     @property
     def frame_rows(self) -> int:
@@ -139,6 +140,34 @@ class Recorded:
         """The run-stop document when the run was closed, else None."""
         rs = self.attrs.get("run_stop")
         return dict(rs) if rs else None
+
+    def cut_to(self, rows: int) -> Recorded:
+        """The same file with only its first ``rows`` frame rows kept (and the pairs and events up to them)."""
+        rows = max(0, min(int(rows), self.frame_rows))
+        last = int(self.frame_index[rows - 1]) if rows else -1
+        events = int(np.searchsorted(np.maximum.accumulate(self.event_at), last, side="right")) \
+            if self.event_at.size else 0
+        return replace(self, frame_index=self.frame_index[:rows], is_pair=self.is_pair[:rows],
+                       pair_rows=int(self.is_pair[:rows].sum()), event_rows=min(events, self.event_rows))
+
+    def cut_to_block(self, block_pairs: int) -> Recorded:
+        """Keep whole blocks of pairs, ending with a pair: the resume restarts at the first pair of a block.
+
+        Pairs are dealt in blocks of ``block_pairs`` consecutive seqs (``1 + k*B .. (k+1)*B``), the
+        first of each without predictor, so a resume at a block's first pair gives the fields an
+        uninterrupted run gives. Seq = frame row (seq 0 is the first frame, alone). Frame rows after
+        the last kept pair are cut too (their pairs are analysed again).
+        """
+        b = max(1, int(block_pairs))
+        rec = self
+        while True:
+            k = rec.frame_rows
+            k = 1 + b * ((k - 1) // b) if k >= 1 else 0
+            pairs = np.flatnonzero(rec.is_pair[:k])
+            k = int(pairs[-1]) + 1 if pairs.size else min(k, 1)
+            if k == rec.frame_rows:
+                return rec
+            rec = rec.cut_to(k)
 
     @property
     def dropped(self) -> dict[str, int]:
@@ -235,7 +264,8 @@ def inspect_run(path: str | Path) -> Recorded:
         ok &= np.concatenate([[True], np.diff(pair_index) > 0]) if p else ok
         bad = np.flatnonzero(~ok)
         p = int(bad[0]) if bad.size else p
-        # a frame row after the last complete pair may be a pair whose result was never written: cut it
+        # frame rows after the last pair: a pair whose result was never written (writer killed) or frames
+        # no worker analysed (worker_lost): cut, so that the resumed run analyses their pairs
         k = int(rows[p - 1]) + 1 if p else min(n, 1)
         frame_index = frame_index[:k]
         is_pair = np.zeros(k, bool)
@@ -243,18 +273,15 @@ def inspect_run(path: str | Path) -> Recorded:
         ev = f["events"][:] if "events" in f else np.zeros(0)
         e_found = int(ev.shape[0])
         last = int(frame_index[-1]) if k else -1
-        e = 0
-        for row in ev:
-            at = int(row["emitted_frame"]) if "emitted_frame" in ev.dtype.names and row["emitted_frame"] >= 0 \
-                else int(row["frame"])
-            if at > last:
-                break
-            e += 1
+        event_at = np.array([int(row["emitted_frame"]) if "emitted_frame" in ev.dtype.names
+                             and row["emitted_frame"] >= 0 else int(row["frame"]) for row in ev], np.int64)
+        late = np.flatnonzero(event_at > last)
+        e = int(late[0]) if late.size else int(event_at.size)
         origin = float(f[TIME_ORIGIN][()]) if TIME_ORIGIN in f else None
         found = {"frames": int(min((f[name].shape[0] for name in present), default=0)), "pairs": int(p_found),
                  "events": e_found}
     return Recorded(path=path, attrs=attrs, flagged=flagged, frame_index=frame_index, is_pair=is_pair,
-                    pair_rows=int(p), event_rows=e, found=found, time_origin_s=origin)
+                    pair_rows=int(p), event_rows=e, found=found, time_origin_s=origin, event_at=event_at)
 
 
 def _flatten(d: Any, prefix: str = "") -> dict[str, Any]:
@@ -348,7 +375,7 @@ def _cut(f: h5py.File, rec: Recorded) -> None:
         del f["offline"]
 
 
-def prepare_resume(rec: Recorded) -> Recorded:
+def prepare_resume(rec: Recorded, *, run_id: str | None = None) -> Recorded:
     """Make ``run.h5`` writable and cut it to the kept prefix; return the file as it now is.
 
     A flagged file is copied into ``run.h5.resume-tmp`` (HDF5 copies the chunks as stored) and
@@ -364,7 +391,7 @@ def prepare_resume(rec: Recorded) -> Recorded:
     entry = {
         "wall_time": time.time(), "previous_end": (rec.run_stop or {}).get("reason", "writer killed (file left open)"),
         "frames_kept": rec.frame_rows, "pairs_kept": rec.pair_rows, "events_kept": rec.event_rows,
-        "dropped": rec.dropped, "last_frame": rec.last_frame,
+        "dropped": rec.dropped, "last_frame": rec.last_frame, "run_id": run_id,
     }
     target = path
     if rec.flagged:
@@ -594,7 +621,8 @@ def rebuild(rec: Recorded, scene: Scene, *, interval_s: float,
         if s.error:
             out.errors += 1
             log.warning("resume replay, frame %d: %s", msg.frame.index, s.error)
-        if s.uncaging is not None:
+        if s.uncaging is not None:  # times so far were the source's: now since uncaging, as the sinks shift them
+            out.events = [replace(e, time_s=e.time_s - s.offset_s) for e in out.events]
             out.events.append(s.uncaging)
         if s.update is not None:
             out.metrics.append(dict(s.update.metrics))
@@ -618,3 +646,75 @@ def rebuild(rec: Recorded, scene: Scene, *, interval_s: float,
     log.info("resume replay: %d frame(s), %d pair(s) replayed; largest metric difference from the file %.3g",
              rec.frame_rows, pair, worst)
     return out
+
+
+# --- the aggregator, resumed -------------------------------------------------------------------------
+def resume_aggregator(agg: Any, start: Any) -> Rebuilt:
+    """Open the sinks of a resumed run and give ``agg`` the state its predecessor had.
+
+    ``agg`` is a `gelstream.stream.aggregator.Aggregator` whose run start ``start`` has just
+    arrived (from the resumed source). ``run.h5`` is prepared if the supervisor has not done it;
+    the other sinks (run.rrd, set aside first) get the replayed frames, results and events, so
+    they show the whole run; run.h5 gets only the events it lacks.
+    """
+    from gelstream.stream.results import PairResult
+    from gelstream.stream.scene import scene_from_dict
+    from gelstream.stream.sinks import HDF5_NAME, RERUN_NAME, open_sinks
+    from gelstream.stream.sinks.hdf5_sink import Hdf5Sink
+
+    agg.start = start
+    agg.scene = scene = scene_from_dict(start.scene, origin=f"run_start {start.run_id}")
+    h5 = Path(agg.out_dir) / HDF5_NAME
+    rec = inspect_run(h5)
+    check_resumable(rec, scene)
+    if rec.flagged or any(rec.dropped.values()):
+        rec = prepare_resume(rec, run_id=start.run_id)
+    if scene.outputs.rerun:
+        set_aside(Path(agg.out_dir) / RERUN_NAME)
+    others = open_sinks(agg.out_dir, scene.model_copy(update={"outputs": scene.outputs.model_copy(
+        update={"hdf5": False})}), run_id=start.run_id, versions=start.versions, overwrite=False,
+        has_truth=start.has_truth, frame_shape=tuple(start.shape), frame_dtype=start.dtype)
+
+    def feed(msg: ReplayedMessage) -> None:
+        step = msg.step
+        for sink in others:
+            if step.uncaging is not None and hasattr(sink, "set_time_origin"):
+                sink.set_time_origin(step.offset_s)
+            if step.uncaging is not None:
+                sink.write_event(step.uncaging)
+            sink.write_frame(msg.frame)
+            if step.update is not None and msg.field is not None:
+                sink.write_result(PairResult(index=msg.frame.index, time_s=step.time_s, field=msg.field,
+                                             metrics=dict(step.update.metrics), maps=dict(step.update.maps)))
+                for ev in step.events:
+                    sink.write_event(ev)
+
+    try:
+        rebuilt = rebuild(rec, scene, interval_s=start.interval_s, on_step=feed if others else None)
+        hdf5 = Hdf5Sink.reopen(h5, scene, has_truth=start.has_truth)
+    except BaseException:
+        for sink in others:
+            sink.close({"reason": "error", "detail": "the resume failed"})
+        raise
+    for ev in rebuilt.missing_events:
+        hdf5.write_event(ev)
+    agg.sinks = [hdf5, *others]
+    agg.online, agg.clock = rebuilt.core.online, rebuilt.core.clock
+    agg.next_seq = rec.next_seq
+    agg.seen = set(range(rec.next_seq))
+    for ev in rebuilt.events:
+        agg.events.append({"kind": ev.kind, "frame": int(ev.frame), "emitted_frame": int(ev.emitted_frame)
+                           if ev.emitted_frame is not None else -1, "time_s": float(ev.time_s),
+                           "confidence": float(ev.confidence), "detail": ev.detail})
+    agg.metrics_log += [{k: (float(v) if np.isfinite(v) else None) for k, v in m.items()} for m in rebuilt.metrics]
+    agg.counts["frames_recorded"] += rec.frame_rows
+    agg.counts["results"] += rec.pair_rows
+    agg.counts["resume_frames_kept"] += rec.frame_rows
+    agg.counts["resume_pairs_kept"] += rec.pair_rows
+    agg.counts["resume_events_written"] += len(rebuilt.missing_events)
+    agg.counts["resume_event_mismatches"] += rebuilt.event_mismatches
+    agg.counts["resume_replay_errors"] += rebuilt.errors
+    worst = max(rebuilt.metric_max_abs_diff.values(), default=0.0)
+    log.info("resumed %s at seq %d (after frame %s): %d pair(s) replayed, largest metric difference %.3g",
+             h5, rec.next_seq, rec.last_frame, rec.pair_rows, worst)
+    return rebuilt

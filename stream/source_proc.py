@@ -117,6 +117,7 @@ def run_source(
     stop: StopFlag | None = None,
     worker_wait_s: float = 60.0,
     keys: CurveKeys | None = None,
+    resume: Any = None,
 ) -> dict[str, Any]:
     """Run the source stage until the frames end, the workers are lost, or ``stop`` is set.
 
@@ -134,6 +135,9 @@ def run_source(
         Set on SIGINT/SIGTERM.
     worker_wait_s : float
         How long to wait for the first worker, s.
+    resume : gelstream.stream.resume.ResumePoint, optional
+        Continue a run: frames up to ``resume.prev`` are recorded already (skipped), ``resume.prev`` is
+        the earlier frame of the first pair, seqs start at ``resume.next_seq``.
 
     Returns
     -------
@@ -147,6 +151,8 @@ def run_source(
 
         source = open_source(scene)
     check_scene_fits_frame(scene, tuple(source.shape))
+    if resume is not None and resume.prev is not None and hasattr(source, "start_index"):
+        source.start_index = resume.prev.index + 1  # a TIFF or synthetic source skips the recorded frames cheaply
     ctx = zmq.Context()
     auth = start_authenticator(ctx, keys)  # with keys: only the run's peers get through the handshake
     router = make_socket(ctx, zmq.ROUTER, hwm=max(cfg.hwm_messages, 8), bind=endpoints.work, keys=keys)
@@ -166,8 +172,8 @@ def run_source(
     heartbeat = Ticker(cfg.heartbeat_s)
     shape, dtype = tuple(source.shape), np.dtype(source.dtype)
     reason = "completed"
-    seq = 0
-    prev: Frame | None = None
+    seq = 0 if resume is None else resume.next_seq
+    prev: Frame | None = None if resume is None else resume.prev
     try:
         has_truth = bool(source.truth_meta) or scene.source.kind in ("synthetic", "lattice")
         start = RunStart(
@@ -291,6 +297,8 @@ def run_source(
                             log.error("source failed at frame %d: %s", seq, item)
                             break
                         frame: Frame = item
+                        if resume is not None and resume.skip(frame):
+                            continue  # recorded before the resume
                         if tuple(frame.image.shape) != shape or frame.image.dtype != dtype:
                             counts["bad_frame_shape"] += 1
                             log.warning("frame %d has %s%s, expected %s%s: skipped", frame.index,

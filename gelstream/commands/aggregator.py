@@ -15,6 +15,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     add_stage_options(p, scene_required=False)
     p.add_argument("--out", required=True, type=Path, help="output folder (run.h5, run.rrd)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    p.add_argument("--resume", action="store_true", help="continue the run whose run.h5 is in --out")
     p.add_argument("--run-id", default=None, help="accept only this run")
     p.add_argument("--summary", type=Path, default=None, help="write the run summary (JSON) here")
     p.add_argument("--first-contact-s", type=float, default=None,
@@ -45,10 +46,11 @@ def run(args: argparse.Namespace) -> int:
         prepare_out_dir(args.out)
         # started by a pipeline (--parent-pid), the supervisor holds the folder; alone, this stage holds it
         with nullcontext() if args.parent_pid is not None else OutputLock(args.out):
-            check_outputs(args.out, overwrite=args.overwrite)
+            if not args.resume:
+                check_outputs(args.out, overwrite=args.overwrite)
             run_aggregator(Endpoints.parse(args.endpoints), out_dir=args.out, overwrite=args.overwrite, stop=stop,
                            peer_timeout_s=timeout, first_contact_s=wait_s,
-                           summary_path=args.summary, run_id=args.run_id, keys=keys)
+                           summary_path=args.summary, run_id=args.run_id, keys=keys, resume=args.resume)
         return 0
 
     return guarded(args, body)

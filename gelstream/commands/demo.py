@@ -24,6 +24,7 @@ def run(args: argparse.Namespace) -> int:
     scene = load_scene(builtin_scene_path("demo"))
     progress = starting(args, "demo")
     summary = run_pipeline(scene, args.out, overwrite=args.overwrite, n_workers=args.workers,
-                           transport=args.transport, progress=progress, label="demo", debug=args.debug)
+                           transport=args.transport, progress=progress, label="demo", debug=args.debug,
+                           resume=args.resume)
     print_summary(summary, title="gelstream demo")
     return exit_status(summary)

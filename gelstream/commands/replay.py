@@ -90,6 +90,6 @@ def run(args: argparse.Namespace) -> int:
     progress = starting(args, label)
     summary = run_pipeline(scene, args.out, overwrite=args.overwrite, n_workers=args.workers,
                            transport=args.transport, pacing=pacing, speed=args.speed, progress=progress,
-                           label=label, debug=args.debug)
+                           label=label, debug=args.debug, resume=args.resume)
     print_summary(summary, title=f"gelstream replay {args.path}")
     return exit_status(summary)

@@ -15,6 +15,8 @@ def add_pipeline_options(p: argparse.ArgumentParser) -> None:
     """``--out``, ``--overwrite``, ``--workers``, ``--transport``, ``--no-progress``."""
     p.add_argument("--out", required=True, type=Path, help="output folder (run.h5, run.rrd, run.log)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs in --out")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run recorded in --out (after its aggregator or source died): same scene")
     p.add_argument("--workers", type=int, default=None, help="PIV worker processes, 1 to 64 (default: the scene's)")
     p.add_argument("--transport", choices=["ipc", "tcp"], default=None, help="default: the scene's")
     p.add_argument("--no-progress", action="store_true", help="no progress output on stderr")
@@ -32,6 +34,8 @@ def check_pipeline_options(args: argparse.Namespace) -> None:
 
     if args.workers is not None and not 1 <= args.workers <= 64:
         raise bad_value("--workers", args.workers, "give 1 to 64 worker processes")
+    if getattr(args, "resume", False) and args.overwrite:
+        raise bad_value("--resume", True, "--resume continues the recorded run, --overwrite replaces it: give one")
 
 
 def starting(args: argparse.Namespace, label: str) -> bool:
@@ -43,7 +47,8 @@ def starting(args: argparse.Namespace, label: str) -> bool:
 
     if args.no_progress:
         return False
-    check_outputs(args.out, overwrite=args.overwrite)  # an existing output is refused before the line
+    if not getattr(args, "resume", False):
+        check_outputs(args.out, overwrite=args.overwrite)  # an existing output is refused before the line
     print(f"{label}: starting stages…", flush=True)
     return True
 
@@ -92,6 +97,6 @@ def run(args: argparse.Namespace) -> int:
     progress = starting(args, scene.name)
     summary = run_pipeline(scene, args.out, overwrite=args.overwrite, n_workers=args.workers,
                            transport=args.transport, progress=progress, label=scene.name,
-                           debug=args.debug)
+                           debug=args.debug, resume=args.resume)
     print_summary(summary, title=f"gelstream run {args.scene}")
     return exit_status(summary)

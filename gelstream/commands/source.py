@@ -15,6 +15,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--pacing", choices=["realtime", "speed", "max"], default=None, help="override the scene's pacing")
     p.add_argument("--speed", type=float, default=None, help="replay speed multiplier (implies --pacing speed)")
     p.add_argument("--worker-wait-s", type=float, default=60.0, help="how long to wait for the first worker, s")
+    p.add_argument("--resume-from", type=str, default=None, metavar="NPZ",
+                   help="continue a run from this resume point (written by `gelstream run --resume`)")
     p.set_defaults(func=run)
 
 
@@ -32,8 +34,13 @@ def run(args: argparse.Namespace) -> int:
         scene = load_any_scene(args.scene)
         endpoints = Endpoints.parse(args.endpoints)
         source = open_source(scene, pacing=args.pacing, speed=args.speed)
+        resume = None
+        if args.resume_from:
+            from gelstream.stream.resume import load_resume_point
+
+            resume = load_resume_point(args.resume_from)
         run_source(scene, endpoints, run_id=args.run_id or new_run_id(), source=source, stop=stop,
-                   worker_wait_s=args.worker_wait_s, keys=stage_keys(args, scene, binder=True))
+                   worker_wait_s=args.worker_wait_s, keys=stage_keys(args, scene, binder=True), resume=resume)
         return 0
 
     return guarded(args, body)
