@@ -85,7 +85,7 @@ def read_h5(path: str | Path, *, swmr: bool = False) -> dict[str, Any]:
         attrs: dict[str, Any] = {}
         for key, value in f.attrs.items():
             if isinstance(value, str) and key in ("scene", "versions", "run_stop", "sink_counts", "piv_settings",
-                                                  "piv_settings_used"):
+                                                  "piv_settings_used", "resume_history"):
                 attrs[key] = json.loads(value)
             else:
                 attrs[key] = value.item() if isinstance(value, np.generic) else value
