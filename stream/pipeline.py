@@ -215,11 +215,19 @@ class Pipeline:
 
     def _prepare_resume(self) -> Path:
         """Check and prepare the recorded run.h5; write the source's resume point; return its path."""
-        from .resume import check_resumable, inspect_run, prepare_resume, resume_point, save_resume_point
+        from .resume import (
+            check_resumable,
+            check_same_recording,
+            inspect_run,
+            prepare_resume,
+            resume_point,
+            save_resume_point,
+        )
 
         try:
             rec = inspect_run(self.out_dir / "run.h5")
             check_resumable(rec, self.scene)
+            check_same_recording(rec, self.scene)
             rec = prepare_resume(rec.cut_to_block(getattr(self.scene.stream, "block_pairs", 1)), run_id=self.run_id)
         except BaseException:
             shutil.rmtree(self.run_dir, ignore_errors=True)

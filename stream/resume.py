@@ -342,6 +342,36 @@ def check_resumable(rec: Recorded, scene: Scene) -> None:
                           "resume support): start a new run instead")
 
 
+def check_same_recording(rec: Recorded, scene: Scene) -> None:
+    """Refuse a TIFF or synthetic source whose frame at the resume point is not the recorded one.
+
+    The source's frame with the index of the last kept frame (the earlier frame of the next pair)
+    is read and compared with ``/frames/image`` (other sources are not re-read here).
+
+    Raises
+    ------
+    ResumeError
+        The frames differ (another recording at the same path, or a changed file).
+    """
+    if rec.last_frame is None or scene.source.kind not in ("tiff", "synthetic"):
+        return
+    from gelstream.acquisition import open_source
+
+    source = open_source(scene, pacing="max")
+    source.start_index = rec.last_frame
+    try:
+        frame = next(iter(source), None)
+    finally:
+        source.close()
+    with open_recorded(rec.path) as f:
+        stored = f["frames/image"][rec.frame_rows - 1]
+    what = getattr(scene.source, "path", "the synthetic source")
+    if frame is None or frame.index != rec.last_frame or frame.image.shape != stored.shape \
+            or frame.image.dtype != stored.dtype or not np.array_equal(frame.image, stored):
+        raise ResumeError(f"--resume: frame {rec.last_frame} of {what} is not the frame {rec.last_frame} recorded in "
+                          f"{rec.path}: resume with the recording the run was made from, or start a new run")
+
+
 def _strip_scales(f: h5py.File) -> None:
     """Remove the dimension-scale attributes (attached again at close; never appended to in SWMR mode)."""
     datasets: list[h5py.Dataset] = []
@@ -488,8 +518,15 @@ def save_resume_point(point: ResumePoint, path: str | Path) -> Path:
     return path
 
 
-def load_resume_point(path: str | Path) -> ResumePoint:
-    """Read a `ResumePoint` written by `save_resume_point`."""
+def load_resume_point(path: str | Path, *, block_pairs: int = 1) -> ResumePoint:
+    """Read a `ResumePoint` written by `save_resume_point`, or make it from a run's ``run.h5`` (.h5).
+
+    Given a run.h5 (a source started alone, e.g. on another host, next to ``gelstream aggregator
+    --resume``), the point is the one the aggregator resumes at: the kept prefix cut to whole
+    blocks of ``block_pairs``.
+    """
+    if Path(path).suffix in (".h5", ".hdf5"):
+        return resume_point(inspect_run(path).cut_to_block(block_pairs))
     with np.load(Path(path)) as z:
         prev = pred = None
         if "prev_image" in z:
@@ -667,6 +704,7 @@ def resume_aggregator(agg: Any, start: Any) -> Rebuilt:
     h5 = Path(agg.out_dir) / HDF5_NAME
     rec = inspect_run(h5)
     check_resumable(rec, scene)
+    rec = rec.cut_to_block(getattr(scene.stream, "block_pairs", 1))
     if rec.flagged or any(rec.dropped.values()):
         rec = prepare_resume(rec, run_id=start.run_id)
     if scene.outputs.rerun:

@@ -250,13 +250,13 @@ def test_a_file_left_open_by_a_killed_writer_is_cut_to_its_complete_rows_and_app
     assert out["attrs"]["run_stop"]["reason"] == "completed"
 
 
-def _tiff(path: Path, n: int = 30) -> Path:
+def _tiff(path: Path, n: int = 30, seed: int = 7) -> Path:
     import tifffile
 
     from gelstream.acquisition.synthetic import SyntheticSource
     from gelstream.stream.scene import SyntheticSourceConfig
 
-    cfg = SyntheticSourceConfig(kind="synthetic", motion="free", n_frames=n, height_px=80, width_px=96, seed=7)
+    cfg = SyntheticSourceConfig(kind="synthetic", motion="free", n_frames=n, height_px=80, width_px=96, seed=seed)
     frames = np.stack([f.image for f in SyntheticSource(cfg, interval_s=1.0)])
     tifffile.imwrite(path, frames, imagej=True, metadata={"axes": "TYX", "finterval": 2.0})
     return path
@@ -300,6 +300,13 @@ def test_a_killed_source_ends_source_lost_and_a_tiff_replay_resumes_at_the_next_
     assert first["attrs"]["run_stop"]["reason"] == "source_lost"  # closed, valid
     kept = len(first["frames"]["index"])
     assert 6 <= kept < 29
+    original = rec.read_bytes()
+    _tiff(rec, seed=8)  # another recording at the same path: refused, nothing touched
+    res = _cli("replay", str(rec), "--scene", str(scene), "--out", str(out), "--max-speed", "--resume")
+    assert res.returncode == 2 and f"frame {kept} of {rec.resolve()} is not the frame {kept} recorded" in res.stderr, \
+        res.stderr
+    assert read_h5(out / "run.h5")["attrs"]["run_stop"]["reason"] == "source_lost"
+    rec.write_bytes(original)
     res = _cli("replay", str(rec), "--scene", str(scene), "--out", str(out), "--max-speed", "--no-progress",
                "--resume")
     assert res.returncode == 0, res.stdout + res.stderr
@@ -310,6 +317,27 @@ def test_a_killed_source_ends_source_lost_and_a_tiff_replay_resumes_at_the_next_
     # the resumed source read only the frames after the last recorded one
     assert doc["counts"]["source_frames"] == 30 - (kept + 1)
     _assert_same(ref / "run.h5", out / "run.h5")
+
+
+def test_a_run_that_lost_every_worker_resumes_to_the_uninterrupted_run(tmp_path, reference):
+    """SIGKILL the only worker: the run ends worker_lost (its frames recorded alone); --resume analyses them."""
+    scene = _scene(tmp_path)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "gelstream", "run", str(scene), "--out", str(out), "--no-progress"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, stdin=subprocess.DEVNULL)
+    try:
+        _kill_stage_when(out, "worker-0", 10, proc)
+        output, _ = proc.communicate(timeout=60)
+    finally:
+        stop(proc)
+    assert "worker_lost" in output
+    first = read_h5(out / "run.h5")
+    assert first["attrs"]["run_stop"]["reason"] == "worker_lost"
+    res = _cli("run", str(scene), "--out", str(out), "--no-progress", "--resume")
+    assert res.returncode == 0, res.stdout + res.stderr
+    h5 = read_h5(out / "run.h5")
+    assert h5["attrs"]["resume_history"][0]["previous_end"] == "worker_lost"
+    _assert_same(reference / "run.h5", out / "run.h5")
 
 
 def test_a_worker_started_again_joins_and_the_run_goes_on(tmp_path):

@@ -15,8 +15,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--pacing", choices=["realtime", "speed", "max"], default=None, help="override the scene's pacing")
     p.add_argument("--speed", type=float, default=None, help="replay speed multiplier (implies --pacing speed)")
     p.add_argument("--worker-wait-s", type=float, default=60.0, help="how long to wait for the first worker, s")
-    p.add_argument("--resume-from", type=str, default=None, metavar="NPZ",
-                   help="continue a run from this resume point (written by `gelstream run --resume`)")
+    p.add_argument("--resume-from", type=str, default=None, metavar="PATH",
+                   help="continue a run: the run's run.h5 (next to `gelstream aggregator --resume`), or the "
+                        "resume point a pipeline wrote")
     p.set_defaults(func=run)
 
 
@@ -38,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
         if args.resume_from:
             from gelstream.stream.resume import load_resume_point
 
-            resume = load_resume_point(args.resume_from)
+            resume = load_resume_point(args.resume_from, block_pairs=getattr(scene.stream, "block_pairs", 1))
         run_source(scene, endpoints, run_id=args.run_id or new_run_id(), source=source, stop=stop,
                    worker_wait_s=args.worker_wait_s, keys=stage_keys(args, scene, binder=True), resume=resume)
         return 0
