@@ -156,6 +156,33 @@ def test_an_aggregator_killed_mid_run_resumes_to_the_uninterrupted_run(tmp_path,
     assert "resuming run.h5 after frame" in log and "largest metric difference from the file 0" in log
 
 
+def test_stages_started_alone_resume_a_killed_aggregators_run(tmp_path, reference):
+    """As on several hosts: `gelstream aggregator --resume` and `gelstream source --resume-from DIR/run.h5`."""
+    scene = _scene(tmp_path)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "gelstream", "run", str(scene), "--out", str(out), "--no-progress"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
+    try:
+        _kill_stage_when(out, "aggregator", 8, proc)
+        proc.wait(timeout=60)
+    finally:
+        stop(proc)
+    assert inspect_run(out / "run.h5").flagged
+    eps = default_endpoints(transport="tcp").as_arg()
+    log = tmp_path / "stages.log"
+    agg = gelstream("aggregator", "--scene", str(scene), "--endpoints", eps, "--out", str(out), "--resume", log=log)
+    src = gelstream("source", "--scene", str(scene), "--endpoints", eps, "--resume-from", str(out / "run.h5"), log=log)
+    wrk = gelstream("worker", "--scene", str(scene), "--endpoints", eps, log=log)
+    try:
+        assert agg.wait(timeout=90) == 0, log.read_text()[-2000:]
+        src.wait(timeout=10)
+        wrk.wait(timeout=10)
+    finally:
+        stop(agg, src, wrk)
+    assert read_h5(out / "run.h5")["attrs"]["run_stop"]["reason"] == "completed"
+    _assert_same(reference / "run.h5", out / "run.h5")
+
+
 def test_resume_refuses_what_it_cannot_continue_and_touches_nothing(tmp_path, reference):
     run = tmp_path / "run"
     shutil.copytree(reference, run)
