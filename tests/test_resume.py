@@ -412,3 +412,30 @@ def test_a_resume_is_refused_while_a_run_holds_the_folder(tmp_path):
         assert proc.poll() is None  # the live run goes on
     finally:
         stop(proc)
+
+
+@pytest.mark.parametrize(("rows", "lone", "block", "kept"), [
+    (20, (), 8, 17),  # seqs 17..24 are block 2: restart at its first pair, seq 17
+    (17, (), 8, 17),  # already at a block start
+    (9, (), 8, 9),
+    (5, (), 8, 1),  # inside the first block: only the first frame is kept
+    (20, (), 1, 20),  # blocks of one pair: nothing more to cut
+    (20, (16, 17, 18, 19), 1, 16),  # frames no worker analysed after the last pair: cut, analysed again
+    (20, (16,), 8, 9),  # the block cut keeps a lone frame last: back to the last pair, then to its block start
+    (1, (), 8, 1),
+    (0, (), 8, 0),
+])
+def test_the_kept_prefix_ends_at_a_block_start_after_a_pair(rows, lone, block, kept):
+    """Seq = frame row; pairs are dealt in blocks 1 + k*B .. (k+1)*B whose first pair runs without predictor."""
+    from gelstream.stream.resume import Recorded
+
+    is_pair = np.array([0 < r and r not in lone for r in range(rows)], bool)
+    event_at = np.array([0, 2 * 8, 2 * 19])  # emitted at frames 0, 16, 38 (frame = 2 x row)
+    rec = Recorded(path=Path("x"), attrs={}, flagged=False, frame_index=np.arange(rows) * 2, is_pair=is_pair,
+                   pair_rows=int(is_pair.sum()), event_rows=int((event_at <= 2 * (rows - 1)).sum()),
+                   found={"frames": rows, "pairs": 0, "events": 3}, time_origin_s=0.0, event_at=event_at)
+    cut = rec.cut_to_block(block)
+    assert cut.frame_rows == kept == cut.next_seq
+    assert cut.pair_rows == int(is_pair[:kept].sum())
+    assert cut.event_rows == sum(1 for at in (0, 16, 38) if kept and at <= 2 * (kept - 1))
+    assert kept == 0 or kept == 1 or cut.is_pair[-1]
