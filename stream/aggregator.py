@@ -49,7 +49,7 @@ from .messages import (
 )
 from .results import PairResult
 from .scene import Scene, scene_from_dict
-from .sockets import Endpoints, HandshakeMonitor, Liveness, Ticker, gaps, make_socket
+from .sockets import Endpoints, HandshakeMonitor, LazySocket, Liveness, Ticker, gaps, make_socket
 from .stage import MAX_PENDING, StopFlag, decode_counted, stage_logger
 
 log = stage_logger("aggregator")
@@ -348,6 +348,8 @@ class Aggregator:
         if self.online is not None:
             for ev in self.online.finish():
                 self._event(ev)
+        for sink in self.sinks:  # a sink behind a queue (rerun) reports the images it dropped
+            self.counts.update(getattr(sink, "run_stop_counts", dict)())
         src = self.stop_doc
         counts = Counter(src.counts if src is not None else {})
         for k, v in self.counts.items():
@@ -404,7 +406,7 @@ class Aggregator:
         h = [m.get("hencky_areal") for m in self.metrics_log]
         h = [x for x in h if x is not None]
         tim: dict[str, float] = {}
-        for key in ("piv_s", "analysis_s", "latency_s"):
+        for key in ("piv_s", "analysis_s", "sinks_s", "latency_s"):
             vals = [t[key] for t in self.timings if key in t]
             if vals:
                 tim[f"{key[:-2]}_median_s"] = float(np.median(vals))
@@ -490,7 +492,9 @@ def run_aggregator(
     auth = start_authenticator(ctx, keys)  # with keys: only the run's peers get through the handshake
     pull = make_socket(ctx, zmq.PULL, hwm=8, bind=endpoints.collect, keys=keys)
     pub = make_socket(ctx, zmq.XPUB, hwm=64, bind=endpoints.events, keys=keys)
-    confirm = make_socket(ctx, zmq.DEALER, hwm=64, connect=endpoints.work, identity=b"aggregator", keys=keys)
+    endpoints = endpoints.bound("collect", pull).bound("events", pub)  # port 0: report the ports got
+    # the source's port is known once it has bound it: connected at the first confirmation
+    confirm = LazySocket(ctx, zmq.DEALER, hwm=64, endpoints=endpoints, name="work", identity=b"aggregator", keys=keys)
     heartbeat = Ticker(1.0)
     pub.setsockopt(zmq.XPUB_VERBOSE, 1)
     monitor = HandshakeMonitor(pull)
