@@ -25,15 +25,15 @@ from typing import Any
 import numpy as np
 import zmq
 
-from gelstream.acquisition.checks import robust_mean
 from gelstream.analysis.events import Event
 from gelstream.analysis.online import OnlineAnalysis
-from gelstream.analysis.uncaging import UncagingClock, UncagingResult
+from gelstream.analysis.uncaging import UncagingClock
 from gelstream.contract.frame import Frame
 from gelstream.contract.results import PairResult
 from gelstream.contract.scene import Scene, StreamConfig, scene_from_dict
 from gelstream.errors import ProtocolError
 
+from .analysis_core import AnalysisCore
 from .codec import FieldResult, event_doc, field_from, frame_from
 from .curve import CurveKeys, start_authenticator
 from .messages import (
@@ -58,16 +58,6 @@ INTERRUPT_DRAIN_S = 1.5
 """After SIGINT/SIGTERM, how long the aggregator still takes messages in flight before closing, s."""
 
 
-def online_from_scene(scene: Scene, *, interval_s: float) -> OnlineAnalysis:
-    """The `OnlineAnalysis` a scene asks for: its ``metrics`` section, boundary, events, pixel size, t = 0."""
-    b = scene.boundary
-    return OnlineAnalysis.from_config(
-        scene.metrics, interval_s=interval_s, boundary=b.kind, events=scene.enabled_events(),
-        walls_px=(b.left_wall_px, b.right_wall_px) if b.kind == "pinned" else None,
-        pixel_size_um=scene.pixel_size_um, uncaging_time_s=scene.uncaging_offset_s,
-    )
-
-
 def _finite_or_none(d: dict[str, Any]) -> dict[str, float | None]:
     out: dict[str, float | None] = {}
     for k, v in d.items():
@@ -82,15 +72,16 @@ def _finite_or_none(d: dict[str, Any]) -> dict[str, float | None]:
 class Aggregator:
     """State of one run at the aggregator: sinks, the `ReorderBuffer`, the online analysis, counters."""
 
-    def __init__(self, *, out_dir: Path, overwrite: bool, expected_run_id: str | None = None) -> None:
+    def __init__(self, *, out_dir: Path, overwrite: bool, expected_run_id: str | None = None,
+                 resume: bool = False) -> None:
         self.out_dir = Path(out_dir)
         self.overwrite = overwrite
+        self.resume = resume  # continue the run.h5 in out_dir (gelstream.stream.resume)
         self.expected_run_id = expected_run_id
         self.start: RunStart | None = None
         self.scene: Scene | None = None
         self.sinks: list[Any] = []
-        self.online: OnlineAnalysis | None = None
-        self.clock: UncagingClock | None = None  # t = 0: the scene's, or found from the uncaging signal
+        self.core: AnalysisCore | None = None  # t = 0 and the online metrics, one seq at a time in order
         self.buffer: ReorderBuffer[tuple[FrameHeader, Frame], FieldResult] = ReorderBuffer(max_pending=MAX_PENDING)
         self.early: list[Message] = []
         self.counts: Counter = Counter()
@@ -101,6 +92,47 @@ class Aggregator:
         self.pub: zmq.Socket | None = None
         self.last_update: Update | None = None
         self.received: list[int] = []  # result seqs taken in, not yet confirmed to the source
+
+    @property
+    def online(self) -> OnlineAnalysis | None:
+        """The run's online analysis (the `AnalysisCore`'s)."""
+        return self.core.online if self.core is not None else None
+
+    @online.setter
+    def online(self, online: OnlineAnalysis) -> None:  # a resume gives the rebuilt state
+        self._core().online = online
+
+    @property
+    def clock(self) -> UncagingClock | None:
+        """The run's uncaging clock (the `AnalysisCore`'s): t = 0, the scene's or found from the data."""
+        return self.core.clock if self.core is not None else None
+
+    @clock.setter
+    def clock(self, clock: UncagingClock) -> None:
+        self._core().clock = clock
+
+    def _core(self) -> AnalysisCore:
+        if self.core is None:
+            self.core = AnalysisCore.__new__(AnalysisCore)  # its parts are set one by one (resume)
+        return self.core
+
+    @property
+    def next_seq(self) -> int:
+        """The next seq to analyse (a resume sets it: every earlier one is recorded)."""
+        return self.buffer.next_pair
+
+    @next_seq.setter
+    def next_seq(self, seq: int) -> None:
+        self.buffer.start_at(seq)
+
+    @property
+    def seen(self) -> set[int]:
+        """Seqs whose frame is recorded."""
+        return self.buffer.seen
+
+    @seen.setter
+    def seen(self, seqs: set[int]) -> None:
+        self.buffer.seen = set(seqs)
 
     @property
     def stream(self) -> StreamConfig:
@@ -176,13 +208,17 @@ class Aggregator:
     def _open(self, start: RunStart) -> None:
         from gelstream.stream.sinks import open_sinks
 
+        if self.resume:
+            from .resume import resume_aggregator
+
+            resume_aggregator(self, start)
+            return
         self.start = start
         self.scene = scene_from_dict(start.scene, origin=f"run_start {start.run_id}")
         self.sinks = open_sinks(self.out_dir, self.scene, run_id=start.run_id, versions=start.versions,
                                 overwrite=self.overwrite, has_truth=start.has_truth,
                                 frame_shape=tuple(start.shape), frame_dtype=start.dtype)
-        self.online = online_from_scene(self.scene, interval_s=start.interval_s)
-        self.clock = UncagingClock(self.scene.uncaging_method())
+        self.core = AnalysisCore(self.scene, interval_s=start.interval_s)
         log.info("run %s: %s %s frames of %s %s -> %s", start.run_id, start.n_frames, self.scene.source.kind,
                  start.dtype, tuple(start.shape), self.out_dir)
 
@@ -199,13 +235,7 @@ class Aggregator:
         return len(done)
 
     def _record(self, h: FrameHeader, frame: Frame) -> None:
-        """A frame, in seq order: t = 0 (the uncaging clock), then every sink."""
-        # a flash is seen in the analysed channel; a step in the uncaging channel (the source's signal)
-        searching_flash = self.clock.method == "flash" and self.clock.searching
-        signal = robust_mean(np.asarray(frame.image)) if searching_flash else h.uncaging_signal
-        found = self.clock.update(h.index, signal, h.time_s)
-        if found is not None:
-            self._uncaging(found)
+        """A frame, in seq order, to every sink (its time since t = 0 as known now; a later t = 0 shifts it)."""
         rec = Frame(index=h.index, time_s=self.clock.time_s(h.time_s), image=np.asarray(frame.image),
                     wall_time=h.wall_time, truth=frame.truth, uncaging_signal=h.uncaging_signal)
         for sink in self.sinks:
@@ -213,35 +243,27 @@ class Aggregator:
         self.counts["frames_recorded"] += 1
 
     def _analyse(self, h: FrameHeader, frame: Frame, result: FieldResult | None) -> None:
-        """A seq, in order: the metrics of its pair, or (no field) the frame's own checks."""
+        """A seq, in order, through the `AnalysisCore` (t = 0, then its pair's metrics or the frame's own checks)."""
         image = np.asarray(frame.image)
-        if result is None or result.field is None:
-            if h.seq != 0:
-                self.counts["frames_alone"] += 1  # recorded, not analysed
-            try:  # its quality (a flash at the first frame) and its mask, for the next pair
-                self.online.observe_frame(image, index=h.index)
-            except Exception as err:
-                self.counts["analysis_errors"] += 1
-                log.error("frame %d: frame checks failed (%s: %s)", h.index, type(err).__name__, err)
-            return
-        if result.nonfinite_px:
-            self.counts["nonfinite_pairs"] += 1
-            log.warning("frame %d: %d non-finite pixel(s) in the pair (zeroed for PIV)", h.index, result.nonfinite_px)
-        if result.blank:
-            self.counts["blank_pairs"] += 1
-            log.warning("frame %d: a frame of the pair is blank (no texture): field invalid", h.index)
-        time_s = self.clock.time_s(h.time_s)
+        fld = result.field if result is not None else None
+        if fld is None and h.seq != 0:
+            self.counts["frames_alone"] += 1  # recorded, not analysed
+        if result is not None:
+            self._diagnostics(h, result)
         t1 = time.perf_counter()
-        try:
-            upd = self.online.update(result.field, image, index=h.index, time_s=time_s)
-        except Exception as err:  # one pair the metrics cannot digest must not end the run
+        step = self.core.step(index=h.index, source_time_s=h.time_s, uncaging_signal=h.uncaging_signal, image=image,
+                              field=fld)
+        if step.uncaging is not None:
+            self._uncaging(step.uncaging)
+        if step.error is not None:
             self.counts["analysis_errors"] += 1
-            log.error("frame %d: metrics failed (%s: %s): frame recorded, pair skipped", h.index,
-                      type(err).__name__, err)
+            tail = ": frame recorded, pair skipped" if fld is not None else ""
+            log.error("frame %d: %s%s", h.index, step.error, tail)
+        if step.update is None:
             return
-        t2 = time.perf_counter()
+        upd, t2 = step.update, time.perf_counter()
         timings = {**result.timings_s, "analysis_s": t2 - t1}
-        pair = PairResult(index=h.index, time_s=time_s, field=result.field, metrics=dict(upd.metrics),
+        pair = PairResult(index=h.index, time_s=step.time_s, field=fld, metrics=dict(upd.metrics),
                           maps=dict(upd.maps), timings_s=timings, truth=frame.truth)
         for sink in self.sinks:
             sink.write_result(pair)
@@ -253,25 +275,30 @@ class Aggregator:
         self.counts["results"] += 1
         metrics = _finite_or_none(upd.metrics)
         self.metrics_log.append(metrics)
-        self.last_update = Update(run_id=self.start.run_id, seq=h.seq, index=h.index, time_s=time_s,
+        self.last_update = Update(run_id=self.start.run_id, seq=h.seq, index=h.index, time_s=step.time_s,
                                   metrics=metrics, events=[e.kind for e in upd.events], n_frames=self.start.n_frames)
         self._publish(self.last_update)
 
-    def _uncaging(self, found: UncagingResult) -> None:
+    def _diagnostics(self, h: FrameHeader, result: FieldResult) -> None:
+        if result.nonfinite_px:
+            self.counts["nonfinite_pairs"] += 1
+            log.warning("frame %d: %d non-finite pixel(s) in the pair (zeroed for PIV)", h.index, result.nonfinite_px)
+        if result.blank:
+            self.counts["blank_pairs"] += 1
+            log.warning("frame %d: a frame of the pair is blank (no texture): field invalid", h.index)
+        if result.error:
+            self.counts["pairs_failed"] += 1
+
+    def _uncaging(self, event: Event) -> None:
         """The uncaging frame is found: times become times since it, earlier records are shifted to match."""
-        c = self.clock
+        offset = self.clock.offset_s
         for sink in self.sinks:
             shift = getattr(sink, "set_time_origin", None)
             if shift is not None:
-                shift(c.offset_s)
+                shift(offset)
         for doc in self.events:
-            doc["time_s"] -= c.offset_s
-        set_uncaging = getattr(self.online, "set_uncaging", None)
-        if set_uncaging is not None:
-            set_uncaging(c.frame, c.offset_s)
-        detail = (f"{found.method}: rise {found.excess:.4g} over threshold {found.threshold:.4g}, "
-                  f"emitted at frame {c.emitted_frame}")
-        self._event(Event("uncaging", c.frame, 0.0, found.confidence, detail, emitted_frame=c.emitted_frame))
+            doc["time_s"] -= offset
+        self._event(event)
 
     def _event(self, ev: Any) -> None:
         for sink in self.sinks:
@@ -431,6 +458,7 @@ def run_aggregator(
     summary_path: Path | None = None,
     run_id: str | None = None,
     keys: CurveKeys | None = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Run the aggregator until the run ends; returns the summary (and writes it to ``summary_path``).
 
@@ -448,9 +476,12 @@ def run_aggregator(
         How long to wait for a run_start, s (default: ``StreamConfig().start_up_s`` + 2 peer timeouts).
     run_id : str, optional
         Accept only this run.
+    resume : bool
+        Continue the run whose run.h5 is in ``out_dir`` (`gelstream.stream.resume`).
     """
     stage = _AggregatorStage(endpoints, out_dir=out_dir, overwrite=overwrite, stop=stop, run_id=run_id, keys=keys,
                              peer_timeout_s=peer_timeout_s, first_contact_s=first_contact_s)
+    stage.agg.resume = resume
     try:
         reason = stage.loop()
         time.sleep(0.05)

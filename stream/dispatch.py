@@ -95,6 +95,11 @@ class Dispatcher(Generic[F, W]):
         self.last = (seq, frame)
         return seq
 
+    def resume_at(self, seq: int, prev: F | None) -> None:
+        """Continue a run at ``seq`` (a block start): ``prev`` is frame ``seq - 1``, recorded before."""
+        self.next_seq = seq
+        self.last = (seq - 1, prev) if prev is not None else None
+
     def block(self, seq: int) -> int:
         """The block of a pair's seq."""
         return (seq - 1) // self.block_pairs

@@ -61,6 +61,11 @@ class ReorderBuffer(Generic[F, R]):
         self.counts: Counter = Counter()
         self._frame_stall: float | None = None
 
+    def start_at(self, seq: int) -> None:
+        """Continue a run at ``seq``: every earlier seq is recorded and analysed (a resume)."""
+        self.next_frame = self.next_pair = seq
+        self.seen.update(range(seq))
+
     # --- intake ---------------------------------------------------------------------------------
     def held(self) -> int:
         """Seqs held: frames not yet recorded, recorded frames awaiting their field, fields awaiting their frame."""

@@ -91,6 +91,7 @@ def run_source(
     stop: StopFlag | None = None,
     worker_wait_s: float = 60.0,
     keys: CurveKeys | None = None,
+    resume: Any = None,
 ) -> dict[str, Any]:
     """Run the source stage until the frames end, the workers are lost, or ``stop`` is set.
 
@@ -108,6 +109,9 @@ def run_source(
         Set on SIGINT/SIGTERM.
     worker_wait_s : float
         How long to wait for the first worker, s.
+    resume : gelstream.stream.resume.ResumePoint, optional
+        Continue a run: frames up to ``resume.prev`` are recorded already (skipped), ``resume.prev`` is
+        the earlier frame of the first pair, seqs start at ``resume.next_seq`` (a block start).
 
     Returns
     -------
@@ -120,8 +124,13 @@ def run_source(
 
         source = open_source(scene)
     check_scene_fits_frame(scene, tuple(source.shape))
+    if resume is not None and resume.prev is not None and hasattr(source, "start_index"):
+        source.start_index = resume.prev.index + 1  # a TIFF or synthetic source skips the recorded frames cheaply
     stage = _SourceStage(scene, endpoints, run_id=run_id, source=source, stop=stop, worker_wait_s=worker_wait_s,
                          keys=keys)
+    if resume is not None:
+        stage.resume = resume
+        stage.dispatch.resume_at(resume.next_seq, resume.prev)
     try:
         reason = stage.loop()
     except _Stopped:
@@ -169,6 +178,7 @@ class _SourceStage:
         self.ever_had_worker = False
         self.gone_since: float | None = None
         self.first_worker_at = float("inf")
+        self.resume: Any = None  # a ResumePoint: frames already recorded are skipped
 
     # --- the loop -------------------------------------------------------------------------------
     def loop(self) -> str:
@@ -302,6 +312,8 @@ class _SourceStage:
             self.counts["source_errors"] += 1
             self.end_reason = f"source_error: {item}"
             log.error("source failed at frame %d: %s", self.dispatch.next_seq, item)
+        elif self.resume is not None and self.resume.skip(item):
+            pass  # recorded before the resume
         elif tuple(item.image.shape) != self.shape or item.image.dtype != self.dtype:
             self.counts["bad_frame_shape"] += 1
             log.warning("frame %d has %s%s, expected %s%s: skipped", item.index, item.image.dtype, item.image.shape,
