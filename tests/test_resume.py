@@ -69,6 +69,7 @@ rerun_image_downsample = 4
 [stream]
 heartbeat_s = 0.2
 peer_timeout_s = 2.0
+block_pairs = 4
 """
 
 
@@ -303,6 +304,7 @@ rerun = false
 [stream]
 heartbeat_s = 0.2
 peer_timeout_s = 1.5
+block_pairs = 1
 """
 
 
