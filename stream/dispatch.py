@@ -49,6 +49,8 @@ class _Worker:
     last_sent: int | None = None  # seq of the pair sent to it last (it holds that pair's later image)
     last_progress: float = 0.0  # when it last returned a pair, or got its first one after being idle
     stalled: bool = False
+    done: int = 0  # pairs it returned (a worker is watched for stalling once it has returned one)
+    taken: int = 0  # pairs dealt to it
 
 
 class Dispatcher(Generic[F, W]):
@@ -117,6 +119,7 @@ class Dispatcher(Generic[F, W]):
         if done_seq is not None:
             self.counts["pairs_done"] += 1
             w.last_progress = now
+            w.done += 1
             if w.stalled:
                 w.stalled = False
                 self.counts["workers_rejoined"] += 1
@@ -132,12 +135,16 @@ class Dispatcher(Generic[F, W]):
     def stalled(self, now: float, timeout_s: float) -> list[tuple[W, int]]:
         """Workers holding pairs that returned none for ``timeout_s``: their pairs are put back.
 
-        A stalled worker stays known with no credit; the credit it gives back later lets it rejoin.
-        Returns ``(worker, pairs put back)`` for each newly stalled one.
+        A worker is watched once it has returned a pair (its first one may wait for compilation and
+        start-up; a worker that never answers is found dead by its heartbeats). A stalled worker stays
+        known with no credit; the credit it gives back later lets it rejoin. Returns ``(worker, pairs
+        put back)`` for each newly stalled one.
         """
         out = []
         for ident, w in self.workers.items():
-            if not w.stalled and w.outstanding and now - max(w.last_progress, min(w.outstanding.values())) > timeout_s:
+            if w.stalled or not w.outstanding or not w.done:
+                continue
+            if now - max(w.last_progress, min(w.outstanding.values())) > timeout_s:
                 w.stalled = True
                 w.credit = 0
                 out.append((ident, self._put_back(ident)))
@@ -167,7 +174,8 @@ class Dispatcher(Generic[F, W]):
     def sends(self, now: float) -> list[Send[F, W]]:
         """The pairs to send now (credit taken, pairs marked outstanding)."""
         out: list[Send[F, W]] = []
-        for ident in sorted(self.active(), key=lambda i: -self.workers[i].credit):
+        # most credit first, then the one dealt to least: idle workers take blocks in turn
+        for ident in sorted(self.active(), key=lambda i: (-self.workers[i].credit, self.workers[i].taken)):
             w = self.workers[ident]
             while w.credit > 0:
                 seq = self._pick(ident, w)
@@ -206,6 +214,7 @@ class Dispatcher(Generic[F, W]):
         if not w.outstanding:
             w.last_progress = now  # it was idle: its clock for stalling starts now
         w.credit -= 1
+        w.taken += 1
         w.outstanding[seq] = now
         w.last_sent = seq
         self.holder[seq] = ident

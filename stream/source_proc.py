@@ -252,7 +252,11 @@ class _SourceStage:
     def _ready(self, ident: bytes, h: Ready, now: float) -> None:
         self.names[ident] = h.worker
         self.liveness.saw(h.worker, now)
-        if self.dispatch.ready(ident, h.credit, now, done_seq=h.done_seq):
+        rejoined = self.dispatch.counts["workers_rejoined"]
+        new = self.dispatch.ready(ident, h.credit, now, done_seq=h.done_seq)
+        if self.dispatch.counts["workers_rejoined"] > rejoined:
+            log.info("stalled worker %s answers again: it rejoins", h.worker)
+        if new:
             try:  # the run's settings before its first pair
                 self.router.send_multipart([ident, *self.start_parts], copy=False)
             except zmq.ZMQError:

@@ -91,15 +91,19 @@ def test_a_dead_workers_unconfirmed_pairs_are_resent_in_order_and_a_gap_is_never
 def test_a_stalled_worker_has_its_pairs_put_back_and_rejoins_with_the_credit_it_returns():
     d = Dispatcher(block_pairs=4, window=64)
     d.ready("slow", 2, 0.0)
-    _feed(d, 3)
+    _feed(d, 4)
     assert [s.seq for s in d.sends(0.0)] == [1, 2]
-    assert d.stalled(5.0, 10.0) == []
-    assert d.stalled(10.5, 10.0) == [("slow", 2)]
-    assert d.active() == [] and d.pending() == [1, 2]
-    d.ready("other", 2, 11.0)
-    assert sorted(s.seq for s in d.sends(11.0)) == [1, 2]
-    d.confirm([1, 2])
-    d.ready("slow", 1, 12.0, done_seq=1)  # it wakes up: its late work is a duplicate, its credit lets it back in
+    assert d.stalled(30.0, 10.0) == []  # not watched before its first result (start-up, compilation)
+    d.confirm([1])
+    d.ready("slow", 1, 31.0, done_seq=1)
+    assert [s.seq for s in d.sends(31.0)] == [3]
+    assert d.stalled(40.0, 10.0) == []
+    assert d.stalled(41.5, 10.0) == [("slow", 2)]
+    assert d.active() == [] and d.pending() == [2, 3]
+    d.ready("other", 2, 42.0)
+    assert sorted(s.seq for s in d.sends(42.0)) == [2, 3]
+    d.confirm([2, 3])
+    d.ready("slow", 1, 43.0, done_seq=2)  # it wakes up: its late work is a duplicate, its credit lets it back in
     assert "slow" in d.active() and d.counts["workers_rejoined"] == 1
 
 

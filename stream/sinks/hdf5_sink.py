@@ -72,7 +72,19 @@ from gelstream.stream.sinks.truth_grid import extra_truth_scalars, truth_on_grid
 
 log = logging.getLogger(__name__)
 
-HDF5_SCHEMA_VERSION = 2
+HDF5_SCHEMA_VERSION = 3
+"""3 (from 2): per-pair /piv/predictor_used, predictor_rejected, seed_used, seed_rejected (nothing else changed)."""
+
+PIV_DEVIATIONS = ("predictor_used", "predictor_rejected", "seed_used", "seed_rejected")
+"""Per-pair flags of what the PIV of that pair did beyond the run's settings (`piv_deviations`)."""
+
+
+def piv_deviations(settings: dict[str, Any]) -> dict[str, bool]:
+    """The `PIV_DEVIATIONS` of one pair from its field's settings (`gelstream.analysis.piv.piv`)."""
+    seeded = bool(settings.get("seeded_by")) and not settings.get("seed_rejected", False)
+    return {"predictor_used": bool(settings.get("predictor_used", False)),
+            "predictor_rejected": bool(settings.get("predictor_rejected", False)),
+            "seed_used": seeded, "seed_rejected": bool(settings.get("seed_rejected", False))}
 """2 (one bump for the day's changes): ``cos2theta`` and ``q_abs`` are the paper's (C(t) and |<exp(i 2 theta)>|,
 theta = 2 theta_p - <2 theta_p>), ``nematic_order`` (+ ``_weighted``, ``_noise_floor``), ``linear_contractility``,
 ``piv_noise_px``, ``anisotropy_floor``, ``n_directed`` are new, ``q_abs_weighted`` is gone, ``kurtosis`` is on the
@@ -386,6 +398,8 @@ class Hdf5Sink:
         for name in ("u", "v", "quality"):
             self._series(f"piv/{name}", (ny, nx), np.float32, np.nan, 0)
         self._series("piv/valid", (ny, nx), np.bool_, False, 0)
+        for name in PIV_DEVIATIONS:
+            self._series(f"piv/{name}", (), np.bool_, False, 0)
         for name in r.metrics:
             if f"metrics/{name}" not in self._ds:
                 self._series(f"metrics/{name}", (), np.float64, np.nan, 0)
@@ -495,6 +509,8 @@ class Hdf5Sink:
                 fld.shape,
                 self._d("piv/u").shape[1:],
             )
+        for name, value in piv_deviations(fld.settings).items():
+            self._d(f"piv/{name}")[t] = value
         for name, raw in r.metrics.items():
             key = f"metrics/{name}"
             try:

@@ -79,6 +79,14 @@ OUTPUTS: tuple[Output, ...] = (
            "valid vector"),
     Output("piv/quality", "1", "the engine's peak measure: correlation peak ratio (PIV) or confidence in [0, 1] "
            "(optical flow); NaN where undefined", "PIV quality"),
+    Output("piv/predictor_used", "bool", "the pair's PIV was seeded with the field of the pair before (computed on "
+           "the same worker; never at the first pair of a block of stream.block_pairs, so results do not depend "
+           "on the number of workers)", "predictor used"),
+    Output("piv/predictor_rejected", "bool", "the predictor was tried and dropped (too few valid vectors with it: "
+           "the motion changed), the pair re-run from a seed or the full passes", "predictor rejected"),
+    Output("piv/seed_used", "bool", "the pair's field started from the optical-flow (DIS) seed", "seed used"),
+    Output("piv/seed_rejected", "bool", "the DIS seed was computed and dropped (it gave fewer valid vectors than "
+           "the plain passes)", "seed rejected"),
     # metrics: strains (contraction is negative)
     Output("metrics/hencky_areal", "1", f"areal Hencky strain 0.5 ln det F {_STEP}, mean over the gel",
            "areal Hencky strain per step"),

@@ -1,0 +1,137 @@
+"""Workers that stall or vanish (issue 14 item 7), over real processes: no frame is lost, the run says why.
+
+- A stalled but living worker (no result for ``stream.result_timeout_s``) has its pairs re-sent to the
+  others and rejoins when it answers again.
+- With no worker left the source reads on for ``peer_timeout_s`` (frames past the flow window are
+  recorded alone); a worker that comes back in that time takes the run on to completion.
+- Past that the run ends ``worker_lost`` with every frame read recorded.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+from gelstream.stream.sinks.readback import read_h5
+from gelstream.stream.sockets import default_endpoints
+from gelstream.tests.stream_helpers import gelstream, stop, wait_for, write_scene
+
+
+def _scene(tmp_path: Path, **stream: float) -> Path:
+    path = write_scene(tmp_path, n_frames=stream.pop("n_frames", 60), pacing="realtime",
+                       interval_s=stream.pop("interval_s", 0.1), rerun=False,
+                       peer_timeout_s=stream.pop("peer_timeout_s", 30.0))
+    extra = "".join(f"{k} = {v}\n" for k, v in stream.items())
+    path.write_text(path.read_text().replace("[stream]\n", f"[stream]\n{extra}"))
+    return path
+
+
+def _pairs_in(out: Path) -> int:
+    import h5py
+
+    try:
+        with h5py.File(out / "run.h5", "r", libver="latest", swmr=True) as f:
+            return f["frames/index"].shape[0]
+    except (OSError, KeyError):
+        return -1
+
+
+def _stages(tmp_path: Path, scene: Path, workers: list[str]):
+    eps = default_endpoints(transport="ipc", run_dir=tmp_path / "s").as_arg()
+    out, log = tmp_path / "out", tmp_path / "stages.log"
+    agg = gelstream("aggregator", "--scene", str(scene), "--endpoints", eps, "--out", str(out), log=log)
+    src = gelstream("source", "--scene", str(scene), "--endpoints", eps, log=log)
+    wrk = [gelstream("worker", "--scene", str(scene), "--endpoints", eps, "--worker-id", w, log=log) for w in workers]
+    return out, log, agg, src, wrk
+
+
+def _check_every_frame_recorded(doc: dict, h5: dict) -> dict:
+    c = doc["counts"]
+    assert doc["gaps"] == []
+    assert c["frames_sent"] == c["frames_recorded"] == h5["frames"]["n_images"]
+    assert c["results"] + c.get("frames_alone", 0) + 1 == c["frames_sent"]
+    assert len(h5["frames"]["index"]) == c["results"]
+    return c
+
+
+def test_a_stalled_worker_has_its_pairs_resent_and_rejoins(tmp_path):
+    """SIGSTOP one of two workers for 3 s (its peer timeout is 30 s: alive): its pairs go to the other after 1.5 s."""
+    scene = _scene(tmp_path, n_frames=120, result_timeout_s=1.5, block_pairs=4)
+    out, log, agg, src, (w1, w2) = _stages(tmp_path, scene, ["w1", "w2"])
+    try:
+        wait_for(lambda: _pairs_in(out) >= 8, timeout_s=60, what="8 pairs analysed")
+        os.kill(w1.pid, signal.SIGSTOP)
+        time.sleep(3.0)
+        os.kill(w1.pid, signal.SIGCONT)
+        agg.wait(timeout=60)
+        src.wait(timeout=10)
+        w1.wait(timeout=10)
+        w2.wait(timeout=10)
+    finally:
+        os.kill(w1.pid, signal.SIGCONT) if w1.poll() is None else None
+        stop(agg, src, w1, w2)
+    h5 = read_h5(out / "run.h5")
+    doc = h5["attrs"]["run_stop"]
+    assert doc["reason"] == "completed"
+    c = _check_every_frame_recorded(doc, h5)
+    assert c["frames_sent"] == 120 and c["results"] == 119  # every pair analysed, the stalled one's by the other
+    assert c["workers_stalled"] >= 1 and c["resent_pairs"] >= 1 and c["workers_rejoined"] >= 1
+    assert c.get("workers_lost", 0) == 0
+    text = log.read_text()
+    assert "stalled" in text and "Traceback" not in text
+
+
+def test_the_source_reads_on_without_workers_and_a_returning_worker_finishes_the_run(tmp_path):
+    """The only worker stalls (SIGSTOP 3 s): frames keep being read and recorded; it comes back within
+    peer_timeout_s = 6 s and the run completes with every frame recorded, those past the window alone."""
+    scene = _scene(tmp_path, n_frames=100, interval_s=0.05, peer_timeout_s=6.0, result_timeout_s=0.8)
+    out, log, agg, src, (w1,) = _stages(tmp_path, scene, ["w1"])
+    try:
+        wait_for(lambda: _pairs_in(out) >= 5, timeout_s=60, what="5 pairs analysed")
+        os.kill(w1.pid, signal.SIGSTOP)
+        time.sleep(3.0)
+        os.kill(w1.pid, signal.SIGCONT)
+        agg.wait(timeout=60)
+        src.wait(timeout=10)
+        w1.wait(timeout=10)
+    finally:
+        os.kill(w1.pid, signal.SIGCONT) if w1.poll() is None else None
+        stop(agg, src, w1)
+    h5 = read_h5(out / "run.h5")
+    doc = h5["attrs"]["run_stop"]
+    assert doc["reason"] == "completed"
+    c = _check_every_frame_recorded(doc, h5)
+    assert c["frames_sent"] == 100
+    # frames past the window went alone; pairs still pending whose frames the aggregator could hold no longer
+    # (more than MAX_PENDING recorded frames waiting) were given up there: counted, not lost
+    assert c["frames_unanalysed"] >= 1
+    assert c["frames_alone"] == c["frames_unanalysed"] + c.get("fields_missing", 0)
+    assert c["workers_stalled"] >= 1 and c["workers_rejoined"] >= 1
+    text = log.read_text()
+    assert "no worker left: reading on" in text and "answers again" in text
+
+
+def test_with_no_worker_back_the_run_ends_worker_lost_with_every_frame_read_recorded(tmp_path):
+    """The only worker stalls for good: after peer_timeout_s without workers the run ends, nothing read is lost."""
+    scene = _scene(tmp_path, n_frames=400, interval_s=0.05, peer_timeout_s=2.0, result_timeout_s=0.8)
+    out, _log, agg, src, (w1,) = _stages(tmp_path, scene, ["w1"])
+    try:
+        wait_for(lambda: _pairs_in(out) >= 5, timeout_s=60, what="5 pairs analysed")
+        os.kill(w1.pid, signal.SIGSTOP)
+        t0 = time.monotonic()
+        src.wait(timeout=30)
+        took = time.monotonic() - t0
+        agg.wait(timeout=30)
+    finally:
+        if w1.poll() is None:
+            os.kill(w1.pid, signal.SIGCONT)
+        stop(agg, src, w1)
+    assert took < 15
+    h5 = read_h5(out / "run.h5")
+    doc = h5["attrs"]["run_stop"]
+    assert doc["reason"] == "worker_lost"
+    c = _check_every_frame_recorded(doc, h5)
+    assert 5 < c["frames_sent"] < 400 and c["frames_unanalysed"] >= 1
+    assert doc["unanalysed"], "the pairs never analysed are listed"
