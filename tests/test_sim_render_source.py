@@ -199,3 +199,14 @@ def test_lattice_source_slow_consumer_gets_every_frame_and_close_stops_the_threa
     next(it)
     src2.close()
     assert not src2._thread.is_alive()
+
+
+def test_lattice_source_config_offers_every_sim_scene_and_names_the_choices():
+    from gelstream.errors import ConfigError
+    from gelstream.sim.scenes import SCENES
+    from gelstream.stream.scene import scene_from_dict
+
+    for name in SCENES:
+        assert scene_from_dict({"source": {"kind": "lattice", "scene": name}}).source.scene == name
+    with pytest.raises(ConfigError, match=r"source\.scene='pinned-stuck'.*pinned-long"):
+        scene_from_dict({"source": {"kind": "lattice", "scene": "pinned-stuck"}})

@@ -40,6 +40,7 @@ class _Implicit(Integrator):
         max_refactor: int = 2,
         anderson: int = 3,
         predict_across_events: bool = True,
+        event_step_drop: float = 0.0,
         dt_min: float = 1e-6,
         predictor: bool = True,
         dt_max: float | None = None,
@@ -61,6 +62,7 @@ class _Implicit(Integrator):
         self.max_refactor = int(max_refactor)
         self.anderson = int(anderson)
         self.predict_across_events = bool(predict_across_events)
+        self.event_step_drop = float(event_step_drop)
         self._x_last = None  # last accepted step, for the predictor of backward Euler
         self._h_last = None
         self.dt_min = float(dt_min)
@@ -150,17 +152,21 @@ class _Implicit(Integrator):
                 fresh = True
         y = y.copy()
         yf = y.reshape(-1)
-        bf = b.reshape(-1)
+        bfree = b.reshape(-1)[free]
+        yfree = yf[free]
         prev = None
         refactored = 0
         m = self.anderson
-        hist_f: list[np.ndarray] = []  # Anderson: differences of the corrections and of the iterates
-        hist_y: list[np.ndarray] = []
+        # Anderson: the last m differences of the corrections and of the iterates, rows of a ring buffer
+        # (the least-squares fit does not depend on their order)
+        d_f = np.empty((m, free.size)) if m else None
+        d_y = np.empty((m, free.size)) if m else None
+        n_hist = 0
         f_last = y_last = None
         for _ in range(self.max_iter):
             v = s.rhs(y)
             self.stats["rhs_evals"] += 1
-            g = (yf - bf - c * v.reshape(-1))[free]
+            g = yfree - bfree - c * v.reshape(-1)[free]
             delta = self._lu.solve(g)
             self.stats["solves"] += 1
             norm = float(np.max(np.abs(delta)))
@@ -176,31 +182,30 @@ class _Implicit(Integrator):
                     refactored += 1
                     fresh = True
                     prev = None
-                    hist_f.clear()
-                    hist_y.clear()
+                    n_hist = 0
                     f_last = None
                     continue
                 if fresh and rho > 2.0:
                     return None  # diverging even with a fresh Jacobian (buckling): halve the step
             if m:
-                yfree = yf[free]
                 step = -delta
                 if f_last is not None:
-                    hist_f.append(step - f_last)
-                    hist_y.append(yfree - y_last)
-                    if len(hist_f) > m:
-                        hist_f.pop(0)
-                        hist_y.pop(0)
+                    row = n_hist % m
+                    np.subtract(step, f_last, out=d_f[row])
+                    np.subtract(yfree, y_last, out=d_y[row])
+                    n_hist += 1
                 f_last, y_last = step, yfree
-                if hist_f:
-                    df = np.stack(hist_f, 1)
-                    gram = df.T @ df
-                    gram[np.diag_indices_from(gram)] += 1e-12 * np.trace(gram) + 1e-300
-                    gamma = np.linalg.solve(gram, df.T @ step)
-                    step = step - (np.stack(hist_y, 1) + df) @ gamma
-                yf[free] = yfree + step
+                k = min(n_hist, m)
+                if k:
+                    df = d_f[:k]
+                    gram = df @ df.T
+                    gram.flat[:: k + 1] += 1e-12 * float(np.trace(gram)) + 1e-300
+                    gamma = np.linalg.solve(gram, df @ step)
+                    step = step - gamma @ d_y[:k] - gamma @ df
+                yfree = yfree + step
             else:
-                yf[free] -= delta
+                yfree = yfree - delta
+            yf[free] = yfree
             if prev is None:
                 if norm < 0.1 * self.newton_tol:
                     return y
@@ -226,7 +231,7 @@ class _Implicit(Integrator):
             self._x_prev = None
             if not self.predict_across_events:
                 self._x_last = None
-            self._h_next = self.dt
+            self._h_next = max(self.dt, self.event_step_drop * self._h_next)
         h_try = self._h_next
         while t1 - t > 1e-12 * max(1.0, abs(t1)):
             self._refresh_free()
