@@ -160,3 +160,21 @@ def test_backward_euler_within_one_percent_of_explicit_on_a_loaded_pinned_networ
     disp = np.sqrt(np.mean(np.sum((ref[-1] - warm) ** 2, 1)))
     err = np.sqrt(np.mean(np.sum((runs["backward_euler"] - ref) ** 2, 2))) / disp
     assert err < 0.01
+
+
+def test_single_precision_factors_take_the_same_steps_as_double_ones():
+    """The chord iteration only needs an approximate inverse: float32 factors change nothing beyond newton_tol."""
+    from gelstream.sim.scenes import get_scene
+    from gelstream.sim.simulate import simulate
+
+    out = {}
+    for single in (False, True):
+        sc = get_scene("ci-pinned-detach", duration=150.0)
+        system, x0, sched = sc.build()
+        integ = make_integrator("backward_euler", system, dt=sc.dt, dt_max=sc.dt_max, lu_single=single)
+        snaps = list(simulate(system, x0, sched, t_end=150.0, record_every=50.0, integrator=integ, motors=sc.motors))
+        out[single] = (np.array([s.x for s in snaps]), dict(integ.stats), np.isfinite(system.depin_time).sum())
+    (x64, st64, rel64), (x32, st32, rel32) = out[False], out[True]
+    assert rel64 == rel32 > 0  # walls let go in both, the same nodes' count
+    assert st32["steps"] == st64["steps"] and abs(st32["solves"] - st64["solves"]) <= 0.02 * st64["solves"]
+    assert np.max(np.abs(x32 - x64)) < 2e-5  # newton_tol
