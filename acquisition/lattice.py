@@ -24,8 +24,11 @@ Each `Frame.truth` holds:
   ``hencky_areal_cum``; ``hencky_window_cum_mean``: its mean over the finite
   windows. ``hencky_stencil_cum``: the same over the square the strain fit
   of a node sees (window + (k - 1) step, k = ``metrics.strain_fit_k``).
-- ``area_hencky_cum``: 0.5 ln(A / A_0) of the network's material area
-  (`sim.truth.ReferenceMap.material_area`): the truth of the boundary strain.
+- ``outline_hencky_cum``: 0.5 ln(A / A_0) of the area inside the gel's
+  outline (untorn material, holes filled; `sim.truth.ReferenceMap.outline_area`):
+  the truth of the boundary strain. ``area_hencky_cum``: the same of the
+  network's material area (`sim.truth.ReferenceMap.material_area`), which also
+  counts the torn strands to wall nodes that never let go.
 
 ``truth_meta`` holds ``depin_time_s`` (the time each wall node that let go
 did so, s, sorted; grows during the run), ``detach_time_s`` (when half of
@@ -118,6 +121,7 @@ class LatticeSource:
         self.window_x_px, self.window_y_px, self.window_px, step = piv_grid(scene, self.shape)
         # the strain at a node is a plane fit over k x k nodes: it sees window + (k - 1) step px
         self.stencil_px = self.window_px + (scene.metrics.strain_fit_k - 1) * step
+        self._outline0: float | None = None
         self._rmap = ReferenceMap(self.renderer.to_px(self._x0[self._nodes]), max_edge_px=1.5 * self.renderer.scale)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -190,6 +194,9 @@ class LatticeSource:
             win = window_hencky(self._rmap, cur_px, self.window_x_px, self.window_y_px, self.window_px)
             sten = window_hencky(self._rmap, cur_px, self.window_x_px, self.window_y_px, self.stencil_px)
             area_ratio = self._rmap.material_area(cur_px) / self._rmap.area0
+            outline = self._rmap.outline_area(cur_px, self.shape)
+            if self._outline0 is None:
+                self._outline0 = outline
             gone = np.isfinite(depin)
             self.truth_meta["depin_time_s"] = sorted((depin[gone] * TIME_UNIT_S).tolist())
             td = detach_time(depin, self._walls)
@@ -211,6 +218,7 @@ class LatticeSource:
                 "hencky_window_cum_mean": float(np.nanmean(win)) if np.isfinite(win).any() else float("nan"),
                 "hencky_stencil_cum": sten.astype(np.float32),
                 "area_hencky_cum": 0.5 * float(np.log(area_ratio)),
+                "outline_hencky_cum": 0.5 * float(np.log(outline / self._outline0)) if outline > 0 else float("nan"),
             }
             yield Frame(index=index, time_s=snap.t * TIME_UNIT_S, image=image, wall_time=time.time(), truth=truth)
             prev = snap.x

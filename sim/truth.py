@@ -16,8 +16,16 @@ triangle of the reference nodes). Two measures of it:
 - `material_area`: the current area of the material region, the union of the
   reference Delaunay triangles whose edges are all shorter than
   ``max_edge`` (the holes of the diluted lattice inside it count, the
-  concave bays of its outline do not): the truth of the boundary strain,
-  0.5 ln(A / A_0).
+  concave bays of its outline do not), 0.5 ln(A / A_0).
+- `outline_area`: the area inside the gel's outline as an observer sees it:
+  the material triangles that are not torn open (areal stretch
+  J = A / A_ref below ``j_tear``), rasterised, holes filled. When a gel peels
+  off a wall, the nodes that never let go stay there, joined to the gel by a
+  few stretched filaments; `material_area` counts the triangles spanning that
+  gap (on a 32 x 32 pinned-long run, 0.5 ln(A/A0) = -0.15 against -0.29
+  inside the outline), a segmentation does not. This is the truth of the
+  boundary strain (docs/sim.md); it depends little on ``j_tear``
+  (-0.298, -0.291, -0.287 for 1.5, 2, 3).
 """
 
 from __future__ import annotations
@@ -49,6 +57,7 @@ class ReferenceMap:
         edges = np.stack([ref[s[:, 1]] - ref[s[:, 0]], ref[s[:, 2]] - ref[s[:, 1]], ref[s[:, 0]] - ref[s[:, 2]]], 1)
         self.material = np.all(np.hypot(edges[..., 0], edges[..., 1]) < max_edge_px, axis=1)
         self.area0 = float(np.sum(np.abs(_areas(ref, s[self.material]))))
+        self._area_ref: np.ndarray | None = None
 
     def apply(self, cur_px: np.ndarray, pts: np.ndarray) -> np.ndarray:
         """Current positions of reference points ``pts`` (..., 2); NaN outside the reference hull."""
@@ -67,6 +76,40 @@ class ReferenceMap:
     def material_area(self, cur_px: np.ndarray) -> float:
         """Current area (px^2) of the reference material triangles."""
         return float(np.sum(np.abs(_areas(np.asarray(cur_px, np.float64), self.tri.simplices[self.material]))))
+
+    def outline_area(
+        self, cur_px: np.ndarray, shape: tuple[int, int], *, j_tear: float = 3.0, upsample: int = 4
+    ) -> float:
+        """Area (px^2) inside the outline of the untorn material, holes filled.
+
+        Parameters
+        ----------
+        cur_px : ndarray (n, 2)
+            Current node positions, px.
+        shape : (rows, cols)
+            Frame shape; the material is rasterised on it, ``upsample`` times finer.
+        j_tear : float
+            A material triangle stretched to ``j_tear`` times its reference area or more is torn
+            open and left out (unless it ends up inside the outline: holes are filled).
+        upsample : int
+            Raster refinement (the area is quantised to ``1 / upsample**2`` px^2).
+        """
+        import cv2
+        from scipy import ndimage
+
+        if not j_tear > 1:
+            raise bad_value("j_tear", j_tear, "give an areal stretch > 1 (3: a third of the dye density)")
+        cur = np.asarray(cur_px, np.float64)
+        tri = self.tri.simplices[self.material]
+        if self._area_ref is None:
+            self._area_ref = np.abs(_areas(self.ref, tri))
+        keep = np.abs(_areas(cur, tri)) < j_tear * self._area_ref
+        up = int(upsample)
+        img = np.zeros((int(shape[0]) * up, int(shape[1]) * up), np.uint8)
+        pts = np.round(cur[tri[keep]] * up).astype(np.int32)
+        if len(pts):
+            cv2.fillPoly(img, list(pts), 1)
+        return float(ndimage.binary_fill_holes(img).sum()) / up**2
 
 
 def _areas(p: np.ndarray, tri: np.ndarray) -> np.ndarray:

@@ -47,3 +47,23 @@ def test_material_area_leaves_out_long_boundary_triangles():
     rmap = ReferenceMap(ref, max_edge_px=15.0)
     # the L is 6400 px^2; its hull 8200; only the re-entrant corner's short triangle (50 px^2) may join
     assert 6400 <= rmap.area0 <= 6450
+
+
+def test_outline_area_is_the_affine_area_and_leaves_out_torn_strands():
+    # a 21 x 11 node grid, 4 px apart: its outline is exactly its 80 x 40 px rectangle
+    xs, ys = np.meshgrid(np.arange(21) * 4.0 + 10, np.arange(11) * 4.0 + 10)
+    ref = np.column_stack([xs.ravel(), ys.ravel()])
+    rm = ReferenceMap(ref, max_edge_px=6.0)
+    shape = (80, 120)
+    assert rm.outline_area(ref, shape) == pytest.approx(80 * 40, rel=0.01)
+    # uniform contraction by 0.8 about the centre: area x 0.64
+    c = ref.mean(0)
+    assert rm.outline_area(c + 0.8 * (ref - c), shape) == pytest.approx(0.64 * 80 * 40, rel=0.02)
+    # the right column stays at its wall while the rest contracts to the left by 40 %: the cells next to it are
+    # stretched > 3x and torn; the outline is the contracted block only, the material area counts the gap
+    cur = ref.copy()
+    body = ref[:, 0] < ref[:, 0].max()
+    cur[body, 0] = 10 + 0.6 * (ref[body, 0] - 10)
+    block = (cur[body, 0].max() - 10) * 40
+    assert rm.outline_area(cur, shape) == pytest.approx(block, rel=0.03)
+    assert rm.material_area(cur) > 1.1 * rm.outline_area(cur, shape)

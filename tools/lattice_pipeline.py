@@ -1,21 +1,29 @@
 """The lattice through the pipeline against its truth: strain, boundary strain, detachment frame.
 
-    .venv/bin/python tools/lattice_pipeline.py --scene gelstream/scenes/lattice-pinned-detach-dense.toml \\
-        --seeds 0,1,2 --out DIR [--json table.json]
+    .venv/bin/python tools/lattice_pipeline.py --scene gelstream/scenes/lattice-pinned-long.toml \\
+        --seeds 0,1,2 --out DIR [--json table.json] [--reuse]
 
 Each seed runs ``gelstream run`` on the scene (its ``source.seed`` replaced)
-and reads ``DIR/seed<k>/run.h5``. Columns, at the last pair:
+and reads ``DIR/seed<k>/run.h5``. Then the run's own PIV fields and frames
+(``/piv``, ``/frames/image``) are replayed through the same `OnlineAnalysis`
+in this process, only to learn which material points the measured mean
+averages at every pair (the gel's interior, from the segmentation); the
+replayed ``hencky_areal_cum`` must equal the stored one (``replay`` column:
+its largest difference). Columns, at the last pair:
 
-- ``cum``: measured ``hencky_areal_cum`` (Lagrangian, mean over material points);
-- ``win``: the window-scale truth ``/truth/hencky_window_cum`` (0.5 ln det of
-  the window-averaged deformation gradient since frame 0) averaged over the
-  windows whose measured ``maps/hencky_areal_cum_field`` is finite (the same
-  points), and ``win_all`` over every finite window; ``sten``: the same over the
-  square the strain fit sees (``/truth/hencky_stencil_cum``), over those windows where it is finite;
-- ``tri``: the old truth, the sum over pairs of the area-weighted mean of
-  0.5 ln J over node triangles (``/truth/mean_areal_hencky``);
-- ``bnd`` / ``area``: measured ``boundary_hencky_cum`` and the network's
-  material-area strain ``/truth/area_hencky_cum``;
+- ``cum``: measured ``hencky_areal_cum`` (Lagrangian; each pair's mean step
+  over the interior points, summed);
+- ``truth``: the window-scale truth ``/truth/hencky_window_cum`` (0.5 ln det
+  of the window-averaged deformation gradient since frame 0) accumulated the
+  same way: each pair's mean change over the very points the measurement
+  averaged at that pair, summed;
+- ``win``: the earlier comparison, the final window truth averaged over every
+  window where the measured ``maps/hencky_areal_cum_field`` is finite (a
+  different point set: it includes the gel's edge windows);
+- ``bnd`` / ``outline``: measured ``boundary_hencky_cum`` and the truth of the
+  area inside the gel's outline ``/truth/outline_hencky_cum`` (untorn
+  material, holes filled); ``area``: the network's material area
+  ``/truth/area_hencky_cum`` (also counts torn strands to wall nodes);
 - detachment frame: first ``detachment`` event against ``/truth`` ``detach_frame``.
 """
 
@@ -32,52 +40,95 @@ import h5py
 import numpy as np
 
 
+def replay_points(path: Path) -> tuple[list[np.ndarray | None], np.ndarray]:
+    """Replay a run's PIV fields and frames through `OnlineAnalysis`: the point mask of each pair, and the cum."""
+    from gelstream.analysis.vectorfield import VectorField
+    from gelstream.stream.aggregator import online_from_scene
+    from gelstream.stream.scene import scene_from_dict
+
+    with h5py.File(path, "r") as f:
+        scene = scene_from_dict(json.loads(f.attrs["scene"]))
+        oa = online_from_scene(scene, interval_s=scene.interval_s)
+        masks: list[np.ndarray | None] = []
+        lag = oa._lag  # the Lagrangian accumulator: its point mask is what the measured mean averages
+        add = lag.add
+
+        def spy(field, strain, *, point_mask=None):
+            masks.append(None if point_mask is None else np.array(point_mask, bool))
+            return add(field, strain, point_mask=point_mask)
+
+        lag.add = spy
+        x, y = f["piv/x"][:], f["piv/y"][:]
+        img_index = list(f["frames/image_index"][:])
+        cum = []
+        for t, (index, time_s) in enumerate(zip(f["frames/index"][:], f["frames/time_s"][:], strict=True)):
+            field = VectorField(x=x, y=y, u=f["piv/u"][t], v=f["piv/v"][t], valid=f["piv/valid"][t].astype(bool),
+                                quality=f["piv/quality"][t])
+            image = f["frames/image"][img_index.index(index)] if index in img_index else None
+            cum.append(oa.update(field, image, index=int(index), time_s=float(time_s)).metrics["hencky_areal_cum"])
+    return masks, np.array(cum)
+
+
+def truth_on_points(win: np.ndarray, masks: list[np.ndarray | None]) -> np.ndarray:
+    """The window truth accumulated as the measurement is: each pair's mean change over its points, summed."""
+    total, out = 0.0, []
+    prev = np.zeros_like(win[0])
+    for t, m in enumerate(masks):
+        step = win[t] - prev
+        sel = np.isfinite(step) if m is None else (m & np.isfinite(step))
+        total += float(np.mean(step[sel])) if sel.any() else 0.0
+        out.append(total)
+        prev = np.where(np.isfinite(win[t]), win[t], prev)
+    return np.array(out)
+
+
 def evaluate(path: Path) -> dict:
     """The table row of one run.h5."""
+    masks, replayed = replay_points(path)
     with h5py.File(path, "r") as f:
         m, tr = f["metrics"], f["truth"]
         cum = m["hencky_areal_cum"][:]
         last = int(np.flatnonzero(np.isfinite(cum))[-1])
-        win = tr["hencky_window_cum"][last]
-        sten = tr["hencky_stencil_cum"][last] if "hencky_stencil_cum" in tr else np.full_like(win, np.nan)
+        wins = tr["hencky_window_cum"][:]
+        win = wins[last]
         meas = f["maps/hencky_areal_cum_field"][last] if "maps/hencky_areal_cum_field" in f else None
         both = np.isfinite(win) & (np.isfinite(meas) if meas is not None else True)
         ev = f["events"][:] if "events" in f else []
         det = [int(e["frame"]) for e in ev if e["kind"].decode() == "detachment"]
         bnd = m["boundary_hencky_cum"][last] if "boundary_hencky_cum" in m else np.nan
+        on_pts = truth_on_points(wins, masks)
         row = {
             "run": str(path),
             "pairs": last + 1,
             "cum": float(cum[last]),
+            "truth": float(on_pts[last]),
+            "n_points": int(masks[last].sum()) if masks[last] is not None else -1,
+            "replay_max_diff": float(np.nanmax(np.abs(replayed[: last + 1] - cum[: last + 1]))),
             "win": float(np.mean(win[both])) if both.any() else float("nan"),
-            "win_all": float(np.nanmean(win)) if np.isfinite(win).any() else float("nan"),
-            "sten": float(np.mean(sten[sb])) if (sb := both & np.isfinite(sten)).any() else float("nan"),
-            "n_windows": int(both.sum()),
-            "tri": float(np.nansum(tr["mean_areal_hencky"][: last + 1])),
             "bnd": float(bnd),
+            "outline": float(tr["outline_hencky_cum"][last]) if "outline_hencky_cum" in tr else float("nan"),
             "area": float(tr["area_hencky_cum"][last]) if "area_hencky_cum" in tr else float("nan"),
             "detach_measured": det[0] if det else None,
             "detach_true": int(tr.attrs.get("detach_frame", -1)),
         }
-    row["cum_vs_win_pct"] = 100 * (row["cum"] - row["win"]) / abs(row["win"]) if row["win"] else float("nan")
-    row["cum_vs_sten_pct"] = 100 * (row["cum"] - row["sten"]) / abs(row["sten"]) if row["sten"] else float("nan")
-    row["bnd_vs_area_pct"] = 100 * (row["bnd"] - row["area"]) / abs(row["area"]) if row["area"] else float("nan")
+    for a, b in (("cum", "truth"), ("cum", "win"), ("bnd", "outline"), ("bnd", "area")):
+        row[f"{a}_vs_{b}_pct"] = 100 * (row[a] - row[b]) / abs(row[b]) if row[b] else float("nan")
     return row
 
 
 def _fmt(r: dict) -> str:
     d = "-" if r["detach_measured"] is None else str(r["detach_measured"])
     return (
-        f"{Path(r['run']).parent.name:>10s} {r['cum']:8.4f} {r['win']:8.4f} {r['cum_vs_win_pct']:+7.1f}% "
-        f"{r['sten']:8.4f} {r['cum_vs_sten_pct']:+7.1f}% "
-        f"{r['tri']:8.4f} {r['bnd']:8.4f} {r['area']:8.4f} {r['bnd_vs_area_pct']:+7.1f}% {d:>5s} {r['detach_true']:>5d}"
+        f"{Path(r['run']).parent.name:>8s} {r['cum']:8.4f} {r['truth']:8.4f} {r['cum_vs_truth_pct']:+7.1f}% "
+        f"{r['win']:8.4f} {r['cum_vs_win_pct']:+7.1f}% {r['bnd']:8.4f} {r['outline']:8.4f} "
+        f"{r['bnd_vs_outline_pct']:+7.1f}% {r['area']:8.4f} {r['bnd_vs_area_pct']:+7.1f}% {d:>5s} "
+        f"{r['detach_true']:>5d} {r['n_points']:>4d} {r['replay_max_diff']:8.1e}"
     )
 
 
 HEADER = (
-    f"{'run':>10s} {'cum':>8s} {'win':>8s} {'cum-win':>8s} {'sten':>8s} {'cum-sten':>8s} {'tri':>8s}"
-    f" {'bnd':>8s} {'area':>8s} {'bnd-area':>8s}"
-    f" {'det':>5s} {'true':>5s}"
+    f"{'run':>8s} {'cum':>8s} {'truth':>8s} {'cum-tru':>8s} {'win':>8s} {'cum-win':>8s} {'bnd':>8s} {'outline':>8s}"
+    f" {'bnd-out':>8s} {'area':>8s} {'bnd-area':>8s} {'det':>5s} {'true':>5s} {'npts':>4s} {'replay':>8s}"
 )
 
 

@@ -175,7 +175,9 @@ OUTPUTS: tuple[Output, ...] = (
     Output("truth/hencky_window_cum_mean", "1", "lattice: mean of truth/hencky_window_cum over its finite windows",
            "true window Hencky strain (cum., mean)"),
     Output("truth/area_hencky_cum", "1", "lattice: 0.5 ln(A/A0) of the network's material area "
-           "(truth of boundary_hencky_cum)", "true boundary strain (cum.)"),
+           "(counts the torn strands to wall nodes that never let go)", "true material-area strain (cum.)"),
+    Output("truth/outline_hencky_cum", "1", "lattice: 0.5 ln(A/A0) of the area inside the gel's outline "
+           "(untorn material, holes filled; truth of boundary_hencky_cum)", "true boundary strain (cum.)"),
     Output("truth/energy", "1", "lattice: E_sim = U_stretch + U_bend at the later frame (model units; the paper's "
            "ℰ_sim)", "E_sim"),
 )
