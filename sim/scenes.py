@@ -181,3 +181,43 @@ def get_scene(
         return replace(sc, **changes)
     except TypeError as err:
         raise bad_value("override", sorted(overrides), f"use fields of SimScene ({err})") from None
+
+
+def rescaled_scene(name: str, spacing: float, *, size: int, duration_s: float, seed: int = 0) -> tuple[SimScene, float]:
+    """A scene on a finer lattice, the same gel: every constant of the paper's table re-derived at l0' = l0 / spacing.
+
+    The paper's red note ("we have separately simulated systems with a smaller lattice spacing ... no meaningful
+    difference"). Physical quantities stay (filament radius r = 2.7 nm, kappa, eta, motor step 5 nm, k_on, tau_d in
+    seconds, motors per filament length); their nondimensional values at the new spacing (s = ``spacing``):
+    k_stretch = 1e-2 * 8 (l0'/r)^2 = 800 / s^2, alpha = 0.025 / s^2 (1/length^2), gamma from ln(l0' / 2r)
+    (Howard's cylinder drags), delta = 0.0185 s, time unit 0.12 s / s^4 (t ~ l0^4), k_on = 0.024 / s^4,
+    tau_d = 1000 s^4, the motor fraction of crosslinkers / s (a finer lattice has s times more filament length
+    per area and s^2 times more crosslinkers), the depinning thresholds (a force per node) / s^2 (force unit
+    k_bend / l0 ~ l0^-2). ``size`` is the lattice side at the new spacing (s times the original for the same gel).
+
+    Returns
+    -------
+    (SimScene, time_unit_s)
+        The scene (its ``duration`` in its own time units) and the seconds one of them lasts.
+    """
+    s = float(spacing)
+    if not s > 0:
+        raise bad_value("spacing", spacing, "give the factor l0 / l0' > 0 (1.5: a 1.5x finer lattice)")
+    base = get_scene(name)
+    ln0, ln1 = np.log(50.0), np.log(50.0 / s)  # ln(l0 / 2r) at the table's spacing and at the new one
+    mech = replace(
+        base.mech,
+        k_stretch=base.mech.k_stretch / s**2,
+        alpha=base.mech.alpha / s**2,
+        gamma_par=float(base.mech.gamma_par * (ln0 - 0.2) / (ln1 - 0.2)),
+        gamma_perp=float(base.mech.gamma_perp * (ln0 + 0.84) / (ln1 + 0.84)),
+    )
+    motors = replace(
+        base.motors, delta=base.motors.delta * s, k_on=base.motors.k_on / s**4, tau_d=base.motors.tau_d * s**4,
+        fraction=base.motors.fraction / s,
+    )
+    walls = replace(base.walls, f_depin_h=base.walls.f_depin_h / s**2, f_depin_v=base.walls.f_depin_v / s**2)
+    unit = TIME_UNIT_S / s**4
+    sc = replace(base, name=f"{name}@l0/{s:g}", size=int(size), duration=duration_s / unit, seed=seed, mech=mech,
+                 motors=motors, walls=walls)
+    return sc, unit

@@ -153,3 +153,21 @@ def test_mirror_rows_keep_their_y_and_move_in_x():
     assert np.max(np.abs(last.x[~held, 1] - x0[~held, 1])) > 1e-3
     with pytest.raises(IntegrationError, match="mirror_rows"):
         make_integrator("explicit_euler", system, dt=1e-4).advance(last.x, 60.0, 60.1)
+
+
+def test_rescaled_scene_is_the_table_at_l0_and_follows_the_l0_powers():
+    from gelstream.sim.scenes import TIME_UNIT_S, get_scene, rescaled_scene
+
+    base = get_scene("pinned-detach")
+    same, unit = rescaled_scene("pinned-detach", 1.0, size=40, duration_s=60.0)
+    assert unit == TIME_UNIT_S and same.duration == pytest.approx(60.0 / TIME_UNIT_S)
+    assert same.mech == base.mech and same.motors == base.motors and same.walls == base.walls
+    fine, unit2 = rescaled_scene("pinned-detach", 2.0, size=80, duration_s=60.0)
+    assert unit2 == pytest.approx(TIME_UNIT_S / 16)  # t ~ l0^4
+    assert fine.mech.k_stretch == pytest.approx(200.0) and fine.motors.delta == pytest.approx(0.037)
+    assert fine.motors.tau_d * unit2 == pytest.approx(base.motors.tau_d * TIME_UNIT_S)  # 120 s either way
+    assert fine.motors.k_on / unit2 == pytest.approx(base.motors.k_on / TIME_UNIT_S)  # 0.2 per s either way
+    # Howard's drag per length (units eta l0) grows as the cylinder gets stubbier: 2 pi / (ln(l0 / 2r) - 0.2)
+    assert fine.mech.gamma_par == pytest.approx(base.mech.gamma_par * (np.log(50) - 0.2) / (np.log(25) - 0.2))
+    assert fine.mech.gamma_perp == pytest.approx(base.mech.gamma_perp * (np.log(50) + 0.84) / (np.log(25) + 0.84))
+    assert fine.walls.f_depin_h == pytest.approx(37.0)  # a force per node, unit k_bend / l0 ~ l0^-2

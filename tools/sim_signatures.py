@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
 
 import numpy as np
 
 from gelstream.sim.integrators import make_integrator
-from gelstream.sim.scenes import TIME_UNIT_S, get_scene
+from gelstream.sim.scenes import TIME_UNIT_S, get_scene, rescaled_scene
 from gelstream.sim.simulate import simulate
 from gelstream.sim.truth import ReferenceMap
 from gelstream.sim.walls import detach_time
@@ -42,17 +43,23 @@ def neck_ratio(x: np.ndarray, x0: np.ndarray) -> float:
     return height((f > 0.4) & (f < 0.6)) / (0.5 * (height(f < 0.2) + height(f > 0.8)))
 
 
-def one_run(scene: str, size: int, seed: int, duration_s: float, every_s: float) -> dict:
-    sc = get_scene(scene, size=size, duration=duration_s / TIME_UNIT_S, seed=seed)
+def one_run(
+    scene: str, size: int, seed: int, duration_s: float, every_s: float, *, spacing: float | None = None
+) -> dict:
+    unit = TIME_UNIT_S
+    if spacing is None:
+        sc = get_scene(scene, size=size, duration=duration_s / TIME_UNIT_S, seed=seed)
+    else:
+        sc, unit = rescaled_scene(scene, spacing, size=size, duration_s=duration_s, seed=seed)
     system, x0, sched = sc.build()
     nodes = np.flatnonzero(~system.net.is_phantom)
     rmap = ReferenceMap(x0[nodes], max_edge_px=1.5)  # lattice units here
     integ = make_integrator(sc.integrator, system, dt=sc.dt, **sc.integrator_options())
     out = {"t_s": [], "area_strain": [], "energy": [], "n_pinned": [], "neck": []}
     for snap in simulate(
-        system, x0, sched, t_end=sc.duration, record_every=every_s / TIME_UNIT_S, integrator=integ, motors=sc.motors
+        system, x0, sched, t_end=sc.duration, record_every=every_s / unit, integrator=integ, motors=sc.motors
     ):
-        out["t_s"].append(snap.t * TIME_UNIT_S)
+        out["t_s"].append(snap.t * unit)
         out["area_strain"].append(0.5 * float(np.log(rmap.material_area(snap.x[nodes]) / rmap.area0)))
         out["energy"].append(snap.energy_stretch + snap.energy_bend)
         out["n_pinned"].append(snap.n_pinned)
@@ -60,9 +67,9 @@ def one_run(scene: str, size: int, seed: int, duration_s: float, every_s: float)
     left, right = system.net.wall_nodes()
     walls = [w[system.was_pinned[w]] for w in (left, right)] if system.was_pinned.any() else []
     td = detach_time(system.depin_time, walls) if walls else None
-    out["detach_s"] = None if td is None else td * TIME_UNIT_S
+    out["detach_s"] = None if td is None else td * unit
     gone = np.isfinite(system.depin_time)
-    out["first_release_s"] = float(np.nanmin(system.depin_time) * TIME_UNIT_S) if gone.any() else None
+    out["first_release_s"] = float(np.nanmin(system.depin_time) * unit) if gone.any() else None
     out["released"] = int(gone.sum())
     out["wall_nodes"] = int(system.was_pinned.sum())
     return out
@@ -176,6 +183,40 @@ def size_series(scene: str, sizes: list[int], seeds: list[int], duration_s: floa
     return res
 
 
+def spacing_series(scene: str, spacings: list[float], size: int, seeds: list[int], duration_s: float, every_s: float,
+                   out: Path) -> dict:
+    """Area-strain curves of the same gel on finer lattices (`sim.scenes.rescaled_scene`): the paper's red note."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), constrained_layout=True)
+    res = {}
+    for sp, color in zip(spacings, ("C0", "C1", "C2", "C3", "C4"), strict=False):
+        n = round(size * sp)
+        curves = []
+        for seed in seeds:
+            t0 = time.process_time()
+            r = one_run(scene, n, seed, duration_s, every_s, spacing=sp)
+            curves.append(r["area_strain"])
+            ax.plot(np.asarray(r["t_s"]) / 60, -np.asarray(r["area_strain"]), color=color, lw=1,
+                    label=f"l0/{sp:g} ({n} x {n})" if seed == seeds[0] else None)
+            print(f"spacing l0/{sp:g}, {n} x {n}, seed {seed}: {time.process_time() - t0:.0f} s CPU", flush=True)
+        c = np.asarray(curves)
+        t = np.asarray(r["t_s"])
+        m = c.mean(0)
+        res[f"{sp:g}"] = {"size": n, "t_s": r["t_s"], "mean": m.tolist(), "final_mean": float(m[-1]),
+                          "at_60s": float(np.interp(60.0, t, m)), "at_120s": float(np.interp(120.0, t, m))}
+        print(f"spacing l0/{sp:g} ({n} x {n}): area strain at 60 s {res[f'{sp:g}']['at_60s']:.4f}, 120 s "
+              f"{res[f'{sp:g}']['at_120s']:.4f}, end {c[:, -1].mean():.4f} ({len(seeds)} seeds)", flush=True)
+    ax.set(xlabel="t (min)", ylabel="|boundary strain|", title=f"{scene}: the same gel at three lattice spacings")
+    ax.legend()
+    fig.savefig(out / "sim_spacings.png", dpi=90)
+    plt.close(fig)
+    return res
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", default="pinned-detach,hourglass,free-motors10")
@@ -188,10 +229,18 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None)
     ap.add_argument("--sizes", default=None, help="e.g. 16,24,32: strain curves of --size-scene at these sizes")
     ap.add_argument("--size-scene", default="free-motors10")
+    ap.add_argument("--spacings", default=None,
+                    help="e.g. 1,1.25,1.5: the same gel (--size sites at l0) on lattices this much finer, --size-scene")
     a = ap.parse_args(argv)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     result = {}
+    if a.spacings:
+        result["spacings"] = spacing_series(a.size_scene, [float(x) for x in a.spacings.split(",")], a.size,
+                                            [int(s) for s in a.seeds.split(",")], a.duration_s, a.every_s, out)
+        if a.json:
+            Path(a.json).write_text(json.dumps(result))
+        return 0
     if a.sizes:
         result["sizes"] = size_series(a.size_scene, [int(n) for n in a.sizes.split(",")],
                                       [int(s) for s in a.seeds.split(",")], a.duration_s, a.every_s, out)
