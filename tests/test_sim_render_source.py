@@ -83,6 +83,10 @@ def test_lattice_source_yields_frames_with_truth():
         assert np.isfinite(f.truth["energy"]) and f.truth["detached"] is False
     assert frames[-1].truth["energy"] > 0  # motors loaded the pinned network
     assert src.truth_meta["wall_columns_px"][0] < src.truth_meta["wall_columns_px"][1]
+    # nothing tears in 6 s: the outline and the material area change alike, from 0 at the first frame
+    assert frames[0].truth["outline_hencky_cum"] == 0.0
+    out, mat = frames[-1].truth["outline_hencky_cum"], frames[-1].truth["area_hencky_cum"]
+    assert np.isfinite(out) and abs(out - mat) < 0.01
 
 
 def test_cli_sim_writes_h5_and_refuses_to_overwrite(tmp_path, capsys):
