@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections import Counter
+from collections import Counter, deque
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +54,8 @@ from .stage import MAX_PENDING, StopFlag, decode_counted, stage_logger
 
 log = stage_logger("aggregator")
 
+SUMMARY_PAIRS = 1000
+"""The summary's timing medians are over the last this many pairs (per-pair lists would grow with the run)."""
 INTERRUPT_DRAIN_S = 1.5
 """After SIGINT/SIGTERM, how long the aggregator still takes messages in flight before closing, s."""
 
@@ -106,8 +108,10 @@ class Aggregator:
         self.counts: Counter = Counter()
         self.stop_doc: RunStop | None = None
         self.events: list[dict[str, Any]] = []
-        self.metrics_log: list[dict[str, float | None]] = []
-        self.timings: list[dict[str, float]] = []
+        # the last pairs only (the summary's medians and final metrics): memory stays flat over a long run
+        self.metrics_log: deque[dict[str, float | None]] = deque(maxlen=SUMMARY_PAIRS)
+        self.timings: deque[dict[str, float]] = deque(maxlen=SUMMARY_PAIRS)
+        self.hencky_sum = [0.0, 0]  # sum and count of hencky_areal over the whole run
         self.pub: zmq.Socket | None = None
         self.last_update: Update | None = None
         self.received: list[int] = []  # seqs taken in, not yet confirmed to the source
@@ -282,6 +286,9 @@ class Aggregator:
         self.counts["results"] += 1
         metrics = _finite_or_none(upd.metrics)
         self.metrics_log.append(metrics)
+        if metrics.get("hencky_areal") is not None:
+            self.hencky_sum[0] += metrics["hencky_areal"]
+            self.hencky_sum[1] += 1
         self.last_update = Update(run_id=self.start.run_id, seq=h.seq, index=h.index, time_s=time_s,
                                   metrics=metrics, events=[e.kind for e in upd.events], n_frames=self.start.n_frames)
         self._publish(self.last_update)
@@ -396,8 +403,6 @@ class Aggregator:
 
     def summary(self, doc: dict[str, Any]) -> dict[str, Any]:
         """A short summary of the run (printed by ``gelstream demo``)."""
-        h = [m.get("hencky_areal") for m in self.metrics_log]
-        h = [x for x in h if x is not None]
         tim: dict[str, float] = {}
         for key in ("piv_s", "analysis_s", "sinks_s", "latency_s"):
             vals = [t[key] for t in self.timings if key in t]
@@ -405,7 +410,7 @@ class Aggregator:
                 tim[f"{key[:-2]}_median_s"] = float(np.median(vals))
         return {
             "run_stop": doc, "frames": self.counts["frames_recorded"], "results": self.counts["results"],
-            "mean_hencky_areal": float(np.mean(h)) if h else None,
+            "mean_hencky_areal": self.hencky_sum[0] / self.hencky_sum[1] if self.hencky_sum[1] else None,
             "final_metrics": self.metrics_log[-1] if self.metrics_log else {},
             "events": self.events, "timings": tim,
             "files": [str(getattr(s, "path", "")) for s in self.sinks],

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+import time
 from pathlib import Path
 
 import numpy as np
@@ -230,3 +231,26 @@ def test_live_viewer_server_binds_loopback_only(tmp_path):
     finally:
         sink.close({"reason": "completed"})
     assert read_rrd(tmp_path / "run.rrd")["rows"]["/camera/image"] == 1
+
+
+def test_chunks_written_in_small_batches_are_merged_at_close(tmp_path):
+    """Rows are flushed every FLUSH_TICK_S (flat memory); at close `rerun rrd optimize` merges them per entity."""
+    from rerun.chunk import RrdReader
+
+    from gelstream.stream.sinks import rerun_sink
+
+    sink = rerun_sink.RerunSink(tmp_path / "run.rrd", make_scene(hdf5=False), run_id="m", overwrite=False)
+    n = 12
+    for i in range(n):  # 3 flush ticks: 3 chunks per entity as written
+        sink.write_frame(make_frame(i))
+        time.sleep(3 * rerun_sink.FLUSH_TICK_S / n)
+    sink.close({"reason": "completed"})
+    assert sink.chunks_merged
+    chunks = [c for c in RrdReader(str(tmp_path / "run.rrd")).stream() if c.entity_path == "/camera/image"]
+    assert len(chunks) == 1 and chunks[0].num_rows == n
+    assert read_rrd(tmp_path / "run.rrd")["rows"]["/camera/image"] == n
+
+
+def test_the_viewer_opens_at_the_latest_frame_not_replaying_from_the_first():
+    panel = blueprint().time_panel
+    assert panel.play_state == "following" and panel.timeline == "frame"

@@ -42,6 +42,7 @@ import time
 import urllib.parse
 import urllib.request
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -126,8 +127,29 @@ def _looks_loaded(png: bytes) -> tuple[bool, np.ndarray]:
     return colours > 60, img
 
 
+def _serve_file(rrd: Path) -> tuple[Any, int]:
+    """Serve ``rrd``'s folder over HTTP on 127.0.0.1 with CORS (the viewer's page is on another port)."""
+    import functools
+    import http.server
+    import threading
+
+    class Handler(http.server.SimpleHTTPRequestHandler):
+        def end_headers(self) -> None:
+            self.send_header("Access-Control-Allow-Origin", "*")
+            super().end_headers()
+
+        def log_message(self, *args: object) -> None:
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0),
+                                             functools.partial(Handler, directory=str(rrd.parent)))  # fmt: skip
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return server, server.server_address[1]
+
+
 def snapshot(rrd: Path, out: Path, *, width: int = 1600, height: int = 1000, timeout_s: float = 300.0,
-             settle_s: float = 3.0) -> dict[str, float]:  # fmt: skip
+             settle_s: float = 3.0, source: str = "http",
+             frames_dir: Path | None = None) -> dict[str, float]:  # fmt: skip
     """Screenshot the web viewer showing ``rrd``; returns ``first_content_s``, ``settled_s`` and the size.
 
     Raises
@@ -137,6 +159,7 @@ def snapshot(rrd: Path, out: Path, *, width: int = 1600, height: int = 1000, tim
     """
     web, grpc, devtools = _free_port(), _free_port(), _free_port()
     procs: list[subprocess.Popen] = []
+    servers: list[Any] = []
     profile = tempfile.mkdtemp(prefix="gelstream-chromium-")
     try:
         procs.append(subprocess.Popen([_rerun_cli(), str(rrd), "--web-viewer", "--bind", "127.0.0.1",
@@ -156,14 +179,22 @@ def snapshot(rrd: Path, out: Path, *, width: int = 1600, height: int = 1000, tim
         page = _Page(next(t for t in targets if t["type"] == "page")["webSocketDebuggerUrl"])
         page.call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1,
                   mobile=False)  # fmt: skip
-        proxy = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
+        if source == "http":
+            server, http_port = _serve_file(rrd)
+            servers.append(server)
+            data_url = f"http://127.0.0.1:{http_port}/{urllib.parse.quote(rrd.name)}"
+        else:
+            data_url = f"rerun+http://127.0.0.1:{grpc}/proxy"
         t0 = time.monotonic()
-        page.call("Page.navigate", url=f"http://127.0.0.1:{web}/?url={proxy}")
+        page.call("Page.navigate", url=f"http://127.0.0.1:{web}/?url={urllib.parse.quote(data_url, safe='')}")
         last = None
         load_s = first_s = None
         while time.monotonic() - t0 < timeout_s:
             time.sleep(1.0)
             png = page.screenshot()
+            if frames_dir is not None:
+                frames_dir.mkdir(parents=True, exist_ok=True)
+                (frames_dir / f"t{time.monotonic() - t0:05.1f}.png").write_bytes(png)
             loaded, img = _looks_loaded(png)
             if loaded and first_s is None:
                 first_s = time.monotonic() - t0
@@ -193,6 +224,8 @@ def snapshot(rrd: Path, out: Path, *, width: int = 1600, height: int = 1000, tim
                     break
                 except subprocess.TimeoutExpired:
                     continue
+        for server in servers:
+            server.shutdown()
         shutil.rmtree(profile, ignore_errors=True)
 
 
@@ -204,10 +237,15 @@ def main() -> None:
     ap.add_argument("--height", type=int, default=1000)
     ap.add_argument("--timeout-s", type=float, default=300.0, help="give up when the viewer has not loaded by then")
     ap.add_argument("--json", type=Path, default=None, help="also write the timing here")
+    ap.add_argument("--source", choices=("http", "grpc"), default="http",
+                    help="how the viewer gets the file: over HTTP (default) or the rerun CLI's gRPC proxy")
+    ap.add_argument("--frames-dir", type=Path, default=None, help="keep every screenshot taken while loading here")
     args = ap.parse_args()
     if not args.rrd.is_file():
         raise SystemExit(f"{args.rrd} does not exist: give a run.rrd (gelstream demo --out DIR writes one)")
-    res = snapshot(args.rrd, args.out, width=args.width, height=args.height, timeout_s=args.timeout_s)
+    res = snapshot(args.rrd, args.out, width=args.width, height=args.height, timeout_s=args.timeout_s,
+                   source=args.source, frames_dir=args.frames_dir)
+    res["source"] = args.source
     res["chunks"] = _chunks(args.rrd)
     print(f"{args.rrd}: {res['chunks']} chunks (recording); web viewer (software WebGL, headless Chromium): "
           f"data shown after {res['first_content_s']:.1f} s, settled at the run's end after {res['settled_s']:.1f} s; "

@@ -20,10 +20,10 @@ Entity paths mirror the pipeline:
 Timelines: ``frame`` (sequence, the frame index) and ``time_since_uncaging``
 (duration, s). The blueprint (`blueprint`) groups the series by kind and scale
 (`SERIES_VIEWS`). Chunks: the scalar series are kept in memory and sent as one
-column each at close, and the batcher flushes the images every `FLUSH_TICK_S`,
-so a run has tens of chunks, not one per row (the web viewer loads it in
-seconds). With ``outputs.rerun_serve`` the series are logged live instead, and
-the recording is also served to a live viewer over gRPC, bound to 127.0.0.1 only
+column each at close, the batcher writes the images in small batches (`FLUSH_TICK_S`: flat memory),
+and at close ``rerun rrd optimize`` merges the chunks per entity (`optimize_rrd`), so a run has tens of
+chunks, not one per row (the web viewer loads it in seconds). With ``outputs.rerun_serve`` the series are
+logged live instead, and the recording is also served to a live viewer over gRPC, bound to 127.0.0.1 only
 (``rerun+http://127.0.0.1:PORT/proxy``). This sink never spawns the viewer; the
 ``rerun`` viewer application records usage analytics unless ``rerun analytics
 disable`` has been run (DESIGN §7).
@@ -57,8 +57,15 @@ log = logging.getLogger(__name__)
 ARROW_SCALE = 30.0
 """Arrow length per pixel of displacement (sub-pixel motion made visible; stated in the frame view's name)."""
 APPLICATION_ID = "gelstream"
-FLUSH_TICK_S = 10.0
-"""The batcher gathers rows this long (or 64 MiB) before it writes a chunk."""
+FLUSH_TICK_S = 2.0
+FLUSH_BYTES = 4 * 2**20
+"""The batcher writes its chunks every `FLUSH_TICK_S` or `FLUSH_BYTES` of data, whichever comes first. A short
+tick keeps the sink's memory flat: measured at 12 frames/s of 512² (tools/soak.py rates), a 2 s tick stays
+within +50 MiB, while 10 s ticks grew by 120-250 MiB over 1 500 frames (rows waiting cost several times their
+bytes). The many small chunks are merged at close (`OPTIMIZE_MAX_BYTES`)."""
+OPTIMIZE_MAX_BYTES = 256 * 2**20
+"""At close, a recording up to this size is rewritten by ``rerun rrd optimize`` (chunks merged per entity: the
+viewer loads it in seconds; ~0.2 s for the demo's 3 MiB). Larger ones stay as written (memory at close)."""
 PALETTE = ((0, 114, 178), (213, 94, 0), (0, 158, 115), (204, 121, 167), (230, 159, 0), (86, 180, 233),
            (0, 0, 0))  # fmt: skip
 """Okabe-Ito, as in `gelstream.tools.figstyle`."""
@@ -191,6 +198,8 @@ def blueprint() -> rrb.Blueprint:
             ),
             column_shares=[1, 1],
         ),
+        # the viewer opens at the latest frame as the file loads: no real-time replay from frame 0
+        rrb.TimePanel(state="collapsed", timeline="frame", play_state="following"),
         collapse_panels=True,
     )  # fmt: skip
 
@@ -250,13 +259,14 @@ class RerunSink:
         self.live = bool(scene.outputs.rerun_serve)
         self.counts: dict[str, int] = {"frames": 0, "results": 0, "events": 0}
         self._closed = False
+        self.chunks_merged = False  # set at close: `optimize_rrd` merged the chunks
         self._frame_shape: tuple[int, ...] | None = None
         self._series: dict[str, tuple[array, array, array]] = {}  # compact: 24 bytes per point
         self._styled: set[str] = set()
         self._truth_cum = 0.0
         self._events: list[Event] = []
         batcher = rr.ChunkBatcherConfig.LOW_LATENCY() if self.live else rr.ChunkBatcherConfig(
-            flush_tick=FLUSH_TICK_S, flush_num_bytes=64 * 2**20, flush_num_rows=1_000_000)  # fmt: skip
+            flush_tick=FLUSH_TICK_S, flush_num_bytes=FLUSH_BYTES, flush_num_rows=1_000_000)  # fmt: skip
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id, batcher_config=batcher)
         sinks: list[Any] = [rr.FileSink(str(self.path))]
         self.server_uri: str | None = None
@@ -464,6 +474,43 @@ class RerunSink:
             self.rec.flush(timeout_sec=30.0)
         finally:
             self.rec.disconnect()
+        if not self.live:
+            self.chunks_merged = optimize_rrd(self.path)
+
+
+def optimize_rrd(path: Path, *, max_bytes: int = OPTIMIZE_MAX_BYTES, timeout_s: float = 60.0) -> bool:
+    """Merge a closed recording's chunks with ``rerun rrd optimize`` (in place, atomically); True when done.
+
+    Skipped (False, the file as written) above ``max_bytes``, without the ``rerun`` CLI of rerun-sdk, or
+    when the tool fails: the recording is valid either way, only slower to load.
+    """
+    import shutil
+    import subprocess
+    import sys
+
+    path = Path(path)
+    if not path.exists() or path.stat().st_size > max_bytes:
+        return False
+    exe = Path(sys.executable).parent / "rerun"
+    cli = str(exe) if exe.exists() else shutil.which("rerun")
+    if cli is None:
+        log.warning("%s: no rerun CLI to merge its chunks (the recording is valid, slower to load)", path)
+        return False
+    tmp = path.with_name(f".{path.name}.optimized")
+    try:
+        proc = subprocess.run([cli, "rrd", "optimize", str(path), "-o", str(tmp)], capture_output=True, text=True,
+                              timeout=timeout_s, stdin=subprocess.DEVNULL)  # fmt: skip
+        if proc.returncode != 0 or not tmp.exists() or tmp.stat().st_size == 0:
+            log.warning("%s: rerun rrd optimize failed (%s): kept as written", path,
+                        (proc.stderr.strip().splitlines() or ["no message"])[-1])  # fmt: skip
+            return False
+        tmp.replace(path)
+        return True
+    except (OSError, subprocess.TimeoutExpired) as err:
+        log.warning("%s: rerun rrd optimize failed (%s): kept as written", path, err)
+        return False
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _description(scene: Scene) -> str:
