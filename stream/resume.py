@@ -745,6 +745,8 @@ def resume_aggregator(agg: Any, start: Any) -> Rebuilt:
                            if ev.emitted_frame is not None else -1, "time_s": float(ev.time_s),
                            "confidence": float(ev.confidence), "detail": ev.detail})
     agg.metrics_log += [{k: (float(v) if np.isfinite(v) else None) for k, v in m.items()} for m in rebuilt.metrics]
+    kept = [float(m["hencky_areal"]) for m in rebuilt.metrics if np.isfinite(m.get("hencky_areal", np.nan))]
+    agg.hencky_sum = [sum(kept), len(kept)]  # the summary's whole-run mean (metrics_log keeps the last pairs only)
     agg.counts["frames_recorded"] += rec.frame_rows
     agg.counts["results"] += rec.pair_rows
     agg.counts["resume_frames_kept"] += rec.frame_rows
