@@ -10,7 +10,11 @@ and the frames' compression ratio, for 512² and 2048² uint16 camera-like
 frames, each sink alone and both, gzip (level 1 + shuffle, the default: every
 HDF5 tool reads it) side by side with lzf (faster, needs h5py's filter) and no
 compression, measured in one run. ``--plot`` draws time and size per pair in
-the shared figure style.
+the shared figure style. The rerun sink runs behind its queue (`BackgroundSink`), as in a run: its
+per-pair time is what the aggregator pays, its close includes the drain.
+
+``--slowed``: a rerun sink slowed on purpose (``delay_s`` per image set), fed at the analysis' pace,
+inline against behind its queue: the aggregator's time per pair, drops, metrics kept.
 """
 
 from __future__ import annotations
@@ -74,12 +78,76 @@ def _run(side: int, n: int, *, hdf5: bool, rerun: bool, compression: str = "gzip
             "mib_per_pair": size / 2**20 / n}  # fmt: skip
 
 
+def slowed(n: int = 60, *, delay_s: float = 0.05, pace_s: float = 0.02, side: int = 512) -> list[dict]:
+    """A rerun sink slowed by ``delay_s`` per image set, fed a pair every ``pace_s``: inline vs behind the queue.
+
+    Returns one row per mode: the time the caller (the aggregator) spent per pair (p50, p95), the whole
+    feed's wall time against the analysis' own pace (``n * pace_s``), the drain at the end, and the images
+    dropped (`BackgroundSink`); the metrics of every pair are in the recording in both modes.
+    """
+    from gelstream.stream.sinks.background import BackgroundSink
+    from gelstream.stream.sinks.rerun_sink import RerunSink, read_rrd
+
+    scene = scene_from_dict({"source": {"kind": "synthetic"}, "outputs": {"hdf5": False, "rerun_image_downsample": 4}})
+    rng = np.random.default_rng(0)
+    frames = _frames(side, rng)
+    x = np.arange(16.0, side, 32.0)
+    k = len(x)
+    field = VectorField(x=x, y=x, u=rng.standard_normal((k, k)).astype(np.float32),
+                        v=rng.standard_normal((k, k)).astype(np.float32), valid=np.ones((k, k), bool),
+                        quality=np.ones((k, k), np.float32))  # fmt: skip
+    rows = []
+    for mode in ("inline", "background"):
+        with tempfile.TemporaryDirectory() as d:
+            inner = RerunSink(Path(d) / "run.rrd", scene, run_id=mode, overwrite=False, delay_s=delay_s)
+            sink = BackgroundSink(inner, max_images=8) if mode == "background" else inner
+            times = []
+            t_start = time.perf_counter()
+            for i in range(n):
+                t0 = time.perf_counter()
+                sink.write_frame(Frame(index=i, time_s=float(i), image=frames[i % 4]))
+                if i:
+                    sink.write_result(PairResult(index=i, time_s=float(i), field=field,
+                                                 metrics={"hencky_areal": -0.001 * i}))  # fmt: skip
+                times.append(time.perf_counter() - t0)
+                time.sleep(max(0.0, pace_s - (time.perf_counter() - t0)))
+            fed_s = time.perf_counter() - t_start
+            t0 = time.perf_counter()
+            counts = sink.run_stop_counts() if mode == "background" else {}
+            sink.close({"reason": "completed"})
+            drain_s = time.perf_counter() - t0
+            got = read_rrd(Path(d) / "run.rrd")
+        t = np.array(times[1:]) * 1e3
+        rows.append({"mode": mode, "pairs": n - 1, "delay_s": delay_s, "pace_s": pace_s,
+                     "p50_ms": float(np.median(t)), "p95_ms": float(np.percentile(t, 95)), "fed_s": fed_s,
+                     "pace_total_s": n * pace_s, "close_s": drain_s,
+                     "frames_dropped": counts.get("rerun_frames_dropped", 0),
+                     "pair_images_dropped": counts.get("rerun_pair_images_dropped", 0),
+                     "metrics_in_rrd": len(got["scalars"].get("/metrics/hencky_areal", {}))})  # fmt: skip
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=40, help="Frames per case.")
     ap.add_argument("--json", type=Path, default=None, help="Also write the rows as JSON here.")
     ap.add_argument("--plot", type=Path, default=None, help="Also draw the table (PNG, shared figure style).")
+    ap.add_argument("--slowed", action="store_true",
+                    help="only the slowed rerun sink: inline against behind its queue (BackgroundSink)")
     args = ap.parse_args()
+    if args.slowed:
+        rows = slowed(args.frames)
+        print(f"rerun sink slowed by {rows[0]['delay_s'] * 1e3:.0f} ms per image set, a pair every "
+              f"{rows[0]['pace_s'] * 1e3:.0f} ms ({rows[0]['pairs']} pairs of 512² frames)")  # fmt: skip
+        print(f"{'mode':>11} {'p50 ms':>8} {'p95 ms':>8} {'fed s':>7} {'pace s':>7} {'close s':>8} "
+              f"{'frames dropped':>15} {'pair images dropped':>20} {'metrics in rrd':>15}")  # fmt: skip
+        for r in rows:
+            print(f"{r['mode']:>11} {r['p50_ms']:8.2f} {r['p95_ms']:8.2f} {r['fed_s']:7.2f} {r['pace_total_s']:7.2f} "
+                  f"{r['close_s']:8.2f} {r['frames_dropped']:>15} {r['pair_images_dropped']:>20} "
+                  f"{r['metrics_in_rrd']:>15}")  # fmt: skip
+        if args.json:
+            args.json.write_text(json.dumps(rows, indent=2))
+        return
     rows = []
     print(f"{'frame':>6} {'sinks':>10} {'p50 ms':>8} {'p95 ms':>8} {'close s':>8} {'MiB/pair':>9} {'ratio':>6}")
     for side in (512, 2048):
