@@ -63,6 +63,9 @@ FLUSH_BYTES = 4 * 2**20
 tick keeps the sink's memory flat: measured at 12 frames/s of 512² (tools/soak.py rates), a 2 s tick stays
 within +50 MiB, while 10 s ticks grew by 120-250 MiB over 1 500 frames (rows waiting cost several times their
 bytes). The many small chunks are merged at close (`OPTIMIZE_MAX_BYTES`)."""
+LIVE_SERVER_MEMORY = "256MiB"
+"""What the live gRPC server keeps for viewers that connect late (oldest dropped first; rerun's default 1 GiB
+would let the aggregator grow by that much during a long live run)."""
 OPTIMIZE_MAX_BYTES = 256 * 2**20
 """At close, a recording up to this size is rewritten by ``rerun rrd optimize`` (chunks merged per entity: the
 viewer loads it in seconds; ~0.2 s for the demo's 3 MiB). Larger ones stay as written (memory at close)."""
@@ -273,7 +276,8 @@ class RerunSink:
         if self.live:
             # rerun's server only logs a failed bind (and a viewer would then reach someone else's server)
             check_port_free("127.0.0.1", scene.outputs.rerun_serve_port, name="outputs.rerun_serve_port")
-            server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=scene.outputs.rerun_serve_port)
+            server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=scene.outputs.rerun_serve_port,
+                                       server_memory_limit=LIVE_SERVER_MEMORY)  # fmt: skip
             self.server_uri = server.uri
             sinks.append(server)
             log.info("rerun live viewer: rerun --connect %s", self.server_uri)
