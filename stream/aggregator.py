@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections import Counter
+from collections import Counter, deque
 from pathlib import Path
 from typing import Any
 
@@ -49,11 +49,13 @@ from .messages import (
 )
 from .results import PairResult
 from .scene import Scene, scene_from_dict
-from .sockets import Endpoints, HandshakeMonitor, Liveness, Ticker, gaps, make_socket
+from .sockets import Endpoints, HandshakeMonitor, LazySocket, Liveness, Ticker, gaps, make_socket
 from .stage import MAX_PENDING, StopFlag, decode_counted, stage_logger
 
 log = stage_logger("aggregator")
 
+SUMMARY_PAIRS = 1000
+"""The summary's timing medians are over the last this many pairs (per-pair lists would grow with the run)."""
 INTERRUPT_DRAIN_S = 1.5
 """After SIGINT/SIGTERM, how long the aggregator still takes messages in flight before closing, s."""
 
@@ -90,9 +92,11 @@ def _finite_or_none(d: dict[str, Any]) -> dict[str, float | None]:
 class Aggregator:
     """State of one run at the aggregator (sinks, reorder buffer, counters)."""
 
-    def __init__(self, *, out_dir: Path, overwrite: bool, expected_run_id: str | None = None) -> None:
+    def __init__(self, *, out_dir: Path, overwrite: bool, expected_run_id: str | None = None,
+                 resume: bool = False) -> None:
         self.out_dir = Path(out_dir)
         self.overwrite = overwrite
+        self.resume = resume  # continue the run.h5 in out_dir (gelstream.stream.resume)
         self.expected_run_id = expected_run_id
         self.start: RunStart | None = None
         self.scene: Scene | None = None
@@ -106,8 +110,10 @@ class Aggregator:
         self.counts: Counter = Counter()
         self.stop_doc: RunStop | None = None
         self.events: list[dict[str, Any]] = []
-        self.metrics_log: list[dict[str, float | None]] = []
-        self.timings: list[dict[str, float]] = []
+        # the last pairs only (the summary's medians and final metrics): memory stays flat over a long run
+        self.metrics_log: deque[dict[str, float | None]] = deque(maxlen=SUMMARY_PAIRS)
+        self.timings: deque[dict[str, float]] = deque(maxlen=SUMMARY_PAIRS)
+        self.hencky_sum = [0.0, 0]  # sum and count of hencky_areal over the whole run
         self.pub: zmq.Socket | None = None
         self.last_update: Update | None = None
         self.received: list[int] = []  # seqs taken in, not yet confirmed to the source
@@ -190,6 +196,11 @@ class Aggregator:
     def _open(self, start: RunStart) -> None:
         from gelstream.stream.sinks import open_sinks
 
+        if self.resume:
+            from .resume import resume_aggregator
+
+            resume_aggregator(self, start)
+            return
         self.start = start
         self.scene = scene_from_dict(start.scene, origin=f"run_start {start.run_id}")
         self.sinks = open_sinks(self.out_dir, self.scene, run_id=start.run_id, versions=start.versions,
@@ -282,6 +293,9 @@ class Aggregator:
         self.counts["results"] += 1
         metrics = _finite_or_none(upd.metrics)
         self.metrics_log.append(metrics)
+        if metrics.get("hencky_areal") is not None:
+            self.hencky_sum[0] += metrics["hencky_areal"]
+            self.hencky_sum[1] += 1
         self.last_update = Update(run_id=self.start.run_id, seq=h.seq, index=h.index, time_s=time_s,
                                   metrics=metrics, events=[e.kind for e in upd.events], n_frames=self.start.n_frames)
         self._publish(self.last_update)
@@ -341,6 +355,8 @@ class Aggregator:
         if self.online is not None:
             for ev in self.online.finish():
                 self._event(ev)
+        for sink in self.sinks:  # a sink behind a queue (rerun) reports the images it dropped
+            self.counts.update(getattr(sink, "run_stop_counts", dict)())
         src = self.stop_doc
         counts = Counter(src.counts if src is not None else {})
         for k, v in self.counts.items():
@@ -394,16 +410,14 @@ class Aggregator:
 
     def summary(self, doc: dict[str, Any]) -> dict[str, Any]:
         """A short summary of the run (printed by ``gelstream demo``)."""
-        h = [m.get("hencky_areal") for m in self.metrics_log]
-        h = [x for x in h if x is not None]
         tim: dict[str, float] = {}
-        for key in ("piv_s", "analysis_s", "latency_s"):
+        for key in ("piv_s", "analysis_s", "sinks_s", "latency_s"):
             vals = [t[key] for t in self.timings if key in t]
             if vals:
                 tim[f"{key[:-2]}_median_s"] = float(np.median(vals))
         return {
             "run_stop": doc, "frames": self.counts["frames_recorded"], "results": self.counts["results"],
-            "mean_hencky_areal": float(np.mean(h)) if h else None,
+            "mean_hencky_areal": self.hencky_sum[0] / self.hencky_sum[1] if self.hencky_sum[1] else None,
             "final_metrics": self.metrics_log[-1] if self.metrics_log else {},
             "events": self.events, "timings": tim,
             "files": [str(getattr(s, "path", "")) for s in self.sinks],
@@ -457,6 +471,7 @@ def run_aggregator(
     summary_path: Path | None = None,
     run_id: str | None = None,
     keys: CurveKeys | None = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Run the aggregator until the run ends; returns the summary (and writes it to ``summary_path``).
 
@@ -474,18 +489,22 @@ def run_aggregator(
         How long to wait for a run_start, s.
     run_id : str, optional
         Accept only this run.
+    resume : bool
+        Continue the run whose run.h5 is in ``out_dir`` (`gelstream.stream.resume`).
     """
     stop = stop if stop is not None else StopFlag()
     ctx = zmq.Context()
     auth = start_authenticator(ctx, keys)  # with keys: only the run's peers get through the handshake
     pull = make_socket(ctx, zmq.PULL, hwm=8, bind=endpoints.collect, keys=keys)
     pub = make_socket(ctx, zmq.XPUB, hwm=64, bind=endpoints.events, keys=keys)
-    confirm = make_socket(ctx, zmq.DEALER, hwm=64, connect=endpoints.work, identity=b"aggregator", keys=keys)
+    endpoints = endpoints.bound("collect", pull).bound("events", pub)  # port 0: report the ports got
+    # the source's port is known once it has bound it: connected at the first confirmation
+    confirm = LazySocket(ctx, zmq.DEALER, hwm=64, endpoints=endpoints, name="work", identity=b"aggregator", keys=keys)
     heartbeat = Ticker(1.0)
     pub.setsockopt(zmq.XPUB_VERBOSE, 1)
     monitor = HandshakeMonitor(pull)
     log.info("listening: collect=%s events=%s -> %s", endpoints.collect, endpoints.events, out_dir)
-    agg = Aggregator(out_dir=out_dir, overwrite=overwrite, expected_run_id=run_id)
+    agg = Aggregator(out_dir=out_dir, overwrite=overwrite, expected_run_id=run_id, resume=resume)
     agg.pub = pub
     liveness = Liveness(peer_timeout_s or 10.0)
     agg.skip_after_s = 2 * liveness.timeout_s + 1.0
