@@ -344,6 +344,14 @@ def test_a_killed_source_ends_source_lost_and_a_tiff_replay_resumes_at_the_next_
     # the resumed source read only the frames after the last recorded one
     assert doc["counts"]["source_frames"] == 30 - (kept + 1)
     _assert_same(ref / "run.h5", out / "run.h5")
+    # gelstream batch --resume (the dask task, here in-process): a complete recording is not run again
+    from gelstream.commands._batch import analyse_recording, plan_recordings
+
+    shutil.copytree(out, tmp_path / "batch" / "rec")
+    (plan,) = plan_recordings([rec], tmp_path / "batch", resume=True)  # no "already exists" refusal
+    row = analyse_recording(plan, scene_path=str(scene), resume=True)
+    assert row["status"] == "completed" and row["resumed"] == "complete" and row["pairs"] == 29
+    assert read_h5(tmp_path / "batch" / "rec" / "run.h5")["attrs"]["resume_history"] == h5["attrs"]["resume_history"]
 
 
 def test_a_run_that_lost_every_worker_resumes_to_the_uninterrupted_run(tmp_path, reference):

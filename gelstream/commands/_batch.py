@@ -60,7 +60,8 @@ def _stem(path: Path) -> str:
     return name
 
 
-def plan_recordings(paths: Sequence[str | Path], out_dir: str | Path, *, overwrite: bool = False) -> list[Recording]:
+def plan_recordings(paths: Sequence[str | Path], out_dir: str | Path, *, overwrite: bool = False,
+                    resume: bool = False) -> list[Recording]:
     """One `Recording` per path, named after the file (``-2``, ``-3``... for repeated names).
 
     Raises
@@ -68,7 +69,8 @@ def plan_recordings(paths: Sequence[str | Path], out_dir: str | Path, *, overwri
     ConfigError
         No path given.
     OutputExistsError
-        An output of a recording exists and ``overwrite`` is not set (checked before anything starts).
+        An output of a recording exists and neither ``overwrite`` nor ``resume`` is set (checked before
+        anything starts).
     """
     if not paths:
         raise bad_value("PATHS", [], "give one or more TIFF files, folders of TIFFs or scene files")
@@ -82,7 +84,7 @@ def plan_recordings(paths: Sequence[str | Path], out_dir: str | Path, *, overwri
         name = stem if taken[stem] == 1 else f"{stem}-{taken[stem]}"
         kind = "scene" if path.suffix.lower() in SCENE_SUFFIXES else "tiff"
         recs.append(Recording(name=name, path=str(path), kind=kind, out_dir=str(out_dir / name)))
-    if not overwrite:
+    if not overwrite and not resume:
         for r in recs:
             for n in OUTPUT_NAMES:
                 if (Path(r.out_dir) / n).exists():
@@ -118,8 +120,13 @@ def recording_scene(rec: Recording, *, scene_path: str | None = None, interval_s
 
 def analyse_recording(rec: Recording, *, scene_path: str | None = None, interval_s: float | None = None,
                       channel: int | None = None, uncaging_channel: int | None = None, overwrite: bool = False,
-                      piv_workers: int | None = None, transport: str | None = None) -> dict[str, Any]:
+                      piv_workers: int | None = None, transport: str | None = None,
+                      resume: bool = False) -> dict[str, Any]:
     """Run one recording's pipeline (this is the dask task); returns its result row.
+
+    With ``resume``, a recording whose run.h5 exists continues it (`gelstream.stream.resume`: after a
+    dask worker, a host or the batch itself died); one already complete is not run again (its row comes
+    from its run.h5, ``resumed: "complete"``).
 
     A recording that cannot be read or run (a `GelstreamError`, naming it) gives a ``failed`` row; any
     other exception propagates (dask logs it and hands it to the client, which reports it the same way).
@@ -132,9 +139,17 @@ def analyse_recording(rec: Recording, *, scene_path: str | None = None, interval
     try:
         scene, pacing = recording_scene(rec, scene_path=scene_path, interval_s=interval_s, channel=channel,
                                         uncaging_channel=uncaging_channel)
+        h5 = Path(rec.out_dir) / "run.h5"
+        again = resume and h5.exists()
+        if again:
+            from gelstream.stream.resume import inspect_run
+
+            done = inspect_run(h5).run_stop
+            if done is not None and done.get("reason") == "completed" and not done.get("gaps"):
+                return _row_from_file(rec, h5, t0)
         summary = Pipeline(scene, Path(rec.out_dir), overwrite=overwrite, n_workers=piv_workers,
-                           transport=transport, pacing=pacing, progress=False,
-                           label=rec.name).run(handle_signals=False)
+                           transport=transport, pacing=pacing, progress=False, label=rec.name,
+                           resume=again).run(handle_signals=False)
     except GelstreamError as err:  # the recording's own fault: a row, not a traceback in the worker's log
         return {**failed_row(rec, err, on_worker=True), "wall_s": time.monotonic() - t0}
     stop = summary.get("run_stop", {})
@@ -143,7 +158,23 @@ def analyse_recording(rec: Recording, *, scene_path: str | None = None, interval
         "frames": summary.get("frames", 0), "pairs": summary.get("results", 0), "gaps": stop.get("gaps", []),
         "events": [e["kind"] for e in summary.get("events", [])], "files": summary.get("files", []),
         "wall_s": time.monotonic() - t0, "host": socket.gethostname(), "pid": os.getpid(),
-        "daemonic_worker": multiprocessing.current_process().daemon,
+        "daemonic_worker": multiprocessing.current_process().daemon, "resumed": "resumed" if again else None,
+    }
+
+
+def _row_from_file(rec: Recording, h5: Path, t0: float) -> dict[str, Any]:
+    """The row of a recording found complete in its run.h5 (``batch --resume``: not run again)."""
+    from gelstream.stream.sinks.readback import read_h5
+
+    data = read_h5(h5)
+    stop = data["attrs"].get("run_stop") or {}
+    files = [str(p) for p in (h5, h5.with_name("run.rrd")) if p.exists()]
+    return {
+        **asdict(rec), "status": stop.get("reason", "unknown"), "error": None,
+        "frames": int(data["frames"]["n_images"]), "pairs": len(data["frames"]["index"]),
+        "gaps": stop.get("gaps", []), "events": [e["kind"] for e in data["events"]], "files": files,
+        "wall_s": time.monotonic() - t0, "host": socket.gethostname(), "pid": os.getpid(),
+        "daemonic_worker": None, "resumed": "complete",
     }
 
 
@@ -188,7 +219,7 @@ def run_batch(recordings: Sequence[Recording], *, scheduler: str | None = None, 
         How long to wait for ``scheduler`` to answer.
     **task_options
         Passed to `analyse_recording` (scene_path, interval_s, channel, uncaging_channel,
-        overwrite, piv_workers, transport).
+        overwrite, piv_workers, transport, resume).
     """
     from distributed import Client, as_completed
     from tqdm import tqdm

@@ -45,6 +45,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--piv-workers", type=int, default=None,
                    help="PIV worker processes inside each recording's pipeline (default: the scene's)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs in DIR/<name>/")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the recordings whose DIR/<name>/run.h5 is incomplete (a batch that died), "
+                        "skip the complete ones, run the others")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -65,6 +68,8 @@ def summary_table(rows: list[dict[str, Any]]) -> str:
     for r in rows:
         wall = f"{r['wall_s']:.1f}" if r.get("wall_s") is not None else "-"
         where = r["error"] if r["status"] == "failed" else str(Path(r["out_dir"]) / "run.h5")
+        if r.get("resumed"):
+            where += " (resumed)" if r["resumed"] == "resumed" else " (complete already: not run again)"
         lines.append(f"{r['name']:<{w}}  {_status(r):<12} {r['frames']:>6} {r['pairs']:>6} {len(r['events']):>6} "
                      f"{wall:>7}  {where}")
     return "\n".join(lines)
@@ -89,7 +94,9 @@ def run(args: argparse.Namespace) -> int:
         raise bad_value("--interval-s", args.interval_s, "give the frame interval in seconds (> 0)")
     if args.scene is not None and not args.scene.is_file():
         raise bad_value("--scene", str(args.scene), "give the path of an existing scene .toml file")
-    recordings = plan_recordings(args.paths, args.out, overwrite=args.overwrite)
+    if args.resume and args.overwrite:
+        raise bad_value("--resume", True, "--resume continues the recorded runs, --overwrite replaces them: give one")
+    recordings = plan_recordings(args.paths, args.out, overwrite=args.overwrite, resume=args.resume)
     args.out.mkdir(parents=True, exist_ok=True)
     where = args.scheduler or f"a local cluster ({args.workers or 'default'} workers)"
     print(f"gelstream batch: {len(recordings)} recording(s) on {where}", file=sys.stderr, flush=True)
@@ -105,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
                          progress=not args.no_progress, on_done=done,
                          scene_path=str(args.scene.resolve()) if args.scene else None, interval_s=args.interval_s,
                          channel=args.channel, uncaging_channel=args.uncaging_channel, overwrite=args.overwrite,
-                         piv_workers=args.piv_workers)
+                         piv_workers=args.piv_workers, resume=args.resume)
     except KeyboardInterrupt:
         print(f"gelstream batch: interrupted after {time.monotonic() - t0:.1f} s: the recordings still running "
               "were stopped (their files are closed, run_stop says why)", file=sys.stderr)
