@@ -61,7 +61,9 @@ LIBVER = ("v110", "v110")
 FRAME_SERIES = ("frames/image", "frames/image_index", "frames/image_time_s", "frames/uncaging_signal",
                 "frames/uncaging_signal_index")
 """Datasets with one row per frame the aggregator recorded, in the order it took them."""
-PAIR_FIXED = ("frames/index", "frames/time_s", "piv/u", "piv/v", "piv/valid", "piv/quality")
+PAIR_FIXED = ("frames/index", "frames/time_s", "piv/u", "piv/v", "piv/valid", "piv/quality",
+              # hdf5_sink.PIV_DEVIATIONS (schema 3)
+              "piv/predictor_used", "piv/predictor_rejected", "piv/seed_used", "piv/seed_rejected")
 PAIR_GROUPS = ("metrics", "maps", "truth")
 """Every dataset in these groups has one row per pair."""
 TIME_ORIGIN = "frames/time_origin_s"
