@@ -275,10 +275,13 @@ def table(scored: dict[str, Any]) -> str:
             f"{f(r['stall_delay']['median'])} / {f(r['stall_delay']['max'])} | "
             f"{r['runs_without_baseline']} ({r['stall_nan_with_reason']}) | "
             f"{r['bad_frames_found']} / {r['bad_frames_truth']} (+{r['bad_frames_extra']}) |")
-    lines += ["", "| kind | boundary stall - detach, frames, med / max | hourglass events |", "|---|---|---|"]
+    lines += ["", "| kind | boundary stall - detach, frames, med / max | hourglass events | "
+              "largest detachment evidence of a gel that holds (x threshold) |", "|---|---|---|---|"]
     for kind, r in scored["kinds"].items():
         b = r["boundary_stall_minus_detach"]
-        lines.append(f"| {kind} | {f(b['median'])} / {f(b['max'])} | {r['hourglass_events']} |")
+        pk = r.get("peak_evidence_max")
+        lines.append(f"| {kind} | {f(b['median'])} / {f(b['max'])} | {r['hourglass_events']} | "
+                     f"{'-' if pk is None else f'{pk:.2f}'} |")
     lines += ["", "| confidence | detachment events | correct |", "|---|---|---|"]
     for c in scored["calibration"]:
         share = "-" if c["correct"] is None else f"{100 * c['correct']:.0f} %"
