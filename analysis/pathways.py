@@ -274,23 +274,26 @@ class WallDetachmentDetector:
     evidence is accumulated by a one-sided CUSUM of the span in units of its noise,
     ``z = span / sd``::
 
-        S_i = max(0, S_{i-1} + z_i - k_ref)          (good pairs after uncaging only)
+        S_i = max(0, S_{i-1} + z_i - k),   k = max(k_ref, min_speed_px / sd)   (good pairs after uncaging)
 
     and the detachment fires when ``S >= h`` (``k_ref`` and ``h`` in noise SDs): a strong onset
-    (``z >= h + k_ref``) at its first pair, a slower one after the few pairs whose excess adds
-    up to ``h``, a gradual one when its speed has built up. ``sd``, the span's noise, is read
-    from the data: the robust SD of the successive differences of the good pairs before any
-    excess (the pre-uncaging pairs and the quiet ones after; `NOISE_MIN_PAIRS` of them), and
-    until there are enough, ``se_factor`` times the median per-pair standard error (from the
-    scatter of the windows; neighbouring windows overlap, so the true scatter of the span is
-    about twice the naive standard error), never below ``sd_floor_px``. ``frame`` is the first
-    pair of the excursion (since ``S`` last was 0) whose ``z >= onset_z``.
+    (``z >= h + k``) at its first pair, a slower one after the few pairs whose excess adds up
+    to ``h``, a gradual one when its speed has built up. The reference ``k`` is at least
+    ``min_speed_px``, the slowest span rate that counts as detachment, so that a small constant
+    PIV bias never adds up. ``sd``, the span's noise, is read from the data: the SD (from the
+    mean absolute deviation) of the successive differences of the quiet good pairs (the
+    pre-uncaging pairs and those of excursions that died out; at least `NOISE_MIN_PAIRS`), and
+    while there are fewer than `NOISE_TRUST_PAIRS`, at least ``se_factor`` times the median
+    per-pair standard error (from the scatter of the windows; neighbouring windows overlap, so
+    the true scatter of the span is about twice the naive standard error), never below
+    ``sd_floor_px``. ``frame`` is the change point within the excursion (the pairs since ``S``
+    last was 0): the start that maximises ``(sum z)^2 / n`` over the pairs from it on.
 
     Which wall let go: each wall's normal motion relative to the drift, ``u_left - drift`` and
     ``drift - u_right``, where the drift is the running median of ``(u_left + u_right) / 2``
-    over the last ``drift_window`` good pairs before any excess (both walls hold: their windows
-    move with the stage only). A wall is named when its relative motion is at least
-    ``wall_share`` of the span over the excursion.
+    over the last ``drift_window`` quiet good pairs (both walls hold: their windows move with the
+    stage only; frozen during an excursion and after the detachment). A wall is named when its
+    mean relative motion over the pairs from the change point on is at least ``wall_share`` of the span.
 
     Mask evidence, per good frame: the gel edge's median distance to each wall (walls shifted
     by the accumulated drift) has grown by more than ``mask_tol_px`` over its reference (the
