@@ -65,6 +65,9 @@ OUTPUTS: tuple[Output, ...] = (
            "per-frame robust (10 % trimmed) mean of the uncaging channel (of the analysed image when there is "
            "none), the signal t = 0 is found from; one row per frame received", "uncaging signal"),
     Output("frames/uncaging_signal_index", "index", "frame number of each row of /frames/uncaging_signal", "frame"),
+    Output("frames/time_origin_s", "s", "source time of t = 0: 0 until t = 0 is found from the data, then the "
+           "uncaging frame's source time (time_s = source time - this); kept live so that a resume (--resume) "
+           "recovers the source's own times", "source time of t = 0"),
     # PIV
     Output("piv/x", "px", "column coordinate of the PIV window centres (dimension scale)", "x"),
     Output("piv/y", "px", "row coordinate of the PIV window centres (dimension scale)", "y"),
@@ -175,7 +178,9 @@ OUTPUTS: tuple[Output, ...] = (
     Output("truth/hencky_window_cum_mean", "1", "lattice: mean of truth/hencky_window_cum over its finite windows",
            "true window Hencky strain (cum., mean)"),
     Output("truth/area_hencky_cum", "1", "lattice: 0.5 ln(A/A0) of the network's material area "
-           "(truth of boundary_hencky_cum)", "true boundary strain (cum.)"),
+           "(counts the torn strands to wall nodes that never let go)", "true material-area strain (cum.)"),
+    Output("truth/outline_hencky_cum", "1", "lattice: 0.5 ln(A/A0) of the area inside the gel's outline "
+           "(untorn material, holes filled; truth of boundary_hencky_cum)", "true boundary strain (cum.)"),
     Output("truth/energy", "1", "lattice: E_sim = U_stretch + U_bend at the later frame (model units; the paper's "
            "ℰ_sim)", "E_sim"),
 )

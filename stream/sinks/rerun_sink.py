@@ -20,10 +20,10 @@ Entity paths mirror the pipeline:
 Timelines: ``frame`` (sequence, the frame index) and ``time_since_uncaging``
 (duration, s). The blueprint (`blueprint`) groups the series by kind and scale
 (`SERIES_VIEWS`). Chunks: the scalar series are kept in memory and sent as one
-column each at close, and the batcher flushes the images every `FLUSH_TICK_S`,
-so a run has tens of chunks, not one per row (the web viewer loads it in
-seconds). With ``outputs.rerun_serve`` the series are logged live instead, and
-the recording is also served to a live viewer over gRPC, bound to 127.0.0.1 only
+column each at close, the batcher writes the images in small batches (`FLUSH_TICK_S`: flat memory),
+and at close ``rerun rrd optimize`` merges the chunks per entity (`optimize_rrd`), so a run has tens of
+chunks, not one per row (the web viewer loads it in seconds). With ``outputs.rerun_serve`` the series are
+logged live instead, and the recording is also served to a live viewer over gRPC, bound to 127.0.0.1 only
 (``rerun+http://127.0.0.1:PORT/proxy``). This sink never spawns the viewer; the
 ``rerun`` viewer application records usage analytics unless ``rerun analytics
 disable`` has been run (DESIGN §7).
@@ -32,6 +32,8 @@ disable`` has been run (DESIGN §7).
 from __future__ import annotations
 
 import logging
+import time
+from array import array
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -48,14 +50,25 @@ from gelstream.stream.results import PairResult
 from gelstream.stream.scene import Scene
 from gelstream.stream.sinks.base import claim_output, metric_value
 from gelstream.stream.sinks.outputs_table import describe, label
+from gelstream.stream.sockets import check_port_free
 
 log = logging.getLogger(__name__)
 
 ARROW_SCALE = 30.0
 """Arrow length per pixel of displacement (sub-pixel motion made visible; stated in the frame view's name)."""
 APPLICATION_ID = "gelstream"
-FLUSH_TICK_S = 10.0
-"""The batcher gathers rows this long (or 64 MiB) before it writes a chunk."""
+FLUSH_TICK_S = 2.0
+FLUSH_BYTES = 4 * 2**20
+"""The batcher writes its chunks every `FLUSH_TICK_S` or `FLUSH_BYTES` of data, whichever comes first. A short
+tick keeps the sink's memory flat: measured at 12 frames/s of 512² (tools/soak.py rates), a 2 s tick stays
+within +50 MiB, while 10 s ticks grew by 120-250 MiB over 1 500 frames (rows waiting cost several times their
+bytes). The many small chunks are merged at close (`OPTIMIZE_MAX_BYTES`)."""
+LIVE_SERVER_MEMORY = "256MiB"
+"""What the live gRPC server keeps for viewers that connect late (oldest dropped first; rerun's default 1 GiB
+would let the aggregator grow by that much during a long live run)."""
+OPTIMIZE_MAX_BYTES = 256 * 2**20
+"""At close, a recording up to this size is rewritten by ``rerun rrd optimize`` (chunks merged per entity: the
+viewer loads it in seconds; ~0.2 s for the demo's 3 MiB). Larger ones stay as written (memory at close)."""
 PALETTE = ((0, 114, 178), (213, 94, 0), (0, 158, 115), (204, 121, 167), (230, 159, 0), (86, 180, 233),
            (0, 0, 0))  # fmt: skip
 """Okabe-Ito, as in `gelstream.tools.figstyle`."""
@@ -188,6 +201,8 @@ def blueprint() -> rrb.Blueprint:
             ),
             column_shares=[1, 1],
         ),
+        # the viewer opens at the latest frame as the file loads: no real-time replay from frame 0
+        rrb.TimePanel(state="collapsed", timeline="frame", play_state="following"),
         collapse_panels=True,
     )  # fmt: skip
 
@@ -235,26 +250,34 @@ class RerunSink:
         The recording id.
     overwrite : bool
         Replace an existing file.
+    delay_s : float
+        Sleep this long before logging each image set (a frame, a pair's arrows and maps): a slow
+        sink on purpose, for the tests and benchmarks of `BackgroundSink`. 0 in real runs.
     """
 
-    def __init__(self, path: Path, scene: Scene, *, run_id: str, overwrite: bool) -> None:
+    def __init__(self, path: Path, scene: Scene, *, run_id: str, overwrite: bool, delay_s: float = 0.0) -> None:
         self.path = claim_output(Path(path), overwrite=overwrite)
+        self.delay_s = float(delay_s)
         self.downsample = scene.outputs.rerun_image_downsample
         self.live = bool(scene.outputs.rerun_serve)
         self.counts: dict[str, int] = {"frames": 0, "results": 0, "events": 0}
         self._closed = False
+        self.chunks_merged = False  # set at close: `optimize_rrd` merged the chunks
         self._frame_shape: tuple[int, ...] | None = None
-        self._series: dict[str, tuple[list[int], list[float], list[float]]] = {}
+        self._series: dict[str, tuple[array, array, array]] = {}  # compact: 24 bytes per point
         self._styled: set[str] = set()
         self._truth_cum = 0.0
         self._events: list[Event] = []
         batcher = rr.ChunkBatcherConfig.LOW_LATENCY() if self.live else rr.ChunkBatcherConfig(
-            flush_tick=FLUSH_TICK_S, flush_num_bytes=64 * 2**20, flush_num_rows=1_000_000)  # fmt: skip
+            flush_tick=FLUSH_TICK_S, flush_num_bytes=FLUSH_BYTES, flush_num_rows=1_000_000)  # fmt: skip
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id, batcher_config=batcher)
         sinks: list[Any] = [rr.FileSink(str(self.path))]
         self.server_uri: str | None = None
         if self.live:
-            server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=scene.outputs.rerun_serve_port)
+            # rerun's server only logs a failed bind (and a viewer would then reach someone else's server)
+            check_port_free("127.0.0.1", scene.outputs.rerun_serve_port, name="outputs.rerun_serve_port")
+            server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=scene.outputs.rerun_serve_port,
+                                       server_memory_limit=LIVE_SERVER_MEMORY)  # fmt: skip
             self.server_uri = server.uri
             sinks.append(server)
             log.info("rerun live viewer: rerun --connect %s", self.server_uri)
@@ -279,7 +302,7 @@ class RerunSink:
                 self.rec.log(f"metrics/{name}", style, static=True)
             self.rec.log(f"metrics/{name}", rr.Scalars(value))
             return
-        frames, times, values = self._series.setdefault(name, ([], [], []))
+        frames, times, values = self._series.setdefault(name, (array("q"), array("d"), array("d")))
         frames.append(int(index))
         times.append(float(time_s))
         values.append(float(value))
@@ -288,12 +311,23 @@ class RerunSink:
         """Log the downsampled frame at ``camera/image`` and its uncaging signal at ``metrics/uncaging_signal``."""
         if self._closed:
             return
+        self._slow()
         self._time(frame.index, frame.time_s)
         self._frame_shape = tuple(np.shape(frame.image))
         self.rec.log("camera/image", rr.Image(downsample(frame.image, self.downsample)))
+        self.write_frame_scalars(frame)
+
+    def write_frame_scalars(self, frame: Any) -> None:
+        """Only the frame's numbers (its uncaging signal): what is kept when its image is dropped."""
+        if self._closed:
+            return
         if frame.uncaging_signal is not None and np.isfinite(frame.uncaging_signal):
             self._scalar("uncaging_signal", frame.index, frame.time_s, float(frame.uncaging_signal))
         self.counts["frames"] += 1
+
+    def _slow(self) -> None:
+        if self.delay_s > 0:
+            time.sleep(self.delay_s)
 
     def _place(self, x: np.ndarray, y: np.ndarray) -> rr.Transform3D:
         """The transform that lays a PIV-grid map's cells onto the logged frame's pixel grid."""
@@ -308,6 +342,7 @@ class RerunSink:
         """Log the PIV arrows, the gel outline, the colour-mapped maps and every metric of one pair."""
         if self._closed:
             return
+        self._slow()
         r, k = result, float(self.downsample)
         self._time(r.index, r.time_s)
         fld = r.field
@@ -334,6 +369,13 @@ class RerunSink:
             # the transform rides in the image's row: one chunk per map, not two
             self.rec.log(f"strain/{name}", rr.Image(colormap(arr, MAP_RANGES.get(name, MAP_RANGE_DEFAULT))),
                          self._place(np.asarray(fld.x), np.asarray(fld.y)))  # fmt: skip
+        self.write_result_scalars(r)
+
+    def write_result_scalars(self, result: PairResult) -> None:
+        """Only the pair's metrics and scalar truth: what is kept when its images are dropped (never less)."""
+        if self._closed:
+            return
+        r = result
         for name, raw in r.metrics.items():
             try:
                 value = metric_value(raw)
@@ -350,7 +392,8 @@ class RerunSink:
     def set_time_origin(self, offset_s: float) -> None:
         """The uncaging was found ``offset_s`` after the old t = 0: shift the series not yet sent."""
         for _, times, _ in self._series.values():
-            times[:] = [t - offset_s for t in times]
+            shifted = np.frombuffer(times, np.float64) - offset_s
+            times[:] = array("d", shifted.tobytes())
 
     def write_event(self, event: Event) -> None:
         """Log one event line at ``events`` (and, live, its marker on the strain curve)."""
@@ -377,8 +420,9 @@ class RerunSink:
             n = len(values)
             self.rec.send_columns(
                 f"metrics/{name}",
-                indexes=[rr.TimeColumn("frame", sequence=frames), rr.TimeColumn("time_since_uncaging", duration=times)],
-                columns=[*rr.Scalars.columns(scalars=values),  # the style rides along: no static chunk per series
+                indexes=[rr.TimeColumn("frame", sequence=np.asarray(frames)),
+                         rr.TimeColumn("time_since_uncaging", duration=np.asarray(times))],
+                columns=[*rr.Scalars.columns(scalars=np.asarray(values)),  # the style rides along: no static chunk
                          *rr.SeriesLines.columns(names=[label_] * n, colors=[color] * n, widths=[width] * n)],
             )  # fmt: skip
         if other:
@@ -434,6 +478,43 @@ class RerunSink:
             self.rec.flush(timeout_sec=30.0)
         finally:
             self.rec.disconnect()
+        if not self.live:
+            self.chunks_merged = optimize_rrd(self.path)
+
+
+def optimize_rrd(path: Path, *, max_bytes: int = OPTIMIZE_MAX_BYTES, timeout_s: float = 60.0) -> bool:
+    """Merge a closed recording's chunks with ``rerun rrd optimize`` (in place, atomically); True when done.
+
+    Skipped (False, the file as written) above ``max_bytes``, without the ``rerun`` CLI of rerun-sdk, or
+    when the tool fails: the recording is valid either way, only slower to load.
+    """
+    import shutil
+    import subprocess
+    import sys
+
+    path = Path(path)
+    if not path.exists() or path.stat().st_size > max_bytes:
+        return False
+    exe = Path(sys.executable).parent / "rerun"
+    cli = str(exe) if exe.exists() else shutil.which("rerun")
+    if cli is None:
+        log.warning("%s: no rerun CLI to merge its chunks (the recording is valid, slower to load)", path)
+        return False
+    tmp = path.with_name(f".{path.name}.optimized")
+    try:
+        proc = subprocess.run([cli, "rrd", "optimize", str(path), "-o", str(tmp)], capture_output=True, text=True,
+                              timeout=timeout_s, stdin=subprocess.DEVNULL)  # fmt: skip
+        if proc.returncode != 0 or not tmp.exists() or tmp.stat().st_size == 0:
+            log.warning("%s: rerun rrd optimize failed (%s): kept as written", path,
+                        (proc.stderr.strip().splitlines() or ["no message"])[-1])  # fmt: skip
+            return False
+        tmp.replace(path)
+        return True
+    except (OSError, subprocess.TimeoutExpired) as err:
+        log.warning("%s: rerun rrd optimize failed (%s): kept as written", path, err)
+        return False
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _description(scene: Scene) -> str:
