@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+import cv2
 import numpy as np
 
 from gelstream.errors import InputError
@@ -25,6 +26,7 @@ from .piv_correlation import Grid, correlate_windows, extract_windows, make_grid
 from .piv_deform import bspline_coefficients, resample_field, warp_frame
 from .piv_presets import PivSettings, resolve_settings
 from .piv_subpixel import find_peaks
+from .piv_texture import correlatable_windows, failed_regions
 from .piv_validation import normalized_median_outliers, replace_invalid
 from .vectorfield import VectorField
 
@@ -143,6 +145,77 @@ def _run_passes(a, b, weight, passes, field, s: PivSettings):
     return u, v, valid, inside, ratio, grid, passes
 
 
+def _seeded(a, b, weight, s: PivSettings, settings: dict):
+    """The seeded passes (``predictor_windows``) on the frame, or None when the seed is unusable."""
+    seed = _seed(a, b, weight, s, settings)
+    if seed is None or not seed.u.size:
+        return None
+    su, sv = replace_invalid(seed.u, seed.v, seed.valid, np.ones(seed.u.shape, bool))
+    if not np.isfinite(su).all():
+        return None
+    return _run_passes(a, b, weight, s.predictor_windows, (seed.x, seed.y, su, sv), s)
+
+
+_MIN_BORDER_VECTORS = 8
+
+
+def _border_motion(u, v, valid, failed, step: int) -> tuple[float, float] | None:
+    """Median displacement and displacement gradient (px/px) of the valid vectors bordering the failed regions.
+
+    None when fewer than ``_MIN_BORDER_VECTORS`` valid vectors border them (no evidence of the motion).
+    """
+    ring = cv2.dilate(failed.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool) & ~failed & valid
+    if ring.sum() < _MIN_BORDER_VECTORS:
+        return None
+    fu, fv = np.where(valid, u, np.nan), np.where(valid, v, np.nan)
+    grads = [g for f in (fu, fv) for g in np.gradient(f, float(step))] if min(u.shape) > 1 else []
+    with np.errstate(invalid="ignore"):
+        g = np.sqrt(sum(x * x for x in grads)) if grads else np.zeros(u.shape)
+    g = g[ring]
+    g = g[np.isfinite(g)]
+    return float(np.median(np.hypot(u[ring], v[ring]))), float(np.median(g)) if g.size else 0.0
+
+
+def _auto_seed(a, b, weight, out, s: PivSettings, settings: dict):
+    """``seed="auto"``: seed with DIS only where the multipass failed for want of range, not of image.
+
+    Failures count only in windows that the images allow to correlate (`piv_texture`: unseeded
+    regions, background and edges do not count) and only in regions (an isolated failure is replaced
+    by its neighbours' mean, which a seed cannot improve). Their share of the correlatable windows
+    must exceed ``seed_trigger``, and the valid vectors bordering them must show the motion the
+    first window cannot follow: a median displacement of at least ``seed_min_border_px`` (default an
+    eighth of the first window, half its quarter-window range) or a gradient that shears that window
+    by ``seed_min_border_shear_px`` (with too few valid vectors around them to tell, the seed runs).
+    Failed regions bordered by motion well inside the multipass's
+    range are decorrelation (reflections, a moving object, out-of-plane motion): the seed would only
+    find the same displacements (``settings['seed_skipped']`` says why).
+    """
+    u, v, valid, inside, _, grid, passes = out
+    if 1 - valid[inside].mean() <= s.seed_trigger:
+        return out
+    considered = inside & correlatable_windows(a, b, grid, weight)
+    failed = failed_regions(valid, considered)
+    share = float(failed.sum() / max(considered.sum(), 1))
+    settings.update(seed_correlatable=float(considered.sum() / inside.sum()), seed_failed_share=share)
+    if share <= s.seed_trigger:
+        settings["seed_skipped"] = "failures only where the images cannot correlate, or isolated"
+        return out
+    first = passes[0]
+    border = _border_motion(u, v, valid, failed, grid.step)
+    if border is not None:
+        disp, grad = border
+        settings.update(seed_border_px=disp, seed_border_shear_px=grad * first)
+        min_px = s.seed_min_border_px if s.seed_min_border_px is not None else first / 8
+        if disp < min_px and grad * first < s.seed_min_border_shear_px:
+            settings["seed_skipped"] = "failed regions bordered by motion within the multipass's range"
+            return out
+    seeded = _seeded(a, b, weight, s, settings)
+    if seeded is not None and seeded[2][seeded[3]].mean() >= valid[inside].mean():
+        return seeded
+    settings["seed_rejected"] = True
+    return out
+
+
 def piv(
     frame_a: np.ndarray,
     frame_b: np.ndarray,
@@ -238,17 +311,8 @@ min_peak_ratio, min_correlation, replace :
     if make_grid(a.shape, final_w, max(1, round(final_w * (1 - s.overlap)))).ny == 0 or min(a.shape) < final_w:
         return _empty(settings, f"frame {a.shape} is smaller than the final window {final_w} px")
     out = _run_passes(a, b, weight, passes, field, s)
-    if field is None and s.seed == "auto" and out[3].any() and 1 - out[2][out[3]].mean() > s.seed_trigger:
-        # the multipass lost vectors (displacement or gradient beyond its first window): seed with DIS
-        seed = _seed(a, b, weight, s, settings)
-        if seed is not None:
-            su, sv = replace_invalid(seed.u, seed.v, seed.valid, np.ones(seed.u.shape, bool))
-            if np.isfinite(su).all():
-                seeded = _run_passes(a, b, weight, s.predictor_windows, (seed.x, seed.y, su, sv), s)
-                if seeded[2][seeded[3]].mean() >= out[2][out[3]].mean():
-                    out = seeded
-                else:
-                    settings["seed_rejected"] = True
+    if field is None and s.seed == "auto" and out[3].any():
+        out = _auto_seed(a, b, weight, out, s, settings)
     if field is not None:
         inside = out[3]
         if inside.any() and out[2][inside].mean() < s.predictor_min_valid:

@@ -44,8 +44,14 @@ class PivSettings:
         run ``windows``. ``windows``
         also run when the frame is too small for the seed (less than two final windows).
     seed_trigger : float
-        ``seed="auto"``: the DIS seed runs only when the ``windows`` passes leave more
-        than this fraction of the vectors (inside the mask) invalid.
+        ``seed="auto"``: the DIS seed runs only when the ``windows`` passes leave failed regions
+        covering more than this fraction of the windows the images allow to correlate
+        (`piv_texture.correlatable_windows`; isolated failures do not count).
+    seed_min_border_px : float or None
+        ``seed="auto"``: ... and only when the valid vectors bordering those regions move at least
+        this much (median, px; None: an eighth of the first window) ...
+    seed_min_border_shear_px : float
+        ... or their displacement gradient shears the first window by at least this much (px).
     seed_preset : str
         DIS preset of the seed (``ultrafast``, ``fast``, ``medium``).
     dis_preset : str
@@ -87,6 +93,8 @@ class PivSettings:
     predictor_min_valid: float = 0.5
     seed: str | None = None
     seed_trigger: float = 0.02
+    seed_min_border_px: float | None = None
+    seed_min_border_shear_px: float = 3.5
     seed_preset: str = "fast"
     dis_preset: str = "medium"
     subpixel: str = "gauss3"

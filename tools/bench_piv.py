@@ -13,6 +13,13 @@ Run heavy runs under the shared lock::
     flock /tmp/gelstream-bench.lock .venv/bin/python tools/bench_piv.py \
         --json bench.json --plot docs/piv_speed_accuracy.png --peak-locking
     .venv/bin/python tools/bench_piv.py --quick
+    flock /work/notes/heavy.lock .venv/bin/python tools/bench_piv.py --real-only --json real.json
+
+``--real`` / ``--real-only`` add OpenPIV's own real test pairs (shipped in the openpiv package's ``data/``):
+``test4`` (Camera1-0101/0102, 2304 x 1720, a moving cage in a seeded flow) and the ``test5`` sequence
+(Pattern_1..10 A/B, 1024², a tank whose right third is unseeded). They have no known truth: agreement is the
+RMS difference to OpenPIV windef at its fine defaults (64 -> 32 -> 16 px, overlaps 32/16/8, 3 iterations),
+over the vectors valid in both, and ``kept``, the share of the reference's valid vectors the engine also gives.
 
 OpenPIV's windef deforms both frames symmetrically, so its vectors belong to the
 midpoint between the frames; its truth is taken there (for ours and ESA: at the
@@ -78,7 +85,13 @@ def run_ours(name: str, a: np.ndarray, b: np.ndarray, cache: dict) -> Callable[[
 
 
 def _ours(r) -> tuple:
-    return r.x, r.y, r.u, r.v, r.valid, "frame_a"
+    return r.x, r.y, r.u, r.v, r.valid, "frame_a", r.settings
+
+
+WINDEF_CONFIGS = {
+    "openpiv_windef_64_32": ((64, 32), (32, 16), 2),
+    "openpiv_windef_64_32_16": ((64, 32, 16), (32, 16, 8), 3),  # OpenPIV's defaults: the fine reference
+}
 
 
 def run_openpiv(name: str, a: np.ndarray, b: np.ndarray) -> Callable[[], tuple]:
@@ -99,7 +112,7 @@ def run_openpiv(name: str, a: np.ndarray, b: np.ndarray) -> Callable[[], tuple]:
 
     def g():
         s = PIVSettings()
-        s.windowsizes, s.overlap, s.num_iterations = (64, 32), (32, 16), 2
+        s.windowsizes, s.overlap, s.num_iterations = WINDEF_CONFIGS[name]
         s.show_plot = s.save_plot = False
         x, y, u, v, flags = windef.simple_multipass(a, b, s)
         ok = ~np.asarray(flags, bool) & np.isfinite(u) & np.isfinite(v)
@@ -117,7 +130,7 @@ def measure(fn: Callable[[], tuple], pair: si.SyntheticPair, repeats: int) -> di
             warnings.simplefilter("ignore")  # OpenPIV warns and prints per call
             out = fn()
         times.append(time.perf_counter() - t)
-    x, y, u, v, ok, convention = out
+    x, y, u, v, ok, convention = out[:6]
     tu, tv = midpoint_truth(pair.field, x, y) if convention == "midpoint" else pair.truth(x, y)
     ok = np.asarray(ok, bool) & np.isfinite(u) & np.isfinite(v)
     eu = (np.asarray(u, float) - tu)[ok]
@@ -157,6 +170,136 @@ def fft_backends(n: int, repeats: int = 3) -> dict[str, float]:
     }
 
 
+# ----------------------------------------------------------------------------- OpenPIV's real test pairs
+
+REAL_ENGINES = ["fast", "balanced", "balanced/noseed", "accurate", "openpiv_windef_64_32"]
+REFERENCE = "openpiv_windef_64_32_16"
+
+
+def openpiv_data_dir(given: str | None = None) -> str:
+    """The folder of OpenPIV's test images: ``given``, else the ``data/`` folder the openpiv package ships."""
+    import os
+
+    if given:
+        return given
+    import openpiv
+
+    return os.path.join(os.path.dirname(openpiv.__file__), "data")
+
+
+def real_pair_sets(data_dir: str, n_test5: int = 10) -> dict[str, list[tuple[str, np.ndarray, np.ndarray]]]:
+    """OpenPIV's real test pairs: ``test4`` (Camera1-0101/0102, 2304 x 1720) and the ``test5`` sequence (1024²)."""
+    import os
+
+    import tifffile
+
+    t4 = os.path.join(data_dir, "test4")
+    sets = {"test4": [("Camera1-0101/0102", tifffile.imread(os.path.join(t4, "Camera1-0101.tif")),
+                       tifffile.imread(os.path.join(t4, "Camera1-0102.tif")))]}
+    t5 = os.path.join(data_dir, "test5")
+    sets["test5"] = [(f"Pattern_{i}", tifffile.imread(os.path.join(t5, f"Pattern_{i}_A.tif")),
+                      tifffile.imread(os.path.join(t5, f"Pattern_{i}_B.tif"))) for i in range(1, n_test5 + 1)]
+    return sets
+
+
+def _sample_reference(ref: tuple, px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The reference field (bilinear) and its validity (nearest node) at midpoint positions ``(px, py)``."""
+    from scipy.interpolate import RegularGridInterpolator
+
+    rx, ry, ru, rv, rok = ref
+    pts = np.stack([np.ravel(py), np.ravel(px)], -1)
+    lin = {k: RegularGridInterpolator((ry, rx), f, bounds_error=False, fill_value=np.nan)
+           for k, f in (("u", np.where(rok, ru, np.nan)), ("v", np.where(rok, rv, np.nan)))}
+    near = RegularGridInterpolator((ry, rx), rok.astype(float), method="nearest", bounds_error=False, fill_value=0)
+    shape = np.shape(px)
+    return lin["u"](pts).reshape(shape), lin["v"](pts).reshape(shape), near(pts).reshape(shape) > 0.5
+
+
+def agreement(out: tuple, ref: tuple) -> dict[str, float]:
+    """RMS difference to the reference over vectors valid in both, and the share of reference vectors kept.
+
+    Positions: our vectors sit at frame-a positions, windef's at the midpoint, so the reference is sampled
+    at ``x + u/2`` for ours and at the vector's own position for windef.
+    """
+    x, y, u, v, ok, convention = out
+    gx, gy = np.meshgrid(x, y)
+    u, v = np.asarray(u, float), np.asarray(v, float)
+    if convention == "frame_a":
+        gx, gy = gx + np.nan_to_num(u) / 2, gy + np.nan_to_num(v) / 2
+    ru, rv, rok = _sample_reference(ref, gx, gy)
+    ok = np.asarray(ok, bool) & np.isfinite(u) & np.isfinite(v)
+    both = ok & rok & np.isfinite(ru) & np.isfinite(rv)
+    d2 = (u - ru) ** 2 + (v - rv) ** 2
+    return {
+        "rms_vs_ref_px": float(np.sqrt(np.mean(d2[both]) / 2)) if both.any() else float("nan"),
+        "median_abs_vs_ref_px": float(np.median(np.sqrt(d2[both]))) if both.any() else float("nan"),
+        "kept_of_ref": float(both.sum() / max(rok.sum(), 1)),
+        "valid_fraction": float(ok.mean()) if ok.size else 0.0,
+    }
+
+
+def _timed(fn: Callable[[], tuple], repeats: int) -> tuple[float, tuple]:
+    times, out = [], None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            out = fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times)), out
+
+
+def run_real(data_dir: str, *, n_test5: int, repeats: int, engines: list[str]) -> list[dict[str, Any]]:
+    """Every engine on OpenPIV's real pairs, timed, with its agreement to windef at OpenPIV's fine defaults."""
+    rows = []
+    header = (f"{'pair set':9} {'engine':24} {'s/pair':>8} {'x windef':>8} {'rms vs ref':>10} {'med vs ref':>10} "
+              f"{'kept':>6} {'valid':>6} seed")
+    print(header)
+    print("-" * len(header))
+    for set_name, pairs in real_pair_sets(data_dir, n_test5).items():
+        piv(pairs[0][1][:128, :128], pairs[0][2][:128, :128])  # compile/warm
+        per: dict[str, list[dict[str, Any]]] = {e: [] for e in engines}
+        for label, a, b in pairs:
+            ref_t, ref_out = _timed(run_openpiv(REFERENCE, a, b), 1)
+            ref = (ref_out[0], ref_out[1], np.asarray(ref_out[2], float), np.asarray(ref_out[3], float),
+                   np.asarray(ref_out[4], bool))
+            for eng in engines:
+                seeds: dict[str, Any] = {}
+                if eng.startswith("openpiv"):
+                    fn = run_openpiv(eng, a, b)
+                else:
+                    fn0 = run_ours(eng, a, b, {})
+
+                    def fn(fn0=fn0, seeds=seeds):
+                        o = fn0()
+                        seeds.update(o[6])
+                        return o[:6]
+                rep = 1 if eng.startswith("openpiv") and not repeats else max(1, repeats)
+                t, out = _timed(fn, rep)
+                per[eng].append({"pair": label, "s_per_pair": t, **agreement(out, ref), "reference_s": ref_t,
+                                 "seed": {k: v for k, v in seeds.items() if k.startswith("seed")}})
+        ref_times = [r["s_per_pair"] for r in per["openpiv_windef_64_32"]] if "openpiv_windef_64_32" in per else []
+        for eng in engines:
+            rs = per[eng]
+            row = {
+                "set": set_name, "engine": eng, "pairs": len(rs), "shape": list(pairs[0][1].shape),
+                "s_per_pair": float(np.mean([r["s_per_pair"] for r in rs])),
+                "rms_vs_ref_px": float(np.sqrt(np.mean([r["rms_vs_ref_px"] ** 2 for r in rs]))),
+                "median_abs_vs_ref_px": float(np.median([r["median_abs_vs_ref_px"] for r in rs])),
+                "kept_of_ref": float(np.mean([r["kept_of_ref"] for r in rs])),
+                "valid_fraction": float(np.mean([r["valid_fraction"] for r in rs])),
+                "per_pair": rs,
+            }
+            row["speedup_vs_windef"] = (float(np.mean(ref_times)) / row["s_per_pair"]) if ref_times else float("nan")
+            seeded = sum(1 for r in rs if r["seed"].get("seeded_by") == "dis" or "seed_gained" in r["seed"])
+            note = f"{seeded}/{len(rs)} seeded" if not eng.startswith("openpiv") else ""
+            print(f"{set_name:9} {eng:24} {row['s_per_pair']:8.3f} {row['speedup_vs_windef']:8.1f} "
+                  f"{row['rms_vs_ref_px']:10.4f} {row['median_abs_vs_ref_px']:10.4f} {row['kept_of_ref']:6.3f} "
+                  f"{row['valid_fraction']:6.3f} {note}", flush=True)
+            rows.append(row)
+    return rows
+
+
 def peak_locking(n: int = 256) -> list[dict[str, Any]]:
     """Bias against the fractional shift for each sub-pixel fit and deformation interpolation (particles)."""
     rows = []
@@ -194,7 +337,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=str, default=None, help="write all results to this JSON file")
     ap.add_argument("--plot", type=str, default=None, help="write the speed/accuracy plot (PNG)")
     ap.add_argument("--peak-locking", action="store_true", help="also measure peak locking (bias vs fractional shift)")
+    ap.add_argument("--real", action="store_true",
+                    help="also run OpenPIV's real test pairs (test4 2304x1720, the test5 sequence)")
+    ap.add_argument("--real-only", action="store_true", help="only the real test pairs (no synthetic rows)")
+    ap.add_argument("--openpiv-data", default=None, help="folder of OpenPIV's test images (default: the package's)")
+    ap.add_argument("--test5-pairs", type=int, default=None, help="pairs of the test5 sequence (default 10, quick 3)")
     args = ap.parse_args(argv)
+    if args.real_only:
+        n5 = args.test5_pairs or (3 if args.quick else 10)
+        real = run_real(openpiv_data_dir(args.openpiv_data), n_test5=n5, repeats=args.repeats or 3,
+                        engines=REAL_ENGINES)
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump({"real_pairs": real}, fh, indent=1, default=str)
+        return 0
     sizes = args.sizes or ([512] if args.quick else [512, 1024, 2048])
     repeats = args.repeats or (2 if args.quick else 3)
     textures = {"particles": si.particle_pair, "filaments": si.filament_pair}
@@ -236,6 +392,11 @@ def main(argv: list[str] | None = None) -> int:
                     )
                 results += rows
     extra: dict[str, Any] = {"fft_backends": {n: fft_backends(n) for n in sizes[-1:]}}
+    if args.real:
+        print()
+        n5 = args.test5_pairs or (3 if args.quick else 10)
+        extra["real_pairs"] = run_real(openpiv_data_dir(args.openpiv_data), n_test5=n5, repeats=repeats,
+                                       engines=REAL_ENGINES)
     print("\nFFT of W32 step-16 windows (forward only):", json.dumps(extra["fft_backends"]))
     if args.peak_locking:
         extra["peak_locking"] = peak_locking()
