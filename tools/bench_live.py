@@ -1,0 +1,428 @@
+"""Live benchmark: the whole pipeline, through its real processes, against the PIV engine alone and OpenPIV.
+
+For each frame size, preset and number of workers it replays a generated TIFF
+(``gelstream replay STACK.tif --out DIR --workers N``: source, workers and
+aggregator as separate processes, real ZeroMQ sockets, run.h5 and run.rrd
+written) of a real photograph (scikit-image's grass, gravel or brick, the
+``photo`` texture of `gelstream.acquisition.synthetic`) under a known uniform
+contraction, and measures:
+
+- **sustained time per frame** at max pacing, by the two-length difference
+  ``(wall(long) - wall(short)) / (extra frames)``, so start-up and shutdown are subtracted;
+- **start-up**: from the command to the first pair analysed (the first ``update`` on the
+  aggregator's PUB socket), against a fresh interpreter importing the stack
+  (``python -c 'import gelstream.stream, gelstream.analysis, rerun, h5py, zmq'``) in the same run;
+- **latency** frame read -> metrics written (p50, p95) at max pacing and at a real
+  interval (``--speed 1``, an interval of ``REAL_INTERVAL_X`` times the engine's per-pair time):
+  from the run-stop document's ``timings`` when the pipeline records them, else the median
+  the CLI prints (p95 then n/a);
+- **CPU time per stage** (user + system, from /proc, per frame) and **peak resident memory**
+  (VmHWM) of every worker;
+- the **engine alone** (``analysis.piv`` in this process, same frames, same preset, the
+  scene's predictor setting) and **OpenPIV windef 64 -> 32** on pairs of the same stack.
+
+Ratios are what count (one machine, one run). Heavy: run it under the shared lock, in
+chunks of a few minutes::
+
+    flock /work/notes/heavy.lock .venv/bin/python -m gelstream.tools.bench_live --quick
+    flock /work/notes/heavy.lock .venv/bin/python -m gelstream.tools.bench_live --sizes 512 --json live-512.json
+    .venv/bin/python -m gelstream.tools.bench_live --table live-512.json live-2048.json   # the README table
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import itertools
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SIZES = (512, 1024, 2048)
+PRESETS = ("fast", "balanced", "accurate")
+WORKERS = (1, 2)
+LENGTHS = {512: (20, 60), 1024: (10, 30), 2048: (6, 18)}
+QUICK_LENGTHS = {512: (10, 30), 1024: (6, 14), 2048: (4, 8)}
+RATE = 0.004
+"""Contraction per frame (isotropic, about the frame centre): the areal Hencky strain per step is ln(1 - RATE)."""
+REAL_INTERVAL_X = 2.0
+"""The real-pacing interval, in units of the engine's own per-pair time."""
+IMPORT_STACK = "import gelstream.stream, gelstream.analysis, rerun, h5py, zmq"
+SAMPLE_S = 0.1
+
+
+# ----------------------------------------------------------------------------- the recording
+
+
+def contraction_stack(size: int, n_frames: int, *, rate: float = RATE, seed: int = 0) -> np.ndarray:
+    """``(n_frames, size, size)`` uint16 frames of a photograph contracting uniformly about the centre.
+
+    Frame ``i`` shows the material at ``c + (x - c) / s_i`` of frame 0 with ``s_i = (1 - rate)^i``
+    (exact: every frame is sampled from one texture, never from another frame), plus 1 % camera noise.
+    """
+    import cv2
+
+    from gelstream.acquisition.synthetic import make_texture
+
+    big = int(np.ceil(size / (1 - rate) ** n_frames)) + 8
+    big += (big - size) % 2
+    tex = make_texture((big, big), seed=seed, oversample=1, kind="photo")
+    c_big, c = (big - 1) / 2.0, (size - 1) / 2.0
+    rng = np.random.default_rng(seed)
+    out = np.empty((n_frames, size, size), np.uint16)
+    for i in range(n_frames):
+        s = (1 - rate) ** i
+        # output pixel x samples texture at c_big + (x - c) / s
+        m = np.array([[1 / s, 0, c_big - c / s], [0, 1 / s, c_big - c / s]], np.float64)
+        img = cv2.warpAffine(tex, m, (size, size), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+                             borderMode=cv2.BORDER_REFLECT)  # inverse map: dst(x) = src(M x)
+        img = 1000 + 20000 * img + rng.normal(0, 200, img.shape)
+        out[i] = np.clip(img, 0, 65535).astype(np.uint16)
+    return out
+
+
+def write_stack(path: Path, stack: np.ndarray, interval_s: float) -> None:
+    """An ImageJ TIFF (TYX) with the frame interval in its metadata."""
+    import tifffile
+
+    tifffile.imwrite(path, stack, imagej=True, metadata={"axes": "TYX", "finterval": float(interval_s)})
+
+
+def write_scene(path: Path, preset: str, interval_s: float, stack: Path) -> None:
+    """A replay scene: free boundary, the whole frame, ``preset`` (the replay puts its own TIFF as the source)."""
+    path.write_text(
+        f'schema_version = 1\nname = "bench-live"\ndescription = "bench_live: uniform contraction of a photograph"\n'
+        f'interval_s = {interval_s}\n\n[source]\nkind = "tiff"\npath = "{stack}"\n\n[piv]\npreset = "{preset}"\n'
+    )
+
+
+# ----------------------------------------------------------------------------- one run through the CLI
+
+
+class _Watcher(threading.Thread):
+    """Samples the stages' CPU time and peak RSS from /proc and notes the first ``update`` on the PUB socket."""
+
+    def __init__(self, out: Path, t0: float) -> None:
+        super().__init__(daemon=True)
+        self.out, self.t0 = out, t0
+        self.stop = threading.Event()
+        self.pids: dict[str, int] = {}
+        self.cpu: dict[str, float] = {}
+        self.hwm: dict[str, int] = {}
+        self.first_update_s: float | None = None
+        self.updates = 0
+
+    def _read_pids(self) -> None:
+        log = self.out / "run.log"
+        if log.exists():
+            for name, pid in re.findall(r"\[pipeline\] started (\S+) pid (\d+)", log.read_text(errors="replace")):
+                self.pids.setdefault(name, int(pid))
+
+    def _sample(self) -> None:
+        tick = os.sysconf("SC_CLK_TCK")
+        for name, pid in self.pids.items():
+            try:
+                stat = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+                self.cpu[name] = (int(stat[11]) + int(stat[12])) / tick  # utime, stime
+                for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                    if line.startswith("VmHWM:"):
+                        self.hwm[name] = max(self.hwm.get(name, 0), int(line.split()[1]) * 1024)
+            except (OSError, IndexError, ValueError):
+                pass  # not started yet or gone: keep the last sample
+
+    def run(self) -> None:
+        import zmq
+
+        ctx = zmq.Context()
+        sub = None
+        try:
+            while not self.stop.is_set():
+                self._read_pids()
+                self._sample()
+                if sub is None and (self.out / "endpoints.json").exists():
+                    try:
+                        ep = json.loads((self.out / "endpoints.json").read_text())["events"]
+                    except (ValueError, KeyError):
+                        ep = None
+                    if ep:
+                        sub = ctx.socket(zmq.SUB)
+                        sub.setsockopt(zmq.LINGER, 0)
+                        sub.setsockopt(zmq.SUBSCRIBE, b"update")
+                        sub.connect(ep)
+                if sub is not None:
+                    while sub.poll(0):
+                        sub.recv_multipart()
+                        self.updates += 1
+                        if self.first_update_s is None:
+                            self.first_update_s = time.perf_counter() - self.t0
+                    sub.poll(int(SAMPLE_S * 1000))
+                else:
+                    time.sleep(0.02)
+        finally:
+            if sub is not None:
+                sub.close(0)
+            ctx.term()
+
+
+_MEDIANS = re.compile(r"timings \(median\): (.*)")
+
+
+def _cli_medians(stdout: str) -> dict[str, float]:
+    m = _MEDIANS.search(stdout)
+    out: dict[str, float] = {}
+    if m:
+        for item in m.group(1).split(","):
+            parts = item.split()
+            if len(parts) == 3 and parts[2] == "ms":
+                out[parts[0]] = float(parts[1]) / 1e3
+    return out
+
+
+def _run_stop(h5: Path) -> dict[str, Any]:
+    import h5py
+
+    try:
+        with h5py.File(h5, "r") as f:
+            doc = json.loads(f.attrs["run_stop"])
+            hencky = f["metrics/hencky_areal"][()] if "metrics/hencky_areal" in f else np.array([])
+    except (OSError, KeyError, ValueError):
+        return {}
+    doc["_hencky"] = [float(x) for x in np.ravel(hencky)]
+    return doc
+
+
+def run_cli(stack: Path, scene: Path, out: Path, *, workers: int, pacing: str, timeout_s: float) -> dict[str, Any]:
+    """One ``gelstream replay`` run; its wall time, start-up, stage CPU and RSS, latency, strain."""
+    cmd = [sys.executable, "-m", "gelstream", "replay", str(stack), "--out", str(out), "--overwrite",
+           "--workers", str(workers), "--no-progress", "--scene", str(scene)]
+    cmd += ["--max-speed"] if pacing == "max" else ["--speed", "1"]
+    t0 = time.perf_counter()
+    w = _Watcher(out, t0)
+    w.start()
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+    finally:
+        wall = time.perf_counter() - t0
+        w.stop.set()
+        w.join(5)
+    if proc.returncode not in (0, 3):
+        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
+    stop = _run_stop(out / "run.h5")
+    timings = stop.get("timings") or {}
+    med = _cli_medians(proc.stdout)
+    lat = timings.get("latency_s") or {}
+    hencky = [h for h in stop.get("_hencky", []) if np.isfinite(h)]
+    return {
+        "wall_s": wall, "startup_s": w.first_update_s, "updates": w.updates,
+        "cpu_s": dict(w.cpu), "rss_peak_bytes": dict(w.hwm),
+        "latency_p50_s": lat.get("p50", med.get("latency")), "latency_p95_s": lat.get("p95"),
+        "piv_median_s": (timings.get("piv_s") or {}).get("p50", med.get("piv")),
+        "stage_timings": timings, "cli_medians": med,
+        "results": (stop.get("counts") or {}).get("results"), "reason": stop.get("reason"),
+        "mean_hencky_areal": float(np.mean(hencky)) if hencky else None,
+    }
+
+
+# ----------------------------------------------------------------------------- references in this process
+
+
+def engine_alone(stack: np.ndarray, preset: str) -> dict[str, Any]:
+    """``analysis.piv`` over the stack's pairs, as one worker runs them (the scene's predictor setting)."""
+    from gelstream.analysis import piv
+    from gelstream.stream.scene import PivConfig
+
+    use_pred = PivConfig().use_predictor
+    frames = [f.astype(np.float32) for f in stack]
+    piv(frames[0][:128, :128], frames[1][:128, :128], preset=preset)  # compiled / warm, as a running worker
+    times, prev = [], None
+    for a, b in itertools.pairwise(frames):
+        t = time.perf_counter()
+        prev = piv(a, b, preset=preset, predictor=prev if use_pred else None)
+        times.append(time.perf_counter() - t)
+    return {"s_per_pair": float(np.mean(times)), "s_per_pair_median": float(np.median(times)),
+            "use_predictor": use_pred}
+
+
+def windef_per_pair(stack: np.ndarray, n_pairs: int) -> float:
+    """OpenPIV windef 64 -> 32 (overlaps 32, 16; as in tools/bench_piv.py), mean s per pair."""
+    from openpiv import windef
+    from openpiv.settings import PIVSettings
+
+    times = []
+    for i in range(n_pairs):
+        s = PIVSettings()
+        s.windowsizes, s.overlap, s.num_iterations = (64, 32), (32, 16), 2
+        s.show_plot = s.save_plot = False
+        a, b = stack[i].astype(np.float32), stack[i + 1].astype(np.float32)
+        t = time.perf_counter()
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            windef.simple_multipass(a, b, s)
+        times.append(time.perf_counter() - t)
+    return float(np.mean(times))
+
+
+def import_time(repeats: int = 3) -> float:
+    """Median wall time of a fresh interpreter importing the stack."""
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-c", IMPORT_STACK], check=True, capture_output=True)
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+# ----------------------------------------------------------------------------- the matrix
+
+
+def bench(sizes, presets, workers, pacings, *, quick: bool, windef: bool, timeout_s: float, log=print) -> dict:
+    """Every (size, preset, workers, pacing) cell; returns ``{"rows": [...], "import_s": ..., ...}``."""
+    lengths = QUICK_LENGTHS if quick else LENGTHS
+    rows: list[dict[str, Any]] = []
+    imp = import_time()
+    log(f"fresh interpreter importing the stack: {imp:.2f} s")
+    with tempfile.TemporaryDirectory(prefix="bench-live-") as tmp:
+        tmpd = Path(tmp)
+        for n in sizes:
+            short, long_ = lengths[n]
+            stack = contraction_stack(n, long_)
+            ref = {"windef_s_per_pair": windef_per_pair(stack, 1 if n >= 2048 else 2) if windef else None}
+            log(f"{n}²: windef 64->32 {ref['windef_s_per_pair']} s/pair" if windef else f"{n}²: (no windef)")
+            for preset in presets:
+                eng = engine_alone(stack[: min(long_, {512: 12, 1024: 8}.get(n, 6))], preset)
+                interval = max(0.05, round(REAL_INTERVAL_X * eng["s_per_pair"], 2))
+                paths = {}
+                for k in (short, long_):
+                    paths[k] = tmpd / f"stack-{n}-{k}.tif"
+                    if not paths[k].exists():
+                        write_stack(paths[k], stack[:k], interval)
+                scene = tmpd / f"scene-{preset}-{interval}.toml"
+                write_scene(scene, preset, interval, paths[short])
+                for nw in workers:
+                    for pacing in pacings:
+                        cell = {"size": n, "preset": preset, "workers": nw, "pacing": pacing,
+                                "engine_s_per_pair": eng["s_per_pair"], "use_predictor": eng["use_predictor"],
+                                "interval_s": interval if pacing == "real" else None, "import_s": imp,
+                                "truth_hencky_per_step": float(np.log(1 - RATE)), **ref}
+                        ks = (short, long_) if pacing == "max" else (short,)
+                        runs = {k: run_cli(paths[k], scene, tmpd / f"out-{n}-{preset}-{nw}-{pacing}-{k}",
+                                           workers=nw, pacing=pacing, timeout_s=timeout_s) for k in ks}
+                        cell["runs"] = {str(k): r for k, r in runs.items()}
+                        summarise(cell, runs, short, long_)
+                        rows.append(cell)
+                        log(row_line(cell))
+    return {"rows": rows, "import_s": imp, "cpus": os.cpu_count(), "rate": RATE}
+
+
+def summarise(cell: dict[str, Any], runs: dict[int, dict[str, Any]], short: int, long_: int) -> None:
+    """Derived numbers of one cell: sustained s/frame, ratios, per-frame CPU, worker RSS."""
+    last = runs[max(runs)]
+    if len(runs) == 2:
+        cell["sustained_s_per_frame"] = (runs[long_]["wall_s"] - runs[short]["wall_s"]) / (long_ - short)
+        cell["overhead_x_engine"] = cell["sustained_s_per_frame"] / cell["engine_s_per_pair"]
+        if cell.get("windef_s_per_pair"):
+            cell["x_windef"] = cell["windef_s_per_pair"] / cell["sustained_s_per_frame"]
+        cpu = {k: (runs[long_]["cpu_s"].get(k, 0) - runs[short]["cpu_s"].get(k, 0)) / (long_ - short)
+               for k in set(runs[long_]["cpu_s"]) | set(runs[short]["cpu_s"])}
+        cell["cpu_s_per_frame"] = {"source": cpu.get("source", 0.0), "aggregator": cpu.get("aggregator", 0.0),
+                                   "workers": sum(v for k, v in cpu.items() if k.startswith("worker"))}
+    first = runs[min(runs)]
+    cell["startup_s"] = first["startup_s"]
+    cell["startup_x_import"] = first["startup_s"] / cell["import_s"] if first["startup_s"] else None
+    cell["latency_p50_s"], cell["latency_p95_s"] = last["latency_p50_s"], last["latency_p95_s"]
+    piv_s = last["piv_median_s"] or cell["engine_s_per_pair"]
+    cell["piv_in_pipeline_s"] = last["piv_median_s"]
+    if cell["latency_p95_s"]:
+        cell["latency_p95_x_piv"] = cell["latency_p95_s"] / piv_s
+    cell["worker_rss_peak_mib"] = max((v for k, v in last["rss_peak_bytes"].items() if k.startswith("worker")),
+                                      default=0) / 2**20
+    cell["mean_hencky_areal"] = last["mean_hencky_areal"]
+    cell["reason"] = last["reason"]
+
+
+def _f(x: Any, fmt: str) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else format(x, fmt)
+
+
+COLUMNS = [
+    ("size", "size", "d"), ("preset", "preset", "s"), ("w", "workers", "d"), ("pacing", "pacing", "s"),
+    ("s/frame", "sustained_s_per_frame", ".3f"), ("engine s/pair", "engine_s_per_pair", ".3f"),
+    ("x engine", "overhead_x_engine", ".2f"), ("x windef", "x_windef", ".1f"),
+    ("start-up s", "startup_s", ".1f"), ("x import", "startup_x_import", ".1f"),
+    ("lat p50 ms", "latency_p50_s", ".0f"), ("lat p95 ms", "latency_p95_s", ".0f"),
+    ("p95 x piv", "latency_p95_x_piv", ".2f"),
+    ("CPU src/wrk/agg s per frame", "cpu", "s"), ("worker RSS MiB", "worker_rss_peak_mib", ".0f"),
+    ("hencky/step (truth)", "hencky", "s"),
+]
+
+
+def _cell(row: dict[str, Any], key: str, fmt: str) -> str:
+    if key == "cpu":
+        c = row.get("cpu_s_per_frame")
+        return "n/a" if not c else f"{c['source']:.3f}/{c['workers']:.3f}/{c['aggregator']:.3f}"
+    if key == "hencky":
+        return f"{_f(row.get('mean_hencky_areal'), '+.5f')} ({row['truth_hencky_per_step']:+.5f})"
+    x = row.get(key)
+    if key.startswith("latency") and key.endswith("_s") and x is not None:
+        x = x * 1e3
+    return _f(x, fmt) if fmt != "s" and fmt != "d" else str(x)
+
+
+def row_line(row: dict[str, Any]) -> str:
+    """One row of the printed table."""
+    return " | ".join(_cell(row, k, f) for _, k, f in COLUMNS)
+
+
+def markdown(rows: list[dict[str, Any]]) -> str:
+    """The table as Markdown (the README's)."""
+    head = "| " + " | ".join(h for h, _, _ in COLUMNS) + " |"
+    sep = "|" + "|".join("---:" if f not in ("s",) or k == "cpu" else "---" for _, k, f in COLUMNS) + "|"
+    return "\n".join([head, sep, *("| " + row_line(r) + " |" for r in rows)])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="sanity run: 512², balanced, 1 worker, max pacing, short")
+    ap.add_argument("--sizes", type=int, nargs="*", default=None, choices=SIZES)
+    ap.add_argument("--presets", nargs="*", default=None, choices=PRESETS)
+    ap.add_argument("--workers", type=int, nargs="*", default=None)
+    ap.add_argument("--pacing", nargs="*", default=None, choices=("max", "real"))
+    ap.add_argument("--no-windef", action="store_true", help="skip the OpenPIV windef reference")
+    ap.add_argument("--timeout-s", type=float, default=300.0, help="per CLI run")
+    ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--table", nargs="*", default=None, metavar="JSON",
+                    help="print the Markdown table of earlier --json files (no measurement)")
+    args = ap.parse_args(argv)
+    if args.table is not None:
+        rows = [r for p in args.table for r in json.loads(Path(p).read_text())["rows"]]
+        print(markdown(rows))
+        return 0
+    if args.quick:
+        sizes, presets, workers, pacings = args.sizes or [512], args.presets or ["balanced"], args.workers or [1], \
+            args.pacing or ["max"]
+    else:
+        sizes, presets = args.sizes or list(SIZES), args.presets or list(PRESETS)
+        workers, pacings = args.workers or list(WORKERS), args.pacing or ["max", "real"]
+    print(" | ".join(h for h, _, _ in COLUMNS))
+    res = bench(sizes, presets, workers, pacings, quick=args.quick, windef=not args.no_windef,
+                timeout_s=args.timeout_s)
+    print()
+    print(markdown(res["rows"]))
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
