@@ -97,10 +97,10 @@ def synth_splat_gaussians_reference(
 # ----------------------------------------------------------------------------- PIV
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _piv_zncc(a, b, y0, x0, dy, dx, window, out):
     h, w = a.shape
-    for i in range(y0.size):
+    for i in numba.prange(y0.size):
         ya, xa = y0[i], x0[i]
         yb, xb = ya + dy[i], xa + dx[i]
         # the part of the window whose shifted pixels stay inside b

@@ -136,6 +136,10 @@ def _run_passes(a, b, weight, passes, field, s: PivSettings):
     for k, w in enumerate(passes):
         final = k == len(passes) - 1
         ov = s.overlap if final or w == final_w else s.coarse_overlap
+        if k == 0 and not final and field is None and s.coarse_scale > 1 and w % s.coarse_scale == 0:
+            field = _binned_pass(a, b, weight, w, ov, s)
+            if field is not None:
+                continue
         grid = make_grid(a.shape, w, max(1, round(w * (1 - ov))))
         u, v, valid, inside, ratio = _one_pass(a, b, weight, grid, field, s, final=final, coef=coef, cache=cache)
         if final:
@@ -143,6 +147,32 @@ def _run_passes(a, b, weight, passes, field, s: PivSettings):
         fu, fv = replace_invalid(u, v, valid, np.ones(u.shape, bool))
         field = (grid.x, grid.y, fu, fv) if np.isfinite(fu).all() else None
     return u, v, valid, inside, ratio, grid, passes
+
+
+def _bin(img: np.ndarray, k: int) -> np.ndarray:
+    h, w = (img.shape[0] // k) * k, (img.shape[1] // k) * k
+    return cv2.resize(img[:h, :w], (w // k, h // k), interpolation=cv2.INTER_AREA)
+
+
+def _binned_pass(a, b, weight, w: int, ov: float, s: PivSettings):
+    """A first pass of window ``w`` on the frames binned ``k`` x ``k`` (``coarse_scale``): the field in full-frame px.
+
+    ``k``² fewer pixels to transform; the field only has to place the next pass's windows.
+    None when the binned frames are too small or nothing could be filled in.
+    """
+    k = s.coarse_scale
+    ak, bk = _bin(a, k), _bin(b, k)
+    wk = w // k
+    grid = make_grid(ak.shape, wk, max(1, round(wk * (1 - ov))))
+    if grid.ny == 0 or grid.nx == 0 or wk < 8:
+        return None
+    weight_k = None if weight is None else _bin(weight, k)
+    u, v, valid, _, _ = _one_pass(ak, bk, weight_k, grid, None, s, final=False)
+    fu, fv = replace_invalid(u, v, valid, np.ones(u.shape, bool))
+    if not np.isfinite(fu).all():
+        return None
+    to_full = lambda c: ((c + 0.5) * k - 0.5).astype(np.float32)  # noqa: E731 (pixel j of the binned frame covers k px)
+    return to_full(grid.x), to_full(grid.y), fu * k, fv * k
 
 
 def _seeded(a, b, weight, s: PivSettings, settings: dict):

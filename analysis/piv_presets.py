@@ -31,6 +31,10 @@ class PivSettings:
         step = round(window * (1 - overlap)).
     coarse_overlap : float
         Overlap of the passes with larger windows (they only seed the deformation).
+    coarse_scale : int
+        The first pass (when it is not the last and runs without a predictor) correlates the
+        frames binned ``coarse_scale`` x ``coarse_scale`` (its window divided likewise): that many
+        squared fewer pixels to transform, for a field that only places the next pass's windows.
     predictor_windows : tuple of int
         Passes used when a predictor field (the previous pair's, or the seed) is given.
     predictor_min_valid : float
@@ -89,6 +93,7 @@ class PivSettings:
     windows: tuple[int, ...] = (64, 32, 32)
     overlap: float = 0.5
     coarse_overlap: float = 0.0
+    coarse_scale: int = 1
     predictor_windows: tuple[int, ...] = (32,)
     predictor_min_valid: float = 0.5
     seed: str | None = None
@@ -119,7 +124,7 @@ class PivSettings:
 
 
 PRESETS: dict[str, PivSettings] = {
-    "fast": PivSettings(windows=(32, 32), overlap=0.0, predictor_windows=(32,), deform=False),
+    "fast": PivSettings(windows=(64, 32), overlap=0.0, predictor_windows=(32,), deform=False, coarse_scale=2),
     "balanced": PivSettings(
         windows=(64, 32), overlap=0.5, predictor_windows=(32,), seed="auto", seed_preset="ultrafast"
     ),
@@ -201,6 +206,8 @@ def resolve_settings(preset: str, window_px: int | None = None, **changes: Any) 
     for key in ("dis_preset", "seed_preset"):
         if getattr(s, key) not in ("ultrafast", "fast", "medium"):
             raise bad_value(key, getattr(s, key), "use 'ultrafast', 'fast' or 'medium'")
+    if s.coarse_scale < 1:
+        raise bad_value("coarse_scale", s.coarse_scale, "use a binning factor of at least 1")
     if s.workers < 1:
         raise bad_value("workers", s.workers, "use at least 1 thread")
     return s

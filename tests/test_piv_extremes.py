@@ -80,7 +80,7 @@ def test_large_displacements_are_right_or_flagged_never_wrapped(preset, engine, 
     interior = np.zeros(r.shape, bool)
     interior[2:-2, 2:-2] = True
     assert (err[r.valid & interior] < 0.2).all()
-    if preset == "fast" and max(abs(shift[0]), abs(shift[1])) > 16:  # beyond half of its 32 px window
+    if preset == "fast" and max(abs(shift[0]), abs(shift[1])) > 32:  # beyond half of its 64 px first window
         assert not r.valid.any()
 
 

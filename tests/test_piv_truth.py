@@ -176,3 +176,13 @@ def test_accurate_follows_a_strong_contraction_at_1024():
     r = piv(p.frame_a, p.frame_b, preset="accurate")
     rms, bias, _ = errors(r, p)
     assert r.valid_fraction > 0.98 and rms < 0.02 and bias < 0.005
+
+
+def test_fast_places_its_windows_from_a_binned_64_px_pass_so_twenty_px_shifts_are_found():
+    p = si.particle_pair((N, N), si.uniform_field(20.4, -13.7), seed=12)  # beyond half of a 32 px window
+    r = piv(p.frame_a, p.frame_b, preset="fast")
+    assert r.settings["passes_run"] == [64, 32] and r.settings["coarse_scale"] == 2
+    assert r.valid_fraction > 0.8  # the outer windows lose their content beyond the frame edge
+    assert errors(r, p)[0] < 0.1
+    single = piv(p.frame_a, p.frame_b, preset="fast", coarse_scale=1, windows=(32, 32))
+    assert single.valid_fraction < 0.1  # what the 32 px first window of the old preset found
