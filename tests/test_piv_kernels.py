@@ -83,3 +83,19 @@ def test_catmull_rom_warp_reproduces_a_ramp_exactly():
     x = np.tile(np.arange(64, dtype=np.float32), (64, 1))
     out = kernels.piv_warp_cubic(x, np.full((3, 3), 0.3), np.zeros((3, 3)), x0=0, y0=0, step_x=30, step_y=30)
     np.testing.assert_allclose(out[5:-5, 5:-5], x[5:-5, 5:-5] + 0.3, atol=1e-4)
+
+
+
+def test_warm_up_loads_every_kernel_with_the_types_piv_uses():
+    from gelstream.analysis import warm_up
+
+    assert warm_up() >= 0.0
+    for fn in (kernels._piv_warp, kernels._piv_zncc, kernels._piv_fill, kernels._synth_splat):
+        assert fn.signatures, fn  # loaded (from the cache or compiled): a stage's first pair pays nothing
+    a = np.random.default_rng(0).random((96, 96)).astype(np.float32)
+    n_sigs = {fn: len(fn.signatures) for fn in (kernels._piv_warp, kernels._piv_zncc, kernels._piv_fill)}
+    from gelstream.analysis import piv
+
+    piv(a, np.roll(a, 1, axis=1), preset="fast")
+    piv(a, np.roll(a, 1, axis=1), preset="balanced")
+    assert {fn: len(fn.signatures) for fn in n_sigs} == n_sigs  # no new specialisation was needed
