@@ -108,12 +108,21 @@ def structure_in_noise_units(img: np.ndarray, grid: Grid, weight: np.ndarray | N
         float64; about 1 for a window of pure noise, 0 for a constant one, >> 1 for a 2-D texture.
     """
     img = np.asarray(img, np.float32)
-    gx = np.zeros_like(img)
-    gy = np.zeros_like(img)
-    np.subtract(img[:, 2:], img[:, :-2], out=gx[:, 1:-1])
-    np.subtract(img[2:, :], img[:-2, :], out=gy[1:-1, :])
-    gx *= 0.5
-    gy *= 0.5
+    h, w = img.shape
+    if grid.window % 2 == 0 and grid.step % 2 == 0:
+        # central differences at every other pixel along rows and columns: a quarter of the work, 256
+        # samples per 32 px window, plenty for a threshold
+        p = np.pad(img, 1, mode="reflect")
+        gx = 0.5 * (p[1 : h + 1 : 2, 2 : w + 2 : 2] - p[1 : h + 1 : 2, 0:w:2])
+        gy = 0.5 * (p[2 : h + 2 : 2, 1 : w + 1 : 2] - p[0:h:2, 1 : w + 1 : 2])
+        grid = Grid(grid.window // 2, grid.step // 2, grid.oy // 2, grid.ox // 2, grid.ny, grid.nx)
+    else:
+        gx = np.zeros_like(img)
+        gy = np.zeros_like(img)
+        np.subtract(img[:, 2:], img[:, :-2], out=gx[:, 1:-1])
+        np.subtract(img[2:, :], img[:-2, :], out=gy[1:-1, :])
+        gx *= 0.5
+        gy *= 0.5
     jxx = _window_means(gx * gx, grid)
     jyy = _window_means(gy * gy, grid)
     jxy = _window_means(gx * gy, grid)
