@@ -15,8 +15,9 @@ Run heavy runs under the shared lock::
     .venv/bin/python tools/bench_piv.py --quick
     flock /work/notes/heavy.lock .venv/bin/python tools/bench_piv.py --real-only --json real.json
 
-``--real`` / ``--real-only`` add OpenPIV's own real test pairs (shipped in the openpiv package's ``data/``):
-``test4`` (Camera1-0101/0102, 2304 x 1720, a moving cage in a seeded flow) and the ``test5`` sequence
+The full run (and ``--real`` / ``--real-only``) adds OpenPIV's own real test pairs (shipped in the openpiv
+package's ``data/``): ``test4`` (Camera1-0101/0102, 2304 x 1720, a moving cage in a seeded flow) and
+the ``test5`` sequence
 (Pattern_1..10 A/B, 1024², a tank whose right third is unseeded). They have no known truth: agreement is the
 RMS difference to OpenPIV windef at its fine defaults (64 -> 32 -> 16 px, overlaps 32/16/8, 3 iterations),
 over the vectors valid in both, and ``kept``, the share of the reference's valid vectors the engine also gives.
@@ -338,7 +339,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plot", type=str, default=None, help="write the speed/accuracy plot (PNG)")
     ap.add_argument("--peak-locking", action="store_true", help="also measure peak locking (bias vs fractional shift)")
     ap.add_argument("--real", action="store_true",
-                    help="also run OpenPIV's real test pairs (test4 2304x1720, the test5 sequence)")
+                    help="also run OpenPIV's real test pairs with --quick or --sizes (the full run always does)")
+    ap.add_argument("--no-real", action="store_true", help="skip OpenPIV's real test pairs")
     ap.add_argument("--real-only", action="store_true", help="only the real test pairs (no synthetic rows)")
     ap.add_argument("--openpiv-data", default=None, help="folder of OpenPIV's test images (default: the package's)")
     ap.add_argument("--test5-pairs", type=int, default=None, help="pairs of the test5 sequence (default 10, quick 3)")
@@ -392,7 +394,7 @@ def main(argv: list[str] | None = None) -> int:
                     )
                 results += rows
     extra: dict[str, Any] = {"fft_backends": {n: fft_backends(n) for n in sizes[-1:]}}
-    if args.real:
+    if (args.real or not (args.quick or args.sizes)) and not args.no_real and not args.no_openpiv:
         print()
         n5 = args.test5_pairs or (3 if args.quick else 10)
         extra["real_pairs"] = run_real(openpiv_data_dir(args.openpiv_data), n_test5=n5, repeats=repeats,
