@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import scipy.fft
 
@@ -100,9 +101,34 @@ def extract_windows(img: np.ndarray, grid: Grid) -> np.ndarray:
     return np.lib.stride_tricks.sliding_window_view(sub, (w, w))[:: grid.step, :: grid.step]
 
 
-def _centred(win: np.ndarray, weight: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+def window_means(img: np.ndarray, grid: Grid) -> np.ndarray:
+    """Mean of ``img`` over every window of ``grid``, ``(ny, nx)`` float64 (one pass over the frame, not per window).
+
+    When the step divides the window, from sums of step x step blocks (one pass over the frame);
+    otherwise from a summed-area table.
+    """
+    w, st = grid.window, grid.step
+    if w % st == 0:
+        k = w // st
+        nby, nbx = grid.ny + k - 1, grid.nx + k - 1
+        sub = img[grid.oy : grid.oy + nby * st, grid.ox : grid.ox + nbx * st]
+        blocks = sub.reshape(nby, st, nbx, st).sum(axis=3).sum(axis=1, dtype=np.float64)
+        c = np.pad(blocks.cumsum(0).cumsum(1), ((1, 0), (1, 0)))
+        tot = c[k:, k:] - c[:-k, k:] - c[k:, :-k] + c[:-k, :-k]
+    else:
+        s = cv2.integral(np.asarray(img, np.float32), sdepth=cv2.CV_64F)
+        r0 = grid.oy + np.arange(grid.ny) * st
+        c0 = grid.ox + np.arange(grid.nx) * st
+        r1, c1 = r0 + w, c0 + w
+        tot = s[r1][:, c1] - s[r0][:, c1] - s[r1][:, c0] + s[r0][:, c0]
+    return tot / float(w * w)
+
+
+def _centred(win: np.ndarray, weight: np.ndarray | None, mean: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
     if weight is None:
-        c = win - win.mean(axis=(-2, -1), keepdims=True, dtype=np.float32)
+        if mean is None:
+            mean = win.mean(axis=(-2, -1), keepdims=True, dtype=np.float32)
+        c = win - mean
     else:
         n = weight.sum(axis=(-2, -1), keepdims=True, dtype=np.float32)
         mean = (win * weight).sum(axis=(-2, -1), keepdims=True, dtype=np.float32) / np.maximum(n, 1)
@@ -158,12 +184,15 @@ def correlate_windows(
     if cache is not None and cache.get("grid") == grid and cache.get("weight") is weight:
         fa, ea = cache["fa"].copy(), cache["ea"]
     else:
-        ca, ea = _centred(extract_windows(img_a, grid), wt)
+        ca, ea = _centred(extract_windows(img_a, grid), wt, _grid_mean(img_a, grid, weight))
         fa = scipy.fft.rfft2(ca, workers=workers)
         del ca
         if cache is not None:
             cache.update(grid=grid, weight=weight, fa=fa.copy(), ea=ea)
-    cb, eb = _centred(extract_windows(img_b, grid) if windows_b is None else windows_b, wt)
+    if windows_b is None:
+        cb, eb = _centred(extract_windows(img_b, grid), wt, _grid_mean(img_b, grid, weight))
+    else:
+        cb, eb = _centred(windows_b, wt)
     fb = scipy.fft.rfft2(cb, workers=workers)
     del cb
     np.conjugate(fa, out=fa)
@@ -175,6 +204,13 @@ def correlate_windows(
     else:
         corr = np.roll(scipy.fft.irfft2(fb, s=(w, w), workers=workers), (w // 2, w // 2), axis=(-2, -1))
     return corr.reshape(n, w, w).astype(np.float32, copy=False), np.sqrt(ea * eb).reshape(n)
+
+
+def _grid_mean(img: np.ndarray, grid: Grid, weight: np.ndarray | None) -> np.ndarray | None:
+    """Window means ``(ny, nx, 1, 1)`` float32 from block sums (no weight; the step divides the window)."""
+    if weight is not None or grid.window % grid.step or grid.ny == 0 or grid.nx == 0:
+        return None
+    return window_means(img, grid).astype(np.float32)[:, :, None, None]
 
 
 _CHECKERS: dict[int, np.ndarray] = {}

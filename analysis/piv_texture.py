@@ -21,7 +21,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .piv_correlation import Grid
+from .piv_correlation import Grid, window_means
 
 MIN_STRUCTURE = 3.0
 """Smallest eigenvalue of the structure tensor, in noise units, for a window to count as correlatable."""
@@ -54,40 +54,17 @@ def noise_sigma(img: np.ndarray, weight: np.ndarray | None = None, *, stride: in
         return 1e-6
 
     rows = [img[1 + di : h - 1 + di : stride] for di in (-1, 0, 1)]  # every stride-th row, whole rows
-    # L = [1, -2, 1]^T [1, -2, 1]: the column filter, then the row filter
+    # L = [1, -2, 1]^T [1, -2, 1]: the column filter on those rows, then the row filter at every stride-th column
     col = rows[0] - 2 * rows[1] + rows[2]
-    r = np.abs(col[:, :-2] - 2 * col[:, 1:-1] + col[:, 2:])[:, ::stride]
+    r = np.abs(col[:, 0 : w - 2 : stride] - 2 * col[:, 1 : w - 1 : stride] + col[:, 2:w:stride])
     if weight is not None:
-        ok = cv2.erode(np.asarray(weight, np.float32), np.ones((3, 3), np.uint8))[1 : h - 1 : stride, 1 : w - 1]
-        r = r[ok[:, ::stride] > 0]
+        ok = cv2.erode(np.asarray(weight, np.float32), np.ones((3, 3), np.uint8))
+        r = r[ok[1 : h - 1 : stride, 1 : w - 1 : stride] > 0]
     scale = float(np.max(np.abs(img)))
     floor = 1e-6 * max(scale, 1.0)
     if r.size == 0:
         return floor
     return max(1.4826 * float(np.median(r)) / 6.0, floor)
-
-
-def _window_means(img: np.ndarray, grid: Grid) -> np.ndarray:
-    """Mean of ``img`` over every window of ``grid``, ``(ny, nx)`` float64.
-
-    When the step divides the window, from sums of step x step blocks (one pass over the frame);
-    otherwise from a summed-area table.
-    """
-    w, st = grid.window, grid.step
-    if w % st == 0:
-        k = w // st
-        nby, nbx = grid.ny + k - 1, grid.nx + k - 1
-        sub = img[grid.oy : grid.oy + nby * st, grid.ox : grid.ox + nbx * st]
-        blocks = sub.reshape(nby, st, nbx, st).sum(axis=3).sum(axis=1, dtype=np.float64)
-        c = np.pad(blocks.cumsum(0).cumsum(1), ((1, 0), (1, 0)))
-        tot = c[k:, k:] - c[:-k, k:] - c[k:, :-k] + c[:-k, :-k]
-    else:
-        s = cv2.integral(np.asarray(img, np.float32), sdepth=cv2.CV_64F)
-        r0 = grid.oy + np.arange(grid.ny) * st
-        c0 = grid.ox + np.arange(grid.nx) * st
-        r1, c1 = r0 + w, c0 + w
-        tot = s[r1][:, c1] - s[r0][:, c1] - s[r1][:, c0] + s[r0][:, c0]
-    return tot / float(w * w)
 
 
 def structure_in_noise_units(img: np.ndarray, grid: Grid, weight: np.ndarray | None = None) -> np.ndarray:
@@ -123,9 +100,9 @@ def structure_in_noise_units(img: np.ndarray, grid: Grid, weight: np.ndarray | N
         np.subtract(img[2:, :], img[:-2, :], out=gy[1:-1, :])
         gx *= 0.5
         gy *= 0.5
-    jxx = _window_means(gx * gx, grid)
-    jyy = _window_means(gy * gy, grid)
-    jxy = _window_means(gx * gy, grid)
+    jxx = window_means(gx * gx, grid)
+    jyy = window_means(gy * gy, grid)
+    jxy = window_means(gx * gy, grid)
     half_tr = 0.5 * (jxx + jyy)
     lam_min = half_tr - np.sqrt(np.maximum(half_tr**2 - (jxx * jyy - jxy**2), 0.0))
     sigma = noise_sigma(img, weight)

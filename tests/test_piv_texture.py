@@ -5,9 +5,8 @@ import numpy as np
 
 from gelstream.analysis import piv
 from gelstream.analysis import synthetic_images as si
-from gelstream.analysis.piv_correlation import extract_windows, make_grid
+from gelstream.analysis.piv_correlation import extract_windows, make_grid, window_means
 from gelstream.analysis.piv_texture import (
-    _window_means,
     correlatable_windows,
     failed_regions,
     noise_sigma,
@@ -28,7 +27,7 @@ def test_window_means_by_blocks_and_by_summed_area_equal_the_direct_mean():
     for window, step in ((32, 16), (32, 8), (24, 10)):  # the last: step does not divide the window
         grid = make_grid(img.shape, window, step)
         direct = extract_windows(img, grid).mean(axis=(-2, -1), dtype=np.float64)
-        np.testing.assert_allclose(_window_means(img, grid), direct, rtol=1e-5)
+        np.testing.assert_allclose(window_means(img, grid), direct, rtol=1e-5)
 
 
 def test_structure_is_about_one_for_noise_and_large_for_particles_small_for_a_stripe():
