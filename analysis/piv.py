@@ -44,6 +44,8 @@ def _as_frame(name: str, frame: Any) -> np.ndarray:
 
 def _prepare(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Finite copies of the frames and the 0/1 weight of usable pixels (None when all are usable)."""
+    if mask is None and np.isfinite(np.sum(a, dtype=np.float64)) and np.isfinite(np.sum(b, dtype=np.float64)):
+        return a, b, None  # one NaN or inf makes the sum non-finite (float32 frames cannot overflow a float64 sum)
     fa, fb = np.isfinite(a), np.isfinite(b)
     ok = fa & fb
     if mask is not None:

@@ -182,24 +182,24 @@ def correlate_windows(
     n = grid.ny * grid.nx
     wt = None if weight is None else extract_windows(weight, grid)
     if cache is not None and cache.get("grid") == grid and cache.get("weight") is weight:
-        fa, ea = cache["fa"].copy(), cache["ea"]
+        fa, ea = cache["fa"], cache["ea"]
     else:
         ca, ea = _centred(extract_windows(img_a, grid), wt, _grid_mean(img_a, grid, weight))
-        fa = scipy.fft.rfft2(ca, workers=workers)
+        fa = np.conjugate(scipy.fft.rfft2(ca, workers=workers))
         del ca
+        if w % 2 == 0:  # put zero lag at index w//2: a shift by half the period is a sign flip of odd frequencies
+            fa *= _checker(w)
         if cache is not None:
-            cache.update(grid=grid, weight=weight, fa=fa.copy(), ea=ea)
+            cache.update(grid=grid, weight=weight, fa=fa, ea=ea)  # never changed in place below
     if windows_b is None:
         cb, eb = _centred(extract_windows(img_b, grid), wt, _grid_mean(img_b, grid, weight))
     else:
         cb, eb = _centred(windows_b, wt)
     fb = scipy.fft.rfft2(cb, workers=workers)
     del cb
-    np.conjugate(fa, out=fa)
     fb *= fa
     del fa
-    if w % 2 == 0:  # put zero lag at index w//2: a shift by half the period is a sign flip of odd frequencies
-        fb *= _checker(w)
+    if w % 2 == 0:
         corr = scipy.fft.irfft2(fb, s=(w, w), workers=workers)
     else:
         corr = np.roll(scipy.fft.irfft2(fb, s=(w, w), workers=workers), (w // 2, w // 2), axis=(-2, -1))
