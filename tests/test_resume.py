@@ -29,7 +29,8 @@ from gelstream.stream.sockets import default_endpoints
 from gelstream.tests.stream_helpers import gelstream, stop, wait_for, write_scene
 from gelstream.tools.compare_runs import compare
 
-# two channels: t = 0 is found from the data (frame 4), so the replay needs the source's own times back
+# two channels: t = 0 is found from the data (frame 4), so the replay needs the source's own times back;
+# the PIV predictor on, in blocks of 4 pairs: a resume restarts at a block's first pair (no predictor, as uninterrupted)
 SCENE = """\
 schema_version = 1
 name = "resume-test"
@@ -60,7 +61,7 @@ right_wall_px = 122
 
 [piv]
 preset = "fast"
-use_predictor = false
+use_predictor = true
 
 [outputs]
 rerun = {rerun}
@@ -157,6 +158,7 @@ def test_an_aggregator_killed_mid_run_resumes_to_the_uninterrupted_run(tmp_path,
     assert "resuming run.h5 after frame" in log and "largest metric difference from the file 0" in log
 
 
+@pytest.mark.slow
 def test_stages_started_alone_resume_a_killed_aggregators_run(tmp_path, reference):
     """As on several hosts: `gelstream aggregator --resume` and `gelstream source --resume-from DIR/run.h5`."""
     scene = _scene(tmp_path)
