@@ -404,7 +404,10 @@ class Pipeline:
                     self._signal_all(list(self.procs), signal.SIGTERM)
                     self._reap_all(t0)
                     if agg != 0:
-                        msg = _last_error(self.log_path, "aggregator") or f"exited with status {agg}"
+                        msg = _last_error(self.log_path, "aggregator")
+                        if msg is None:  # killed or crashed without a word: what it flushed can be continued
+                            msg = (f"exited with status {agg}; what it recorded is kept: the same command with "
+                                   "--resume continues the run")
                         raise GelstreamError(f"aggregator: {msg} (see {self.log_path})")
                     break
                 if src is not None and src != 0:

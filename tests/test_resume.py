@@ -135,7 +135,8 @@ def test_an_aggregator_killed_mid_run_resumes_to_the_uninterrupted_run(tmp_path,
         output, _ = proc.communicate(timeout=60)
     finally:
         stop(proc)
-    assert proc.returncode != 0 and "aggregator" in output
+    assert proc.returncode != 0 and "aggregator: exited with status -9" in output
+    assert "--resume continues the run" in output
     assert seen < 39
     rec = inspect_run(out / "run.h5")
     assert rec.flagged  # the dead writer left the file open: no h5clear needed
