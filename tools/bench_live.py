@@ -175,11 +175,9 @@ class _Watcher(threading.Thread):
             ctx.term()
 
 
-_MEDIANS = re.compile(r"timings \(median\): (.*)")
-
-
-def _cli_medians(stdout: str) -> dict[str, float]:
-    m = _MEDIANS.search(stdout)
+def _cli_timings(stdout: str, which: str = "median") -> dict[str, float]:
+    """The ``timings (median): piv 81.0 ms, ...`` (or ``(p95)``) line the CLI prints, in s."""
+    m = re.search(rf"timings \({which}\): (.*)", stdout)
     out: dict[str, float] = {}
     if m:
         for item in m.group(1).split(","):
@@ -220,15 +218,16 @@ def run_cli(stack: Path, scene: Path, out: Path, *, workers: int, pacing: str, t
         raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
     stop = _run_stop(out / "run.h5")
     timings = stop.get("timings") or {}
-    med = _cli_medians(proc.stdout)
+    med = _cli_timings(proc.stdout)
+    p95 = _cli_timings(proc.stdout, "p95")
     lat = timings.get("latency_s") or {}
     hencky = [h for h in stop.get("_hencky", []) if np.isfinite(h)]
     return {
         "wall_s": wall, "startup_s": w.first_update_s, "updates": w.updates,
         "cpu_s": dict(w.cpu), "rss_peak_bytes": dict(w.hwm),
-        "latency_p50_s": lat.get("p50", med.get("latency")), "latency_p95_s": lat.get("p95"),
+        "latency_p50_s": lat.get("p50", med.get("latency")), "latency_p95_s": lat.get("p95", p95.get("latency")),
         "piv_median_s": (timings.get("piv_s") or {}).get("p50", med.get("piv")),
-        "stage_timings": timings, "cli_medians": med,
+        "stage_timings": timings, "cli_medians": med, "cli_p95": p95,
         "results": (stop.get("counts") or {}).get("results"), "reason": stop.get("reason"),
         "mean_hencky_areal": float(np.mean(hencky)) if hencky else None,
     }

@@ -1,0 +1,47 @@
+"""tools/bench_live.py: its recording is the contraction it claims, and its arithmetic (no pipeline run here)."""
+
+import numpy as np
+import pytest
+
+from gelstream.analysis import piv
+from gelstream.tools import bench_live as bl
+
+
+def test_the_stack_contracts_uniformly_at_the_stated_rate():
+    rate = 0.01
+    stack = bl.contraction_stack(256, 3, rate=rate)
+    assert stack.dtype == np.uint16 and stack.shape == (3, 256, 256)
+    r = piv(stack[1], stack[2], preset="balanced")
+    gx, gy = np.meshgrid(r.x, r.y)
+    c = (256 - 1) / 2
+    ok = r.valid
+    # u = -rate (X - c): the slope of u along x and of v along y
+    su = np.polyfit(gx[ok] - c, r.u[ok], 1)[0]
+    sv = np.polyfit(gy[ok] - c, r.v[ok], 1)[0]
+    assert abs(su + rate) < 0.001 and abs(sv + rate) < 0.001
+
+
+def test_cli_timing_lines_are_read_in_seconds():
+    out = "gelstream replay x\n  timings (median): piv 81.0 ms, analysis 3.2 ms, latency 100.5 ms\n" \
+          "  timings (p95): piv 90.0 ms, latency 200.0 ms\n"
+    assert bl._cli_timings(out) == {"piv": 0.081, "analysis": 0.0032, "latency": 0.1005}
+    assert bl._cli_timings(out, "p95") == {"piv": 0.09, "latency": 0.2}
+    assert bl._cli_timings("no timings") == {}
+
+
+def test_sustained_time_is_the_two_length_difference():
+    def run(wall, cpu_w):
+        return {"wall_s": wall, "cpu_s": {"source": 1.0, "worker-0": cpu_w, "aggregator": 2.0},
+                "rss_peak_bytes": {"worker-0": 2**30}, "startup_s": 3.0, "latency_p50_s": 0.2,
+                "latency_p95_s": 0.3, "piv_median_s": 0.1, "mean_hencky_areal": -0.004, "reason": "completed"}
+
+    cell = {"engine_s_per_pair": 0.1, "windef_s_per_pair": 1.2, "import_s": 2.0}
+    bl.summarise(cell, {10: run(8.0, 1.0), 30: run(12.0, 3.0)}, 10, 30)
+    approx = pytest.approx
+    assert cell["sustained_s_per_frame"] == approx(0.2)  # (12 - 8) / 20: start-up cancels
+    assert cell["overhead_x_engine"] == approx(2.0) and cell["x_windef"] == approx(6.0)
+    assert cell["cpu_s_per_frame"]["workers"] == approx(0.1) and cell["cpu_s_per_frame"]["source"] == 0.0
+    assert cell["startup_x_import"] == approx(1.5) and cell["latency_p95_x_piv"] == approx(3.0)
+    assert cell["worker_rss_peak_mib"] == 1024
+    assert "| 0.200 |" in bl.markdown([{**cell, "size": 512, "preset": "balanced", "workers": 1, "pacing": "max",
+                                        "truth_hencky_per_step": -0.004}])
