@@ -301,6 +301,42 @@ def run_real(data_dir: str, *, n_test5: int, repeats: int, engines: list[str]) -
     return rows
 
 
+def predictor_step(n: int, presets: tuple[str, ...] = ("fast", "balanced")) -> list[dict[str, Any]]:
+    """Each pair with and without the previous pair's field as predictor, through two step changes of motion.
+
+    Pairs 0-3: contraction a = 0.01; pair 4: a step to a = 0.02 plus a (6, -4) px shift; 5-6 the same;
+    pair 7: a step to a uniform (0.3, 0.2) px shift; 8 the same (particle images, exact truth).
+    """
+    c = (n - 1) / 2.0
+
+    def combo(a: float, du: float, dv: float) -> si.Field:
+        cf = si.contraction_field(a, c, c)
+        return lambda x, y: tuple(np.asarray(t) + d for t, d in zip(cf(x, y), (du, dv), strict=True))
+
+    motions = [combo(0.01, 0, 0)] * 4 + [combo(0.02, 6.0, -4.0)] * 3 + [combo(0.0, 0.3, 0.2)] * 2
+    pairs = [si.particle_pair((n, n), f, seed=20 + i) for i, f in enumerate(motions)]
+    piv(pairs[0].frame_a[:256, :256], pairs[0].frame_b[:256, :256])
+    rows = []
+    for preset in presets:
+        prev = None
+        for i, p in enumerate(pairs):
+            for mode in ("none", "pred"):
+                t = time.perf_counter()
+                r = piv(p.frame_a, p.frame_b, preset=preset, predictor=prev if mode == "pred" else None)
+                dt = time.perf_counter() - t
+                tu, tv = p.truth(r.x, r.y)
+                ok = r.valid
+                rms = float(np.sqrt(np.mean((r.u - tu)[ok] ** 2 + (r.v - tv)[ok] ** 2) / 2)) if ok.any() else np.nan
+                rows.append({"size": n, "preset": preset, "pair": i, "mode": mode, "s": dt, "rms_px": rms,
+                             "invalid": float(1 - ok.mean()),
+                             "rejected": bool(r.settings.get("predictor_rejected", False))})
+                if mode == "pred":
+                    prev = r
+                print(f"{n:5d} {preset:9} pair {i} {mode:4} {dt:7.3f} s  rms {rms:7.4f}  invalid {1 - ok.mean():.3f}"
+                      f"  rejected {rows[-1]['rejected']}", flush=True)
+    return rows
+
+
 def peak_locking(n: int = 256) -> list[dict[str, Any]]:
     """Bias against the fractional shift for each sub-pixel fit and deformation interpolation (particles)."""
     rows = []
@@ -338,6 +374,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=str, default=None, help="write all results to this JSON file")
     ap.add_argument("--plot", type=str, default=None, help="write the speed/accuracy plot (PNG)")
     ap.add_argument("--peak-locking", action="store_true", help="also measure peak locking (bias vs fractional shift)")
+    ap.add_argument("--predictor-step", type=int, nargs="*", default=None, metavar="N",
+                    help="only the step-change-of-motion measurement of the cross-pair predictor at N² (e.g. 1024 2048)")
     ap.add_argument("--real", action="store_true",
                     help="also run OpenPIV's real test pairs with --quick or --sizes (the full run always does)")
     ap.add_argument("--no-real", action="store_true", help="skip OpenPIV's real test pairs")
@@ -345,6 +383,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--openpiv-data", default=None, help="folder of OpenPIV's test images (default: the package's)")
     ap.add_argument("--test5-pairs", type=int, default=None, help="pairs of the test5 sequence (default 10, quick 3)")
     args = ap.parse_args(argv)
+    if args.predictor_step is not None:
+        rows = [r for n in (args.predictor_step or [1024]) for r in predictor_step(n)]
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump({"predictor_step": rows}, fh, indent=1)
+        return 0
     if args.real_only:
         n5 = args.test5_pairs or (3 if args.quick else 10)
         real = run_real(openpiv_data_dir(args.openpiv_data), n_test5=n5, repeats=args.repeats or 3,
