@@ -375,7 +375,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plot", type=str, default=None, help="write the speed/accuracy plot (PNG)")
     ap.add_argument("--peak-locking", action="store_true", help="also measure peak locking (bias vs fractional shift)")
     ap.add_argument("--predictor-step", type=int, nargs="*", default=None, metavar="N",
-                    help="only the step-change-of-motion measurement of the cross-pair predictor at N² (e.g. 1024 2048)")
+                    help="only the cross-pair predictor through step changes of motion, at N² (e.g. 1024 2048)")
     ap.add_argument("--real", action="store_true",
                     help="also run OpenPIV's real test pairs with --quick or --sizes (the full run always does)")
     ap.add_argument("--no-real", action="store_true", help="skip OpenPIV's real test pairs")
