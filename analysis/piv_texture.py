@@ -29,7 +29,7 @@ MIN_STRUCTURE = 3.0
 _LAPLACE_DIFF = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)  # its taps' squares sum to 36
 
 
-def noise_sigma(img: np.ndarray, weight: np.ndarray | None = None, *, stride: int = 3) -> float:
+def noise_sigma(img: np.ndarray, weight: np.ndarray | None = None, *, stride: int = 6) -> float:
     """Camera noise standard deviation of ``img`` (robust Immerkaer estimator), counts.
 
     Parameters
@@ -40,7 +40,7 @@ def noise_sigma(img: np.ndarray, weight: np.ndarray | None = None, *, stride: in
         0/1 image of usable pixels; only pixels whose 3 x 3 neighbourhood is usable count.
     stride : int
         The estimator is evaluated at every ``stride``-th pixel along rows and columns (enough samples
-        for a median; a 2048² frame still gives ~470 000).
+        for a median; a 2048² frame still gives ~115 000).
 
     Returns
     -------

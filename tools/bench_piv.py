@@ -239,7 +239,8 @@ def agreement(out: tuple, ref: tuple) -> dict[str, float]:
     }
 
 
-def _timed(fn: Callable[[], tuple], repeats: int) -> tuple[float, tuple]:
+def _timed(fn: Callable[[], tuple], repeats: int) -> tuple[float, tuple, float]:
+    """Median and smallest wall time of ``repeats`` calls (the smallest is the least disturbed by other jobs)."""
     times, out = [], None
     for _ in range(repeats):
         t = time.perf_counter()
@@ -247,21 +248,21 @@ def _timed(fn: Callable[[], tuple], repeats: int) -> tuple[float, tuple]:
             warnings.simplefilter("ignore")
             out = fn()
         times.append(time.perf_counter() - t)
-    return float(np.median(times)), out
+    return float(np.median(times)), out, float(np.min(times))
 
 
 def run_real(data_dir: str, *, n_test5: int, repeats: int, engines: list[str]) -> list[dict[str, Any]]:
     """Every engine on OpenPIV's real pairs, timed, with its agreement to windef at OpenPIV's fine defaults."""
     rows = []
-    header = (f"{'pair set':9} {'engine':24} {'s/pair':>8} {'x windef':>8} {'rms vs ref':>10} {'med vs ref':>10} "
-              f"{'kept':>6} {'valid':>6} seed")
+    header = (f"{'pair set':9} {'engine':24} {'s/pair':>8} {'x windef':>8} {'min s':>7} {'x (min)':>7} "
+              f"{'rms vs ref':>10} {'med vs ref':>10} {'kept':>6} {'valid':>6} seed")
     print(header)
     print("-" * len(header))
     for set_name, pairs in real_pair_sets(data_dir, n_test5).items():
         piv(pairs[0][1][:128, :128], pairs[0][2][:128, :128])  # compile/warm
         per: dict[str, list[dict[str, Any]]] = {e: [] for e in engines}
         for label, a, b in pairs:
-            ref_t, ref_out = _timed(run_openpiv(REFERENCE, a, b), 1)
+            ref_t, ref_out, _ = _timed(run_openpiv(REFERENCE, a, b), 1)
             ref = (ref_out[0], ref_out[1], np.asarray(ref_out[2], float), np.asarray(ref_out[3], float),
                    np.asarray(ref_out[4], bool))
             for eng in engines:
@@ -276,15 +277,19 @@ def run_real(data_dir: str, *, n_test5: int, repeats: int, engines: list[str]) -
                         seeds.update(o[6])
                         return o[:6]
                 rep = 1 if eng.startswith("openpiv") and not repeats else max(1, repeats)
-                t, out = _timed(fn, rep)
-                per[eng].append({"pair": label, "s_per_pair": t, **agreement(out, ref), "reference_s": ref_t,
+                t, out, t_min = _timed(fn, rep)
+                per[eng].append({"pair": label, "s_per_pair": t, "s_per_pair_min": t_min, **agreement(out, ref),
+                                 "reference_s": ref_t,
                                  "seed": {k: v for k, v in seeds.items() if k.startswith("seed")}})
-        ref_times = [r["s_per_pair"] for r in per["openpiv_windef_64_32"]] if "openpiv_windef_64_32" in per else []
+        wd = per.get("openpiv_windef_64_32", [])
+        ref_times = [r["s_per_pair"] for r in wd]
+        ref_min = [r["s_per_pair_min"] for r in wd]
         for eng in engines:
             rs = per[eng]
             row = {
                 "set": set_name, "engine": eng, "pairs": len(rs), "shape": list(pairs[0][1].shape),
                 "s_per_pair": float(np.mean([r["s_per_pair"] for r in rs])),
+                "s_per_pair_min": float(np.mean([r["s_per_pair_min"] for r in rs])),
                 "rms_vs_ref_px": float(np.sqrt(np.mean([r["rms_vs_ref_px"] ** 2 for r in rs]))),
                 "median_abs_vs_ref_px": float(np.median([r["median_abs_vs_ref_px"] for r in rs])),
                 "kept_of_ref": float(np.mean([r["kept_of_ref"] for r in rs])),
@@ -292,11 +297,13 @@ def run_real(data_dir: str, *, n_test5: int, repeats: int, engines: list[str]) -
                 "per_pair": rs,
             }
             row["speedup_vs_windef"] = (float(np.mean(ref_times)) / row["s_per_pair"]) if ref_times else float("nan")
+            row["speedup_vs_windef_min"] = float(np.mean(ref_min)) / row["s_per_pair_min"] if ref_min else np.nan
             seeded = sum(1 for r in rs if r["seed"].get("seeded_by") == "dis" or "seed_gained" in r["seed"])
             note = f"{seeded}/{len(rs)} seeded" if not eng.startswith("openpiv") else ""
             print(f"{set_name:9} {eng:24} {row['s_per_pair']:8.3f} {row['speedup_vs_windef']:8.1f} "
-                  f"{row['rms_vs_ref_px']:10.4f} {row['median_abs_vs_ref_px']:10.4f} {row['kept_of_ref']:6.3f} "
-                  f"{row['valid_fraction']:6.3f} {note}", flush=True)
+                  f"{row['s_per_pair_min']:7.3f} {row['speedup_vs_windef_min']:7.1f} {row['rms_vs_ref_px']:10.4f} "
+                  f"{row['median_abs_vs_ref_px']:10.4f} {row['kept_of_ref']:6.3f} {row['valid_fraction']:6.3f} {note}",
+                  flush=True)
             rows.append(row)
     return rows
 
