@@ -57,7 +57,9 @@ QUICK_LENGTHS = {512: (10, 30), 1024: (6, 14), 2048: (4, 8)}
 RATE = 0.004
 """Contraction per frame (isotropic, about the frame centre): the areal Hencky strain per step is ln(1 - RATE)."""
 REAL_INTERVAL_X = 2.0
-"""The real-pacing interval, in units of the engine's own per-pair time."""
+"""The real-pacing interval, in units of the engine's own per-pair time ..."""
+REAL_INTERVAL_SUSTAINED_X = 1.25
+"""... and at least this many times the sustained time per frame at max pacing (so the run keeps up)."""
 IMPORT_STACK = "import gelstream.stream, gelstream.analysis, rerun, h5py, zmq"
 SAMPLE_S = 0.1
 
@@ -92,11 +94,11 @@ def contraction_stack(size: int, n_frames: int, *, rate: float = RATE, seed: int
     return out
 
 
-def write_stack(path: Path, stack: np.ndarray, interval_s: float) -> None:
-    """An ImageJ TIFF (TYX) with the frame interval in its metadata."""
+def write_stack(path: Path, stack: np.ndarray) -> None:
+    """An ImageJ TIFF (TYX) without a frame interval (the scene gives it, so one file serves every pacing)."""
     import tifffile
 
-    tifffile.imwrite(path, stack, imagej=True, metadata={"axes": "TYX", "finterval": float(interval_s)})
+    tifffile.imwrite(path, stack, imagej=True, metadata={"axes": "TYX"})
 
 
 def write_scene(path: Path, preset: str, interval_s: float, stack: Path) -> None:
@@ -300,16 +302,19 @@ def bench(sizes, presets, workers, pacings, *, quick: bool, windef: bool, timeou
             log(f"{n}²: windef 64->32 {ref['windef_s_per_pair']} s/pair" if windef else f"{n}²: (no windef)")
             for preset in presets:
                 eng = engine_alone(stack[: min(long_, {512: 12, 1024: 8}.get(n, 6))], preset)
-                interval = max(0.05, round(REAL_INTERVAL_X * eng["s_per_pair"], 2))
                 paths = {}
                 for k in (short, long_):
                     paths[k] = tmpd / f"stack-{n}-{k}.tif"
                     if not paths[k].exists():
-                        write_stack(paths[k], stack[:k], interval)
-                scene = tmpd / f"scene-{preset}-{interval}.toml"
-                write_scene(scene, preset, interval, paths[short])
+                        write_stack(paths[k], stack[:k])
                 for nw in workers:
-                    for pacing in pacings:
+                    sustained = None
+                    for pacing in sorted(pacings):  # max first: its sustained time sets the real interval
+                        interval = max(0.05, REAL_INTERVAL_X * eng["s_per_pair"],
+                                       REAL_INTERVAL_SUSTAINED_X * (sustained or 0.0))
+                        interval = round(interval, 2)
+                        scene = tmpd / f"scene-{preset}-{interval}.toml"
+                        write_scene(scene, preset, interval, paths[short])
                         cell = {"size": n, "preset": preset, "workers": nw, "pacing": pacing,
                                 "engine_s_per_pair": eng["s_per_pair"], "use_predictor": eng["use_predictor"],
                                 "interval_s": interval if pacing == "real" else None, "import_s": imp,
@@ -319,6 +324,7 @@ def bench(sizes, presets, workers, pacings, *, quick: bool, windef: bool, timeou
                                            workers=nw, pacing=pacing, timeout_s=timeout_s) for k in ks}
                         cell["runs"] = {str(k): r for k, r in runs.items()}
                         summarise(cell, runs, short, long_)
+                        sustained = cell.get("sustained_s_per_frame", sustained)
                         rows.append(cell)
                         log(row_line(cell))
     return {"rows": rows, "import_s": imp, "cpus": os.cpu_count(), "rate": RATE}
