@@ -246,7 +246,9 @@ class Pipeline:
             check_port_free("127.0.0.1", out.rerun_serve_port, name="outputs.rerun_serve_port")
         self.run_dir = Path(tempfile.mkdtemp(prefix="gs-"))
         resume_file = self._prepare_resume() if self.resume else None
-        (self.run_dir / "scene.json").write_text(self.scene.model_dump_json())
+        # the stages' scene says how many workers this run has (the source waits for them, run.h5 records it)
+        stream = self.scene.stream.model_copy(update={"n_workers": self.n_workers})
+        (self.run_dir / "scene.json").write_text(self.scene.model_copy(update={"stream": stream}).model_dump_json())
         self.keys_dir = self._keys_folder()
         self.endpoints = default_endpoints(transport=self.transport, run_dir=self.run_dir,
                                            host=self.scene.stream.host)
