@@ -12,13 +12,11 @@ indefinite and singular) or a Newton failure with a fresh factorisation
 halves the step, down to ``dt_min``. The initial guess is a linear
 extrapolation of the last step (``predictor=True``).
 
-Options beyond the step: ``lu_single`` (default True) factorises ``A`` in
+``lu_single`` (default True) factorises ``A`` in
 single precision: the chord iteration needs only an approximate inverse (its
 residual stays float64), so the iterates and the converged steps are those of
 the float64 factors to ~1e-8 lattice units (tested), for ~20 % less factorising
-and solving. ``event_step_drop`` (default 0: the step returns to ``dt`` at every
-motor event, the contract) instead keeps ``max(dt, event_step_drop * h)``
-across events, for adaptive runs whose late events are sparse.
+and solving.
 """
 
 from __future__ import annotations
@@ -48,7 +46,6 @@ class _Implicit(Integrator):
         max_refactor: int = 2,
         anderson: int = 3,
         predict_across_events: bool = True,
-        event_step_drop: float = 0.0,
         lu_single: bool = True,
         dt_min: float = 1e-6,
         predictor: bool = True,
@@ -71,7 +68,6 @@ class _Implicit(Integrator):
         self.max_refactor = int(max_refactor)
         self.anderson = int(anderson)
         self.predict_across_events = bool(predict_across_events)
-        self.event_step_drop = float(event_step_drop)
         self.lu_single = bool(lu_single)
         self._x_last = None  # last accepted step, for the predictor of backward Euler
         self._h_last = None
@@ -245,7 +241,7 @@ class _Implicit(Integrator):
             self._x_prev = None
             if not self.predict_across_events:
                 self._x_last = None
-            self._h_next = max(self.dt, self.event_step_drop * self._h_next)
+            self._h_next = self.dt
         h_try = self._h_next
         while t1 - t > 1e-12 * max(1.0, abs(t1)):
             self._refresh_free()
