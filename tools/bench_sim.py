@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -122,19 +123,32 @@ def long_run(size: int, duration: float, seed: int, scene: str) -> dict:
     }
 
 
-def cli_run(scene: str, duration_s: float | None) -> dict:
-    """Time ``gelstream sim SCENE --out TMP`` itself (defaults unless ``duration_s``): wall and CPU seconds."""
+def cli_run(scene: str, duration_s: float | None, *, pythonpath: str | None = None) -> dict:
+    """Time ``gelstream sim SCENE --out TMP`` itself (defaults unless ``duration_s``): wall and CPU seconds.
+
+    The child is the command a user types (a fresh interpreter: imports and numba's cached kernels included),
+    with ``--no-progress`` only; the load average before and after is recorded (a shared machine's wall time
+    measures its queue too).
+    """
+    env = None if pythonpath is None else {**os.environ, "PYTHONPATH": pythonpath}
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "gelstream", "sim", scene, "--out", tmp, "--no-progress"]
+        # numba compiles the kernels once per checkout (cache=True): a 1-s run first, so both sides time the run
+        warm = [sys.executable, "-m", "gelstream", "sim", scene, "--out", f"{tmp}/warm", "--no-progress", "--size", "8",
+                "--duration-s", "1"]
+        subprocess.run(warm, check=True, stdout=subprocess.DEVNULL, env=env)
+        cmd = [sys.executable, "-m", "gelstream", "sim", scene, "--out", tmp + "/run", "--no-progress"]
         if duration_s is not None:
             cmd += ["--duration-s", str(duration_s)]
+        load0 = os.getloadavg()[0]
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t = time.perf_counter()
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env=env)
         wall = time.perf_counter() - t
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return {"scene": scene, "duration_s": duration_s, "wall_s": wall, "cpu_s": cpu, "cmd": " ".join(cmd[1:])}
+    return {"scene": scene, "duration_s": duration_s, "wall_s": wall, "cpu_s": cpu, "cmd": " ".join(cmd[1:]),
+            "code": pythonpath or "this checkout",
+            "load_before": load0, "load_after": os.getloadavg()[0]}
 
 
 def render_fps(size: int, px: int, n: int = 30) -> dict:
@@ -157,13 +171,17 @@ def main(argv=None) -> int:
     ap.add_argument("--long-duration", type=float, default=15000.0)
     ap.add_argument("--skip-long", action="store_true")
     ap.add_argument("--table-scenes", default="pinned", help="comma-separated scenes of the integrator table")
+    ap.add_argument("--skip-table", action="store_true", help="no integrator table (e.g. only --cli)")
     ap.add_argument("--cli", action="store_true", help="also time `gelstream sim pinned-detach` (the CLI path)")
     ap.add_argument("--cli-duration-s", type=float, default=None, help="its --duration-s (default: the scene's)")
+    ap.add_argument("--cli-before", default=None,
+                    help="also time the CLI of another checkout, side by side: a folder holding it as gelstream/ "
+                    "(put first on PYTHONPATH)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", default=None, help="write the results here")
     a = ap.parse_args(argv)
     out = {}
-    for scene in a.table_scenes.split(","):
+    for scene in [] if a.skip_table else a.table_scenes.split(","):
         print(
             f"integrators, {a.size}x{a.size} {scene}, span {a.span:g} after {a.warm:g} units "
             "(reference: explicit_euler dt=1e-4)"
@@ -188,9 +206,13 @@ def main(argv=None) -> int:
                 flush=True,
             )
     if a.cli:
-        c = cli_run("pinned-detach", a.cli_duration_s)
-        out["cli"] = c
-        print(f"cli `{c['cmd']}`: {c['wall_s']:.1f} s wall, {c['cpu_s']:.1f} s CPU", flush=True)
+        for key, path in (("cli_before", a.cli_before), ("cli", None)):
+            if key == "cli_before" and path is None:
+                continue
+            c = cli_run("pinned-detach", a.cli_duration_s, pythonpath=path)
+            out[key] = c
+            print(f"{key} ({c['code']}) `{c['cmd']}`: {c['wall_s']:.1f} s wall, {c['cpu_s']:.1f} s CPU "
+                  f"(load average {c['load_before']:.1f} -> {c['load_after']:.1f})", flush=True)
     if a.json:
         with open(a.json, "w") as f:
             json.dump(out, f, indent=2)
