@@ -99,3 +99,16 @@ def test_warm_up_loads_every_kernel_with_the_types_piv_uses():
     piv(a, np.roll(a, 1, axis=1), preset="fast")
     piv(a, np.roll(a, 1, axis=1), preset="balanced")
     assert {fn: len(fn.signatures) for fn in n_sigs} == n_sigs  # no new specialisation was needed
+
+
+def test_importing_a_light_analysis_module_does_not_load_the_piv_engine():
+    import subprocess
+    import sys
+
+    code = ("import sys, gelstream.analysis.events, gelstream.analysis.strain; "
+            "print(int(any(m in sys.modules for m in ('numba', 'scipy.fft', 'cv2'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "0"  # the source stage imports these: it needs no numba, FFT or OpenCV
+    from gelstream.analysis import PRESETS, piv  # and the public names still load on first use
+
+    assert callable(piv) and "balanced" in PRESETS
