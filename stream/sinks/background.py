@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from gelstream.analysis.events import Event
+from gelstream.errors import bad_value
 from gelstream.stream.frame import Frame
 from gelstream.stream.results import PairResult
 
@@ -87,8 +88,9 @@ class BackgroundSink:
 
     def __init__(self, inner: Any, *, max_images: int = MAX_IMAGES, max_bytes: int = MAX_BYTES, name: str = "rerun",
                  close_timeout_s: float = CLOSE_TIMEOUT_S) -> None:  # fmt: skip
-        if max_images < 1 or max_bytes < 1:
-            raise ValueError(f"max_images={max_images}, max_bytes={max_bytes}: give at least 1 each")
+        for key, value in (("max_images", max_images), ("max_bytes", max_bytes)):
+            if value < 1:
+                raise bad_value(key, value, "give at least 1 (the images that may wait for the sink)")
         self.max_bytes = int(max_bytes)
         self.inner = inner
         self.path: Path = inner.path
@@ -101,7 +103,6 @@ class BackgroundSink:
         self._heavy_bytes = 0
         self._cv = threading.Condition()
         self._closed = False
-        self._busy_s = 0.0
         self._thread = threading.Thread(target=self._run, name=f"{name}-sink", daemon=True)
         self._thread.start()
 
@@ -221,7 +222,6 @@ class BackgroundSink:
                 while not self._queue:
                     self._cv.wait()
                 kind, item, heavy = self._queue.popleft()
-            t0 = time.perf_counter()
             try:
                 getattr(self.inner, calls[kind])(item)
             except Exception as err:  # one bad record must not end the recording
@@ -232,7 +232,6 @@ class BackgroundSink:
                     except Exception as err2:
                         self._failed("write_result_scalars", err2)
             finally:
-                self._busy_s += time.perf_counter() - t0
                 with self._cv:
                     self._heavy -= heavy > 0
                     self._heavy_bytes -= heavy
