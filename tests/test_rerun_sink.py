@@ -254,3 +254,15 @@ def test_chunks_written_in_small_batches_are_merged_at_close(tmp_path):
 def test_the_viewer_opens_at_the_latest_frame_not_replaying_from_the_first():
     panel = blueprint().time_panel
     assert panel.play_state == "following" and panel.timeline == "frame"
+
+
+def test_legends_sit_in_the_empty_lower_left_and_single_series_have_none():
+    """A strain falls from 0 to the lower right: the lower left is free for the legend; one series needs none."""
+    import rerun.blueprint as rrb
+
+    from gelstream.stream.sinks.rerun_sink import SERIES_VIEWS, _series_view
+
+    for name, metrics, y_range in SERIES_VIEWS:
+        legend = _series_view(name, metrics, y_range, main=True).properties["PlotLegend"]
+        assert legend.visible.as_arrow_array().to_pylist() == [len(metrics) > 1], name
+        assert legend.corner.as_arrow_array().to_pylist() == [rrb.Corner2D.LeftBottom.value], name

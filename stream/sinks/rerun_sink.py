@@ -164,9 +164,9 @@ def _series_view(
         axis_y=rrb.ScalarAxis(range=y_range, zoom_lock=False) if y_range else None,
         # the main views show the whole run, not the window that follows the time cursor
         axis_x=rrb.TimeAxis(view_range=whole_run) if main else None,
-        # the strains fall from 0 to the lower right: their legend goes top right, the others' bottom left
-        plot_legend=rrb.PlotLegend(rrb.Corner2D.RightTop if metrics[0] == "hencky_areal_cum" else
-                                   rrb.Corner2D.LeftBottom, visible=True) if main and len(metrics) > 1 else None,
+        # the curves start near their baseline and move away to the right: the lower left is empty (a strain
+        # falls from 0 to the lower right); one series needs no legend (the view's name says it)
+        plot_legend=rrb.PlotLegend(rrb.Corner2D.LeftBottom, visible=len(metrics) > 1),
     )  # fmt: skip
 
 
