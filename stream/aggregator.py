@@ -25,17 +25,19 @@ from typing import Any
 import numpy as np
 import zmq
 
-from gelstream.acquisition.checks import robust_mean
 from gelstream.analysis.events import Event
 from gelstream.analysis.online import OnlineAnalysis
-from gelstream.analysis.uncaging import UncagingClock, UncagingResult
-from gelstream.analysis.vectorfield import VectorField
+from gelstream.analysis.uncaging import UncagingClock
+from gelstream.contract.frame import Frame
+from gelstream.contract.results import PairResult
+from gelstream.contract.scene import Scene, StreamConfig, scene_from_dict
+from gelstream.errors import ProtocolError
 
+from .analysis_core import AnalysisCore
+from .codec import FieldResult, event_doc, field_from, frame_from
 from .curve import CurveKeys, start_authenticator
-from .frame import Frame
 from .messages import (
     Descriptor,
-    EventDoc,
     FrameHeader,
     Heartbeat,
     Message,
@@ -45,12 +47,10 @@ from .messages import (
     RunStop,
     Update,
     encode,
-    truth_from,
 )
-from .results import PairResult
-from .scene import Scene, scene_from_dict
+from .reorder import ReorderBuffer
 from .sockets import Endpoints, HandshakeMonitor, LazySocket, Liveness, Ticker, gaps, make_socket
-from .stage import MAX_PENDING, StopFlag, decode_counted, stage_logger
+from .stage import MAX_PENDING, StopFlag, count_bad, decode_counted, stage_logger
 
 log = stage_logger("aggregator")
 
@@ -58,24 +58,6 @@ SUMMARY_PAIRS = 1000
 """The summary's timing medians are over the last this many pairs (per-pair lists would grow with the run)."""
 INTERRUPT_DRAIN_S = 1.5
 """After SIGINT/SIGTERM, how long the aggregator still takes messages in flight before closing, s."""
-
-
-def online_from_scene(scene: Scene, *, interval_s: float) -> OnlineAnalysis:
-    """The `OnlineAnalysis` a scene asks for, every option passed by keyword."""
-    m, b = scene.metrics, scene.boundary
-    walls = (b.left_wall_px, b.right_wall_px) if b.kind == "pinned" else None
-    return OnlineAnalysis(
-        interval_s=interval_s, boundary=b.kind, walls_px=walls, events=scene.enabled_events(),
-        strain_fit_k=m.strain_fit_k, j_min=m.j_min, anisotropy_floor=m.anisotropy_floor, order=m.order,
-        intermittency=m.intermittency, history_frames=m.intermittency_history_frames,
-        boundary_strain=m.boundary_strain, G=m.stress_model.G, eta=m.stress_model.eta, zeta=m.stress_model.zeta,
-        beta_per_s=m.stress_model.beta_per_s, stall_k_sd=m.stall_k_sd, stall_m_frames=m.stall_m_frames,
-        baseline_frames=m.baseline_frames, pixel_size_um=scene.pixel_size_um,
-        uncaging_time_s=scene.uncaging_offset_s, segmentation_smooth_px=m.segmentation_smooth_px,
-        segmentation_min_contrast=m.segmentation_min_contrast,
-        anisotropy_floor_noise_sd=m.anisotropy_floor_noise_sd, intermittency_field=m.intermittency_field,
-        intermittency_snr_min=m.intermittency_snr_min, stress_tensor=m.stress_model.tensor,
-    )
 
 
 def _finite_or_none(d: dict[str, Any]) -> dict[str, float | None]:
@@ -90,7 +72,7 @@ def _finite_or_none(d: dict[str, Any]) -> dict[str, float | None]:
 
 
 class Aggregator:
-    """State of one run at the aggregator (sinks, reorder buffer, counters)."""
+    """State of one run at the aggregator: sinks, the `ReorderBuffer`, the online analysis, counters."""
 
     def __init__(self, *, out_dir: Path, overwrite: bool, expected_run_id: str | None = None,
                  resume: bool = False) -> None:
@@ -101,12 +83,9 @@ class Aggregator:
         self.start: RunStart | None = None
         self.scene: Scene | None = None
         self.sinks: list[Any] = []
-        self.online: OnlineAnalysis | None = None
-        self.clock: UncagingClock | None = None  # t = 0: the scene's, or found from the uncaging signal
-        self.pending: dict[int, Message] = {}
+        self.core: AnalysisCore | None = None  # t = 0 and the online metrics, one seq at a time in order
+        self.buffer: ReorderBuffer[tuple[FrameHeader, Frame], FieldResult] = ReorderBuffer(max_pending=MAX_PENDING)
         self.early: list[Message] = []
-        self.next_seq = 0
-        self.seen: set[int] = set()
         self.counts: Counter = Counter()
         self.stop_doc: RunStop | None = None
         self.events: list[dict[str, Any]] = []
@@ -116,9 +95,53 @@ class Aggregator:
         self.hencky_sum = [0.0, 0]  # sum and count of hencky_areal over the whole run
         self.pub: zmq.Socket | None = None
         self.last_update: Update | None = None
-        self.received: list[int] = []  # seqs taken in, not yet confirmed to the source
-        self.stalled_since: float | None = None  # when the next seq was first found missing
-        self.skip_after_s = 21.0  # a missing seq is given up after this (re-sends take a peer timeout)
+        self.received: list[int] = []  # result seqs taken in, not yet confirmed to the source
+
+    @property
+    def online(self) -> OnlineAnalysis | None:
+        """The run's online analysis (the `AnalysisCore`'s)."""
+        return self.core.online if self.core is not None else None
+
+    @online.setter
+    def online(self, online: OnlineAnalysis) -> None:  # a resume gives the rebuilt state
+        self._core().online = online
+
+    @property
+    def clock(self) -> UncagingClock | None:
+        """The run's uncaging clock (the `AnalysisCore`'s): t = 0, the scene's or found from the data."""
+        return self.core.clock if self.core is not None else None
+
+    @clock.setter
+    def clock(self, clock: UncagingClock) -> None:
+        self._core().clock = clock
+
+    def _core(self) -> AnalysisCore:
+        if self.core is None:
+            self.core = AnalysisCore.__new__(AnalysisCore)  # its parts are set one by one (resume)
+        return self.core
+
+    @property
+    def next_seq(self) -> int:
+        """The next seq to analyse (a resume sets it: every earlier one is recorded)."""
+        return self.buffer.next_pair
+
+    @next_seq.setter
+    def next_seq(self, seq: int) -> None:
+        self.buffer.start_at(seq)
+
+    @property
+    def seen(self) -> set[int]:
+        """Seqs whose frame is recorded."""
+        return self.buffer.seen
+
+    @seen.setter
+    def seen(self, seqs: set[int]) -> None:
+        self.buffer.seen = set(seqs)
+
+    @property
+    def stream(self) -> StreamConfig:
+        """The run's stream settings (defaults before the run starts)."""
+        return self.scene.stream if self.scene is not None else StreamConfig()
 
     # --- intake -------------------------------------------------------------------------------------
     def accept(self, msg: Message) -> None:
@@ -127,16 +150,7 @@ class Aggregator:
         if isinstance(h, Heartbeat):
             return
         if isinstance(h, RunStart):
-            if self.start is not None:
-                self._bad("bad_duplicate_run_start", f"second run_start (run_id={h.run_id}) dropped")
-                return
-            if self.expected_run_id and h.run_id != self.expected_run_id:
-                self._bad("bad_run_id", f"run_start for run_id={h.run_id}, expected {self.expected_run_id}")
-                return
-            self._open(h)
-            for m in self.early:
-                self.accept(m)
-            self.early.clear()
+            self._run_start(h)
             return
         if self.start is None:
             if len(self.early) < MAX_PENDING:
@@ -146,47 +160,49 @@ class Aggregator:
             return
         if h.run_id != self.start.run_id:
             self._bad("bad_run_id", f"{h.kind} of run_id={h.run_id!r} in run {self.start.run_id} dropped")
-            return
-        if isinstance(h, Descriptor):
-            return
-        if isinstance(h, RunStop):
+        elif isinstance(h, RunStop):
             if self.stop_doc is None:
                 self.stop_doc = h
-            return
-        if isinstance(h, (FrameHeader, ResultHeader)) and h.kind in ("frame", "result"):
-            if not self._check_shapes(msg):
-                return
-            self.received.append(h.seq)
-            if h.seq < self.next_seq or (h.seq in self.pending and not self._better(msg, self.pending[h.seq])):
-                self.counts["duplicate_seq"] += 1
-                return
-            self.pending[h.seq] = msg
-            self.counts["pending_peak"] = max(self.counts["pending_peak"], len(self.pending))
-            return
-        self._bad("bad_unexpected_kind", f"{h.kind} message on the collect socket dropped")
+                self.buffer.mark_alone([s for a, b in h.unanalysed for s in range(a, b + 1)])
+        elif isinstance(h, FrameHeader):
+            self._frame(msg)
+        elif isinstance(h, ResultHeader):
+            self._result(msg)
+        elif not isinstance(h, Descriptor):
+            self._bad("bad_unexpected_kind", f"{h.kind} message on the collect socket dropped")
 
-    @staticmethod
-    def _better(new: Message, old: Message) -> bool:
-        return new.kind == "result" and old.kind == "frame"
+    def _run_start(self, h: RunStart) -> None:
+        if self.start is not None:
+            self._bad("bad_duplicate_run_start", f"second run_start (run_id={h.run_id}) dropped")
+        elif self.expected_run_id and h.run_id != self.expected_run_id:
+            self._bad("bad_run_id", f"run_start for run_id={h.run_id}, expected {self.expected_run_id}")
+        else:
+            self._open(h)
+            self.buffer.gap_wait_s = self.stream.gap_wait()
+            for m in self.early:
+                self.accept(m)
+            self.early.clear()
 
-    def _check_shapes(self, msg: Message) -> bool:
-        h = msg.header
+    def _frame(self, msg: Message) -> None:
+        h: FrameHeader = msg.header
         img = msg.arrays.get("image")
         shape, dtype = tuple(self.start.shape), np.dtype(self.start.dtype)
         if img is None or img.shape != shape or img.dtype != dtype:
             got = "none" if img is None else f"{img.dtype}{img.shape}"
-            self._bad("bad_frame_shape", f"{h.kind} seq={h.seq} frame {h.index}: image {got}, expected {dtype}{shape}")
-            return False
-        if h.kind == "result":
-            need = ("x", "y", "u", "v", "valid", "quality")
-            if any(k not in msg.arrays for k in need):
-                self._bad("bad_result_buffers", f"result seq={h.seq} lacks one of {need}")
-                return False
-            grid = (msg.arrays["y"].size, msg.arrays["x"].size)
-            if any(msg.arrays[k].shape != grid for k in ("u", "v", "valid", "quality")):
-                self._bad("bad_result_buffers", f"result seq={h.seq}: field arrays disagree with grid {grid}")
-                return False
-        return True
+            self._bad("bad_frame_shape", f"frame seq={h.seq} frame {h.index}: image {got}, expected {dtype}{shape}")
+            return
+        seq, frame = frame_from(msg)
+        self.buffer.add_frame(seq, (h, frame), alone=h.reason not in ("", "first"))
+
+    def _result(self, msg: Message) -> None:
+        try:
+            result = field_from(msg)
+        except ProtocolError as err:
+            count_bad(err, self.counts, log, where="collect")
+            return
+        self.received.append(result.seq)
+        self.counts["wire_bytes_results"] += sum(a.nbytes for a in msg.arrays.values())
+        self.buffer.add_result(result.seq, result)
 
     def _bad(self, key: str, text: str) -> None:
         self.counts[key] += 1
@@ -206,88 +222,58 @@ class Aggregator:
         self.sinks = open_sinks(self.out_dir, self.scene, run_id=start.run_id, versions=start.versions,
                                 overwrite=self.overwrite, has_truth=start.has_truth,
                                 frame_shape=tuple(start.shape), frame_dtype=start.dtype)
-        self.online = online_from_scene(self.scene, interval_s=start.interval_s)
-        self.clock = UncagingClock(self.scene.uncaging_method())
+        self.core = AnalysisCore(self.scene, interval_s=start.interval_s)
         log.info("run %s: %s %s frames of %s %s -> %s", start.run_id, start.n_frames, self.scene.source.kind,
                  start.dtype, tuple(start.shape), self.out_dir)
 
     # --- release in order ---------------------------------------------------------------------------
-    def release(self, *, force: bool = False, budget_s: float | None = None) -> int:
-        """Process pending messages in seq order; returns how many.
+    def release(self, *, force: bool = False) -> int:
+        """Record the frames that are in order, then analyse the pairs that are; returns how many seqs."""
+        if self.start is None:
+            return 0
+        for _seq, (h, frame) in self.buffer.frames_out(time.monotonic(), force=force):
+            self._record(h, frame)
+        done = self.buffer.pairs_out(force=force)
+        for item in done:
+            self._analyse(item.frame[0], item.frame[1], item.result)
+        return len(done)
 
-        ``force`` skips over missing seqs; ``budget_s`` stops after that much time, so the
-        receive loop turns often (heartbeats, confirmations) even with a backlog.
-        """
-        n = 0
-        t_end = None if budget_s is None else time.monotonic() + budget_s
-        while self.pending and (t_end is None or time.monotonic() < t_end):
-            if self.next_seq not in self.pending:
-                now = time.monotonic()
-                self.stalled_since = self.stalled_since or now
-                if not (force or len(self.pending) > MAX_PENDING or now - self.stalled_since > self.skip_after_s):
-                    break
-                log.warning("seq %d..%d missing: skipped (reported as a gap)", self.next_seq, min(self.pending) - 1)
-                self.next_seq = min(self.pending)
-            self.stalled_since = None
-            msg = self.pending.pop(self.next_seq)
-            self.next_seq += 1
-            self._process(msg)
-            n += 1
-        return n
-
-    def _process(self, msg: Message) -> None:
-        h = msg.header
-        t0 = time.perf_counter()
-        image = np.asarray(msg.arrays["image"])
-        truth = truth_from(msg)
-        # a flash is seen in the analysed channel; a step in the uncaging channel (the source's signal)
-        signal = robust_mean(image) if self.clock.method == "flash" and self.clock.searching else h.uncaging_signal
-        found = self.clock.update(h.index, signal, h.time_s)
-        if found is not None:
-            self._uncaging(found)
-        time_s = self.clock.time_s(h.time_s)
-        frame = Frame(index=h.index, time_s=time_s, image=image, wall_time=h.wall_time, truth=truth,
-                      uncaging_signal=h.uncaging_signal)
-        self.seen.add(h.seq)
+    def _record(self, h: FrameHeader, frame: Frame) -> None:
+        """A frame, in seq order, to every sink (its time since t = 0 as known now; a later t = 0 shifts it)."""
+        rec = Frame(index=h.index, time_s=self.clock.time_s(h.time_s), image=np.asarray(frame.image),
+                    wall_time=h.wall_time, truth=frame.truth, uncaging_signal=h.uncaging_signal)
         for sink in self.sinks:
-            sink.write_frame(frame)
+            sink.write_frame(rec)
         self.counts["frames_recorded"] += 1
-        if h.kind == "frame":
-            if h.reason not in ("", "first"):
-                self.counts["frames_alone"] += 1  # recorded without analysis
-            try:  # its quality (a flash at the first frame) and its mask, for the next pair
-                self.online.observe_frame(image, index=h.index)
-            except Exception as err:
-                self.counts["analysis_errors"] += 1
-                log.error("frame %d: frame checks failed (%s: %s)", h.index, type(err).__name__, err)
-            return
-        if h.nonfinite_px:
-            self.counts["nonfinite_pairs"] += 1
-            log.warning("frame %d: %d non-finite pixel(s) in the pair (zeroed for PIV)", h.index, h.nonfinite_px)
-        if h.blank:
-            self.counts["blank_pairs"] += 1
-            log.warning("frame %d: a frame of the pair is blank (no texture): field invalid", h.index)
-        a = msg.arrays
-        field = VectorField(x=np.array(a["x"]), y=np.array(a["y"]), u=np.array(a["u"]), v=np.array(a["v"]),
-                            valid=np.array(a["valid"]), quality=np.array(a["quality"]), settings=dict(h.settings))
+
+    def _analyse(self, h: FrameHeader, frame: Frame, result: FieldResult | None) -> None:
+        """A seq, in order, through the `AnalysisCore` (t = 0, then its pair's metrics or the frame's own checks)."""
+        image = np.asarray(frame.image)
+        fld = result.field if result is not None else None
+        if fld is None and h.seq != 0:
+            self.counts["frames_alone"] += 1  # recorded, not analysed
+        if result is not None:
+            self._diagnostics(h, result)
         t1 = time.perf_counter()
-        try:
-            upd = self.online.update(field, image, index=h.index, time_s=time_s)
-        except Exception as err:  # one pair the metrics cannot digest must not end the run
+        step = self.core.step(index=h.index, source_time_s=h.time_s, uncaging_signal=h.uncaging_signal, image=image,
+                              field=fld)
+        if step.uncaging is not None:
+            self._uncaging(step.uncaging)
+        if step.error is not None:
             self.counts["analysis_errors"] += 1
-            log.error("frame %d: metrics failed (%s: %s): frame recorded, pair skipped", h.index,
-                      type(err).__name__, err)
+            tail = ": frame recorded, pair skipped" if fld is not None else ""
+            log.error("frame %d: %s%s", h.index, step.error, tail)
+        if step.update is None:
             return
-        t2 = time.perf_counter()
-        timings = {**h.timings_s, "analysis_s": t2 - t1}
-        result = PairResult(index=h.index, time_s=time_s, field=field, metrics=dict(upd.metrics),
-                            maps=dict(upd.maps), timings_s=timings, truth=truth)
+        upd, t2 = step.update, time.perf_counter()
+        timings = {**result.timings_s, "analysis_s": t2 - t1}
+        pair = PairResult(index=h.index, time_s=step.time_s, field=fld, metrics=dict(upd.metrics),
+                          maps=dict(upd.maps), timings_s=timings, truth=frame.truth)
         for sink in self.sinks:
-            sink.write_result(result)
+            sink.write_result(pair)
         for ev in upd.events:
             self._event(ev)
-        timings["sinks_s"] = time.perf_counter() - t2 - 0.0
-        timings["aggregator_s"] = time.perf_counter() - t0
+        timings["sinks_s"] = time.perf_counter() - t2
         timings["latency_s"] = time.time() - h.wall_time
         self.timings.append(timings)
         self.counts["results"] += 1
@@ -296,39 +282,41 @@ class Aggregator:
         if metrics.get("hencky_areal") is not None:
             self.hencky_sum[0] += metrics["hencky_areal"]
             self.hencky_sum[1] += 1
-        self.last_update = Update(run_id=self.start.run_id, seq=h.seq, index=h.index, time_s=time_s,
+        self.last_update = Update(run_id=self.start.run_id, seq=h.seq, index=h.index, time_s=step.time_s,
                                   metrics=metrics, events=[e.kind for e in upd.events], n_frames=self.start.n_frames)
         self._publish(self.last_update)
 
-    def _uncaging(self, found: UncagingResult) -> None:
+    def _diagnostics(self, h: FrameHeader, result: FieldResult) -> None:
+        if result.nonfinite_px:
+            self.counts["nonfinite_pairs"] += 1
+            log.warning("frame %d: %d non-finite pixel(s) in the pair (zeroed for PIV)", h.index, result.nonfinite_px)
+        if result.blank:
+            self.counts["blank_pairs"] += 1
+            log.warning("frame %d: a frame of the pair is blank (no texture): field invalid", h.index)
+        if result.error:
+            self.counts["pairs_failed"] += 1
+
+    def _uncaging(self, event: Event) -> None:
         """The uncaging frame is found: times become times since it, earlier records are shifted to match."""
-        c = self.clock
+        offset = self.clock.offset_s
         for sink in self.sinks:
             shift = getattr(sink, "set_time_origin", None)
             if shift is not None:
-                shift(c.offset_s)
+                shift(offset)
         for doc in self.events:
-            doc["time_s"] -= c.offset_s
-        set_uncaging = getattr(self.online, "set_uncaging", None)
-        if set_uncaging is not None:
-            set_uncaging(c.frame, c.offset_s)
-        detail = (f"{found.method}: rise {found.excess:.4g} over threshold {found.threshold:.4g}, "
-                  f"emitted at frame {c.emitted_frame}")
-        self._event(Event("uncaging", c.frame, 0.0, found.confidence, detail, emitted_frame=c.emitted_frame))
+            doc["time_s"] -= offset
+        self._event(event)
 
     def _event(self, ev: Any) -> None:
         for sink in self.sinks:
             sink.write_event(ev)
-        emitted = -1 if getattr(ev, "emitted_frame", None) is None else int(ev.emitted_frame)
-        doc = {"kind": ev.kind, "frame": int(ev.frame), "emitted_frame": emitted, "time_s": float(ev.time_s),
-               "confidence": float(ev.confidence), "detail": ev.detail}
-        self.events.append(doc)
+        doc = event_doc(self.start.run_id if self.start is not None else "", ev)
+        self.events.append({"kind": doc.event, "frame": doc.frame, "emitted_frame": doc.emitted_frame,
+                            "time_s": doc.time_s, "confidence": float(ev.confidence), "detail": doc.detail})
         log.info("event %s at frame %d, emitted at frame %d (t=%.1f s, confidence %.2f)", ev.kind, ev.frame,
-                 emitted, ev.time_s, ev.confidence)
+                 doc.emitted_frame, ev.time_s, ev.confidence)
         if self.start is not None:
-            self._publish(EventDoc(run_id=self.start.run_id, event=ev.kind, frame=int(ev.frame), emitted_frame=emitted,
-                                   time_s=float(ev.time_s), confidence=float(np.clip(ev.confidence, 0.0, 1.0)),
-                                   detail=ev.detail))
+            self._publish(doc)
 
     def welcome(self) -> None:
         """Send a new subscriber the run_start and the latest update (a late viewer starts with the state)."""
@@ -357,25 +345,29 @@ class Aggregator:
                 self._event(ev)
         for sink in self.sinks:  # a sink behind a queue (rerun) reports the images it dropped
             self.counts.update(getattr(sink, "run_stop_counts", dict)())
+        for k, v in self.buffer.counts.items():
+            self.counts[k] = max(self.counts[k], v) if k == "pending_peak" else self.counts[k] + v
+        self.buffer.counts.clear()
         src = self.stop_doc
         counts = Counter(src.counts if src is not None else {})
         for k, v in self.counts.items():
             counts[k if k not in counts else f"aggregator_{k}"] += v
         expected = src.expected_seqs if src is not None and src.expected_seqs is not None else None
-        final_reason = src.reason if src is not None and reason == "completed" else reason
-        doc = {
-            "schema_version": 1, "run_id": self.start.run_id if self.start else "", "kind": "run_stop",
-            "reason": final_reason, "wall_time": time.time(), "counts": dict(counts),
-            "gaps": gaps(self.seen, expected), "expected_seqs": expected,
-            "truth_meta": dict(src.truth_meta) if src is not None else {},
-            "analysis_summary": self._analysis_summary(),
-            "uncaging": self.clock.summary() if self.clock is not None else {},
-        }
+        stop = RunStop(
+            run_id=self.start.run_id if self.start else "", wall_time=time.time(),
+            reason=src.reason if src is not None and reason == "completed" else reason,
+            counts={k: int(v) for k, v in counts.items()}, gaps=gaps(self.buffer.seen, expected),
+            expected_seqs=expected, truth_meta=dict(src.truth_meta) if src is not None else {},
+            unanalysed=list(src.unanalysed) if src is not None else [],
+            stage_counts={"source": dict(src.counts) if src is not None else {},
+                          "aggregator": {k: int(v) for k, v in self.counts.items()}},
+            analysis_summary=self._analysis_summary(),
+            uncaging=self.clock.summary() if self.clock is not None else {},
+        )
         self._write_offline()
         if self.start is not None:  # live consumers learn that the run is over (lossy, like every PUB message)
-            self._publish(RunStop(run_id=self.start.run_id, reason=final_reason, wall_time=doc["wall_time"],
-                                  counts={k: int(v) for k, v in counts.items()}, gaps=doc["gaps"],
-                                  expected_seqs=expected))
+            self._publish(stop)
+        doc = stop.model_dump(mode="json")
         for sink in self.sinks:
             try:
                 sink.close(doc)
@@ -467,7 +459,7 @@ def run_aggregator(
     overwrite: bool = False,
     stop: StopFlag | None = None,
     peer_timeout_s: float | None = None,
-    first_contact_s: float = 120.0,
+    first_contact_s: float | None = None,
     summary_path: Path | None = None,
     run_id: str | None = None,
     keys: CurveKeys | None = None,
@@ -484,101 +476,133 @@ def run_aggregator(
     overwrite : bool
         Replace existing outputs.
     peer_timeout_s : float, optional
-        Silence of the source after which the run is closed (default: the scene's).
-    first_contact_s : float
-        How long to wait for a run_start, s.
+        Silence of the source after which the run is closed (default: the run's ``stream.peer_timeout_s``).
+    first_contact_s : float, optional
+        How long to wait for a run_start, s (default: ``StreamConfig().start_up_s`` + 2 peer timeouts).
     run_id : str, optional
         Accept only this run.
     resume : bool
         Continue the run whose run.h5 is in ``out_dir`` (`gelstream.stream.resume`).
     """
-    stop = stop if stop is not None else StopFlag()
-    ctx = zmq.Context()
-    auth = start_authenticator(ctx, keys)  # with keys: only the run's peers get through the handshake
-    pull = make_socket(ctx, zmq.PULL, hwm=8, bind=endpoints.collect, keys=keys)
-    pub = make_socket(ctx, zmq.XPUB, hwm=64, bind=endpoints.events, keys=keys)
-    endpoints = endpoints.bound("collect", pull).bound("events", pub)  # port 0: report the ports got
-    # the source's port is known once it has bound it: connected at the first confirmation
-    confirm = LazySocket(ctx, zmq.DEALER, hwm=64, endpoints=endpoints, name="work", identity=b"aggregator", keys=keys)
-    heartbeat = Ticker(1.0)
-    pub.setsockopt(zmq.XPUB_VERBOSE, 1)
-    monitor = HandshakeMonitor(pull)
-    log.info("listening: collect=%s events=%s -> %s", endpoints.collect, endpoints.events, out_dir)
-    agg = Aggregator(out_dir=out_dir, overwrite=overwrite, expected_run_id=run_id, resume=resume)
-    agg.pub = pub
-    liveness = Liveness(peer_timeout_s or 10.0)
-    agg.skip_after_s = 2 * liveness.timeout_s + 1.0
-    started = time.monotonic()
-    reason = "completed"
-    stop_seen_at: float | None = None
-    stopped_at: float | None = None
+    stage = _AggregatorStage(endpoints, out_dir=out_dir, overwrite=overwrite, stop=stop, run_id=run_id, keys=keys,
+                             peer_timeout_s=peer_timeout_s, first_contact_s=first_contact_s)
+    stage.agg.resume = resume
     try:
-        while True:
-            if stop and stopped_at is None:
-                stopped_at = time.monotonic()  # keep taking what is in flight, briefly
-            if stopped_at is not None and (time.monotonic() - stopped_at > INTERRUPT_DRAIN_S or (
-                    agg.stop_doc is not None and agg.next_seq >= (agg.stop_doc.expected_seqs or 0))):
-                reason = stop.reason or "interrupted"
-                break
-            _take_subscriptions(pub, agg)
-            _count_handshakes(monitor, agg)
-            n = 0
-            # bounded intake: past MAX_PENDING held messages the PULL is left to fill, so its high-water
-            # mark pushes back on the workers and the source (and a slow aggregator's memory stays flat);
-            # one more than MAX_PENDING still lets `release` give up a missing seq
-            while n < 32 and len(agg.pending) <= MAX_PENDING and pull.poll(0 if n else 100):
-                m = decode_counted(pull.recv_multipart(copy=False), agg.counts, log, where="collect")
-                n += 1
-                if m is None:
-                    continue
-                if m.kind in ("run_start", "heartbeat", "run_stop", "frame", "descriptor"):
-                    liveness.saw("source")
-                if m.kind == "run_start" and peer_timeout_s is None:
-                    liveness.timeout_s = float(m.header.scene.get("stream", {}).get("peer_timeout_s", 10.0))
-                    agg.skip_after_s = 2 * liveness.timeout_s + 1.0
-                agg.accept(m)
-            _confirm(confirm, agg, heartbeat)
-            agg.release(budget_s=0.2)
-            now = time.monotonic()
-            backlog = agg.next_seq in agg.pending or bool(pull.poll(0))  # not silent: we are behind
-            if agg.stop_doc is not None:
-                if stop_seen_at is None:
-                    stop_seen_at = now
-                expected = agg.stop_doc.expected_seqs or 0
-                if agg.next_seq >= expected and not agg.pending and stopped_at is None:
-                    break
-                if now - stop_seen_at > liveness.timeout_s and not backlog:
-                    log.warning("run_stop seen but seq %d.. missing after %.1f s: closing", agg.next_seq,
-                                liveness.timeout_s)
-                    break
-            elif agg.start is not None and liveness.dead(now) and not backlog:
-                reason = "source_lost"
-                log.warning("source silent for %.1f s: closing the run", liveness.timeout_s)
-                break
-            elif agg.start is None and now - started > first_contact_s:
-                reason = "no_source"
-                break
+        reason = stage.loop()
         time.sleep(0.05)
-        _count_handshakes(monitor, agg)
-        doc = agg.finish(reason)
+        _count_handshakes(stage.monitor, stage.agg)
+        doc = stage.agg.finish(reason)
     except BaseException as err:  # a failing sink or metric: close what was written, then report
         log.error("aggregator failed: %s: %s: closing the outputs", type(err).__name__, err)
         try:
-            agg.finish(f"aggregator_error: {type(err).__name__}: {err}")
+            stage.agg.finish(f"aggregator_error: {type(err).__name__}: {err}")
         except Exception as err2:
             log.error("closing after the failure failed too: %s", err2)
         raise
     finally:
-        monitor.close()
-        pull.close(0)
-        pub.close(linger=200)  # the run_stop just published reaches the viewers
-        confirm.close(0)
-        if auth is not None:
-            auth.stop()
-        ctx.term()
-    summary = agg.summary(doc)
+        stage.close()
+    summary = stage.agg.summary(doc)
     if summary_path is not None:
         Path(summary_path).write_text(json.dumps(summary, indent=1))
     log.info("run %s closed: %s; %d frames, %d results; counts %s", doc["run_id"], doc["reason"],
              summary["frames"], summary["results"], doc["counts"])
     return summary
+
+
+class _AggregatorStage:
+    """The sockets and the receive loop of the aggregator."""
+
+    def __init__(self, endpoints: Endpoints, *, out_dir: Path, overwrite: bool, stop: StopFlag | None,
+                 run_id: str | None, keys: CurveKeys | None, peer_timeout_s: float | None,
+                 first_contact_s: float | None) -> None:
+        self.stop = stop if stop is not None else StopFlag()
+        defaults = StreamConfig()
+        self.ctx = zmq.Context()
+        self.auth = start_authenticator(self.ctx, keys)  # with keys: only the run's peers get through the handshake
+        self.pull = make_socket(self.ctx, zmq.PULL, hwm=8, bind=endpoints.collect, keys=keys)
+        self.pub = make_socket(self.ctx, zmq.XPUB, hwm=64, bind=endpoints.events, keys=keys)
+        endpoints = endpoints.bound("collect", self.pull).bound("events", self.pub)  # port 0: report the ports got
+        # the source's port is known once it has bound it: connected at the first confirmation
+        self.confirm = LazySocket(self.ctx, zmq.DEALER, hwm=64, endpoints=endpoints, name="work",
+                                  identity=b"aggregator", keys=keys)
+        self.pub.setsockopt(zmq.XPUB_VERBOSE, 1)
+        self.monitor = HandshakeMonitor(self.pull)
+        log.info("listening: collect=%s events=%s -> %s", endpoints.collect, endpoints.events, out_dir)
+        self.agg = Aggregator(out_dir=out_dir, overwrite=overwrite, expected_run_id=run_id)
+        self.agg.pub = self.pub
+        self.peer_timeout_s = peer_timeout_s  # None: the run's
+        self.liveness = Liveness(peer_timeout_s or defaults.peer_timeout_s)
+        self.heartbeat = Ticker(defaults.heartbeat_s)
+        self.first_contact_s = first_contact_s if first_contact_s is not None else (
+            defaults.start_up_s + 2 * defaults.peer_timeout_s)
+
+    def loop(self) -> str:
+        """Take messages, confirm them, release in order, until the run ends; returns the reason."""
+        started = time.monotonic()
+        stop_seen_at: float | None = None
+        stopped_at: float | None = None
+        agg = self.agg
+        while True:
+            if self.stop and stopped_at is None:
+                stopped_at = time.monotonic()  # keep taking what is in flight, briefly
+            if stopped_at is not None and (time.monotonic() - stopped_at > INTERRUPT_DRAIN_S or self._all_in()):
+                return self.stop.reason or "interrupted"
+            _take_subscriptions(self.pub, agg)
+            _count_handshakes(self.monitor, agg)
+            self._intake()
+            _confirm(self.confirm, agg, self.heartbeat)
+            agg.release()
+            now = time.monotonic()
+            backlog = bool(self.pull.poll(0))  # not silent: we are behind
+            if agg.stop_doc is not None:
+                stop_seen_at = stop_seen_at if stop_seen_at is not None else now
+                if self._all_in() and stopped_at is None:
+                    return "completed"
+                if now - stop_seen_at > self.liveness.timeout_s and not backlog:
+                    log.warning("run_stop seen but seq %d.. missing after %.1f s: closing", agg.buffer.next_pair,
+                                self.liveness.timeout_s)
+                    return "completed"
+            elif agg.start is not None and self.liveness.dead(now) and not backlog:
+                log.warning("source silent for %.1f s: closing the run", self.liveness.timeout_s)
+                return "source_lost"
+            elif agg.start is None and now - started > self.first_contact_s:
+                return "no_source"
+
+    def _all_in(self) -> bool:
+        """Every seq the source announced is recorded and analysed."""
+        agg = self.agg
+        return agg.stop_doc is not None and agg.buffer.next_pair >= (agg.stop_doc.expected_seqs or 0) and \
+            not agg.buffer.held()
+
+    def _intake(self) -> None:
+        """Read at most 32 messages; none while more than MAX_PENDING seqs are held.
+
+        Bounded intake: the PULL is left to fill, so its high-water mark pushes back on the workers and the
+        source (and a slow aggregator's memory stays flat); one more than MAX_PENDING still lets the
+        buffer give up a missing seq.
+        """
+        agg = self.agg
+        n = 0
+        while n < 32 and agg.buffer.held() <= MAX_PENDING and self.pull.poll(0 if n else 100):
+            m = decode_counted(self.pull.recv_multipart(copy=False), agg.counts, log, where="collect")
+            n += 1
+            if m is None:
+                continue
+            if m.kind in ("run_start", "heartbeat", "run_stop", "frame", "descriptor"):
+                self.liveness.saw("source")
+            had_start = agg.start is not None
+            agg.accept(m)
+            if agg.start is not None and not had_start:  # the run's own stream settings from now on
+                if self.peer_timeout_s is None:
+                    self.liveness.timeout_s = agg.stream.peer_timeout_s
+                self.heartbeat = Ticker(agg.stream.heartbeat_s)
+
+    def close(self) -> None:
+        """Close the sockets (the run_stop just published reaches the viewers)."""
+        self.monitor.close()
+        self.pull.close(0)
+        self.pub.close(linger=200)
+        self.confirm.close(0)
+        if self.auth is not None:
+            self.auth.stop()
+        self.ctx.term()
