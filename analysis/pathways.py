@@ -213,9 +213,9 @@ def wall_flow(x: np.ndarray, y: np.ndarray, u: np.ndarray, valid: np.ndarray | N
     walls_px : (float, float)
         Wall columns in this frame (drift included).
     in_gel : numpy.ndarray of bool, optional
-        Nodes inside the gel (the earlier frame's mask). The nodes on the gel's top and bottom
-        rows are left out (a window on a corner, where the edge along the wall moves, reads a
-        mirror-symmetric bias in ``u`` at the two walls); used when it leaves 3 nodes in a band.
+        Nodes inside the gel (the earlier frame's mask): only they are used. The nodes on the gel's
+        top and bottom rows are left out (a window on a corner, where the edge along the wall moves,
+        reads a mirror-symmetric bias in ``u`` at the two walls) when that leaves 2 nodes in a band.
     """
     x = np.asarray(x, dtype=np.float64)
     u = np.asarray(u, dtype=np.float64)
@@ -223,8 +223,10 @@ def wall_flow(x: np.ndarray, y: np.ndarray, u: np.ndarray, valid: np.ndarray | N
     ok = np.isfinite(u)
     if valid is not None:
         ok &= np.asarray(valid, bool)
+    gel = eroded = None
     if in_gel is not None:
-        in_gel = ndimage.binary_erosion(np.asarray(in_gel, bool), structure=np.ones((3, 1), bool), border_value=1)
+        gel = np.asarray(in_gel, bool)
+        eroded = ndimage.binary_erosion(gel, structure=np.ones((3, 1), bool), border_value=1)
     out = []
     for side, w in zip((1.0, -1.0), walls_px, strict=True):
         d = side * (x - w)  # distance into the gel
@@ -232,8 +234,10 @@ def wall_flow(x: np.ndarray, y: np.ndarray, u: np.ndarray, valid: np.ndarray | N
         # drift) to ``band_spacings`` more
         cols = (d >= inset_spacings * dx) & (d <= (inset_spacings + band_spacings) * dx)
         sel = ok & cols[None, :]
-        if in_gel is not None and (sel & in_gel).sum() >= 3:
-            sel = sel & in_gel
+        if gel is not None:
+            # the gel's windows off its top and bottom rows; on a gel only a few rows high, its windows; never
+            # the background's (a dark, textureless background reads garbage or the stage's zero)
+            sel = sel & eroded if (sel & eroded).sum() >= 2 else sel & gel
         vals = u[sel]
         if vals.size == 0:
             out.append((float("nan"), float("nan"), 0))
@@ -305,7 +309,7 @@ class WallDetachmentDetector:
     """
 
     def __init__(self, *, walls_px: tuple[float, float], m_frames: int = 2, k_ref: float = 1.0, h: float = 6.0,
-                 min_speed_px: float = 0.05, sd_floor_px: float = 0.015, se_factor: float = 2.5,
+                 min_speed_px: float = 0.08, sd_floor_px: float = 0.015, se_factor: float = 2.5,
                  band_spacings: float = 2.0, mask_tol_px: float = 6.0, drift_window: int = 8,
                  wall_share: float = 0.3) -> None:
         if m_frames < 1:
@@ -367,6 +371,10 @@ class WallDetachmentDetector:
             # mean absolute deviation (x 1.2533 = SD for Gaussian noise): efficient on the few pairs of an
             # early detachment, and an outlier makes it larger, never smaller
             terms.append(1.2533 * float(np.mean(np.abs(d - np.median(d)))) / np.sqrt(2.0))
+            # and the spans' own scatter about zero (a holding gel's span is zero): PIV errors are correlated
+            # from pair to pair when the same texture sits in a window for many pairs (slow motion, drift),
+            # which the differences cancel and a CUSUM would add up
+            terms.append(1.2533 * float(np.mean(np.abs(self._spans[-NOISE_PAIRS:]))))
         if len(self._spans) < NOISE_TRUST_PAIRS and self._ses:
             terms.append(self.se_factor * float(np.median(self._ses)))
         return max(terms)

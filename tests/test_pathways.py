@@ -126,8 +126,9 @@ def test_a_slow_detachment_is_found_and_bad_pairs_are_skipped():
     events, _ = _detect(detach_at=20, wall="left", rate=0.0015, bad=(20, 21))
     (ev, at), = events
     assert ev.frame == 22 and at == 22 and "wall=left" in ev.detail
-    # 0.11 px/frame of span, 7 noise SDs: one pair is short of the CUSUM threshold, a second confirms it
-    events, _ = _detect(detach_at=20, wall="both", rate=0.00045, noise=0.005)
+    # 0.15 px/frame of span, 10 noise SDs (reference 0.08 px/frame = 5.3 SDs): one pair is short of the
+    # CUSUM threshold, a second confirms it
+    events, _ = _detect(detach_at=20, wall="both", rate=0.0006, noise=0.005)
     (ev, at), = events
     assert ev.frame == 20 and at == 21 and ev.confidence < 0.9
     # one huge bad pair before (a flash, or a defocused frame's garbage field) is no evidence
@@ -179,15 +180,16 @@ def test_a_detachment_whose_speed_builds_up_is_found_within_two_frames():
 
 
 def test_a_persistent_piv_bias_below_the_slowest_detachment_is_not_detachment():
-    # PIV reads the span 0.03 px/frame too short on every pair (2 noise SDs): a CUSUM with a reference of
-    # 1 SD would add it up; the reference of at least min_speed_px (0.05 px/frame) does not
+    # PIV reads the span 0.03 px/frame too short on every pair (2x its white noise): a CUSUM with a
+    # reference of 1 SD of the pair-to-pair noise would add it up; the spans' scatter about zero (which
+    # holds the bias) and the reference of at least min_speed_px (0.08 px/frame) do not
     rng = np.random.default_rng(6)
     det = WallDetachmentDetector(walls_px=WALLS_F)
     for i in range(1, 120):
         u, _ = _field(i, rng=rng, noise=0.06)
         u = u + np.where(GRID < 160, 0.015, -0.015)[None, :]
         assert det.update(GRID, GRID, u, None, None, index=i, time_s=i - 5.0) == []
-    assert det.noise_sd() < 0.03
+    assert det.noise_sd() >= 0.03
 
 
 def test_a_mild_neck_is_an_hourglass_a_uniformly_thinning_pinned_gel_is_not():
