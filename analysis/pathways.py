@@ -286,8 +286,9 @@ class WallDetachmentDetector:
     ``min_speed_px``, the slowest span rate that counts as detachment, so that a small constant
     PIV bias never adds up. ``sd``, the span's noise, is read from the data: the SD (from the
     mean absolute deviation) of the successive differences of the quiet good pairs (the
-    pre-uncaging pairs and those of excursions that died out; at least `NOISE_MIN_PAIRS`), and
-    while there are fewer than `NOISE_TRUST_PAIRS`, at least ``se_factor`` times the median
+    pre-uncaging pairs and those of excursions that died out; at least `NOISE_MIN_PAIRS`) and
+    of the quiet spans about zero (PIV errors correlated from pair to pair, which differences
+    cancel), and while there are fewer than `NOISE_TRUST_PAIRS`, at least ``se_factor`` times the median
     per-pair standard error (from the scatter of the windows; neighbouring windows overlap, so
     the true scatter of the span is about twice the naive standard error), never below
     ``sd_floor_px``. ``frame`` is the change point within the excursion (the pairs since ``S``
