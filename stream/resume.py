@@ -334,7 +334,7 @@ def check_resumable(rec: Recorded, scene: Scene) -> None:
     if stop is not None and stop.get("reason") == "completed" and not stop.get("gaps"):
         raise ResumeError(f"--resume: the run in {where} is complete (run_stop reason 'completed'): nothing to "
                           "resume; start a new run in another --out folder or pass --overwrite")
-    if not rec.attrs.get("scene") or not json.loads(scene.model_dump_json())["outputs"]["keep_frames"]:
+    if not scene.outputs.keep_frames:
         raise ResumeError(f"--resume: {where} holds no raw frames (outputs.keep_frames = false): the analysis "
                           "state cannot be rebuilt; start a new run instead")
     if rec.found["frames"] == 0 and rec.found["pairs"] > 0:
