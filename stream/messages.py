@@ -129,7 +129,7 @@ class PairHeader(_Header):
     """
 
     kind: Literal["pair"] = Field("pair", description="Document kind.")
-    seq: int = Field(ge=1, description="Sequence number of the later frame.")
+    seq: int = Field(ge=0, description="Sequence number of the later frame (>= 1 in a run: seq 0 has no pair).")
     index: int = Field(description="The source's index of the later frame.")
     time_s: float = Field(description="Acquisition time of the later frame since uncaging, s.")
     wall_time: float = Field(description="Unix time the source produced the later frame, s.")
