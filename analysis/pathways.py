@@ -364,8 +364,12 @@ class WallDetachmentDetector:
         """The wall columns in the current frame (configured + accumulated drift)."""
         return self.walls_px[0] + self.shift_px, self.walls_px[1] + self.shift_px
 
-    def noise_sd(self) -> float:
-        """The span's noise SD, px per frame, as the detector uses it now (see the class docstring)."""
+    def noise_sd(self, flow: WallFlow | None = None) -> float:
+        """The span's noise SD, px per frame, as the detector uses it now (see the class docstring).
+
+        ``flow``: the pair being judged; its own standard error counts while the noise is not yet known
+        from enough quiet pairs (the first good pair of a run without pre-uncaging frames has no other).
+        """
         terms = [self.sd_floor_px]
         if len(self._spans) >= NOISE_MIN_PAIRS:
             d = np.diff(self._spans[-NOISE_PAIRS:])
@@ -376,8 +380,9 @@ class WallDetachmentDetector:
             # from pair to pair when the same texture sits in a window for many pairs (slow motion, drift),
             # which the differences cancel and a CUSUM would add up
             terms.append(1.2533 * float(np.mean(np.abs(self._spans[-NOISE_PAIRS:]))))
-        if len(self._spans) < NOISE_TRUST_PAIRS and self._ses:
-            terms.append(self.se_factor * float(np.median(self._ses)))
+        ses = self._ses if flow is None or not np.isfinite(flow.span_se) else [*self._ses, flow.span_se]
+        if len(self._spans) < NOISE_TRUST_PAIRS and ses:
+            terms.append(self.se_factor * float(np.median(ses)))
         return max(terms)
 
     def update(self, x: np.ndarray, y: np.ndarray, u: np.ndarray, valid: np.ndarray | None,
@@ -394,7 +399,7 @@ class WallDetachmentDetector:
         z = float("nan")
         out: list[Event] = []
         if good_flow:
-            sd = self.noise_sd()
+            sd = self.noise_sd(flow)
             z = flow.span / sd
             k = max(self.k_ref, self.min_speed_px / sd)
             self._history.append((index, time_s, z, flow.span))
