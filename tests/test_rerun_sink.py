@@ -256,13 +256,14 @@ def test_the_viewer_opens_at_the_latest_frame_not_replaying_from_the_first():
     assert panel.play_state == "following" and panel.timeline == "frame"
 
 
-def test_legends_sit_in_the_empty_lower_left_and_single_series_have_none():
-    """A strain falls from 0 to the lower right: the lower left is free for the legend; one series needs none."""
-    import rerun.blueprint as rrb
+def test_legends_keep_the_default_lower_left_and_single_series_main_views_have_none():
+    """A strain falls from 0 to the lower right: the default lower-left legend is over empty plot; one series: none."""
+    from gelstream.stream.sinks.rerun_sink import MAIN_SERIES_VIEWS, SERIES_VIEWS, _series_view
 
-    from gelstream.stream.sinks.rerun_sink import SERIES_VIEWS, _series_view
-
-    for name, metrics, y_range in SERIES_VIEWS:
-        legend = _series_view(name, metrics, y_range, main=True).properties["PlotLegend"]
-        assert legend.visible.as_arrow_array().to_pylist() == [len(metrics) > 1], name
-        assert legend.corner.as_arrow_array().to_pylist() == [rrb.Corner2D.LeftBottom.value], name
+    for k, (name, metrics, y_range) in enumerate(SERIES_VIEWS):
+        main = k < MAIN_SERIES_VIEWS
+        legend = _series_view(name, metrics, y_range, main=main).properties.get("PlotLegend")
+        if main and len(metrics) == 1:
+            assert legend.visible.as_arrow_array().to_pylist() == [False], name
+        else:  # the viewer's default: visible, lower left (no corner property set)
+            assert legend is None, name

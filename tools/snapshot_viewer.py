@@ -15,14 +15,20 @@ How (everything on 127.0.0.1):
    Chromium's CPU renderer; without ``--enable-unsafe-swiftshader`` Chromium >= 137 refuses
    WebGL on it, and the viewer shows an error instead of the recording), plus ``--no-sandbox``
    when run as root and ``--disable-dev-shm-usage`` in containers.
-3. The page opens the CLI's gRPC proxy (``?url=rerun+http://127.0.0.1:G/proxy``); it is
-   driven over the DevTools protocol (``websocket-client``: the stdlib has no websocket):
-   navigate, then screenshot every second. ``first_content_s``: the first shot that shows the
-   viewer with data (many colours, not the one-colour loading screen); ``settled_s``: two
-   shots in a row the same (the viewer plays the recording back once, in real time, so this
-   includes the run's duration). The PNG is taken when it has settled, at the run's end.
-   (Opening the .rrd over plain HTTP, ``?url=http://…/run.rrd``, stayed at "Loading data
-   source" for minutes here.)
+3. The page opens the recording over plain HTTP (default ``--source http``: this tool serves the
+   file's folder on 127.0.0.1 with a CORS header, ``?url=http://127.0.0.1:H/run.rrd``) or through
+   the CLI's gRPC proxy (``--source grpc``, ``?url=rerun+http://127.0.0.1:G/proxy``); it is driven
+   over the DevTools protocol (``websocket-client``: the stdlib has no websocket): navigate, then
+   screenshot every second (``--frames-dir`` keeps them). ``first_content_s``: the first shot that
+   shows the viewer with data (many colours, not the one-colour loading screen); ``settled_s``: two
+   shots in a row the same. The PNG is taken when it has settled.
+
+What made the demo "load" in minutes before (measured 16:10 UTC, quiet machine): the data were all in
+the viewer after ~14 s, but its time cursor started at the first frame and *played* the recording at
+1× (under software WebGL each step re-renders every view; after 150 s it had reached t = −3.5 s of a
+108 s run), so it never settled. The blueprint now opens at the latest frame (``TimePanel``
+``play_state="following"`` on the ``frame`` timeline): the same demo settles in ~22 s, the data show
+after ~14 s.
 
 ``rerun analytics disable`` once on the machine stops the viewer's usage analytics.
 """

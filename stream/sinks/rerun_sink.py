@@ -119,9 +119,16 @@ def downsample(image: np.ndarray, factor: int) -> np.ndarray:
     return np.rint(mean).astype(img.dtype) if img.dtype.kind in "ui" else mean
 
 
+SHORT_LABELS = {"hencky_areal_cum": "areal (PIV field)", "hencky_paper_cum": "paper's (PIV field)",
+                "boundary_hencky_cum": "boundary", "boundary_hencky_paper_cum": "paper's boundary",
+                "truth_hencky_areal_cum": "truth (areal)"}  # fmt: skip
+"""Legend names in the accumulated-strain view, whose name says "strain, accumulated": a narrow legend in the
+empty lower left of a half-width plot, clear of the curves (the long names are in run.h5's attributes)."""
+
+
 def series_label(name: str) -> str:
-    """The words a series is shown with (from the outputs table)."""
-    return _EXTRA_LABELS.get(name) or label(f"metrics/{name}")
+    """The words a series is shown with (from the outputs table; shorter in the accumulated-strain view)."""
+    return SHORT_LABELS.get(name) or _EXTRA_LABELS.get(name) or label(f"metrics/{name}")
 
 
 def series_style(name: str) -> tuple[str, tuple[int, int, int], float]:
@@ -164,9 +171,10 @@ def _series_view(
         axis_y=rrb.ScalarAxis(range=y_range, zoom_lock=False) if y_range else None,
         # the main views show the whole run, not the window that follows the time cursor
         axis_x=rrb.TimeAxis(view_range=whole_run) if main else None,
-        # the curves start near their baseline and move away to the right: the lower left is empty (a strain
-        # falls from 0 to the lower right); one series needs no legend (the view's name says it)
-        plot_legend=rrb.PlotLegend(rrb.Corner2D.LeftBottom, visible=len(metrics) > 1),
+        # the viewer's default legend corner is the lower left, which the curves leave empty (they start near
+        # their baseline and move away: a strain falls from 0 to the lower right); a main view of one series
+        # shows none (its name says it). Set only where needed: each view property is a blueprint chunk.
+        plot_legend=rrb.PlotLegend(visible=False) if main and len(metrics) == 1 else None,
     )  # fmt: skip
 
 
