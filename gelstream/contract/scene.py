@@ -333,7 +333,7 @@ class StreamConfig(_Strict):
         "(a warning is printed)."
     )
     block_pairs: int = Field(
-        8, ge=1, le=10_000, description="Consecutive pairs dealt to one worker; the first of each block runs "
+        10, ge=1, le=10_000, description="Consecutive pairs dealt to one worker; the first of each block runs "
         "without predictor, so the results are the same with 1 or N workers."
     )
     worker_credit: int = Field(2, ge=1, le=64, description="Pairs a worker may hold at once (prefetch).")
