@@ -91,6 +91,17 @@ def wait_for(cond: Callable[[], bool], *, timeout_s: float, what: str) -> None:
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
+def pairs_in(out: Path) -> int:
+    """How many pairs ``out/run.h5`` holds so far (read under SWMR), or -1 before it is readable."""
+    import h5py
+
+    try:
+        with h5py.File(out / "run.h5", "r", libver="latest", swmr=True) as f:
+            return f["frames/index"].shape[0]
+    except (OSError, KeyError):
+        return -1
+
+
 def pid_alive(pid: int) -> bool:
     """Whether a process with this pid exists and is not a zombie."""
     try:

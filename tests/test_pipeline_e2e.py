@@ -15,7 +15,7 @@ from gelstream.stream.pipeline import Pipeline
 from gelstream.stream.scene import load_scene
 from gelstream.stream.sinks.readback import read_h5, read_rrd
 from gelstream.stream.sockets import default_endpoints
-from gelstream.tests.stream_helpers import gelstream, pid_alive, stop, wait_for, write_scene
+from gelstream.tests.stream_helpers import gelstream, pairs_in, pid_alive, stop, wait_for, write_scene
 
 
 def test_late_joining_workers_lose_no_frame(tmp_path):
@@ -45,7 +45,7 @@ def test_late_joining_workers_lose_no_frame(tmp_path):
 def test_a_dead_workers_pairs_are_resent_to_the_other(tmp_path):
     """Kill one of two workers mid-run: its unacknowledged pairs go to the other; the run completes."""
     # as fast as consumed: each worker always holds its credit's worth of unacknowledged pairs
-    path = write_scene(tmp_path, n_frames=120, pacing="max", rerun=False, peer_timeout_s=1.0)
+    path = write_scene(tmp_path, n_frames=240, pacing="max", rerun=False, peer_timeout_s=1.0)
     eps = default_endpoints(transport="ipc", run_dir=tmp_path / "s").as_arg()
     out = tmp_path / "out"
     log = tmp_path / "stages.log"
@@ -54,8 +54,8 @@ def test_a_dead_workers_pairs_are_resent_to_the_other(tmp_path):
     w1 = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w1", log=log)
     w2 = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w2", log=log)
     try:
-        wait_for(lambda: (out / "run.h5").exists(), timeout_s=30, what="run.h5")
-        time.sleep(0.5)
+        # early, while the source still has most frames to send, so w1 holds unacknowledged pairs
+        wait_for(lambda: pairs_in(out) >= 4, timeout_s=60, what="4 pairs analysed")
         w1.kill()
         w1.wait(timeout=5)
         agg.wait(timeout=40)
@@ -68,10 +68,10 @@ def test_a_dead_workers_pairs_are_resent_to_the_other(tmp_path):
     c = doc["counts"]
     assert doc["reason"] == "completed" and doc["gaps"] == []
     assert c["workers_lost"] == 1 and c["resent_pairs"] >= 1
-    assert c["frames_sent"] == c["frames_recorded"] == h5["frames"]["n_images"] == 120
+    assert c["frames_sent"] == c["frames_recorded"] == h5["frames"]["n_images"] == 240
     assert c.get("frames_unanalysed", 0) == 0 and c.get("frames_alone", 0) == 0
-    assert c["results"] == 119  # every pair analysed, the dead worker's by the other one
-    np.testing.assert_array_equal(h5["frames"]["index"], np.arange(1, 120))
+    assert c["results"] == 239  # every pair analysed, the dead worker's by the other one
+    np.testing.assert_array_equal(h5["frames"]["index"], np.arange(1, 240))
 
 
 def test_killed_worker_ends_the_run_cleanly_with_every_frame_recorded(tmp_path):

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from gelstream.stream.sinks.readback import read_h5
 from gelstream.stream.sockets import default_endpoints
-from gelstream.tests.stream_helpers import gelstream, stop, wait_for, write_scene
+from gelstream.tests.stream_helpers import gelstream, pairs_in, stop, wait_for, write_scene
 
 
 def _scene(tmp_path: Path, **stream: float) -> Path:
@@ -26,16 +26,6 @@ def _scene(tmp_path: Path, **stream: float) -> Path:
     extra = "".join(f"{k} = {v}\n" for k, v in stream.items())
     path.write_text(path.read_text().replace("[stream]\n", f"[stream]\n{extra}"))
     return path
-
-
-def _pairs_in(out: Path) -> int:
-    import h5py
-
-    try:
-        with h5py.File(out / "run.h5", "r", libver="latest", swmr=True) as f:
-            return f["frames/index"].shape[0]
-    except (OSError, KeyError):
-        return -1
 
 
 def _stages(tmp_path: Path, scene: Path, workers: list[str]):
@@ -61,7 +51,7 @@ def test_a_stalled_worker_has_its_pairs_resent_and_rejoins(tmp_path):
     scene = _scene(tmp_path, n_frames=120, result_timeout_s=1.5, block_pairs=4)
     out, log, agg, src, (w1, w2) = _stages(tmp_path, scene, ["w1", "w2"])
     try:
-        wait_for(lambda: _pairs_in(out) >= 8, timeout_s=60, what="8 pairs analysed")
+        wait_for(lambda: pairs_in(out) >= 8, timeout_s=60, what="8 pairs analysed")
         os.kill(w1.pid, signal.SIGSTOP)
         time.sleep(3.0)
         os.kill(w1.pid, signal.SIGCONT)
@@ -89,7 +79,7 @@ def test_the_source_reads_on_without_workers_and_a_returning_worker_finishes_the
     scene = _scene(tmp_path, n_frames=100, interval_s=0.05, peer_timeout_s=6.0, result_timeout_s=0.8)
     out, log, agg, src, (w1,) = _stages(tmp_path, scene, ["w1"])
     try:
-        wait_for(lambda: _pairs_in(out) >= 5, timeout_s=60, what="5 pairs analysed")
+        wait_for(lambda: pairs_in(out) >= 5, timeout_s=60, what="5 pairs analysed")
         os.kill(w1.pid, signal.SIGSTOP)
         time.sleep(3.0)
         os.kill(w1.pid, signal.SIGCONT)
@@ -118,7 +108,7 @@ def test_with_no_worker_back_the_run_ends_worker_lost_with_every_frame_read_reco
     scene = _scene(tmp_path, n_frames=400, interval_s=0.05, peer_timeout_s=2.0, result_timeout_s=0.8)
     out, _log, agg, src, (w1,) = _stages(tmp_path, scene, ["w1"])
     try:
-        wait_for(lambda: _pairs_in(out) >= 5, timeout_s=60, what="5 pairs analysed")
+        wait_for(lambda: pairs_in(out) >= 5, timeout_s=60, what="5 pairs analysed")
         os.kill(w1.pid, signal.SIGSTOP)
         t0 = time.monotonic()
         src.wait(timeout=30)
