@@ -196,6 +196,13 @@ class WallFlow:
     def span_se(self) -> float:
         return float(np.hypot(self.se_left, self.se_right))
 
+    @property
+    def weight(self) -> float:
+        """``1/n_left + 1/n_right``: the span's noise variance in units of one window's (NaN without windows)."""
+        if self.n_left < 1 or self.n_right < 1:
+            return float("nan")
+        return 1.0 / self.n_left + 1.0 / self.n_right
+
 
 def wall_flow(x: np.ndarray, y: np.ndarray, u: np.ndarray, valid: np.ndarray | None, walls_px: tuple[float, float],
               *, in_gel: np.ndarray | None = None, band_spacings: float = 2.0,
@@ -245,8 +252,10 @@ def wall_flow(x: np.ndarray, y: np.ndarray, u: np.ndarray, valid: np.ndarray | N
         med = float(np.median(vals))
         # the noise from the scatter about each column's median (a gel contracting towards a wall has a
         # gradient across the band: that is signal, not noise)
-        resid = np.concatenate([u[sel[:, j], j] - np.median(u[sel[:, j], j]) for j in np.flatnonzero(sel.any(0))])
-        se = 1.4826 * float(np.median(np.abs(resid))) / np.sqrt(vals.size) if vals.size > 1 else float("nan")
+        # (a column with one window has no scatter to give: its zero residual would read the noise low)
+        resid = [u[sel[:, j], j] - np.median(u[sel[:, j], j]) for j in np.flatnonzero(sel.sum(0) >= 2)]
+        se = (1.4826 * float(np.median(np.abs(np.concatenate(resid)))) / np.sqrt(vals.size) if resid
+              else float("nan"))
         out.append((med, se, int(vals.size)))
     (ul, sl, nl), (ur, sr, nr) = out
     return WallFlow(ul, ur, sl, sr, nl, nr)
@@ -327,6 +336,7 @@ class WallDetachmentDetector:
         self.drift_window, self.wall_share = int(drift_window), float(wall_share)
         self._spans: list[float] = []  # good pairs' spans outside any excursion (their noise, from differences)
         self._ses: list[float] = []
+        self._weights: list[float] = []  # the quiet pairs' `WallFlow.weight`
         self._pre_gaps: list[tuple[float, float]] = []
         self._gap_ref: tuple[float, float] | None = None
         self._drifts: list[float] = []
@@ -350,11 +360,14 @@ class WallDetachmentDetector:
             self._excursion = [*self._excursion, r] if self.cusum > 0 else []
 
     def _quiet(self, flow: WallFlow) -> None:
-        """A pair without evidence: it measures the span's noise and the drift."""
-        self._spans.append(flow.span)
+        """A pair without evidence: it measures the span's noise (per window, see `noise_sd`) and the drift."""
+        root = float(np.sqrt(flow.weight))
+        self._spans.append(flow.span / root)
         del self._spans[:-NOISE_PAIRS]
+        self._weights.append(flow.weight)
+        del self._weights[:-NOISE_PAIRS]
         if np.isfinite(flow.span_se):
-            self._ses.append(flow.span_se)
+            self._ses.append(flow.span_se / root)
             del self._ses[:-NOISE_PAIRS]
         self._drifts.append(0.5 * (flow.u_left + flow.u_right))
         self._drifts = self._drifts[-self.drift_window:]
@@ -365,12 +378,24 @@ class WallDetachmentDetector:
         return self.walls_px[0] + self.shift_px, self.walls_px[1] + self.shift_px
 
     def noise_sd(self, flow: WallFlow | None = None) -> float:
-        """The span's noise SD, px per frame, as the detector uses it now (see the class docstring).
+        """The span's noise SD, px per frame, of the pair ``flow`` (default: a pair of the median weight so far).
 
-        ``flow``: the pair being judged; its own standard error counts while the noise is not yet known
-        from enough quiet pairs (the first good pair of a run without pre-uncaging frames has no other).
+        The noise is measured per window (each quiet span divided by ``sqrt(flow.weight)``) and scaled
+        back by the pair's own ``sqrt(weight)``: a span resting on fewer valid windows (a PIV that
+        degrades as the gel bleaches or loses texture) is noisier, and reads fewer SDs. ``flow``'s own
+        standard error also counts while the noise is not yet known from enough quiet pairs (the first
+        good pair of a run without pre-uncaging frames has no other).
         """
-        terms = [self.sd_floor_px]
+        weight = flow.weight if flow is not None else float("nan")
+        if not np.isfinite(weight):
+            weight = float(np.median(self._weights)) if self._weights else float("nan")
+        unit = self._unit_sd(flow)
+        return max(self.sd_floor_px, unit * float(np.sqrt(weight))) if np.isfinite(weight) and unit > 0 \
+            else self.sd_floor_px
+
+    def _unit_sd(self, flow: WallFlow | None) -> float:
+        """The noise SD of one window's normal displacement, px per frame (0 when nothing measures it yet)."""
+        terms = [0.0]
         if len(self._spans) >= NOISE_MIN_PAIRS:
             d = np.diff(self._spans[-NOISE_PAIRS:])
             # mean absolute deviation (x 1.2533 = SD for Gaussian noise): efficient on the few pairs of an
@@ -380,7 +405,8 @@ class WallDetachmentDetector:
             # from pair to pair when the same texture sits in a window for many pairs (slow motion, drift),
             # which the differences cancel and a CUSUM would add up
             terms.append(1.2533 * float(np.mean(np.abs(self._spans[-NOISE_PAIRS:]))))
-        ses = self._ses if flow is None or not np.isfinite(flow.span_se) else [*self._ses, flow.span_se]
+        own = flow is not None and np.isfinite(flow.span_se) and np.isfinite(flow.weight)
+        ses = [*self._ses, flow.span_se / float(np.sqrt(flow.weight))] if own else self._ses
         if len(self._spans) < NOISE_TRUST_PAIRS and ses:
             terms.append(self.se_factor * float(np.median(ses)))
         return max(terms)
@@ -420,29 +446,31 @@ class WallDetachmentDetector:
         self.shift_px += self.drift_px  # the stage moves on during bad pairs too
         self.last = {"span_px": flow.span, "u_left_px": flow.u_left, "u_right_px": flow.u_right,
                      "drift_px": self.drift_px, "z": z, "cusum": self.cusum}
-        if self.fired is not None and not out:
-            return []
-        if out:
+        grow = self._gap_growth(seg, pre=pre) if seg is not None and seg.area_px > 0 and not frame_bad else None
+        self.last["gap_growth_left_px"], self.last["gap_growth_right_px"] = grow or (float("nan"), float("nan"))
+        if self.fired is not None or grow is None:
             return out
-        if seg is not None and seg.area_px > 0 and not frame_bad:
-            gl, gr = edge_gaps(seg, self.walls_now())
-            if pre:
-                self._pre_gaps.append((gl, gr))
-            elif self._gap_ref is None:
-                self._gap_ref = ((float(np.nanmedian([g[0] for g in self._pre_gaps])),
-                                  float(np.nanmedian([g[1] for g in self._pre_gaps])))
-                                 if self._pre_gaps else (gl, gr))
-            if self._gap_ref is not None and not pre:
-                grow = (gl - self._gap_ref[0], gr - self._gap_ref[1])
-                worst = int(np.nanargmax(grow)) if np.isfinite(grow).any() else -1
-                if worst >= 0 and grow[worst] > self.mask_tol_px:
-                    walls_out = [n for n, g in zip(("left", "right"), grow, strict=True) if g > self.mask_tol_px]
-                    self._mask_run.append((index, time_s, grow[worst] / self.mask_tol_px, "+".join(walls_out)))
-                else:
-                    self._mask_run = []
-                if len(self._mask_run) >= self.m_frames:
-                    out.append(self._fire_mask())
+        worst = int(np.nanargmax(grow)) if np.isfinite(grow).any() else -1
+        if worst >= 0 and grow[worst] > self.mask_tol_px:
+            walls_out = [n for n, g in zip(("left", "right"), grow, strict=True) if g > self.mask_tol_px]
+            self._mask_run.append((index, time_s, grow[worst] / self.mask_tol_px, "+".join(walls_out)))
+        else:
+            self._mask_run = []
+        if len(self._mask_run) >= self.m_frames:
+            out.append(self._fire_mask())
         return out
+
+    def _gap_growth(self, seg: Segmentation, *, pre: bool) -> tuple[float, float] | None:
+        """How much further from each wall the gel edge is than at the start, px (None before uncaging)."""
+        gl, gr = edge_gaps(seg, self.walls_now())
+        if pre:
+            self._pre_gaps.append((gl, gr))
+            return None
+        if self._gap_ref is None:
+            self._gap_ref = ((float(np.nanmedian([g[0] for g in self._pre_gaps])),
+                              float(np.nanmedian([g[1] for g in self._pre_gaps])))
+                             if self._pre_gaps else (gl, gr))
+        return gl - self._gap_ref[0], gr - self._gap_ref[1]
 
     def _fire_flow(self) -> Event:
         run = self._excursion

@@ -55,3 +55,17 @@ def test_without_pre_uncaging_frames_the_stall_is_not_made_up():
     r = run_chain(_spec("free", uncaging_frame=0, flash_frames=[0]))
     assert [e for e in r.events if e["kind"] == "stall_end"] == []
     assert r.summary["stall_reason_code"] == 1 and r.summary["stall_boundary_reason_code"] == 1
+
+
+def test_a_holding_gel_thinning_noisy_and_bleaching_without_a_baseline_is_not_detachment():
+    # the evaluation's one false detachment (pinned-holds:17), spelled out: known truth, the gel never lets go
+    # (all of its contraction, 18 % of its height, is along the walls); no pre-uncaging frames and the flash at
+    # frame 0 (the first good pair has no quiet pair before it); filaments at 4.9 % noise, bleaching 4.2 %/min
+    # (the signal halves by frame 45, and the PIV keeps 2-4 valid windows per wall band there, of ~10)
+    src = dict(kind="synthetic", motion="pinned-holds", n_frames=53, height_px=224, width_px=288, seed=6017,
+               strain_rate_per_frame=0.0081, detach_frame=52, detach_wall="both", uncaging_frame=0,
+               flash_frames=[0], defocus_frames=[14, 49], bleach_per_min=4.23, drift_px_per_frame=(0.366, -0.214),
+               noise_rel=0.049, texture="filaments", gel_width_px=242, gel_height_px=128)
+    r = run_chain(RunSpec("test", 0, src, (22.5, 264.5)))
+    assert [e for e in r.events if e["kind"] == "detachment"] == []
+    assert r.peak_evidence < 0.8

@@ -200,3 +200,39 @@ def test_a_mild_neck_is_an_hourglass_a_uniformly_thinning_pinned_gel_is_not():
     # a pinned gel thinning by 25 % everywhere (contracting along the walls, no neck) does not
     thin = slab(y0=70 + 15, y1=186 - 14)
     assert _run([*BASE, thin, thin, thin]) == []
+
+
+def _sparse_validity(rng, shape, *, keep):
+    """A PIV failing on a bleached, noisy gel: only ``keep`` random windows of each wall band stay valid."""
+    valid = np.zeros(shape, bool)
+    for cols in (np.flatnonzero((GRID >= WALLS_F[0] + 16) & (GRID <= WALLS_F[0] + 48)),
+                 np.flatnonzero((GRID <= WALLS_F[1] - 16) & (GRID >= WALLS_F[1] - 48))):
+        nodes = [(r, c) for r in range(shape[0]) for c in cols]
+        for j in rng.choice(len(nodes), size=keep, replace=False):
+            valid[nodes[j]] = True
+    return valid
+
+
+def _sparse_run(seed, n, **kw):
+    rng = np.random.default_rng(seed)
+    det = WallDetachmentDetector(walls_px=WALLS_F)
+    events = []
+    for i in range(1, n):
+        u, _ = _field(i, rng=rng, noise=0.12, drift=(0.35, -0.2), **kw)
+        valid = np.ones(u.shape, bool) if i < 15 else _sparse_validity(rng, u.shape, keep=2 + i % 2)
+        events += [(e, i) for e in det.update(GRID, GRID, u, valid, None, index=i, time_s=float(i - 1))]
+    return events
+
+
+def test_a_holding_gel_whose_piv_loses_its_windows_is_not_detachment():
+    # known truth: the gel holds (u = drift + the same white noise of 0.12 px per window throughout, no
+    # pre-uncaging frames). From pair 15 on, the PIV keeps only 2-3 valid windows per wall band (it was 60):
+    # the median of 2-3 windows scatters 4-5x more than that of 60, and a noise measured on the full bands
+    # read its excursions as 4-5 SDs (3 of these 10 runs fired; pinned-holds:17 of the evaluation fired at
+    # frame 45 on two such pairs)
+    assert [s for s in range(10) if _sparse_run(s, 60)] == []
+    # the same sparse PIV still finds a gel that lets go of both walls (u = -0.004 (x - c): the edges leave
+    # at 0.6 px/frame, the span shrinks by 1.2 px/frame) at its first pairs, in 9 of 10 runs emitted in time
+    found = [_sparse_run(s, 40, detach_at=30) for s in range(10)]
+    assert all(len(ev) == 1 and 30 <= ev[0][0].frame <= 32 for ev in found)
+    assert sum(ev[0][1] <= 32 for ev in found) >= 9

@@ -80,6 +80,12 @@ class RunResult:
     seconds: float = 0.0
     peak_evidence: float | None = None
     """Largest detachment evidence (CUSUM / its threshold) reached before any detachment fired (pinned runs)."""
+    mask_gap_at_emit_px: float | None = None
+    """How much further from its wall the gel edge was in the masks, at the frame the detachment was emitted
+    (the larger of the two walls, px): what the masks had seen when the flow fired."""
+    mask_gap_max_px: float | None = None
+    """Largest change of a gel edge's distance to its wall in the masks over the run, px (either sign), on a
+    gel that never lets go: the masks' jitter."""
 
     @property
     def uncaging_frame(self) -> int:
@@ -156,14 +162,23 @@ def run_chain(spec: RunSpec, *, preset: str = "balanced") -> RunResult:
     events = []
     wall = oa._wall
     peak = 0.0 if wall is not None else None
+    gaps: dict[int, float] = {}  # frame -> the larger gap growth of the two walls, px
+    gap_max = 0.0 if wall is not None else None
     for i in range(1, cam.n_frames):
         img = cam.image(i)[0]
         up = oa.update(piv(prev, img, preset=preset), img, index=i, time_s=(i - u0) * INTERVAL_S)
         events += [{"kind": e.kind, "frame": e.frame, "emitted_frame": e.emitted_frame,
                     "confidence": round(e.confidence, 4), "detail": e.detail} for e in up.events]
-        if wall is not None and wall.fired is None:
-            peak = max(peak, wall.cusum / wall.h)
+        if wall is not None:
+            g = (wall.last.get("gap_growth_left_px", np.nan), wall.last.get("gap_growth_right_px", np.nan))
+            if np.isfinite(g).any():
+                gaps[i] = float(np.nanmax(g))
+                gap_max = max(gap_max, float(np.nanmax(np.abs(g))))
+            if wall.fired is None:
+                peak = max(peak, wall.cusum / wall.h)
         prev = img
+    det = next((e for e in events if e["kind"] == "detachment"), None)
+    at_emit = gaps.get(det["emitted_frame"]) if det is not None else None
     truth_bad = sorted(set(cfg.flash_frames) | set(cfg.defocus_frames))
     flagged = [i for i in range(cam.n_frames) if oa._quality.frame_bad(i)]
     motion = spec.source["motion"]
@@ -174,6 +189,8 @@ def run_chain(spec: RunSpec, *, preset: str = "balanced") -> RunResult:
         truth_onset=None if motion == "still" else u0 + 1, truth_bad=truth_bad, events=events,
         summary={k: float(v) for k, v in oa.summary().items()}, flagged_bad=flagged,
         seconds=time.perf_counter() - t0, peak_evidence=None if peak is None else round(float(peak), 3),
+        mask_gap_at_emit_px=None if at_emit is None else round(at_emit, 2),
+        mask_gap_max_px=None if gap_max is None or motion == "pinned-detach" else round(gap_max, 2),
     )
 
 
@@ -222,6 +239,11 @@ def score(results: list[RunResult]) -> dict[str, Any]:
         row["false_detachments"] = false_det
         peaks = [r.peak_evidence for r in rs if r.truth_detach is None and r.peak_evidence is not None]
         row["peak_evidence_max"] = float(max(peaks)) if peaks else None
+        at_emit = [r.mask_gap_at_emit_px for r in rs
+                   if r.truth_detach is not None and r.mask_gap_at_emit_px is not None]
+        row["mask_gap_at_emit_px"] = _stats(at_emit)
+        jitter = [r.mask_gap_max_px for r in rs if r.truth_detach is None and r.mask_gap_max_px is not None]
+        row["mask_gap_max_px"] = float(max(jitter)) if jitter else None
         s_delay, false_stall, no_base = [], 0, 0
         for r in rs:
             st = _first(r, "stall_end")
@@ -276,12 +298,18 @@ def table(scored: dict[str, Any]) -> str:
             f"{r['runs_without_baseline']} ({r['stall_nan_with_reason']}) | "
             f"{r['bad_frames_found']} / {r['bad_frames_truth']} (+{r['bad_frames_extra']}) |")
     lines += ["", "| kind | boundary stall - detach, frames, med / max | hourglass events | "
-              "largest detachment evidence of a gel that holds (x threshold) |", "|---|---|---|---|"]
+              "largest detachment evidence of a gel that holds (x threshold) | gel edge off its wall in the masks "
+              "at emission, px, med / max | largest move of a holding gel's edge in the masks, px |",
+              "|---|---|---|---|---|---|"]
     for kind, r in scored["kinds"].items():
         b = r["boundary_stall_minus_detach"]
         pk = r.get("peak_evidence_max")
+        ge = r.get("mask_gap_at_emit_px") or {"median": None, "max": None}
+        gm = r.get("mask_gap_max_px")
         lines.append(f"| {kind} | {f(b['median'])} / {f(b['max'])} | {r['hourglass_events']} | "
-                     f"{'-' if pk is None else f'{pk:.2f}'} |")
+                     f"{'-' if pk is None else f'{pk:.2f}'} | "
+                     f"{'-' if ge['median'] is None else f(ge['median']) + ' / ' + f(ge['max'])} | "
+                     f"{'-' if gm is None else f'{gm:.1f}'} |")
     lines += ["", "| confidence | detachment events | correct |", "|---|---|---|"]
     for c in scored["calibration"]:
         share = "-" if c["correct"] is None else f"{100 * c['correct']:.0f} %"
