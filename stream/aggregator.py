@@ -96,6 +96,7 @@ class Aggregator:
         self.pub: zmq.Socket | None = None
         self.last_update: Update | None = None
         self.received: list[int] = []  # result seqs taken in, not yet confirmed to the source
+        self.first_written: float | None = None  # unix time the first pair's metrics were written
 
     @property
     def online(self) -> OnlineAnalysis | None:
@@ -274,7 +275,12 @@ class Aggregator:
         for ev in upd.events:
             self._event(ev)
         timings["sinks_s"] = time.perf_counter() - t2
-        timings["latency_s"] = time.time() - h.wall_time
+        now = time.time()
+        timings["latency_s"] = now - h.wall_time
+        if self.first_written is None:
+            self.first_written = now
+        elif h.wall_time >= self.first_written:  # read once the pipeline was up: no start-up backlog in it
+            timings["latency_steady_s"] = timings["latency_s"]
         self.timings.append(timings)
         self.counts["results"] += 1
         metrics = _finite_or_none(upd.metrics)
@@ -363,6 +369,7 @@ class Aggregator:
                           "aggregator": {k: int(v) for k, v in self.counts.items()}},
             analysis_summary=self._analysis_summary(),
             uncaging=self.clock.summary() if self.clock is not None else {},
+            timings=self.timing_stats(),
         )
         self._write_offline()
         if self.start is not None:  # live consumers learn that the run is over (lossy, like every PUB message)
@@ -400,13 +407,27 @@ class Aggregator:
             self.counts["analysis_summary_errors"] += 1
             return {}
 
+    def timing_stats(self) -> dict[str, dict[str, float]]:
+        """p50, p95, mean, max and n of every per-pair time of the last `SUMMARY_PAIRS` pairs, by key."""
+        keys = sorted({k for t in self.timings for k in t})
+        out: dict[str, dict[str, float]] = {}
+        for key in keys:
+            vals = np.array([t[key] for t in self.timings if key in t], np.float64)
+            vals = vals[np.isfinite(vals)]
+            if vals.size:
+                p50, p95 = np.percentile(vals, [50.0, 95.0])
+                out[key] = {"p50": float(p50), "p95": float(p95), "mean": float(vals.mean()),
+                            "max": float(vals.max()), "n": float(vals.size)}
+        return out
+
     def summary(self, doc: dict[str, Any]) -> dict[str, Any]:
         """A short summary of the run (printed by ``gelstream demo``)."""
         tim: dict[str, float] = {}
-        for key in ("piv_s", "analysis_s", "sinks_s", "latency_s"):
-            vals = [t[key] for t in self.timings if key in t]
-            if vals:
-                tim[f"{key[:-2]}_median_s"] = float(np.median(vals))
+        stats = self.timing_stats()
+        for which in ("median", "p95"):
+            for key in ("piv_s", "analysis_s", "sinks_s", "latency_s"):
+                if key in stats:
+                    tim[f"{key[:-2]}_{which}_s"] = stats[key]["p50" if which == "median" else "p95"]
         return {
             "run_stop": doc, "frames": self.counts["frames_recorded"], "results": self.counts["results"],
             "mean_hencky_areal": self.hencky_sum[0] / self.hencky_sum[1] if self.hencky_sum[1] else None,

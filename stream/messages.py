@@ -196,6 +196,12 @@ class RunStop(_Header):
     uncaging: dict[str, Any] = Field(
         default_factory=dict, description="How t = 0 was set (method, frame, offset_s, note); set by the aggregator."
     )
+    timings: dict[str, dict[str, float]] = Field(
+        default_factory=dict, description="Per-pair stage times of the run's last 1000 pairs, s, by key (piv_s, "
+        "queue_s, analysis_s, sinks_s, latency_s: frame read to metrics written, latency_steady_s: the same for the "
+        "frames read after the first pair's metrics were written), each {p50, p95, mean, max, n}; "
+        "set by the aggregator."
+    )
 
 
 class Heartbeat(_Header):

@@ -29,19 +29,49 @@ def test_cli_timing_lines_are_read_in_seconds():
     assert bl._cli_timings("no timings") == {}
 
 
-def test_sustained_time_is_the_two_length_difference():
+def test_sustained_time_is_the_two_length_difference_and_the_in_run_slope():
+    # updates: start-up 3 s, then one every 0.25 s (the first ones faster: a backlog drains)
+    times = [3.0, 3.05, 3.1] + [3.1 + 0.25 * k for k in range(1, 30)]
+
     def run(wall, cpu_w):
-        return {"wall_s": wall, "cpu_s": {"source": 1.0, "worker-0": cpu_w, "aggregator": 2.0},
+        return {"wall_s": wall, "cpu_s": {"source": 1.0, "worker-0": cpu_w, "aggregator": 2.0, "supervisor": 0.5},
                 "rss_peak_bytes": {"worker-0": 2**30}, "startup_s": 3.0, "latency_p50_s": 0.2,
-                "latency_p95_s": 0.3, "piv_median_s": 0.1, "mean_hencky_areal": -0.004, "reason": "completed"}
+                "latency_p95_s": 0.3, "latency_steady_p50_s": None, "latency_steady_p95_s": 0.4,
+                "piv_median_s": 0.1, "mean_hencky_areal": -0.004, "reason": "completed",
+                "in_run_s_per_frame": bl.in_run_s_per_frame(times), "startup_phases": {"first_update": 3.0},
+                "stage_timings": {}}
 
     cell = {"engine_s_per_pair": 0.1, "windef_s_per_pair": 1.2, "import_s": 2.0}
     bl.summarise(cell, {10: run(8.0, 1.0), 30: run(12.0, 3.0)}, 10, 30)
     approx = pytest.approx
     assert cell["sustained_s_per_frame"] == approx(0.2)  # (12 - 8) / 20: start-up cancels
-    assert cell["overhead_x_engine"] == approx(2.0) and cell["x_windef"] == approx(6.0)
+    assert cell["in_run_s_per_frame"] == approx(0.25)  # past the first quarter: the steady rate
+    assert cell["overhead_x_engine"] == approx(2.5) and cell["x_windef"] == approx(4.8)
+    assert cell["two_length_x_engine"] == approx(2.0)
     assert cell["cpu_s_per_frame"]["workers"] == approx(0.1) and cell["cpu_s_per_frame"]["source"] == 0.0
-    assert cell["startup_x_import"] == approx(1.5) and cell["latency_p95_x_piv"] == approx(3.0)
+    assert cell["startup_x_import"] == approx(1.5) and cell["latency_p95_x_piv"] == approx(4.0)  # the steady p95
     assert cell["worker_rss_peak_mib"] == 1024
-    assert "| 0.200 |" in bl.markdown([{**cell, "size": 512, "preset": "balanced", "workers": 1, "pacing": "max",
-                                        "truth_hencky_per_step": -0.004}])
+    table = bl.markdown([{**cell, "size": 512, "preset": "balanced", "workers": 1, "pacing": "max",
+                          "truth_hencky_per_step": -0.004}])
+    assert "| 0.250 | 0.200 |" in table and "| 400 |" in table
+
+
+def test_too_few_updates_give_no_in_run_rate():
+    assert bl.in_run_s_per_frame([1.0, 2.0, 3.0]) is None
+
+
+def test_start_up_phases_are_read_from_the_run_log():
+    import datetime as dt
+
+    t0 = dt.datetime(2026, 12, 16, 17, 0, 0).timestamp()
+    log = "\n".join([
+        "[pipeline] started aggregator pid 11",
+        "[aggregator] 2026-12-16 17:00:01,500 gelstream.aggregator INFO listening: collect=tcp://127.0.0.1:5",
+        "[source] 2026-12-16 17:00:01,200 gelstream.source INFO listening: work=tcp://127.0.0.1:6",
+        "[aggregator] 2026-12-16 17:00:02,250 gelstream.aggregator INFO run r: 10 tiff frames of uint16 (8, 8)",
+        "[worker-0] 2026-12-16 17:00:01,900 gelstream.worker INFO w: run r, PIV {}",
+        "[source] 2026-12-16 17:00:02,000 gelstream.source INFO first worker w ready after 0.80 s",
+    ])
+    ph = bl.startup_phases(log, t0)
+    assert ph == {"aggregator_up": 1.5, "source_up": 1.2, "sinks_open": 2.25, "worker_up": 1.9,
+                  "first_worker_ready": 2.0}

@@ -124,6 +124,7 @@ class _Watcher(threading.Thread):
         self.hwm: dict[str, int] = {}
         self.first_update_s: float | None = None
         self.updates = 0
+        self.update_times: list[float] = []  # s since t0 of every ``update`` seen
 
     def _read_pids(self) -> None:
         log = self.out / "run.log"
@@ -148,10 +149,13 @@ class _Watcher(threading.Thread):
 
         ctx = zmq.Context()
         sub = None
+        sampled = -SAMPLE_S
         try:
             while not self.stop.is_set():
-                self._read_pids()
-                self._sample()
+                if time.perf_counter() - sampled >= SAMPLE_S:  # /proc and run.log: every SAMPLE_S
+                    self._read_pids()
+                    self._sample()
+                    sampled = time.perf_counter()
                 if sub is None and (self.out / "endpoints.json").exists():
                     try:
                         ep = json.loads((self.out / "endpoints.json").read_text())["events"]
@@ -162,15 +166,17 @@ class _Watcher(threading.Thread):
                         sub.setsockopt(zmq.LINGER, 0)
                         sub.setsockopt(zmq.SUBSCRIBE, b"update")
                         sub.connect(ep)
-                if sub is not None:
+                if sub is None:
+                    time.sleep(0.02)
+                    continue
+                if sub.poll(20):  # updates are time-stamped to ~the poll period
                     while sub.poll(0):
                         sub.recv_multipart()
+                        now = time.perf_counter() - self.t0
                         self.updates += 1
+                        self.update_times.append(now)
                         if self.first_update_s is None:
-                            self.first_update_s = time.perf_counter() - self.t0
-                    sub.poll(int(SAMPLE_S * 1000))
-                else:
-                    time.sleep(0.02)
+                            self.first_update_s = now
         finally:
             if sub is not None:
                 sub.close(0)
@@ -202,33 +208,87 @@ def _run_stop(h5: Path) -> dict[str, Any]:
     return doc
 
 
+LOG_LINE = re.compile(r"^\[(\S+)\] (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) \S+ \S+ (.*)$")
+PHASES = {  # start-up phase -> (stage prefix, text of its log line; None: the stage's first line)
+    "source_up": ("source", None), "aggregator_up": ("aggregator", None), "worker_up": ("worker-0", None),
+    "sinks_open": ("aggregator", "frames of"), "first_worker_ready": ("source", "first worker"),
+    "worker_warm": ("worker-0", "warm"),
+}
+"""Where the start-up goes: seconds from the command to each stage's first log line (its imports done), to the
+aggregator's sinks open, to the first worker's credit at the source, to the worker's kernels warm."""
+
+
+def startup_phases(log_text: str, t0_wall: float) -> dict[str, float]:
+    """Seconds from ``t0_wall`` (unix time of the command) to each of `PHASES`, from the stages' run.log lines."""
+    import datetime as dt
+
+    out: dict[str, float] = {}
+    for line in log_text.splitlines():
+        m = LOG_LINE.match(line)
+        if not m:
+            continue
+        stage, stamp, text = m.groups()
+        t = dt.datetime.strptime(stamp, "%Y-%m-%d %H:%M:%S,%f").timestamp() - t0_wall
+        for name, (who, marker) in PHASES.items():
+            if name not in out and stage == who and (marker is None or marker in text):
+                out[name] = round(t, 3)
+    return out
+
+
+def in_run_s_per_frame(update_times: list[float]) -> float | None:
+    """Steady time per frame within one run: the slope of the ``update`` arrival times past the first quarter."""
+    n = len(update_times)
+    if n < 8:
+        return None
+    lo, hi = n // 4, n - 1
+    return (update_times[hi] - update_times[lo]) / (hi - lo)
+
+
+def _stat(timings: dict[str, Any], key: str, which: str) -> float | None:
+    v = (timings.get(key) or {}).get(which)
+    return float(v) if v is not None else None
+
+
 def run_cli(stack: Path, scene: Path, out: Path, *, workers: int, pacing: str, timeout_s: float) -> dict[str, Any]:
     """One ``gelstream replay`` run; its wall time, start-up, stage CPU and RSS, latency, strain."""
     cmd = [sys.executable, "-m", "gelstream", "replay", str(stack), "--out", str(out), "--overwrite",
            "--workers", str(workers), "--no-progress", "--scene", str(scene)]
     cmd += ["--max-speed"] if pacing == "max" else ["--speed", "1"]
-    t0 = time.perf_counter()
+    t0_wall, t0 = time.time(), time.perf_counter()
     w = _Watcher(out, t0)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    w.pids["supervisor"] = proc.pid
     w.start()
     try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+        stdout, stderr = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        stdout, stderr = proc.communicate()
+        raise
     finally:
         wall = time.perf_counter() - t0
         w.stop.set()
         w.join(5)
     if proc.returncode not in (0, 3):
-        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stdout[-2000:]}\n{proc.stderr[-2000:]}")
+        raise RuntimeError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{stdout[-2000:]}\n{stderr[-2000:]}")
     stop = _run_stop(out / "run.h5")
     timings = stop.get("timings") or {}
-    med = _cli_timings(proc.stdout)
-    p95 = _cli_timings(proc.stdout, "p95")
-    lat = timings.get("latency_s") or {}
+    med = _cli_timings(stdout)
+    p95 = _cli_timings(stdout, "p95")
+    log_text = (out / "run.log").read_text(errors="replace") if (out / "run.log").exists() else ""
+    phases = startup_phases(log_text, t0_wall)
+    if w.first_update_s is not None:
+        phases["first_update"] = round(w.first_update_s, 3)
     hencky = [h for h in stop.get("_hencky", []) if np.isfinite(h)]
     return {
-        "wall_s": wall, "startup_s": w.first_update_s, "updates": w.updates,
+        "wall_s": wall, "startup_s": w.first_update_s, "updates": w.updates, "startup_phases": phases,
+        "in_run_s_per_frame": in_run_s_per_frame(w.update_times),
         "cpu_s": dict(w.cpu), "rss_peak_bytes": dict(w.hwm),
-        "latency_p50_s": lat.get("p50", med.get("latency")), "latency_p95_s": lat.get("p95", p95.get("latency")),
-        "piv_median_s": (timings.get("piv_s") or {}).get("p50", med.get("piv")),
+        "latency_p50_s": _stat(timings, "latency_s", "p50") or med.get("latency"),
+        "latency_p95_s": _stat(timings, "latency_s", "p95") or p95.get("latency"),
+        "latency_steady_p50_s": _stat(timings, "latency_steady_s", "p50"),
+        "latency_steady_p95_s": _stat(timings, "latency_steady_s", "p95"),
+        "piv_median_s": _stat(timings, "piv_s", "p50") or med.get("piv"),
         "stage_timings": timings, "cli_medians": med, "cli_p95": p95,
         "results": (stop.get("counts") or {}).get("results"), "reason": stop.get("reason"),
         "mean_hencky_areal": float(np.mean(hencky)) if hencky else None,
@@ -291,11 +351,13 @@ def bench(sizes, presets, workers, pacings, *, quick: bool, windef: bool, timeou
     """Every (size, preset, workers, pacing) cell; returns ``{"rows": [...], "import_s": ..., ...}``."""
     lengths = QUICK_LENGTHS if quick else LENGTHS
     rows: list[dict[str, Any]] = []
-    imp = import_time()
-    log(f"fresh interpreter importing the stack: {imp:.2f} s")
+    imports: list[float] = []
     with tempfile.TemporaryDirectory(prefix="bench-live-") as tmp:
         tmpd = Path(tmp)
         for n in sizes:
+            imp = import_time()  # in the same run, just before this size's pipelines
+            imports.append(imp)
+            log(f"fresh interpreter importing the stack: {imp:.2f} s")
             short, long_ = lengths[n]
             stack = contraction_stack(n, long_)
             ref = {"windef_s_per_pair": windef_per_pair(stack, 1 if n >= 2048 else 2) if windef else None}
@@ -311,7 +373,7 @@ def bench(sizes, presets, workers, pacings, *, quick: bool, windef: bool, timeou
                     sustained = None
                     for pacing in sorted(pacings):  # max first: its sustained time sets the real interval
                         interval = max(0.05, REAL_INTERVAL_X * eng["s_per_pair"],
-                                       REAL_INTERVAL_SUSTAINED_X * (sustained or 0.0))
+                                       REAL_INTERVAL_SUSTAINED_X * (sustained or 0.0))  # keeps up
                         interval = round(interval, 2)
                         scene = tmpd / f"scene-{preset}-{interval}.toml"
                         write_scene(scene, preset, interval, paths[short])
@@ -324,32 +386,47 @@ def bench(sizes, presets, workers, pacings, *, quick: bool, windef: bool, timeou
                                            workers=nw, pacing=pacing, timeout_s=timeout_s) for k in ks}
                         cell["runs"] = {str(k): r for k, r in runs.items()}
                         summarise(cell, runs, short, long_)
-                        sustained = cell.get("sustained_s_per_frame", sustained)
+                        sustained = cell.get("in_run_s_per_frame") or sustained
                         rows.append(cell)
                         log(row_line(cell))
-    return {"rows": rows, "import_s": imp, "cpus": os.cpu_count(), "rate": RATE}
+    return {"rows": rows, "import_s": imports, "cpus": os.cpu_count(), "rate": RATE,
+            "load_avg": os.getloadavg()}
 
 
 def summarise(cell: dict[str, Any], runs: dict[int, dict[str, Any]], short: int, long_: int) -> None:
-    """Derived numbers of one cell: sustained s/frame, ratios, per-frame CPU, worker RSS."""
+    """Derived numbers of one cell: sustained s/frame, ratios, per-frame CPU, latency, start-up, worker RSS.
+
+    ``in_run_s_per_frame`` (the steady slope of the metrics updates within the long run) is the sustained
+    time the targets are judged on; ``sustained_s_per_frame`` (the two-length difference) is kept beside it.
+    """
     last = runs[max(runs)]
+    cell["in_run_s_per_frame"] = last["in_run_s_per_frame"]
     if len(runs) == 2:
         cell["sustained_s_per_frame"] = (runs[long_]["wall_s"] - runs[short]["wall_s"]) / (long_ - short)
-        cell["overhead_x_engine"] = cell["sustained_s_per_frame"] / cell["engine_s_per_pair"]
-        if cell.get("windef_s_per_pair"):
-            cell["x_windef"] = cell["windef_s_per_pair"] / cell["sustained_s_per_frame"]
+        cell["two_length_x_engine"] = cell["sustained_s_per_frame"] / cell["engine_s_per_pair"]
         cpu = {k: (runs[long_]["cpu_s"].get(k, 0) - runs[short]["cpu_s"].get(k, 0)) / (long_ - short)
                for k in set(runs[long_]["cpu_s"]) | set(runs[short]["cpu_s"])}
         cell["cpu_s_per_frame"] = {"source": cpu.get("source", 0.0), "aggregator": cpu.get("aggregator", 0.0),
-                                   "workers": sum(v for k, v in cpu.items() if k.startswith("worker"))}
+                                   "workers": sum(v for k, v in cpu.items() if k.startswith("worker")),
+                                   "supervisor": cpu.get("supervisor", 0.0)}
+    steady = cell["in_run_s_per_frame"]
+    if steady:
+        cell["overhead_x_engine"] = steady / cell["engine_s_per_pair"]
+        if cell.get("windef_s_per_pair"):
+            cell["x_windef"] = cell["windef_s_per_pair"] / steady
     first = runs[min(runs)]
     cell["startup_s"] = first["startup_s"]
+    cell["startup_phases"] = first["startup_phases"]
     cell["startup_x_import"] = first["startup_s"] / cell["import_s"] if first["startup_s"] else None
     cell["latency_p50_s"], cell["latency_p95_s"] = last["latency_p50_s"], last["latency_p95_s"]
+    cell["latency_steady_p50_s"] = last["latency_steady_p50_s"]
+    cell["latency_steady_p95_s"] = last["latency_steady_p95_s"]
     piv_s = last["piv_median_s"] or cell["engine_s_per_pair"]
     cell["piv_in_pipeline_s"] = last["piv_median_s"]
-    if cell["latency_p95_s"]:
-        cell["latency_p95_x_piv"] = cell["latency_p95_s"] / piv_s
+    p95 = cell["latency_steady_p95_s"] or cell["latency_p95_s"]
+    if p95:
+        cell["latency_p95_x_piv"] = p95 / piv_s
+    cell["stage_timings"] = last["stage_timings"]
     cell["worker_rss_peak_mib"] = max((v for k, v in last["rss_peak_bytes"].items() if k.startswith("worker")),
                                       default=0) / 2**20
     cell["mean_hencky_areal"] = last["mean_hencky_areal"]
@@ -362,25 +439,28 @@ def _f(x: Any, fmt: str) -> str:
 
 COLUMNS = [
     ("size", "size", "d"), ("preset", "preset", "s"), ("w", "workers", "d"), ("pacing", "pacing", "s"),
-    ("s/frame", "sustained_s_per_frame", ".3f"), ("engine s/pair", "engine_s_per_pair", ".3f"),
-    ("x engine", "overhead_x_engine", ".2f"), ("x windef", "x_windef", ".1f"),
-    ("start-up s", "startup_s", ".1f"), ("x import", "startup_x_import", ".1f"),
-    ("lat p50 ms", "latency_p50_s", ".0f"), ("lat p95 ms", "latency_p95_s", ".0f"),
+    ("s/frame", "in_run_s_per_frame", ".3f"), ("2-length s/frame", "sustained_s_per_frame", ".3f"),
+    ("engine s/pair", "engine_s_per_pair", ".3f"), ("x engine", "overhead_x_engine", ".2f"),
+    ("x windef", "x_windef", ".1f"), ("start-up s", "startup_s", ".1f"), ("x import", "startup_x_import", ".1f"),
+    ("lat p50 ms", "latency_p50", ".0f"), ("lat p95 ms", "latency_p95", ".0f"),
     ("p95 x piv", "latency_p95_x_piv", ".2f"),
-    ("CPU src/wrk/agg s per frame", "cpu", "s"), ("worker RSS MiB", "worker_rss_peak_mib", ".0f"),
+    ("CPU src/wrk/agg/sup s per frame", "cpu", "s"), ("worker RSS MiB", "worker_rss_peak_mib", ".0f"),
     ("hencky/step (truth)", "hencky", "s"),
 ]
+"""Latency: frame read -> metrics written, over the frames read after the first metrics (no start-up backlog)."""
 
 
 def _cell(row: dict[str, Any], key: str, fmt: str) -> str:
     if key == "cpu":
         c = row.get("cpu_s_per_frame")
-        return "n/a" if not c else f"{c['source']:.3f}/{c['workers']:.3f}/{c['aggregator']:.3f}"
+        return "n/a" if not c else "/".join(f"{c.get(k, float('nan')):.3f}"
+                                            for k in ("source", "workers", "aggregator", "supervisor"))
+    if key in ("latency_p50", "latency_p95"):
+        x = row.get(f"latency_steady_{key[8:]}_s") or row.get(f"{key}_s")
+        return _f(None if x is None else x * 1e3, fmt)
     if key == "hencky":
         return f"{_f(row.get('mean_hencky_areal'), '+.5f')} ({row['truth_hencky_per_step']:+.5f})"
     x = row.get(key)
-    if key.startswith("latency") and key.endswith("_s") and x is not None:
-        x = x * 1e3
     return _f(x, fmt) if fmt != "s" and fmt != "d" else str(x)
 
 

@@ -31,9 +31,10 @@ def print_summary(summary: dict[str, Any], *, title: str) -> None:
     if unc.get("note"):
         lines.append(f"  t = 0: {unc['note']}")
     tim = summary.get("timings", {})
-    if tim:
-        lines.append("  timings (median): " + ", ".join(f"{k.replace('_median_s', '')} {v * 1e3:.1f} ms"
-                                                      for k, v in tim.items()))
+    for which in ("median", "p95"):
+        sel = {k.replace(f"_{which}_s", ""): v for k, v in tim.items() if k.endswith(f"_{which}_s")}
+        if sel:
+            lines.append(f"  timings ({which}): " + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in sel.items()))
     if bad:
         total = sum(sum(per.values()) for per in bad.values())
         lines.append(f"  bad input counted: {total} (" + "; ".join(
