@@ -13,7 +13,6 @@ import logging
 import re
 
 import numpy as np
-from scipy.stats import trim_mean
 
 from gelstream.errors import InputError
 
@@ -47,7 +46,21 @@ def robust_mean(image: np.ndarray) -> float:
     a = np.asarray(image).ravel()
     a = a[:: max(1, a.size // ROBUST_MAX_SAMPLES)].astype(np.float64)
     a = a[np.isfinite(a)]
-    return float(trim_mean(a, ROBUST_TRIM)) if a.size else float("nan")
+    return trimmed_mean(a, ROBUST_TRIM) if a.size else float("nan")
+
+
+def trimmed_mean(a: np.ndarray, proportion: float) -> float:
+    """`scipy.stats.trim_mean` of a 1-D array, the same steps (so the same float), without importing scipy.stats.
+
+    scipy.stats costs ~0.5 s of import in every stage that reads a frame's signal (source, aggregator,
+    the replay's probe), on the pipeline's start-up path; tests compare the two.
+    """
+    n = a.size
+    low = int(proportion * n)
+    high = n - low
+    if low > high:
+        raise ValueError("Proportion too big.")
+    return float(np.mean(np.partition(a, (low, high - 1))[low:high]))
 
 
 def natural_key(name: str) -> list[object]:

@@ -26,8 +26,7 @@ import numpy as np
 from gelstream.errors import bad_value
 
 from .kernels import piv_warp_cubic
-
-INTERPOLATIONS = ("bspline", "cubic", "cv2_cubic", "cv2_linear")
+from .piv_presets import INTERPOLATIONS
 
 
 def _bspline_fir(half: int = 7) -> np.ndarray:

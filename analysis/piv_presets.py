@@ -10,8 +10,11 @@ from typing import Any
 
 from gelstream.errors import ConfigError, bad_value
 
-from .piv_deform import INTERPOLATIONS
 from .piv_subpixel import SUBPIXEL_METHODS
+
+INTERPOLATIONS = ("bspline", "cubic", "cv2_cubic", "cv2_linear")
+"""Image interpolations of the deformation (`piv_deform.deform`); here so that resolving a preset (the
+aggregator's run.h5 attributes) imports neither OpenCV nor numba."""
 
 ENGINES = ("piv", "dis", "farneback")
 

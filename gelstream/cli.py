@@ -17,15 +17,20 @@ from gelstream.errors import GelstreamError
 COMMANDS = ["demo", "run", "scenes", "replay", "batch", "sim", "report", "source", "worker", "aggregator", "keys"]
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser with every available subcommand."""
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser with every available subcommand (``only``: with that one alone).
+
+    A command line that names its subcommand builds the parser of that one only, so that a stage
+    process does not import every other command (``sim`` lists its scenes from the simulator, numba
+    included).
+    """
     parser = argparse.ArgumentParser(
         prog="gelstream", description="Real-time streaming analysis of contracting active gels."
     )
     parser.add_argument("--version", action="version", version=f"gelstream {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in COMMANDS:
+    for name in COMMANDS if only is None else [only]:
         try:
             module = importlib.import_module(f"gelstream.commands.{name}")
         except ModuleNotFoundError as err:
@@ -47,7 +52,9 @@ def _description(module: object) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status."""
-    parser = build_parser()
+    words = sys.argv[1:] if argv is None else list(argv)
+    named = next((w for w in words if not w.startswith("-")), None)
+    parser = build_parser(only=named if named in COMMANDS else None)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

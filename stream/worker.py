@@ -127,6 +127,16 @@ class PairAnalyser:
         return field, {"nonfinite_px": nonfinite, "blank": blank}
 
 
+def _warm_up(worker: str) -> None:
+    """`gelstream.analysis.warm_up` (every kernel loaded, the thread pool started), logged; never raises."""
+    from gelstream.analysis import warm_up
+
+    try:
+        log.info("%s: PIV kernels warm in %.2f s", worker, warm_up())
+    except Exception as err:  # the first pair then pays for it, as before
+        log.warning("%s: warming the PIV kernels failed: %s", worker, err)
+
+
 def _heartbeats(ctx: zmq.Context, endpoint: str, worker: str, period_s: float, done: threading.Event,
                 run_id: list[str], keys: CurveKeys | None = None) -> None:
     sock = make_socket(ctx, zmq.DEALER, hwm=2, connect=endpoint, identity=f"{worker}.hb".encode(), keys=keys)
@@ -207,10 +217,13 @@ class _WorkerStage:
         self.counts: Counter = Counter()
         self.analyser: PairAnalyser | None = None
         self.graceful = False
+        # numba's cache loads and its thread pool starts while the worker waits for its first pair
+        self.warm = threading.Thread(target=_warm_up, args=(self.worker,), daemon=True, name="numba-warm-up")
 
     def loop(self) -> None:
         """Announce the credit, then take documents until the run stops or the source is gone."""
         self.hb.start()
+        self.warm.start()
         liveness = Liveness(self.cfg.peer_timeout_s)
         started, contact = time.monotonic(), False
         self.dealer.send_multipart(doc_parts(Ready(run_id="", worker=self.worker, credit=self.credit)))
@@ -257,6 +270,8 @@ class _WorkerStage:
         except ProtocolError as err:
             count_bad(err, self.counts, log, where=f"{self.worker} work socket")
             return True
+        if self.warm.is_alive():  # never two PIVs at once (numba's workqueue pool is not thread-safe)
+            self.warm.join()
         t0 = time.perf_counter()
         if self.analyser is None:
             field, diag = None, {"error": "no_run_start: the pair came before the run's settings"}
