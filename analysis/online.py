@@ -12,6 +12,7 @@ before the flash), as ``/frames/time_s`` in run.h5.
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -37,6 +38,8 @@ from .strain import nanmean_or_nan, strain_field
 from .stress import activity, decay_rates_around, moments, stress, t_relax, tensor_activity_and_moments
 from .timing import STALL_REASON_CODES, PhaseTracker, StallDetector, rise_time
 from .vectorfield import VectorField
+
+log = logging.getLogger(__name__)
 
 METRIC_NAMES = (
     "hencky_areal", "hencky_areal_cum", "hencky_paper", "hencky_paper_cum", "boundary_hencky_cum",
@@ -276,6 +279,7 @@ class OnlineAnalysis:
         self._emit_stall = "stall_end" in events
         self._phases = PhaseTracker(m_frames=int(stall_m_frames))
         self._prev_seg: Segmentation | None = None
+        self._shallow_warned: set[str] = set()
         self._series: dict[str, list[float]] = {k: [] for k in ("time_s", "hencky_areal", "hencky_areal_cum",
                                                                  "boundary_hencky_cum", "activity", "bad_pair",
                                                                  "m_ee", "m_ed", "m_dd")}
@@ -355,20 +359,29 @@ class OnlineAnalysis:
         # windows inside the gel: the mask of the earlier frame (the field's reference), sampled at the nodes
         ref_seg = self._prev_seg if self._prev_seg is not None else seg
         gx, gy = np.meshgrid(field.x, field.y)
-        gel_nodes = _sample_mask(ref_seg, gx, gy) if ref_seg is not None and ref_seg.area_px > 0 else None
-        in_gel = _interior(gel_nodes, self.k)
+        has_ref = ref_seg is not None and ref_seg.area_px > 0
+        gel_nodes = _sample_mask(ref_seg, gx, gy) if has_ref else None
+        core = _window_core(ref_seg, _window_px(field)) if has_ref else None
+        core_nodes = None if core is None else _sample_mask(ref_seg, gx, gy, core)
+        in_gel = self._interior(gel_nodes, core_nodes, index, "nodes")
 
         m["hencky_areal"] = nanmean_or_nan(st.hencky_areal, in_gel)
-        # the stall's field signal: the median step over the gel's interior (windows at a moving edge are outliers)
-        vals = st.hencky_areal[in_gel] if in_gel is not None and in_gel.shape == st.hencky_areal.shape \
+        # the stall's field signal: the median step over the gel's stencil interior (the median is robust to the
+        # edge windows, and a small gel keeps enough nodes for the detector's baseline)
+        stall_nodes = _interior(gel_nodes, self.k)
+        vals = st.hencky_areal[stall_nodes] if stall_nodes is not None and stall_nodes.shape == st.hencky_areal.shape \
             else np.ravel(st.hencky_areal)
         vals = vals[np.isfinite(vals)]
         stall_signal = float(np.median(vals)) if vals.size else nan
         m["hencky_paper"] = nanmean_or_nan(st.hencky_paper, in_gel)
         m["hencky_paper_cum"] = self._paper.add(m["hencky_paper"])
         lag_mask = None
-        if ref_seg is not None and ref_seg.area_px > 0 and self._lag.shape is not None:
-            lag_mask = _interior(_sample_mask(ref_seg, self._lag.px, self._lag.py), self.k)
+        if has_ref and self._lag.shape is None:
+            lag_mask = in_gel  # the first pair: the material points still sit on the field's nodes
+        elif has_ref:
+            lag_mask = self._interior(_sample_mask(ref_seg, self._lag.px, self._lag.py),
+                                      _sample_mask(ref_seg, self._lag.px, self._lag.py, core), index,
+                                      "material points")
         m["hencky_areal_cum"] = self._lag.add(field, st, point_mask=lag_mask)
         m["n_lost_points"] = float(self._lag.n_lost)
         m["valid_fraction"] = field.valid_fraction
@@ -446,6 +459,22 @@ class OnlineAnalysis:
         return Event("stall_end", int(i), float(t), conf,
                      f"field step strain left the pre-uncaging floor {b.mean:.2e} +- {self.stall_params['k_sd']:g} x "
                      f"{self._stall.sd:.1e} for {self.stall_params['m_frames']} good pairs")
+
+    def _interior(self, mask: np.ndarray | None, core: np.ndarray | None, index: int, what: str) -> np.ndarray | None:
+        """The points whose PIV window and fit stencil lie in the gel (`_interior` of ``core``).
+
+        A gel smaller than a window plus a stencil has no such point: the stencil interior of the plain
+        mask is used instead (edge windows included, strain under-read), with a warning the first time.
+        """
+        inner = _interior(core, self.k, fallback=False) if core is not None else None
+        if inner is not None and inner.any():
+            return inner
+        if mask is not None and mask.any() and what not in self._shallow_warned:
+            self._shallow_warned.add(what)
+            log.warning("pair %d: no %s with its whole PIV window and %dx%d fit stencil inside the gel (the gel "
+                        "is narrower than a window plus a stencil): the strain uses the gel's edge windows too and "
+                        "under-reads; use smaller windows or a larger field of view", index, what, self.k, self.k)
+        return _interior(mask, self.k)
 
     def _walls_now(self) -> tuple[float, float] | None:
         """The wall columns in the current frame: configured, moved by the drift the wall detector measured."""
@@ -578,27 +607,50 @@ def _validate_k_jmin(k: int, j_min: float) -> None:
         raise bad_value("j_min", j_min, "use a value in (0, 1), e.g. 0.05")
 
 
-def _interior(mask: np.ndarray | None, k: int) -> np.ndarray | None:
+def _interior(mask: np.ndarray | None, k: int, *, fallback: bool = True) -> np.ndarray | None:
     """Nodes whose whole k x k fit stencil lies in the gel (the frame edge does not erode).
 
     A stencil that reaches past the gel's edge fits a plane through vectors that do not
     move with the gel (replaced or background), which under-reads the strain: on the demo's
     finite gel the spatial mean read 9 % low with the edge nodes and 1-2 % without them.
-    Falls back to the mask itself when nothing would be left.
+    With ``fallback`` the mask itself is returned when nothing would be left.
     """
     if mask is None or k < 2:
         return mask
     inner = ndimage.binary_erosion(mask, structure=np.ones((k, k), bool), border_value=1)
-    return inner if inner.any() else mask
+    return inner if inner.any() or not fallback else mask
 
 
-def _sample_mask(seg: Segmentation, px: np.ndarray, py: np.ndarray) -> np.ndarray:
-    """The segmentation mask at frame-px positions (nearest; False outside)."""
+def _window_px(field: VectorField) -> float:
+    """The field's (last-pass) window size in px; the grid step where the field does not say."""
+    w = field.settings.get("window_px") if field.settings else None
+    if isinstance(w, (int, float)) and np.isfinite(w) and w > 0:
+        return float(w)
+    sp = np.asarray(field.spacing_px, float)
+    return float(np.max(sp[np.isfinite(sp)])) if np.isfinite(sp).any() else 0.0
+
+
+def _window_core(seg: Segmentation, window_px: float) -> np.ndarray:
+    """The gel eroded by half a PIV window: points whose whole window lies in the gel (the frame edge does not erode).
+
+    A window that straddles the gel's edge reads the displacement of its material part only
+    (biased toward the gel's inside), which carries into the strain of every stencil that uses it:
+    on the 32x32 lattice runs the mean accumulated strain read 9 % low with those nodes, 2 % without.
+    """
+    half = math.ceil(window_px / (2 * seg.factor) - 1e-6)
+    if half < 1:
+        return np.asarray(seg.mask, bool)
+    return ndimage.minimum_filter(seg.mask.astype(np.uint8), size=2 * half + 1, mode="constant", cval=1) > 0
+
+
+def _sample_mask(seg: Segmentation, px: np.ndarray, py: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """The segmentation mask (or ``mask`` on its working grid) at frame-px positions (nearest; False outside)."""
     f = seg.factor
+    grid = seg.mask if mask is None else mask
     r = np.floor(np.asarray(py) / f).astype(np.intp)
     c = np.floor(np.asarray(px) / f).astype(np.intp)
-    h, w = seg.mask.shape
+    h, w = grid.shape
     ok = (r >= 0) & (r < h) & (c >= 0) & (c < w)
     out = np.zeros(np.shape(px), bool)
-    out[ok] = seg.mask[r[ok], c[ok]]
+    out[ok] = grid[r[ok], c[ok]]
     return out

@@ -254,3 +254,57 @@ def test_set_uncaging_gives_the_detectors_their_baseline_and_emits_a_passed_stal
     (ev,) = [e for e in up.events if e.kind == "stall_end"]
     assert ev.frame == 8 and ev.emitted_frame == 20 and ev.time_s == pytest.approx(2.0)
     assert oa.summary()["stall_time_s"] == pytest.approx(2.0)
+
+
+def _gel_field(mask: np.ndarray, F: np.ndarray, *, window_px: float = 32.0, edge_gain: float = 0.5) -> VectorField:
+    """An exact affine field on the gel; windows that straddle its edge read ``edge_gain`` of it, background 0."""
+    from dataclasses import replace
+
+    from scipy import ndimage
+
+    f = affine_field(F, n=15, spacing=16.0, center=128.0)
+    r, c = np.meshgrid(f.y.astype(int), f.x.astype(int), indexing="ij")
+    inside = mask[r, c]
+    whole = ndimage.minimum_filter(mask.astype(np.uint8), size=int(window_px) + 1, mode="constant", cval=1) > 0
+    gain = np.where(inside, np.where(whole[r, c], 1.0, edge_gain), 0.0)
+    return replace(f, u=(gain * f.u).astype(np.float32), v=(gain * f.v).astype(np.float32),
+                   settings={"engine": "piv", "window_px": window_px, "step_px": 16.0})
+
+
+def test_windows_straddling_the_gel_edge_are_left_out_of_the_strain():
+    # a window across the gel's edge reads only its material part (here half the motion): every node whose
+    # window or fit stencil reaches such a window is dropped, so the finite gel's mean is the exact value
+    F = np.diag([0.99, 0.99])
+    fld = _gel_field(slab(), F)
+    assert (~np.isclose(fld.u, affine_field(F, n=15, spacing=16.0, center=128.0).u) & (fld.u != 0)).sum() > 20
+    oa = OnlineAnalysis(interval_s=1.0)
+    oa.observe_frame(render(slab(), seed=1), index=0)
+    for i in (1, 2):
+        m = oa.update(fld, render(slab(), seed=1 + i), index=i, time_s=float(i)).metrics
+        assert m["hencky_areal"] == pytest.approx(np.log(0.99), rel=1e-4)
+    assert m["hencky_areal_cum"] == pytest.approx(2 * np.log(0.99), rel=2e-3)
+
+
+def test_a_gel_across_the_frame_keeps_its_frame_edge_nodes():
+    # the frame's edge is not the gel's: windows there lie in the gel (PIV keeps them inside the frame)
+    mask = slab(x0=0, x1=256)
+    oa = OnlineAnalysis(interval_s=1.0)
+    oa.observe_frame(render(mask, seed=1), index=0)
+    m = oa.update(_gel_field(mask, np.diag([0.99, 0.99])), render(mask, seed=2), index=1, time_s=1.0).metrics
+    assert m["hencky_areal"] == pytest.approx(np.log(0.99), rel=1e-4)
+    used = oa.offline_arrays()["correlation_mask"].astype(bool)
+    assert used[:, 0].any() and used[:, -1].any() and used.sum() >= 2 * 15
+
+
+def test_a_gel_narrower_than_a_window_keeps_its_nodes_and_warns_once(caplog):
+    mask = slab(y0=118, y1=142)  # 24 px tall: no node has its 32-px window and its stencil inside
+    oa = OnlineAnalysis(interval_s=1.0)
+    oa.observe_frame(render(mask, seed=1), index=0)
+    with caplog.at_level("WARNING", logger="gelstream.analysis.online"):
+        for i in (1, 2, 3):
+            m = oa.update(_gel_field(mask, np.diag([0.99, 0.99])), render(mask, seed=1 + i), index=i,
+                          time_s=float(i)).metrics
+    assert np.isfinite(m["hencky_areal"]) and np.isfinite(m["hencky_areal_cum"])
+    assert m["hencky_areal"] < 0  # the edge windows' contraction, under-read
+    warned = [r for r in caplog.records if "PIV window" in r.getMessage()]
+    assert len(warned) == 2 and all("larger field of view" in r.getMessage() for r in warned)  # nodes, points
