@@ -158,6 +158,10 @@ class OnlineAnalysis:
     segmentation_smooth_px, segmentation_min_contrast : float
         `segmentation.segment_gel`'s ``smooth_px`` and ``min_contrast`` (a sparse network,
         such as a small rendered lattice, needs a lower contrast than a dense gel).
+    piv_window_px : float, optional
+        The PIV's last window side, px, for fields that do not say (``settings["window_px"]``, as the
+        worker's do): the nodes whose window straddles the gel's edge are left out of the strain.
+        None: the grid step.
     """
 
     @classmethod
@@ -171,6 +175,7 @@ class OnlineAnalysis:
         events: Sequence[str] = (),
         pixel_size_um: float = 1.0,
         uncaging_time_s: float = 0.0,
+        piv_window_px: float | None = None,
     ) -> OnlineAnalysis:
         """The analysis a scene's ``metrics`` section asks for (every knob read through `CONFIG_KEYS`).
 
@@ -178,12 +183,13 @@ class OnlineAnalysis:
         ----------
         metrics : MetricsConfig
             The scene's ``metrics`` (any object with its attributes).
-        interval_s, boundary, walls_px, events, pixel_size_um, uncaging_time_s
+        interval_s, boundary, walls_px, events, pixel_size_um, uncaging_time_s, piv_window_px
             The run's own parameters (as for the constructor).
         """
         knobs = {key: attrgetter(path)(metrics) for key, path in CONFIG_KEYS.items()}
         return cls(interval_s=interval_s, boundary=boundary, walls_px=walls_px, events=events,
-                   pixel_size_um=pixel_size_um, uncaging_time_s=uncaging_time_s, **knobs)
+                   pixel_size_um=pixel_size_um, uncaging_time_s=uncaging_time_s, piv_window_px=piv_window_px,
+                   **knobs)
 
     def __init__(
         self,
@@ -214,11 +220,15 @@ class OnlineAnalysis:
         baseline_frames: int = 5,
         segmentation_smooth_px: float = 8.0,
         segmentation_min_contrast: float = 1.0,
+        piv_window_px: float | None = None,
     ) -> None:
         if not (isinstance(interval_s, (int, float)) and math.isfinite(interval_s) and interval_s > 0):
             raise bad_value("interval_s", interval_s, "give the frame interval in seconds (> 0)")
         self._seg_smooth_px = float(segmentation_smooth_px)
         self._seg_min_contrast = float(segmentation_min_contrast)
+        if piv_window_px is not None and not (math.isfinite(piv_window_px) and piv_window_px > 0):
+            raise bad_value("piv_window_px", piv_window_px, "give the PIV's last window side in px (> 0) or None")
+        self.piv_window_px = None if piv_window_px is None else float(piv_window_px)
         if boundary not in ("pinned", "free"):
             raise bad_value("boundary", boundary, "choose 'pinned' or 'free'")
         if boundary == "pinned":
@@ -361,7 +371,7 @@ class OnlineAnalysis:
         gx, gy = np.meshgrid(field.x, field.y)
         has_ref = ref_seg is not None and ref_seg.area_px > 0
         gel_nodes = _sample_mask(ref_seg, gx, gy) if has_ref else None
-        core = _window_core(ref_seg, _window_px(field)) if has_ref else None
+        core = _window_core(ref_seg, _window_px(field, self.piv_window_px)) if has_ref else None
         core_nodes = None if core is None else _sample_mask(ref_seg, gx, gy, core)
         in_gel = self._interior(gel_nodes, core_nodes, index, "nodes")
 
@@ -621,11 +631,13 @@ def _interior(mask: np.ndarray | None, k: int, *, fallback: bool = True) -> np.n
     return inner if inner.any() or not fallback else mask
 
 
-def _window_px(field: VectorField) -> float:
-    """The field's (last-pass) window size in px; the grid step where the field does not say."""
+def _window_px(field: VectorField, configured: float | None = None) -> float:
+    """The field's (last-pass) window size in px; else ``configured``; else the grid step."""
     w = field.settings.get("window_px") if field.settings else None
     if isinstance(w, (int, float)) and np.isfinite(w) and w > 0:
         return float(w)
+    if configured is not None:
+        return float(configured)
     sp = np.asarray(field.spacing_px, float)
     return float(np.max(sp[np.isfinite(sp)])) if np.isfinite(sp).any() else 0.0
 

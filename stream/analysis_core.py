@@ -18,6 +18,7 @@ import numpy as np
 from gelstream.acquisition.checks import robust_mean
 from gelstream.analysis.events import Event
 from gelstream.analysis.online import OnlineAnalysis, OnlineUpdate
+from gelstream.analysis.piv_presets import resolve_settings
 from gelstream.analysis.uncaging import UncagingClock, UncagingResult
 from gelstream.analysis.vectorfield import VectorField
 
@@ -32,6 +33,7 @@ def online_from_scene(scene: Scene, *, interval_s: float) -> OnlineAnalysis:
         scene.metrics, interval_s=interval_s, boundary=b.kind, events=scene.enabled_events(),
         walls_px=(b.left_wall_px, b.right_wall_px) if b.kind == "pinned" else None,
         pixel_size_um=scene.pixel_size_um, uncaging_time_s=scene.uncaging_offset_s,
+        piv_window_px=resolve_settings(scene.piv.preset, scene.piv.window_px).windows[-1],
     )
 
 

@@ -308,3 +308,17 @@ def test_a_gel_narrower_than_a_window_keeps_its_nodes_and_warns_once(caplog):
     assert m["hencky_areal"] < 0  # the edge windows' contraction, under-read
     warned = [r for r in caplog.records if "PIV window" in r.getMessage()]
     assert len(warned) == 2 and all("larger field of view" in r.getMessage() for r in warned)  # nodes, points
+
+
+def test_a_field_without_its_window_uses_the_configured_one():
+    # a field replayed from run.h5 carries no settings: the run's window, given to the analysis, is used
+    mask, F = slab(), np.diag([0.99, 0.99])
+    bare = _gel_field(mask, F)
+    bare = VectorField(x=bare.x, y=bare.y, u=bare.u, v=bare.v, valid=bare.valid, quality=bare.quality)
+    for window, exact in ((32.0, True), (None, False)):
+        oa = OnlineAnalysis(interval_s=1.0, piv_window_px=window)
+        oa.observe_frame(render(mask, seed=1), index=0)
+        m = oa.update(bare, render(mask, seed=2), index=1, time_s=1.0).metrics
+        assert bool(m["hencky_areal"] == pytest.approx(np.log(0.99), rel=1e-4)) is exact
+    with pytest.raises(ConfigError, match="piv_window_px"):
+        OnlineAnalysis(interval_s=1.0, piv_window_px=0.0)
