@@ -113,7 +113,10 @@ def _one_pass(a, b, weight, grid, field, s: PivSettings, *, final: bool, coef=No
     )
     if s.median_threshold > 0:
         valid &= ~normalized_median_outliers(u, v, valid, threshold=s.median_threshold, eps_px=s.median_eps_px)
-    return u, v, valid, inside, ratio.reshape(ny, nx).astype(np.float32)
+    correction = np.nan
+    if field is not None and s.deform and valid.any():
+        correction = float(np.percentile(np.hypot(u - pu, v - pv)[valid], 90))
+    return u, v, valid, inside, ratio.reshape(ny, nx).astype(np.float32), correction
 
 
 def _seed(a, b, weight, s: PivSettings, settings: dict) -> VectorField | None:
@@ -127,7 +130,11 @@ def _seed(a, b, weight, s: PivSettings, settings: dict) -> VectorField | None:
                         min_coverage=s.min_coverage, dis_preset=s.seed_preset)
 
 
-def _run_passes(a, b, weight, passes, field, s: PivSettings):
+def _run_passes(a, b, weight, passes, field, s: PivSettings, settings: dict | None = None):
+    """The passes ``passes`` (window sides), then up to ``refine_passes`` more of the final window while the
+    last one corrected its deformation by more than ``refine_px`` (90th percentile): the window deformation
+    converges over passes, and one pass is not enough where the field it started from was far off (large
+    gradients after a coarse first pass, a predictor from before a change of motion)."""
     if field is not None:
         s = dataclasses.replace(s, deform=s.predictor_deform)
     final_w = passes[-1]
@@ -135,7 +142,12 @@ def _run_passes(a, b, weight, passes, field, s: PivSettings):
     deforms = s.deform and (field is not None or len(passes) > 1)
     coef = bspline_coefficients(b) if s.interp == "bspline" and deforms else None
     cache: dict = {}
-    for k, w in enumerate(passes):
+    refined, corrections = 0, []
+    passes = list(passes)
+    k = -1
+    while k + 1 < len(passes):
+        k += 1
+        w = passes[k]
         final = k == len(passes) - 1
         ov = s.overlap if final or w == final_w else s.coarse_overlap
         if k == 0 and not final and field is None and s.coarse_scale > 1 and w % s.coarse_scale == 0:
@@ -143,12 +155,25 @@ def _run_passes(a, b, weight, passes, field, s: PivSettings):
             if field is not None:
                 continue
         grid = make_grid(a.shape, w, max(1, round(w * (1 - ov))))
-        u, v, valid, inside, ratio = _one_pass(a, b, weight, grid, field, s, final=final, coef=coef, cache=cache)
-        if final:
+        u, v, valid, inside, ratio, corr = _one_pass(a, b, weight, grid, field, s, final=final, coef=coef,
+                                                     cache=cache)
+        if final and np.isfinite(corr):
+            corrections.append(round(corr, 4))
+        # the first extra pass when the correction exceeds refine_px; once the field was shown to be far
+        # off, the next ones follow the convergence down to half of it (near the noise of the correction)
+        if final and not (refined < s.refine_passes and s.refine_px is not None
+                          and corr > (s.refine_px if refined == 0 else 0.5 * s.refine_px)):
             break
         fu, fv = replace_invalid(u, v, valid, np.ones(u.shape, bool))
         field = (grid.x, grid.y, fu, fv) if np.isfinite(fu).all() else None
-    return u, v, valid, inside, ratio, grid, passes
+        if final:
+            if field is None:
+                break
+            refined += 1
+            passes.append(w)
+    if settings is not None and corrections:
+        settings["corrections_px"] = corrections
+    return u, v, valid, inside, ratio, grid, tuple(passes)
 
 
 def _bin(img: np.ndarray, k: int) -> np.ndarray:
@@ -169,7 +194,7 @@ def _binned_pass(a, b, weight, w: int, ov: float, s: PivSettings):
     if grid.ny == 0 or grid.nx == 0 or wk < 8:
         return None
     weight_k = None if weight is None else _bin(weight, k)
-    u, v, valid, _, _ = _one_pass(ak, bk, weight_k, grid, None, s, final=False)
+    u, v, valid, _, _, _ = _one_pass(ak, bk, weight_k, grid, None, s, final=False)
     fu, fv = replace_invalid(u, v, valid, np.ones(u.shape, bool))
     if not np.isfinite(fu).all():
         return None
@@ -185,7 +210,7 @@ def _seeded(a, b, weight, s: PivSettings, settings: dict):
     su, sv = replace_invalid(seed.u, seed.v, seed.valid, np.ones(seed.u.shape, bool))
     if not np.isfinite(su).all():
         return None
-    return _run_passes(a, b, weight, s.predictor_windows, (seed.x, seed.y, su, sv), s)
+    return _run_passes(a, b, weight, s.predictor_windows, (seed.x, seed.y, su, sv), s, settings)
 
 
 _MIN_BORDER_VECTORS = 8
@@ -342,7 +367,7 @@ min_peak_ratio, min_correlation, replace :
     final_w = passes[-1]
     if make_grid(a.shape, final_w, max(1, round(final_w * (1 - s.overlap)))).ny == 0 or min(a.shape) < final_w:
         return _empty(settings, f"frame {a.shape} is smaller than the final window {final_w} px")
-    out = _run_passes(a, b, weight, passes, field, s)
+    out = _run_passes(a, b, weight, passes, field, s, settings)
     if field is None and s.seed == "auto" and out[3].any():
         out = _auto_seed(a, b, weight, out, s, settings)
     if field is not None:
@@ -354,9 +379,9 @@ min_peak_ratio, min_correlation, replace :
             if seed is not None:
                 su, sv = replace_invalid(seed.u, seed.v, seed.valid, np.ones(seed.u.shape, bool))
             if seed is not None and np.isfinite(su).all():
-                out = _run_passes(a, b, weight, s.predictor_windows, (seed.x, seed.y, su, sv), s)
+                out = _run_passes(a, b, weight, s.predictor_windows, (seed.x, seed.y, su, sv), s, settings)
             else:
-                out = _run_passes(a, b, weight, s.windows, None, s)
+                out = _run_passes(a, b, weight, s.windows, None, s, settings)
     u, v, valid, inside, ratio, grid, passes = out
     settings["passes_run"] = list(passes)
     if s.replace:

@@ -37,6 +37,16 @@ class PivSettings:
         squared fewer pixels to transform, for a field that only places the next pass's windows.
     predictor_windows : tuple of int
         Passes used when a predictor field (the previous pair's, or the seed) is given.
+    refine_px : float or None
+        After the last pass, one more pass of the final window runs when it corrected its deformation
+        by more than this (90th percentile over valid vectors, px), and further ones (up to
+        ``refine_passes`` in all) while the correction stays above half of it: the deformation converges
+        over passes, and one pass does not reach the answer where the field it started from was far off
+        (large gradients after a coarse first pass; a predictor from before a change of motion). On
+        OpenPIV's real pairs a converged pass corrects by 0.06-0.07 px, a first pass by 0.10-0.17 px.
+        None: never. Only deformed passes count (``settings["corrections_px"]`` lists them).
+    refine_passes : int
+        Most extra passes ``refine_px`` may add.
     predictor_min_valid : float
         If fewer than this fraction of the vectors seeded by a predictor are valid, the
         predictor is dropped and the full ``windows`` passes run (``settings["predictor_rejected"]``).
@@ -95,6 +105,8 @@ class PivSettings:
     coarse_overlap: float = 0.0
     coarse_scale: int = 1
     predictor_windows: tuple[int, ...] = (32,)
+    refine_px: float | None = None
+    refine_passes: int = 0
     predictor_min_valid: float = 0.5
     seed: str | None = None
     seed_trigger: float = 0.02
@@ -126,7 +138,8 @@ class PivSettings:
 PRESETS: dict[str, PivSettings] = {
     "fast": PivSettings(windows=(64, 32), overlap=0.0, predictor_windows=(32,), deform=False, coarse_scale=2),
     "balanced": PivSettings(
-        windows=(64, 32), overlap=0.5, predictor_windows=(32,), seed="auto", seed_preset="ultrafast"
+        windows=(64, 32), overlap=0.5, predictor_windows=(32,), seed="auto", seed_preset="ultrafast",
+        refine_px=0.2, refine_passes=3,
     ),
     "accurate": PivSettings(
         windows=(64, 32, 32, 32), overlap=0.5, predictor_windows=(32, 32, 32), seed="dis", seed_preset="fast"
@@ -208,6 +221,10 @@ def resolve_settings(preset: str, window_px: int | None = None, **changes: Any) 
             raise bad_value(key, getattr(s, key), "use 'ultrafast', 'fast' or 'medium'")
     if s.coarse_scale < 1:
         raise bad_value("coarse_scale", s.coarse_scale, "use a binning factor of at least 1")
+    if s.refine_px is not None and not s.refine_px > 0:
+        raise bad_value("refine_px", s.refine_px, "use a correction in px > 0, or None to never refine")
+    if s.refine_passes < 0:
+        raise bad_value("refine_passes", s.refine_passes, "use a count >= 0")
     if s.workers < 1:
         raise bad_value("workers", s.workers, "use at least 1 thread")
     return s

@@ -163,9 +163,9 @@ def test_demo_end_to_end_follows_the_truth(tmp_path):
     before, after = measured[h5["frames"]["index"] < 30], measured[h5["frames"]["index"] >= 30]
     assert after.mean() < 3 * before.mean() < 0  # contraction is negative strain; faster once detached
     # the accumulated (Lagrangian) areal strain and the boundary strain end within a few % of the truth.
-    # Measured on this scene (uncaged at frame 5): -0.1451 against -0.1505, 3.5 % under. Most of it is the
-    # first detached pair, where the temporal predictor (the pinned, uniaxial field) lags the sudden isotropic
-    # contraction: 0.24 px RMS there against 0.13 px without a predictor and 0.03 px while pinned.
+    # Measured on this scene (uncaged at frame 5, blocks of 10 pairs): -0.1465 against -0.1505, 2.7 % under
+    # (-0.1431, 4.9 %, before balanced's refinement passes, which converge the pairs after the detachment:
+    # the predicted pair at the step 0.21 -> 0.07 px RMS, the cold block start after it 0.15 -> 0.07 px).
     true_cum = float(np.sum(truth))
     assert h5["metrics"]["hencky_areal_cum"][-1] == pytest.approx(true_cum, rel=0.05)
     assert h5["metrics"]["boundary_hencky_cum"][-1] == pytest.approx(true_cum, rel=0.1)

@@ -95,13 +95,19 @@ def test_balanced_runs_no_seed_for_a_decorrelated_patch_in_small_motion():
     assert r.settings["seed_skipped"].startswith("failed regions bordered")
 
 
-def test_balanced_still_seeds_a_contraction_beyond_its_first_window():
+def test_balanced_follows_a_contraction_beyond_its_first_window():
+    """a = 0.08: two passes alone fail; the refinement passes converge on it. a = 0.12: the DIS seed runs."""
     n = 768
     c = (n - 1) / 2
     p = si.particle_pair((n, n), si.contraction_field(0.08, c, c), seed=10)
-    plain = piv(p.frame_a, p.frame_b, preset="balanced", seed="none")
+    plain = piv(p.frame_a, p.frame_b, preset="balanced", seed="none", refine_passes=0)
     r = piv(p.frame_a, p.frame_b, preset="balanced")
     assert plain.valid_fraction < 0.9
-    assert r.settings.get("seeded_by") == "dis" and r.valid_fraction > plain.valid_fraction
+    assert r.valid_fraction > 0.99 and len(r.settings["corrections_px"]) > 1
+    tu, tv = p.truth(r.x, r.y)
+    assert np.sqrt(np.mean((r.u - tu)[r.valid] ** 2 + (r.v - tv)[r.valid] ** 2) / 2) < 0.05
+    p = si.particle_pair((n, n), si.contraction_field(0.12, c, c), seed=10)
+    r = piv(p.frame_a, p.frame_b, preset="balanced")
+    assert r.settings.get("seeded_by") == "dis" and r.valid_fraction > 0.95
     tu, tv = p.truth(r.x, r.y)
     assert np.sqrt(np.mean((r.u - tu)[r.valid] ** 2 + (r.v - tv)[r.valid] ** 2) / 2) < 0.05
