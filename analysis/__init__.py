@@ -10,7 +10,9 @@ OpenCV (1-1.5 s of a stage's start-up on 2 cores).
 
 from __future__ import annotations
 
+import sys
 from importlib import import_module
+from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -35,3 +37,19 @@ def __getattr__(name: str) -> Any:
 
 def __dir__() -> list[str]:
     return sorted([*globals(), *__all__])
+
+
+class _Package(ModuleType):
+    """The package's module type: the function `piv` keeps its name once the submodule ``piv`` is imported.
+
+    Importing ``gelstream.analysis.piv`` (the module) sets the package's attribute ``piv`` to that
+    module; eager imports used to rebind it to the function right after, a lazy name must do it here.
+    """
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name == "piv" and isinstance(value, ModuleType):
+            value = value.piv
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package
