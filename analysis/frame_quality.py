@@ -193,15 +193,17 @@ class FrameQuality:
             del self.verdicts[min(self.verdicts)]
         return v
 
-    def add_frame(self, image: np.ndarray, *, index: int, gel_area_px: float | None = None) -> QualityVerdict:
+    def add_frame(self, image: np.ndarray, *, index: int, gel_area_px: float | None = None,
+                  stats: FrameStats | None = None) -> QualityVerdict:
         """Judge frame ``index`` (call once per frame, in order); returns the verdict.
 
         ``gel_area_px`` is the segmented gel area (None: not segmented); 0 while earlier
         good frames had a gel is ``empty``. Until the reference holds 3 good frames, every
         frame so far is re-judged against the median of all of them (an early flash is the
         outlier, not its neighbours), so a verdict on one of the first frames can change.
+        ``stats``: `frame_stats` of ``image`` when already computed (elsewhere, beforehand).
         """
-        st = frame_stats(image)
+        st = stats if stats is not None else frame_stats(image)
         vec = np.array([st.mean, st.contrast, st.sharpness], dtype=np.float64)
         if len(self._ref) < 3:
             self._boot.append((int(index), vec, gel_area_px))

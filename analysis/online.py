@@ -27,7 +27,7 @@ from gelstream.errors import bad_value
 from .accumulate import LagrangianAccumulator, PaperAccumulator
 from .boundary_strain import BoundaryStrain
 from .events import EVENT_KINDS, Event
-from .frame_quality import FrameQuality
+from .frame_quality import FrameQuality, FrameStats, frame_stats
 from .intermittency import CorrelationHistory
 from .noise import anisotropy_floor as noise_anisotropy_floor
 from .noise import hencky_step_noise_sd, piv_noise_px
@@ -77,6 +77,41 @@ class OnlineUpdate:
     metrics: dict[str, float]
     maps: dict[str, np.ndarray] = field(default_factory=dict)
     events: list[Event] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class PreparedFrame:
+    """A frame's image-only analysis done beforehand (`OnlineAnalysis.frame_job`).
+
+    Attributes
+    ----------
+    stats : FrameStats
+        `frame_quality.frame_stats` of the frame.
+    seg : Segmentation or None
+        `segmentation.segment_gel` of the frame with ``walls_px`` (None when the run does not segment).
+    walls_px : tuple of float or None
+        The walls the mask was made with.
+    """
+
+    stats: FrameStats
+    seg: Segmentation | None
+    walls_px: tuple[float, float] | None
+
+
+@dataclass(frozen=True)
+class PrepareFrame:
+    """A callable: `PreparedFrame` of one image with the run's segmentation settings (pure: any thread)."""
+
+    image: np.ndarray
+    segment: bool
+    walls_px: tuple[float, float] | None
+    smooth_px: float
+    min_contrast: float
+
+    def __call__(self) -> PreparedFrame:
+        seg = segment_gel(self.image, walls_px=self.walls_px, smooth_px=self.smooth_px,
+                          min_contrast=self.min_contrast) if self.segment else None
+        return PreparedFrame(frame_stats(self.image), seg, self.walls_px)
 
 
 CONFIG_KEYS: dict[str, str] = {
@@ -317,20 +352,44 @@ class OnlineAnalysis:
                 self._pending.append(self._stall_event(hit))
 
     # ------------------------------------------------------------------ update
-    def observe_frame(self, image: np.ndarray, *, index: int) -> None:
+    def frame_job(self, image: np.ndarray) -> PrepareFrame:
+        """The image-only work of a frame (its statistics and its mask with today's walls), to run anywhere.
+
+        The aggregator starts it in a thread as the frame arrives and hands the result to `update` or
+        `observe_frame` (``prepared=``): they use it as it is when the walls are still the same, else
+        segment again, so the metrics are those of the same frame analysed inline.
+        """
+        walls = self._walls_now() if self._segment else None
+        return PrepareFrame(image, self._segment, walls, self._seg_smooth_px, self._seg_min_contrast)
+
+    def _frame_parts(self, image: np.ndarray, prepared: PreparedFrame | None) -> tuple[Segmentation | None,
+                                                                                     FrameStats | None]:
+        """The frame's mask (None when not segmenting) and statistics (None: computed by `FrameQuality`)."""
+        if prepared is None:
+            seg = None
+            if self._segment:
+                seg = segment_gel(image, walls_px=self._walls_now(), smooth_px=self._seg_smooth_px,
+                                  min_contrast=self._seg_min_contrast)
+            return seg, None
+        seg = prepared.seg
+        if self._segment and (seg is None or prepared.walls_px != self._walls_now()):  # the walls moved since
+            seg = segment_gel(image, walls_px=self._walls_now(), smooth_px=self._seg_smooth_px,
+                              min_contrast=self._seg_min_contrast)
+        return (seg if self._segment else None), prepared.stats
+
+    def observe_frame(self, image: np.ndarray, *, index: int, prepared: PreparedFrame | None = None) -> None:
         """Take a frame that arrives without a pair (the first frame): its quality and its mask.
 
         The aggregator calls it for ``frame`` messages, so that a flash at the first frame
-        is judged and the first pair has the earlier frame's mask.
+        is judged and the first pair has the earlier frame's mask. ``prepared``: `frame_job`'s result.
         """
-        seg = None
-        if self._segment:
-            seg = segment_gel(image, walls_px=self._walls_now(), smooth_px=self._seg_smooth_px,
-                              min_contrast=self._seg_min_contrast)
+        seg, stats = self._frame_parts(image, prepared)
+        if seg is not None:
             self._prev_seg = seg
-        self._quality.add_frame(image, index=index, gel_area_px=None if seg is None else seg.area_px)
+        self._quality.add_frame(image, index=index, gel_area_px=None if seg is None else seg.area_px, stats=stats)
 
-    def update(self, field: VectorField, image: np.ndarray | None, *, index: int, time_s: float) -> OnlineUpdate:
+    def update(self, field: VectorField, image: np.ndarray | None, *, index: int, time_s: float,
+               prepared: PreparedFrame | None = None) -> OnlineUpdate:
         """Add the pair ending at frame ``index`` (time since uncaging ``time_s``) and return its metrics.
 
         Parameters
@@ -343,6 +402,8 @@ class OnlineAnalysis:
             Later frame's index.
         time_s : float
             Later frame's time since uncaging, s.
+        prepared : PreparedFrame, optional
+            The later frame's image-only work done beforehand (`frame_job`); the same metrics as without.
 
         Returns
         -------
@@ -355,15 +416,13 @@ class OnlineAnalysis:
         maps: dict[str, np.ndarray] = {}
         st = strain_field(field, k=self.k, j_min=self.j_min)
 
-        seg = None
-        if self._segment and image is not None:
-            seg = segment_gel(image, walls_px=self._walls_now(), smooth_px=self._seg_smooth_px,
-                              min_contrast=self._seg_min_contrast)
+        seg, stats = self._frame_parts(image, prepared) if image is not None else (None, None)
+        if seg is not None:
             maps["gel_mask"] = seg.upsampled(np.shape(image))
         frame_bad = False
         if image is not None:
-            frame_bad = self._quality.add_frame(image, index=index,
-                                                gel_area_px=None if seg is None else seg.area_px).bad
+            frame_bad = self._quality.add_frame(image, index=index, gel_area_px=None if seg is None else seg.area_px,
+                                                stats=stats).bad
         pair_bad, _ = self._quality.pair_bad(index, valid_fraction=field.valid_fraction)
         m["bad_pair"] = float(pair_bad)
         # windows inside the gel: the mask of the earlier frame (the field's reference), sampled at the nodes

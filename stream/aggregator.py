@@ -50,7 +50,7 @@ from .messages import (
 )
 from .reorder import ReorderBuffer
 from .sockets import Endpoints, HandshakeMonitor, LazySocket, Liveness, Ticker, gaps, make_socket
-from .stage import MAX_PENDING, StopFlag, count_bad, decode_counted, stage_logger
+from .stage import MAX_PENDING, StopFlag, count_bad, decode_counted, profiled, stage_logger
 
 log = stage_logger("aggregator")
 
@@ -69,6 +69,75 @@ def _finite_or_none(d: dict[str, Any]) -> dict[str, float | None]:
             continue
         out[k] = f if np.isfinite(f) else None
     return out
+
+
+def _frame_chunk(image: np.ndarray, compression: str) -> bytes | None:
+    from gelstream.stream.sinks.hdf5_sink import frame_chunk
+
+    return frame_chunk(image, compression)
+
+
+class FramePrep:
+    """A frame's own work done in a thread as it arrives, before the aggregator records and analyses it.
+
+    The frame comes from the source about one PIV time before its pair's field, so this runs while the
+    main loop records and analyses the frames before it: its ``/frames/image`` chunk compressed
+    (`hdf5_sink.frame_chunk`: zlib, not inside the run.h5 flush) and its image-only analysis
+    (`OnlineAnalysis.frame_job`: statistics and mask; OpenCV and zlib leave Python's lock). The results
+    are what the inline path computes; a frame whose work is missing or failed is done the usual way.
+    """
+
+    MAX_HELD = 4 * MAX_PENDING
+
+    def __init__(self) -> None:
+        self._pool: Any = None
+        self._futures: dict[int, Any] = {}
+
+    def submit(self, seq: int, image: np.ndarray, compression: str | None, job: Any) -> None:
+        """Start the work of frame ``seq``: its chunk (``compression`` None: none) and ``job()`` (None: none)."""
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frame-prep")
+        while len(self._futures) >= self.MAX_HELD:  # frames never recorded (a run that ends in gaps): bounded
+            for fut in self._futures.pop(next(iter(self._futures))):
+                if fut is not None:
+                    fut.cancel()
+        chunk = self._pool.submit(_frame_chunk, image, compression) if compression else None
+        self._futures[seq] = (chunk, self._pool.submit(job) if job is not None else None)
+
+    def _take(self, seq: int, which: int, what: str) -> Any:
+        futs = self._futures.get(seq)
+        fut = futs[which] if futs is not None else None
+        if fut is None:
+            return None
+        try:
+            return fut.result()
+        except Exception as err:  # done the usual way instead
+            log.warning("frame seq=%d: %s beforehand failed (%s: %s): done inline", seq, what, type(err).__name__,
+                        err)
+            return None
+
+    def chunk(self, seq: int) -> bytes | None:
+        """Frame ``seq``'s compressed chunk (waits for it; None when there is none)."""
+        return self._take(seq, 0, "compressing its chunk")
+
+    def prepared(self, seq: int) -> Any:
+        """Frame ``seq``'s `PreparedFrame` (waits for it; None when there is none); forgets the frame."""
+        out = self._take(seq, 1, "its image analysis")
+        self._futures.pop(seq, None)
+        return out
+
+    def close(self) -> None:
+        """Drop what is left and stop the thread."""
+        for futs in self._futures.values():
+            for fut in futs:
+                if fut is not None:
+                    fut.cancel()
+        self._futures.clear()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
 
 
 class Aggregator:
@@ -97,6 +166,9 @@ class Aggregator:
         self.last_update: Update | None = None
         self.received: list[int] = []  # result seqs taken in, not yet confirmed to the source
         self.first_written: float | None = None  # unix time the first pair's metrics were written
+        self.record_s: dict[int, float] = {}  # seconds each frame took to record, until its pair is analysed
+        # a frame's own work (its compressed run.h5 chunk), started as it arrives, in a thread (see `FramePrep`)
+        self.prep = FramePrep()
 
     @property
     def online(self) -> OnlineAnalysis | None:
@@ -194,6 +266,10 @@ class Aggregator:
             return
         seq, frame = frame_from(msg)
         self.buffer.add_frame(seq, (h, frame), alone=h.reason not in ("", "first"))
+        if self.scene is not None:
+            out = self.scene.outputs
+            self.prep.submit(seq, frame.image, out.frames_compression if out.hdf5 and out.keep_frames else None,
+                             self.online.frame_job(frame.image) if self.online is not None else None)
 
     def _result(self, msg: Message) -> None:
         try:
@@ -233,23 +309,35 @@ class Aggregator:
         if self.start is None:
             return 0
         for _seq, (h, frame) in self.buffer.frames_out(time.monotonic(), force=force):
+            t = time.perf_counter()
             self._record(h, frame)
+            self.record_s[h.seq] = time.perf_counter() - t
+        if len(self.record_s) > 4 * MAX_PENDING:  # frames never analysed (gaps): keep it bounded
+            self.record_s.clear()
         done = self.buffer.pairs_out(force=force)
         for item in done:
             self._analyse(item.frame[0], item.frame[1], item.result)
+        for sink in self.sinks:  # run.h5: frames recorded without a pair analysed after them are flushed now
+            if hasattr(sink, "write_direct"):
+                sink.flush()
         return len(done)
 
     def _record(self, h: FrameHeader, frame: Frame) -> None:
         """A frame, in seq order, to every sink (its time since t = 0 as known now; a later t = 0 shifts it)."""
         rec = Frame(index=h.index, time_s=self.clock.time_s(h.time_s), image=np.asarray(frame.image),
                     wall_time=h.wall_time, truth=frame.truth, uncaging_signal=h.uncaging_signal)
+        chunk = self.prep.chunk(h.seq)
         for sink in self.sinks:
-            sink.write_frame(rec)
+            if hasattr(sink, "write_direct"):  # run.h5: one flush with the pair's result, the chunk compressed
+                sink.write_frame(rec, flush=False, chunk=chunk)
+            else:
+                sink.write_frame(rec)
         self.counts["frames_recorded"] += 1
 
     def _analyse(self, h: FrameHeader, frame: Frame, result: FieldResult | None) -> None:
         """A seq, in order, through the `AnalysisCore` (t = 0, then its pair's metrics or the frame's own checks)."""
         image = np.asarray(frame.image)
+        record_s = self.record_s.pop(h.seq, None)
         fld = result.field if result is not None else None
         if fld is None and h.seq != 0:
             self.counts["frames_alone"] += 1  # recorded, not analysed
@@ -257,7 +345,7 @@ class Aggregator:
             self._diagnostics(h, result)
         t1 = time.perf_counter()
         step = self.core.step(index=h.index, source_time_s=h.time_s, uncaging_signal=h.uncaging_signal, image=image,
-                              field=fld)
+                              field=fld, prepared=self.prep.prepared(h.seq))
         if step.uncaging is not None:
             self._uncaging(step.uncaging)
         if step.error is not None:
@@ -268,6 +356,8 @@ class Aggregator:
             return
         upd, t2 = step.update, time.perf_counter()
         timings = {**result.timings_s, "analysis_s": t2 - t1}
+        if record_s is not None:
+            timings["record_s"] = record_s
         pair = PairResult(index=h.index, time_s=step.time_s, field=fld, metrics=dict(upd.metrics),
                           maps=dict(upd.maps), timings_s=timings, truth=frame.truth)
         for sink in self.sinks:
@@ -346,6 +436,7 @@ class Aggregator:
         name the source already uses is stored as ``aggregator_<name>``.
         """
         self.release(force=True)
+        self.prep.close()
         if self.online is not None:
             for ev in self.online.finish():
                 self._event(ev)
@@ -509,7 +600,8 @@ def run_aggregator(
                              peer_timeout_s=peer_timeout_s, first_contact_s=first_contact_s)
     stage.agg.resume = resume
     try:
-        reason = stage.loop()
+        with profiled("aggregator"):
+            reason = stage.loop()
         time.sleep(0.05)
         _count_handshakes(stage.monitor, stage.agg)
         doc = stage.agg.finish(reason)

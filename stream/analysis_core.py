@@ -17,7 +17,7 @@ import numpy as np
 
 from gelstream.acquisition.checks import robust_mean
 from gelstream.analysis.events import Event
-from gelstream.analysis.online import OnlineAnalysis, OnlineUpdate
+from gelstream.analysis.online import OnlineAnalysis, OnlineUpdate, PreparedFrame
 from gelstream.analysis.piv_presets import resolve_settings
 from gelstream.analysis.uncaging import UncagingClock, UncagingResult
 from gelstream.analysis.vectorfield import VectorField
@@ -80,7 +80,7 @@ class AnalysisCore:
         self.clock = UncagingClock(scene.uncaging_method())
 
     def step(self, *, index: int, source_time_s: float, uncaging_signal: float | None, image: np.ndarray,
-             field: VectorField | None) -> Step:
+             field: VectorField | None, prepared: PreparedFrame | None = None) -> Step:
         """Take one message: a lone frame (``field`` None) or the pair ending at frame ``index``.
 
         Parameters
@@ -95,6 +95,8 @@ class AnalysisCore:
             The frame.
         field : VectorField or None
             The pair's displacements; None for a frame without a pair.
+        prepared : PreparedFrame, optional
+            The frame's image-only analysis done beforehand (`OnlineAnalysis.frame_job`; same results).
 
         Returns
         -------
@@ -109,12 +111,12 @@ class AnalysisCore:
         out.time_s = c.time_s(source_time_s)
         if field is None:
             try:  # its quality (a flash at the first frame) and its mask, for the next pair
-                self.online.observe_frame(image, index=index)
+                self.online.observe_frame(image, index=index, prepared=prepared)
             except Exception as err:
                 out.error = f"observe: {type(err).__name__}: {err}"
             return out
         try:
-            out.update = self.online.update(field, image, index=index, time_s=out.time_s)
+            out.update = self.online.update(field, image, index=index, time_s=out.time_s, prepared=prepared)
         except Exception as err:  # one pair the metrics cannot digest must not end the run
             out.error = f"update: {type(err).__name__}: {err}"
             return out

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -9,6 +10,7 @@ import sys
 import time
 import uuid
 from collections import Counter
+from collections.abc import Iterator
 from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
@@ -31,6 +33,29 @@ UNCONFIRMED_WINDOW = MAX_PENDING // 2
 """The source hands out no new pair more than this many seqs past the oldest one the aggregator
 has not confirmed, so the aggregator never holds more than about this many out of order while a
 dead worker's pairs are re-sent: the gap is filled, never skipped."""
+
+
+PROFILE_ENV = "GELSTREAM_PROFILE_DIR"
+"""When set, a stage's main thread runs under cProfile and writes ``<dir>/<stage>-<pid>.prof`` (tools/bench_live
+--profile; off in real runs)."""
+
+
+@contextlib.contextmanager
+def profiled(stage: str) -> Iterator[None]:
+    """Run the body under cProfile when `PROFILE_ENV` names a folder (else do nothing)."""
+    folder = os.environ.get(PROFILE_ENV)
+    if not folder:
+        yield
+        return
+    import cProfile
+
+    prof = cProfile.Profile()
+    prof.enable()
+    try:
+        yield
+    finally:
+        prof.disable()
+        prof.dump_stats(os.path.join(folder, f"{stage}-{os.getpid()}.prof"))
 
 
 def package_versions() -> dict[str, str]:

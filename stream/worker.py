@@ -34,7 +34,7 @@ from .codec import Pair, doc_parts, field_parts, pair_from
 from .curve import CurveKeys
 from .messages import Heartbeat, Message, PairHeader, Ready, RunStart, RunStop, encode
 from .sockets import Endpoints, Liveness, make_socket
-from .stage import StopFlag, count_bad, decode_counted, send_or_stop, stage_logger
+from .stage import StopFlag, count_bad, decode_counted, profiled, send_or_stop, stage_logger
 
 log = stage_logger("worker")
 
@@ -187,7 +187,8 @@ def run_worker(
     stage = _WorkerStage(scene, endpoints, worker_id=worker_id, credit=credit, stop=stop, keys=keys,
                          first_contact_s=first_contact_s)
     try:
-        stage.loop()
+        with profiled(stage.worker):
+            stage.loop()
     finally:
         stage.close()
     return dict(stage.counts)

@@ -249,14 +249,22 @@ def _stat(timings: dict[str, Any], key: str, which: str) -> float | None:
     return float(v) if v is not None else None
 
 
-def run_cli(stack: Path, scene: Path, out: Path, *, workers: int, pacing: str, timeout_s: float) -> dict[str, Any]:
-    """One ``gelstream replay`` run; its wall time, start-up, stage CPU and RSS, latency, strain."""
+def run_cli(stack: Path, scene: Path, out: Path, *, workers: int, pacing: str, timeout_s: float,
+            profile_dir: Path | None = None) -> dict[str, Any]:
+    """One ``gelstream replay`` run; its wall time, start-up, stage CPU and RSS, latency, strain.
+
+    With ``profile_dir``, the aggregator and the workers run under cProfile (``<stage>-<pid>.prof`` there).
+    """
     cmd = [sys.executable, "-m", "gelstream", "replay", str(stack), "--out", str(out), "--overwrite",
            "--workers", str(workers), "--no-progress", "--scene", str(scene)]
     cmd += ["--max-speed"] if pacing == "max" else ["--speed", "1"]
     t0_wall, t0 = time.time(), time.perf_counter()
     w = _Watcher(out, t0)
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    env = dict(os.environ)
+    if profile_dir is not None:
+        profile_dir.mkdir(parents=True, exist_ok=True)
+        env["GELSTREAM_PROFILE_DIR"] = str(profile_dir)  # gelstream.stream.stage.PROFILE_ENV
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     w.pids["supervisor"] = proc.pid
     w.start()
     try:
@@ -347,7 +355,8 @@ def import_time(repeats: int = 3) -> float:
 # ----------------------------------------------------------------------------- the matrix
 
 
-def bench(sizes, presets, workers, pacings, *, quick: bool, windef: bool, timeout_s: float, log=print) -> dict:
+def bench(sizes, presets, workers, pacings, *, quick: bool, windef: bool, timeout_s: float, log=print,
+          profile_dir: Path | None = None) -> dict:
     """Every (size, preset, workers, pacing) cell; returns ``{"rows": [...], "import_s": ..., ...}``."""
     lengths = QUICK_LENGTHS if quick else LENGTHS
     rows: list[dict[str, Any]] = []
@@ -382,8 +391,11 @@ def bench(sizes, presets, workers, pacings, *, quick: bool, windef: bool, timeou
                                 "interval_s": interval if pacing == "real" else None, "import_s": imp,
                                 "truth_hencky_per_step": float(np.log(1 - RATE)), **ref}
                         ks = (short, long_) if pacing == "max" else (short,)
-                        runs = {k: run_cli(paths[k], scene, tmpd / f"out-{n}-{preset}-{nw}-{pacing}-{k}",
-                                           workers=nw, pacing=pacing, timeout_s=timeout_s) for k in ks}
+                        tag = f"{n}-{preset}-{nw}-{pacing}"
+                        runs = {k: run_cli(paths[k], scene, tmpd / f"out-{tag}-{k}", workers=nw, pacing=pacing,
+                                           timeout_s=timeout_s,
+                                           profile_dir=profile_dir / f"{tag}-{k}" if profile_dir else None)
+                                for k in ks}
                         cell["runs"] = {str(k): r for k, r in runs.items()}
                         summarise(cell, runs, short, long_)
                         sustained = cell.get("in_run_s_per_frame") or sustained
@@ -486,6 +498,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-windef", action="store_true", help="skip the OpenPIV windef reference")
     ap.add_argument("--timeout-s", type=float, default=300.0, help="per CLI run")
     ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--profile", type=Path, default=None, metavar="DIR",
+                    help="run the aggregator and workers under cProfile, .prof files in DIR (slower: not for timings)")
     ap.add_argument("--table", nargs="*", default=None, metavar="JSON",
                     help="print the Markdown table of earlier --json files (no measurement)")
     args = ap.parse_args(argv)
@@ -501,7 +515,7 @@ def main(argv: list[str] | None = None) -> int:
         workers, pacings = args.workers or list(WORKERS), args.pacing or ["max", "real"]
     print(" | ".join(h for h, _, _ in COLUMNS))
     res = bench(sizes, presets, workers, pacings, quick=args.quick, windef=not args.no_windef,
-                timeout_s=args.timeout_s)
+                timeout_s=args.timeout_s, profile_dir=args.profile)
     print()
     print(markdown(res["rows"]))
     if args.json:

@@ -56,6 +56,7 @@ from __future__ import annotations
 
 import json
 import logging
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -194,6 +195,27 @@ def attach_scales(path: Path) -> int:
     return n
 
 
+def frame_chunk(image: np.ndarray, compression: str) -> bytes | None:
+    """One frame as ``/frames/image`` stores its chunk, for `Hdf5Sink.write_frame` (None: let HDF5 do it).
+
+    gzip level 1 after HDF5's byte shuffle (``frames_compression = "gzip"``, the default), the steps of
+    HDF5's own shuffle and deflate filters: the data read back are the frame, byte for byte. zlib leaves
+    Python's lock while it compresses, so a thread can do this beside the writer. Other compressions,
+    non-native byte orders and non-contiguous frames give None.
+    """
+    a = np.asarray(image)
+    if compression != "gzip" or not a.dtype.isnative or a.dtype.kind not in "uif" or not a.flags.c_contiguous:
+        return None
+    raw = a.view(np.uint8).reshape(-1, a.dtype.itemsize).T.tobytes() if a.dtype.itemsize > 1 else a.tobytes()
+    return zlib.compress(raw, _COMPRESSION["gzip"]["compression_opts"])
+
+
+def chunk_matches(ds: h5py.Dataset, image: np.ndarray) -> bool:
+    """The dataset stores one frame per chunk with shuffle + gzip level 1 (what `frame_chunk` makes)."""
+    return (ds.chunks == (1, *image.shape) and ds.compression == "gzip" and ds.compression_opts == 1
+            and bool(ds.shuffle) and ds.dtype == image.dtype and not ds.fletcher32 and ds.scaleoffset is None)
+
+
 def _utf8(text: str, n: int) -> bytes:
     raw = text.encode("utf-8")
     return raw[:n].decode("utf-8", "ignore").encode("utf-8")
@@ -291,6 +313,7 @@ class Hdf5Sink:
         self._late: dict[str, dict[int, Any]] = {}
         self._grid: tuple[np.ndarray, np.ndarray] | None = None
         self._closed = False
+        self._unflushed = False  # written since the last flush
         self._laid_out = False  # the datasets of the first pair exist
         self._settings_used: dict[str, Any] | None = None
 
@@ -438,24 +461,37 @@ class Hdf5Sink:
             origin[()] = float(origin[()]) + float(offset_s)
         self._f.flush()
 
-    def write_frame(self, frame: Frame) -> None:
-        """Store the frame's uncaging signal, and the raw frame in ``/frames/image`` (when ``keep_frames``); flush."""
+    def write_frame(self, frame: Frame, *, flush: bool = True, chunk: bytes | None = None) -> None:
+        """Store the frame's uncaging signal, and the raw frame in ``/frames/image`` (when ``keep_frames``); flush.
+
+        Parameters
+        ----------
+        frame : Frame
+        flush : bool
+            False: leave the flush to the next `write_result` or `flush` (the aggregator records a frame
+            and analyses its pair in one turn: one flush for both).
+        chunk : bytes, optional
+            The frame already compressed as ``/frames/image`` stores it (`frame_chunk`, computed off the
+            writer's thread): written as the row's chunk as it is (the same data on reading).
+        """
         if self._closed:
             return
-        sig, sig_index = self._f["frames/uncaging_signal"], self._f["frames/uncaging_signal_index"]
+        sig, sig_index = self._d("frames/uncaging_signal"), self._d("frames/uncaging_signal_index")
         n = sig.shape[0]
         sig.resize(n + 1, axis=0)
         sig_index.resize(n + 1, axis=0)
         sig[n] = np.nan if frame.uncaging_signal is None else float(frame.uncaging_signal)
         sig_index[n] = frame.index
+        self._unflushed = True
         if not self.keep_frames:
-            self._f.flush()
+            if flush:
+                self.flush()
             return
         img = np.asarray(frame.image)
         f = self._f
         if "frames/image" not in f:
             self._create_image_datasets(img.shape, img.dtype)  # the run start gave no frame shape
-        ds = f["frames/image"]
+        ds = self._d("frames/image")
         if img.shape != ds.shape[1:] or img.dtype != ds.dtype:
             self.counts["skipped_frames"] += 1
             log.warning(
@@ -470,12 +506,25 @@ class Hdf5Sink:
             return
         n = ds.shape[0]
         for name in ("frames/image", "frames/image_index", "frames/image_time_s"):
-            f[name].resize(n + 1, axis=0)
-        ds[n] = img
-        f["frames/image_index"][n] = frame.index
-        f["frames/image_time_s"][n] = frame.time_s
+            self._d(name).resize(n + 1, axis=0)
+        if chunk is not None and chunk_matches(ds, img):
+            ds.id.write_direct_chunk((n, *(0,) * img.ndim), chunk)
+        else:
+            ds[n] = img
+        self._d("frames/image_index")[n] = frame.index
+        self._d("frames/image_time_s")[n] = frame.time_s
         self.counts["frames"] += 1
-        f.flush()
+        if flush:
+            self.flush()
+
+    write_direct = True
+    """`write_frame` takes ``flush=`` and a pre-compressed ``chunk=`` (the aggregator looks for this)."""
+
+    def flush(self) -> None:
+        """Flush what was written since the last flush (nothing pending: nothing done)."""
+        if not self._closed and self._unflushed:
+            self._f.flush()
+            self._unflushed = False
 
     def write_result(self, result: PairResult) -> None:
         """Append one pair: index, time, PIV field, metrics, maps, truth; flush."""
@@ -533,6 +582,7 @@ class Hdf5Sink:
         index.resize(t + 1, axis=0)
         index[t] = r.index
         f.flush()
+        self._unflushed = False
 
     def _late_value(self, key: str, t: int, value: Any) -> None:
         if key not in self._late:
