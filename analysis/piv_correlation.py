@@ -185,7 +185,8 @@ def correlate_windows(
         fa, ea = cache["fa"], cache["ea"]
     else:
         ca, ea = _centred(extract_windows(img_a, grid), wt, _grid_mean(img_a, grid, weight))
-        fa = np.conjugate(scipy.fft.rfft2(ca, workers=workers))
+        fa = scipy.fft.rfft2(ca, workers=workers)
+        np.conjugate(fa, out=fa)
         del ca
         if w % 2 == 0:  # put zero lag at index w//2: a shift by half the period is a sign flip of odd frequencies
             fa *= _checker(w)
