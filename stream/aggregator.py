@@ -56,6 +56,9 @@ log = stage_logger("aggregator")
 
 SUMMARY_PAIRS = 1000
 """The summary's timing medians are over the last this many pairs (per-pair lists would grow with the run)."""
+RELEASE_TURN_S = 0.5
+"""Most seconds one loop turn spends analysing pairs (a backlog is worked off over several turns, so the
+source keeps hearing the aggregator's confirmations and heartbeats)."""
 INTERRUPT_DRAIN_S = 1.5
 """After SIGINT/SIGTERM, how long the aggregator still takes messages in flight before closing, s."""
 
@@ -71,19 +74,12 @@ def _finite_or_none(d: dict[str, Any]) -> dict[str, float | None]:
     return out
 
 
-def _frame_chunk(image: np.ndarray, compression: str) -> bytes | None:
-    from gelstream.stream.sinks.hdf5_sink import frame_chunk
-
-    return frame_chunk(image, compression)
-
-
 class FramePrep:
-    """A frame's own work done in a thread as it arrives, before the aggregator records and analyses it.
+    """A frame's image-only analysis started in a thread as it arrives (`OnlineAnalysis.frame_job`).
 
-    The frame comes from the source about one PIV time before its pair's field, so this runs while the
-    main loop records and analyses the frames before it: its ``/frames/image`` chunk compressed
-    (`hdf5_sink.frame_chunk`: zlib, not inside the run.h5 flush) and its image-only analysis
-    (`OnlineAnalysis.frame_job`: statistics and mask; OpenCV and zlib leave Python's lock). The results
+    The frame comes from the source about one PIV time before its pair's field, so its statistics and
+    mask (OpenCV leaves Python's lock) are computed while the main loop records and analyses the frames
+    before it; the analysis then takes them (`prepared`) instead of computing them inline. Their values
     are what the inline path computes; a frame whose work is missing or failed is done the usual way.
     """
 
@@ -93,47 +89,32 @@ class FramePrep:
         self._pool: Any = None
         self._futures: dict[int, Any] = {}
 
-    def submit(self, seq: int, image: np.ndarray, compression: str | None, job: Any) -> None:
-        """Start the work of frame ``seq``: its chunk (``compression`` None: none) and ``job()`` (None: none)."""
+    def submit(self, seq: int, job: Any) -> None:
+        """Start ``job()`` for frame ``seq``."""
         if self._pool is None:
             from concurrent.futures import ThreadPoolExecutor
 
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frame-prep")
-        while len(self._futures) >= self.MAX_HELD:  # frames never recorded (a run that ends in gaps): bounded
-            for fut in self._futures.pop(next(iter(self._futures))):
-                if fut is not None:
-                    fut.cancel()
-        chunk = self._pool.submit(_frame_chunk, image, compression) if compression else None
-        self._futures[seq] = (chunk, self._pool.submit(job) if job is not None else None)
+        while len(self._futures) >= self.MAX_HELD:  # frames never analysed (a run that ends in gaps): bounded
+            self._futures.pop(next(iter(self._futures))).cancel()
+        self._futures[seq] = self._pool.submit(job)
 
-    def _take(self, seq: int, which: int, what: str) -> Any:
-        futs = self._futures.get(seq)
-        fut = futs[which] if futs is not None else None
+    def prepared(self, seq: int) -> Any:
+        """Frame ``seq``'s `PreparedFrame` (waits for it; None when there is none); forgets the frame."""
+        fut = self._futures.pop(seq, None)
         if fut is None:
             return None
         try:
             return fut.result()
-        except Exception as err:  # done the usual way instead
-            log.warning("frame seq=%d: %s beforehand failed (%s: %s): done inline", seq, what, type(err).__name__,
-                        err)
+        except Exception as err:  # done inline instead
+            log.warning("frame seq=%d: its image analysis beforehand failed (%s: %s): done inline", seq,
+                        type(err).__name__, err)
             return None
-
-    def chunk(self, seq: int) -> bytes | None:
-        """Frame ``seq``'s compressed chunk (waits for it; None when there is none)."""
-        return self._take(seq, 0, "compressing its chunk")
-
-    def prepared(self, seq: int) -> Any:
-        """Frame ``seq``'s `PreparedFrame` (waits for it; None when there is none); forgets the frame."""
-        out = self._take(seq, 1, "its image analysis")
-        self._futures.pop(seq, None)
-        return out
 
     def close(self) -> None:
         """Drop what is left and stop the thread."""
-        for futs in self._futures.values():
-            for fut in futs:
-                if fut is not None:
-                    fut.cancel()
+        for fut in self._futures.values():
+            fut.cancel()
         self._futures.clear()
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
@@ -167,7 +148,7 @@ class Aggregator:
         self.received: list[int] = []  # result seqs taken in, not yet confirmed to the source
         self.first_written: float | None = None  # unix time the first pair's metrics were written
         self.record_s: dict[int, float] = {}  # seconds each frame took to record, until its pair is analysed
-        # a frame's own work (its compressed run.h5 chunk), started as it arrives, in a thread (see `FramePrep`)
+        # a frame's image-only analysis, started in a thread as it arrives (`FramePrep`)
         self.prep = FramePrep()
 
     @property
@@ -266,10 +247,8 @@ class Aggregator:
             return
         seq, frame = frame_from(msg)
         self.buffer.add_frame(seq, (h, frame), alone=h.reason not in ("", "first"))
-        if self.scene is not None:
-            out = self.scene.outputs
-            self.prep.submit(seq, frame.image, out.frames_compression if out.hdf5 and out.keep_frames else None,
-                             self.online.frame_job(frame.image) if self.online is not None else None)
+        if self.online is not None:
+            self.prep.submit(seq, self.online.frame_job(frame.image))
 
     def _result(self, msg: Message) -> None:
         try:
@@ -314,11 +293,16 @@ class Aggregator:
             self.record_s[h.seq] = time.perf_counter() - t
         if len(self.record_s) > 4 * MAX_PENDING:  # frames never analysed (gaps): keep it bounded
             self.record_s.clear()
-        done = self.buffer.pairs_out(force=force)
-        for item in done:
-            self._analyse(item.frame[0], item.frame[1], item.result)
+        done: list[Any] = []
+        t0 = time.monotonic()
+        while force or time.monotonic() - t0 < RELEASE_TURN_S:  # the loop confirms and heartbeats in between
+            item = self.buffer.pairs_out(force=force, limit=1)
+            if not item:
+                break
+            done += item
+            self._analyse(item[0].frame[0], item[0].frame[1], item[0].result)
         for sink in self.sinks:  # run.h5: frames recorded without a pair analysed after them are flushed now
-            if hasattr(sink, "write_direct"):
+            if hasattr(sink, "flush_later"):
                 sink.flush()
         return len(done)
 
@@ -326,10 +310,9 @@ class Aggregator:
         """A frame, in seq order, to every sink (its time since t = 0 as known now; a later t = 0 shifts it)."""
         rec = Frame(index=h.index, time_s=self.clock.time_s(h.time_s), image=np.asarray(frame.image),
                     wall_time=h.wall_time, truth=frame.truth, uncaging_signal=h.uncaging_signal)
-        chunk = self.prep.chunk(h.seq)
         for sink in self.sinks:
-            if hasattr(sink, "write_direct"):  # run.h5: one flush with the pair's result, the chunk compressed
-                sink.write_frame(rec, flush=False, chunk=chunk)
+            if hasattr(sink, "flush_later"):  # run.h5: flushed with the pair's result (or at the end of the turn)
+                sink.write_frame(rec, flush=False)
             else:
                 sink.write_frame(rec)
         self.counts["frames_recorded"] += 1

@@ -121,10 +121,13 @@ class ReorderBuffer(Generic[F, R]):
             out.append((seq, frame))
         return out
 
-    def pairs_out(self, *, force: bool = False) -> list[Analysis[F, R]]:
-        """Recorded seqs to analyse now, in seq order, each with its field or (given up, alone) without."""
+    def pairs_out(self, *, force: bool = False, limit: int | None = None) -> list[Analysis[F, R]]:
+        """Recorded seqs to analyse now, in seq order, each with its field or (given up, alone) without.
+
+        ``limit``: at most this many (the rest stay for the next call).
+        """
         out: list[Analysis[F, R]] = []
-        while self.next_pair < self.next_frame:
+        while self.next_pair < self.next_frame and (limit is None or len(out) < limit):
             seq = self.next_pair
             if seq not in self.recorded:  # skipped as a gap
                 self.next_pair += 1

@@ -2,13 +2,11 @@
 
 import json
 
-import h5py
 import numpy as np
 import pytest
 
 from gelstream.analysis import piv
 from gelstream.analysis.online import OnlineAnalysis, PreparedFrame
-from gelstream.stream.sinks.hdf5_sink import chunk_matches, frame_chunk
 from gelstream.tools.bench_live import contraction_stack
 
 
@@ -49,17 +47,3 @@ def test_prepared_frames_give_the_inline_metrics_bitwise(pairs, kw, how):
         for k in maps0:
             np.testing.assert_array_equal(maps0[k], maps1[k])
     assert any(np.isfinite(m["gel_area_um2"]) for m, _ in ref)  # the mask path really ran
-
-
-@pytest.mark.parametrize("dtype", [np.uint16, np.uint8, np.float32])
-def test_a_precompressed_chunk_reads_back_as_the_frame(tmp_path, dtype):
-    img = np.random.default_rng(1).normal(900, 150, (96, 80)).astype(dtype)
-    with h5py.File(tmp_path / "f.h5", "w") as f:
-        ds = f.create_dataset("im", (2, 96, 80), chunks=(1, 96, 80), dtype=dtype, compression="gzip",
-                              compression_opts=1, shuffle=True)
-        assert chunk_matches(ds, img)
-        ds[0] = img
-        ds.id.write_direct_chunk((1, 0, 0), frame_chunk(img, "gzip"))
-        np.testing.assert_array_equal(ds[1], img)
-        assert ds.id.get_chunk_info(1).size == ds.id.get_chunk_info(0).size  # what HDF5's own filters store
-    assert frame_chunk(img, "lzf") is None and frame_chunk(img.astype(">u2"), "gzip") is None

@@ -87,8 +87,9 @@ def test_killed_worker_ends_the_run_cleanly_with_every_frame_recorded(tmp_path):
     src = gelstream("source", "--scene", str(path), "--endpoints", eps, log=log)
     wrk = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w1", log=log)
     try:
-        wait_for(lambda: (out / "run.h5").exists(), timeout_s=30, what="run.h5")
-        time.sleep(2.5)  # ~50 frames at 20 frames/s
+        # the worker at work (a loaded machine can take seconds to start it), then ~20 more frames at 20 frames/s
+        wait_for(lambda: pairs_in(out) >= 2, timeout_s=60, what="2 pairs analysed")
+        time.sleep(1.0)
         wrk.kill()
         wrk.wait(timeout=5)
         agg.wait(timeout=20)

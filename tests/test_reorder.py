@@ -68,3 +68,17 @@ def test_memory_is_bounded_when_fields_never_come():
     assert [a.seq for a in out] == [0, 1, 2, 3, 4, 5] and len(b.recorded) == 4
     assert b.counts["fields_missing"] == 5
     assert [a.seq for a in b.pairs_out(force=True)] == [6, 7, 8, 9]
+
+
+def test_a_limit_hands_out_the_pairs_in_order_over_several_calls():
+    b: ReorderBuffer[str, str] = ReorderBuffer(max_pending=16)
+    for s in range(6):
+        b.add_frame(s, f"f{s}")
+        if s:
+            b.add_result(s, f"r{s}")
+    b.frames_out(0.0)
+    got = []
+    while batch := b.pairs_out(limit=2):
+        assert len(batch) <= 2
+        got += [(a.seq, a.result) for a in batch]
+    assert got == [(0, None)] + [(s, f"r{s}") for s in range(1, 6)]

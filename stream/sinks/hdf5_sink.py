@@ -56,7 +56,6 @@ from __future__ import annotations
 
 import json
 import logging
-import zlib
 from pathlib import Path
 from typing import Any
 
@@ -193,27 +192,6 @@ def attach_scales(path: Path) -> int:
                 ds.dims[2].label = "x"
                 n += 2
     return n
-
-
-def frame_chunk(image: np.ndarray, compression: str) -> bytes | None:
-    """One frame as ``/frames/image`` stores its chunk, for `Hdf5Sink.write_frame` (None: let HDF5 do it).
-
-    gzip level 1 after HDF5's byte shuffle (``frames_compression = "gzip"``, the default), the steps of
-    HDF5's own shuffle and deflate filters: the data read back are the frame, byte for byte. zlib leaves
-    Python's lock while it compresses, so a thread can do this beside the writer. Other compressions,
-    non-native byte orders and non-contiguous frames give None.
-    """
-    a = np.asarray(image)
-    if compression != "gzip" or not a.dtype.isnative or a.dtype.kind not in "uif" or not a.flags.c_contiguous:
-        return None
-    raw = a.view(np.uint8).reshape(-1, a.dtype.itemsize).T.tobytes() if a.dtype.itemsize > 1 else a.tobytes()
-    return zlib.compress(raw, _COMPRESSION["gzip"]["compression_opts"])
-
-
-def chunk_matches(ds: h5py.Dataset, image: np.ndarray) -> bool:
-    """The dataset stores one frame per chunk with shuffle + gzip level 1 (what `frame_chunk` makes)."""
-    return (ds.chunks == (1, *image.shape) and ds.compression == "gzip" and ds.compression_opts == 1
-            and bool(ds.shuffle) and ds.dtype == image.dtype and not ds.fletcher32 and ds.scaleoffset is None)
 
 
 def _utf8(text: str, n: int) -> bytes:
@@ -461,18 +439,11 @@ class Hdf5Sink:
             origin[()] = float(origin[()]) + float(offset_s)
         self._f.flush()
 
-    def write_frame(self, frame: Frame, *, flush: bool = True, chunk: bytes | None = None) -> None:
+    def write_frame(self, frame: Frame, *, flush: bool = True) -> None:
         """Store the frame's uncaging signal, and the raw frame in ``/frames/image`` (when ``keep_frames``); flush.
 
-        Parameters
-        ----------
-        frame : Frame
-        flush : bool
-            False: leave the flush to the next `write_result` or `flush` (the aggregator records a frame
-            and analyses its pair in one turn: one flush for both).
-        chunk : bytes, optional
-            The frame already compressed as ``/frames/image`` stores it (`frame_chunk`, computed off the
-            writer's thread): written as the row's chunk as it is (the same data on reading).
+        ``flush=False`` leaves the flush to the next `write_result` or `flush` (the aggregator records a
+        frame and analyses a pair in one turn: one flush for both).
         """
         if self._closed:
             return
@@ -507,18 +478,15 @@ class Hdf5Sink:
         n = ds.shape[0]
         for name in ("frames/image", "frames/image_index", "frames/image_time_s"):
             self._d(name).resize(n + 1, axis=0)
-        if chunk is not None and chunk_matches(ds, img):
-            ds.id.write_direct_chunk((n, *(0,) * img.ndim), chunk)
-        else:
-            ds[n] = img
+        ds[n] = img
         self._d("frames/image_index")[n] = frame.index
         self._d("frames/image_time_s")[n] = frame.time_s
         self.counts["frames"] += 1
         if flush:
             self.flush()
 
-    write_direct = True
-    """`write_frame` takes ``flush=`` and a pre-compressed ``chunk=`` (the aggregator looks for this)."""
+    flush_later = True
+    """`write_frame` takes ``flush=False`` (the aggregator looks for this)."""
 
     def flush(self) -> None:
         """Flush what was written since the last flush (nothing pending: nothing done)."""
