@@ -82,6 +82,8 @@ def run_ours(name: str, a: np.ndarray, b: np.ndarray, cache: dict) -> Callable[[
         return lambda: _ours(piv(a, b, preset=preset, predictor=pred))
     if name == "balanced/noseed":  # the 64 -> 32 multipass without the DIS seed
         return lambda: _ours(piv(a, b, preset="balanced", seed="none"))
+    if name.endswith("/w1"):  # one FFT thread (scipy workers=1)
+        return lambda: _ours(piv(a, b, preset=preset, workers=1))
     return lambda: _ours(piv(a, b, preset=preset, engine=engine))
 
 
@@ -251,7 +253,8 @@ def _timed(fn: Callable[[], tuple], repeats: int) -> tuple[float, tuple, float]:
     return float(np.median(times)), out, float(np.min(times))
 
 
-def run_real(data_dir: str, *, n_test5: int, repeats: int, engines: list[str]) -> list[dict[str, Any]]:
+def run_real(data_dir: str, *, n_test5: int, repeats: int, engines: list[str],
+             sets: list[str] | None = None) -> list[dict[str, Any]]:
     """Every engine on OpenPIV's real pairs, timed, with its agreement to windef at OpenPIV's fine defaults."""
     rows = []
     header = (f"{'pair set':9} {'engine':24} {'s/pair':>8} {'x windef':>8} {'min s':>7} {'x (min)':>7} "
@@ -259,6 +262,8 @@ def run_real(data_dir: str, *, n_test5: int, repeats: int, engines: list[str]) -
     print(header)
     print("-" * len(header))
     for set_name, pairs in real_pair_sets(data_dir, n_test5).items():
+        if sets and set_name not in sets:
+            continue
         piv(pairs[0][1][:128, :128], pairs[0][2][:128, :128])  # compile/warm
         per: dict[str, list[dict[str, Any]]] = {e: [] for e in engines}
         for label, a, b in pairs:
@@ -388,6 +393,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-real", action="store_true", help="skip OpenPIV's real test pairs")
     ap.add_argument("--real-only", action="store_true", help="only the real test pairs (no synthetic rows)")
     ap.add_argument("--openpiv-data", default=None, help="folder of OpenPIV's test images (default: the package's)")
+    ap.add_argument("--real-sets", nargs="*", default=None, choices=["test4", "test5"],
+                    help="only these real pair sets (default both)")
+    ap.add_argument("--real-engines", nargs="*", default=None,
+                    help=f"engines of the real-pair rows (default {' '.join(REAL_ENGINES)}; also e.g. balanced/w1)")
     ap.add_argument("--test5-pairs", type=int, default=None, help="pairs of the test5 sequence (default 10, quick 3)")
     args = ap.parse_args(argv)
     if args.predictor_step is not None:
@@ -399,7 +408,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.real_only:
         n5 = args.test5_pairs or (3 if args.quick else 10)
         real = run_real(openpiv_data_dir(args.openpiv_data), n_test5=n5, repeats=args.repeats or 3,
-                        engines=REAL_ENGINES)
+                        engines=args.real_engines or REAL_ENGINES, sets=args.real_sets)
         if args.json:
             with open(args.json, "w") as fh:
                 json.dump({"real_pairs": real}, fh, indent=1, default=str)
@@ -449,7 +458,7 @@ def main(argv: list[str] | None = None) -> int:
         print()
         n5 = args.test5_pairs or (3 if args.quick else 10)
         extra["real_pairs"] = run_real(openpiv_data_dir(args.openpiv_data), n_test5=n5, repeats=repeats,
-                                       engines=REAL_ENGINES)
+                                       engines=args.real_engines or REAL_ENGINES, sets=args.real_sets)
     print("\nFFT of W32 step-16 windows (forward only):", json.dumps(extra["fft_backends"]))
     if args.peak_locking:
         extra["peak_locking"] = peak_locking()
