@@ -31,6 +31,8 @@ from .piv_validation import normalized_median_outliers, replace_invalid
 from .vectorfield import VectorField
 
 _PEAK_RATIO_CAP = 1000.0
+_CONVERGING = 0.7
+"""A refinement pass runs again only while the correction falls below this fraction of the one before."""
 
 
 def _as_frame(name: str, frame: Any) -> np.ndarray:
@@ -160,9 +162,11 @@ def _run_passes(a, b, weight, passes, field, s: PivSettings, settings: dict | No
         if final and np.isfinite(corr):
             corrections.append(round(corr, 4))
         # the first extra pass when the correction exceeds refine_px; once the field was shown to be far
-        # off, the next ones follow the convergence down to half of it (near the noise of the correction)
-        if final and not (refined < s.refine_passes and s.refine_px is not None
-                          and corr > (s.refine_px if refined == 0 else 0.5 * s.refine_px)):
+        # off, the next ones follow the convergence down to half of it (near the noise of the correction),
+        # while it still converges (a correction that stopped falling is the images' noise, not the field's)
+        if final and not (refined < s.refine_passes and s.refine_px is not None and (
+                corr > s.refine_px if refined == 0 else
+                corr > 0.5 * s.refine_px and corr < _CONVERGING * corrections[-2])):
             break
         fu, fv = replace_invalid(u, v, valid, np.ones(u.shape, bool))
         field = (grid.x, grid.y, fu, fv) if np.isfinite(fu).all() else None

@@ -43,7 +43,8 @@ class PivSettings:
     refine_px : float or None
         After the last pass, one more pass of the final window runs when it corrected its deformation
         by more than this (90th percentile over valid vectors, px), and further ones (up to
-        ``refine_passes`` in all) while the correction stays above half of it: the deformation converges
+        ``refine_passes`` in all) while the correction stays above half of it and still falls (below 0.7
+        of the one before; on a sparse or noisy texture it levels off at the images' noise): the deformation converges
         over passes, and one pass does not reach the answer where the field it started from was far off
         (large gradients after a coarse first pass; a predictor from before a change of motion). On
         OpenPIV's real pairs a converged pass corrects by 0.06-0.07 px, a first pass by 0.10-0.17 px.
