@@ -92,6 +92,14 @@ accumulated field over the gel with a noise guard, ``/offline`` is new, ``/event
 libver v110, gzip frames, ``units``/``description`` attributes, dimension scales, root attributes of the
 scene's physics, SWMR from creation."""
 LIBVER = ("v110", "v110")
+CHUNK_CACHE: dict[str, Any] = {"rdcc_nbytes": 1 << 20, "rdcc_nslots": 11, "rdcc_w0": 1.0}
+"""The writer's chunk cache per dataset: at most 11 chunks and 1 MiB, fully written chunks evicted first.
+
+The sink writes every chunk once and reads nothing back, so the cache only has to hold the chunk being
+filled (a 256-row chunk of a scalar series). HDF5 2.0's default (8 MiB and 8191 slots per dataset) keeps
+every chunk written until 8191 of them are there: with one chunk per pair in ~15 grid datasets, run.h5's
+writer grew by ~15 KiB per pair, linearly over the first 8 000 pairs (the soak's memory growth,
+docs/soak.md). Bounded by slots, this cache is full after 11 pairs."""
 TIME_ORIGIN = "frames/time_origin_s"
 """Scalar: the source time of t = 0 (0 until t = 0 is found from the data); what a resume adds back."""
 KNOWN_METRICS = (
@@ -158,7 +166,7 @@ def attach_scales(path: Path) -> int:
     the PIV grid get ``piv/y`` and ``piv/x``.
     """
     try:
-        f = h5py.File(path, "r+", libver=LIBVER)
+        f = h5py.File(path, "r+", libver=LIBVER, **CHUNK_CACHE)
     except OSError as err:  # a reader holds a lock: the data are complete, only the scales are missing
         log.warning("%s: dimension scales not attached (%s)", path, err)
         return 0
@@ -227,7 +235,7 @@ class Hdf5Sink:
     ) -> None:
         self.path = claim_output(Path(path), overwrite=overwrite)
         self._init_state(scene, has_truth)
-        f = h5py.File(self.path, "w", libver=LIBVER)
+        f = h5py.File(self.path, "w", libver=LIBVER, **CHUNK_CACHE)
         self._f = f
         f.attrs["scene"] = scene.model_dump_json()
         f.attrs["versions"] = json.dumps(versions, sort_keys=True)
@@ -315,7 +323,7 @@ class Hdf5Sink:
         self = cls.__new__(cls)
         self.path = Path(path)
         self._init_state(scene, has_truth)
-        f = self._f = h5py.File(self.path, "r+", libver=LIBVER)
+        f = self._f = h5py.File(self.path, "r+", libver=LIBVER, **CHUNK_CACHE)
         self._ds = {}
         self._pair = []
         for name in pair_datasets(f):
