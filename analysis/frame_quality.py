@@ -46,8 +46,9 @@ from gelstream.errors import bad_value
 from .segmentation import block_mean
 
 STATS = ("mean", "contrast", "sharpness")
-KEEP_VERDICTS = 100_000
-"""Verdicts kept (the oldest are dropped beyond this)."""
+KEEP_VERDICTS = 1000
+"""Verdicts kept with their statistics (the oldest are dropped beyond this: a long run's memory stays flat);
+`FrameQuality.frame_bad` still answers for every frame (the bad frames' indices are kept)."""
 REASONS = ("flash", "dark", "contrast", "defocus", "empty", "piv_invalid")
 
 
@@ -139,6 +140,7 @@ class FrameQuality:
     _streak: list = field(default_factory=list, init=False, repr=False)
     _had_gel: bool = field(default=False, init=False, repr=False)
     verdicts: dict = field(default_factory=dict, init=False, repr=False)
+    _bad: set = field(default_factory=set, init=False, repr=False)
     counts: dict = field(default_factory=dict, init=False)
 
     def __post_init__(self) -> None:
@@ -189,6 +191,10 @@ class FrameQuality:
             self._had_gel = True
         v = QualityVerdict(int(index), bool(reasons), tuple(reasons), FrameStats(*map(float, vec)))
         self.verdicts[int(index)] = v
+        if v.bad:
+            self._bad.add(int(index))
+        else:
+            self._bad.discard(int(index))
         if len(self.verdicts) > KEEP_VERDICTS:  # bounded memory on endless runs
             del self.verdicts[min(self.verdicts)]
         return v
@@ -235,8 +241,7 @@ class FrameQuality:
 
     def frame_bad(self, index: int) -> bool:
         """True if frame ``index`` was judged bad (False when never seen)."""
-        v = self.verdicts.get(int(index))
-        return bool(v is not None and v.bad)
+        return int(index) in self._bad
 
     # -- pairs --------------------------------------------------------------------------------------
     def pair_bad(self, index: int, *, valid_fraction: float = float("nan")) -> tuple[bool, tuple[str, ...]]:

@@ -13,6 +13,7 @@ before the flash), as ``/frames/time_s`` in run.h5.
 from __future__ import annotations
 
 import math
+from array import array
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from operator import attrgetter
@@ -252,8 +253,9 @@ class OnlineAnalysis:
         self.intermittency_field = intermittency_field
         self.intermittency_snr_min = float(intermittency_snr_min)
         self.stress_tensor = bool(stress_tensor)
-        self._noise_hist: list[float] = []
-        self._pre_sd: list[float] = []
+        # whole-run histories (their medians are over every pair): compact float64 arrays, 8 bytes a pair
+        self._noise_hist = array("d")
+        self._pre_sd = array("d")
         self._eps_prev: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.do_order, self.do_intermittency, self.do_boundary = bool(order), bool(intermittency), bool(boundary_strain)
         self.stress_params = {"G": float(G), "eta": float(eta), "zeta": float(zeta), "beta_per_s": float(beta_per_s)}
@@ -276,9 +278,9 @@ class OnlineAnalysis:
         self._emit_stall = "stall_end" in events
         self._phases = PhaseTracker(m_frames=int(stall_m_frames))
         self._prev_seg: Segmentation | None = None
-        self._series: dict[str, list[float]] = {k: [] for k in ("time_s", "hencky_areal", "hencky_areal_cum",
-                                                                 "boundary_hencky_cum", "activity", "bad_pair",
-                                                                 "m_ee", "m_ed", "m_dd")}
+        self._series: dict[str, array] = {k: array("d") for k in ("time_s", "hencky_areal", "hencky_areal_cum",
+                                                                   "boundary_hencky_cum", "activity", "bad_pair",
+                                                                   "m_ee", "m_ed", "m_dd")}
         self._fired: list[Event] = []
         self._pending: list[Event] = []  # found at a late t = 0 (set_uncaging), emitted at the next update
         self.baseline_end_frame: int | None = None  # the uncaging frame once found from the data (set_uncaging)
@@ -291,7 +293,7 @@ class OnlineAnalysis:
         as are the times of the updates that follow.
         """
         self.baseline_end_frame = int(frame)
-        self._series["time_s"] = [t - float(offset_s) for t in self._series["time_s"]]
+        self._series["time_s"] = array("d", [t - float(offset_s) for t in self._series["time_s"]])
         # the detectors' baselines: the pairs before the uncaging; a stall end already passed is emitted next
         hit = self._stall.rebase(offset_s)
         self._stall_boundary.rebase(offset_s)
