@@ -58,8 +58,30 @@ class FrameScalars:
 
 def result_scalars(result: PairResult) -> PairResult:
     """The pair result without its field, maps and array-valued truth (what is kept when images drop)."""
-    truth = {k: v for k, v in result.truth.items() if np.ndim(v) == 0}
-    return dataclasses.replace(result, field=None, maps={}, truth=truth)  # type: ignore[arg-type]
+    return dataclasses.replace(result, field=None, maps={}, truth=_scalar_truth(result.truth))  # type: ignore[arg-type]
+
+
+def _scalar_truth(truth: dict[str, Any]) -> dict[str, Any]:
+    """The scalars of a frame's truth: all the wrapped (rerun) sink logs of it."""
+    return {k: v for k, v in truth.items() if np.ndim(v) == 0}
+
+
+def _light_frame(frame: Frame) -> Frame:
+    """The frame as queued: its image and scalars, not the truth's full-frame arrays.
+
+    A simulated frame's truth holds its displacement fields (2 x 4 bytes per pixel, four times a
+    uint16 image): queued, they would hold several times the bytes `max_bytes` counts.
+    """
+    if not frame.truth or all(np.ndim(v) == 0 for v in frame.truth.values()):
+        return frame
+    return dataclasses.replace(frame, truth=_scalar_truth(frame.truth))
+
+
+def _light_result(result: PairResult) -> PairResult:
+    """The pair result as queued: field, metrics, maps and scalar truth (the truth's arrays stay behind)."""
+    if not result.truth or all(np.ndim(v) == 0 for v in result.truth.values()):
+        return result
+    return dataclasses.replace(result, truth=_scalar_truth(result.truth))
 
 
 def _result_bytes(result: PairResult) -> int:
@@ -133,7 +155,7 @@ class BackgroundSink:
         if self._closed:
             return
         if self._room():
-            self._put("frame", frame, heavy=max(1, np.asarray(frame.image).nbytes))
+            self._put("frame", _light_frame(frame), heavy=max(1, np.asarray(frame.image).nbytes))
             return
         self.counts[f"{self.name}_frames_dropped"] += 1
         self._put("frame_scalars", FrameScalars(frame.index, frame.time_s, frame.uncaging_signal))
@@ -143,7 +165,7 @@ class BackgroundSink:
         if self._closed:
             return
         if self._room():
-            self._put("result", result, heavy=_result_bytes(result))
+            self._put("result", _light_result(result), heavy=_result_bytes(result))
             return
         self.counts[f"{self.name}_pair_images_dropped"] += 1
         self._put("result_scalars", result_scalars(result))
