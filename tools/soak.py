@@ -307,6 +307,8 @@ def soak(*, frames: int, size: int = 512, preset: str = "fast", workers: int = 1
         "frames_not_sent": frames - sent if sent is not None else None,
         "max_wall_s": max_wall_s,
         "aggregator_pending_peak": counts.get("pending_peak"), "frames_lost": frames_lost,
+        "rerun_queue": {k: counts.get(k) for k in ("rerun_queue_peak", "rerun_frames_dropped",
+                                                   "rerun_pair_images_dropped", "rerun_sink_errors")},
         "pairs_lost": max(0, sent - 1 - pairs) if sent is not None else None, "gaps": stop.get("gaps", []),
         "bad_counts": {k: v for k, v in counts.items() if k.startswith("bad_") and v},
         "wall_s": wall_s, "analysis_span_s": span, "pairs_per_s": pairs_per_s,
@@ -334,6 +336,7 @@ def table(report: dict[str, Any]) -> str:
         f"  throughput {r['pairs_per_s']:.1f} pairs/s ({r['input_mib_per_s']:.1f} MiB/s of frames), "
         f"wall {r['wall_s']:.1f} s (analysis {r['analysis_span_s']:.1f} s); "
         f"aggregator held at most {r['aggregator_pending_peak']} messages",
+        "  rerun queue: " + ", ".join(f"{k.removeprefix('rerun_')} {v}" for k, v in r.get("rerun_queue", {}).items()),
         f"  RSS after warm-up ({r['warmup_frames']} frames) until the last pair; flat: never more than "
         f"{r['tolerance']:.0%} above the level just after warm-up (ref); closing = peak while the files close:",
         f"  {'stage':<12} {'samples':>7} {'ref MiB':>8} {'end MiB':>8} {'min':>7} {'max':>7} {'growth':>7} "

@@ -37,8 +37,12 @@ log = logging.getLogger(__name__)
 
 MAX_IMAGES = 256
 """Default bound: frames and pair results with their images that may wait for the wrapped sink ..."""
-MAX_BYTES = 64 * 2**20
-"""... and the bytes of their arrays (a 2048² uint16 frame is 8 MiB: 8 of them)."""
+MAX_BYTES = 16 * 2**20
+"""... and the bytes of their arrays (~20 frames and pairs of 512², ~2 s of a soak; a 2048² uint16 frame is 8 MiB).
+
+At the source's full speed the rerun thread falls behind and the queue sits at this bound, so the bound is
+what the queue adds to the aggregator's memory: at 64 MiB it filled over the first few thousand frames of
+the soak (gc objects +1.6 a frame, RSS +10-15 MiB per 1 000 frames, flat with ``--no-rerun``)."""
 MAX_ITEMS = 100_000
 """Past this many waiting items of any kind (the numbers of ~4 000 pairs) a call waits: results are never dropped."""
 DRAIN_S = 2.0
