@@ -362,3 +362,20 @@ def test_offline_arrays_are_written_once_with_units(tmp_path):
     assert np.isnan(h["offline"]["kurtosis_offline"][1]) and h["attrs"]["sink_counts"]["skipped_offline"] == 1
     with h5py.File(tmp_path / "run.h5", "r") as f:
         assert f["offline/correlation_matrix"].attrs["units"] == "1"
+
+
+def test_the_writer_caches_a_few_chunks_per_dataset_not_every_chunk_written(tmp_path):
+    # HDF5 2.0 caches 8191 chunks / 8 MiB per dataset by default: with one chunk per pair the writer kept every
+    # pair in memory (the soak's growth). The sink's datasets hold at most 11 chunks and 1 MiB each.
+    sink = _open(tmp_path)
+    for i in range(4):
+        sink.write_frame(make_frame(i))
+        if i:
+            sink.write_result(make_result(i))
+    names = ["piv/u", "piv/valid", "frames/image", "frames/index", "metrics/hencky_areal", "maps/strain_xx"]
+    for name in names:
+        slots, nbytes, _ = sink._f[name].id.get_access_plist().get_chunk_cache()
+        assert slots <= 11 and nbytes <= 2**20, (name, slots, nbytes)
+    sink.close({"reason": "completed"})
+    with h5py.File(tmp_path / "run.h5", "r") as f:  # the data are all there, cache or not
+        assert f["piv/u"].shape[0] == 3 and f["frames/image"].shape[0] == 4
