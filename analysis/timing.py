@@ -35,6 +35,8 @@ least ``2 m_frames`` contraction pairs; -1 where no stall detection runs.
 
 from __future__ import annotations
 
+from array import array
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -172,7 +174,8 @@ class StallDetector:
         self._sign = 0
         self.result: tuple[int, float, float] | None = None
         self._z_min = float("nan")
-        self._samples: list[tuple[int, float, float, bool]] = []  # kept for `rebase` until the stall is found
+        # (index, time_s, x, bad) of every sample, kept for `rebase` until the stall is found: compact arrays
+        self._samples = (array("q"), array("d"), array("d"), array("b"))
 
     @property
     def sd(self) -> float:
@@ -202,8 +205,9 @@ class StallDetector:
 
         if self.result is not None:
             return None
-        if len(self._samples) < MAX_REPLAY:
-            self._samples.append((int(index), float(time_s), float(x), bool(bad)))
+        if len(self._samples[0]) < MAX_REPLAY:
+            for column, value in zip(self._samples, (int(index), float(time_s), float(x), bool(bad)), strict=True):
+                column.append(value)
         if not bad and np.isfinite(x):
             if self._last is not None:
                 self._diffs.append(float(x) - self._last)
@@ -251,8 +255,8 @@ class StallDetector:
         samples, self.result = self._samples, None
         self.__init__(k_sd=self.k_sd, m_frames=self.m_frames, sd_floor=self.sd_floor)
         hit = None
-        for i, t, x, bad in samples:
-            hit = self.update(i, t - float(offset_s), x, bad=bad) or hit
+        for i, t, x, bad in zip(*samples, strict=True):
+            hit = self.update(i, t - float(offset_s), x, bad=bool(bad)) or hit
         return hit
 
     def finish(self) -> StallResult:
@@ -364,7 +368,8 @@ class PhaseTracker:
             raise bad_value("stationary_frac", stationary_frac, "use a fraction in (0, 1), e.g. 0.1")
         self.m, self.frac = int(m_frames), float(stationary_frac)
         self.phase = PHASES["lag"]
-        self._rates: list[float] = []
+        self._rates: deque[float] = deque(maxlen=self.m)  # the last m rates (their mean), and how many so far
+        self._n_rates = 0
         self._peak = 0.0
 
     def start_contraction(self) -> None:
@@ -376,9 +381,10 @@ class PhaseTracker:
         """Add one pair's step strain (after `start_contraction` if the stall ended at it); return the phase."""
         if self.phase == PHASES["contraction"] and not bad and np.isfinite(step):
             self._rates.append(abs(float(step)))
-            recent = float(np.mean(self._rates[-self.m :]))
+            self._n_rates += 1
+            recent = float(np.mean(self._rates))
             self._peak = max(self._peak, recent)
-            if len(self._rates) >= 2 * self.m and recent < self.frac * self._peak:
+            if self._n_rates >= 2 * self.m and recent < self.frac * self._peak:
                 self.phase = PHASES["stationary"]
         return self.phase
 
