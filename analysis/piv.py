@@ -132,11 +132,12 @@ def _seed(a, b, weight, s: PivSettings, settings: dict) -> VectorField | None:
                         min_coverage=s.min_coverage, dis_preset=s.seed_preset)
 
 
-def _run_passes(a, b, weight, passes, field, s: PivSettings, settings: dict | None = None):
-    """The passes ``passes`` (window sides), then up to ``refine_passes`` more of the final window while the
-    last one corrected its deformation by more than ``refine_px`` (90th percentile): the window deformation
-    converges over passes, and one pass is not enough where the field it started from was far off (large
-    gradients after a coarse first pass, a predictor from before a change of motion)."""
+def _run_passes(a, b, weight, passes, field, s: PivSettings, settings: dict | None = None, *, refine: bool = True):
+    """The passes ``passes`` (window sides), then (``refine``) the refinement passes (`_refine`).
+
+    Returns ``(u, v, valid, inside, ratio, grid, passes_run, state)``; ``state`` lets `_refine` go on from
+    the last pass (``state["pending"]``: not refined yet).
+    """
     if field is not None:
         s = dataclasses.replace(s, deform=s.predictor_deform)
     final_w = passes[-1]
@@ -144,12 +145,7 @@ def _run_passes(a, b, weight, passes, field, s: PivSettings, settings: dict | No
     deforms = s.deform and (field is not None or len(passes) > 1)
     coef = bspline_coefficients(b) if s.interp == "bspline" and deforms else None
     cache: dict = {}
-    refined, corrections = 0, []
-    passes = list(passes)
-    k = -1
-    while k + 1 < len(passes):
-        k += 1
-        w = passes[k]
+    for k, w in enumerate(passes):
         final = k == len(passes) - 1
         ov = s.overlap if final or w == final_w else s.coarse_overlap
         if k == 0 and not final and field is None and s.coarse_scale > 1 and w % s.coarse_scale == 0:
@@ -159,25 +155,45 @@ def _run_passes(a, b, weight, passes, field, s: PivSettings, settings: dict | No
         grid = make_grid(a.shape, w, max(1, round(w * (1 - ov))))
         u, v, valid, inside, ratio, corr = _one_pass(a, b, weight, grid, field, s, final=final, coef=coef,
                                                      cache=cache)
-        if final and np.isfinite(corr):
-            corrections.append(round(corr, 4))
-        # the first extra pass when the correction exceeds refine_px; once the field was shown to be far
-        # off, the next ones follow the convergence down to half of it (near the noise of the correction),
-        # while it still converges (a correction that stopped falling is the images' noise, not the field's)
-        if final and not (refined < s.refine_passes and s.refine_px is not None and (
-                corr > s.refine_px if refined == 0 else
-                corr > 0.5 * s.refine_px and corr < _CONVERGING * corrections[-2])):
+        if final:
             break
         fu, fv = replace_invalid(u, v, valid, np.ones(u.shape, bool))
         field = (grid.x, grid.y, fu, fv) if np.isfinite(fu).all() else None
-        if final:
-            if field is None:
-                break
-            refined += 1
-            passes.append(w)
+    state = {"s": s, "coef": coef, "cache": cache, "corrections": [round(corr, 4)] if np.isfinite(corr) else [],
+             "pending": True}
+    out = (u, v, valid, inside, ratio, grid, passes, state)
+    return _refine(a, b, weight, out, settings) if refine else out
+
+
+def _refine(a, b, weight, out, settings: dict | None):
+    """More passes of the final window while the last one corrected its deformation by more than ``refine_px``.
+
+    Window deformation converges over passes; one pass is not enough where the field it started from was
+    far off (large gradients after a coarse first pass, a predictor from before a change of motion). The
+    correction is the 90th percentile of ``|(u, v) - predictor|`` over the valid vectors
+    (``settings["corrections_px"]``). The first extra pass runs when it exceeds ``refine_px``; once the
+    field was shown to be far off, the next ones follow the convergence down to half of it (near the
+    noise of the correction) while it still falls (a correction that stopped falling is the images' noise).
+    """
+    u, v, valid, inside, ratio, grid, passes, state = out
+    s, corrections = state["s"], list(state["corrections"])
+    refined = 0
+    while s.refine_px is not None and refined < s.refine_passes and corrections and (
+            corrections[-1] > s.refine_px if refined == 0 else
+            corrections[-1] > 0.5 * s.refine_px and corrections[-1] < _CONVERGING * corrections[-2]):
+        fu, fv = replace_invalid(u, v, valid, np.ones(u.shape, bool))
+        if not np.isfinite(fu).all():
+            break
+        u, v, valid, inside, ratio, corr = _one_pass(a, b, weight, grid, (grid.x, grid.y, fu, fv), s, final=True,
+                                                     coef=state["coef"], cache=state["cache"])
+        refined += 1
+        passes = (*passes, grid.window)
+        if not np.isfinite(corr):
+            break
+        corrections.append(round(corr, 4))
     if settings is not None and corrections:
         settings["corrections_px"] = corrections
-    return u, v, valid, inside, ratio, grid, tuple(passes)
+    return u, v, valid, inside, ratio, grid, passes, {**state, "corrections": corrections, "pending": False}
 
 
 def _bin(img: np.ndarray, k: int) -> np.ndarray:
@@ -251,7 +267,7 @@ def _auto_seed(a, b, weight, out, s: PivSettings, settings: dict):
     range are decorrelation (reflections, a moving object, out-of-plane motion): the seed would only
     find the same displacements (``settings['seed_skipped']`` says why).
     """
-    u, v, valid, inside, _, grid, passes = out
+    u, v, valid, inside, _, grid, passes, _ = out
     if 1 - valid[inside].mean() <= s.seed_trigger:
         return out
     considered = inside & correlatable_windows(a, b, grid, weight)
@@ -371,8 +387,10 @@ min_peak_ratio, min_correlation, replace :
     final_w = passes[-1]
     if make_grid(a.shape, final_w, max(1, round(final_w * (1 - s.overlap)))).ny == 0 or min(a.shape) < final_w:
         return _empty(settings, f"frame {a.shape} is smaller than the final window {final_w} px")
-    out = _run_passes(a, b, weight, passes, field, s, settings)
-    if field is None and s.seed == "auto" and out[3].any():
+    # seed="auto" decides on the multipass as it is; refining a field the seed then replaces would be wasted
+    defer = field is None and s.seed == "auto"
+    out = _run_passes(a, b, weight, passes, field, s, settings, refine=not defer)
+    if defer and out[3].any():
         out = _auto_seed(a, b, weight, out, s, settings)
     if field is not None:
         inside = out[3]
@@ -386,7 +404,9 @@ min_peak_ratio, min_correlation, replace :
                 out = _run_passes(a, b, weight, s.predictor_windows, (seed.x, seed.y, su, sv), s, settings)
             else:
                 out = _run_passes(a, b, weight, s.windows, None, s, settings)
-    u, v, valid, inside, ratio, grid, passes = out
+    if out[7]["pending"]:
+        out = _refine(a, b, weight, out, settings)
+    u, v, valid, inside, ratio, grid, passes, _ = out
     settings["passes_run"] = list(passes)
     if s.replace:
         ru, rv = replace_invalid(u, v, valid, inside)
