@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import resource
 import subprocess
 import sys
@@ -123,12 +124,15 @@ def long_run(size: int, duration: float, seed: int, scene: str) -> dict:
     }
 
 
-def cli_run(scene: str, duration_s: float | None, *, pythonpath: str | None = None) -> dict:
+def cli_run(scene: str, duration_s: float | None, *, pythonpath: str | None = None,
+            timeout_s: float | None = None) -> dict:
     """Time ``gelstream sim SCENE --out TMP`` itself (defaults unless ``duration_s``): wall and CPU seconds.
 
     The child is the command a user types (a fresh interpreter: imports and numba's cached kernels included),
-    with ``--no-progress`` only; the load average before and after is recorded (a shared machine's wall time
-    measures its queue too).
+    with its progress bar read from stderr; the load average before and after is recorded (a shared machine's
+    wall time measures its queue too). With ``timeout_s`` the child is stopped after that many seconds and the
+    row says how many simulated seconds it reached (``finished`` False), so a run cut by the heavy lock's
+    5 minutes still reports something.
     """
     env = None if pythonpath is None else {**os.environ, "PYTHONPATH": pythonpath}
     with tempfile.TemporaryDirectory() as tmp:
@@ -136,18 +140,31 @@ def cli_run(scene: str, duration_s: float | None, *, pythonpath: str | None = No
         warm = [sys.executable, "-m", "gelstream", "sim", scene, "--out", f"{tmp}/warm", "--no-progress", "--size", "8",
                 "--duration-s", "1"]
         subprocess.run(warm, check=True, stdout=subprocess.DEVNULL, env=env)
-        cmd = [sys.executable, "-m", "gelstream", "sim", scene, "--out", tmp + "/run", "--no-progress"]
+        cmd = [sys.executable, "-m", "gelstream", "sim", scene, "--out", tmp + "/run"]
         if duration_s is not None:
             cmd += ["--duration-s", str(duration_s)]
         load0 = os.getloadavg()[0]
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t = time.perf_counter()
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env=env)
-        wall = time.perf_counter() - t
+        with tempfile.TemporaryFile("w+") as err:
+            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=env)
+            try:
+                code = proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()  # our own child, by its handle
+                code = proc.wait()
+            wall = time.perf_counter() - t
+            err.seek(0)
+            text = err.read()
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    bars = re.findall(r"(\d+)/(\d+) simulated s", text)
+    finished = code == 0
+    if code != 0 and not bars:
+        raise RuntimeError(f"{' '.join(cmd[1:])} failed ({code}): {text[-2000:]}")
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
     return {"scene": scene, "duration_s": duration_s, "wall_s": wall, "cpu_s": cpu, "cmd": " ".join(cmd[1:]),
-            "code": pythonpath or "this checkout",
+            "code": pythonpath or "this checkout", "finished": finished,
+            "reached_s": float(bars[-1][0]) if bars else None, "total_s": float(bars[-1][1]) if bars else None,
             "load_before": load0, "load_after": os.getloadavg()[0]}
 
 
@@ -177,6 +194,9 @@ def main(argv=None) -> int:
     ap.add_argument("--cli-before", default=None,
                     help="also time the CLI of another checkout, side by side: a folder holding it as gelstream/ "
                     "(put first on PYTHONPATH)")
+    ap.add_argument("--cli-timeout-s", type=float, default=None,
+                    help="stop the CLI run after this many seconds and report the simulated seconds it reached "
+                    "(under the heavy lock's 5 minutes: e.g. 240)")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--json", default=None, help="write the results here")
     a = ap.parse_args(argv)
@@ -209,9 +229,10 @@ def main(argv=None) -> int:
         for key, path in (("cli_before", a.cli_before), ("cli", None)):
             if key == "cli_before" and path is None:
                 continue
-            c = cli_run("pinned-detach", a.cli_duration_s, pythonpath=path)
+            c = cli_run("pinned-detach", a.cli_duration_s, pythonpath=path, timeout_s=a.cli_timeout_s)
             out[key] = c
-            print(f"{key} ({c['code']}) `{c['cmd']}`: {c['wall_s']:.1f} s wall, {c['cpu_s']:.1f} s CPU "
+            done = "finished" if c["finished"] else f"STOPPED at {c['reached_s']:g}/{c['total_s']:g} simulated s"
+            print(f"{key} ({c['code']}) `{c['cmd']}`: {done}, {c['wall_s']:.1f} s wall, {c['cpu_s']:.1f} s CPU "
                   f"(load average {c['load_before']:.1f} -> {c['load_after']:.1f})", flush=True)
     if a.json:
         with open(a.json, "w") as f:

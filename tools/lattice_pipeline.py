@@ -43,7 +43,7 @@ import numpy as np
 def replay_points(path: Path) -> tuple[list[np.ndarray | None], np.ndarray]:
     """Replay a run's PIV fields and frames through `OnlineAnalysis`: the point mask of each pair, and the cum."""
     from gelstream.analysis.vectorfield import VectorField
-    from gelstream.stream.aggregator import online_from_scene
+    from gelstream.stream.analysis_core import online_from_scene
     from gelstream.stream.scene import scene_from_dict
 
     with h5py.File(path, "r") as f:
