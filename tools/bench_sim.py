@@ -1,8 +1,9 @@
 """Benchmark of the lattice simulator: the integrator table, the 40x40 long run, rendering speed.
 
-Run under the shared lock:
+Run under the shared lock (its holds are bounded: the CLI row can stop itself and report how far it got):
 
-    flock /tmp/gelstream-bench.lock .venv/bin/python tools/bench_sim.py [--json out.json]
+    flock LOCK timeout 300 .venv/bin/python tools/bench_sim.py [--json out.json]
+    flock LOCK timeout 300 .venv/bin/python tools/bench_sim.py --skip-table --skip-long --cli --cli-timeout-s 240
 
 Integrator table: from a pre-loaded state (``--warm`` time units of the
 pinned scene), each method integrates the same ``--span`` with the same
