@@ -147,6 +147,7 @@ class Aggregator:
         self.last_update: Update | None = None
         self.received: list[int] = []  # result seqs taken in, not yet confirmed to the source
         self.first_written: float | None = None  # unix time the first pair's metrics were written
+        self.caught_up_at: float | None = None  # unix time the aggregator first had nothing waiting, after that
         self.record_s: dict[int, float] = {}  # seconds each frame took to record, until its pair is analysed
         # a frame's image-only analysis, started in a thread as it arrives (`FramePrep`)
         self.prep = FramePrep()
@@ -352,7 +353,7 @@ class Aggregator:
         timings["latency_s"] = now - h.wall_time
         if self.first_written is None:
             self.first_written = now
-        elif h.wall_time >= self.first_written:  # read once the pipeline was up: no start-up backlog in it
+        if self.caught_up_at is not None and h.wall_time >= self.caught_up_at:  # no start-up backlog ahead of it
             timings["latency_steady_s"] = timings["latency_s"]
         self.timings.append(timings)
         self.counts["results"] += 1
@@ -650,6 +651,8 @@ class _AggregatorStage:
             agg.release()
             now = time.monotonic()
             backlog = bool(self.pull.poll(0))  # not silent: we are behind
+            if agg.caught_up_at is None and agg.first_written is not None and not backlog and not agg.buffer.held():
+                agg.caught_up_at = time.time()  # the start-up backlog is worked off
             if agg.stop_doc is not None:
                 stop_seen_at = stop_seen_at if stop_seen_at is not None else now
                 if self._all_in() and stopped_at is None:

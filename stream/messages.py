@@ -199,7 +199,7 @@ class RunStop(_Header):
     timings: dict[str, dict[str, float]] = Field(
         default_factory=dict, description="Per-pair stage times of the run's last 1000 pairs, s, by key (piv_s, "
         "queue_s, analysis_s, sinks_s, latency_s: frame read to metrics written, latency_steady_s: the same for the "
-        "frames read after the first pair's metrics were written), each {p50, p95, mean, max, n}; "
+        "frames read once the aggregator had worked off the start-up backlog), each {p50, p95, mean, max, n}; "
         "set by the aggregator."
     )
 

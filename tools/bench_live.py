@@ -390,7 +390,8 @@ def bench(sizes, presets, workers, pacings, *, quick: bool, windef: bool, timeou
                                 "engine_s_per_pair": eng["s_per_pair"], "use_predictor": eng["use_predictor"],
                                 "interval_s": interval if pacing == "real" else None, "import_s": imp,
                                 "truth_hencky_per_step": float(np.log(1 - RATE)), **ref}
-                        ks = (short, long_) if pacing == "max" else (short,)
+                        # real pacing: the long stack, so that frames read after the start-up backlog are many
+                        ks = (short, long_) if pacing == "max" else (long_,)
                         tag = f"{n}-{preset}-{nw}-{pacing}"
                         runs = {k: run_cli(paths[k], scene, tmpd / f"out-{tag}-{k}", workers=nw, pacing=pacing,
                                            timeout_s=timeout_s,
@@ -459,7 +460,8 @@ COLUMNS = [
     ("CPU src/wrk/agg/sup s per frame", "cpu", "s"), ("worker RSS MiB", "worker_rss_peak_mib", ".0f"),
     ("hencky/step (truth)", "hencky", "s"),
 ]
-"""Latency: frame read -> metrics written, over the frames read after the first metrics (no start-up backlog)."""
+"""Latency: frame read -> metrics written, over the frames read once the aggregator had worked off the start-up
+backlog (``latency_steady_s``; all frames where it never caught up, as at max pacing)."""
 
 
 def _cell(row: dict[str, Any], key: str, fmt: str) -> str:
