@@ -331,7 +331,7 @@ def check_resumable(rec: Recorded, scene: Scene) -> None:
         raise ResumeError(f"--resume: the scene differs from the one recorded in {where} ({shown}): resume with "
                           "the recorded scene and recording, or start a new run in another --out folder")
     stop = rec.run_stop
-    if stop is not None and stop.get("reason") == "completed" and not stop.get("gaps"):
+    if stop is not None and stop.get("reason") == "completed" and not stop.get("gaps") and not rec.dropped["frames"]:
         raise ResumeError(f"--resume: the run in {where} is complete (run_stop reason 'completed'): nothing to "
                           "resume; start a new run in another --out folder or pass --overwrite")
     if not scene.outputs.keep_frames:
