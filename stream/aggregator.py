@@ -96,6 +96,7 @@ class Aggregator:
         self.pub: zmq.Socket | None = None
         self.last_update: Update | None = None
         self.received: list[int] = []  # result seqs taken in, not yet confirmed to the source
+        self.no_result = 0  # seqs >= 1 recorded without any worker's result (never 'completed')
 
     @property
     def online(self) -> OnlineAnalysis | None:
@@ -252,6 +253,7 @@ class Aggregator:
         fld = result.field if result is not None else None
         if fld is None and h.seq != 0:
             self.counts["frames_alone"] += 1  # recorded, not analysed
+            self.no_result += result is None
         if result is not None:
             self._diagnostics(h, result)
         t1 = time.perf_counter()
@@ -345,17 +347,25 @@ class Aggregator:
                 self._event(ev)
         for sink in self.sinks:  # a sink behind a queue (rerun) reports the images it dropped
             self.counts.update(getattr(sink, "run_stop_counts", dict)())
+        src = self.stop_doc
+        if src is not None and self.buffer.forced:  # pairs the source gave up too: its `unanalysed` has them
+            explained = sum(1 for seq in self.buffer.forced if any(a <= seq <= b for a, b in src.unanalysed))
+            self.buffer.counts["fields_missing"] -= explained
+        self.buffer.forced.clear()
         for k, v in self.buffer.counts.items():
             self.counts[k] = max(self.counts[k], v) if k == "pending_peak" else self.counts[k] + v
         self.buffer.counts.clear()
-        src = self.stop_doc
+        final = src.reason if src is not None and reason == "completed" else reason
+        if final == "completed" and self.no_result:
+            final = "worker_lost"  # a pair was not analysed (its frame is recorded): the run did not complete
+            log.warning("%d frame(s) recorded without analysis: the run ends worker_lost", self.no_result)
         counts = Counter(src.counts if src is not None else {})
         for k, v in self.counts.items():
             counts[k if k not in counts else f"aggregator_{k}"] += v
         expected = src.expected_seqs if src is not None and src.expected_seqs is not None else None
         stop = RunStop(
             run_id=self.start.run_id if self.start else "", wall_time=time.time(),
-            reason=src.reason if src is not None and reason == "completed" else reason,
+            reason=final,
             counts={k: int(v) for k, v in counts.items()}, gaps=gaps(self.buffer.seen, expected),
             expected_seqs=expected, truth_meta=dict(src.truth_meta) if src is not None else {},
             unanalysed=list(src.unanalysed) if src is not None else [],

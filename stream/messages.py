@@ -166,12 +166,15 @@ class RunStop(_Header):
 
     kind: Literal["run_stop"] = Field("run_stop", description="Document kind.")
     reason: str = Field(
-        description="'completed', 'interrupted', 'worker_lost', 'source_lost', 'source_error: ...' or similar."
+        description="'completed' (every pair analysed), 'interrupted', 'worker_lost' (a pair was not analysed "
+        "for want of workers), 'source_lost', 'source_error: ...' or similar."
     )
     wall_time: float = Field(description="Unix time the run stopped, s.")
     counts: dict[str, int] = Field(
         default_factory=dict,
-        description="Counters: frames_sent, pairs_dispatched, results, resent_pairs, and bad_* per reason.",
+        description="Counters: frames_sent (every frame sent to be recorded), pairs_dispatched, results (pairs "
+        "analysed), resent_pairs, frames_unanalysed (the seqs of `unanalysed`), frames_alone (recorded without a "
+        "field), and bad_* per reason.",
     )
     gaps: list[list[int]] = Field(
         default_factory=list, description="Missing sequence ranges [first, last] (inclusive); empty if none."

@@ -58,6 +58,7 @@ class ReorderBuffer(Generic[F, R]):
         self.results: dict[int, R] = {}
         self.alone: set[int] = set()
         self.seen: set[int] = set()  # seqs whose frame was recorded
+        self.forced: set[int] = set()  # seqs released without the field they waited for (`fields_missing`)
         self.counts: Counter = Counter()
         self._frame_stall: float | None = None
 
@@ -134,6 +135,7 @@ class ReorderBuffer(Generic[F, R]):
                 if not (force or len(self.recorded) > self.max_pending):
                     break
                 self.counts["fields_missing"] += 1
+                self.forced.add(seq)
                 log.warning("seq %d: no field after %d frames recorded: recorded without analysis", seq,
                             len(self.recorded))
             self.alone.discard(seq)

@@ -7,11 +7,14 @@ consecutive pairs, outstanding until the aggregator confirms the result, re-sent
 stalls, flow control). A worker gets the run's ``run_start`` before its first pair (the PIV settings).
 
 Workers gone: when no worker is left (dead, or stalled: heartbeats but no result for
-``stream.result_timeout_s``), the source keeps reading for ``peer_timeout_s``: frames past the flow
+``stream.result_timeout_s``), the source keeps reading: for ``peer_timeout_s`` frames past the flow
 window go to the aggregator alone (recorded, not analysed), and a worker that (re)joins in that time
-gets the pairs still pending. Then the run ends, reason ``worker_lost`` (``no_worker`` when none ever
-came within ``worker_wait_s``); every frame read is recorded, the pairs never analysed are listed in
-the run-stop's ``unanalysed``.
+gets the pairs still pending. After ``peer_timeout_s`` the pending pairs are given up and every further
+frame is read and sent alone, to the end of the source; a worker that joins later gets the pairs of the
+frames read from then on. A run in which any pair went unanalysed ends ``worker_lost`` (never
+``completed``; ``no_worker`` when no worker ever came within ``worker_wait_s``): every frame read is
+recorded, the seqs never analysed are listed in the run-stop's ``unanalysed`` and counted
+(``frames_unanalysed`` here, ``frames_alone`` at the aggregator).
 """
 
 from __future__ import annotations
@@ -75,6 +78,11 @@ def _signal(frame: Frame) -> float | None:
 
     value = frame.uncaging_signal if frame.uncaging_signal is not None else robust_mean(frame.image)
     return float(value) if np.isfinite(value) else None
+
+
+def _seqs(rs: list[list[int]]) -> list[int]:
+    """Every seq of inclusive ``[first, last]`` ranges."""
+    return [s for a, b in rs for s in range(a, b + 1)]
 
 
 def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
@@ -177,6 +185,8 @@ class _SourceStage:
         self.agg_ever = False
         self.ever_had_worker = False
         self.gone_since: float | None = None
+        self.lost = False  # workers gone for longer than peer_timeout_s: frames go alone until one joins
+        self.unanalysed: list[list[int]] = []  # seq ranges sent alone or given up (the run-stop's `unanalysed`)
         self.first_worker_at = float("inf")
         self.resume: Any = None  # a ResumePoint: frames already recorded are skipped
 
@@ -200,7 +210,7 @@ class _SourceStage:
             if self.exhausted and self.dispatch.idle() and not self.outbox:
                 return self.end_reason
             if now - self.last_agg > self.cfg.aggregator_timeout() + (0.0 if self.agg_ever else self.worker_wait_s) \
-                    and (self.exhausted or not self.dispatch.idle()):
+                    and (self.exhausted or not self.dispatch.idle() or self.outbox or self.lost):
                 log.warning("the aggregator has been silent for %.1f s: stopping", now - self.last_agg)
                 return "aggregator_lost"
             self._heartbeats()
@@ -281,16 +291,30 @@ class _SourceStage:
                         self.names.get(ident, ident), self.cfg.result_timeout_s, n)
 
     def _workers_gone(self, now: float) -> str | None:
-        """The reason to end once workers have been gone for ``peer_timeout_s`` (none came: ``worker_wait_s``)."""
+        """``no_worker`` when none came within ``worker_wait_s``; workers gone for ``peer_timeout_s``: give up.
+
+        The pending pairs are given up (their frames are recorded already) and from then on every frame is
+        sent alone, to the end of the source, until a worker joins again.
+        """
         if not self.ever_had_worker:
             return "no_worker" if now - self.started > self.worker_wait_s else None
         if self.dispatch.active():
-            self.gone_since = None
+            if self.lost:
+                log.info("a worker is back: the pairs of the frames read from now on are analysed again")
+            self.gone_since, self.lost = None, False
             return None
         if self.gone_since is None:
             self.gone_since = now
             log.warning("no worker left: reading on for %.1f s, frames recorded alone", self.cfg.peer_timeout_s)
-        return "worker_lost" if now - self.gone_since > self.cfg.peer_timeout_s else None
+        if not self.lost and now - self.gone_since > self.cfg.peer_timeout_s:
+            self.lost = True
+            given_up = self.dispatch.abandon()
+            self.unanalysed = ranges(_seqs(self.unanalysed) + given_up)
+            self.counts["frames_unanalysed"] += len(given_up)
+            self.counts["pairs_given_up"] += len(given_up)
+            log.warning("no worker for %.1f s: %d pending pair(s) given up; reading on to the end of the source, "
+                        "every frame recorded alone", self.cfg.peer_timeout_s, len(given_up))
+        return None
 
     # --- frames and pairs -----------------------------------------------------------------------
     def _read_frames(self, *, alone: bool) -> None:
@@ -300,7 +324,7 @@ class _SourceStage:
                 item = self.frames_q.get_nowait()
             except queue.Empty:
                 return
-            self._take(item, alone=alone and not self.dispatch.has_room())
+            self._take(item, alone=self.lost or (alone and not self.dispatch.has_room()))
 
     def _take(self, item: Any, *, alone: bool) -> None:
         if item is _END:
@@ -333,6 +357,10 @@ class _SourceStage:
         self.counts["wire_bytes_frames"] += payload_nbytes(parts)
         if reason:
             self.counts["frames_unanalysed"] += 1
+            if self.unanalysed and self.unanalysed[-1][1] == seq - 1:
+                self.unanalysed[-1][1] = seq
+            elif seq:
+                self.unanalysed.append([seq, seq])
 
     def _flush_outbox(self) -> None:
         while self.outbox:
@@ -379,6 +407,8 @@ class _SourceStage:
     def finish(self, reason: str) -> dict[str, Any]:
         """Record every frame read, tell the aggregator and the workers why the run stopped, close."""
         unanalysed = self.dispatch.abandon()
+        if reason == "completed" and (unanalysed or self.counts["frames_unanalysed"]):
+            reason = "worker_lost"  # frames are recorded, but not every pair was analysed: never 'completed'
         while True:  # frames already read from the source but not yet sent: recorded alone
             try:
                 item = self.frames_q.get_nowait()
@@ -398,7 +428,7 @@ class _SourceStage:
             self.counts[f"source_{key}"] += int(value)
         stop_doc = RunStop(
             run_id=self.run_id, reason=reason, wall_time=time.time(), counts=dict(self.counts),
-            expected_seqs=self.dispatch.next_seq, unanalysed=ranges(unanalysed),
+            expected_seqs=self.dispatch.next_seq, unanalysed=ranges(_seqs(self.unanalysed) + unanalysed),
             truth_meta=_jsonable(dict(getattr(self.source, "truth_meta", None) or {})),
         )
         bye = doc_parts(stop_doc)

@@ -75,11 +75,12 @@ def test_a_dead_workers_pairs_are_resent_to_the_other(tmp_path):
 
 
 def test_killed_worker_ends_the_run_cleanly_with_every_frame_recorded(tmp_path):
-    """SIGKILL the only worker mid-run: run-stop says worker_lost, every frame the source read is in run.h5.
+    """SIGKILL the only worker mid-run: run-stop says worker_lost, every frame of the recording is in run.h5.
 
-    The stages are started alone with explicit tcp endpoints, as for a worker on another host.
+    The stages are started alone with explicit tcp endpoints, as for a worker on another host. Without a
+    worker the source reads on to the end and records the remaining frames alone (issue 14 item 7).
     """
-    path = write_scene(tmp_path, n_frames=400, pacing="realtime", interval_s=0.05, rerun=False, peer_timeout_s=1.0)
+    path = write_scene(tmp_path, n_frames=400, pacing="realtime", interval_s=0.025, rerun=False, peer_timeout_s=1.0)
     eps = default_endpoints(transport="tcp").as_arg()
     out = tmp_path / "out"
     log = tmp_path / "stages.log"
@@ -87,11 +88,10 @@ def test_killed_worker_ends_the_run_cleanly_with_every_frame_recorded(tmp_path):
     src = gelstream("source", "--scene", str(path), "--endpoints", eps, log=log)
     wrk = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w1", log=log)
     try:
-        wait_for(lambda: (out / "run.h5").exists(), timeout_s=30, what="run.h5")
-        time.sleep(2.5)  # ~50 frames at 20 frames/s
+        wait_for(lambda: pairs_in(out) > 20, timeout_s=60, what="21 pairs analysed")  # of 10 s of frames
         wrk.kill()
         wrk.wait(timeout=5)
-        agg.wait(timeout=20)
+        agg.wait(timeout=40)  # the source reads the recording to its end (10 s of frames)
         src.wait(timeout=10)
     finally:
         stop(agg, src, wrk)
@@ -101,7 +101,10 @@ def test_killed_worker_ends_the_run_cleanly_with_every_frame_recorded(tmp_path):
     assert doc["reason"] == "worker_lost"
     counts = doc["counts"]
     assert counts["workers_lost"] == 1
-    assert 20 < counts["frames_sent"] < 400
+    # every frame is sent and recorded (before: the source stopped reading, 20 < frames_sent < 400); the
+    # worker died mid-run, so the analysed part ends early
+    assert counts["frames_sent"] == 400 and 20 < counts["results"] < 399
+    assert counts["frames_unanalysed"] == counts["frames_alone"] == 399 - counts["results"]
     assert doc["gaps"] == []
     assert h5["frames"]["n_images"] == counts["frames_sent"] == counts["frames_recorded"]
     assert len(h5["frames"]["index"]) == counts["results"]

@@ -371,9 +371,8 @@ def test_a_run_that_lost_every_worker_resumes_to_the_uninterrupted_run(tmp_path,
     finally:
         stop(proc)
     first = read_h5(out / "run.h5")
-    # the source reads on without workers for peer_timeout_s: a short run may end before the loss is declared,
-    # 'completed' with its last frames recorded alone; either way those frames have no pair yet
-    assert first["attrs"]["run_stop"]["reason"] in ("worker_lost", "completed"), output
+    # the source reads on without workers and records the last frames alone: never 'completed' (issue 14)
+    assert first["attrs"]["run_stop"]["reason"] == "worker_lost" and proc.returncode == 3, output
     assert len(first["frames"]["index"]) < 39 and first["frames"]["n_images"] > len(first["frames"]["index"]) + 1
     res = _cli("run", str(scene), "--out", str(out), "--no-progress", "--resume")
     assert res.returncode == 0, res.stdout + res.stderr
@@ -385,7 +384,8 @@ def test_a_run_that_lost_every_worker_resumes_to_the_uninterrupted_run(tmp_path,
 def test_a_worker_started_again_joins_and_the_run_goes_on(tmp_path):
     """SIGKILL the only worker; `gelstream worker --endpoints ...` started again joins before it is declared
     dead: the run completes with every pair analysed, the dead worker's pairs re-sent to the new one."""
-    path = write_scene(tmp_path, n_frames=200, pacing="realtime", interval_s=0.05, rerun=False, peer_timeout_s=4.0)
+    # the new worker must be up before the old one is declared dead (its start-up takes seconds on a loaded machine)
+    path = write_scene(tmp_path, n_frames=200, pacing="realtime", interval_s=0.05, rerun=False, peer_timeout_s=8.0)
     eps = default_endpoints(transport="tcp").as_arg()
     out = tmp_path / "out"
     log = tmp_path / "stages.log"

@@ -3,8 +3,11 @@
 - A stalled but living worker (no result for ``stream.result_timeout_s``) has its pairs re-sent to the
   others and rejoins when it answers again.
 - With no worker left the source reads on for ``peer_timeout_s`` (frames past the flow window are
-  recorded alone); a worker that comes back in that time takes the run on to completion.
-- Past that the run ends ``worker_lost`` with every frame read recorded.
+  recorded alone); a worker that comes back in that time takes the pending pairs on.
+- Past that the pending pairs are given up and the source reads the recording to its end, every frame
+  recorded alone; a worker started later joins and analyses the pairs from then on.
+- A run in which any pair went unanalysed ends ``worker_lost`` (exit 3 for ``gelstream run``), never
+  ``completed``.
 """
 
 from __future__ import annotations
@@ -75,7 +78,8 @@ def test_a_stalled_worker_has_its_pairs_resent_and_rejoins(tmp_path):
 
 def test_the_source_reads_on_without_workers_and_a_returning_worker_finishes_the_run(tmp_path):
     """The only worker stalls (SIGSTOP 3 s): frames keep being read and recorded; it comes back within
-    peer_timeout_s = 6 s and the run completes with every frame recorded, those past the window alone."""
+    peer_timeout_s = 6 s and takes the run on with every frame recorded, those past the window alone: as
+    those pairs were never analysed, the run ends worker_lost (issue 14 item 2), not completed."""
     scene = _scene(tmp_path, n_frames=100, interval_s=0.05, peer_timeout_s=6.0, result_timeout_s=0.8)
     out, log, agg, src, (w1,) = _stages(tmp_path, scene, ["w1"])
     try:
@@ -91,7 +95,8 @@ def test_the_source_reads_on_without_workers_and_a_returning_worker_finishes_the
         stop(agg, src, w1)
     h5 = read_h5(out / "run.h5")
     doc = h5["attrs"]["run_stop"]
-    assert doc["reason"] == "completed"
+    # before: 'completed' although frames_unanalysed >= 1 (below); a run with unanalysed pairs is worker_lost
+    assert doc["reason"] == "worker_lost"
     c = _check_every_frame_recorded(doc, h5)
     assert c["frames_sent"] == 100
     # frames past the window went alone; pairs still pending whose frames the aggregator could hold no longer
@@ -104,24 +109,64 @@ def test_the_source_reads_on_without_workers_and_a_returning_worker_finishes_the
 
 
 def test_with_no_worker_back_the_run_ends_worker_lost_with_every_frame_read_recorded(tmp_path):
-    """The only worker stalls for good: after peer_timeout_s without workers the run ends, nothing read is lost."""
-    scene = _scene(tmp_path, n_frames=400, interval_s=0.05, peer_timeout_s=2.0, result_timeout_s=0.8)
-    out, _log, agg, src, (w1,) = _stages(tmp_path, scene, ["w1"])
+    """The only worker stalls for good: after peer_timeout_s without workers the pending pairs are given up
+    and the source reads the recording to its end; every frame is recorded, the run ends worker_lost."""
+    scene = _scene(tmp_path, n_frames=400, interval_s=0.025, peer_timeout_s=2.0, result_timeout_s=0.8)
+    out, log, agg, src, (w1,) = _stages(tmp_path, scene, ["w1"])
     try:
         wait_for(lambda: pairs_in(out) >= 5, timeout_s=60, what="5 pairs analysed")
         os.kill(w1.pid, signal.SIGSTOP)
-        t0 = time.monotonic()
-        src.wait(timeout=30)
-        took = time.monotonic() - t0
+        src.wait(timeout=60)  # 10 s of frames
         agg.wait(timeout=30)
     finally:
         if w1.poll() is None:
             os.kill(w1.pid, signal.SIGCONT)
         stop(agg, src, w1)
-    assert took < 15
     h5 = read_h5(out / "run.h5")
     doc = h5["attrs"]["run_stop"]
     assert doc["reason"] == "worker_lost"
     c = _check_every_frame_recorded(doc, h5)
-    assert 5 < c["frames_sent"] < 400 and c["frames_unanalysed"] >= 1
-    assert doc["unanalysed"], "the pairs never analysed are listed"
+    # before: the source stopped reading peer_timeout_s after the loss (took < 15 s, 5 < frames_sent < 400)
+    assert c["frames_sent"] == 400 and 5 <= c["results"] < 399 and c["frames_unanalysed"] >= 1
+    assert c["pairs_given_up"] >= 1 and "given up; reading on to the end" in log.read_text()
+    _check_unanalysed_listed(doc, h5, n_frames=400)
+
+
+def _check_unanalysed_listed(doc: dict, h5: dict, *, n_frames: int) -> None:
+    """The analysed pairs and the run-stop's `unanalysed` ranges are exactly the seqs 1..n_frames-1."""
+    unanalysed = {s for a, b in doc["unanalysed"] for s in range(a, b + 1)}
+    analysed = {int(i) for i in h5["frames"]["index"]}  # synthetic frames: index = seq
+    assert not analysed & unanalysed
+    assert analysed | unanalysed == set(range(1, n_frames))
+    assert doc["counts"]["frames_unanalysed"] == len(unanalysed) == doc["counts"]["frames_alone"]
+
+
+def test_a_worker_started_after_the_give_up_joins_and_the_run_goes_on_analysing(tmp_path):
+    """SIGKILL the only worker; past peer_timeout_s its pairs are given up and frames recorded alone; a new
+    `gelstream worker --endpoints` then joins and analyses the pairs from then on (issue 11 item 1): every
+    frame recorded, every pair either analysed or listed unanalysed, the run ends worker_lost."""
+    scene = _scene(tmp_path, n_frames=400, interval_s=0.025, peer_timeout_s=1.0)
+    out, log, agg, src, (w1,) = _stages(tmp_path, scene, ["w1"])
+    w2 = None
+    try:
+        wait_for(lambda: pairs_in(out) >= 5, timeout_s=60, what="5 pairs analysed")
+        w1.kill()
+        w1.wait(timeout=5)
+        wait_for(lambda: "given up; reading on" in log.read_text(), timeout_s=30, what="the pairs given up")
+        given_up_at = pairs_in(out)
+        eps = default_endpoints(transport="ipc", run_dir=tmp_path / "s").as_arg()
+        w2 = gelstream("worker", "--scene", str(scene), "--endpoints", eps, "--worker-id", "w2", log=log)
+        src.wait(timeout=60)
+        agg.wait(timeout=30)
+        w2.wait(timeout=10)
+    finally:
+        stop(*[p for p in (agg, src, w1, w2) if p is not None])
+    h5 = read_h5(out / "run.h5")
+    doc = h5["attrs"]["run_stop"]
+    assert doc["reason"] == "worker_lost"
+    c = _check_every_frame_recorded(doc, h5)
+    assert c["frames_sent"] == 400 and c["workers_lost"] == 1
+    assert c["results"] > given_up_at + 20, "the worker started later analysed pairs"
+    assert max(int(i) for i in h5["frames"]["index"]) == 399  # up to the last frame
+    _check_unanalysed_listed(doc, h5, n_frames=400)
+    assert "a worker is back" in log.read_text()
