@@ -148,10 +148,10 @@ class Aggregator:
     def accept(self, msg: Message) -> None:
         """Take one decoded message (any order)."""
         h = msg.header
-        if isinstance(h, Heartbeat):
-            return
         if isinstance(h, RunStart):
             self._run_start(h)
+            return
+        if isinstance(h, Heartbeat) and (self.start is None or h.run_id == self.start.run_id):
             return
         if self.start is None:
             if len(self.early) < MAX_PENDING:
@@ -433,7 +433,7 @@ def _confirm(sock: zmq.Socket, agg: Aggregator, heartbeat: Ticker) -> None:
         if agg.received and agg.start is not None:
             sock.send_multipart(encode(Received(run_id=run_id, seqs=agg.received)), flags=zmq.NOBLOCK)
             agg.received = []
-        if heartbeat.due():
+        if heartbeat.due() and agg.start is not None:  # the source checks the run_id of every message
             sock.send_multipart(encode(Heartbeat(run_id=run_id, sender="aggregator", wall_time=time.time())),
                                 flags=zmq.NOBLOCK)
     except zmq.Again:  # the source is gone or slow: confirmations wait for the next turn
@@ -598,10 +598,11 @@ class _AggregatorStage:
             n += 1
             if m is None:
                 continue
-            if m.kind in ("run_start", "heartbeat", "run_stop", "frame", "descriptor"):
-                self.liveness.saw("source")
             had_start = agg.start is not None
             agg.accept(m)
+            if m.kind in ("run_start", "heartbeat", "run_stop", "frame", "descriptor") and agg.start is not None \
+                    and m.header.run_id == agg.start.run_id:  # another run's messages keep no source alive
+                self.liveness.saw("source")
             if agg.start is not None and not had_start:  # the run's own stream settings from now on
                 if self.peer_timeout_s is None:
                     self.liveness.timeout_s = agg.stream.peer_timeout_s

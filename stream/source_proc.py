@@ -243,7 +243,7 @@ class _SourceStage:
             ident, *parts = self.router.recv_multipart(copy=False)
             ident = bytes(ident.buffer)
             msg = decode_counted(parts, self.counts, log, where="work socket")
-            if msg is None:
+            if msg is None or not self._of_this_run(msg.header):
                 continue
             h = msg.header
             if isinstance(h, Received):  # the aggregator has these results: no longer ours to re-send
@@ -258,6 +258,19 @@ class _SourceStage:
             else:
                 self.counts["bad_unexpected_kind"] += 1
                 log.warning("unexpected %s message from a worker dropped", h.kind)
+
+    def _of_this_run(self, h: Any) -> bool:
+        """Whether a control message belongs to this run; one of another run is counted and dropped.
+
+        Only a worker's first ``ready`` (a join, no ``done_seq``) may come without the run_id: the worker
+        learns it from the ``run_start`` it gets in answer (its heartbeats wait for it).
+        """
+        if h.run_id == self.run_id or (h.run_id == "" and isinstance(h, Ready) and h.done_seq is None):
+            return True
+        self.counts["bad_run_id"] += 1
+        self.counts["bad_messages"] += 1
+        log.warning("%s of run_id=%r in run %s dropped (bad_run_id)", h.kind, h.run_id, self.run_id)
+        return False
 
     def _ready(self, ident: bytes, h: Ready, now: float) -> None:
         self.names[ident] = h.worker

@@ -132,6 +132,8 @@ def _heartbeats(ctx: zmq.Context, endpoint: str, worker: str, period_s: float, d
     sock = make_socket(ctx, zmq.DEALER, hwm=2, connect=endpoint, identity=f"{worker}.hb".encode(), keys=keys)
     try:
         while not done.wait(period_s):
+            if not run_id[0]:
+                continue  # not in a run yet: the source checks the run_id of every heartbeat
             try:
                 sock.send_multipart(encode(Heartbeat(run_id=run_id[0], sender=worker, wall_time=time.time())),
                                     flags=zmq.NOBLOCK)
@@ -226,18 +228,24 @@ class _WorkerStage:
                 continue
             msg = decode_counted(self.dealer.recv_multipart(copy=False), self.counts, log,
                                  where=f"{self.worker} work socket")
-            liveness.saw("source")
-            contact = True
             if msg is None:
                 continue
             h = msg.header
-            self.run_id[0] = h.run_id
-            if isinstance(h, RunStart):
+            if isinstance(h, RunStart) and not self.run_id[0]:
+                self.run_id[0] = h.run_id  # this worker's run from now on
                 self._start(h)
-            elif isinstance(h, RunStop):
+            elif (self.run_id[0] and h.run_id != self.run_id[0]) or isinstance(h, RunStart):
+                self.counts["bad_run_id"] += 1
+                self.counts["bad_messages"] += 1
+                log.warning("%s: %s of run_id=%r dropped (bad_run_id): this worker is in run %r", self.worker,
+                            h.kind, h.run_id, self.run_id[0])
+                continue  # another run's messages keep no source alive
+            liveness.saw("source")
+            contact = True
+            if isinstance(h, RunStop):
                 self.graceful = True
                 return
-            elif isinstance(h, PairHeader) and not self._pair(msg):
+            if isinstance(h, PairHeader) and not self._pair(msg):
                 return
 
     def _start(self, start: RunStart) -> None:

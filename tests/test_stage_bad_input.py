@@ -109,7 +109,9 @@ def test_aggregator_survives_and_counts_every_kind_of_bad_message(tmp_path):
     assert c["bad_messages"] == sum(expected.values())
     assert c["nonfinite_pairs"] == 1 and c["blank_pairs"] == 1
     assert c["frames_recorded"] == 4 and c["results"] == 2 and c["frames_alone"] == 1
-    assert doc["reason"] == "completed" and doc["gaps"] == []
+    # frame 3 came alone (no worker analysed its pair): the run is not 'completed' although the source says so
+    # (issue 14 item 2; before: 'completed')
+    assert doc["reason"] == "worker_lost" and doc["gaps"] == []
     assert h5["frames"]["n_images"] == 4
     np.testing.assert_array_equal(h5["frames"]["index"], [1, 2])
     text = log.read_text()
