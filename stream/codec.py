@@ -67,6 +67,8 @@ class Pair:
     image: np.ndarray
     prev_image: np.ndarray | None
     use_predictor: bool = False
+    chain: np.ndarray | None = None  # (seq - chain_from, rows, cols): frames chain_from - 1 .. seq - 2
+    chain_from: int | None = None
 
 
 @dataclass(frozen=True)
@@ -128,12 +130,19 @@ def frame_from(msg: Message) -> tuple[int, Frame]:
 
 # --- pairs ----------------------------------------------------------------------------------------
 def pair_parts(run_id: str, seq: int, prev: Frame, cur: Frame, *, send_prev: bool = True,
-               use_predictor: bool = False) -> list[Any]:
-    """Encode the pair (prev, cur) as seq; without ``send_prev`` the worker must hold ``prev``'s image."""
+               use_predictor: bool = False, chain: tuple[Frame, ...] = (), chain_from: int | None = None) -> list[Any]:
+    """Encode the pair (prev, cur) as seq; without ``send_prev`` the worker must hold ``prev``'s image.
+
+    ``chain`` (frames ``chain_from - 1 .. seq - 2``) goes with a pair re-sent mid-block: the worker recomputes
+    the block's pairs before it to seed this one (`Pair.chain`).
+    """
     named = [("image", cur.image), *([("prev_image", prev.image)] if send_prev else [])]
+    if chain:
+        named.append(("chain", np.stack([f.image for f in chain])))
     header = PairHeader(
         run_id=run_id, seq=seq, index=cur.index, time_s=cur.time_s, wall_time=cur.wall_time or time.time(),
         prev_index=prev.index, prev_time_s=prev.time_s, use_predictor=use_predictor, buffers=buffer_specs(named),
+        chain_from=chain_from if chain else None,
     )
     return encode(header, [a for _, a in named])
 
@@ -146,8 +155,16 @@ def pair_from(msg: Message) -> Pair:
         raise CodecError(f"pair seq={h.seq} has no 2-D 'image' buffer", key="bad_pair_buffers")
     if prev is not None and prev.ndim != 2:
         raise CodecError(f"pair seq={h.seq}: 'prev_image' is not 2-D", key="bad_pair_buffers")
+    chain = msg.arrays.get("chain")
+    if (chain is None) != (h.chain_from is None):
+        raise CodecError(f"pair seq={h.seq}: 'chain' and chain_from come together", key="bad_pair_buffers")
+    if chain is not None and (prev is None or h.chain_from >= h.seq or chain.ndim != 3
+                              or chain.shape != (h.seq - h.chain_from, *image.shape) or chain.dtype != image.dtype):
+        raise CodecError(f"pair seq={h.seq}: 'chain' {chain.dtype}{chain.shape} is not frames {h.chain_from - 1}.."
+                         f"{h.seq - 2} of {image.dtype}{image.shape} (with prev_image)", key="bad_pair_buffers")
     return Pair(seq=h.seq, index=h.index, time_s=h.time_s, wall_time=h.wall_time, prev_index=h.prev_index,
-                prev_time_s=h.prev_time_s, image=image, prev_image=prev, use_predictor=h.use_predictor)
+                prev_time_s=h.prev_time_s, image=image, prev_image=prev, use_predictor=h.use_predictor,
+                chain=chain, chain_from=h.chain_from)
 
 
 # --- fields ---------------------------------------------------------------------------------------

@@ -13,7 +13,13 @@ and decides which worker gets which pair:
   that follows it on the same worker travels without ``prev_image`` (`Send.send_prev`).
 - **Outstanding until confirmed.** A pair stays the source's until the aggregator confirms its result
   (`confirm`); a worker declared dead (`lost`) or stalled (`stalled`) has its unconfirmed pairs put back
-  (re-sent, in seq order, to whoever has credit; such a pair starts a new chain without predictor).
+  (re-sent, in seq order, to whoever has credit).
+- **Chains kept on re-sending.** With ``chains`` (the run uses the predictor) the frames of a block are
+  kept until every pair of it is confirmed, and a pair sent to a worker that does not hold the field of
+  seq - 1 (re-sent after a worker died or stalled mid-block) carries its block's earlier frames
+  (`Send.chain`): the worker recomputes the block's chain from its first pair, so the pair gets the very
+  predictor an uninterrupted run gives it. Where those frames are gone (frames recorded alone while no
+  worker was left) the pair runs without predictor (``pairs_cold_restart``).
 - **Flow control.** No new frame is taken more than ``window`` seqs past the oldest unconfirmed pair
   (`has_room`), so the aggregator never holds more than about that many out of order.
 """
@@ -40,6 +46,8 @@ class Send(Generic[F, W]):
     send_prev: bool
     use_predictor: bool
     resent: bool = False
+    chain: tuple[F, ...] = ()  # frames chain_from - 1 .. seq - 2: the worker recomputes pairs chain_from .. seq - 1
+    chain_from: int | None = None
 
 
 @dataclass
@@ -62,13 +70,17 @@ class Dispatcher(Generic[F, W]):
         Consecutive pairs dealt to one worker (the first of each runs without predictor).
     window : int
         Most seqs past the oldest unconfirmed pair a new frame may have.
+    chains : bool
+        Keep each block's frames until the block is confirmed and send a re-sent pair with its block's
+        earlier frames (the run uses the predictor: the re-sent pair's result equals an uninterrupted run's).
     """
 
-    def __init__(self, *, block_pairs: int = 8, window: int = 32) -> None:
+    def __init__(self, *, block_pairs: int = 8, window: int = 32, chains: bool = False) -> None:
         if block_pairs < 1 or window < 1:
             raise ValueError(f"block_pairs={block_pairs} and window={window} must be >= 1")
         self.block_pairs = block_pairs
         self.window = window
+        self.chains = chains
         self.next_seq = 0
         self.frames: dict[int, F] = {}  # frames that a pending pair still needs
         self.last: tuple[int, F] | None = None  # the newest frame (the next pair's earlier one)
@@ -89,6 +101,9 @@ class Dispatcher(Generic[F, W]):
         """Number a new frame and, unless it is the first or ``pair`` is False, queue its pair; return its seq."""
         seq = self.next_seq
         self.next_seq += 1
+        if self.chains and seq > 1 and self.block_start(seq):  # the block before is complete: its frames may go
+            for f in range(self.first_of_block(seq - 1) - 1, seq - 1):
+                self._free(f)
         if pair and self.last is not None and self.last[0] == seq - 1:
             self.frames[seq - 1] = self.last[1]
             self.frames[seq] = frame
@@ -109,6 +124,10 @@ class Dispatcher(Generic[F, W]):
     def block_start(self, seq: int) -> bool:
         """Whether a pair is the first of its block (it runs without predictor)."""
         return (seq - 1) % self.block_pairs == 0
+
+    def first_of_block(self, seq: int) -> int:
+        """The seq of the first pair of a pair's block."""
+        return 1 + self.block(seq) * self.block_pairs
 
     # --- workers --------------------------------------------------------------------------------
     def ready(self, worker: W, credit: int, now: float, *, done_seq: int | None = None) -> bool:
@@ -208,8 +227,18 @@ class Dispatcher(Generic[F, W]):
         if resent:
             self.counts["resent_pairs"] += 1
         follows = w.last_sent == seq - 1
+        chain: tuple[F, ...] = ()
+        chain_from = None
+        if self.chains and not follows and not self.block_start(seq):  # its predictor is the block's chain
+            first = self.first_of_block(seq)
+            if all(f in self.frames for f in range(first - 1, seq - 1)):
+                chain, chain_from = tuple(self.frames[f] for f in range(first - 1, seq - 1)), first
+                self.counts["resent_chains"] += 1
+            else:
+                self.counts["pairs_cold_restart"] += 1
         send = Send(worker=ident, seq=seq, prev=self.frames[seq - 1], cur=self.frames[seq], send_prev=not follows,
-                    use_predictor=follows and not self.block_start(seq), resent=resent)
+                    use_predictor=(follows or chain_from is not None) and not self.block_start(seq), resent=resent,
+                    chain=chain, chain_from=chain_from)
         self.owner[self.block(seq)] = ident
         if not w.outstanding:
             w.last_progress = now  # it was idle: its clock for stalling starts now
@@ -250,14 +279,25 @@ class Dispatcher(Generic[F, W]):
                 n += 1
             else:
                 continue
-            for f in (seq - 1, seq):
+            for f in range(self.first_of_block(seq) - 1 if self.chains else seq - 1, seq + 1):
                 self._free(f)
         self.counts["pairs_confirmed"] += n
         return n
 
     def _free(self, f: int) -> None:
-        if f in self.frames and not self._pending(f) and not self._pending(f + 1):
+        if f in self.frames and not self._needed(f):
             del self.frames[f]
+
+    def _needed(self, f: int) -> bool:
+        """Whether a pending pair needs frame ``f`` (as one of its frames, or, with chains, of its block's chain)."""
+        if self._pending(f) or self._pending(f + 1):
+            return True
+        if not self.chains:
+            return False
+        first = self.first_of_block(f + 1)
+        if self.next_seq <= first + self.block_pairs - 1:
+            return True  # f's block is still being read: a pair of it may yet have to be re-sent with its chain
+        return any(self._pending(p) for p in range(f + 2, first + self.block_pairs))  # whose chain holds f
 
     def _pending(self, seq: int) -> bool:
         return seq in self.holder or self._queued(seq)

@@ -139,7 +139,13 @@ class PairHeader(_Header):
         False, description="Seed the PIV with this worker's field of pair seq - 1 (it was sent that pair just "
         "before); False for the first pair of a block, so results do not depend on how pairs were shared out."
     )
-    buffers: list[BufferSpec] = Field(description="'image', and 'prev_image' unless the worker holds it.")
+    chain_from: int | None = Field(
+        None, ge=1, description="A pair re-sent mid-block: the first pair of its block; the 'chain' buffer holds "
+        "frames chain_from - 1 .. seq - 2 and the worker recomputes pairs chain_from .. seq - 1 (the first "
+        "without predictor) to seed this one exactly as in an uninterrupted run."
+    )
+    buffers: list[BufferSpec] = Field(description="'image', 'prev_image' unless the worker holds it, and 'chain' "
+                                      "(frames, stacked) with chain_from.")
 
 
 class ResultHeader(_Header):

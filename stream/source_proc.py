@@ -171,8 +171,10 @@ class _SourceStage:
         self.spill: list[Frame] = []
         self.reader = threading.Thread(target=_reader, args=(source, self.frames_q, self.reader_stop, self.spill),
                                        daemon=True, name="frames")
+        # with the predictor on, a pair re-sent mid-block carries its block's frames (the same chain)
         self.dispatch: Dispatcher[Frame, bytes] = Dispatcher(block_pairs=self.cfg.block_pairs,
-                                                             window=UNCONFIRMED_WINDOW)
+                                                             window=UNCONFIRMED_WINDOW,
+                                                             chains=scene.piv.use_predictor)
         self.names: dict[bytes, str] = {}
         self.liveness = Liveness(self.cfg.peer_timeout_s)
         self.heartbeat = Ticker(self.cfg.heartbeat_s)
@@ -389,7 +391,7 @@ class _SourceStage:
         sent = False
         for s in self.dispatch.sends(now):
             parts = pair_parts(self.run_id, s.seq, s.prev, s.cur, send_prev=s.send_prev,
-                               use_predictor=s.use_predictor)
+                               use_predictor=s.use_predictor, chain=s.chain, chain_from=s.chain_from)
             try:
                 self.router.send_multipart([s.worker, *parts], copy=False)
             except zmq.ZMQError:  # EHOSTUNREACH: the worker is gone

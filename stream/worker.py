@@ -107,7 +107,17 @@ class PairAnalyser:
 
     def analyse(self, pair: Pair) -> tuple[VectorField | None, dict[str, Any]]:
         """The field of a pair (None when it fails) and the result's diagnostics (``nonfinite_px``, ``blank``,
-        ``error``)."""
+        ``error``).
+
+        A pair with a ``chain`` (re-sent mid-block) first recomputes its block's pairs ``chain_from ..
+        seq - 1`` exactly as the block's worker did (the first without predictor, each next seeded by the
+        one before), so that its predictor is the field an uninterrupted run gives it.
+        """
+        if pair.chain is not None and pair.chain_from is not None:
+            images = [*pair.chain, pair.prev_image]
+            for i, seq in enumerate(range(pair.chain_from, pair.seq)):
+                self.analyse(Pair(seq=seq, index=-1, time_s=0.0, wall_time=0.0, prev_index=-1, prev_time_s=0.0,
+                                  image=images[i + 1], prev_image=images[i], use_predictor=i > 0))
         prev = pair.prev_image
         if prev is None and self.last_image is not None and self.last_image[0] == pair.seq - 1:
             prev = self.last_image[1]

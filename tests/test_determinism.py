@@ -44,3 +44,48 @@ def test_one_and_two_workers_give_the_same_results_field_by_field(tmp_path):
     starts = (one["frames"]["index"] - 1) % BLOCK == 0
     for h5 in (one, two):
         np.testing.assert_array_equal(h5["piv"]["predictor_used"], ~starts)
+
+
+def test_a_worker_killed_mid_block_changes_no_result(tmp_path):
+    """SIGKILL the worker holding a block mid-way: its pairs are re-sent to the other with the block's earlier
+    frames, which recomputes the chain, so every /piv and /metrics entry equals an uninterrupted run's.
+    Before, a re-sent pair started a new chain without predictor (/piv/predictor_used False there)."""
+    from gelstream.stream.sockets import default_endpoints
+    from gelstream.tests.stream_helpers import gelstream, pairs_in, stop, wait_for
+
+    block = 100  # long enough that w1 is still inside one when w2 has started (seconds on a loaded machine)
+    path = write_scene(tmp_path, n_frames=140, pacing="realtime", interval_s=0.05, motion="free", rerun=False,
+                       peer_timeout_s=1.0, name="killed.toml")
+    path.write_text(path.read_text().replace("[stream]\n", f"[stream]\nblock_pairs = {block}\n"))
+    ref_out = tmp_path / "ref"
+    summary = Pipeline(load_scene(path), ref_out, n_workers=1, pacing="max").run(handle_signals=False)
+    assert summary["run_stop"]["reason"] == "completed"
+    eps = default_endpoints(transport="ipc", run_dir=tmp_path / "s").as_arg()
+    out, log = tmp_path / "out", tmp_path / "stages.log"
+    agg = gelstream("aggregator", "--scene", str(path), "--endpoints", eps, "--out", str(out), log=log)
+    src = gelstream("source", "--scene", str(path), "--endpoints", eps, log=log)
+    w1 = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w1", log=log)
+    w2 = None
+    try:
+        wait_for(lambda: pairs_in(out) >= 2, timeout_s=60, what="w1 at work")  # w1 was dealt block 1
+        w2 = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w2", log=log)
+        wait_for(lambda: "w2: run" in log.read_text(), timeout_s=60, what="w2 in the run")
+        w1.kill()  # mid-block: it holds unconfirmed pairs of a block it was dealt
+        w1.wait(timeout=5)
+        agg.wait(timeout=60)
+        src.wait(timeout=10)
+        w2.wait(timeout=10)
+    finally:
+        stop(*[p for p in (agg, src, w1, w2) if p is not None])
+    one, two = read_h5(ref_out / "run.h5"), read_h5(out / "run.h5")
+    doc = two["attrs"]["run_stop"]
+    c = doc["counts"]
+    assert doc["reason"] == "completed" and doc["gaps"] == [] and c["workers_lost"] == 1
+    assert c["resent_pairs"] >= 1 and c["resent_chains"] >= 1 and c.get("pairs_cold_restart", 0) == 0, c
+    np.testing.assert_array_equal(two["frames"]["index"], np.arange(1, 140))
+    np.testing.assert_array_equal(one["frames"]["index"], two["frames"]["index"])
+    for key in ("u", "v", "valid", "quality", "predictor_used", "predictor_rejected"):
+        np.testing.assert_array_equal(two["piv"][key], one["piv"][key], err_msg=f"/piv/{key}")
+    for name, values in one["metrics"].items():
+        np.testing.assert_array_equal(two["metrics"][name], values, err_msg=f"/metrics/{name}")
+    np.testing.assert_array_equal(two["piv"]["predictor_used"], (two["frames"]["index"] - 1) % block != 0)

@@ -143,3 +143,43 @@ def test_a_failed_send_puts_the_pair_back_first_and_abandon_lists_the_rest():
     d.unsent(s2)
     assert d.pending() == [1, 2, 3] and d.workers["w"].credit == 0
     assert d.abandon() == [1, 2, 3] and d.idle() and d.frames == {}
+
+
+def test_a_pair_resent_mid_block_carries_its_blocks_frames_so_the_chain_is_the_same():
+    """chains (predictor on): w1 dies holding pairs 3, 4 of block 1..4; w2 gets 3 with frames 0, 1 (it recomputes
+    pairs 1, 2) and the predictor, then 4 following it; frames go only once the whole block is confirmed."""
+    d = Dispatcher(block_pairs=4, window=64, chains=True)
+    d.ready("w1", 2, 0.0)
+    _feed(d, 5)
+    assert [(s.seq, s.use_predictor, s.chain) for s in d.sends(0.0)] == [(1, False, ()), (2, True, ())]
+    d.confirm([1, 2])
+    d.ready("w1", 2, 1.0, done_seq=2)
+    assert [s.seq for s in d.sends(1.0)] == [3, 4]
+    assert sorted(d.frames) == [0, 1, 2, 3, 4]  # pairs 3, 4 may need the block's chain
+    assert d.lost("w1") == 2
+    d.ready("w2", 2, 2.0)
+    s3, s4 = d.sends(2.0)
+    assert (s3.seq, s3.chain, s3.chain_from, s3.use_predictor, s3.send_prev) == (3, ("f0", "f1"), 1, True, True)
+    assert (s4.seq, s4.chain, s4.use_predictor, s4.send_prev) == (4, (), True, False)
+    assert d.counts["resent_chains"] == 1 and d.counts["pairs_cold_restart"] == 0
+    d.confirm([3, 4])
+    assert sorted(d.frames) == [4] and d.idle()  # frame 4 starts the chain of the block still being read
+
+
+def test_without_chains_a_resent_pair_starts_cold_and_a_pair_whose_block_frames_are_gone_too():
+    d = Dispatcher(block_pairs=4, window=64)
+    d.ready("w1", 2, 0.0)
+    _feed(d, 3)
+    d.sends(0.0)
+    d.confirm([1])
+    d.lost("w1")
+    d.ready("w2", 2, 1.0)
+    (s2,) = d.sends(1.0)
+    assert (s2.seq, s2.chain, s2.use_predictor) == (2, (), False)
+    c = Dispatcher(block_pairs=4, window=64, chains=True)
+    c.add_frame("f0")
+    c.add_frame("f1", pair=False)  # sent alone: pair 1 was never made, frame 0 not kept
+    c.add_frame("f2")
+    c.ready("w", 1, 0.0)
+    (s,) = c.sends(0.0)
+    assert (s.seq, s.chain, s.use_predictor) == (2, (), False) and c.counts["pairs_cold_restart"] == 1
