@@ -190,6 +190,7 @@ class _SourceStage:
         self.lost = False  # workers gone for longer than peer_timeout_s: frames go alone until one joins
         self.unanalysed: list[list[int]] = []  # seq ranges sent alone or given up (the run-stop's `unanalysed`)
         self.first_worker_at = float("inf")
+        self.dealt = False  # a pair has gone out: the join wait is over (a worker lost later must not stop dealing)
         self.resume: Any = None  # a ResumePoint: frames already recorded are skipped
 
     # --- the loop -------------------------------------------------------------------------------
@@ -386,8 +387,9 @@ class _SourceStage:
             self.outbox.popleft()
 
     def _send_pairs(self, now: float) -> bool:
-        if len(self.dispatch.workers) < self.cfg.n_workers and now - self.first_worker_at < self.cfg.join_wait_s:
-            return False  # the run's other workers are starting: let them share the first blocks
+        if not self.dealt and len(self.dispatch.workers) < self.cfg.n_workers \
+                and now - self.first_worker_at < self.cfg.join_wait_s:
+            return False  # the run's other workers are starting: let them share the first blocks (only those)
         sent = False
         for s in self.dispatch.sends(now):
             parts = pair_parts(self.run_id, s.seq, s.prev, s.cur, send_prev=s.send_prev,
@@ -398,7 +400,7 @@ class _SourceStage:
                 self._unsent(s)
                 continue
             self.counts["wire_bytes_pairs"] += payload_nbytes(parts)
-            sent = True
+            sent = self.dealt = True
         return sent
 
     def _unsent(self, s: Send[Frame, bytes]) -> None:

@@ -257,7 +257,9 @@ class _WorkerStage:
             if isinstance(h, RunStart) and not self.run_id[0]:
                 self.run_id[0] = h.run_id  # this worker's run from now on
                 self._start(h)
-            elif (self.run_id[0] and h.run_id != self.run_id[0]) or isinstance(h, RunStart):
+            elif isinstance(h, RunStart) and h.run_id == self.run_id[0]:
+                pass  # the source greets a worker it had declared dead once more: same run, same settings
+            elif self.run_id[0] and h.run_id != self.run_id[0]:
                 self.counts["bad_run_id"] += 1
                 self.counts["bad_messages"] += 1
                 log.warning("%s: %s of run_id=%r dropped (bad_run_id): this worker is in run %r", self.worker,

@@ -56,7 +56,9 @@ def test_a_worker_killed_mid_block_changes_no_result(tmp_path):
     block = 100  # long enough that w1 is still inside one when w2 has started (seconds on a loaded machine)
     path = write_scene(tmp_path, n_frames=140, pacing="realtime", interval_s=0.05, motion="free", rerun=False,
                        peer_timeout_s=1.0, name="killed.toml")
-    path.write_text(path.read_text().replace("[stream]\n", f"[stream]\nblock_pairs = {block}\n"))
+    # the source waits for both workers before it deals: the first to join gets block 1, the other block 2
+    path.write_text(path.read_text().replace(
+        "[stream]\n", f"[stream]\nblock_pairs = {block}\nn_workers = 2\njoin_wait_s = 120\n"))
     ref_out = tmp_path / "ref"
     summary = Pipeline(load_scene(path), ref_out, n_workers=1, pacing="max").run(handle_signals=False)
     assert summary["run_stop"]["reason"] == "completed"
@@ -64,19 +66,19 @@ def test_a_worker_killed_mid_block_changes_no_result(tmp_path):
     out, log = tmp_path / "out", tmp_path / "stages.log"
     agg = gelstream("aggregator", "--scene", str(path), "--endpoints", eps, "--out", str(out), log=log)
     src = gelstream("source", "--scene", str(path), "--endpoints", eps, log=log)
-    w1 = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w1", log=log)
-    w2 = None
+    workers = {w: gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", w, log=log)
+               for w in ("w1", "w2")}
     try:
-        wait_for(lambda: pairs_in(out) >= 2, timeout_s=60, what="w1 at work")  # w1 was dealt block 1
-        w2 = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w2", log=log)
-        wait_for(lambda: "w2: run" in log.read_text(), timeout_s=60, what="w2 in the run")
-        w1.kill()  # mid-block: it holds unconfirmed pairs of a block it was dealt
-        w1.wait(timeout=5)
+        wait_for(lambda: pairs_in(out) >= 2, timeout_s=90, what="block 1 at work")
+        first = re.search(r"first worker (w\d) ready", log.read_text()).group(1)
+        workers[first].kill()  # mid-block: it holds unconfirmed pairs of block 1 (100 frames, 5 s)
+        workers[first].wait(timeout=5)
         agg.wait(timeout=60)
         src.wait(timeout=10)
-        w2.wait(timeout=10)
+        for p in workers.values():
+            p.wait(timeout=10)
     finally:
-        stop(*[p for p in (agg, src, w1, w2) if p is not None])
+        stop(agg, src, *workers.values())
     one, two = read_h5(ref_out / "run.h5"), read_h5(out / "run.h5")
     doc = two["attrs"]["run_stop"]
     c = doc["counts"]
