@@ -55,7 +55,7 @@ def test_a_worker_killed_mid_block_changes_no_result(tmp_path):
 
     block = 100  # long enough that w1 is still inside one when w2 has started (seconds on a loaded machine)
     path = write_scene(tmp_path, n_frames=140, pacing="realtime", interval_s=0.05, motion="free", rerun=False,
-                       peer_timeout_s=1.0, name="killed.toml")
+                       peer_timeout_s=3.0, name="killed.toml")
     # the source waits for both workers before it deals: the first to join gets block 1, the other block 2
     path.write_text(path.read_text().replace(
         "[stream]\n", f"[stream]\nblock_pairs = {block}\nn_workers = 2\njoin_wait_s = 120\n"))

@@ -145,7 +145,7 @@ def test_a_worker_started_after_the_give_up_joins_and_the_run_goes_on_analysing(
     """SIGKILL the only worker; past peer_timeout_s its pairs are given up and frames recorded alone; a new
     `gelstream worker --endpoints` then joins and analyses the pairs from then on (issue 11 item 1): every
     frame recorded, every pair either analysed or listed unanalysed, the run ends worker_lost."""
-    scene = _scene(tmp_path, n_frames=400, interval_s=0.05, peer_timeout_s=1.0)  # 20 s: w2 starts in time
+    scene = _scene(tmp_path, n_frames=400, interval_s=0.05, peer_timeout_s=3.0)  # 20 s: w2 starts in time
     out, log, agg, src, (w1,) = _stages(tmp_path, scene, ["w1"])
     w2 = None
     try:
