@@ -134,3 +134,57 @@ def stage_endpoints(log: Path, timeout_s: float = 60.0) -> dict[str, str]:
     path = Path(log).parent / "endpoints.json"
     wait_for(path.exists, timeout_s=timeout_s, what=str(path))
     return json.loads(path.read_text())
+
+
+class Stages:
+    """Aggregator, source and workers started alone with explicit endpoints, as on several hosts.
+
+    ``out`` is the aggregator's folder, ``log`` every stage's output, ``eps`` the endpoints argument
+    (``endpoints`` the `Endpoints`);
+    ``workers`` by id. `stop_all` stops each by its own pid (SIGCONT first to a worker left stopped).
+    """
+
+    def __init__(self, folder: Path, scene: Path, workers: list[str], *, transport: str = "ipc",
+                 agg_args: tuple[str, ...] = (), src_args: tuple[str, ...] = ()) -> None:
+        from gelstream.stream.sockets import default_endpoints
+
+        self.scene = Path(scene)
+        self.endpoints = default_endpoints(transport=transport, run_dir=Path(folder) / "s")
+        self.eps = self.endpoints.as_arg()
+        self.out, self.log = Path(folder) / "out", Path(folder) / "stages.log"
+        self.agg = gelstream("aggregator", "--scene", str(scene), "--endpoints", self.eps, "--out", str(self.out),
+                             *agg_args, log=self.log)
+        self.src = gelstream("source", "--scene", str(scene), "--endpoints", self.eps, *src_args, log=self.log)
+        self.workers: dict[str, subprocess.Popen] = {}
+        for w in workers:
+            self.add_worker(w)
+
+    def add_worker(self, worker_id: str) -> subprocess.Popen:
+        """Start ``gelstream worker --endpoints ...`` (a worker joining the running run)."""
+        self.workers[worker_id] = gelstream("worker", "--scene", str(self.scene), "--endpoints", self.eps,
+                                            "--worker-id", worker_id, log=self.log)
+        return self.workers[worker_id]
+
+    def wait_end(self, *, agg_s: float = 60, src_s: float = 10, workers_s: float = 10) -> None:
+        """Wait for the aggregator, then the source, then every worker still running."""
+        self.agg.wait(timeout=agg_s)
+        self.src.wait(timeout=src_s)
+        for p in self.workers.values():
+            if p.returncode is None:
+                p.wait(timeout=workers_s)
+
+    def stop_all(self) -> None:
+        """Stop every stage by its own pid (a stopped worker is continued first)."""
+        for p in self.workers.values():
+            if p.poll() is None:
+                os.kill(p.pid, signal.SIGCONT)
+        stop(self.agg, self.src, *self.workers.values())
+
+
+def pause(proc: subprocess.Popen, seconds: float) -> None:
+    """SIGSTOP a stage for ``seconds`` (heartbeats stop too), then SIGCONT it (also when interrupted)."""
+    os.kill(proc.pid, signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)

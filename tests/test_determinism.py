@@ -50,8 +50,7 @@ def test_a_worker_killed_mid_block_changes_no_result(tmp_path):
     """SIGKILL the worker holding a block mid-way: its pairs are re-sent to the other with the block's earlier
     frames, which recomputes the chain, so every /piv and /metrics entry equals an uninterrupted run's.
     Before, a re-sent pair started a new chain without predictor (/piv/predictor_used False there)."""
-    from gelstream.stream.sockets import default_endpoints
-    from gelstream.tests.stream_helpers import gelstream, pairs_in, stop, wait_for
+    from gelstream.tests.stream_helpers import Stages, pairs_in, wait_for
 
     block = 100  # long enough that w1 is still inside one when w2 has started (seconds on a loaded machine)
     path = write_scene(tmp_path, n_frames=140, pacing="realtime", interval_s=0.05, motion="free", rerun=False,
@@ -62,23 +61,16 @@ def test_a_worker_killed_mid_block_changes_no_result(tmp_path):
     ref_out = tmp_path / "ref"
     summary = Pipeline(load_scene(path), ref_out, n_workers=1, pacing="max").run(handle_signals=False)
     assert summary["run_stop"]["reason"] == "completed"
-    eps = default_endpoints(transport="ipc", run_dir=tmp_path / "s").as_arg()
-    out, log = tmp_path / "out", tmp_path / "stages.log"
-    agg = gelstream("aggregator", "--scene", str(path), "--endpoints", eps, "--out", str(out), log=log)
-    src = gelstream("source", "--scene", str(path), "--endpoints", eps, log=log)
-    workers = {w: gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", w, log=log)
-               for w in ("w1", "w2")}
+    st = Stages(tmp_path, path, ["w1", "w2"])
+    out, log = st.out, st.log
     try:
         wait_for(lambda: pairs_in(out) >= 2, timeout_s=90, what="block 1 at work")
         first = re.search(r"first worker (w\d) ready", log.read_text()).group(1)
-        workers[first].kill()  # mid-block: it holds unconfirmed pairs of block 1 (100 frames, 5 s)
-        workers[first].wait(timeout=5)
-        agg.wait(timeout=60)
-        src.wait(timeout=10)
-        for p in workers.values():
-            p.wait(timeout=10)
+        st.workers[first].kill()  # mid-block: it holds unconfirmed pairs of block 1 (100 frames, 5 s)
+        st.workers[first].wait(timeout=5)
+        st.wait_end()
     finally:
-        stop(agg, src, *workers.values())
+        st.stop_all()
     one, two = read_h5(ref_out / "run.h5"), read_h5(out / "run.h5")
     doc = two["attrs"]["run_stop"]
     c = doc["counts"]

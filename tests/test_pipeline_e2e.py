@@ -14,8 +14,7 @@ import pytest
 from gelstream.stream.pipeline import Pipeline
 from gelstream.stream.scene import load_scene
 from gelstream.stream.sinks.readback import read_h5, read_rrd
-from gelstream.stream.sockets import default_endpoints
-from gelstream.tests.stream_helpers import gelstream, pairs_in, pid_alive, stop, wait_for, write_scene
+from gelstream.tests.stream_helpers import Stages, pairs_in, pid_alive, wait_for, write_scene
 
 
 def test_late_joining_workers_lose_no_frame(tmp_path):
@@ -46,23 +45,16 @@ def test_a_dead_workers_pairs_are_resent_to_the_other(tmp_path):
     """Kill one of two workers mid-run: its unacknowledged pairs go to the other; the run completes."""
     # as fast as consumed: each worker always holds its credit's worth of unacknowledged pairs
     path = write_scene(tmp_path, n_frames=240, pacing="max", rerun=False, peer_timeout_s=1.0)
-    eps = default_endpoints(transport="ipc", run_dir=tmp_path / "s").as_arg()
-    out = tmp_path / "out"
-    log = tmp_path / "stages.log"
-    agg = gelstream("aggregator", "--scene", str(path), "--endpoints", eps, "--out", str(out), log=log)
-    src = gelstream("source", "--scene", str(path), "--endpoints", eps, log=log)
-    w1 = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w1", log=log)
-    w2 = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w2", log=log)
+    st = Stages(tmp_path, path, ["w1", "w2"])
+    out = st.out
     try:
         # early, while the source still has most frames to send, so w1 holds unacknowledged pairs
         wait_for(lambda: pairs_in(out) >= 4, timeout_s=60, what="4 pairs analysed")
-        w1.kill()
-        w1.wait(timeout=5)
-        agg.wait(timeout=40)
-        src.wait(timeout=10)
-        w2.wait(timeout=10)
+        st.workers["w1"].kill()
+        st.workers["w1"].wait(timeout=5)
+        st.wait_end(agg_s=40)
     finally:
-        stop(agg, src, w1, w2)
+        st.stop_all()
     h5 = read_h5(out / "run.h5")
     doc = h5["attrs"]["run_stop"]
     c = doc["counts"]
@@ -81,20 +73,15 @@ def test_killed_worker_ends_the_run_cleanly_with_every_frame_recorded(tmp_path):
     worker the source reads on to the end and records the remaining frames alone (issue 14 item 7).
     """
     path = write_scene(tmp_path, n_frames=400, pacing="realtime", interval_s=0.025, rerun=False, peer_timeout_s=1.0)
-    eps = default_endpoints(transport="tcp").as_arg()
-    out = tmp_path / "out"
-    log = tmp_path / "stages.log"
-    agg = gelstream("aggregator", "--scene", str(path), "--endpoints", eps, "--out", str(out), log=log)
-    src = gelstream("source", "--scene", str(path), "--endpoints", eps, log=log)
-    wrk = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w1", log=log)
+    st = Stages(tmp_path, path, ["w1"], transport="tcp")
+    out, agg, src = st.out, st.agg, st.src
     try:
         wait_for(lambda: pairs_in(out) > 20, timeout_s=60, what="21 pairs analysed")  # of 10 s of frames
-        wrk.kill()
-        wrk.wait(timeout=5)
-        agg.wait(timeout=40)  # the source reads the recording to its end (10 s of frames)
-        src.wait(timeout=10)
+        st.workers["w1"].kill()
+        st.workers["w1"].wait(timeout=5)
+        st.wait_end(agg_s=40)  # the source reads the recording to its end (10 s of frames)
     finally:
-        stop(agg, src, wrk)
+        st.stop_all()
     assert agg.returncode == 0 and src.returncode == 0
     h5 = read_h5(out / "run.h5")
     doc = h5["attrs"]["run_stop"]

@@ -26,7 +26,7 @@ from gelstream.stream.resume import inspect_run, prepare_resume
 from gelstream.stream.scene import load_scene
 from gelstream.stream.sinks.readback import read_h5, read_rrd
 from gelstream.stream.sockets import default_endpoints
-from gelstream.tests.stream_helpers import gelstream, stop, wait_for, write_scene
+from gelstream.tests.stream_helpers import Stages, gelstream, stop, wait_for, write_scene
 from gelstream.tools.compare_runs import compare
 
 # two channels: t = 0 is found from the data (frame 4), so the replay needs the source's own times back;
@@ -386,23 +386,16 @@ def test_a_worker_started_again_joins_and_the_run_goes_on(tmp_path):
     dead: the run completes with every pair analysed, the dead worker's pairs re-sent to the new one."""
     # the new worker must be up before the old one is declared dead (its start-up takes seconds on a loaded machine)
     path = write_scene(tmp_path, n_frames=200, pacing="realtime", interval_s=0.05, rerun=False, peer_timeout_s=8.0)
-    eps = default_endpoints(transport="tcp").as_arg()
-    out = tmp_path / "out"
-    log = tmp_path / "stages.log"
-    agg = gelstream("aggregator", "--scene", str(path), "--endpoints", eps, "--out", str(out), log=log)
-    src = gelstream("source", "--scene", str(path), "--endpoints", eps, log=log)
-    w1 = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w1", log=log)
-    w2 = None
+    st = Stages(tmp_path, path, ["w1"], transport="tcp")
+    out, log = st.out, st.log
     try:
         wait_for(lambda: _rows(out / "run.h5") >= 20, timeout_s=60, what="20 pairs")
-        w1.kill()
-        w1.wait(timeout=5)
-        w2 = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w2", log=log)
-        agg.wait(timeout=60)
-        src.wait(timeout=10)
-        w2.wait(timeout=10)
+        st.workers["w1"].kill()
+        st.workers["w1"].wait(timeout=5)
+        st.add_worker("w2")
+        st.wait_end()
     finally:
-        stop(*[p for p in (agg, src, w1, w2) if p is not None])
+        st.stop_all()
     h5 = read_h5(out / "run.h5")
     doc = h5["attrs"]["run_stop"]
     c = doc["counts"]

@@ -17,7 +17,7 @@ from gelstream.stream import messages as m
 from gelstream.stream.scene import load_scene
 from gelstream.stream.sinks.readback import read_h5
 from gelstream.stream.sockets import Endpoints, default_endpoints
-from gelstream.tests.stream_helpers import gelstream, pairs_in, stop, wait_for, write_scene
+from gelstream.tests.stream_helpers import Stages, gelstream, pairs_in, stop, wait_for, write_scene
 
 OTHER = "20261216T000000Z-0ther000"
 
@@ -25,11 +25,8 @@ OTHER = "20261216T000000Z-0ther000"
 def test_messages_of_another_run_reach_no_stage_over_ipc(tmp_path):
     """A rogue of another run confirms every seq, offers credit and sends a run_stop: the run is whole."""
     scene = write_scene(tmp_path, n_frames=60, pacing="realtime", interval_s=0.05, rerun=False, peer_timeout_s=2.0)
-    eps = default_endpoints(transport="ipc", run_dir=tmp_path / "s")
-    out, log = tmp_path / "out", tmp_path / "stages.log"
-    agg = gelstream("aggregator", "--scene", str(scene), "--endpoints", eps.as_arg(), "--out", str(out), log=log)
-    src = gelstream("source", "--scene", str(scene), "--endpoints", eps.as_arg(), log=log)
-    wrk = gelstream("worker", "--scene", str(scene), "--endpoints", eps.as_arg(), "--worker-id", "w1", log=log)
+    st = Stages(tmp_path, scene, ["w1"])
+    eps, out, log = st.endpoints, st.out, st.log
     ctx = zmq.Context()
     rogue = ctx.socket(zmq.DEALER)
     push = ctx.socket(zmq.PUSH)
@@ -49,16 +46,14 @@ def test_messages_of_another_run_reach_no_stage_over_ipc(tmp_path):
         # at the aggregator: an early end that looks complete, and a source's heartbeat
         push.send_multipart(m.encode(m.RunStop(run_id=OTHER, reason="completed", wall_time=now, expected_seqs=5)))
         push.send_multipart(m.encode(m.Heartbeat(run_id=OTHER, sender="source", wall_time=now)))
-        agg.wait(timeout=60)
-        src.wait(timeout=10)
-        wrk.wait(timeout=10)
+        st.wait_end()
         while rogue.poll(0):
             got.append(m.decode(rogue.recv_multipart()).kind)
     finally:
         rogue.close(0)
         push.close(0)
         ctx.term()
-        stop(agg, src, wrk)
+        st.stop_all()
     h5 = read_h5(out / "run.h5")
     doc = h5["attrs"]["run_stop"]
     c = doc["counts"]

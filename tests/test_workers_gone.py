@@ -14,12 +14,10 @@ from __future__ import annotations
 
 import os
 import signal
-import time
 from pathlib import Path
 
 from gelstream.stream.sinks.readback import read_h5
-from gelstream.stream.sockets import default_endpoints
-from gelstream.tests.stream_helpers import gelstream, pairs_in, stop, wait_for, write_scene
+from gelstream.tests.stream_helpers import Stages, pairs_in, pause, wait_for, write_scene
 
 
 def _scene(tmp_path: Path, **stream: float) -> Path:
@@ -29,15 +27,6 @@ def _scene(tmp_path: Path, **stream: float) -> Path:
     extra = "".join(f"{k} = {v}\n" for k, v in stream.items())
     path.write_text(path.read_text().replace("[stream]\n", f"[stream]\n{extra}"))
     return path
-
-
-def _stages(tmp_path: Path, scene: Path, workers: list[str]):
-    eps = default_endpoints(transport="ipc", run_dir=tmp_path / "s").as_arg()
-    out, log = tmp_path / "out", tmp_path / "stages.log"
-    agg = gelstream("aggregator", "--scene", str(scene), "--endpoints", eps, "--out", str(out), log=log)
-    src = gelstream("source", "--scene", str(scene), "--endpoints", eps, log=log)
-    wrk = [gelstream("worker", "--scene", str(scene), "--endpoints", eps, "--worker-id", w, log=log) for w in workers]
-    return out, log, agg, src, wrk
 
 
 def _check_every_frame_recorded(doc: dict, h5: dict) -> dict:
@@ -52,19 +41,14 @@ def _check_every_frame_recorded(doc: dict, h5: dict) -> dict:
 def test_a_stalled_worker_has_its_pairs_resent_and_rejoins(tmp_path):
     """SIGSTOP one of two workers for 3 s (its peer timeout is 30 s: alive): its pairs go to the other after 1.5 s."""
     scene = _scene(tmp_path, n_frames=120, result_timeout_s=1.5, block_pairs=4)
-    out, log, agg, src, (w1, w2) = _stages(tmp_path, scene, ["w1", "w2"])
+    st = Stages(tmp_path, scene, ["w1", "w2"])
+    out, log = st.out, st.log
     try:
         wait_for(lambda: pairs_in(out) >= 8, timeout_s=60, what="8 pairs analysed")
-        os.kill(w1.pid, signal.SIGSTOP)
-        time.sleep(3.0)
-        os.kill(w1.pid, signal.SIGCONT)
-        agg.wait(timeout=60)
-        src.wait(timeout=10)
-        w1.wait(timeout=10)
-        w2.wait(timeout=10)
+        pause(st.workers["w1"], 3.0)
+        st.wait_end()
     finally:
-        os.kill(w1.pid, signal.SIGCONT) if w1.poll() is None else None
-        stop(agg, src, w1, w2)
+        st.stop_all()
     h5 = read_h5(out / "run.h5")
     doc = h5["attrs"]["run_stop"]
     assert doc["reason"] == "completed"
@@ -81,18 +65,14 @@ def test_the_source_reads_on_without_workers_and_a_returning_worker_finishes_the
     peer_timeout_s = 6 s and takes the run on with every frame recorded, those past the window alone: as
     those pairs were never analysed, the run ends worker_lost (issue 14 item 2), not completed."""
     scene = _scene(tmp_path, n_frames=100, interval_s=0.05, peer_timeout_s=6.0, result_timeout_s=0.8)
-    out, log, agg, src, (w1,) = _stages(tmp_path, scene, ["w1"])
+    st = Stages(tmp_path, scene, ["w1"])
+    out, log = st.out, st.log
     try:
         wait_for(lambda: pairs_in(out) >= 5, timeout_s=60, what="5 pairs analysed")
-        os.kill(w1.pid, signal.SIGSTOP)
-        time.sleep(3.0)
-        os.kill(w1.pid, signal.SIGCONT)
-        agg.wait(timeout=60)
-        src.wait(timeout=10)
-        w1.wait(timeout=10)
+        pause(st.workers["w1"], 3.0)
+        st.wait_end()
     finally:
-        os.kill(w1.pid, signal.SIGCONT) if w1.poll() is None else None
-        stop(agg, src, w1)
+        st.stop_all()
     h5 = read_h5(out / "run.h5")
     doc = h5["attrs"]["run_stop"]
     # before: 'completed' although frames_unanalysed >= 1 (below); a run with unanalysed pairs is worker_lost
@@ -112,16 +92,15 @@ def test_with_no_worker_back_the_run_ends_worker_lost_with_every_frame_read_reco
     """The only worker stalls for good: after peer_timeout_s without workers the pending pairs are given up
     and the source reads the recording to its end; every frame is recorded, the run ends worker_lost."""
     scene = _scene(tmp_path, n_frames=400, interval_s=0.025, peer_timeout_s=2.0, result_timeout_s=0.8)
-    out, log, agg, src, (w1,) = _stages(tmp_path, scene, ["w1"])
+    st = Stages(tmp_path, scene, ["w1"])
+    out, log = st.out, st.log
     try:
         wait_for(lambda: pairs_in(out) >= 5, timeout_s=60, what="5 pairs analysed")
-        os.kill(w1.pid, signal.SIGSTOP)
-        src.wait(timeout=60)  # 10 s of frames
-        agg.wait(timeout=30)
+        os.kill(st.workers["w1"].pid, signal.SIGSTOP)  # for good (continued by stop_all)
+        st.src.wait(timeout=60)  # 10 s of frames
+        st.agg.wait(timeout=30)
     finally:
-        if w1.poll() is None:
-            os.kill(w1.pid, signal.SIGCONT)
-        stop(agg, src, w1)
+        st.stop_all()
     h5 = read_h5(out / "run.h5")
     doc = h5["attrs"]["run_stop"]
     assert doc["reason"] == "worker_lost"
@@ -146,21 +125,18 @@ def test_a_worker_started_after_the_give_up_joins_and_the_run_goes_on_analysing(
     `gelstream worker --endpoints` then joins and analyses the pairs from then on (issue 11 item 1): every
     frame recorded, every pair either analysed or listed unanalysed, the run ends worker_lost."""
     scene = _scene(tmp_path, n_frames=400, interval_s=0.05, peer_timeout_s=3.0)  # 20 s: w2 starts in time
-    out, log, agg, src, (w1,) = _stages(tmp_path, scene, ["w1"])
-    w2 = None
+    st = Stages(tmp_path, scene, ["w1"])
+    out, log = st.out, st.log
     try:
         wait_for(lambda: pairs_in(out) >= 5, timeout_s=60, what="5 pairs analysed")
-        w1.kill()
-        w1.wait(timeout=5)
+        st.workers["w1"].kill()
+        st.workers["w1"].wait(timeout=5)
         wait_for(lambda: "given up; reading on" in log.read_text(), timeout_s=30, what="the pairs given up")
         given_up_at = pairs_in(out)
-        eps = default_endpoints(transport="ipc", run_dir=tmp_path / "s").as_arg()
-        w2 = gelstream("worker", "--scene", str(scene), "--endpoints", eps, "--worker-id", "w2", log=log)
-        src.wait(timeout=60)
-        agg.wait(timeout=30)
-        w2.wait(timeout=10)
+        st.add_worker("w2")
+        st.wait_end()
     finally:
-        stop(*[p for p in (agg, src, w1, w2) if p is not None])
+        st.stop_all()
     h5 = read_h5(out / "run.h5")
     doc = h5["attrs"]["run_stop"]
     assert doc["reason"] == "worker_lost"
