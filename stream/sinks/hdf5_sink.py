@@ -299,6 +299,7 @@ class Hdf5Sink:
         self._late: dict[str, dict[int, Any]] = {}
         self._grid: tuple[np.ndarray, np.ndarray] | None = None
         self._closed = False
+        self._unflushed = False  # written since the last flush
         self._laid_out = False  # the datasets of the first pair exist
         self._settings_used: dict[str, Any] | None = None
 
@@ -446,24 +447,30 @@ class Hdf5Sink:
             origin[()] = float(origin[()]) + float(offset_s)
         self._f.flush()
 
-    def write_frame(self, frame: Frame) -> None:
-        """Store the frame's uncaging signal, and the raw frame in ``/frames/image`` (when ``keep_frames``); flush."""
+    def write_frame(self, frame: Frame, *, flush: bool = True) -> None:
+        """Store the frame's uncaging signal, and the raw frame in ``/frames/image`` (when ``keep_frames``); flush.
+
+        ``flush=False`` leaves the flush to the next `write_result` or `flush` (the aggregator records a
+        frame and analyses a pair in one turn: one flush for both).
+        """
         if self._closed:
             return
-        sig, sig_index = self._f["frames/uncaging_signal"], self._f["frames/uncaging_signal_index"]
+        sig, sig_index = self._d("frames/uncaging_signal"), self._d("frames/uncaging_signal_index")
         n = sig.shape[0]
         sig.resize(n + 1, axis=0)
         sig_index.resize(n + 1, axis=0)
         sig[n] = np.nan if frame.uncaging_signal is None else float(frame.uncaging_signal)
         sig_index[n] = frame.index
+        self._unflushed = True
         if not self.keep_frames:
-            self._f.flush()
+            if flush:
+                self.flush()
             return
         img = np.asarray(frame.image)
         f = self._f
         if "frames/image" not in f:
             self._create_image_datasets(img.shape, img.dtype)  # the run start gave no frame shape
-        ds = f["frames/image"]
+        ds = self._d("frames/image")
         if img.shape != ds.shape[1:] or img.dtype != ds.dtype:
             self.counts["skipped_frames"] += 1
             log.warning(
@@ -478,12 +485,22 @@ class Hdf5Sink:
             return
         n = ds.shape[0]
         for name in ("frames/image", "frames/image_index", "frames/image_time_s"):
-            f[name].resize(n + 1, axis=0)
+            self._d(name).resize(n + 1, axis=0)
         ds[n] = img
-        f["frames/image_index"][n] = frame.index
-        f["frames/image_time_s"][n] = frame.time_s
+        self._d("frames/image_index")[n] = frame.index
+        self._d("frames/image_time_s")[n] = frame.time_s
         self.counts["frames"] += 1
-        f.flush()
+        if flush:
+            self.flush()
+
+    flush_later = True
+    """`write_frame` takes ``flush=False`` (the aggregator looks for this)."""
+
+    def flush(self) -> None:
+        """Flush what was written since the last flush (nothing pending: nothing done)."""
+        if not self._closed and self._unflushed:
+            self._f.flush()
+            self._unflushed = False
 
     def write_result(self, result: PairResult) -> None:
         """Append one pair: index, time, PIV field, metrics, maps, truth; flush."""
@@ -541,6 +558,7 @@ class Hdf5Sink:
         index.resize(t + 1, axis=0)
         index[t] = r.index
         f.flush()
+        self._unflushed = False
 
     def _late_value(self, key: str, t: int, value: Any) -> None:
         if key not in self._late:
