@@ -146,6 +146,7 @@ class Aggregator:
         self.pub: zmq.Socket | None = None
         self.last_update: Update | None = None
         self.received: list[int] = []  # result seqs taken in, not yet confirmed to the source
+        self.no_result = 0  # seqs >= 1 recorded without any worker's result (never 'completed')
         self.first_written: float | None = None  # unix time the first pair's metrics were written
         self.caught_up_at: float | None = None  # unix time the aggregator first had nothing waiting, after that
         self.record_s: dict[int, float] = {}  # seconds each frame took to record, until its pair is analysed
@@ -202,10 +203,10 @@ class Aggregator:
     def accept(self, msg: Message) -> None:
         """Take one decoded message (any order)."""
         h = msg.header
-        if isinstance(h, Heartbeat):
-            return
         if isinstance(h, RunStart):
             self._run_start(h)
+            return
+        if isinstance(h, Heartbeat) and (self.start is None or h.run_id == self.start.run_id):
             return
         if self.start is None:
             if len(self.early) < MAX_PENDING:
@@ -325,6 +326,7 @@ class Aggregator:
         fld = result.field if result is not None else None
         if fld is None and h.seq != 0:
             self.counts["frames_alone"] += 1  # recorded, not analysed
+            self.no_result += result is None
         if result is not None:
             self._diagnostics(h, result)
         t1 = time.perf_counter()
@@ -426,17 +428,25 @@ class Aggregator:
                 self._event(ev)
         for sink in self.sinks:  # a sink behind a queue (rerun) reports the images it dropped
             self.counts.update(getattr(sink, "run_stop_counts", dict)())
+        src = self.stop_doc
+        if src is not None and self.buffer.forced:  # pairs the source gave up too: its `unanalysed` has them
+            explained = sum(1 for seq in self.buffer.forced if any(a <= seq <= b for a, b in src.unanalysed))
+            self.buffer.counts["fields_missing"] -= explained
+        self.buffer.forced.clear()
         for k, v in self.buffer.counts.items():
             self.counts[k] = max(self.counts[k], v) if k == "pending_peak" else self.counts[k] + v
         self.buffer.counts.clear()
-        src = self.stop_doc
+        final = src.reason if src is not None and reason == "completed" else reason
+        if final == "completed" and self.no_result:
+            final = "worker_lost"  # a pair was not analysed (its frame is recorded): the run did not complete
+            log.warning("%d frame(s) recorded without analysis: the run ends worker_lost", self.no_result)
         counts = Counter(src.counts if src is not None else {})
         for k, v in self.counts.items():
             counts[k if k not in counts else f"aggregator_{k}"] += v
         expected = src.expected_seqs if src is not None and src.expected_seqs is not None else None
         stop = RunStop(
             run_id=self.start.run_id if self.start else "", wall_time=time.time(),
-            reason=src.reason if src is not None and reason == "completed" else reason,
+            reason=final,
             counts={k: int(v) for k, v in counts.items()}, gaps=gaps(self.buffer.seen, expected),
             expected_seqs=expected, truth_meta=dict(src.truth_meta) if src is not None else {},
             unanalysed=list(src.unanalysed) if src is not None else [],
@@ -519,7 +529,7 @@ def _confirm(sock: zmq.Socket, agg: Aggregator, heartbeat: Ticker) -> None:
         if agg.received and agg.start is not None:
             sock.send_multipart(encode(Received(run_id=run_id, seqs=agg.received)), flags=zmq.NOBLOCK)
             agg.received = []
-        if heartbeat.due():
+        if heartbeat.due() and agg.start is not None:  # the source checks the run_id of every message
             sock.send_multipart(encode(Heartbeat(run_id=run_id, sender="aggregator", wall_time=time.time())),
                                 flags=zmq.NOBLOCK)
     except zmq.Again:  # the source is gone or slow: confirmations wait for the next turn
@@ -687,10 +697,11 @@ class _AggregatorStage:
             n += 1
             if m is None:
                 continue
-            if m.kind in ("run_start", "heartbeat", "run_stop", "frame", "descriptor"):
-                self.liveness.saw("source")
             had_start = agg.start is not None
             agg.accept(m)
+            if m.kind in ("run_start", "heartbeat", "run_stop", "frame", "descriptor") and agg.start is not None \
+                    and m.header.run_id == agg.start.run_id:  # another run's messages keep no source alive
+                self.liveness.saw("source")
             if agg.start is not None and not had_start:  # the run's own stream settings from now on
                 if self.peer_timeout_s is None:
                     self.liveness.timeout_s = agg.stream.peer_timeout_s

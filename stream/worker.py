@@ -107,7 +107,17 @@ class PairAnalyser:
 
     def analyse(self, pair: Pair) -> tuple[VectorField | None, dict[str, Any]]:
         """The field of a pair (None when it fails) and the result's diagnostics (``nonfinite_px``, ``blank``,
-        ``error``)."""
+        ``error``).
+
+        A pair with a ``chain`` (re-sent mid-block) first recomputes its block's pairs ``chain_from ..
+        seq - 1`` exactly as the block's worker did (the first without predictor, each next seeded by the
+        one before), so that its predictor is the field an uninterrupted run gives it.
+        """
+        if pair.chain is not None and pair.chain_from is not None:
+            images = [*pair.chain, pair.prev_image]
+            for i, seq in enumerate(range(pair.chain_from, pair.seq)):
+                self.analyse(Pair(seq=seq, index=-1, time_s=0.0, wall_time=0.0, prev_index=-1, prev_time_s=0.0,
+                                  image=images[i + 1], prev_image=images[i], use_predictor=i > 0))
         prev = pair.prev_image
         if prev is None and self.last_image is not None and self.last_image[0] == pair.seq - 1:
             prev = self.last_image[1]
@@ -142,6 +152,8 @@ def _heartbeats(ctx: zmq.Context, endpoint: str, worker: str, period_s: float, d
     sock = make_socket(ctx, zmq.DEALER, hwm=2, connect=endpoint, identity=f"{worker}.hb".encode(), keys=keys)
     try:
         while not done.wait(period_s):
+            if not run_id[0]:
+                continue  # not in a run yet: the source checks the run_id of every heartbeat
             try:
                 sock.send_multipart(encode(Heartbeat(run_id=run_id[0], sender=worker, wall_time=time.time())),
                                     flags=zmq.NOBLOCK)
@@ -240,18 +252,26 @@ class _WorkerStage:
                 continue
             msg = decode_counted(self.dealer.recv_multipart(copy=False), self.counts, log,
                                  where=f"{self.worker} work socket")
-            liveness.saw("source")
-            contact = True
             if msg is None:
                 continue
             h = msg.header
-            self.run_id[0] = h.run_id
-            if isinstance(h, RunStart):
+            if isinstance(h, RunStart) and not self.run_id[0]:
+                self.run_id[0] = h.run_id  # this worker's run from now on
                 self._start(h)
-            elif isinstance(h, RunStop):
+            elif isinstance(h, RunStart) and h.run_id == self.run_id[0]:
+                pass  # the source greets a worker it had declared dead once more: same run, same settings
+            elif self.run_id[0] and h.run_id != self.run_id[0]:
+                self.counts["bad_run_id"] += 1
+                self.counts["bad_messages"] += 1
+                log.warning("%s: %s of run_id=%r dropped (bad_run_id): this worker is in run %r", self.worker,
+                            h.kind, h.run_id, self.run_id[0])
+                continue  # another run's messages keep no source alive
+            liveness.saw("source")
+            contact = True
+            if isinstance(h, RunStop):
                 self.graceful = True
                 return
-            elif isinstance(h, PairHeader) and not self._pair(msg):
+            if isinstance(h, PairHeader) and not self._pair(msg):
                 return
 
     def _start(self, start: RunStart) -> None:
