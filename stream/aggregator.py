@@ -50,12 +50,15 @@ from .messages import (
 )
 from .reorder import ReorderBuffer
 from .sockets import Endpoints, HandshakeMonitor, LazySocket, Liveness, Ticker, gaps, make_socket
-from .stage import MAX_PENDING, StopFlag, count_bad, decode_counted, stage_logger
+from .stage import MAX_PENDING, StopFlag, count_bad, decode_counted, profiled, stage_logger
 
 log = stage_logger("aggregator")
 
 SUMMARY_PAIRS = 1000
 """The summary's timing medians are over the last this many pairs (per-pair lists would grow with the run)."""
+RELEASE_TURN_S = 0.5
+"""Most seconds one loop turn spends analysing pairs (a backlog is worked off over several turns, so the
+source keeps hearing the aggregator's confirmations and heartbeats)."""
 INTERRUPT_DRAIN_S = 1.5
 """After SIGINT/SIGTERM, how long the aggregator still takes messages in flight before closing, s."""
 
@@ -69,6 +72,53 @@ def _finite_or_none(d: dict[str, Any]) -> dict[str, float | None]:
             continue
         out[k] = f if np.isfinite(f) else None
     return out
+
+
+class FramePrep:
+    """A frame's image-only analysis started in a thread as it arrives (`OnlineAnalysis.frame_job`).
+
+    The frame comes from the source about one PIV time before its pair's field, so its statistics and
+    mask (OpenCV leaves Python's lock) are computed while the main loop records and analyses the frames
+    before it; the analysis then takes them (`prepared`) instead of computing them inline. Their values
+    are what the inline path computes; a frame whose work is missing or failed is done the usual way.
+    """
+
+    MAX_HELD = 4 * MAX_PENDING
+
+    def __init__(self) -> None:
+        self._pool: Any = None
+        self._futures: dict[int, Any] = {}
+
+    def submit(self, seq: int, job: Any) -> None:
+        """Start ``job()`` for frame ``seq``."""
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="frame-prep")
+        while len(self._futures) >= self.MAX_HELD:  # frames never analysed (a run that ends in gaps): bounded
+            self._futures.pop(next(iter(self._futures))).cancel()
+        self._futures[seq] = self._pool.submit(job)
+
+    def prepared(self, seq: int) -> Any:
+        """Frame ``seq``'s `PreparedFrame` (waits for it; None when there is none); forgets the frame."""
+        fut = self._futures.pop(seq, None)
+        if fut is None:
+            return None
+        try:
+            return fut.result()
+        except Exception as err:  # done inline instead
+            log.warning("frame seq=%d: its image analysis beforehand failed (%s: %s): done inline", seq,
+                        type(err).__name__, err)
+            return None
+
+    def close(self) -> None:
+        """Drop what is left and stop the thread."""
+        for fut in self._futures.values():
+            fut.cancel()
+        self._futures.clear()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
 
 
 class Aggregator:
@@ -96,7 +146,11 @@ class Aggregator:
         self.pub: zmq.Socket | None = None
         self.last_update: Update | None = None
         self.received: list[int] = []  # result seqs taken in, not yet confirmed to the source
+        self.no_result = 0  # seqs >= 1 recorded without any worker's result (never 'completed')
         self.first_written: float | None = None  # unix time the first pair's metrics were written
+        self.record_s: dict[int, float] = {}  # seconds each frame took to record, until its pair is analysed
+        # a frame's image-only analysis, started in a thread as it arrives (`FramePrep`)
+        self.prep = FramePrep()
 
     @property
     def online(self) -> OnlineAnalysis | None:
@@ -148,10 +202,10 @@ class Aggregator:
     def accept(self, msg: Message) -> None:
         """Take one decoded message (any order)."""
         h = msg.header
-        if isinstance(h, Heartbeat):
-            return
         if isinstance(h, RunStart):
             self._run_start(h)
+            return
+        if isinstance(h, Heartbeat) and (self.start is None or h.run_id == self.start.run_id):
             return
         if self.start is None:
             if len(self.early) < MAX_PENDING:
@@ -194,6 +248,8 @@ class Aggregator:
             return
         seq, frame = frame_from(msg)
         self.buffer.add_frame(seq, (h, frame), alone=h.reason not in ("", "first"))
+        if self.online is not None:
+            self.prep.submit(seq, self.online.frame_job(frame.image))
 
     def _result(self, msg: Message) -> None:
         try:
@@ -233,10 +289,22 @@ class Aggregator:
         if self.start is None:
             return 0
         for _seq, (h, frame) in self.buffer.frames_out(time.monotonic(), force=force):
+            t = time.perf_counter()
             self._record(h, frame)
-        done = self.buffer.pairs_out(force=force)
-        for item in done:
-            self._analyse(item.frame[0], item.frame[1], item.result)
+            self.record_s[h.seq] = time.perf_counter() - t
+        if len(self.record_s) > 4 * MAX_PENDING:  # frames never analysed (gaps): keep it bounded
+            self.record_s.clear()
+        done: list[Any] = []
+        t0 = time.monotonic()
+        while force or time.monotonic() - t0 < RELEASE_TURN_S:  # the loop confirms and heartbeats in between
+            item = self.buffer.pairs_out(force=force, limit=1)
+            if not item:
+                break
+            done += item
+            self._analyse(item[0].frame[0], item[0].frame[1], item[0].result)
+        for sink in self.sinks:  # run.h5: frames recorded without a pair analysed after them are flushed now
+            if hasattr(sink, "flush_later"):
+                sink.flush()
         return len(done)
 
     def _record(self, h: FrameHeader, frame: Frame) -> None:
@@ -244,20 +312,25 @@ class Aggregator:
         rec = Frame(index=h.index, time_s=self.clock.time_s(h.time_s), image=np.asarray(frame.image),
                     wall_time=h.wall_time, truth=frame.truth, uncaging_signal=h.uncaging_signal)
         for sink in self.sinks:
-            sink.write_frame(rec)
+            if hasattr(sink, "flush_later"):  # run.h5: flushed with the pair's result (or at the end of the turn)
+                sink.write_frame(rec, flush=False)
+            else:
+                sink.write_frame(rec)
         self.counts["frames_recorded"] += 1
 
     def _analyse(self, h: FrameHeader, frame: Frame, result: FieldResult | None) -> None:
         """A seq, in order, through the `AnalysisCore` (t = 0, then its pair's metrics or the frame's own checks)."""
         image = np.asarray(frame.image)
+        record_s = self.record_s.pop(h.seq, None)
         fld = result.field if result is not None else None
         if fld is None and h.seq != 0:
             self.counts["frames_alone"] += 1  # recorded, not analysed
+            self.no_result += result is None
         if result is not None:
             self._diagnostics(h, result)
         t1 = time.perf_counter()
         step = self.core.step(index=h.index, source_time_s=h.time_s, uncaging_signal=h.uncaging_signal, image=image,
-                              field=fld)
+                              field=fld, prepared=self.prep.prepared(h.seq))
         if step.uncaging is not None:
             self._uncaging(step.uncaging)
         if step.error is not None:
@@ -268,6 +341,8 @@ class Aggregator:
             return
         upd, t2 = step.update, time.perf_counter()
         timings = {**result.timings_s, "analysis_s": t2 - t1}
+        if record_s is not None:
+            timings["record_s"] = record_s
         pair = PairResult(index=h.index, time_s=step.time_s, field=fld, metrics=dict(upd.metrics),
                           maps=dict(upd.maps), timings_s=timings, truth=frame.truth)
         for sink in self.sinks:
@@ -346,22 +421,31 @@ class Aggregator:
         name the source already uses is stored as ``aggregator_<name>``.
         """
         self.release(force=True)
+        self.prep.close()
         if self.online is not None:
             for ev in self.online.finish():
                 self._event(ev)
         for sink in self.sinks:  # a sink behind a queue (rerun) reports the images it dropped
             self.counts.update(getattr(sink, "run_stop_counts", dict)())
+        src = self.stop_doc
+        if src is not None and self.buffer.forced:  # pairs the source gave up too: its `unanalysed` has them
+            explained = sum(1 for seq in self.buffer.forced if any(a <= seq <= b for a, b in src.unanalysed))
+            self.buffer.counts["fields_missing"] -= explained
+        self.buffer.forced.clear()
         for k, v in self.buffer.counts.items():
             self.counts[k] = max(self.counts[k], v) if k == "pending_peak" else self.counts[k] + v
         self.buffer.counts.clear()
-        src = self.stop_doc
+        final = src.reason if src is not None and reason == "completed" else reason
+        if final == "completed" and self.no_result:
+            final = "worker_lost"  # a pair was not analysed (its frame is recorded): the run did not complete
+            log.warning("%d frame(s) recorded without analysis: the run ends worker_lost", self.no_result)
         counts = Counter(src.counts if src is not None else {})
         for k, v in self.counts.items():
             counts[k if k not in counts else f"aggregator_{k}"] += v
         expected = src.expected_seqs if src is not None and src.expected_seqs is not None else None
         stop = RunStop(
             run_id=self.start.run_id if self.start else "", wall_time=time.time(),
-            reason=src.reason if src is not None and reason == "completed" else reason,
+            reason=final,
             counts={k: int(v) for k, v in counts.items()}, gaps=gaps(self.buffer.seen, expected),
             expected_seqs=expected, truth_meta=dict(src.truth_meta) if src is not None else {},
             unanalysed=list(src.unanalysed) if src is not None else [],
@@ -444,7 +528,7 @@ def _confirm(sock: zmq.Socket, agg: Aggregator, heartbeat: Ticker) -> None:
         if agg.received and agg.start is not None:
             sock.send_multipart(encode(Received(run_id=run_id, seqs=agg.received)), flags=zmq.NOBLOCK)
             agg.received = []
-        if heartbeat.due():
+        if heartbeat.due() and agg.start is not None:  # the source checks the run_id of every message
             sock.send_multipart(encode(Heartbeat(run_id=run_id, sender="aggregator", wall_time=time.time())),
                                 flags=zmq.NOBLOCK)
     except zmq.Again:  # the source is gone or slow: confirmations wait for the next turn
@@ -509,7 +593,8 @@ def run_aggregator(
                              peer_timeout_s=peer_timeout_s, first_contact_s=first_contact_s)
     stage.agg.resume = resume
     try:
-        reason = stage.loop()
+        with profiled("aggregator"):
+            reason = stage.loop()
         time.sleep(0.05)
         _count_handshakes(stage.monitor, stage.agg)
         doc = stage.agg.finish(reason)
@@ -609,10 +694,11 @@ class _AggregatorStage:
             n += 1
             if m is None:
                 continue
-            if m.kind in ("run_start", "heartbeat", "run_stop", "frame", "descriptor"):
-                self.liveness.saw("source")
             had_start = agg.start is not None
             agg.accept(m)
+            if m.kind in ("run_start", "heartbeat", "run_stop", "frame", "descriptor") and agg.start is not None \
+                    and m.header.run_id == agg.start.run_id:  # another run's messages keep no source alive
+                self.liveness.saw("source")
             if agg.start is not None and not had_start:  # the run's own stream settings from now on
                 if self.peer_timeout_s is None:
                     self.liveness.timeout_s = agg.stream.peer_timeout_s

@@ -44,3 +44,42 @@ def test_one_and_two_workers_give_the_same_results_field_by_field(tmp_path):
     starts = (one["frames"]["index"] - 1) % BLOCK == 0
     for h5 in (one, two):
         np.testing.assert_array_equal(h5["piv"]["predictor_used"], ~starts)
+
+
+def test_a_worker_killed_mid_block_changes_no_result(tmp_path):
+    """SIGKILL the worker holding a block mid-way: its pairs are re-sent to the other with the block's earlier
+    frames, which recomputes the chain, so every /piv and /metrics entry equals an uninterrupted run's.
+    Before, a re-sent pair started a new chain without predictor (/piv/predictor_used False there)."""
+    from gelstream.tests.stream_helpers import Stages, pairs_in, wait_for
+
+    block = 100  # long enough that w1 is still inside one when w2 has started (seconds on a loaded machine)
+    path = write_scene(tmp_path, n_frames=140, pacing="realtime", interval_s=0.05, motion="free", rerun=False,
+                       peer_timeout_s=3.0, name="killed.toml")
+    # the source waits for both workers before it deals: the first to join gets block 1, the other block 2
+    path.write_text(path.read_text().replace(
+        "[stream]\n", f"[stream]\nblock_pairs = {block}\nn_workers = 2\njoin_wait_s = 120\n"))
+    ref_out = tmp_path / "ref"
+    summary = Pipeline(load_scene(path), ref_out, n_workers=1, pacing="max").run(handle_signals=False)
+    assert summary["run_stop"]["reason"] == "completed"
+    st = Stages(tmp_path, path, ["w1", "w2"])
+    out, log = st.out, st.log
+    try:
+        wait_for(lambda: pairs_in(out) >= 2, timeout_s=90, what="block 1 at work")
+        first = re.search(r"first worker (w\d) ready", log.read_text()).group(1)
+        st.workers[first].kill()  # mid-block: it holds unconfirmed pairs of block 1 (100 frames, 5 s)
+        st.workers[first].wait(timeout=5)
+        st.wait_end()
+    finally:
+        st.stop_all()
+    one, two = read_h5(ref_out / "run.h5"), read_h5(out / "run.h5")
+    doc = two["attrs"]["run_stop"]
+    c = doc["counts"]
+    assert doc["reason"] == "completed" and doc["gaps"] == [] and c["workers_lost"] == 1
+    assert c["resent_pairs"] >= 1 and c["resent_chains"] >= 1 and c.get("pairs_cold_restart", 0) == 0, c
+    np.testing.assert_array_equal(two["frames"]["index"], np.arange(1, 140))
+    np.testing.assert_array_equal(one["frames"]["index"], two["frames"]["index"])
+    for key in ("u", "v", "valid", "quality", "predictor_used", "predictor_rejected"):
+        np.testing.assert_array_equal(two["piv"][key], one["piv"][key], err_msg=f"/piv/{key}")
+    for name, values in one["metrics"].items():
+        np.testing.assert_array_equal(two["metrics"][name], values, err_msg=f"/metrics/{name}")
+    np.testing.assert_array_equal(two["piv"]["predictor_used"], (two["frames"]["index"] - 1) % block != 0)
