@@ -401,6 +401,13 @@ def bench(sizes, presets, workers, pacings, *, quick: bool, windef: bool, timeou
                         summarise(cell, runs, short, long_)
                         sustained = cell.get("in_run_s_per_frame") or sustained
                         rows.append(cell)
+                # the engine again after this preset's pipelines: the less disturbed of the two is the reference
+                again = engine_alone(stack[: min(long_, {512: 12, 1024: 8}.get(n, 6))], preset)
+                for cell in rows:
+                    if cell["size"] == n and cell["preset"] == preset:
+                        cell["engine_s_per_pair_runs"] = [eng["s_per_pair"], again["s_per_pair"]]
+                        cell["engine_s_per_pair"] = min(eng["s_per_pair"], again["s_per_pair"])
+                        summarise(cell, {int(k): r for k, r in cell["runs"].items()}, short, long_)
                         log(row_line(cell))
     return {"rows": rows, "import_s": imports, "cpus": os.cpu_count(), "rate": RATE,
             "load_avg": os.getloadavg()}
