@@ -139,7 +139,13 @@ class PairHeader(_Header):
         False, description="Seed the PIV with this worker's field of pair seq - 1 (it was sent that pair just "
         "before); False for the first pair of a block, so results do not depend on how pairs were shared out."
     )
-    buffers: list[BufferSpec] = Field(description="'image', and 'prev_image' unless the worker holds it.")
+    chain_from: int | None = Field(
+        None, ge=1, description="A pair re-sent mid-block: the first pair of its block; the 'chain' buffer holds "
+        "frames chain_from - 1 .. seq - 2 and the worker recomputes pairs chain_from .. seq - 1 (the first "
+        "without predictor) to seed this one exactly as in an uninterrupted run."
+    )
+    buffers: list[BufferSpec] = Field(description="'image', 'prev_image' unless the worker holds it, and 'chain' "
+                                      "(frames, stacked) with chain_from.")
 
 
 class ResultHeader(_Header):
@@ -166,12 +172,15 @@ class RunStop(_Header):
 
     kind: Literal["run_stop"] = Field("run_stop", description="Document kind.")
     reason: str = Field(
-        description="'completed', 'interrupted', 'worker_lost', 'source_lost', 'source_error: ...' or similar."
+        description="'completed' (every pair analysed), 'interrupted', 'worker_lost' (a pair was not analysed "
+        "for want of workers), 'source_lost', 'source_error: ...' or similar."
     )
     wall_time: float = Field(description="Unix time the run stopped, s.")
     counts: dict[str, int] = Field(
         default_factory=dict,
-        description="Counters: frames_sent, pairs_dispatched, results, resent_pairs, and bad_* per reason.",
+        description="Counters: frames_sent (every frame sent to be recorded), pairs_dispatched, results (pairs "
+        "analysed), resent_pairs, frames_unanalysed (the seqs of `unanalysed`), frames_alone (recorded without a "
+        "field), and bad_* per reason.",
     )
     gaps: list[list[int]] = Field(
         default_factory=list, description="Missing sequence ranges [first, last] (inclusive); empty if none."
@@ -199,7 +208,7 @@ class RunStop(_Header):
     timings: dict[str, dict[str, float]] = Field(
         default_factory=dict, description="Per-pair stage times of the run's last 1000 pairs, s, by key (piv_s, "
         "queue_s, analysis_s, sinks_s, latency_s: frame read to metrics written, latency_steady_s: the same for the "
-        "frames read after the first pair's metrics were written), each {p50, p95, mean, max, n}; "
+        "frames read once the aggregator had worked off the start-up backlog), each {p50, p95, mean, max, n}; "
         "set by the aggregator."
     )
 

@@ -58,6 +58,7 @@ class ReorderBuffer(Generic[F, R]):
         self.results: dict[int, R] = {}
         self.alone: set[int] = set()
         self.seen: set[int] = set()  # seqs whose frame was recorded
+        self.forced: set[int] = set()  # seqs released without the field they waited for (`fields_missing`)
         self.counts: Counter = Counter()
         self._frame_stall: float | None = None
 
@@ -121,10 +122,13 @@ class ReorderBuffer(Generic[F, R]):
             out.append((seq, frame))
         return out
 
-    def pairs_out(self, *, force: bool = False) -> list[Analysis[F, R]]:
-        """Recorded seqs to analyse now, in seq order, each with its field or (given up, alone) without."""
+    def pairs_out(self, *, force: bool = False, limit: int | None = None) -> list[Analysis[F, R]]:
+        """Recorded seqs to analyse now, in seq order, each with its field or (given up, alone) without.
+
+        ``limit``: at most this many (the rest stay for the next call).
+        """
         out: list[Analysis[F, R]] = []
-        while self.next_pair < self.next_frame:
+        while self.next_pair < self.next_frame and (limit is None or len(out) < limit):
             seq = self.next_pair
             if seq not in self.recorded:  # skipped as a gap
                 self.next_pair += 1
@@ -134,6 +138,7 @@ class ReorderBuffer(Generic[F, R]):
                 if not (force or len(self.recorded) > self.max_pending):
                     break
                 self.counts["fields_missing"] += 1
+                self.forced.add(seq)
                 log.warning("seq %d: no field after %d frames recorded: recorded without analysis", seq,
                             len(self.recorded))
             self.alone.discard(seq)

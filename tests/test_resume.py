@@ -26,7 +26,7 @@ from gelstream.stream.resume import inspect_run, prepare_resume
 from gelstream.stream.scene import load_scene
 from gelstream.stream.sinks.readback import read_h5, read_rrd
 from gelstream.stream.sockets import default_endpoints
-from gelstream.tests.stream_helpers import gelstream, stop, wait_for, write_scene
+from gelstream.tests.stream_helpers import Stages, gelstream, stop, wait_for, write_scene
 from gelstream.tools.compare_runs import compare
 
 # two channels: t = 0 is found from the data (frame 4), so the replay needs the source's own times back;
@@ -371,9 +371,8 @@ def test_a_run_that_lost_every_worker_resumes_to_the_uninterrupted_run(tmp_path,
     finally:
         stop(proc)
     first = read_h5(out / "run.h5")
-    # the source reads on without workers for peer_timeout_s: a short run may end before the loss is declared,
-    # 'completed' with its last frames recorded alone; either way those frames have no pair yet
-    assert first["attrs"]["run_stop"]["reason"] in ("worker_lost", "completed"), output
+    # the source reads on without workers and records the last frames alone: never 'completed' (issue 14)
+    assert first["attrs"]["run_stop"]["reason"] == "worker_lost" and proc.returncode == 3, output
     assert len(first["frames"]["index"]) < 39 and first["frames"]["n_images"] > len(first["frames"]["index"]) + 1
     res = _cli("run", str(scene), "--out", str(out), "--no-progress", "--resume")
     assert res.returncode == 0, res.stdout + res.stderr
@@ -385,24 +384,18 @@ def test_a_run_that_lost_every_worker_resumes_to_the_uninterrupted_run(tmp_path,
 def test_a_worker_started_again_joins_and_the_run_goes_on(tmp_path):
     """SIGKILL the only worker; `gelstream worker --endpoints ...` started again joins before it is declared
     dead: the run completes with every pair analysed, the dead worker's pairs re-sent to the new one."""
-    path = write_scene(tmp_path, n_frames=200, pacing="realtime", interval_s=0.05, rerun=False, peer_timeout_s=4.0)
-    eps = default_endpoints(transport="tcp").as_arg()
-    out = tmp_path / "out"
-    log = tmp_path / "stages.log"
-    agg = gelstream("aggregator", "--scene", str(path), "--endpoints", eps, "--out", str(out), log=log)
-    src = gelstream("source", "--scene", str(path), "--endpoints", eps, log=log)
-    w1 = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w1", log=log)
-    w2 = None
+    # the new worker must be up before the old one is declared dead (its start-up takes seconds on a loaded machine)
+    path = write_scene(tmp_path, n_frames=200, pacing="realtime", interval_s=0.05, rerun=False, peer_timeout_s=8.0)
+    st = Stages(tmp_path, path, ["w1"], transport="tcp")
+    out, log = st.out, st.log
     try:
         wait_for(lambda: _rows(out / "run.h5") >= 20, timeout_s=60, what="20 pairs")
-        w1.kill()
-        w1.wait(timeout=5)
-        w2 = gelstream("worker", "--scene", str(path), "--endpoints", eps, "--worker-id", "w2", log=log)
-        agg.wait(timeout=60)
-        src.wait(timeout=10)
-        w2.wait(timeout=10)
+        st.workers["w1"].kill()
+        st.workers["w1"].wait(timeout=5)
+        st.add_worker("w2")
+        st.wait_end()
     finally:
-        stop(*[p for p in (agg, src, w1, w2) if p is not None])
+        st.stop_all()
     h5 = read_h5(out / "run.h5")
     doc = h5["attrs"]["run_stop"]
     c = doc["counts"]
