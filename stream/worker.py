@@ -238,12 +238,20 @@ class _WorkerStage:
         self.hb.start()
         self.warm.start()
         liveness = Liveness(self.cfg.peer_timeout_s)
-        started, contact = time.monotonic(), False
+        started, contact, rejoined = time.monotonic(), False, False
         self.dealer.send_multipart(doc_parts(Ready(run_id="", worker=self.worker, credit=self.credit)))
         while not self.stop:
             if not self.dealer.poll(100):
                 now = time.monotonic()
                 if contact and liveness.dead(now):
+                    if self.run_id[0] and not rejoined:  # stopped or cut off so long that the source forgot it
+                        rejoined = True
+                        log.warning("%s: source silent for %.1f s: asking to join again", self.worker,
+                                    self.cfg.peer_timeout_s)
+                        self.dealer.send_multipart(doc_parts(Ready(run_id=self.run_id[0], worker=self.worker,
+                                                                   credit=self.credit)))
+                        liveness.saw("source")  # one more peer_timeout_s for an answer
+                        continue
                     log.warning("%s: source silent for %.1f s: exiting", self.worker, self.cfg.peer_timeout_s)
                     return
                 if not contact and now - started > self.first_contact_s:
@@ -267,7 +275,7 @@ class _WorkerStage:
                             h.kind, h.run_id, self.run_id[0])
                 continue  # another run's messages keep no source alive
             liveness.saw("source")
-            contact = True
+            contact, rejoined = True, False
             if isinstance(h, RunStop):
                 self.graceful = True
                 return
