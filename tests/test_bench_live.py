@@ -30,8 +30,8 @@ def test_cli_timing_lines_are_read_in_seconds():
 
 
 def test_sustained_time_is_the_two_length_difference_and_the_in_run_slope():
-    # updates: start-up 3 s, then one every 0.25 s (the first ones faster: a backlog drains)
-    times = [3.0, 3.05, 3.1] + [3.1 + 0.25 * k for k in range(1, 30)]
+    # updates: start-up 3 s, then one every 0.25 s
+    times = [3.0 + 0.25 * k for k in range(32)]
 
     def run(wall, cpu_w):
         return {"wall_s": wall, "cpu_s": {"source": 1.0, "worker-0": cpu_w, "aggregator": 2.0, "supervisor": 0.5},
@@ -45,7 +45,7 @@ def test_sustained_time_is_the_two_length_difference_and_the_in_run_slope():
     bl.summarise(cell, {10: run(8.0, 1.0), 30: run(12.0, 3.0)}, 10, 30)
     approx = pytest.approx
     assert cell["sustained_s_per_frame"] == approx(0.2)  # (12 - 8) / 20: start-up cancels
-    assert cell["in_run_s_per_frame"] == approx(0.25)  # past the first quarter: the steady rate
+    assert cell["in_run_s_per_frame"] == approx(0.25)  # first update to last
     assert cell["overhead_x_engine"] == approx(2.5) and cell["x_windef"] == approx(4.8)
     assert cell["two_length_x_engine"] == approx(2.0)
     assert cell["cpu_s_per_frame"]["workers"] == approx(0.1) and cell["cpu_s_per_frame"]["source"] == 0.0
@@ -58,6 +58,8 @@ def test_sustained_time_is_the_two_length_difference_and_the_in_run_slope():
 
 def test_too_few_updates_give_no_in_run_rate():
     assert bl.in_run_s_per_frame([1.0, 2.0, 3.0]) is None
+    # a stage that lags and catches up at the end: the burst does not read as speed
+    assert bl.in_run_s_per_frame([0.0, 1.0, 2.0, 3.0, 3.01, 3.02, 3.03]) == pytest.approx(3.03 / 6)
 
 
 def test_start_up_phases_are_read_from_the_run_log():

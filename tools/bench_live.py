@@ -236,12 +236,15 @@ def startup_phases(log_text: str, t0_wall: float) -> dict[str, float]:
 
 
 def in_run_s_per_frame(update_times: list[float]) -> float | None:
-    """Steady time per frame within one run: the slope of the ``update`` arrival times past the first quarter."""
+    """Time per frame within one run: from the first metrics update to the last, per pair in between.
+
+    Start-up and shutdown are outside; a stage that falls behind and catches up at the end is inside (a
+    slope over the middle alone would read the catch-up burst as speed).
+    """
     n = len(update_times)
-    if n < 8:
+    if n < 4:
         return None
-    lo, hi = n // 4, n - 1
-    return (update_times[hi] - update_times[lo]) / (hi - lo)
+    return (update_times[-1] - update_times[0]) / (n - 1)
 
 
 def _stat(timings: dict[str, Any], key: str, which: str) -> float | None:
