@@ -52,8 +52,10 @@ def test_a_worker_killed_mid_block_changes_no_result(tmp_path):
     Before, a re-sent pair started a new chain without predictor (/piv/predictor_used False there)."""
     from gelstream.tests.stream_helpers import Stages, pairs_in, wait_for
 
-    block = 100  # long enough that w1 is still inside one when w2 has started (seconds on a loaded machine)
-    path = write_scene(tmp_path, n_frames=140, pacing="realtime", interval_s=0.05, motion="free", rerun=False,
+    block = 100  # long enough that w1 is still inside one when it is killed (seconds on a loaded machine)
+    # as fast as consumed, so w1 always holds its credit's worth of unconfirmed pairs when it is killed
+    # (at real pacing a quiet machine analyses each pair before the next frame comes: nothing to re-send)
+    path = write_scene(tmp_path, n_frames=140, pacing="max", motion="free", rerun=False,
                        peer_timeout_s=3.0, name="killed.toml")
     # the source waits for both workers before it deals: the first to join gets block 1, the other block 2
     path.write_text(path.read_text().replace(
@@ -66,7 +68,7 @@ def test_a_worker_killed_mid_block_changes_no_result(tmp_path):
     try:
         wait_for(lambda: pairs_in(out) >= 2, timeout_s=90, what="block 1 at work")
         first = re.search(r"first worker (w\d) ready", log.read_text()).group(1)
-        st.workers[first].kill()  # mid-block: it holds unconfirmed pairs of block 1 (100 frames, 5 s)
+        st.workers[first].kill()  # mid-block: it holds unconfirmed pairs of block 1
         st.workers[first].wait(timeout=5)
         st.wait_end()
     finally:
