@@ -26,7 +26,7 @@ from gelstream.stream.resume import inspect_run, prepare_resume
 from gelstream.stream.scene import load_scene
 from gelstream.stream.sinks.readback import read_h5, read_rrd
 from gelstream.stream.sockets import default_endpoints
-from gelstream.tests.stream_helpers import Stages, gelstream, stop, wait_for, write_scene
+from gelstream.tests.stream_helpers import Stages, gelstream, pairs_in, stop, wait_for, write_scene
 from gelstream.tools.compare_runs import compare
 
 # two channels: t = 0 is found from the data (frame 4), so the replay needs the source's own times back;
@@ -85,19 +85,11 @@ def _cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
                           timeout=timeout, stdin=subprocess.DEVNULL)
 
 
-def _rows(h5: Path) -> int:
-    try:
-        with h5py.File(h5, "r", libver="latest", swmr=True) as f:
-            return f["frames/index"].shape[0]
-    except (OSError, KeyError):
-        return -1
-
-
 def _kill_stage_when(out: Path, stage: str, rows: int, proc: subprocess.Popen, timeout_s: float = 60) -> int:
     """SIGKILL a pipeline's ``stage`` once run.h5 holds ``rows`` pairs; returns the rows seen then."""
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end and proc.poll() is None:
-        n = _rows(out / "run.h5")
+        n = pairs_in(out)
         if n >= rows:
             pid = int(re.search(rf"started {stage} pid (\d+)", (out / "run.log").read_text()).group(1))
             os.kill(pid, signal.SIGKILL)
@@ -389,7 +381,7 @@ def test_a_worker_started_again_joins_and_the_run_goes_on(tmp_path):
     st = Stages(tmp_path, path, ["w1"], transport="tcp")
     out, log = st.out, st.log
     try:
-        wait_for(lambda: _rows(out / "run.h5") >= 20, timeout_s=60, what="20 pairs")
+        wait_for(lambda: pairs_in(out) >= 20, timeout_s=60, what="20 pairs")
         st.workers["w1"].kill()
         st.workers["w1"].wait(timeout=5)
         st.add_worker("w2")
@@ -414,7 +406,7 @@ def test_a_resume_is_refused_while_a_run_holds_the_folder(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "gelstream", "run", str(path), "--out", str(out), "--no-progress"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
     try:
-        wait_for(lambda: _rows(out / "run.h5") >= 2, timeout_s=60, what="the first pairs")
+        wait_for(lambda: pairs_in(out) >= 2, timeout_s=60, what="the first pairs")
         res = _cli("run", str(path), "--out", str(out), "--resume")
         assert res.returncode == 2 and "in use by a running gelstream run" in res.stderr, res.stderr
         assert proc.poll() is None  # the live run goes on
