@@ -201,31 +201,19 @@ class OnlineAnalysis:
     """
 
     @classmethod
-    def from_config(
-        cls,
-        metrics: Any,
-        *,
-        interval_s: float,
-        boundary: str = "free",
-        walls_px: tuple[float, float] | None = None,
-        events: Sequence[str] = (),
-        pixel_size_um: float = 1.0,
-        uncaging_time_s: float = 0.0,
-        piv_window_px: float | None = None,
-    ) -> OnlineAnalysis:
+    def from_config(cls, metrics: Any, **run: Any) -> OnlineAnalysis:
         """The analysis a scene's ``metrics`` section asks for (every knob read through `CONFIG_KEYS`).
 
         Parameters
         ----------
         metrics : MetricsConfig
             The scene's ``metrics`` (any object with its attributes).
-        interval_s, boundary, walls_px, events, pixel_size_um, uncaging_time_s, piv_window_px
-            The run's own parameters (as for the constructor).
+        **run
+            The run's own parameters, as for the constructor: ``interval_s`` and optionally ``boundary``,
+            ``walls_px``, ``events``, ``pixel_size_um``, ``uncaging_time_s``, ``piv_window_px``.
         """
         knobs = {key: attrgetter(path)(metrics) for key, path in CONFIG_KEYS.items()}
-        return cls(interval_s=interval_s, boundary=boundary, walls_px=walls_px, events=events,
-                   pixel_size_um=pixel_size_um, uncaging_time_s=uncaging_time_s, piv_window_px=piv_window_px,
-                   **knobs)
+        return cls(**run, **knobs)
 
     def __init__(
         self,
