@@ -16,6 +16,7 @@ Bad messages are logged in one line, counted in the run-stop, and dropped.
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from collections import Counter, deque
@@ -152,6 +153,8 @@ class Aggregator:
         self.record_s: dict[int, float] = {}  # seconds each frame took to record, until its pair is analysed
         # a frame's image-only analysis, started in a thread as it arrives (`FramePrep`)
         self.prep = FramePrep()
+        # ... and its chunk of run.h5's /frames/image, deflated in another thread (`Hdf5Sink.frame_chunk`)
+        self.chunks = FramePrep()
 
     @property
     def online(self) -> OnlineAnalysis | None:
@@ -249,6 +252,9 @@ class Aggregator:
             return
         seq, frame = frame_from(msg)
         self.buffer.add_frame(seq, (h, frame), alone=h.reason not in ("", "first"))
+        for sink in self.sinks:
+            if hasattr(sink, "frame_chunk"):
+                self.chunks.submit(seq, functools.partial(sink.frame_chunk, frame.image))
         if self.online is not None:
             self.prep.submit(seq, self.online.frame_job(frame.image))
 
@@ -312,9 +318,10 @@ class Aggregator:
         """A frame, in seq order, to every sink (its time since t = 0 as known now; a later t = 0 shifts it)."""
         rec = Frame(index=h.index, time_s=self.clock.time_s(h.time_s), image=np.asarray(frame.image),
                     wall_time=h.wall_time, truth=frame.truth, uncaging_signal=h.uncaging_signal)
+        chunk = self.chunks.prepared(h.seq)
         for sink in self.sinks:
             if hasattr(sink, "flush_later"):  # run.h5: flushed with the pair's result (or at the end of the turn)
-                sink.write_frame(rec, flush=False)
+                sink.write_frame(rec, flush=False, **({"chunk": chunk} if hasattr(sink, "frame_chunk") else {}))
             else:
                 sink.write_frame(rec)
         self.counts["frames_recorded"] += 1
@@ -423,6 +430,7 @@ class Aggregator:
         """
         self.release(force=True)
         self.prep.close()
+        self.chunks.close()
         if self.online is not None:
             for ev in self.online.finish():
                 self._event(ev)

@@ -67,6 +67,7 @@ from gelstream.stream.frame import Frame
 from gelstream.stream.results import PairResult
 from gelstream.stream.scene import Scene
 from gelstream.stream.sinks.base import claim_output, metric_value
+from gelstream.stream.sinks.frame_chunk import deflated_chunk, direct_writable, write_chunk
 from gelstream.stream.sinks.outputs_table import OUTPUTS, attributes
 from gelstream.stream.sinks.truth_grid import extra_truth_scalars, truth_on_grid
 
@@ -281,6 +282,7 @@ class Hdf5Sink:
     def _init_state(self, scene: Scene, has_truth: bool) -> None:
         self.keep_frames = scene.outputs.keep_frames
         self.frames_compression = scene.outputs.frames_compression
+        self._direct_frames: bool | None = None  # /frames/image takes chunks deflated here (known at its first frame)
         self.has_truth = has_truth
         self.counts: dict[str, int] = {
             "frames": 0,
@@ -447,11 +449,13 @@ class Hdf5Sink:
             origin[()] = float(origin[()]) + float(offset_s)
         self._f.flush()
 
-    def write_frame(self, frame: Frame, *, flush: bool = True) -> None:
+    def write_frame(self, frame: Frame, *, flush: bool = True, chunk: bytes | None = None) -> None:
         """Store the frame's uncaging signal, and the raw frame in ``/frames/image`` (when ``keep_frames``); flush.
 
         ``flush=False`` leaves the flush to the next `write_result` or `flush` (the aggregator records a
-        frame and analyses a pair in one turn: one flush for both).
+        frame and analyses a pair in one turn: one flush for both). ``chunk``: the frame's stored chunk
+        already made (`frame_chunk`, e.g. in a thread as the frame arrived); used only when the dataset
+        takes direct chunks (gzip frames), else ignored.
         """
         if self._closed:
             return
@@ -486,12 +490,26 @@ class Hdf5Sink:
         n = ds.shape[0]
         for name in ("frames/image", "frames/image_index", "frames/image_time_s"):
             self._d(name).resize(n + 1, axis=0)
-        ds[n] = img
+        if self._direct_frames is None:
+            self._direct_frames = direct_writable(ds)
+        if self._direct_frames:  # shuffle + deflate here (frame_chunk.py): ~10x faster than HDF5's filters
+            write_chunk(ds, n, chunk if chunk is not None else deflated_chunk(img))
+        else:
+            ds[n] = img
         self._d("frames/image_index")[n] = frame.index
         self._d("frames/image_time_s")[n] = frame.time_s
         self.counts["frames"] += 1
         if flush:
             self.flush()
+
+    def frame_chunk(self, image: np.ndarray) -> bytes | None:
+        """The chunk `write_frame` would store for ``image`` (None when frames are not deflated here).
+
+        Thread-safe (touches no HDF5 object): the aggregator makes it while the frame waits for its turn.
+        """
+        if not self.keep_frames or self.frames_compression != "gzip":
+            return None
+        return deflated_chunk(np.asarray(image))
 
     flush_later = True
     """`write_frame` takes ``flush=False`` (the aggregator looks for this)."""
