@@ -80,6 +80,11 @@ class OutputLock:
         self._fd = fd
         return self
 
+    @property
+    def fd(self) -> int | None:
+        """The held lock's descriptor (None when not held)."""
+        return self._fd
+
     def release(self) -> None:
         """Give the folder back (idempotent)."""
         if self._fd is None:

@@ -37,6 +37,7 @@ from .out_folder import OutputLock, prepare_out_dir
 from .scene import Scene
 from .sockets import Endpoints, check_port_free, default_endpoints
 from .stage import new_run_id
+from .stage_fork import ForkedStage, can_fork, describe, fork_stage, preload, start_method
 
 OUTPUT_NAMES = ("run.h5", "run.rrd")
 SHUTDOWN_S = 4.5
@@ -98,6 +99,7 @@ class Progress:
         if self.bar is None:
             from tqdm import tqdm
 
+            tqdm.monitor_interval = 0  # no monitor thread: the stages are forked from this process
             self.bar = tqdm(total=total, desc=self.label, unit="frame", file=sys.stderr)
         return self.bar
 
@@ -208,29 +210,45 @@ class Pipeline:
         self.debug = debug
         self.resume = resume
         self.run_id = new_run_id()
-        self.procs: dict[str, subprocess.Popen] = {}
+        self.procs: dict[str, subprocess.Popen | ForkedStage] = {}
         self.run_dir: Path | None = None
         self.endpoints: Endpoints | None = None
         self.log_path = self.out_dir / "run.log"
         self._stop_reason: str | None = None
         self._lock: OutputLock | None = None
         self.keys_dir: Path | None = None
+        self.start_method = "spawn"  # or "fork" (`_choose_start`)
 
     # --- processes ----------------------------------------------------------------------------------
     def _spawn(self, stage: str, name: str, extra: list[str]) -> None:
-        # -P: the working folder must not shadow the installed package (a checkout's gelstream/ holds only the root)
-        cmd = [sys.executable, "-u", "-P", "-m", "gelstream", *(["--debug"] if self.debug else []), stage,
-               "--scene", str(self.run_dir / "scene.json"), "--endpoints", self.endpoints.as_arg(),
-               "--parent-pid", str(_getpid()), "--log-prefix", f"[{name}] ",
-               *(["--keys", str(self.keys_dir)] if self.keys_dir is not None else []), *extra]
-        log = open(self.log_path, "a")
-        # the stage checks that it imports this very copy of gelstream (gelstream/__main__.py)
-        env = {**os.environ, PARENT_PACKAGE_ENV: os.path.dirname(os.path.realpath(gelstream.__file__))}
-        self.procs[name] = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
-                                            start_new_session=True, env=env)
-        log.close()
+        argv = [*(["--debug"] if self.debug else []), stage,
+                "--scene", str(self.run_dir / "scene.json"), "--endpoints", self.endpoints.as_arg(),
+                "--parent-pid", str(_getpid()), "--log-prefix", f"[{name}] ",
+                *(["--keys", str(self.keys_dir)] if self.keys_dir is not None else []), *extra]  # fmt: skip
+        if self.start_method == "fork":  # this process has imported the stack (stage_fork.preload)
+            lock_fd = self._lock.fd if self._lock is not None else None
+            self.procs[name] = fork_stage(argv, self.log_path, close_fds=(lock_fd,) if lock_fd is not None else ())
+        else:
+            # -P: the working folder must not shadow the installed package (a checkout's gelstream/ holds only the root)
+            cmd = [sys.executable, "-u", "-P", "-m", "gelstream", *argv]
+            log = open(self.log_path, "a")
+            # the stage checks that it imports this very copy of gelstream (gelstream/__main__.py)
+            env = {**os.environ, PARENT_PACKAGE_ENV: os.path.dirname(os.path.realpath(gelstream.__file__))}
+            self.procs[name] = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log, stderr=log,
+                                                start_new_session=True, env=env)
+            log.close()
         with open(self.log_path, "a") as f:
-            f.write(f"[pipeline] started {name} pid {self.procs[name].pid}\n")
+            f.write(f"[pipeline] started {name} pid {self.procs[name].pid} ({describe(self.procs[name])})\n")
+
+    def _choose_start(self) -> None:
+        """Fork the stages from this process once it has imported the stack, where it can (`stage_fork`)."""
+        self.start_method = start_method()
+        if self.start_method == "fork":
+            took = preload()
+            if not can_fork():  # an import started a thread after all: fresh interpreters are safe
+                self.start_method = "spawn"
+            with open(self.log_path, "a") as f:
+                f.write(f"[pipeline] stack imported in {took:.2f} s; stages {self.start_method}ed\n")
 
     def start(self) -> None:
         """Check outputs, choose endpoints, start aggregator, source and workers."""
@@ -259,6 +277,7 @@ class Pipeline:
             agg_extra.append("--overwrite")
         if resume_file is not None:
             agg_extra.append("--resume")
+        self._choose_start()
         self._spawn("aggregator", "aggregator", agg_extra)
         src_extra = ["--run-id", self.run_id]
         if resume_file is not None:

@@ -38,6 +38,10 @@ def run(args: argparse.Namespace) -> int:
         stop = StopFlag(parent_pid=args.parent_pid)
         stop.install()
         scene = load_any_scene(args.scene) if args.scene else None
+        if scene is not None and scene.outputs.rerun:
+            from gelstream.stream.stage_fork import preimport_rerun
+
+            preimport_rerun()  # the largest import, done while the sockets open and the run starts
         timeout = scene.stream.peer_timeout_s if scene is not None else None
         keys = stage_keys(args, scene, binder=True)
         wait_s = args.first_contact_s
