@@ -225,7 +225,13 @@ class Pipeline:
                 "--scene", str(self.run_dir / "scene.json"), "--endpoints", self.endpoints.as_arg(),
                 "--parent-pid", str(_getpid()), "--log-prefix", f"[{name}] ",
                 *(["--keys", str(self.keys_dir)] if self.keys_dir is not None else []), *extra]  # fmt: skip
-        if self.start_method == "fork":  # this process has imported the stack (stage_fork.preload)
+        if self.start_method == "fork":  # this process imports the stage's modules once (stage_fork.preload)
+            took = preload(stage)
+            if not can_fork():  # an import started a thread after all: fresh interpreters are safe
+                self.start_method = "spawn"
+                return self._spawn(stage, name, extra)
+            with open(self.log_path, "a") as f:
+                f.write(f"[pipeline] {stage}'s modules imported in {took:.2f} s\n")
             lock_fd = self._lock.fd if self._lock is not None else None
             self.procs[name] = fork_stage(argv, self.log_path, close_fds=(lock_fd,) if lock_fd is not None else ())
         else:
@@ -243,12 +249,6 @@ class Pipeline:
     def _choose_start(self) -> None:
         """Fork the stages from this process once it has imported the stack, where it can (`stage_fork`)."""
         self.start_method = start_method()
-        if self.start_method == "fork":
-            took = preload()
-            if not can_fork():  # an import started a thread after all: fresh interpreters are safe
-                self.start_method = "spawn"
-            with open(self.log_path, "a") as f:
-                f.write(f"[pipeline] stack imported in {took:.2f} s; stages {self.start_method}ed\n")
 
     def start(self) -> None:
         """Check outputs, choose endpoints, start aggregator, source and workers."""

@@ -1,9 +1,11 @@
-"""Start a pipeline's local stages as forks of the supervisor, which has imported the stack once.
+"""Start a pipeline's local stages as forks of the supervisor, which imports the stack once.
 
 Started as fresh interpreters, the source, the workers and the aggregator each import the stack
 (numpy, scipy, numba, OpenCV, h5py, pyzmq, gelstream) at the same moment: four imports on two cores,
-2-3x one import before the first pair. Forked from a supervisor that imported it once (`preload`), they
-start with it loaded. Each child then runs exactly what ``python -m gelstream <stage> ...`` runs
+2-3x one import before the first pair. Forked from the supervisor (`fork_stage`) after it has imported
+their modules (`preload`), they start with them loaded: the aggregator first, after the part every stage
+needs, so that its own imports run on the other core while the supervisor imports what the source and
+the workers need. Each child then runs exactly what ``python -m gelstream <stage> ...`` runs
 (`gelstream.cli.main` with the same arguments), in its own session, stdin from /dev/null, stdout and
 stderr appended to run.log, default signal handlers, no exit handler of the parent's.
 
@@ -29,30 +31,28 @@ from typing import Any
 
 START_ENV = "GELSTREAM_STAGE_START"
 """``fork`` (the default where `can_fork`) or ``spawn`` (fresh interpreters, as before)."""
-PRELOAD = (
+COMMON = (
     "gelstream.cli",
     "gelstream.commands.aggregator",
     "gelstream.commands.source",
     "gelstream.commands.worker",
-    "gelstream.acquisition",
-    "gelstream.acquisition.folder_watch",
-    "gelstream.acquisition.synthetic",
-    "gelstream.acquisition.tiff",
-    "gelstream.analysis.online",
-    "gelstream.analysis.piv",
-    "gelstream.analysis.kernels",
-    "gelstream.stream.aggregator",
-    "gelstream.stream.source_proc",
-    "gelstream.stream.worker",
-    "gelstream.stream.sinks",
-    "gelstream.stream.sinks.hdf5_sink",
-    "h5py._hl.dims",
+    "gelstream.stream.codec",
+    "gelstream.stream.curve",
+    "gelstream.stream.sockets",
+    "gelstream.stream.stage",
     "zmq.utils.monitor",
-    "skimage.exposure",
-    "skimage.filters",
-    "skimage.transform",
+    "cv2",
 )
-"""What the stages import (measured: the modules of a replay's three stages), less rerun and its runtime."""
+"""What every stage imports (measured: the modules common to a replay's three stages)."""
+PRELOAD: dict[str, tuple[str, ...]] = {
+    # the aggregator is forked first, after COMMON only: its own imports (h5py, the analysis, rerun) then
+    # run on the other core while this process imports the source's and the workers' modules
+    "aggregator": (),
+    "source": ("gelstream.stream.source_proc", "gelstream.acquisition", "gelstream.acquisition.tiff",
+               "gelstream.acquisition.synthetic", "gelstream.acquisition.folder_watch"),
+    "worker": ("gelstream.stream.worker", "gelstream.analysis.piv", "gelstream.analysis.kernels"),
+}
+"""What each stage imports beyond `COMMON`, imported here before it is forked (never rerun)."""
 
 
 def start_method() -> str:
@@ -79,12 +79,26 @@ def can_fork() -> bool:
     return not getattr(parallel, "_is_initialized", False)
 
 
-def preload() -> float:
-    """Import what the stages import (`PRELOAD`), once, in this process; returns the seconds taken."""
+def preload(stage: str | None = None) -> float:
+    """Import `COMMON` and what ``stage`` imports (`PRELOAD`), once, in this process; returns the seconds taken."""
     t = time.perf_counter()
-    for name in PRELOAD:
+    for name in (*COMMON, *PRELOAD.get(stage or "", ())):
         importlib.import_module(name)
+    if stage == "worker":
+        _start_numba()
     return time.perf_counter() - t
+
+
+def _start_numba() -> None:
+    """numba's CPU target set up, by loading one serial kernel from the cache (~1 s: typing and lowering
+    registries, LLVM); a forked worker then loads its parallel kernels in ~0.1 s. No parallel kernel runs
+    here: numba's OpenMP thread pool (GNU OpenMP) must be started in the child, never before a fork."""
+    import numpy as np
+
+    from gelstream.analysis.kernels import piv_fill_invalid
+
+    u = np.zeros((2, 2))
+    piv_fill_invalid(u, u.copy(), np.ones((2, 2), bool), np.ones((2, 2), bool))
 
 
 def preimport_rerun() -> threading.Thread:

@@ -76,3 +76,15 @@ def test_a_forked_stage_reports_its_status_its_output_and_a_kill(tmp_path):
     wait_for(lambda: os.getsid(long.pid) == long.pid, timeout_s=10, what="the stage in its own session")
     long.kill()
     assert long.wait(timeout=10) == -signal.SIGKILL and not pid_alive(long.pid)
+
+
+def test_what_the_supervisor_imports_before_forking_leaves_it_forkable():
+    """`preload` of every stage starts no thread that a fork would lose (rerun's runtime, numba's OpenMP pool)."""
+    code = ("from gelstream.stream.stage_fork import can_fork, preload\n"
+            "for stage in ('aggregator', 'source', 'worker'):\n"
+            "    preload(stage)\n"
+            "import sys, numba.np.ufunc.parallel as p\n"
+            "assert 'rerun' not in sys.modules and not p._is_initialized\n"
+            "assert can_fork()\n")  # fmt: skip
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
