@@ -210,7 +210,9 @@ class _SourceStage:
             self._read_frames(alone=self.gone_since is not None)
             sent = self._send_pairs(now)
             self._flush_outbox()
-            if self.exhausted and self.dispatch.idle() and not self.outbox:
+            # ... and once the aggregator has been heard: a run shorter than the aggregator's start-up would
+            # otherwise close its socket before the run-stop could be delivered (its linger ran out)
+            if self.exhausted and self.dispatch.idle() and not self.outbox and self.agg_ever:
                 return self.end_reason
             if now - self.last_agg > self.cfg.aggregator_timeout() + (0.0 if self.agg_ever else self.worker_wait_s) \
                     and (self.exhausted or not self.dispatch.idle() or self.outbox or self.lost):
