@@ -448,6 +448,112 @@ def piv_warp_cubic_reference(img, gu, gv, *, x0, y0, step_x, step_y, bspline=Fal
     return out.astype(np.float32)
 
 
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _piv_structure_blocks(img, r0, c0, st, out):
+    h, w = img.shape
+    nby, nbx = out.shape[1], out.shape[2]
+    for bi in numba.prange(nby):
+        for bj in range(nbx):
+            sxx = 0.0
+            syy = 0.0
+            sxy = 0.0
+            for ii in range(st):
+                r = 2 * (r0 + bi * st + ii)
+                rm = _mirror(r - 1, h)
+                rp = _mirror(r + 1, h)
+                for jj in range(st):
+                    c = 2 * (c0 + bj * st + jj)
+                    gx = 0.5 * (img[r, _mirror(c + 1, w)] - img[r, _mirror(c - 1, w)])
+                    gy = 0.5 * (img[rp, c] - img[rm, c])
+                    sxx += gx * gx
+                    syy += gy * gy
+                    sxy += gx * gy
+            out[0, bi, bj] = sxx
+            out[1, bi, bj] = syy
+            out[2, bi, bj] = sxy
+
+
+def piv_structure_blocks(img: np.ndarray, r0: int, c0: int, nby: int, nbx: int, step: int) -> np.ndarray:
+    """Block sums of the structure tensor's products, from central differences at every other pixel.
+
+    The gradient is sampled at the pixels ``(2i, 2j)`` (a quarter of them; the frame mirrored
+    reflect-101 at its edges); block ``(bi, bj)`` sums ``gx²``, ``gy²`` and ``gx gy`` over the samples
+    ``i`` in ``r0 + bi*step ... + step - 1`` and ``j`` likewise from ``c0``.
+
+    Parameters
+    ----------
+    img : numpy.ndarray
+        2-D float32 frame (finite).
+    r0, c0 : int
+        First sample row and column of the first block (in samples, i.e. half the pixel index).
+    nby, nbx : int
+        Number of blocks along rows and columns.
+    step : int
+        Block side, samples.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64 ``(3, nby, nbx)``: the sums of ``gx²``, ``gy²``, ``gx gy``.
+    """
+    out = np.empty((3, nby, nbx), np.float64)
+    _piv_structure_blocks(np.ascontiguousarray(img, np.float32), int(r0), int(c0), int(step), out)
+    return out
+
+
+def piv_structure_blocks_reference(img, r0, c0, nby, nbx, step) -> np.ndarray:
+    """Plain-numpy reference of `piv_structure_blocks` (padded frame, strided differences, reshaped sums)."""
+    img = np.asarray(img, np.float64)
+    h, w = img.shape
+    p = np.pad(img, 1, mode="reflect")
+    gx = 0.5 * (p[1 : h + 1 : 2, 2 : w + 2 : 2] - p[1 : h + 1 : 2, 0:w:2])
+    gy = 0.5 * (p[2 : h + 2 : 2, 1 : w + 1 : 2] - p[0:h:2, 1 : w + 1 : 2])
+    sl = (slice(r0, r0 + nby * step), slice(c0, c0 + nbx * step))
+    return np.stack([(f[sl]).reshape(nby, step, nbx, step).sum(axis=(1, 3)) for f in (gx * gx, gy * gy, gx * gy)])
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _piv_laplace_diff(img, stride, out):
+    for i in numba.prange(out.shape[0]):
+        r = 1 + i * stride
+        for j in range(out.shape[1]):
+            c = 1 + j * stride
+            acc = (img[r - 1, c - 1] - 2.0 * img[r - 1, c] + img[r - 1, c + 1]
+                   - 2.0 * (img[r, c - 1] - 2.0 * img[r, c] + img[r, c + 1])
+                   + img[r + 1, c - 1] - 2.0 * img[r + 1, c] + img[r + 1, c + 1])
+            out[i, j] = abs(acc)
+
+
+def piv_laplace_diff(img: np.ndarray, stride: int) -> np.ndarray:
+    """``|img * L|`` (``L`` = [1, -2, 1]^T [1, -2, 1], Immerkaer's mask) at the pixels ``(1 + i*stride, 1 + j*stride)``.
+
+    Parameters
+    ----------
+    img : numpy.ndarray
+        2-D float32 frame, at least 3 x 3.
+    stride : int
+        Sample spacing, px.
+
+    Returns
+    -------
+    numpy.ndarray
+        float32 ``(ceil((rows-2)/stride), ceil((cols-2)/stride))``.
+    """
+    h, w = img.shape
+    out = np.empty((-(-(h - 2) // stride), -(-(w - 2) // stride)), np.float32)
+    _piv_laplace_diff(np.ascontiguousarray(img, np.float32), int(stride), out)
+    return out
+
+
+def piv_laplace_diff_reference(img, stride) -> np.ndarray:
+    """Plain-numpy reference of `piv_laplace_diff` (the full 2-D convolution, then every ``stride``-th pixel)."""
+    from scipy.signal import convolve2d
+
+    lap = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float64)
+    full = np.abs(convolve2d(np.asarray(img, np.float64), lap, mode="valid"))
+    return full[::stride, ::stride].astype(np.float32)
+
+
 # ----------------------------------------------------------------------------- start-up
 
 
@@ -466,5 +572,7 @@ def warm_up() -> float:
     piv_warp_cubic(img, np.zeros((2, 2)), np.zeros((2, 2)), x0=0.0, y0=0.0, step_x=4.0, step_y=4.0, bspline=True)
     piv_window_zncc(img, img, idx, idx, idx, idx, 4)
     piv_fill_invalid(img[:2, :2], img[:2, :2], np.ones((2, 2), bool), np.ones((2, 2), bool))
+    piv_structure_blocks(img, 0, 0, 2, 2, 2)
+    piv_laplace_diff(img, 3)
     synth_splat_gaussians((4, 4), np.ones(1), np.ones(1), np.ones(1), 1.0)
     return time.perf_counter() - t

@@ -112,9 +112,7 @@ def window_means(img: np.ndarray, grid: Grid) -> np.ndarray:
         k = w // st
         nby, nbx = grid.ny + k - 1, grid.nx + k - 1
         sub = img[grid.oy : grid.oy + nby * st, grid.ox : grid.ox + nbx * st]
-        blocks = sub.reshape(nby, st, nbx, st).sum(axis=3).sum(axis=1, dtype=np.float64)
-        c = np.pad(blocks.cumsum(0).cumsum(1), ((1, 0), (1, 0)))
-        tot = c[k:, k:] - c[:-k, k:] - c[k:, :-k] + c[:-k, :-k]
+        tot = window_sums_from_blocks(sub.reshape(nby, st, nbx, st).sum(axis=3).sum(axis=1, dtype=np.float64), k)
     else:
         s = cv2.integral(np.asarray(img, np.float32), sdepth=cv2.CV_64F)
         r0 = grid.oy + np.arange(grid.ny) * st
@@ -122,6 +120,14 @@ def window_means(img: np.ndarray, grid: Grid) -> np.ndarray:
         r1, c1 = r0 + w, c0 + w
         tot = s[r1][:, c1] - s[r0][:, c1] - s[r1][:, c0] + s[r0][:, c0]
     return tot / float(w * w)
+
+
+def window_sums_from_blocks(blocks: np.ndarray, k: int) -> np.ndarray:
+    """Sums over every ``k`` x ``k`` group of adjacent blocks, ``(..., nby - k + 1, nbx - k + 1)`` float64."""
+    c = np.zeros((*blocks.shape[:-2], blocks.shape[-2] + 1, blocks.shape[-1] + 1), np.float64)
+    np.cumsum(blocks, axis=-2, out=c[..., 1:, 1:])
+    np.cumsum(c[..., 1:, 1:], axis=-1, out=c[..., 1:, 1:])
+    return c[..., k:, k:] - c[..., :-k, k:] - c[..., k:, :-k] + c[..., :-k, :-k]
 
 
 def _centred(win: np.ndarray, weight: np.ndarray | None, mean: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
@@ -184,34 +190,45 @@ def correlate_windows(
     if cache is not None and cache.get("grid") == grid and cache.get("weight") is weight:
         fa, ea = cache["fa"], cache["ea"]
     else:
-        ca, ea = _centred(extract_windows(img_a, grid), wt, _grid_mean(img_a, grid, weight))
-        fa = scipy.fft.rfft2(ca, workers=workers)
+        fa, ea = _window_transforms(img_a, grid, wt, workers)
         np.conjugate(fa, out=fa)
-        del ca
         if w % 2 == 0:  # put zero lag at index w//2: a shift by half the period is a sign flip of odd frequencies
             fa *= _checker(w)
         if cache is not None:
             cache.update(grid=grid, weight=weight, fa=fa, ea=ea)  # never changed in place below
     if windows_b is None:
-        cb, eb = _centred(extract_windows(img_b, grid), wt, _grid_mean(img_b, grid, weight))
+        fb, eb = _window_transforms(img_b, grid, wt, workers)
     else:
         cb, eb = _centred(windows_b, wt)
-    fb = scipy.fft.rfft2(cb, workers=workers)
-    del cb
+        fb = scipy.fft.rfft2(cb, workers=workers)
+        del cb
     fb *= fa
     del fa
-    if w % 2 == 0:
-        corr = scipy.fft.irfft2(fb, s=(w, w), workers=workers)
-    else:
-        corr = np.roll(scipy.fft.irfft2(fb, s=(w, w), workers=workers), (w // 2, w // 2), axis=(-2, -1))
+    corr = scipy.fft.irfft2(fb, s=(w, w), workers=workers, overwrite_x=True)
+    if w % 2:
+        corr = np.roll(corr, (w // 2, w // 2), axis=(-2, -1))
     return corr.reshape(n, w, w).astype(np.float32, copy=False), np.sqrt(ea * eb).reshape(n)
 
 
-def _grid_mean(img: np.ndarray, grid: Grid, weight: np.ndarray | None) -> np.ndarray | None:
-    """Window means ``(ny, nx, 1, 1)`` float32 from block sums (no weight; the step divides the window)."""
-    if weight is not None or grid.window % grid.step or grid.ny == 0 or grid.nx == 0:
-        return None
-    return window_means(img, grid).astype(np.float32)[:, :, None, None]
+def _window_transforms(img: np.ndarray, grid: Grid, wt: np.ndarray | None, workers: int) -> tuple[np.ndarray, ...]:
+    """``rfft2`` of every mean-free window of ``img`` and the windows' energies ``sum (x - mean)²`` ``(ny, nx)``.
+
+    Without a weight, and when the step divides the window, the windows are transformed as they are
+    (after removing the frame's mean, so that float32 keeps its precision) and the window mean is removed
+    in the frequency domain, where it is the zero-frequency bin alone; the energies come from block sums.
+    That saves a centred copy of every window (each pixel sits in four windows at 50 % overlap).
+    """
+    if wt is not None or grid.window % grid.step or grid.ny == 0 or grid.nx == 0:
+        c, e = _centred(extract_windows(img, grid), wt)
+        return scipy.fft.rfft2(c, workers=workers), e
+    sub = img[:: max(1, img.shape[0] // 64), :: max(1, img.shape[1] // 64)]
+    x = img - np.float32(np.mean(sub, dtype=np.float64))
+    f = scipy.fft.rfft2(extract_windows(x, grid), workers=workers)
+    f[..., 0, 0] = 0
+    m = window_means(x, grid)
+    np.square(x, out=x)
+    e = np.maximum((window_means(x, grid) - m * m) * float(grid.window**2), 0.0).astype(np.float32)
+    return f, e
 
 
 _CHECKERS: dict[int, np.ndarray] = {}

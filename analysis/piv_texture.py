@@ -21,12 +21,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .piv_correlation import Grid, window_means
+from .kernels import piv_laplace_diff, piv_structure_blocks
+from .piv_correlation import Grid, window_means, window_sums_from_blocks
 
 MIN_STRUCTURE = 3.0
 """Smallest eigenvalue of the structure tensor, in noise units, for a window to count as correlatable."""
-
-_LAPLACE_DIFF = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)  # its taps' squares sum to 36
 
 
 def noise_sigma(img: np.ndarray, weight: np.ndarray | None = None, *, stride: int = 6) -> float:
@@ -53,14 +52,11 @@ def noise_sigma(img: np.ndarray, weight: np.ndarray | None = None, *, stride: in
     if h < 3 or w < 3:
         return 1e-6
 
-    rows = [img[1 + di : h - 1 + di : stride] for di in (-1, 0, 1)]  # every stride-th row, whole rows
-    # L = [1, -2, 1]^T [1, -2, 1]: the column filter on those rows, then the row filter at every stride-th column
-    col = rows[0] - 2 * rows[1] + rows[2]
-    r = np.abs(col[:, 0 : w - 2 : stride] - 2 * col[:, 1 : w - 1 : stride] + col[:, 2:w:stride])
+    r = piv_laplace_diff(img, stride)
     if weight is not None:
         ok = cv2.erode(np.asarray(weight, np.float32), np.ones((3, 3), np.uint8))
         r = r[ok[1 : h - 1 : stride, 1 : w - 1 : stride] > 0]
-    scale = float(np.max(np.abs(img)))
+    scale = max(float(img.max()), -float(img.min()))
     floor = 1e-6 * max(scale, 1.0)
     if r.size == 0:
         return floor
@@ -86,7 +82,14 @@ def structure_in_noise_units(img: np.ndarray, grid: Grid, weight: np.ndarray | N
     """
     img = np.asarray(img, np.float32)
     h, w = img.shape
-    if grid.window % 2 == 0 and grid.step % 2 == 0:
+    hw, hs = grid.window // 2, grid.step // 2
+    if grid.window % 2 == 0 and grid.step % 2 == 0 and hw % hs == 0 and grid.ny and grid.nx:
+        # the same samples as below, summed in blocks of step/2 samples by one kernel (no gradient images)
+        k = hw // hs
+        blocks = piv_structure_blocks(img, grid.oy // 2, grid.ox // 2, grid.ny + k - 1, grid.nx + k - 1, hs)
+        jxx, jyy, jxy = window_sums_from_blocks(blocks, k) / float(hw * hw)
+        gx = gy = None
+    elif grid.window % 2 == 0 and grid.step % 2 == 0:
         # central differences at every other pixel along rows and columns: a quarter of the work, 256
         # samples per 32 px window, plenty for a threshold
         p = np.pad(img, 1, mode="reflect")
@@ -100,9 +103,10 @@ def structure_in_noise_units(img: np.ndarray, grid: Grid, weight: np.ndarray | N
         np.subtract(img[2:, :], img[:-2, :], out=gy[1:-1, :])
         gx *= 0.5
         gy *= 0.5
-    jxx = window_means(gx * gx, grid)
-    jyy = window_means(gy * gy, grid)
-    jxy = window_means(gx * gy, grid)
+    if gx is not None:
+        jxx = window_means(gx * gx, grid)
+        jyy = window_means(gy * gy, grid)
+        jxy = window_means(gx * gy, grid)
     half_tr = 0.5 * (jxx + jyy)
     lam_min = half_tr - np.sqrt(np.maximum(half_tr**2 - (jxx * jyy - jxy**2), 0.0))
     sigma = noise_sigma(img, weight)

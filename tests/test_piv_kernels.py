@@ -90,10 +90,12 @@ def test_warm_up_loads_every_kernel_with_the_types_piv_uses():
     from gelstream.analysis import warm_up
 
     assert warm_up() >= 0.0
-    for fn in (kernels._piv_warp, kernels._piv_zncc, kernels._piv_fill, kernels._synth_splat):
+    for fn in (kernels._piv_warp, kernels._piv_zncc, kernels._piv_fill, kernels._synth_splat,
+               kernels._piv_structure_blocks, kernels._piv_laplace_diff):
         assert fn.signatures, fn  # loaded (from the cache or compiled): a stage's first pair pays nothing
     a = np.random.default_rng(0).random((96, 96)).astype(np.float32)
-    n_sigs = {fn: len(fn.signatures) for fn in (kernels._piv_warp, kernels._piv_zncc, kernels._piv_fill)}
+    n_sigs = {fn: len(fn.signatures) for fn in (kernels._piv_warp, kernels._piv_zncc, kernels._piv_fill,
+                                                kernels._piv_structure_blocks, kernels._piv_laplace_diff)}
     from gelstream.analysis import piv
 
     piv(a, np.roll(a, 1, axis=1), preset="fast")
@@ -112,3 +114,29 @@ def test_importing_a_light_analysis_module_does_not_load_the_piv_engine():
     from gelstream.analysis import PRESETS, piv  # and the public names still load on first use
 
     assert callable(piv) and "balanced" in PRESETS
+
+
+@pytest.mark.parametrize(("shape", "r0", "c0", "nb", "step"),
+                         [((64, 80), 0, 0, (4, 5), 8), ((67, 53), 1, 2, (3, 2), 9)])
+def test_structure_blocks_match_reference_including_the_mirrored_edges(shape, r0, c0, nb, step):
+    img = np.random.default_rng(5).random(shape, dtype=np.float32) * 200
+    got = kernels.piv_structure_blocks(img, r0, c0, nb[0], nb[1], step)
+    ref = kernels.piv_structure_blocks_reference(img, r0, c0, nb[0], nb[1], step)
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-3)
+
+
+def test_structure_blocks_of_a_ramp_are_its_gradient_squared():
+    yy, xx = np.mgrid[0:40, 0:40].astype(np.float32)
+    got = kernels.piv_structure_blocks(3 * xx - 2 * yy, 1, 1, 2, 2, 8)  # samples inside the frame only
+    np.testing.assert_allclose(got[0], 9 * 64)
+    np.testing.assert_allclose(got[1], 4 * 64)
+    np.testing.assert_allclose(got[2], -6 * 64)
+
+
+@pytest.mark.parametrize(("shape", "stride"), [((50, 70), 1), ((61, 47), 6)])
+def test_laplace_diff_matches_reference(shape, stride):
+    img = np.random.default_rng(6).random(shape, dtype=np.float32) * 100
+    got = kernels.piv_laplace_diff(img, stride)
+    ref = kernels.piv_laplace_diff_reference(img, stride)
+    assert got.shape == ref.shape
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-3)

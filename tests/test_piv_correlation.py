@@ -1,0 +1,49 @@
+"""The batched window correlation against a direct per-window computation."""
+
+import numpy as np
+import pytest
+
+from gelstream.analysis.piv_correlation import correlate_windows, make_grid
+
+
+def _direct(a, b, grid):
+    """Circular correlation of each mean-free window pair, zero lag at w//2, by explicit shifts (float64)."""
+    w = grid.window
+    planes, norms = [], []
+    for i in range(grid.ny):
+        for j in range(grid.nx):
+            r, c = grid.oy + i * grid.step, grid.ox + j * grid.step
+            wa = a[r : r + w, c : c + w].astype(np.float64)
+            wb = b[r : r + w, c : c + w].astype(np.float64)
+            wa, wb = wa - wa.mean(), wb - wb.mean()
+            plane = np.empty((w, w))
+            for dy in range(-(w // 2), w - w // 2):
+                for dx in range(-(w // 2), w - w // 2):
+                    plane[w // 2 + dy, w // 2 + dx] = np.sum(wa * np.roll(wb, (-dy, -dx), axis=(0, 1)))
+            planes.append(plane)
+            norms.append(np.sqrt((wa**2).sum() * (wb**2).sum()))
+    return np.array(planes), np.array(norms)
+
+
+@pytest.mark.parametrize("offset", [0.0, 30000.0])
+@pytest.mark.parametrize(("window", "step"), [(16, 8), (16, 16), (12, 5)])
+def test_correlation_matches_the_direct_computation_whatever_the_frame_offset(window, step, offset):
+    rng = np.random.default_rng(3)
+    a = (rng.random((40, 44)) * 100 + offset).astype(np.float32)
+    b = (np.roll(a, (1, -2), axis=(0, 1)) + rng.normal(0, 3, a.shape)).astype(np.float32)
+    grid = make_grid(a.shape, window, step)
+    corr, norm = correlate_windows(a, b, grid)
+    ref, ref_norm = _direct(a, b, grid)
+    scale = np.abs(ref).max(axis=(1, 2), keepdims=True)
+    assert np.abs(corr - ref).max() / scale.min() < (1e-5 if offset == 0 else 2e-3)
+    np.testing.assert_allclose(norm, ref_norm, rtol=1e-4 if offset == 0 else 2e-3)
+    peak = np.unravel_index(np.argmax(corr[0]), corr[0].shape)
+    assert (peak[0] - window // 2, peak[1] - window // 2) == (1, -2)  # b(p + d) = a(p) at d = the roll
+
+
+def test_a_constant_window_has_no_energy():
+    a = np.random.default_rng(1).random((32, 32)).astype(np.float32) * 50
+    a[:16, :16] = 7.0
+    corr, norm = correlate_windows(a, a, make_grid(a.shape, 16, 16))
+    assert norm[0] < 1e-3 * norm[1:].min()
+    assert np.abs(corr[0]).max() < 1e-3 * np.abs(corr[1:]).max()
