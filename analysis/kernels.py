@@ -449,6 +449,146 @@ def piv_warp_cubic_reference(img, gu, gv, *, x0, y0, step_x, step_y, bspline=Fal
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
+def _piv_block_moments(img, off, r0, c0, st, out):
+    nby, nbx = out.shape[1], out.shape[2]
+    for bi in numba.prange(nby):
+        for bj in range(nbx):
+            s1 = 0.0
+            s2 = 0.0
+            for r in range(r0 + bi * st, r0 + (bi + 1) * st):
+                for c in range(c0 + bj * st, c0 + (bj + 1) * st):
+                    x = img[r, c] - off
+                    s1 += x
+                    s2 += x * x
+            out[0, bi, bj] = s1
+            out[1, bi, bj] = s2
+
+
+def piv_block_moments(img: np.ndarray, off: float, r0: int, c0: int, nby: int, nbx: int, step: int) -> np.ndarray:
+    """Sums of ``x`` and ``x²`` (``x = img - off``) over ``step`` x ``step`` blocks, in one pass.
+
+    Block ``(bi, bj)`` covers rows ``r0 + bi*step ...`` and columns ``c0 + bj*step ...``.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64 ``(2, nby, nbx)``.
+    """
+    out = np.empty((2, nby, nbx), np.float64)
+    _piv_block_moments(np.ascontiguousarray(img, np.float32), float(off), int(r0), int(c0), int(step), out)
+    return out
+
+
+def piv_block_moments_reference(img, off, r0, c0, nby, nbx, step) -> np.ndarray:
+    """Plain-numpy reference of `piv_block_moments` (reshaped sums in float64)."""
+    x = np.asarray(img, np.float64)[r0 : r0 + nby * step, c0 : c0 + nbx * step] - off
+    return np.stack([f.reshape(nby, step, nbx, step).sum(axis=(1, 3)) for f in (x, x * x)])
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _piv_cross_spectrum(fb, fa, half_shift):
+    n, h, w = fb.shape
+    for k in numba.prange(n):
+        for i in range(h):
+            for j in range(w):
+                p = fb[k, i, j] * fa[k, i, j].conjugate()
+                fb[k, i, j] = -p if half_shift and (i + j) % 2 else p
+
+
+def piv_cross_spectrum(fb: np.ndarray, fa: np.ndarray, half_shift: bool) -> np.ndarray:
+    """``fb * conj(fa)`` in place in ``fb``, times ``(-1)^(i+j)`` when ``half_shift`` (complex64, one pass).
+
+    The sign puts zero lag at the middle of the inverse transform (a shift by half the period).
+
+    Parameters
+    ----------
+    fb, fa : numpy.ndarray
+        C-contiguous complex64 ``(n, rows, cols)`` spectra.
+    half_shift : bool
+        Multiply entry ``(i, j)`` by ``(-1)^(i+j)``.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``fb``.
+    """
+    if not (fb.flags.c_contiguous and fb.dtype == np.complex64):
+        raise ValueError("fb must be a C-contiguous complex64 array (it is written in place)")
+    _piv_cross_spectrum(fb, np.ascontiguousarray(fa, np.complex64), bool(half_shift))
+    return fb
+
+
+def piv_cross_spectrum_reference(fb, fa, half_shift) -> np.ndarray:
+    """Plain-numpy reference of `piv_cross_spectrum` (a new array)."""
+    out = fb * np.conj(fa)
+    if half_shift:
+        i, j = np.indices(fb.shape[-2:])
+        out = out * np.where((i + j) % 2, -1, 1).astype(np.float32)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _piv_peak_neighbourhood(corr, iy, ix, exclude, stencil):
+    n, w, _ = corr.shape
+    for k in range(n):
+        py, px = iy[k], ix[k]
+        for a in range(3):
+            r = (py - 1 + a) % w
+            for b in range(3):
+                stencil[k, a, b] = corr[k, r, (px - 1 + b) % w]
+        for a in range(-exclude, exclude + 1):
+            r = (py + a) % w
+            for b in range(-exclude, exclude + 1):
+                corr[k, r, (px + b) % w] = -np.inf
+
+
+def piv_peaks(corr: np.ndarray, exclude: int) -> tuple[np.ndarray, ...]:
+    """Highest value of each correlation plane, its 3 x 3 neighbourhood and the highest value away from it.
+
+    The maxima by ``numpy.argmax`` and ``max`` (vectorised); the neighbourhoods (a few values per
+    plane, which numpy could only reach by fancy indexing) by a kernel.
+
+    Parameters
+    ----------
+    corr : numpy.ndarray
+        float32 C-contiguous ``(n, w, w)`` planes (circular: neighbourhoods wrap around); overwritten:
+        the ``(2*exclude+1)²`` neighbourhood of each peak is set to ``-inf``.
+    exclude : int
+        Half-width of the neighbourhood of the peak left out of the second peak.
+
+    Returns
+    -------
+    iy, ix : numpy.ndarray
+        int64 row and column of the first maximum (of the first NaN, as ``numpy.argmax``).
+    stencil : numpy.ndarray
+        float32 ``(n, 3, 3)``, the values around it.
+    second : numpy.ndarray
+        float32, the maximum outside the neighbourhood.
+    """
+    n, w, _ = corr.shape
+    flat = corr.reshape(n, w * w)  # a view (C-contiguous), so the kernel's writes are seen by max below
+    iy, ix = np.divmod(np.argmax(flat, axis=1), w)
+    stencil = np.empty((n, 3, 3), np.float32)
+    _piv_peak_neighbourhood(corr, iy, ix, int(exclude), stencil)
+    return iy, ix, stencil, flat.max(axis=1)
+
+
+def piv_peaks_reference(corr, exclude) -> tuple[np.ndarray, ...]:
+    """Plain-numpy reference of `piv_peaks` (argmax, fancy indexing, the neighbourhood set to -inf)."""
+    n, w, _ = corr.shape
+    flat = corr.reshape(n, w * w)
+    iy, ix = np.divmod(np.argmax(flat, axis=1), w)
+    rows = np.arange(n)[:, None]
+    offs = np.arange(-1, 2)
+    yy, xx = (iy[:, None] + offs) % w, (ix[:, None] + offs) % w
+    stencil = corr[rows[:, :, None], yy[:, :, None], xx[:, None, :]]
+    e = np.arange(-exclude, exclude + 1)
+    ey, ex = (iy[:, None] + e) % w, (ix[:, None] + e) % w
+    corr[rows[:, :, None], ey[:, :, None], ex[:, None, :]] = -np.inf
+    return iy, ix, stencil, flat.max(axis=1)
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _piv_structure_blocks(img, r0, c0, st, out):
     h, w = img.shape
     nby, nbx = out.shape[1], out.shape[2]
@@ -574,5 +714,9 @@ def warm_up() -> float:
     piv_fill_invalid(img[:2, :2], img[:2, :2], np.ones((2, 2), bool), np.ones((2, 2), bool))
     piv_structure_blocks(img, 0, 0, 2, 2, 2)
     piv_laplace_diff(img, 3)
+    piv_peaks(np.zeros((1, 8, 8), np.float32), 2)
+    piv_block_moments(img, 0.0, 0, 0, 2, 2, 4)
+    spec = np.zeros((1, 4, 3), np.complex64)
+    piv_cross_spectrum(spec, spec, True)
     synth_splat_gaussians((4, 4), np.ones(1), np.ones(1), np.ones(1), 1.0)
     return time.perf_counter() - t

@@ -16,6 +16,8 @@ import cv2
 import numpy as np
 import scipy.fft
 
+from .kernels import piv_block_moments, piv_cross_spectrum
+
 
 @dataclass(frozen=True)
 class Grid:
@@ -191,9 +193,6 @@ def correlate_windows(
         fa, ea = cache["fa"], cache["ea"]
     else:
         fa, ea = _window_transforms(img_a, grid, wt, workers)
-        np.conjugate(fa, out=fa)
-        if w % 2 == 0:  # put zero lag at index w//2: a shift by half the period is a sign flip of odd frequencies
-            fa *= _checker(w)
         if cache is not None:
             cache.update(grid=grid, weight=weight, fa=fa, ea=ea)  # never changed in place below
     if windows_b is None:
@@ -202,7 +201,8 @@ def correlate_windows(
         cb, eb = _centred(windows_b, wt)
         fb = scipy.fft.rfft2(cb, workers=workers)
         del cb
-    fb *= fa
+    # conj(fa) fb; for an even window times (-1)^(i+j), which puts zero lag at index w//2 (half a period)
+    piv_cross_spectrum(fb.reshape(n, w, -1), fa.reshape(n, w, -1), w % 2 == 0)
     del fa
     corr = scipy.fft.irfft2(fb, s=(w, w), workers=workers, overwrite_x=True)
     if w % 2:
@@ -221,22 +221,11 @@ def _window_transforms(img: np.ndarray, grid: Grid, wt: np.ndarray | None, worke
     if wt is not None or grid.window % grid.step or grid.ny == 0 or grid.nx == 0:
         c, e = _centred(extract_windows(img, grid), wt)
         return scipy.fft.rfft2(c, workers=workers), e
-    sub = img[:: max(1, img.shape[0] // 64), :: max(1, img.shape[1] // 64)]
-    x = img - np.float32(np.mean(sub, dtype=np.float64))
-    f = scipy.fft.rfft2(extract_windows(x, grid), workers=workers)
+    off = np.float32(np.mean(img[:: max(1, img.shape[0] // 64), :: max(1, img.shape[1] // 64)], dtype=np.float64))
+    f = scipy.fft.rfft2(extract_windows(img - off, grid), workers=workers)
     f[..., 0, 0] = 0
-    m = window_means(x, grid)
-    np.square(x, out=x)
-    e = np.maximum((window_means(x, grid) - m * m) * float(grid.window**2), 0.0).astype(np.float32)
-    return f, e
-
-
-_CHECKERS: dict[int, np.ndarray] = {}
-
-
-def _checker(w: int) -> np.ndarray:
-    if w not in _CHECKERS:
-        i = np.arange(w)[:, None]
-        j = np.arange(w // 2 + 1)[None, :]
-        _CHECKERS[w] = np.where((i + j) % 2 == 0, 1.0, -1.0).astype(np.float32)
-    return _CHECKERS[w]
+    k = grid.window // grid.step
+    s1, s2 = window_sums_from_blocks(
+        piv_block_moments(img, off, grid.oy, grid.ox, grid.ny + k - 1, grid.nx + k - 1, grid.step), k
+    )
+    return f, np.maximum(s2 - s1 * s1 / float(grid.window**2), 0.0).astype(np.float32)

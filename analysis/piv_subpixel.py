@@ -22,6 +22,8 @@ import numpy as np
 
 from gelstream.errors import bad_value
 
+from .kernels import piv_peaks
+
 SUBPIXEL_METHODS = ("gauss3", "parabolic", "gauss2d", "parabolic2d")
 
 # least-squares quadric on the 3x3 stencil: f = c0 + c1 x + c2 y + c3 x^2 + c4 x y + c5 y^2
@@ -97,8 +99,7 @@ def find_peaks(corr: np.ndarray, *, subpixel: str = "gauss3", exclude_px: int = 
     Parameters
     ----------
     corr : numpy.ndarray
-        ``(n, w, w)`` correlation planes, zero lag at index ``w // 2``
-        (overwritten: the peak neighbourhood is set to ``-inf`` to find the second peak).
+        ``(n, w, w)`` correlation planes, zero lag at index ``w // 2`` (not changed).
     subpixel : str
         One of ``SUBPIXEL_METHODS``.
     exclude_px : int
@@ -113,15 +114,9 @@ def find_peaks(corr: np.ndarray, *, subpixel: str = "gauss3", exclude_px: int = 
     """
     if subpixel not in SUBPIXEL_METHODS:
         raise bad_value("subpixel", subpixel, f"use one of {SUBPIXEL_METHODS}")
-    n, w, _ = corr.shape
-    flat = corr.reshape(n, w * w)
-    k = np.argmax(flat, axis=1)
-    iy, ix = np.divmod(k, w)
-    rows = np.arange(n)[:, None]
+    w = corr.shape[-1]
+    iy, ix, stencil, second = piv_peaks(corr, exclude_px)
     offs = np.arange(-1, 2)
-    yy = (iy[:, None] + offs) % w
-    xx = (ix[:, None] + offs) % w
-    stencil = corr[rows[:, :, None], yy[:, :, None], xx[:, None, :]]  # (n, 3, 3)
     height = stencil[:, 1, 1].copy()
     if unbias:
         # the circular correlation of non-periodic windows carries signal only where they overlap:
@@ -146,9 +141,4 @@ def find_peaks(corr: np.ndarray, *, subpixel: str = "gauss3", exclude_px: int = 
     dy[~finite] = np.nan
     dx[~finite] = np.nan
     at_edge = (iy <= 1) | (iy >= w - 2) | (ix <= 1) | (ix >= w - 2)
-    e = np.arange(-exclude_px, exclude_px + 1)
-    ey = (iy[:, None] + e) % w
-    ex = (ix[:, None] + e) % w
-    corr[rows[:, :, None], ey[:, :, None], ex[:, None, :]] = -np.inf
-    second = flat.max(axis=1)
     return Peaks(dy, dx, height, second, at_edge)

@@ -91,11 +91,14 @@ def test_warm_up_loads_every_kernel_with_the_types_piv_uses():
 
     assert warm_up() >= 0.0
     for fn in (kernels._piv_warp, kernels._piv_zncc, kernels._piv_fill, kernels._synth_splat,
-               kernels._piv_structure_blocks, kernels._piv_laplace_diff):
+               kernels._piv_structure_blocks, kernels._piv_laplace_diff, kernels._piv_block_moments,
+               kernels._piv_cross_spectrum, kernels._piv_peak_neighbourhood):
         assert fn.signatures, fn  # loaded (from the cache or compiled): a stage's first pair pays nothing
     a = np.random.default_rng(0).random((96, 96)).astype(np.float32)
     n_sigs = {fn: len(fn.signatures) for fn in (kernels._piv_warp, kernels._piv_zncc, kernels._piv_fill,
-                                                kernels._piv_structure_blocks, kernels._piv_laplace_diff)}
+                                                kernels._piv_structure_blocks, kernels._piv_laplace_diff,
+                                                kernels._piv_block_moments, kernels._piv_cross_spectrum,
+                                                kernels._piv_peak_neighbourhood)}
     from gelstream.analysis import piv
 
     piv(a, np.roll(a, 1, axis=1), preset="fast")
@@ -140,3 +143,33 @@ def test_laplace_diff_matches_reference(shape, stride):
     ref = kernels.piv_laplace_diff_reference(img, stride)
     assert got.shape == ref.shape
     np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-3)
+
+
+def test_block_moments_match_reference():
+    img = (np.random.default_rng(7).random((45, 52), dtype=np.float32) * 300).astype(np.float32)
+    got = kernels.piv_block_moments(img, 150.0, 3, 2, 4, 5, 8)
+    ref = kernels.piv_block_moments_reference(img, 150.0, 3, 2, 4, 5, 8)
+    np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-3)
+
+
+@pytest.mark.parametrize("half_shift", [False, True])
+def test_cross_spectrum_matches_reference(half_shift):
+    rng = np.random.default_rng(8)
+    fa, fb = ((rng.normal(size=(6, 8, 5)) + 1j * rng.normal(size=(6, 8, 5))).astype(np.complex64) for _ in range(2))
+    ref = kernels.piv_cross_spectrum_reference(fb, fa, half_shift)
+    got = kernels.piv_cross_spectrum(fb, fa, half_shift)
+    assert got is fb
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_peaks_match_reference_including_wrapped_neighbourhoods_and_nan():
+    rng = np.random.default_rng(9)
+    corr = rng.random((50, 16, 16), dtype=np.float32)
+    corr[0, 0, 15] = 5.0  # peak in a corner: its neighbourhoods wrap around
+    corr[1, 7, 0] = 5.0
+    corr[2, 3, 4] = np.nan
+    got = kernels.piv_peaks(corr.copy(), 2)
+    ref = kernels.piv_peaks_reference(corr.copy(), 2)
+    for g, r in zip(got, ref, strict=True):
+        np.testing.assert_array_equal(g, r)
+    assert (got[0][0], got[1][0]) == (0, 15)
