@@ -173,6 +173,12 @@ class Stages:
             if p.returncode is None:
                 p.wait(timeout=workers_s)
 
+    def kill(self, name: str) -> None:
+        """SIGKILL one stage (``aggregator``, ``source`` or a worker id) by its own pid and reap it."""
+        proc = {"aggregator": self.agg, "source": self.src}.get(name) or self.workers[name]
+        proc.kill()
+        proc.wait(timeout=10)
+
     def stop_all(self) -> None:
         """Stop every stage by its own pid (a stopped worker is continued first)."""
         for p in self.workers.values():
@@ -188,3 +194,87 @@ def pause(proc: subprocess.Popen, seconds: float) -> None:
         time.sleep(seconds)
     finally:
         os.kill(proc.pid, signal.SIGCONT)
+
+
+class HandMadeSource:
+    """One real worker behind a hand-made source: a bound ROUTER for work and a PULL for results, over ipc.
+
+    The test plays the source: `ready` waits for the worker's credit, `send` deals it messages, `pair` builds a
+    pair of two images, `results` collects what comes back, `close` stops the worker by its own pid and closes
+    the sockets. ``log`` is the worker's output.
+    """
+
+    def __init__(self, folder: Path, scene: Path, worker_id: str, *, worker_scene: bool = False) -> None:
+        import zmq
+
+        from gelstream.stream.sockets import Endpoints, default_endpoints
+
+        self.scene = Path(scene)
+        eps = default_endpoints(transport="ipc", run_dir=Path(folder) / "s")
+        self.ctx = zmq.Context()
+        self.router, self.pull = self.ctx.socket(zmq.ROUTER), self.ctx.socket(zmq.PULL)
+        for s in (self.router, self.pull):
+            s.setsockopt(zmq.LINGER, 0)
+        self.router.bind(eps.work)
+        self.pull.bind(eps.collect)
+        self.log = Path(folder) / "worker.log"
+        scene_args = ("--scene", str(scene)) if worker_scene else ()
+        self.worker = gelstream("worker", *scene_args, "--endpoints",
+                                Endpoints(work=eps.work, collect=eps.collect, events=eps.events).as_arg(),
+                                "--worker-id", worker_id, log=self.log)
+
+    def ready(self, timeout_s: float = 30.0):
+        """The worker's identity and its next `Ready` (other messages on the way are skipped)."""
+        from gelstream.stream import messages as m
+
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            if self.router.poll(200):
+                ident, *parts = self.router.recv_multipart()
+                msg = m.decode(parts)
+                if isinstance(msg.header, m.Ready):
+                    return ident, msg.header
+        raise AssertionError(f"no ready from the worker within {timeout_s} s")
+
+    def run_start(self, run_id: str = "R", shape: tuple[int, int] = (64, 80), n_frames: int = 4):
+        """The `RunStart` of a float32 run of ``shape`` with the scene's settings."""
+        from gelstream.stream import messages as m
+        from gelstream.stream.scene import load_scene
+
+        return m.RunStart(run_id=run_id, scene=load_scene(self.scene).model_dump(mode="json"), versions={},
+                          wall_time=0.0, shape=list(shape), dtype="float32", interval_s=1.0, n_frames=n_frames,
+                          has_truth=False)
+
+    @staticmethod
+    def pair(run_id: str, seq: int, image, prev_image) -> list:
+        """The parts of pair ``seq`` (frames seq-1 and seq) of run ``run_id``."""
+        from gelstream.stream import messages as m
+
+        named = [("image", image), ("prev_image", prev_image)]
+        h = m.PairHeader(run_id=run_id, seq=seq, index=seq, time_s=0.0, wall_time=time.time(),
+                         buffers=m.buffer_specs(named), prev_index=seq - 1, prev_time_s=0.0)
+        return m.encode(h, [image, prev_image])
+
+    def send(self, ident: bytes, parts: list) -> None:
+        """Deal ``parts`` to the worker ``ident``."""
+        self.router.send_multipart([ident, *parts])
+
+    def results(self, n: int, *, first_timeout_s: float = 30.0, more_s: float = 0.0) -> list:
+        """Up to ``n`` decoded results, each waited for up to ``first_timeout_s``, then those within ``more_s``."""
+        from gelstream.stream import messages as m
+
+        got = []
+        while len(got) < n and self.pull.poll(int(first_timeout_s * 1000)):
+            got.append(m.decode(self.pull.recv_multipart()))
+        if more_s:
+            time.sleep(more_s)
+            while self.pull.poll(0):
+                got.append(m.decode(self.pull.recv_multipart()))
+        return got
+
+    def close(self) -> None:
+        """Stop the worker by its own pid and close the sockets."""
+        stop(self.worker)
+        self.router.close(0)
+        self.pull.close(0)
+        self.ctx.term()

@@ -68,8 +68,7 @@ def test_a_worker_killed_mid_block_changes_no_result(tmp_path):
     try:
         wait_for(lambda: pairs_in(out) >= 2, timeout_s=90, what="block 1 at work")
         first = re.search(r"first worker (w\d) ready", log.read_text()).group(1)
-        st.workers[first].kill()  # mid-block: it holds unconfirmed pairs of block 1
-        st.workers[first].wait(timeout=5)
+        st.kill(first)  # mid-block: it holds unconfirmed pairs of block 1
         st.wait_end()
     finally:
         st.stop_all()

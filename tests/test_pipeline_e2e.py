@@ -50,8 +50,7 @@ def test_a_dead_workers_pairs_are_resent_to_the_other(tmp_path):
     try:
         # early, while the source still has most frames to send, so w1 holds unacknowledged pairs
         wait_for(lambda: pairs_in(out) >= 4, timeout_s=60, what="4 pairs analysed")
-        st.workers["w1"].kill()
-        st.workers["w1"].wait(timeout=5)
+        st.kill("w1")
         st.wait_end(agg_s=40)
     finally:
         st.stop_all()
@@ -77,8 +76,7 @@ def test_killed_worker_ends_the_run_cleanly_with_every_frame_recorded(tmp_path):
     out, agg, src = st.out, st.agg, st.src
     try:
         wait_for(lambda: pairs_in(out) > 20, timeout_s=60, what="21 pairs analysed")  # of 10 s of frames
-        st.workers["w1"].kill()
-        st.workers["w1"].wait(timeout=5)
+        st.kill("w1")
         st.wait_end(agg_s=40)  # the source reads the recording to its end (10 s of frames)
     finally:
         st.stop_all()

@@ -382,8 +382,7 @@ def test_a_worker_started_again_joins_and_the_run_goes_on(tmp_path):
     out, log = st.out, st.log
     try:
         wait_for(lambda: pairs_in(out) >= 20, timeout_s=60, what="20 pairs")
-        st.workers["w1"].kill()
-        st.workers["w1"].wait(timeout=5)
+        st.kill("w1")
         st.add_worker("w2")
         st.wait_end()
     finally:

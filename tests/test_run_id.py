@@ -14,10 +14,8 @@ import numpy as np
 import zmq
 
 from gelstream.stream import messages as m
-from gelstream.stream.scene import load_scene
 from gelstream.stream.sinks.readback import read_h5
-from gelstream.stream.sockets import Endpoints, default_endpoints
-from gelstream.tests.stream_helpers import Stages, gelstream, pairs_in, stop, wait_for, write_scene
+from gelstream.tests.stream_helpers import HandMadeSource, Stages, pairs_in, wait_for, write_scene
 
 OTHER = "20261216T000000Z-0ther000"
 
@@ -69,59 +67,26 @@ def test_messages_of_another_run_reach_no_stage_over_ipc(tmp_path):
 
 def test_a_worker_takes_only_its_own_runs_pairs_and_run_stop(tmp_path):
     """A real worker behind a hand-made source: another run's run_stop does not end it, its pair is not done."""
-    scene_path = write_scene(tmp_path, peer_timeout_s=5.0)
-    eps = default_endpoints(transport="ipc", run_dir=tmp_path / "s")
-    ctx = zmq.Context()
-    router, pull = ctx.socket(zmq.ROUTER), ctx.socket(zmq.PULL)
-    for s in (router, pull):
-        s.setsockopt(zmq.LINGER, 0)
-    router.bind(eps.work)
-    pull.bind(eps.collect)
-    log = tmp_path / "worker.log"
-    wrk = gelstream("worker", "--endpoints", Endpoints(work=eps.work, collect=eps.collect, events=eps.events).as_arg(),
-                    "--worker-id", "w7", log=log)
+    src = HandMadeSource(tmp_path, write_scene(tmp_path, peer_timeout_s=5.0), "w7")
     rng = np.random.default_rng(1)
     a = rng.random((64, 80)).astype(np.float32)
     b = np.roll(a, 1, axis=1)
-
-    def pair(run_id: str, seq: int) -> list:
-        named = [("image", b), ("prev_image", a)]
-        h = m.PairHeader(run_id=run_id, seq=seq, index=seq, time_s=0.0, wall_time=time.time(),
-                         buffers=m.buffer_specs(named), prev_index=seq - 1, prev_time_s=0.0)
-        return m.encode(h, [b, a])
-
-    results = []
     try:
-        t_end = time.monotonic() + 30
-        ident = None
-        while ident is None and time.monotonic() < t_end:
-            if router.poll(200):
-                ident, *parts = router.recv_multipart()
-                assert m.decode(parts).kind == "ready"
-        assert ident is not None, "no ready from the worker"
-        start = m.RunStart(run_id="R", scene=load_scene(scene_path).model_dump(mode="json"), versions={},
-                           wall_time=0.0, shape=[64, 80], dtype="float32", interval_s=1.0, n_frames=4,
-                           has_truth=False)
-        router.send_multipart([ident, *m.encode(start)])
-        router.send_multipart([ident, *m.encode(m.RunStop(run_id=OTHER, reason="completed", wall_time=0.0))])
-        router.send_multipart([ident, *pair(OTHER, 1)])
-        router.send_multipart([ident, *m.encode(m.RunStart(**{**start.model_dump(), "run_id": OTHER}))])
-        router.send_multipart([ident, *pair("R", 2)])
-        while not results and pull.poll(30000):
-            results.append(m.decode(pull.recv_multipart()).header)
-        time.sleep(0.5)
-        alive = wrk.poll() is None
-        while pull.poll(0):
-            results.append(m.decode(pull.recv_multipart()).header)
-        router.send_multipart([ident, *m.encode(m.RunStop(run_id="R", reason="completed", wall_time=0.0))])
-        wrk.wait(timeout=10)
+        ident, _ = src.ready()
+        start = src.run_start("R")
+        src.send(ident, m.encode(start))
+        src.send(ident, m.encode(m.RunStop(run_id=OTHER, reason="completed", wall_time=0.0)))
+        src.send(ident, src.pair(OTHER, 1, b, a))
+        src.send(ident, m.encode(m.RunStart(**{**start.model_dump(), "run_id": OTHER})))
+        src.send(ident, src.pair("R", 2, b, a))
+        results = [r.header for r in src.results(1, more_s=0.5)]
+        alive = src.worker.poll() is None
+        src.send(ident, m.encode(m.RunStop(run_id="R", reason="completed", wall_time=0.0)))
+        src.worker.wait(timeout=10)
     finally:
-        stop(wrk)
-        router.close(0)
-        pull.close(0)
-        ctx.term()
+        src.close()
     assert alive, "another run's run_stop ended the worker"
     assert [(r.kind, r.run_id, r.seq) for r in results] == [("result", "R", 2)] and not results[0].error
-    assert wrk.returncode == 0
-    text = log.read_text()
+    assert src.worker.returncode == 0
+    text = src.log.read_text()
     assert text.count("(bad_run_id)") == 3 and "'bad_run_id': 3" in text and "Traceback" not in text

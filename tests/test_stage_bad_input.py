@@ -12,8 +12,8 @@ import zmq
 from gelstream.stream import messages as m
 from gelstream.stream.scene import load_scene
 from gelstream.stream.sinks.readback import read_h5
-from gelstream.stream.sockets import Endpoints, default_endpoints
-from gelstream.tests.stream_helpers import gelstream, stop, wait_for, write_scene
+from gelstream.stream.sockets import default_endpoints
+from gelstream.tests.stream_helpers import HandMadeSource, gelstream, stop, wait_for, write_scene
 
 SHAPE = (32, 40)
 
@@ -122,60 +122,26 @@ def test_aggregator_survives_and_counts_every_kind_of_bad_message(tmp_path):
 
 
 def test_worker_survives_bad_messages_and_counts_nan_and_blank_frames(tmp_path):
-    scene_path = write_scene(tmp_path, peer_timeout_s=5.0)
-    eps = default_endpoints(transport="ipc", run_dir=tmp_path / "s")
-    ctx = zmq.Context()
-    router = ctx.socket(zmq.ROUTER)
-    pull = ctx.socket(zmq.PULL)
-    for s in (router, pull):
-        s.setsockopt(zmq.LINGER, 0)
-    router.bind(eps.work)
-    pull.bind(eps.collect)
-    log = tmp_path / "worker.log"
-    wrk = gelstream("worker", "--scene", str(scene_path), "--endpoints",
-                    Endpoints(work=eps.work, collect=eps.collect, events=eps.events).as_arg(), "--worker-id", "w9",
-                    log=log)
-
-    def recv_ready() -> tuple[bytes, m.Ready]:
-        t_end = time.monotonic() + 30
-        while time.monotonic() < t_end:
-            if router.poll(200):
-                ident, *parts = router.recv_multipart()
-                msg = m.decode(parts)
-                if isinstance(msg.header, m.Ready):
-                    return ident, msg.header
-        raise AssertionError("no ready from the worker")
-
+    src = HandMadeSource(tmp_path, write_scene(tmp_path, peer_timeout_s=5.0), "w9", worker_scene=True)
     try:
-        ident, ready = recv_ready()
+        ident, ready = src.ready()
         assert ready.worker == "w9" and ready.credit == 2
         rng = np.random.default_rng(0)
         a = rng.random((64, 80)).astype(np.float32)
         b = np.roll(a, 1, axis=1)
         b[5, 7] = np.nan
-        router.send_multipart([ident, b"junk"])
-        router.send_multipart([ident, b"pair", b'{"schema_version": 1, "kind": "pair"'])
-        start = m.RunStart(run_id="R", scene=load_scene(scene_path).model_dump(mode="json"), versions={},
-                           wall_time=0.0, shape=[64, 80], dtype="float32", interval_s=1.0, n_frames=4,
-                           has_truth=False)
-        router.send_multipart([ident, *m.encode(start)])  # the source sends the run's settings first
+        src.send(ident, [b"junk"])
+        src.send(ident, [b"pair", b'{"schema_version": 1, "kind": "pair"'])
+        src.send(ident, m.encode(src.run_start("R")))  # the source sends the run's settings first
         for seq, (prev, cur) in enumerate([(a, b), (np.zeros_like(a), a), (a[:32, :40].copy(), a)], start=1):
-            named = [("image", cur), ("prev_image", prev)]
-            h = m.PairHeader(run_id="R", seq=seq, index=seq, time_s=0.0, wall_time=time.time(),
-                             buffers=m.buffer_specs(named), prev_index=seq - 1, prev_time_s=0.0)
-            router.send_multipart([ident, *m.encode(h, [cur, prev])])
-        results = []
-        while len(results) < 3 and pull.poll(30000):
-            results.append(m.decode(pull.recv_multipart()))
-        acks = [recv_ready()[1] for _ in range(3)]
-        router.send_multipart([ident, *m.encode(m.RunStop(run_id="R", reason="completed", wall_time=0.0))])
-        wrk.wait(timeout=10)
+            src.send(ident, src.pair("R", seq, cur, prev))
+        results = src.results(3)
+        acks = [src.ready()[1] for _ in range(3)]
+        src.send(ident, m.encode(m.RunStop(run_id="R", reason="completed", wall_time=0.0)))
+        src.worker.wait(timeout=10)
     finally:
-        stop(wrk)
-        router.close(0)
-        pull.close(0)
-        ctx.term()
-    assert wrk.returncode == 0
+        src.close()
+    assert src.worker.returncode == 0
     r1, r2, r3 = (r.header for r in results)
     assert (r1.seq, r1.nonfinite_px, r1.blank) == (1, 1, False)
     assert (r2.seq, r2.nonfinite_px, r2.blank) == (2, 0, True)
@@ -184,7 +150,7 @@ def test_worker_survives_bad_messages_and_counts_nan_and_blank_frames(tmp_path):
     # frame itself went to the aggregator from the source, nothing travels back)
     assert (r3.kind, r3.seq, r3.error.split(":")[0]) == ("result", 3, "piv_error") and not results[2].arrays
     assert sorted(ack.done_seq for ack in acks) == [1, 2, 3] and all(ack.credit == 1 for ack in acks)
-    text = log.read_text()
+    text = src.log.read_text()
     assert text.count("bad message on w9 work socket dropped") == 2
     assert text.count("PIV of pair seq=3 (frame 3) failed") == 1
     assert "Traceback" not in text

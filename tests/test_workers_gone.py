@@ -129,8 +129,7 @@ def test_a_worker_started_after_the_give_up_joins_and_the_run_goes_on_analysing(
     out, log = st.out, st.log
     try:
         wait_for(lambda: pairs_in(out) >= 5, timeout_s=60, what="5 pairs analysed")
-        st.workers["w1"].kill()
-        st.workers["w1"].wait(timeout=5)
+        st.kill("w1")
         wait_for(lambda: "given up; reading on" in log.read_text(), timeout_s=30, what="the pairs given up")
         given_up_at = pairs_in(out)
         st.add_worker("w2")
