@@ -452,11 +452,12 @@ def piv_warp_cubic_reference(img, gu, gv, *, x0, y0, step_x, step_y, bspline=Fal
 
 
 def warm_up() -> float:
-    """Load every kernel from numba's cache and start its thread pool, on tiny inputs; returns the seconds taken.
+    """Load every PIV kernel from numba's cache and start its thread pool, on tiny inputs; returns the seconds taken.
 
     The first call of a numba function loads it from the cache (or compiles it), and the first
     ``parallel=True`` one also starts the threading layer: ~0.4 s that would otherwise fall on a
-    stage's first pair. A worker calls this (e.g. in a background thread) while it waits for work.
+    stage's first pair. A worker calls this (e.g. in a background thread) while it waits for work; the
+    synthetic-image kernel is left out, no worker uses it.
     """
     import time
 
@@ -466,5 +467,4 @@ def warm_up() -> float:
     piv_warp_cubic(img, np.zeros((2, 2)), np.zeros((2, 2)), x0=0.0, y0=0.0, step_x=4.0, step_y=4.0, bspline=True)
     piv_window_zncc(img, img, idx, idx, idx, idx, 4)
     piv_fill_invalid(img[:2, :2], img[:2, :2], np.ones((2, 2), bool), np.ones((2, 2), bool))
-    synth_splat_gaussians((4, 4), np.ones(1), np.ones(1), np.ones(1), 1.0)
     return time.perf_counter() - t
