@@ -8,9 +8,16 @@ From each `Segmentation` (the gel between the walls), `PathwayDetector`:
 - hourglass: the mid-gel height (rows covered in the middle column between the
   walls) shrinks below ``neck_ratio`` of its baseline and below ``neck_ratio`` of
   the heights near both walls, while both walls hold;
-- local rupture: a hole larger than ``min_hole_frac`` of the gel opens inside it;
-- global rupture: two or more components larger than ``min_piece_frac`` of the
-  gel's baseline area.
+- local rupture: a new hole larger than ``min_hole_frac`` of the gel opens inside it;
+- global rupture: the gel is in two or more pieces larger than ``min_piece_frac`` of
+  its baseline area.
+
+The gel is followed from frame to frame: its pieces are the components that overlap
+(by at least half their area) the gel of the previous good frame, grown by
+``wall_tol_px``, starting from the baseline's largest component. Debris, a second
+object or unseeded texture already separate from the gel at the start is never
+counted as a piece of it, and holes already open at the start (followed the same
+way) are not new: a scene that looks the same all along fires nothing.
 
 Each must hold for ``m_frames`` consecutive good frames, fires once, at the first
 frame of the run, with `events.confidence_from_margin` of its margin over the
@@ -23,6 +30,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from scipy import ndimage
 
@@ -53,6 +61,23 @@ def wall_contact(mask: np.ndarray, col: int, *, tol: int) -> float:
     if hi <= lo:
         return 0.0
     return float(mask[:, lo:hi].any(axis=1).sum()) / n
+
+
+def _grown(mask: np.ndarray, px: int) -> np.ndarray:
+    """``mask`` dilated by a (2 px + 1)-square."""
+    return cv2.dilate(mask.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)).astype(bool)
+
+
+def _components(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """4-connected components of ``mask``: the label image (0 = background) and each component's size, px."""
+    _, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=4)
+    return lab, stats[1:, cv2.CC_STAT_AREA]
+
+
+def _overlapping(lab: np.ndarray, sizes: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """For each labelled component (sizes ``sizes``), whether at least half of it lies in ``region``."""
+    inside = np.bincount(lab[region], minlength=len(sizes) + 1)[1:]
+    return inside * 2 >= sizes
 
 
 def column_height(mask: np.ndarray, col: int, *, half_width: int = 1) -> float:
@@ -96,6 +121,10 @@ class PathwayDetector:
         self.baseline: dict[str, float] | None = None
         self._runs: dict[str, list[tuple[int, float, float]]] = {e: [] for e in self.enabled}
         self.fired: dict[str, Event] = {}
+        self._gel: np.ndarray | None = None  # the followed gel's pieces in the last good frame (working px)
+        self._old_holes: np.ndarray | None = None  # holes open since the baseline, followed
+        self._pieces: list[float] = []  # this frame's pieces of the followed gel, px (largest first)
+        self._new_hole_px = 0.0  # this frame's largest hole not open at the baseline, px
 
     def _features(self, seg: Segmentation, shift_px: float = 0.0) -> dict[str, float]:
         f = seg.factor
@@ -117,7 +146,7 @@ class PathwayDetector:
         b = self.baseline
         if kind == "hourglass":
             holds = all(ft[c] >= self.contact_drop * b[c] for c in ("contact_l", "contact_r"))
-            one_piece = sum(a >= self.min_piece_frac * b["area"] for a in seg.component_areas_px) == 1
+            one_piece = sum(a >= self.min_piece_frac * b["area"] for a in self._pieces) == 1
             if not holds or not one_piece or b["h_mid"] <= 0 or ft["h_mid"] <= 0:
                 return None
             r_base = ft["h_mid"] / b["h_mid"]
@@ -127,15 +156,45 @@ class PathwayDetector:
         if kind == "local_rupture":
             if seg.area_px <= 0:
                 return None
-            lab, n = ndimage.label(seg.mask & ~seg.raw)
-            if n == 0:
-                return None
-            biggest = np.bincount(lab.ravel())[1:].max() * seg.factor**2
-            frac = biggest / seg.area_px
+            frac = self._new_hole_px / seg.area_px
             return frac / self.min_hole_frac if frac >= self.min_hole_frac else None
-        # global rupture: the second-largest piece over the piece threshold
-        big = sorted((a for a in seg.component_areas_px if a >= self.min_piece_frac * b["area"]), reverse=True)
+        # global rupture: the followed gel's second-largest piece over the piece threshold
+        big = [a for a in self._pieces if a >= self.min_piece_frac * b["area"]]
         return big[1] / (self.min_piece_frac * b["area"]) if len(big) >= 2 else None
+
+    def _follow(self, seg: Segmentation) -> None:
+        """Update the followed gel's pieces and the holes open since the baseline from this frame."""
+        grow = max(1, round(self.wall_tol_px / seg.factor))
+        area = seg.factor**2
+        if len(seg.component_areas_px) <= 1:  # one component: it is the gel
+            self._gel, self._pieces = seg.mask, [seg.area_px]
+        else:
+            mask = seg.pieces if seg.pieces is not None else seg.mask
+            lab, sizes = _components(mask)
+            if self._gel is None or self._gel.shape != mask.shape:
+                self._gel = seg.mask
+            kept = _overlapping(lab, sizes, _grown(self._gel, grow))
+            if kept.any():
+                self._gel = np.concatenate(([False], kept))[lab]
+            self._pieces = sorted((float(a) * area for a in sizes[kept]), reverse=True)
+        if "local_rupture" not in self.enabled:
+            return
+        holes = seg.mask & ~seg.raw
+        if self._old_holes is None or self._old_holes.shape != holes.shape:
+            self._old_holes = np.zeros(holes.shape, bool)
+        if not holes.any():
+            self._old_holes[:] = False
+            self._new_hole_px = 0.0
+            return
+        hl, hs = _components(holes)
+        if self.baseline is None:
+            old = np.ones(len(hs), bool)  # every hole of a baseline frame is there from the start
+        elif self._old_holes.any():
+            old = _overlapping(hl, hs, _grown(self._old_holes, grow))
+        else:
+            old = np.zeros(len(hs), bool)
+        self._old_holes = np.concatenate(([False], old))[hl]
+        self._new_hole_px = float(hs[~old].max()) * area if (~old).any() else 0.0
 
     def update(self, seg: Segmentation, *, index: int, time_s: float, bad: bool = False,
                shift_px: float = 0.0) -> list[Event]:
@@ -145,6 +204,7 @@ class PathwayDetector:
         """
         if bad or seg.area_px <= 0:
             return []
+        self._follow(seg)
         if self.baseline is None:
             self._base.append(self._features(seg, shift_px))
             if len(self._base) >= self.baseline_frames:

@@ -236,3 +236,30 @@ def test_a_holding_gel_whose_piv_loses_its_windows_is_not_detachment():
     found = [_sparse_run(s, 40, detach_at=30) for s in range(10)]
     assert all(len(ev) == 1 and 30 <= ev[0][0].frame <= 32 for ev in found)
     assert sum(ev[0][1] <= 32 for ev in found) >= 9
+
+
+def _debris() -> np.ndarray:
+    """A separate bright object between the walls, 25 px above the slab, 12 % of its area."""
+    y, x = np.mgrid[0:256, 0:256]
+    return (y >= 5) & (y < 45) & (x >= 90) & (x < 160)
+
+
+def test_debris_and_a_hole_there_from_the_start_are_no_rupture():
+    """A scene that looks the same all along fires nothing, whatever lies beside the gel or inside it."""
+    assert _run([slab() | _debris()] * 8) == []  # fired global_rupture at frame 3 (a 'second piece') before
+    assert _run([with_hole()] * 8) == []  # fired local_rupture at frame 3 before
+    assert _run([with_hole() | _debris()] * 8, enabled=("global_rupture", "local_rupture"), walls=None) == []
+
+
+def test_with_debris_beside_it_the_gel_still_ruptures_and_necks_on_time():
+    base = [slab() | _debris()] * 4
+    for kind, shape in [("global_rupture", split()), ("local_rupture", with_hole()), ("hourglass", hourglass())]:
+        events = _run([*base, *[shape | _debris()] * 3])
+        assert [(e.kind, e.frame) for e in events] == [(kind, 4)], (kind, events)  # hourglass was missed before
+
+
+def test_a_second_hole_opening_in_a_gel_with_one_is_local_rupture():
+    y, x = np.mgrid[0:256, 0:256]
+    second = (((x - 70) / 16) ** 2 + ((y - 128) / 12) ** 2) < 1
+    events = _run([with_hole()] * 4 + [with_hole() & ~second] * 3)
+    assert [(e.kind, e.frame) for e in events] == [("local_rupture", 4)]
