@@ -312,7 +312,15 @@ def inspect_tiff_file(
         if not per_series:
             axes, shape, rebuilt = _declared_series(tif, axes, shape)
         if "S" in axes:
-            check_mono_shape(shape[-3:] if axes.endswith("S") else shape, origin=str(path), axes="YXS")
+            if axes.endswith("S"):
+                check_mono_shape(shape[-3:], origin=str(path), axes="YXS")
+            else:  # planar samples: tifffile writes a (3 or 4, rows, cols) array so unless told otherwise
+                n = shape[axes.index("S")]
+                raise InputError(
+                    f"{path}: the file holds {n} planar colour samples per page (axes {axes}, shape {shape}), not "
+                    f"{n} mono frames. If they are frames, save them again with tifffile.imwrite(path, stack, "
+                    "photometric='minisblack'); if it is a colour image, save one channel as grayscale"
+                )
             raise InputError(f"{path}: frames have colour samples (axes {axes}): save a mono (grayscale) image")
         dtype = check_dtype(series.dtype, origin=str(path))
         if not axes.endswith("YX"):

@@ -354,6 +354,20 @@ def test_unsupported_dtype_and_rgb(tmp_path):
     _one_line_error(ei, prgb, "RGB", "mono")
 
 
+def test_a_three_or_four_frame_stack_saved_as_planar_colour_says_how_to_save_it(tmp_path):
+    """tifffile.imwrite of a (4, rows, cols) uint16 stack, untold, stores one page of 4 planar samples."""
+    import tifffile
+
+    path = tmp_path / "four.tif"
+    tifffile.imwrite(path, np.zeros((4, 8, 9), np.uint16), planarconfig="separate", photometric="rgb",
+                     extrasamples=["unassalpha"])
+    with tifffile.TiffFile(path) as tif:
+        assert tif.series[0].axes == "SYX"  # what a user's untold imwrite gives
+    with pytest.raises(InputError) as ei:
+        probe_tiff(path)
+    _one_line_error(ei, path, "4 planar colour samples", "photometric='minisblack'")
+
+
 def test_nan_inf_and_blank_frames_are_yielded_and_counted(tmp_path):
     data = np.random.default_rng(6).random((5, 8, 8)).astype(np.float32)
     data[1, 2, 3] = np.nan
