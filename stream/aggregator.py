@@ -16,6 +16,7 @@ Bad messages are logged in one line, counted in the run-stop, and dropped.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections import Counter, deque
@@ -152,6 +153,8 @@ class Aggregator:
         self.record_s: dict[int, float] = {}  # seconds each frame took to record, until its pair is analysed
         # a frame's image-only analysis, started in a thread as it arrives (`FramePrep`)
         self.prep = FramePrep()
+        # the PIV grid (x, y) of the first field: the frames' truth is compacted to it on intake (`compact_truth`)
+        self.piv_grid: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def online(self) -> OnlineAnalysis | None:
@@ -248,6 +251,10 @@ class Aggregator:
             self._bad("bad_frame_shape", f"frame seq={h.seq} frame {h.index}: image {got}, expected {dtype}{shape}")
             return
         seq, frame = frame_from(msg)
+        if self.piv_grid is not None and frame.truth:  # held until its field comes: keep truth on the grid only
+            from .sinks.truth_grid import compact_truth
+
+            frame = dataclasses.replace(frame, truth=compact_truth(frame.truth, *self.piv_grid))
         self.buffer.add_frame(seq, (h, frame), alone=h.reason not in ("", "first"))
         if self.online is not None:
             self.prep.submit(seq, self.online.frame_job(frame.image))
@@ -259,6 +266,8 @@ class Aggregator:
             count_bad(err, self.counts, log, where="collect")
             return
         self.received.append(result.seq)
+        if self.piv_grid is None and result.field is not None:
+            self.piv_grid = (np.array(result.field.x, np.float64), np.array(result.field.y, np.float64))
         self.counts["wire_bytes_results"] += sum(a.nbytes for a in msg.arrays.values())
         self.buffer.add_result(result.seq, result)
 

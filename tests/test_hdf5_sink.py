@@ -20,7 +20,7 @@ from gelstream.stream.scene import scene_from_dict
 from gelstream.stream.sinks import HDF5_SCHEMA_VERSION, open_sinks
 from gelstream.stream.sinks.hdf5_sink import KNOWN_METRICS
 from gelstream.stream.sinks.readback import open_live, read_h5
-from gelstream.stream.sinks.truth_grid import truth_on_grid
+from gelstream.stream.sinks.truth_grid import compact_truth, truth_on_grid
 from gelstream.tests.sink_helpers import GRID_X, GRID_Y, expected_u, make_frame, make_result, make_scene
 
 N_PAIRS = 6
@@ -138,6 +138,28 @@ def test_truth_on_grid_from_pixel_grid_and_from_its_own_grid():
     coarse = 0.02 * tx[None, :] - 0.03 * ty[:, None] + 1.0
     truth = {"u_px": coarse, "truth_x_px": tx, "truth_y_px": ty}
     np.testing.assert_allclose(truth_on_grid(truth, "u_px", gx, gy), expect, rtol=1e-6)
+
+
+def test_compacted_truth_is_what_run_h5_stores_and_a_fraction_of_the_bytes():
+    # the aggregator holds each frame until its pair's field comes and keeps only this (compact_truth)
+    scene = make_scene(rerun=False, n_frames=3, detach_frame=1)
+    frame = list(open_source(scene))[2]
+    full = frame.truth
+    small = compact_truth(full, GRID_X, GRID_Y)
+    for key in ("u_px", "v_px"):
+        assert small[key].shape == (GRID_Y.size, GRID_X.size) and small[key].dtype == np.float32
+        np.testing.assert_array_equal(truth_on_grid(small, key, GRID_X, GRID_Y),
+                                      truth_on_grid(full, key, GRID_X, GRID_Y))
+        assert small[key].nbytes * 10 < full[key].nbytes
+    cx, cy = (64 - 1) / 2, (48 - 1) / 2  # detached: isotropic 0.5 ln J about the frame's centre
+    r = np.exp(full["mean_areal_hencky"])
+    yy, xx = np.meshgrid(GRID_Y, GRID_X, indexing="ij")
+    np.testing.assert_allclose(small["u_px"], (r - 1) * (xx - cx), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(small["v_px"], (r - 1) * (yy - cy), rtol=1e-5, atol=1e-7)
+    assert small["mean_areal_hencky"] == full["mean_areal_hencky"] and "u_px" in full and full["u_px"].ndim == 2
+    on_own_grid = {"u_px": np.zeros((3, 4)), "truth_x_px": np.arange(4.0), "truth_y_px": np.arange(3.0)}
+    assert compact_truth(on_own_grid, GRID_X, GRID_Y) is on_own_grid  # lattice nodes: already small
+    assert compact_truth({"mean_areal_hencky": 0.0}, GRID_X, GRID_Y) == {"mean_areal_hencky": 0.0}
 
 
 def test_extra_scalar_truth_and_truth_meta_from_run_stop(tmp_path):

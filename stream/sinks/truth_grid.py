@@ -46,3 +46,38 @@ def truth_on_grid(
         xx = np.interp(xx, tx, np.arange(tx.size))
         yy = np.interp(yy, ty, np.arange(ty.size))
     return map_coordinates(field, [yy, xx], order=1, mode="nearest").astype(np.float32)
+
+
+def compact_truth(truth: dict[str, Any], x: np.ndarray, y: np.ndarray) -> dict[str, Any]:
+    """The truth with its full-frame displacement fields replaced by their samples at the PIV grid.
+
+    ``u_px``/``v_px`` on the frame's pixel grid (2 x 4 bytes per pixel, four times a uint16 frame) become
+    ``(ny, nx)`` float32 samples at the grid centres ``x``/``y`` (`truth_on_grid`), with ``truth_x_px`` /
+    ``truth_y_px`` naming that grid, so `truth_on_grid` on the PIV grid gives back exactly what it gives
+    for the full fields (what ``/truth/u``, ``/truth/v`` in run.h5 store). The aggregator holds every frame
+    until its pair's field arrives: compacted, a held simulated frame costs its image, not five times it.
+    Truth already on its own grid (``truth_x_px`` given) or without full-frame fields comes back as given.
+
+    Parameters
+    ----------
+    truth : dict
+        A frame's truth (`gelstream.contract.frame.Frame.truth`).
+    x, y : ndarray
+        The PIV grid's window centres, px.
+
+    Returns
+    -------
+    dict
+        A new dict when anything was compacted, else ``truth`` itself.
+    """
+    if "truth_x_px" in truth or "truth_y_px" in truth:
+        return truth
+    keys = [k for k in ("u_px", "v_px") if k in truth and np.ndim(truth[k]) == 2]
+    if not keys:
+        return truth
+    out = dict(truth)
+    for key in keys:
+        out[key] = truth_on_grid(truth, key, x, y)
+    out["truth_x_px"] = np.asarray(x, np.float64).copy()
+    out["truth_y_px"] = np.asarray(y, np.float64).copy()
+    return out
