@@ -33,6 +33,7 @@ from .intermittency import CorrelationHistory
 from .noise import anisotropy_floor as noise_anisotropy_floor
 from .noise import hencky_step_noise_sd, piv_noise_px
 from .order import strain_order
+from .outline_motion import outline_motion, range_px
 from .pathways import MASK_EVENTS, WALL_EVENTS, PathwayDetector, WallDetachmentDetector
 from .segmentation import Segmentation, segment_gel
 from .strain import nanmean_or_nan, strain_field
@@ -48,7 +49,7 @@ METRIC_NAMES = (
     "nematic_order_weighted", "nematic_order_noise_floor", "n_directed", "n_no_direction", "anisotropy_floor",
     "piv_noise_px", "linear_contractility", "kurtosis", "activity", "stress_m_ee", "stress_m_ed", "stress_m_dd",
     "valid_fraction", "n_no_gradient", "n_invalid_j", "n_lost_points", "phase",
-    "bad_pair",
+    "bad_pair", "outline_motion_px", "outline_unexplained_px", "unfollowed_pair",
 )
 """Every per-pair metric `OnlineAnalysis.update` returns (NaN when not computed)."""
 
@@ -315,6 +316,7 @@ class OnlineAnalysis:
         self._phases = PhaseTracker(m_frames=int(stall_m_frames))
         self._prev_seg: Segmentation | None = None
         self._shallow_warned: set[str] = set()
+        self._n_unfollowed = 0
         self._series: dict[str, array] = {k: array("d") for k in ("time_s", "hencky_areal", "hencky_areal_cum",
                                                                    "boundary_hencky_cum", "activity", "bad_pair",
                                                                    "m_ee", "m_ed", "m_dd")}
@@ -423,6 +425,8 @@ class OnlineAnalysis:
         core = _window_core(ref_seg, _window_px(field, self.piv_window_px)) if has_ref else None
         core_nodes = None if core is None else _sample_mask(ref_seg, gx, gy, core)
         in_gel = self._interior(gel_nodes, core_nodes, index, "nodes")
+        if has_ref and seg is not None and seg.area_px > 0 and not frame_bad:
+            self._check_followed(m, outline_motion(ref_seg, seg, field), field, index)
 
         m["hencky_areal"] = nanmean_or_nan(st.hencky_areal, in_gel)
         # the stall's field signal: the median step over the gel's stencil interior (the median is robust to the
@@ -535,6 +539,22 @@ class OnlineAnalysis:
                         "under-reads; use smaller windows or a larger field of view", index, what, self.k, self.k)
         return _interior(mask, self.k)
 
+    def _check_followed(self, m: dict[str, float], om, field: VectorField, index: int) -> None:
+        """The pair's outline motion metrics; an unfollowed pair is counted and warned about (first time)."""
+        reach = range_px(field, _window_px(field, self.piv_window_px))
+        unfollowed = om.unfollowed(reach)
+        m.update(outline_motion_px=om.moved_px, outline_unexplained_px=om.unexplained_px,
+                 unfollowed_pair=float(unfollowed))
+        if not unfollowed:
+            return
+        self._n_unfollowed += 1
+        if self._n_unfollowed == 1:
+            log.warning("pair %d: the gel's outline moved %.0f px (95th percentile) and the PIV field leaves %.0f px "
+                        "of it unexplained, beyond the %.0f px its first window follows: this pair's strain is not "
+                        "measured and every accumulated strain misses its step (metrics/unfollowed_pair, "
+                        "n_unfollowed_pairs); take frames more often (docs/sim.md: the frame interval)",
+                        index, om.moved_px, om.unexplained_px, reach)
+
     def _walls_now(self) -> tuple[float, float] | None:
         """The wall columns in the current frame: configured, moved by the drift the wall detector measured."""
         return self._wall.walls_now() if self._wall is not None else self.walls_px
@@ -622,7 +642,8 @@ class OnlineAnalysis:
         q = self._quality.counts
         out.update(n_bad_frames=float(q["bad_frames"]), n_bad_pairs=float(q["bad_pairs"]),
                    **{f"n_{k}": float(v) for k, v in q.items() if k.startswith("bad_") and k not in
-                      ("bad_frames", "bad_pairs")}, n_quality_reference_resets=float(q["reference_resets"]))
+                      ("bad_frames", "bad_pairs")}, n_quality_reference_resets=float(q["reference_resets"]),
+                   n_unfollowed_pairs=float(self._n_unfollowed))
         if len(s["time_s"]) >= 2:
             i0 = max(stl.index, 0)
             rt = rise_time(s["time_s"], s["hencky_areal_cum"], start_index=i0)

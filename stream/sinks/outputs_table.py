@@ -148,6 +148,15 @@ OUTPUTS: tuple[Output, ...] = (
            "nodes with invalid det F"),
     Output("metrics/bad_pair", "bool", "the pair is no evidence for any detector: a flash, defocused or empty "
            "frame in it, or its PIV valid fraction dropped (docs/detection.md); 1 yes, 0 no", "bad pair"),
+    Output("metrics/outline_motion_px", "px", "how far the gel's outline moved in the pair (95th percentile of the "
+           "outline-to-outline distance of the two frames' masks; NaN without both masks)", "outline motion"),
+    Output("metrics/outline_unexplained_px", "px", "the outline's motion the PIV field leaves unexplained (95th "
+           "percentile of the distance from the field-moved earlier outline to the later one)",
+           "outline motion unexplained by PIV"),
+    Output("metrics/unfollowed_pair", "bool", "the PIV did not follow the pair: the outline moved beyond a quarter "
+           "of the first PIV window and the field explains less than half of it; the pair's strain is not measured "
+           "and every accumulated strain misses its step (analysis_summary n_unfollowed_pairs; docs/sim.md); 1 yes, "
+           "0 no", "unfollowed pair"),
     Output("metrics/n_lost_points", "count", "material points lost by the accumulation (left the grid or hit an "
            "undefined displacement)", "lost material points"),
     # maps (T x ny x nx on the PIV grid unless said)
