@@ -24,7 +24,10 @@ its largest difference). Columns, at the last pair:
   area inside the gel's outline ``/truth/outline_hencky_cum`` (untorn
   material, holes filled); ``area``: the network's material area
   ``/truth/area_hencky_cum`` (also counts torn strands to wall nodes);
-- detachment frame: first ``detachment`` event against ``/truth`` ``detach_frame``.
+- detachment frame: first ``detachment`` event against ``/truth`` ``detach_frame``;
+- ``unf``: the pairs flagged ``unfollowed_pair`` (the PIV did not follow the outline's motion;
+  `gelstream.analysis.outline_motion`), from the replay; ``cum_f`` / ``truth_f``: the measured and
+  the true accumulation over the followed pairs only (what the pipeline says it measured).
 """
 
 from __future__ import annotations
@@ -40,8 +43,11 @@ import h5py
 import numpy as np
 
 
-def replay_points(path: Path) -> tuple[list[np.ndarray | None], np.ndarray]:
-    """Replay a run's PIV fields and frames through `OnlineAnalysis`: the point mask of each pair, and the cum."""
+def replay_points(path: Path) -> tuple[list[np.ndarray | None], np.ndarray, np.ndarray]:
+    """Replay a run's PIV fields and frames through `OnlineAnalysis`.
+
+    Returns each pair's point mask, the replayed cum and each pair's ``unfollowed_pair`` flag (NaN: not judged).
+    """
     from gelstream.analysis.vectorfield import VectorField
     from gelstream.stream.analysis_core import online_from_scene
     from gelstream.stream.scene import scene_from_dict
@@ -60,23 +66,31 @@ def replay_points(path: Path) -> tuple[list[np.ndarray | None], np.ndarray]:
         lag.add = spy
         x, y = f["piv/x"][:], f["piv/y"][:]
         img_index = list(f["frames/image_index"][:])
-        cum = []
+        cum, unfollowed = [], []
+        if len(img_index) and img_index[0] < f["frames/index"][0]:  # the first frame, as the aggregator shows it
+            oa.observe_frame(f["frames/image"][0], index=int(img_index[0]))
         for t, (index, time_s) in enumerate(zip(f["frames/index"][:], f["frames/time_s"][:], strict=True)):
             field = VectorField(x=x, y=y, u=f["piv/u"][t], v=f["piv/v"][t], valid=f["piv/valid"][t].astype(bool),
                                 quality=f["piv/quality"][t])
             image = f["frames/image"][img_index.index(index)] if index in img_index else None
-            cum.append(oa.update(field, image, index=int(index), time_s=float(time_s)).metrics["hencky_areal_cum"])
-    return masks, np.array(cum)
+            m = oa.update(field, image, index=int(index), time_s=float(time_s)).metrics
+            cum.append(m["hencky_areal_cum"])
+            unfollowed.append(m["unfollowed_pair"])
+    return masks, np.array(cum), np.array(unfollowed)
 
 
-def truth_on_points(win: np.ndarray, masks: list[np.ndarray | None]) -> np.ndarray:
-    """The window truth accumulated as the measurement is: each pair's mean change over its points, summed."""
+def truth_on_points(win: np.ndarray, masks: list[np.ndarray | None], skip: np.ndarray | None = None) -> np.ndarray:
+    """The window truth accumulated as the measurement is: each pair's mean change over its points, summed.
+
+    ``skip``: pairs whose step is left out (the unfollowed pairs), bool per pair.
+    """
     total, out = 0.0, []
     prev = np.zeros_like(win[0])
     for t, m in enumerate(masks):
         step = win[t] - prev
         sel = np.isfinite(step) if m is None else (m & np.isfinite(step))
-        total += float(np.mean(step[sel])) if sel.any() else 0.0
+        if sel.any() and not (skip is not None and skip[t]):
+            total += float(np.mean(step[sel]))
         out.append(total)
         prev = np.where(np.isfinite(win[t]), win[t], prev)
     return np.array(out)
@@ -84,7 +98,7 @@ def truth_on_points(win: np.ndarray, masks: list[np.ndarray | None]) -> np.ndarr
 
 def evaluate(path: Path) -> dict:
     """The table row of one run.h5."""
-    masks, replayed = replay_points(path)
+    masks, replayed, unfollowed = replay_points(path)
     with h5py.File(path, "r") as f:
         m, tr = f["metrics"], f["truth"]
         cum = m["hencky_areal_cum"][:]
@@ -97,6 +111,9 @@ def evaluate(path: Path) -> dict:
         det = [int(e["frame"]) for e in ev if e["kind"].decode() == "detachment"]
         bnd = m["boundary_hencky_cum"][last] if "boundary_hencky_cum" in m else np.nan
         on_pts = truth_on_points(wins, masks)
+        skip = unfollowed[: last + 1] == 1
+        steps = np.diff(np.concatenate([[0.0], cum[: last + 1]]))
+        stored = m["unfollowed_pair"][: last + 1] if "unfollowed_pair" in m else None
         row = {
             "run": str(path),
             "pairs": last + 1,
@@ -110,8 +127,13 @@ def evaluate(path: Path) -> dict:
             "area": float(tr["area_hencky_cum"][last]) if "area_hencky_cum" in tr else float("nan"),
             "detach_measured": det[0] if det else None,
             "detach_true": int(tr.attrs.get("detach_frame", -1)),
+            "unfollowed_pairs": [int(i) for i in np.flatnonzero(skip)],
+            "unfollowed_stored_agrees": None if stored is None else bool(np.array_equal(stored == 1, skip)),
+            "cum_followed": float(np.nansum(steps[~skip])),
+            "truth_followed": float(truth_on_points(wins, masks, skip)[last]),
         }
-    for a, b in (("cum", "truth"), ("cum", "win"), ("bnd", "outline"), ("bnd", "area")):
+    for a, b in (("cum", "truth"), ("cum", "win"), ("bnd", "outline"), ("bnd", "area"),
+                 ("cum_followed", "truth_followed")):
         row[f"{a}_vs_{b}_pct"] = 100 * (row[a] - row[b]) / abs(row[b]) if row[b] else float("nan")
     return row
 
@@ -122,13 +144,15 @@ def _fmt(r: dict) -> str:
         f"{Path(r['run']).parent.name:>8s} {r['cum']:8.4f} {r['truth']:8.4f} {r['cum_vs_truth_pct']:+7.1f}% "
         f"{r['win']:8.4f} {r['cum_vs_win_pct']:+7.1f}% {r['bnd']:8.4f} {r['outline']:8.4f} "
         f"{r['bnd_vs_outline_pct']:+7.1f}% {r['area']:8.4f} {r['bnd_vs_area_pct']:+7.1f}% {d:>5s} "
-        f"{r['detach_true']:>5d} {r['n_points']:>4d} {r['replay_max_diff']:8.1e}"
+        f"{r['detach_true']:>5d} {r['n_points']:>4d} {r['replay_max_diff']:8.1e} {len(r['unfollowed_pairs']):>3d} "
+        f"{r['cum_followed']:8.4f} {r['truth_followed']:8.4f} {r['cum_followed_vs_truth_followed_pct']:+7.1f}%"
     )
 
 
 HEADER = (
     f"{'run':>8s} {'cum':>8s} {'truth':>8s} {'cum-tru':>8s} {'win':>8s} {'cum-win':>8s} {'bnd':>8s} {'outline':>8s}"
-    f" {'bnd-out':>8s} {'area':>8s} {'bnd-area':>8s} {'det':>5s} {'true':>5s} {'npts':>4s} {'replay':>8s}"
+    f" {'bnd-out':>8s} {'area':>8s} {'bnd-area':>8s} {'det':>5s} {'true':>5s} {'npts':>4s} {'replay':>8s} {'unf':>3s}"
+    f" {'cum_f':>8s} {'truth_f':>8s} {'f-diff':>8s}"
 )
 
 
