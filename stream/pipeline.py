@@ -351,11 +351,12 @@ class Pipeline:
         self._reap(deadline=t0 + SHUTDOWN_S, names=others)
         self._reap(deadline=t0 + self.close_wait_s())
 
-    def _reap(self, *, deadline: float, names: list[str] | None = None) -> None:
+    def _reap(self, *, deadline: float, names: list[str] | None = None, kill: bool = True) -> None:
+        """Wait until ``deadline`` for the stages (``names``, else all) to exit; then kill those left (``kill``)."""
         procs = {n: p for n, p in self.procs.items() if names is None or n in names}
         while time.monotonic() < deadline and any(p.poll() is None for p in procs.values()):
             time.sleep(0.05)
-        for name, p in procs.items():
+        for name, p in procs.items() if kill else ():
             if p.poll() is None:
                 with open(self.log_path, "a") as f:
                     f.write(f"[pipeline] {name} pid {p.pid} did not stop in time: killed\n")
@@ -400,7 +401,7 @@ class Pipeline:
                 src = self.procs["source"].poll()
                 if agg is not None:
                     t0 = time.monotonic()
-                    self._reap(deadline=t0 + 2.0)  # source and workers end on the run-stop
+                    self._reap(deadline=t0 + 2.0, kill=False)  # source and workers end on the run-stop
                     self._signal_all(list(self.procs), signal.SIGTERM)
                     self._reap_all(t0)
                     if agg != 0:

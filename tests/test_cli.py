@@ -131,7 +131,13 @@ def test_replay_of_a_single_frame_records_it_and_analyses_nothing(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     h5 = read_h5(tmp_path / "o" / "run.h5")
     assert h5["frames"]["n_images"] == 1 and len(h5["frames"]["index"]) == 0
-    assert h5["attrs"]["run_stop"]["reason"] == "completed"
+    stop = h5["attrs"]["run_stop"]
+    assert stop["reason"] == "completed"
+    # the source ends before the worker has met it: the worker is stopped, not killed mid-handshake (which the
+    # aggregator counted as bad input)
+    log = (tmp_path / "o" / "run.log").read_text()
+    assert "did not stop in time" not in log and "bad input" not in proc.stdout
+    assert stop["counts"].get("bad_handshakes", 0) == 0 and stop["counts"].get("bad_messages", 0) == 0
 
 
 @pytest.mark.parametrize("stage", ["source", "worker", "aggregator"])
