@@ -43,17 +43,22 @@ import h5py
 import numpy as np
 
 
-def replay_points(path: Path) -> tuple[list[np.ndarray | None], np.ndarray, np.ndarray]:
-    """Replay a run's PIV fields and frames through `OnlineAnalysis`.
+def replay_points(path: Path, metrics: dict | None = None) -> dict:
+    """Replay a run's PIV fields and frames through `OnlineAnalysis` (its scene's ``[metrics]`` updated by ``metrics``).
 
-    Returns each pair's point mask, the replayed cum and each pair's ``unfollowed_pair`` flag (NaN: not judged).
+    Returns ``masks`` (each pair's point mask), the replayed ``cum``, ``unfollowed`` (each pair's
+    ``unfollowed_pair``, NaN: not judged), ``bnd`` (``boundary_hencky_cum``) and ``detach`` (the first
+    ``detachment`` event's frame, None).
     """
     from gelstream.analysis.vectorfield import VectorField
     from gelstream.stream.analysis_core import online_from_scene
     from gelstream.stream.scene import scene_from_dict
 
     with h5py.File(path, "r") as f:
-        scene = scene_from_dict(json.loads(f.attrs["scene"]))
+        doc = json.loads(f.attrs["scene"])
+        if metrics:
+            doc["metrics"] = {**doc.get("metrics", {}), **metrics}
+        scene = scene_from_dict(doc)
         oa = online_from_scene(scene, interval_s=scene.interval_s)
         masks: list[np.ndarray | None] = []
         lag = oa._lag  # the Lagrangian accumulator: its point mask is what the measured mean averages
@@ -66,17 +71,20 @@ def replay_points(path: Path) -> tuple[list[np.ndarray | None], np.ndarray, np.n
         lag.add = spy
         x, y = f["piv/x"][:], f["piv/y"][:]
         img_index = list(f["frames/image_index"][:])
-        cum, unfollowed = [], []
+        cum, unfollowed, bnd, detach = [], [], [], []
         if len(img_index) and img_index[0] < f["frames/index"][0]:  # the first frame, as the aggregator shows it
             oa.observe_frame(f["frames/image"][0], index=int(img_index[0]))
         for t, (index, time_s) in enumerate(zip(f["frames/index"][:], f["frames/time_s"][:], strict=True)):
             field = VectorField(x=x, y=y, u=f["piv/u"][t], v=f["piv/v"][t], valid=f["piv/valid"][t].astype(bool),
                                 quality=f["piv/quality"][t])
             image = f["frames/image"][img_index.index(index)] if index in img_index else None
-            m = oa.update(field, image, index=int(index), time_s=float(time_s)).metrics
-            cum.append(m["hencky_areal_cum"])
-            unfollowed.append(m["unfollowed_pair"])
-    return masks, np.array(cum), np.array(unfollowed)
+            up = oa.update(field, image, index=int(index), time_s=float(time_s))
+            cum.append(up.metrics["hencky_areal_cum"])
+            unfollowed.append(up.metrics["unfollowed_pair"])
+            bnd.append(up.metrics["boundary_hencky_cum"])
+            detach += [int(e.frame) for e in up.events if e.kind == "detachment"]
+    return {"masks": masks, "cum": np.array(cum), "unfollowed": np.array(unfollowed), "bnd": np.array(bnd),
+            "detach": detach[0] if detach else None}
 
 
 def truth_on_points(win: np.ndarray, masks: list[np.ndarray | None], skip: np.ndarray | None = None) -> np.ndarray:
@@ -96,9 +104,10 @@ def truth_on_points(win: np.ndarray, masks: list[np.ndarray | None], skip: np.nd
     return np.array(out)
 
 
-def evaluate(path: Path) -> dict:
-    """The table row of one run.h5."""
-    masks, replayed, unfollowed = replay_points(path)
+def evaluate(path: Path, metrics: dict | None = None) -> dict:
+    """The table row of one run.h5 (``metrics``: `replay_points`'s; then bnd and detachment are the replay's)."""
+    rp = replay_points(path, metrics)
+    masks, replayed, unfollowed = rp["masks"], rp["cum"], rp["unfollowed"]
     with h5py.File(path, "r") as f:
         m, tr = f["metrics"], f["truth"]
         cum = m["hencky_areal_cum"][:]
@@ -127,11 +136,16 @@ def evaluate(path: Path) -> dict:
             "area": float(tr["area_hencky_cum"][last]) if "area_hencky_cum" in tr else float("nan"),
             "detach_measured": det[0] if det else None,
             "detach_true": int(tr.attrs.get("detach_frame", -1)),
+            "replay_metrics": metrics or {},
+            "bnd_replay": float(rp["bnd"][last]),
+            "detach_replay": rp["detach"],
             "unfollowed_pairs": [int(i) for i in np.flatnonzero(skip)],
             "unfollowed_stored_agrees": None if stored is None else bool(np.array_equal(stored == 1, skip)),
             "cum_followed": float(np.nansum(steps[~skip])),
             "truth_followed": float(truth_on_points(wins, masks, skip)[last]),
         }
+    if metrics:
+        row.update(bnd=float(rp["bnd"][row["pairs"] - 1]), detach_measured=rp["detach"])
     for a, b in (("cum", "truth"), ("cum", "win"), ("bnd", "outline"), ("bnd", "area"),
                  ("cum_followed", "truth_followed")):
         row[f"{a}_vs_{b}_pct"] = 100 * (row[a] - row[b]) / abs(row[b]) if row[b] else float("nan")
@@ -163,8 +177,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--json", default=None)
     ap.add_argument("--reuse", action="store_true", help="evaluate existing runs, do not run")
+    ap.add_argument("--replay-metrics", default="", help="KEY=VALUE,... scene [metrics] for the replay: the bnd "
+                    "and detachment columns are then the replay's (e.g. segmentation_smooth_px=6)")
     a = ap.parse_args(argv)
     scene = tomllib.loads(Path(a.scene).read_text())
+    metrics = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in a.replay_metrics.split(",") if kv)}
     rows = []
     print(HEADER)
     for seed in [int(s) for s in a.seeds.split(",")]:
@@ -179,7 +196,7 @@ def main(argv=None) -> int:
                 [sys.executable, "-m", "gelstream", "run", str(toml), "--out", str(d), "--overwrite", "--workers", "1"],
                 check=True,
             )
-        rows.append(evaluate(d / "run.h5"))
+        rows.append(evaluate(d / "run.h5", metrics))
         print(_fmt(rows[-1]), flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=2))
