@@ -121,6 +121,8 @@ def evaluate(path: Path, metrics: dict | None = None) -> dict:
         bnd = m["boundary_hencky_cum"][last] if "boundary_hencky_cum" in m else np.nan
         on_pts = truth_on_points(wins, masks)
         skip = unfollowed[: last + 1] == 1
+        if metrics:  # the replay's own measurement (its points are those of the changed segmentation)
+            cum = np.asarray(replayed, np.float64)
         steps = np.diff(np.concatenate([[0.0], cum[: last + 1]]))
         stored = m["unfollowed_pair"][: last + 1] if "unfollowed_pair" in m else None
         row = {
@@ -129,7 +131,7 @@ def evaluate(path: Path, metrics: dict | None = None) -> dict:
             "cum": float(cum[last]),
             "truth": float(on_pts[last]),
             "n_points": int(masks[last].sum()) if masks[last] is not None else -1,
-            "replay_max_diff": float(np.nanmax(np.abs(replayed[: last + 1] - cum[: last + 1]))),
+            "replay_max_diff": float(np.nanmax(np.abs(replayed[: last + 1] - m["hencky_areal_cum"][: last + 1]))),
             "win": float(np.mean(win[both])) if both.any() else float("nan"),
             "bnd": float(bnd),
             "outline": float(tr["outline_hencky_cum"][last]) if "outline_hencky_cum" in tr else float("nan"),
