@@ -37,6 +37,7 @@ from gelstream.errors import ProtocolError
 from .analysis_core import AnalysisCore
 from .codec import FieldResult, event_doc, field_from, frame_from
 from .curve import CurveKeys, start_authenticator
+from .heap_trim import HeapTrim
 from .messages import (
     Descriptor,
     FrameHeader,
@@ -649,6 +650,7 @@ class _AggregatorStage:
         self.peer_timeout_s = peer_timeout_s  # None: the run's
         self.liveness = Liveness(peer_timeout_s or defaults.peer_timeout_s)
         self.heartbeat = Ticker(defaults.heartbeat_s)
+        self.heap_trim = HeapTrim()
         self.first_contact_s = first_contact_s if first_contact_s is not None else (
             defaults.start_up_s + 2 * defaults.peer_timeout_s)
 
@@ -668,6 +670,7 @@ class _AggregatorStage:
             self._intake()
             _confirm(self.confirm, agg, self.heartbeat)
             agg.release()
+            self.heap_trim.tick()  # the held frames' pages go back once they are freed (`HeapTrim`)
             now = time.monotonic()
             backlog = bool(self.pull.poll(0))  # not silent: we are behind
             if agg.caught_up_at is None and agg.first_written is not None and not backlog and not agg.buffer.held():
