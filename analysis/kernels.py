@@ -698,11 +698,12 @@ def piv_laplace_diff_reference(img, stride) -> np.ndarray:
 
 
 def warm_up() -> float:
-    """Load every kernel from numba's cache and start its thread pool, on tiny inputs; returns the seconds taken.
+    """Load every PIV kernel from numba's cache and start its thread pool, on tiny inputs; returns the seconds taken.
 
     The first call of a numba function loads it from the cache (or compiles it), and the first
     ``parallel=True`` one also starts the threading layer: ~0.4 s that would otherwise fall on a
-    stage's first pair. A worker calls this (e.g. in a background thread) while it waits for work.
+    stage's first pair. A worker calls this (e.g. in a background thread) while it waits for work; the
+    synthetic-image kernel is left out, no worker uses it.
     """
     import time
 
@@ -718,5 +719,4 @@ def warm_up() -> float:
     piv_block_moments(img, 0.0, 0, 0, 2, 2, 4)
     spec = np.zeros((1, 4, 3), np.complex64)
     piv_cross_spectrum(spec, spec, True)
-    synth_splat_gaussians((4, 4), np.ones(1), np.ones(1), np.ones(1), 1.0)
     return time.perf_counter() - t
