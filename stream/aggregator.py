@@ -16,6 +16,7 @@ Bad messages are logged in one line, counted in the run-stop, and dropped.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import time
@@ -37,6 +38,7 @@ from gelstream.errors import ProtocolError
 from .analysis_core import AnalysisCore
 from .codec import FieldResult, event_doc, field_from, frame_from
 from .curve import CurveKeys, start_authenticator
+from .heap_trim import HeapTrim
 from .messages import (
     Descriptor,
     FrameHeader,
@@ -155,6 +157,8 @@ class Aggregator:
         self.prep = FramePrep()
         # ... and its chunk of run.h5's /frames/image, deflated in another thread (`Hdf5Sink.frame_chunk`)
         self.chunks = FramePrep()
+        # the PIV grid (x, y) of the first field: the frames' truth is compacted to it on intake (`compact_truth`)
+        self.piv_grid: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def online(self) -> OnlineAnalysis | None:
@@ -251,6 +255,10 @@ class Aggregator:
             self._bad("bad_frame_shape", f"frame seq={h.seq} frame {h.index}: image {got}, expected {dtype}{shape}")
             return
         seq, frame = frame_from(msg)
+        if self.piv_grid is not None and frame.truth:  # held until its field comes: keep truth on the grid only
+            from .sinks.truth_grid import compact_truth
+
+            frame = dataclasses.replace(frame, truth=compact_truth(frame.truth, *self.piv_grid))
         self.buffer.add_frame(seq, (h, frame), alone=h.reason not in ("", "first"))
         for sink in self.sinks:
             if hasattr(sink, "frame_chunk"):
@@ -265,6 +273,8 @@ class Aggregator:
             count_bad(err, self.counts, log, where="collect")
             return
         self.received.append(result.seq)
+        if self.piv_grid is None and result.field is not None:
+            self.piv_grid = (np.array(result.field.x, np.float64), np.array(result.field.y, np.float64))
         self.counts["wire_bytes_results"] += sum(a.nbytes for a in msg.arrays.values())
         self.buffer.add_result(result.seq, result)
 
@@ -648,6 +658,7 @@ class _AggregatorStage:
         self.peer_timeout_s = peer_timeout_s  # None: the run's
         self.liveness = Liveness(peer_timeout_s or defaults.peer_timeout_s)
         self.heartbeat = Ticker(defaults.heartbeat_s)
+        self.heap_trim = HeapTrim()
         self.first_contact_s = first_contact_s if first_contact_s is not None else (
             defaults.start_up_s + 2 * defaults.peer_timeout_s)
 
@@ -667,6 +678,7 @@ class _AggregatorStage:
             self._intake()
             _confirm(self.confirm, agg, self.heartbeat)
             agg.release()
+            self.heap_trim.tick()  # the held frames' pages go back once they are freed (`HeapTrim`)
             now = time.monotonic()
             backlog = bool(self.pull.poll(0))  # not silent: we are behind
             if agg.caught_up_at is None and agg.first_written is not None and not backlog and not agg.buffer.held():
