@@ -435,8 +435,15 @@ class _SourceStage:
                 item = self.spill.pop(0)
             if isinstance(item, Frame) and tuple(item.image.shape) == self.shape and item.image.dtype == self.dtype:
                 self._send_frame(item, reason=reason)
+        # a busy aggregator (opening its files, at a backlog) takes nothing for a while: wait as long as it may
+        # still be alive; 2 s once stopping or when it is gone
+        wait_s = 2.0 if self.stop or reason == "aggregator_lost" else self.cfg.aggregator_timeout()
         for parts in self.outbox:
-            send_or_stop(self.push, parts, StopFlag(), timeout_s=2.0)
+            if not send_or_stop(self.push, parts, StopFlag(), timeout_s=wait_s):
+                self.counts["frames_undelivered"] += 1
+        if self.counts["frames_undelivered"]:
+            log.warning("%d frame(s) not delivered: the aggregator took nothing for %.1f s",
+                        self.counts["frames_undelivered"], wait_s)
         self.outbox.clear()
         self.counts["frames_unanalysed"] += len(unanalysed)
         for key, value in self.dispatch.counts.items():
@@ -449,7 +456,8 @@ class _SourceStage:
             truth_meta=_jsonable(dict(getattr(self.source, "truth_meta", None) or {})),
         )
         bye = doc_parts(stop_doc)
-        send_or_stop(self.push, bye, StopFlag(), timeout_s=2.0)
+        if not send_or_stop(self.push, bye, StopFlag(), timeout_s=wait_s):
+            log.warning("the run-stop was not delivered: the aggregator took nothing for %.1f s", wait_s)
         for ident in list(self.names):
             try:
                 self.router.send_multipart([ident, *bye], copy=False, flags=zmq.NOBLOCK)

@@ -44,7 +44,8 @@ def test_late_joining_workers_lose_no_frame(tmp_path):
 def test_a_dead_workers_pairs_are_resent_to_the_other(tmp_path):
     """Kill one of two workers mid-run: its unacknowledged pairs go to the other; the run completes."""
     # as fast as consumed: each worker always holds its credit's worth of unacknowledged pairs
-    path = write_scene(tmp_path, n_frames=240, pacing="max", rerun=False, peer_timeout_s=1.0)
+    # peer_timeout_s 2 s: at load 17 on 2 cores the live worker too went silent for 1 s and was declared lost
+    path = write_scene(tmp_path, n_frames=240, pacing="max", rerun=False, peer_timeout_s=2.0)
     st = Stages(tmp_path, path, ["w1", "w2"])
     out = st.out
     try:
