@@ -100,3 +100,12 @@ def test_online_analysis_counts_unfollowed_pairs_and_warns_once(caplog):
     assert flags == [0.0, 1.0, 1.0]
     assert oa.summary()["n_unfollowed_pairs"] == 2.0
     assert sum("not measured" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_the_run_summary_says_how_many_pairs_were_not_followed(capsys):
+    from gelstream.commands._summary import print_summary
+
+    print_summary({"run_stop": {"analysis_summary": {"n_unfollowed_pairs": 2.0}}}, title="t")
+    assert "pairs the PIV did not follow: 2 " in capsys.readouterr().out
+    print_summary({"run_stop": {"analysis_summary": {"n_unfollowed_pairs": 0.0}}}, title="t")
+    assert "did not follow" not in capsys.readouterr().out

@@ -22,6 +22,10 @@ def print_summary(summary: dict[str, Any], *, title: str) -> None:
         + (f"{mean:+.5f}" if mean is not None else "n/a")
         + (f", accumulated {cum:+.4f}" if cum is not None else ""),
     ]
+    unfollowed = (stop.get("analysis_summary") or {}).get("n_unfollowed_pairs")
+    if unfollowed:
+        lines.append(f"  pairs the PIV did not follow: {int(unfollowed)} (the gel moved beyond its windows; their "
+                     "strain is missing from the accumulated strain: metrics/unfollowed_pair; take frames more often)")
     events = summary.get("events", [])
     if events:
         lines.append("  events: " + ", ".join(f"{e['kind']} @ frame {e['frame']}" for e in events))
