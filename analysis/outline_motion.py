@@ -14,7 +14,11 @@ numbers are the 95th percentile over the outline, in frame px:
   field (bilinear between the nodes, the nearest finite node outside them) to the
   later outline.
 
-The frame's edge is not the gel's outline (a gel across the frame keeps it out).
+The frame's edge is not the gel's outline (a gel across the frame keeps it out). The
+outline is that of every piece of the gel (`Segmentation.pieces`): a gel that tears in
+two has moved apart, not lost a piece. A hole or a crack opening inside moves the
+later outline away from the earlier one (``moved_px``) but leaves the field-moved
+earlier outline on the later one: it is no unfollowed motion.
 """
 
 from __future__ import annotations
@@ -70,6 +74,11 @@ def _outline(mask: np.ndarray) -> np.ndarray:
     return mask & ~eroded.astype(bool)
 
 
+def _material(seg: Segmentation) -> np.ndarray:
+    """Every piece of the gel (a gel torn in two is still both pieces, not its largest one)."""
+    return np.asarray(seg.pieces if seg.pieces is not None else seg.mask, bool)
+
+
 def _points(outline: np.ndarray, k: float) -> np.ndarray:
     """The outline pixels' centres in frame px, ``(n, 2)`` as (x, y)."""
     rows, cols = np.nonzero(outline)
@@ -105,7 +114,7 @@ def outline_motion(ref: Segmentation, cur: Segmentation, field: VectorField) -> 
     Parameters
     ----------
     ref, cur : Segmentation
-        The earlier and the later frame's gel, on the same working grid.
+        The earlier and the later frame's gel, on the same working grid (their ``pieces``).
     field : VectorField
         Displacements from the earlier frame to the later one, frame px.
 
@@ -115,7 +124,7 @@ def outline_motion(ref: Segmentation, cur: Segmentation, field: VectorField) -> 
         `NOT_MEASURED` (NaN) when either mask has no outline inside the frame, the grids differ or the
         field is empty; a field without a finite node explains nothing (read as zero displacement).
     """
-    a, b = np.asarray(ref.mask, bool), np.asarray(cur.mask, bool)
+    a, b = _material(ref), _material(cur)
     fu, fv = np.asarray(field.u, np.float64), np.asarray(field.v, np.float64)
     finite = np.isfinite(fu) & np.isfinite(fv)
     if a.shape != b.shape or ref.factor != cur.factor or fu.size == 0:

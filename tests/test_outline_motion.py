@@ -109,3 +109,14 @@ def test_the_run_summary_says_how_many_pairs_were_not_followed(capsys):
     assert "pairs the PIV did not follow: 2 " in capsys.readouterr().out
     print_summary({"run_stop": {"analysis_summary": {"n_unfollowed_pairs": 0.0}}}, title="t")
     assert "did not follow" not in capsys.readouterr().out
+
+
+def test_a_gel_torn_in_two_or_cracked_is_no_unfollowed_motion():
+    from gelstream.tests.gel_images import render, slab, split
+
+    # both pieces stay where they were (a zero field is exact): the 26-px gap's new edges are no motion to
+    # explain; the earlier outline across the gap lies at most half the gap from the later one
+    a, b = segment_gel(render(slab(), seed=1)), segment_gel(render(split(), seed=2))
+    assert len(b.component_areas_px) == 2
+    om = outline_motion(a, b, _field(1.0, scale=0.0))
+    assert om.moved_px > 16 and om.unexplained_px <= 13.5 and not om.unfollowed(16.0)
