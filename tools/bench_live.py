@@ -318,12 +318,14 @@ def engine_alone(stack: np.ndarray, preset: str) -> dict[str, Any]:
     frames = [f.astype(np.float32) for f in stack]
     piv(frames[0][:128, :128], frames[1][:128, :128], preset=preset)  # compiled / warm, as a running worker
     times, prev = [], None
+    cpu0 = time.process_time()
     for a, b in itertools.pairwise(frames):
         t = time.perf_counter()
         prev = piv(a, b, preset=preset, predictor=prev if use_pred else None)
         times.append(time.perf_counter() - t)
+    cpu = (time.process_time() - cpu0) / len(times)  # every thread of this process: the cores the engine keeps busy
     return {"s_per_pair": float(np.mean(times)), "s_per_pair_median": float(np.median(times)),
-            "use_predictor": use_pred}
+            "cpu_s_per_pair": cpu, "use_predictor": use_pred}
 
 
 def windef_per_pair(stack: np.ndarray, n_pairs: int) -> float:
@@ -410,6 +412,8 @@ def bench(sizes, presets, workers, pacings, *, quick: bool, windef: bool, timeou
                     if cell["size"] == n and cell["preset"] == preset:
                         cell["engine_s_per_pair_runs"] = [eng["s_per_pair"], again["s_per_pair"]]
                         cell["engine_s_per_pair"] = min(eng["s_per_pair"], again["s_per_pair"])
+                        best = eng if eng["s_per_pair"] <= again["s_per_pair"] else again
+                        cell["engine_cpu_s_per_pair"] = best["cpu_s_per_pair"]
                         summarise(cell, {int(k): r for k, r in cell["runs"].items()}, short, long_)
                         log(row_line(cell))
     return {"rows": rows, "import_s": imports, "cpus": os.cpu_count(), "rate": RATE,
@@ -432,6 +436,9 @@ def summarise(cell: dict[str, Any], runs: dict[int, dict[str, Any]], short: int,
         cell["cpu_s_per_frame"] = {"source": cpu.get("source", 0.0), "aggregator": cpu.get("aggregator", 0.0),
                                    "workers": sum(v for k, v in cpu.items() if k.startswith("worker")),
                                    "supervisor": cpu.get("supervisor", 0.0)}
+        # the floor the cores allow: every stage's CPU per frame spread perfectly over all cores
+        cell["cpu_floor_s_per_frame"] = sum(cell["cpu_s_per_frame"].values()) / (os.cpu_count() or 1)
+        cell["cpu_floor_x_engine"] = cell["cpu_floor_s_per_frame"] / cell["engine_s_per_pair"]
     steady = cell["in_run_s_per_frame"]
     if steady:
         cell["overhead_x_engine"] = steady / cell["engine_s_per_pair"]
