@@ -289,9 +289,11 @@ class Pipeline:
         self._spawn("source", "source", src_extra)
         if self.worker_delay_s:
             time.sleep(self.worker_delay_s)
+        threads = max(1, _cores() // self.n_workers)  # each local worker its share of the cores
         for i in range(self.n_workers):
             self._spawn("worker", f"worker-{i}", ["--worker-id", f"worker-{i}-{self.run_id[-8:]}",
-                                                  "--first-contact-s", str(self.scene.first_contact_s())])
+                                                  "--first-contact-s", str(self.scene.first_contact_s()),
+                                                  "--threads", str(threads)])
         self._learn_endpoints()
         self.progress.phase("waiting for the source")
 
@@ -502,6 +504,14 @@ class _FirstExit:
                 self.name, self.status = name, p.returncode
                 return True
         return False
+
+
+def _cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 def _getpid() -> int:

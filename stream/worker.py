@@ -137,6 +137,15 @@ class PairAnalyser:
         return field, {"nonfinite_px": nonfinite, "blank": blank}
 
 
+def _limit_threads(worker: str, threads: int) -> None:
+    """At most ``threads`` threads in this thread's numba parallel regions (never more than numba has)."""
+    import numba
+
+    n = max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS))
+    numba.set_num_threads(n)
+    log.info("%s: PIV kernels on %d thread(s)", worker, n)
+
+
 def _warm_up(worker: str) -> None:
     """`gelstream.analysis.warm_up` (every kernel loaded, the thread pool started), logged; never raises."""
     from gelstream.analysis import warm_up
@@ -174,6 +183,7 @@ def run_worker(
     stop: StopFlag | None = None,
     first_contact_s: float | None = None,
     keys: CurveKeys | None = None,
+    threads: int | None = None,
 ) -> dict[str, int]:
     """Run a worker until the source says stop, goes silent, or ``stop`` is set.
 
@@ -190,6 +200,10 @@ def run_worker(
         Pairs the worker may hold at once (default: ``stream.worker_credit``).
     first_contact_s : float, optional
         How long to wait for the source before giving up, s (default: the scene's `Scene.first_contact_s`).
+    threads : int, optional
+        Threads of the PIV's parallel (numba) kernels (default: every core). A pipeline gives each of its
+        local workers its share of the cores: two workers each running two threads on two cores spend
+        their time waiting for each other's threads at every parallel region.
 
     Returns
     -------
@@ -197,7 +211,7 @@ def run_worker(
         Counters (pairs done, bad messages).
     """
     stage = _WorkerStage(scene, endpoints, worker_id=worker_id, credit=credit, stop=stop, keys=keys,
-                         first_contact_s=first_contact_s)
+                         first_contact_s=first_contact_s, threads=threads)
     try:
         with profiled(stage.worker):
             stage.loop()
@@ -210,9 +224,11 @@ class _WorkerStage:
     """The sockets and the receive loop of one worker."""
 
     def __init__(self, scene: Scene | None, endpoints: Endpoints, *, worker_id: str | None, credit: int | None,
-                 stop: StopFlag | None, keys: CurveKeys | None, first_contact_s: float | None) -> None:
+                 stop: StopFlag | None, keys: CurveKeys | None, first_contact_s: float | None,
+                 threads: int | None = None) -> None:
         self.stop = stop if stop is not None else StopFlag()
         self.worker = worker_id or default_worker_id()
+        self.threads = threads  # applied in this (the PIV's) thread before the first pair: numba's count is per thread
         self.cfg = scene.stream if scene is not None else StreamConfig()
         self.credit = credit or self.cfg.worker_credit
         self.first_contact_s = first_contact_s if first_contact_s is not None else (
@@ -301,6 +317,9 @@ class _WorkerStage:
             return True
         if self.warm.is_alive():  # never two PIVs at once (numba's workqueue pool is not thread-safe)
             self.warm.join()
+        if self.threads is not None:
+            _limit_threads(self.worker, self.threads)
+            self.threads = None
         t0 = time.perf_counter()
         if self.analyser is None:
             field, diag = None, {"error": "no_run_start: the pair came before the run's settings"}
