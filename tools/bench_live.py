@@ -27,6 +27,11 @@ chunks of a few minutes::
     flock /work/notes/heavy.lock .venv/bin/python -m gelstream.tools.bench_live --quick
     flock /work/notes/heavy.lock .venv/bin/python -m gelstream.tools.bench_live --sizes 512 --json live-512.json
     .venv/bin/python -m gelstream.tools.bench_live --table live-512.json live-2048.json   # the README table
+    flock /work/notes/heavy.lock .venv/bin/python -m gelstream.tools.bench_live --startup-ab 4 --sizes 512
+
+``--startup-ab ROUNDS`` measures only the start-up, with the stages forked from the supervisor (the
+default, `gelstream.stream.stage_fork`) and spawned as fresh interpreters (``GELSTREAM_STAGE_START=spawn``),
+alternated in one run.
 """
 
 from __future__ import annotations
@@ -420,6 +425,44 @@ def bench(sizes, presets, workers, pacings, *, quick: bool, windef: bool, timeou
             "load_avg": os.getloadavg()}
 
 
+def startup_ab(size: int, rounds: int, *, workers: int = 1, log=print) -> dict[str, Any]:
+    """Start-up with the stages forked (the default) and spawned as fresh interpreters, alternated in one run.
+
+    Each round imports the stack once in a fresh interpreter, then replays a 10-frame stack of ``size``² with
+    ``GELSTREAM_STAGE_START=spawn`` and with ``fork`` (in turn first); returns every start-up and phase and the
+    medians against the median import.
+    """
+    from gelstream.stream.stage_fork import START_ENV
+
+    out: dict[str, Any] = {"size": size, "workers": workers, "import_s": [], "fork": [], "spawn": []}
+    with tempfile.TemporaryDirectory(prefix="bench-live-ab-") as tmp:
+        tmpd = Path(tmp)
+        write_stack(tmpd / "s.tif", contraction_stack(size, 10))
+        write_scene(tmpd / "s.toml", "balanced", 0.1, tmpd / "s.tif")
+        old = os.environ.get(START_ENV)
+        try:
+            for r in range(rounds):
+                out["import_s"].append(import_time(1))
+                for how in ("spawn", "fork") if r % 2 == 0 else ("fork", "spawn"):
+                    os.environ[START_ENV] = how
+                    run = run_cli(tmpd / "s.tif", tmpd / "s.toml", tmpd / f"o-{how}-{r}", workers=workers,
+                                  pacing="max", timeout_s=120)
+                    out[how].append({"startup_s": run["startup_s"], "phases": run["startup_phases"]})
+                    log(f"start-up {how} round {r}: {run['startup_s']:.2f} s {run['startup_phases']}")
+        finally:
+            if old is None:
+                os.environ.pop(START_ENV, None)
+            else:
+                os.environ[START_ENV] = old
+    imp = float(np.median(out["import_s"]))
+    for how in ("fork", "spawn"):
+        s = [x["startup_s"] for x in out[how] if x["startup_s"] is not None]
+        out[f"{how}_median_s"] = float(np.median(s)) if s else None
+        out[f"{how}_x_import"] = out[f"{how}_median_s"] / imp if s else None
+    out["import_median_s"], out["load_avg"] = imp, os.getloadavg()
+    return out
+
+
 def summarise(cell: dict[str, Any], runs: dict[int, dict[str, Any]], short: int, long_: int) -> None:
     """Derived numbers of one cell: sustained s/frame, ratios, per-frame CPU, latency, start-up, worker RSS.
 
@@ -521,7 +564,17 @@ def main(argv: list[str] | None = None) -> int:
                     help="run the aggregator and workers under cProfile, .prof files in DIR (slower: not for timings)")
     ap.add_argument("--table", nargs="*", default=None, metavar="JSON",
                     help="print the Markdown table of earlier --json files (no measurement)")
+    ap.add_argument("--startup-ab", type=int, default=None, metavar="ROUNDS",
+                    help="only the start-up, stages forked against spawned, alternated ROUNDS times (--sizes: first)")
     args = ap.parse_args(argv)
+    if args.startup_ab:
+        ab = startup_ab((args.sizes or [512])[0], args.startup_ab, workers=(args.workers or [1])[0])
+        print(f"start-up {ab['size']}² ({ab['workers']} worker(s)), medians over {args.startup_ab} rounds: "
+              f"forked {ab['fork_median_s']:.2f} s = {ab['fork_x_import']:.2f}x import, spawned "
+              f"{ab['spawn_median_s']:.2f} s = {ab['spawn_x_import']:.2f}x, import {ab['import_median_s']:.2f} s")
+        if args.json:
+            Path(args.json).write_text(json.dumps(ab, indent=1, default=str))
+        return 0
     if args.table is not None:
         rows = [r for p in args.table for r in json.loads(Path(p).read_text())["rows"]]
         print(markdown(rows))
