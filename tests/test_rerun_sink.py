@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from rerun_bindings import check_for_rrd_footer
 
 from gelstream.analysis.events import Event
 from gelstream.errors import OutputExistsError
@@ -249,6 +250,28 @@ def test_chunks_written_in_small_batches_are_merged_at_close(tmp_path):
     chunks = [c for c in RrdReader(str(tmp_path / "run.rrd")).stream() if c.entity_path == "/camera/image"]
     assert len(chunks) == 1 and chunks[0].num_rows == n
     assert read_rrd(tmp_path / "run.rrd")["rows"]["/camera/image"] == n
+    assert sink.has_footer and check_for_rrd_footer(str(tmp_path / "run.rrd"))
+
+
+def test_the_footer_is_written_at_close_not_kept_in_memory_while_it_runs(tmp_path, monkeypatch):
+    """No footer while it runs (rerun keeps one manifest entry per chunk in memory for it); added at close.
+
+    Above OPTIMIZE_MAX_BYTES the chunks stay as written and `add_footer` (rerun rrd migrate) writes the footer.
+    """
+    from gelstream.stream.sinks import rerun_sink
+
+    monkeypatch.setattr(rerun_sink, "OPTIMIZE_MAX_BYTES", 1)  # every file is "large": no merge
+    path = tmp_path / "run.rrd"
+    sink = rerun_sink.RerunSink(path, make_scene(hdf5=False), run_id="f", overwrite=False)
+    n = 6
+    for i in range(n):
+        sink.write_frame(make_frame(i))
+    sink.rec.flush(timeout_sec=10.0)
+    assert path.stat().st_size > 0 and not check_for_rrd_footer(str(path))
+    sink.close({"reason": "completed"})
+    assert not sink.chunks_merged and sink.has_footer and check_for_rrd_footer(str(path))
+    assert read_rrd(path)["rows"]["/camera/image"] == n
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.rrd"]  # no copy or backup left behind
 
 
 def test_the_viewer_opens_at_the_latest_frame_not_replaying_from_the_first():

@@ -271,6 +271,7 @@ class RerunSink:
         self.counts: dict[str, int] = {"frames": 0, "results": 0, "events": 0}
         self._closed = False
         self.chunks_merged = False  # set at close: `optimize_rrd` merged the chunks
+        self.has_footer = False  # set at close: the file has its footer (chunk manifest), `finish_rrd`
         self._frame_shape: tuple[int, ...] | None = None
         self._series: dict[str, tuple[array, array, array]] = {}  # compact: 24 bytes per point
         self._styled: set[str] = set()
@@ -279,7 +280,9 @@ class RerunSink:
         batcher = rr.ChunkBatcherConfig.LOW_LATENCY() if self.live else rr.ChunkBatcherConfig(
             flush_tick=FLUSH_TICK_S, flush_num_bytes=FLUSH_BYTES, flush_num_rows=1_000_000)  # fmt: skip
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=run_id, batcher_config=batcher)
-        sinks: list[Any] = [rr.FileSink(str(self.path))]
+        # no footer while it runs: rerun keeps every chunk's manifest entry in memory until the footer is
+        # written (linear in the chunks, ~4 MiB per 1 000 frames of the soak); `finish_rrd` adds it at close
+        sinks: list[Any] = [rr.FileSink(str(self.path), write_footer=False)]
         self.server_uri: str | None = None
         if self.live:
             # rerun's server only logs a failed bind (and a viewer would then reach someone else's server)
@@ -486,8 +489,63 @@ class RerunSink:
             self.rec.flush(timeout_sec=30.0)
         finally:
             self.rec.disconnect()
-        if not self.live:
-            self.chunks_merged = optimize_rrd(self.path)
+        self.chunks_merged, self.has_footer = finish_rrd(self.path, merge=not self.live)
+
+
+def finish_rrd(path: Path, *, merge: bool = True) -> tuple[bool, bool]:
+    """Give a closed recording, written without a footer, its footer; returns (chunks merged, has a footer).
+
+    Up to `OPTIMIZE_MAX_BYTES` (and ``merge``) `optimize_rrd` merges the chunks and writes the footer in one
+    pass; otherwise `add_footer` rewrites it chunk by chunk. Either failing leaves the file as written: a
+    valid recording that readers scan whole (slower to open, nothing lost).
+    """
+    merged = merge and optimize_rrd(path, max_bytes=OPTIMIZE_MAX_BYTES)
+    return merged, merged or add_footer(path)
+
+
+def add_footer(path: Path, *, timeout_s: float = 120.0) -> bool:
+    """Write the footer (chunk manifest) of a recording with ``rerun rrd migrate``, on a copy; True when done.
+
+    The copy is migrated (``rerun rrd migrate`` keeps the input as ``*.backup.rrd`` and writes the new file
+    in its place), checked to have its footer, then moved over ``path``; on any failure ``path`` is left as
+    it was.
+    """
+    import shutil
+    import subprocess
+
+    from rerun_bindings import check_for_rrd_footer
+
+    path = Path(path)
+    cli = _rerun_cli()
+    if not path.exists() or cli is None:
+        return False
+    work = path.with_name(f".{path.stem}.footer.rrd")
+    backup = work.with_name(f"{work.stem}.backup.rrd")
+    try:
+        shutil.copyfile(path, work)
+        proc = subprocess.run([cli, "rrd", "migrate", str(work)], capture_output=True, text=True,
+                              timeout=timeout_s, stdin=subprocess.DEVNULL)  # fmt: skip
+        if proc.returncode != 0 or not work.exists() or not check_for_rrd_footer(str(work)):
+            log.warning("%s: rerun rrd migrate could not add the footer (%s): kept as written", path,
+                        (proc.stderr.strip().splitlines() or ["no message"])[-1])  # fmt: skip
+            return False
+        work.replace(path)
+        return True
+    except (OSError, subprocess.TimeoutExpired, ValueError) as err:
+        log.warning("%s: rerun rrd migrate could not add the footer (%s): kept as written", path, err)
+        return False
+    finally:
+        work.unlink(missing_ok=True)
+        backup.unlink(missing_ok=True)
+
+
+def _rerun_cli() -> str | None:
+    """The ``rerun`` command of this rerun-sdk (next to the interpreter), else on PATH."""
+    import shutil
+    import sys
+
+    exe = Path(sys.executable).parent / "rerun"
+    return str(exe) if exe.exists() else shutil.which("rerun")
 
 
 def optimize_rrd(path: Path, *, max_bytes: int = OPTIMIZE_MAX_BYTES, timeout_s: float = 60.0) -> bool:
@@ -496,15 +554,12 @@ def optimize_rrd(path: Path, *, max_bytes: int = OPTIMIZE_MAX_BYTES, timeout_s: 
     Skipped (False, the file as written) above ``max_bytes``, without the ``rerun`` CLI of rerun-sdk, or
     when the tool fails: the recording is valid either way, only slower to load.
     """
-    import shutil
     import subprocess
-    import sys
 
     path = Path(path)
     if not path.exists() or path.stat().st_size > max_bytes:
         return False
-    exe = Path(sys.executable).parent / "rerun"
-    cli = str(exe) if exe.exists() else shutil.which("rerun")
+    cli = _rerun_cli()
     if cli is None:
         log.warning("%s: no rerun CLI to merge its chunks (the recording is valid, slower to load)", path)
         return False
