@@ -276,6 +276,24 @@ def edge_gaps(seg: Segmentation, walls_px: tuple[float, float]) -> tuple[float, 
     return left_edge - walls_px[0], walls_px[1] - right_edge
 
 
+@dataclass(frozen=True)
+class PartialSlip:
+    """A significant slip at the walls that stopped while the gel held on (a wall node or a few letting go).
+
+    ``frame``/``time_s``: its first moving pair; ``end_frame``: its last; ``slip_px``: the span's shrinking
+    over its pairs (px); ``slip_left_px``/``slip_right_px``: each wall's share (normal motion relative to the
+    drift, + = off its wall); ``peak_z``: its largest pair in noise SDs.
+    """
+
+    frame: int
+    time_s: float
+    end_frame: int
+    slip_px: float
+    slip_left_px: float
+    slip_right_px: float
+    peak_z: float
+
+
 class WallDetachmentDetector:
     """Live detachment from the walls: the gel's normal motion at a wall, and its edge in the masks.
 
@@ -321,7 +339,8 @@ class WallDetachmentDetector:
     def __init__(self, *, walls_px: tuple[float, float], m_frames: int = 2, k_ref: float = 1.0, h: float = 6.0,
                  min_speed_px: float = 0.08, sd_floor_px: float = 0.015, se_factor: float = 2.5,
                  band_spacings: float = 2.0, mask_tol_px: float = 6.0, drift_window: int = 8,
-                 wall_share: float = 0.3) -> None:
+                 wall_share: float = 0.3, persist_ratio: float = 0.5, persist_s: float = 1.5,
+                 detach_slip_px: float = 6.0) -> None:
         if m_frames < 1:
             raise bad_value("m_frames", m_frames, "use at least 1 frame")
         if not sd_floor_px > 0:
@@ -334,6 +353,17 @@ class WallDetachmentDetector:
         self.sd_floor_px, self.se_factor = float(sd_floor_px), float(se_factor)
         self.band_spacings, self.mask_tol_px = float(band_spacings), float(mask_tol_px)
         self.drift_window, self.wall_share = int(drift_window), float(wall_share)
+        if not 0 < persist_ratio <= 1:
+            raise bad_value("persist_ratio", persist_ratio, "use a fraction in (0, 1] of the previous pair's slip")
+        if not persist_s >= 0 or not detach_slip_px > 0:
+            raise bad_value("persist_s, detach_slip_px", (persist_s, detach_slip_px),
+                            "use a duration >= 0 s and a slip > 0 px")
+        self.persist_ratio, self.persist_s, self.detach_slip_px = float(persist_ratio), float(persist_s), \
+            float(detach_slip_px)
+        self._pair_s = float("inf")  # the frame interval, s (from the good pairs' times; unknown: any run lasts)
+        self._last_t: float | None = None
+        self.partial_slips: list[PartialSlip] = []
+        self._significant = False  # the current excursion has reached S >= h (a slip; is it going on?)
         self._spans: list[float] = []  # good pairs' spans outside any excursion (their noise, from differences)
         self._ses: list[float] = []
         self._weights: list[float] = []  # the quiet pairs' `WallFlow.weight`
@@ -358,6 +388,7 @@ class WallDetachmentDetector:
                 continue
             self.cusum = max(0.0, self.cusum + r[2] - r[4])
             self._excursion = [*self._excursion, r] if self.cusum > 0 else []
+        self._significant = self.cusum >= self.h
 
     def _quiet(self, flow: WallFlow) -> None:
         """A pair without evidence: it measures the span's noise (per window, see `noise_sd`) and the drift."""
@@ -429,20 +460,30 @@ class WallDetachmentDetector:
             z = flow.span / sd
             k = max(self.k_ref, self.min_speed_px / sd)
             self._history.append((index, time_s, z, flow.span))
+            if self._last_t is not None and time_s > self._last_t:
+                self._pair_s = min(self._pair_s, time_s - self._last_t) if np.isfinite(self._pair_s) \
+                    else time_s - self._last_t
+            self._last_t = time_s
             del self._history[:-MAX_HISTORY]
             if pre:
                 self._quiet(flow)
             elif self.fired is None:
                 self.cusum = max(0.0, self.cusum + z - k)
-                if self.cusum > 0:
+                if self.cusum > 0 or self._significant:
                     self._excursion.append((index, time_s, z, flow, k))
                 else:  # the excursion died out: it was noise
                     for r in self._excursion:
                         self._quiet(r[3])
                     self._quiet(flow)
                     self._excursion = []
-                if self.cusum >= self.h:
-                    out.append(self._fire_flow())
+                # a significant slip (S >= h) is a detachment only once it is seen to go on
+                self._significant = self._significant or self.cusum >= self.h
+                if self._significant:
+                    verdict = self._slip_verdict()
+                    if verdict == "detachment":
+                        out.append(self._fire_flow())
+                    elif verdict == "partial":
+                        self._end_partial_slip()
         self.shift_px += self.drift_px  # the stage moves on during bad pairs too
         self.last = {"span_px": flow.span, "u_left_px": flow.u_left, "u_right_px": flow.u_right,
                      "drift_px": self.drift_px, "z": z, "cusum": self.cusum}
@@ -472,12 +513,54 @@ class WallDetachmentDetector:
                              if self._pre_gaps else (gl, gr))
         return gl - self._gap_ref[0], gr - self._gap_ref[1]
 
+    def _slip_verdict(self) -> str:
+        """Whether the significant slip of the excursion goes on (detachment), has stopped (partial) or is undecided.
+
+        A wall node (or a few) letting go while the rest of the wall holds gives a bounded recoil: the
+        gel's edge slips for about its relaxation time, each pair a fraction of the one before, then stops
+        (a pair with ``z <= k``): a partial slip. A gel that leaves its wall keeps moving: the trailing run
+        of moving pairs (``z > k``) lasts at least ``persist_s`` seconds and two pairs, and its last two
+        pairs are each at least ``persist_ratio`` of its largest (steady or speeding up); or the excursion's slip adds up to ``detach_slip_px``
+        (the edge has moved as far as the masks' tolerance), however short.
+        """
+        run = self._excursion
+        last = run[-1]
+        if last[2] <= last[4]:
+            return "partial"
+        moving = []
+        for r in reversed(run):
+            if r[2] <= r[4]:
+                break
+            moving.append(r)
+        moving.reverse()
+        if sum(r[3].span for r in run if r[2] > r[4]) >= self.detach_slip_px:
+            return "detachment"
+        lasted = len(moving) >= 2 and len(moving) * self._pair_s >= self.persist_s
+        peak = max(r[3].span for r in moving)
+        if lasted and min(r[3].span for r in moving[-2:]) >= self.persist_ratio * peak:
+            return "detachment"
+        return "pending"
+
+    def _end_partial_slip(self) -> None:
+        """Record the excursion as a partial slip and start the evidence again from zero."""
+        run = [r for r in self._excursion if r[2] > r[4]]
+        flows = [r[3] for r in run]
+        slip_l = float(sum(f.u_left - self.drift_px for f in flows))
+        slip_r = float(sum(self.drift_px - f.u_right for f in flows))
+        self.partial_slips.append(PartialSlip(frame=int(run[0][0]), time_s=float(run[0][1]), end_frame=int(run[-1][0]),
+                                              slip_px=float(sum(f.span for f in flows)), slip_left_px=slip_l,
+                                              slip_right_px=slip_r, peak_z=float(max(r[2] for r in run))))
+        self.cusum, self._excursion, self._significant = 0.0, [], False
+
+    def _change_point(self) -> int:
+        """The start that maximises the likelihood ratio of a mean shift, (sum z)^2 / n, over the excursion."""
+        zs = np.array([r[2] for r in self._excursion])
+        tail = np.cumsum(zs[::-1])[::-1]
+        return int(np.argmax(np.where(tail > 0, tail**2, 0.0) / np.arange(len(zs), 0, -1)))
+
     def _fire_flow(self) -> Event:
         run = self._excursion
-        # the change point: the start that maximises the likelihood ratio of a mean shift, (sum z)^2 / n
-        zs = np.array([r[2] for r in run])
-        tail = np.cumsum(zs[::-1])[::-1]
-        start = int(np.argmax(np.where(tail > 0, tail**2, 0.0) / np.arange(len(zs), 0, -1)))
+        start = self._change_point()
         i, t = run[start][0], run[start][1]
         flows = [r[3] for r in run[start:]]
         span = float(np.mean([f.span for f in flows]))
@@ -490,6 +573,10 @@ class WallDetachmentDetector:
                   f"{self.cusum:.1f} noise SDs ({margin:.1f}x threshold {self.h:g}, SD {self.noise_sd():.3f} px); "
                   f"normal motion left {rel_l:+.3f}, right {rel_r:+.3f} px/frame relative to drift "
                   f"{self.drift_px:+.3f}")
+        if self.partial_slips:
+            first = self.partial_slips[0]
+            detail += (f"; after {len(self.partial_slips)} partial slip(s) that stopped, the first at frame "
+                       f"{first.frame} ({first.slip_px:.2f} px)")
         self.fired = Event("detachment", int(i), float(t), confidence_from_margin(margin), detail)
         return self.fired
 
