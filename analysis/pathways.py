@@ -339,7 +339,7 @@ class WallDetachmentDetector:
     def __init__(self, *, walls_px: tuple[float, float], m_frames: int = 2, k_ref: float = 1.0, h: float = 6.0,
                  min_speed_px: float = 0.08, sd_floor_px: float = 0.015, se_factor: float = 2.5,
                  band_spacings: float = 2.0, mask_tol_px: float = 6.0, drift_window: int = 8,
-                 wall_share: float = 0.3, persist_ratio: float = 0.5, persist_s: float = 1.5,
+                 wall_share: float = 0.3, persist_ratio: float = 0.5, persist_s: float = 1.0,
                  detach_slip_px: float = 6.0) -> None:
         if m_frames < 1:
             raise bad_value("m_frames", m_frames, "use at least 1 frame")
@@ -519,8 +519,8 @@ class WallDetachmentDetector:
         A wall node (or a few) letting go while the rest of the wall holds gives a bounded recoil: the
         gel's edge slips for about its relaxation time, each pair a fraction of the one before, then stops
         (a pair with ``z <= k``): a partial slip. A gel that leaves its wall keeps moving: the trailing run
-        of moving pairs (``z > k``) lasts at least ``persist_s`` seconds and two pairs, and its last two
-        pairs are each at least ``persist_ratio`` of its largest (steady or speeding up); or the excursion's slip adds up to ``detach_slip_px``
+        of moving pairs (``z > k``) lasts at least ``persist_s`` seconds (at frames that far apart or more,
+        one pair: the recoil fits in it), and its last two pairs are each at least ``persist_ratio`` of its largest (steady or speeding up); or the excursion's slip adds up to ``detach_slip_px``
         (the edge has moved as far as the masks' tolerance), however short.
         """
         run = self._excursion
@@ -535,7 +535,7 @@ class WallDetachmentDetector:
         moving.reverse()
         if sum(r[3].span for r in run if r[2] > r[4]) >= self.detach_slip_px:
             return "detachment"
-        lasted = len(moving) >= 2 and len(moving) * self._pair_s >= self.persist_s
+        lasted = len(moving) * self._pair_s >= self.persist_s
         peak = max(r[3].span for r in moving)
         if lasted and min(r[3].span for r in moving[-2:]) >= self.persist_ratio * peak:
             return "detachment"
