@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-EVENT_KINDS = ("stall_end", "detachment", "hourglass", "local_rupture", "global_rupture")
+EVENT_KINDS = ("stall_end", "detachment", "hourglass", "local_rupture", "global_rupture", "partial_slip")
 
 CONFIDENCE_MEANING = (
     "confidence in [0.5, 1]: 0.5 + 0.5 * min(1, (margin - 1) / 2), where margin is the evidence over its "

@@ -265,6 +265,9 @@ class OnlineAnalysis:
         unknown = [e for e in events if e not in EVENT_KINDS]
         if unknown:
             raise bad_value("events", unknown, f"choose from {EVENT_KINDS}")
+        if "partial_slip" in events and "detachment" not in events:
+            raise bad_value("events", list(events), "partial_slip comes from the detachment detector: list "
+                            "detachment too")
         if boundary == "free" and any(e in WALL_EVENTS for e in events):
             raise bad_value("events", [e for e in events if e in WALL_EVENTS],
                             "a free scene has no walls: drop detachment/hourglass or use boundary='pinned'")
@@ -475,8 +478,9 @@ class OnlineAnalysis:
             mo = moments(np.where(np.isfinite(sig), eps, np.nan), rate)
 
         if self._wall is not None:
-            events += self._wall.update(field.x, field.y, field.u, field.valid, seg, index=index, time_s=time_s,
-                                        in_gel=gel_nodes, pair_bad=pair_bad, frame_bad=frame_bad)
+            wall_events = self._wall.update(field.x, field.y, field.u, field.valid, seg, index=index, time_s=time_s,
+                                            in_gel=gel_nodes, pair_bad=pair_bad, frame_bad=frame_bad)
+            events += [e for e in wall_events if e.kind != "partial_slip" or "partial_slip" in self.events]
         shift = self._wall.shift_px if self._wall is not None else 0.0
         if seg is not None:
             if self.do_boundary:

@@ -32,7 +32,7 @@ from .events import Event, confidence_from_margin
 from .segmentation import Segmentation
 
 MASK_EVENTS = ("hourglass", "local_rupture", "global_rupture")
-WALL_EVENTS = ("detachment", "hourglass")
+WALL_EVENTS = ("detachment", "hourglass", "partial_slip")
 NOISE_PAIRS = 50
 """Latest quiet good pairs whose successive span differences give the span's noise."""
 NOISE_MIN_PAIRS = 6
@@ -364,6 +364,7 @@ class WallDetachmentDetector:
         self._last_t: float | None = None
         self.partial_slips: list[PartialSlip] = []
         self._significant = False  # the current excursion has reached S >= h (a slip; is it going on?)
+        self._peak_cusum = 0.0
         self._spans: list[float] = []  # good pairs' spans outside any excursion (their noise, from differences)
         self._ses: list[float] = []
         self._weights: list[float] = []  # the quiet pairs' `WallFlow.weight`
@@ -478,12 +479,13 @@ class WallDetachmentDetector:
                     self._excursion = []
                 # a significant slip (S >= h) is a detachment only once it is seen to go on
                 self._significant = self._significant or self.cusum >= self.h
+                self._peak_cusum = max(self._peak_cusum, self.cusum) if self._significant else 0.0
                 if self._significant:
                     verdict = self._slip_verdict()
                     if verdict == "detachment":
                         out.append(self._fire_flow())
                     elif verdict == "partial":
-                        self._end_partial_slip()
+                        out.append(self._end_partial_slip())
         self.shift_px += self.drift_px  # the stage moves on during bad pairs too
         self.last = {"span_px": flow.span, "u_left_px": flow.u_left, "u_right_px": flow.u_right,
                      "drift_px": self.drift_px, "z": z, "cusum": self.cusum}
@@ -520,8 +522,9 @@ class WallDetachmentDetector:
         gel's edge slips for about its relaxation time, each pair a fraction of the one before, then stops
         (a pair with ``z <= k``): a partial slip. A gel that leaves its wall keeps moving: the trailing run
         of moving pairs (``z > k``) lasts at least ``persist_s`` seconds (at frames that far apart or more,
-        one pair: the recoil fits in it), and its last two pairs are each at least ``persist_ratio`` of its largest (steady or speeding up); or the excursion's slip adds up to ``detach_slip_px``
-        (the edge has moved as far as the masks' tolerance), however short.
+        one pair: the recoil fits in it), and neither of its last two pairs fell below ``persist_ratio``
+        of the largest pair up to it (steady or speeding up); or the excursion's slip adds up to ``detach_slip_px`` (the
+        edge has moved as far as the masks' tolerance), however short.
         """
         run = self._excursion
         last = run[-1]
@@ -536,13 +539,15 @@ class WallDetachmentDetector:
         if sum(r[3].span for r in run if r[2] > r[4]) >= self.detach_slip_px:
             return "detachment"
         lasted = len(moving) * self._pair_s >= self.persist_s
-        peak = max(r[3].span for r in moving)
-        if lasted and min(r[3].span for r in moving[-2:]) >= self.persist_ratio * peak:
+        spans = np.array([r[3].span for r in moving])
+        # neither of the last two pairs fell below persist_ratio of the largest pair up to it
+        steady = bool(np.all(spans[-2:] >= self.persist_ratio * np.maximum.accumulate(spans)[-2:]))
+        if lasted and steady:
             return "detachment"
         return "pending"
 
-    def _end_partial_slip(self) -> None:
-        """Record the excursion as a partial slip and start the evidence again from zero."""
+    def _end_partial_slip(self) -> Event:
+        """Record the excursion as a partial slip, start the evidence again from zero; the ``partial_slip`` event."""
         run = [r for r in self._excursion if r[2] > r[4]]
         flows = [r[3] for r in run]
         slip_l = float(sum(f.u_left - self.drift_px for f in flows))
@@ -550,7 +555,15 @@ class WallDetachmentDetector:
         self.partial_slips.append(PartialSlip(frame=int(run[0][0]), time_s=float(run[0][1]), end_frame=int(run[-1][0]),
                                               slip_px=float(sum(f.span for f in flows)), slip_left_px=slip_l,
                                               slip_right_px=slip_r, peak_z=float(max(r[2] for r in run))))
-        self.cusum, self._excursion, self._significant = 0.0, [], False
+        p = self.partial_slips[-1]
+        margin = max(self._peak_cusum, self.cusum) / self.h
+        wall = ("both" if min(slip_l, slip_r) >= self.wall_share * p.slip_px
+                else "left" if slip_l > slip_r else "right")
+        detail = (f"wall={wall}: the span shrank {p.slip_px:.3f} px over {len(run)} pair(s) (frames {p.frame}-"
+                  f"{p.end_frame}; left {slip_l:+.3f}, right {slip_r:+.3f} px off the walls), up to {p.peak_z:.0f} "
+                  f"noise SDs, then stopped: the gel holds (partial slip {len(self.partial_slips)})")
+        self.cusum, self._excursion, self._significant, self._peak_cusum = 0.0, [], False, 0.0
+        return Event("partial_slip", p.frame, p.time_s, confidence_from_margin(margin), detail)
 
     def _change_point(self) -> int:
         """The start that maximises the likelihood ratio of a mean shift, (sum z)^2 / n, over the excursion."""

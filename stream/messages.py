@@ -257,7 +257,7 @@ class EventDoc(_Header):
     """Aggregator -> viewers (PUB, lossy): one detected event, published when it is emitted."""
 
     kind: Literal["event"] = Field("event", description="Document kind.")
-    event: str = Field(description="Event kind (stall_end, detachment, hourglass, local_rupture, ...).")
+    event: str = Field(description="Event kind (stall_end, detachment, partial_slip, hourglass, local_rupture, ...).")
     frame: int = Field(description="Frame index at which it happened.")
     emitted_frame: int = Field(description="Frame at whose arrival it was emitted live (-1: unknown).")
     time_s: float = Field(description="Time of `frame` since uncaging, s.")

@@ -236,3 +236,77 @@ def test_a_holding_gel_whose_piv_loses_its_windows_is_not_detachment():
     found = [_sparse_run(s, 40, detach_at=30) for s in range(10)]
     assert all(len(ev) == 1 and 30 <= ev[0][0].frame <= 32 for ev in found)
     assert sum(ev[0][1] <= 32 for ev in found) >= 9
+
+
+def _slip_field(i, rng, *, slips, detach_at=None, noise=0.02):
+    """A pinned gel (u = 0) whose wall nodes let go now and then while the wall holds, then the gel leaves.
+
+    ``slips``: frame -> (wall, px): in that pair the gel next to the wall recoils by ``px`` away from it
+    (decaying into the gel over ~100 px) and stops; from ``detach_at`` on the gel leaves the left wall.
+    """
+    gx, _ = np.meshgrid(GRID.astype(np.float64), GRID.astype(np.float64))
+    u = rng.normal(0, noise, gx.shape)
+    if i in slips:
+        wall, px = slips[i]
+        d = gx - WALLS_F[0] if wall == "left" else WALLS_F[1] - gx
+        u += (1.0 if wall == "left" else -1.0) * px * np.exp(-d / 100.0)
+    if detach_at is not None and i >= detach_at:
+        u += -0.004 * (gx - WALLS_F[1])
+    return u
+
+
+def test_a_wall_node_letting_go_is_a_partial_slip_and_the_gel_leaving_is_detachment():
+    # frames every 0.5 s: a release recoils for one or two pairs (each smaller) and stops, 10-15 noise SDs;
+    # the gel leaving the left wall at frame 60 keeps moving (0.6 px/frame at the wall band)
+    rng = np.random.default_rng(3)
+    slips = {20: ("left", 0.35), 21: ("left", 0.15), 40: ("right", 0.3)}
+    det = WallDetachmentDetector(walls_px=WALLS_F)
+    events = []
+    for i in range(1, 80):
+        u = _slip_field(i, rng, slips=slips, detach_at=60)
+        ev = det.update(GRID, GRID, u, np.ones(u.shape, bool), None, index=i, time_s=0.5 * (i - 5))
+        events += [(e, i) for e in ev]
+    assert [(p.frame, p.end_frame) for p in det.partial_slips] == [(20, 21), (40, 40)]
+    first, second = det.partial_slips
+    assert first.slip_px == pytest.approx(0.5 * np.exp(-32 / 100), abs=0.1) and first.slip_left_px > 0.2
+    assert second.slip_right_px > 0.15 and abs(second.slip_left_px) < 0.1
+    # each is reported when it has stopped, as what it is; the old rule fired `detachment` at frame 20
+    assert [(e.kind, e.frame, at) for e, at in events[:2]] == [("partial_slip", 20, 22), ("partial_slip", 40, 41)]
+    assert "wall=left" in events[0][0].detail and "wall=right" in events[1][0].detail
+    (ev, at), = events[2:]
+    assert ev.kind == "detachment" and ev.frame == 60 and at <= 61 and "wall=left" in ev.detail
+    assert "2 partial slip(s)" in ev.detail
+
+
+def test_a_slip_of_one_pair_at_frames_farther_apart_than_the_recoil_still_fires_at_once():
+    # frames every 20 s: the recoil of a release fits inside one pair and cannot be told from the gel leaving
+    # without waiting; a strong first pair fires at once (the live latency of the evaluation's detachments)
+    rng = np.random.default_rng(4)
+    det = WallDetachmentDetector(walls_px=WALLS_F)
+    events = []
+    for i in range(1, 40):
+        u = _slip_field(i, rng, slips={}, detach_at=20)
+        events += [(e, i) for e in det.update(GRID, GRID, u, np.ones(u.shape, bool), None, index=i,
+                                              time_s=20.0 * (i - 5))]
+    (ev, at), = events
+    assert ev.frame == 20 and at == 20 and det.partial_slips == []
+
+
+def test_partial_slips_are_events_only_where_the_scene_asks_for_them():
+    from gelstream.analysis.online import OnlineAnalysis
+    from gelstream.analysis.vectorfield import VectorField
+
+    with pytest.raises(ConfigError, match="partial_slip"):
+        OnlineAnalysis(interval_s=0.5, boundary="pinned", walls_px=WALLS_F, events=("partial_slip",))
+    found = {}
+    for events in (("detachment",), ("detachment", "partial_slip")):
+        rng = np.random.default_rng(5)
+        oa = OnlineAnalysis(interval_s=0.5, boundary="pinned", walls_px=WALLS_F, events=events)
+        kinds = []
+        for i in range(1, 40):
+            u = _slip_field(i, rng, slips={20: ("right", 0.4)}).astype(np.float32)
+            f = VectorField(x=GRID, y=GRID, u=u, v=np.zeros_like(u), valid=np.ones(u.shape, bool),
+                            quality=np.ones(u.shape, np.float32))
+            kinds += [(e.kind, e.frame) for e in oa.update(f, None, index=i, time_s=0.5 * (i - 5)).events]
+        found[events] = kinds
+    assert found[("detachment",)] == [] and found[("detachment", "partial_slip")] == [("partial_slip", 20)]

@@ -26,9 +26,9 @@ from gelstream.analysis.intermittency import correlation_matrix, row_kurtosis
 from gelstream.analysis.stress import decay_rates_around, fit_stress_model
 from gelstream.errors import InputError
 
-SCHEMA_VERSION = 3
-"""The run.h5 schema this report reads (`stream.sinks.hdf5_sink.HDF5_SCHEMA_VERSION`); 2 too (3 only adds
-per-pair /piv flags)."""
+SCHEMA_VERSION = 4
+"""The run.h5 schema this report reads (`stream.sinks.hdf5_sink.HDF5_SCHEMA_VERSION`); 2 and 3 too (3 only adds
+per-pair /piv flags, 4 only the event kind ``partial_slip``)."""
 PHASE_NAMES = {v: k for k, v in timing.PHASES.items()}
 ORDER_METRICS = ("cos2theta", "q_abs", "nematic_order")
 MAX_MAPS = 400
@@ -117,7 +117,7 @@ def load_run(path: str | Path) -> RunData:
             raise InputError(f"run file {path} has no /frames/time_s or /metrics: is it a gelstream run.h5?")
         version = f.attrs.get("schema_version")
         version = int(version) if version is not None else None
-        if version not in (2, SCHEMA_VERSION):
+        if version not in (2, 3, SCHEMA_VERSION):
             raise InputError(
                 f"run file {path} has schema_version {version}; this report reads version {SCHEMA_VERSION} "
                 f"(cos2theta and q_abs changed meaning in 2): re-analyse the recorded frames with this gelstream "

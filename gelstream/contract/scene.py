@@ -282,7 +282,8 @@ class MetricsConfig(_Strict):
     stall_k_sd: float = Field(3.0, gt=0, description="Stall detection threshold in baseline SDs.")
     stall_m_frames: int = Field(3, ge=1, description="Consecutive frames above threshold to end the stall.")
     baseline_frames: int = Field(5, ge=2, description="Baseline frames when none precede uncaging.")
-    events: list[Literal["stall_end", "detachment", "hourglass", "local_rupture", "global_rupture"]] | None = (
+    events: list[Literal["stall_end", "detachment", "hourglass", "local_rupture", "global_rupture",
+                         "partial_slip"]] | None = (
         Field(None, description="Event detectors to run (None: those the boundary allows).")
     )
 

@@ -72,8 +72,9 @@ from gelstream.stream.sinks.truth_grid import extra_truth_scalars, truth_on_grid
 
 log = logging.getLogger(__name__)
 
-HDF5_SCHEMA_VERSION = 3
-"""3 (from 2): per-pair /piv/predictor_used, predictor_rejected, seed_used, seed_rejected (nothing else changed)."""
+HDF5_SCHEMA_VERSION = 4
+"""4 (from 3): ``/events`` may hold the kind ``partial_slip`` (a wall slip that stopped while the gel held; only
+when the scene lists it). 3 (from 2): per-pair /piv/predictor_used, predictor_rejected, seed_used, seed_rejected."""
 
 PIV_DEVIATIONS = ("predictor_used", "predictor_rejected", "seed_used", "seed_rejected")
 """Per-pair flags of what the PIV of that pair did beyond the run's settings (`piv_deviations`)."""

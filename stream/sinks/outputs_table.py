@@ -170,7 +170,8 @@ OUTPUTS: tuple[Output, ...] = (
     # events
     Output("events", "-", "detected events: kind, frame (when it happened, index), emitted_frame (the frame at "
            "whose arrival it was emitted live, index; -1 unknown), time_s (s since uncaging), confidence (1, in "
-           "[0.5, 1], docs/detection.md), detail (text); kind uncaging: t = 0 found from the data", "event"),
+           "[0.5, 1], docs/detection.md), detail (text); kind uncaging: t = 0 found from the data; kind "
+           "partial_slip (where the scene lists it): a wall slip that stopped while the gel held", "event"),
     # truth (simulated sources only)
     Output("truth/u", "px", f"true displacement along columns {_STEP} at the PIV window centres", "true u"),
     Output("truth/v", "px", f"true displacement along rows {_STEP} at the PIV window centres", "true v"),

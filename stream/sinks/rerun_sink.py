@@ -97,7 +97,7 @@ MAIN_SERIES_VIEWS = 4
 """The first views are shown side by side; the others are tabs."""
 MAP_VIEWS = ("hencky_areal_cum_field", "hencky_areal", "exx", "eyy", "exy")
 EVENT_MARKERS = {"uncaging": "Diamond", "stall_end": "Circle", "detachment": "Cross", "hourglass": "Square",
-                 "local_rupture": "Asterisk", "global_rupture": "Plus"}  # fmt: skip
+                 "local_rupture": "Asterisk", "global_rupture": "Plus", "partial_slip": "Up"}  # fmt: skip
 _EXTRA_LABELS = {"truth_hencky_areal_cum": "true areal Hencky strain, accumulated",
                  "truth_mean_areal_hencky": "true areal Hencky strain per step"}  # fmt: skip
 
