@@ -648,8 +648,8 @@ class WallDetachmentDetector:
                   f"{self.drift_px:+.3f}")
         if self.partial_slips:
             first = self.partial_slips[0]
-            detail += (f"; after {len(self.partial_slips)} partial slip(s) that stopped, the first at frame "
-                       f"{first.frame} ({first.slip_px:.2f} px)")
+            n = len(self.partial_slips)
+            detail += f"; after {n} partial slip(s), first at {first.frame} ({first.slip_px:.2f} px)"
         self.fired = Event("detachment", int(i), float(t), confidence_from_margin(margin), detail)
         return self.fired
 
