@@ -588,6 +588,118 @@ def piv_peaks_reference(corr, exclude) -> tuple[np.ndarray, ...]:
     return iy, ix, stencil, flat.max(axis=1)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _median_of(buf, k):
+    # median of buf[:k] (sorted in place by insertion; k <= 8), NaN when k == 0
+    for i in range(1, k):
+        x = buf[i]
+        j = i - 1
+        while j >= 0 and buf[j] > x:
+            buf[j + 1] = buf[j]
+            j -= 1
+        buf[j + 1] = x
+    if k == 0:
+        return np.nan
+    return 0.5 * (buf[(k - 1) // 2] + buf[k // 2])
+
+
+@numba.njit(cache=True, nogil=True)
+def _piv_neighbour_median(f, med, res, count):
+    ny, nx = f.shape
+    p = np.full((ny + 2, nx + 2), np.nan)
+    for i in range(ny):
+        for j in range(nx):
+            p[i + 1, j + 1] = f[i, j]
+    three = np.float32(3.0)
+    two = np.float32(2.0)
+    if ny > 2:
+        for j in range(nx):
+            p[0, j + 1] = three * f[1, j] - two * f[2, j]
+            p[ny + 1, j + 1] = three * f[ny - 2, j] - two * f[ny - 3, j]
+    if nx > 2:
+        for i in range(ny):
+            p[i + 1, 0] = three * f[i, 1] - two * f[i, 2]
+            p[i + 1, nx + 1] = three * f[i, nx - 2] - two * f[i, nx - 3]
+    buf = np.empty(8)
+    for i in range(ny):
+        for j in range(nx):
+            k = 0
+            for di in range(3):
+                for dj in range(3):
+                    if di == 1 and dj == 1:
+                        continue
+                    x = p[i + di, j + dj]
+                    if math.isfinite(x):
+                        buf[k] = x
+                        k += 1
+            count[i, j] = k
+            m = _median_of(buf, k)
+            med[i, j] = m
+            kr = 0
+            for di in range(3):
+                for dj in range(3):
+                    if di == 1 and dj == 1:
+                        continue
+                    x = abs(p[i + di, j + dj] - m)
+                    if math.isfinite(x):
+                        buf[kr] = x
+                        kr += 1
+            res[i, j] = _median_of(buf, kr)
+
+
+def piv_neighbour_median(f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Median of the finite 8-neighbours of each vector, the median of their residuals, and their count.
+
+    Neighbours beyond the edge are extrapolated linearly from the next two rows/columns (not from
+    the vector itself), so a gradient does not fail the median test at the frame edge; corners have none.
+
+    Parameters
+    ----------
+    f : numpy.ndarray
+        2-D float32 field, NaN where there is no vector.
+
+    Returns
+    -------
+    med, res : numpy.ndarray
+        float64, NaN where no neighbour is finite.
+    count : numpy.ndarray
+        int64, finite neighbours.
+    """
+    f = np.ascontiguousarray(f, np.float32)
+    med = np.empty(f.shape, np.float64)
+    res = np.empty(f.shape, np.float64)
+    count = np.empty(f.shape, np.int64)
+    _piv_neighbour_median(f, med, res, count)
+    return med, res, count
+
+
+def nanmedian_last(a: np.ndarray) -> np.ndarray:
+    """``nanmedian`` along the last axis without warnings (NaN where every entry is NaN)."""
+    s = np.sort(a, axis=-1)  # NaN sort last
+    k = np.isfinite(a).sum(axis=-1)
+    lo = np.take_along_axis(s, np.maximum((k - 1) // 2, 0)[..., None], -1)[..., 0]
+    hi = np.take_along_axis(s, np.maximum(k // 2, 0)[..., None], -1)[..., 0]
+    return np.where(k > 0, 0.5 * (lo + hi), np.nan)
+
+
+def piv_neighbour_median_reference(f) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Plain-numpy reference of `piv_neighbour_median` (padded copy, stacked neighbours, sorted)."""
+    f = np.asarray(f, np.float32)
+    ny, nx = f.shape
+    p = np.pad(f.astype(np.float64), 1, constant_values=np.nan)
+    if ny > 2:
+        p[0, 1:-1], p[-1, 1:-1] = 3 * f[1] - 2 * f[2], 3 * f[-2] - 2 * f[-3]
+    if nx > 2:
+        p[1:-1, 0], p[1:-1, -1] = 3 * f[:, 1] - 2 * f[:, 2], 3 * f[:, -2] - 2 * f[:, -3]
+    nb = np.stack(
+        [p[1 + di : 1 + di + ny, 1 + dj : 1 + dj + nx] for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj], axis=-1
+    )
+    med = nanmedian_last(nb)
+    with np.errstate(invalid="ignore"):
+        res = nanmedian_last(np.abs(nb - med[..., None]))
+    return med, res, np.isfinite(nb).sum(axis=-1)
+
+
 @numba.njit(cache=True, nogil=True, parallel=True)
 def _piv_structure_blocks(img, r0, c0, st, out):
     h, w = img.shape
@@ -716,6 +828,7 @@ def warm_up() -> float:
     piv_structure_blocks(img, 0, 0, 2, 2, 2)
     piv_laplace_diff(img, 3)
     piv_peaks(np.zeros((1, 8, 8), np.float32), 2)
+    piv_neighbour_median(img[:3, :3])
     piv_block_moments(img, 0.0, 0, 0, 2, 2, 4)
     spec = np.zeros((1, 4, 3), np.complex64)
     piv_cross_spectrum(spec, spec, True)

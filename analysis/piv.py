@@ -44,9 +44,14 @@ def _as_frame(name: str, frame: Any) -> np.ndarray:
     return arr.astype(np.float32, copy=False)
 
 
-def _prepare(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Finite copies of the frames and the 0/1 weight of usable pixels (None when all are usable)."""
-    if mask is None and np.isfinite(np.sum(a, dtype=np.float64)) and np.isfinite(np.sum(b, dtype=np.float64)):
+def _prepare(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None, *,
+             finite: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Finite copies of the frames and the 0/1 weight of usable pixels (None when all are usable).
+
+    ``finite``: the frames are known to be finite (they came as integers), so they are not checked.
+    """
+    if mask is None and (finite or (np.isfinite(np.sum(a, dtype=np.float64))
+                                    and np.isfinite(np.sum(b, dtype=np.float64)))):
         return a, b, None  # one NaN or inf makes the sum non-finite (float32 frames cannot overflow a float64 sum)
     fa, fb = np.isfinite(a), np.isfinite(b)
     ok = fa & fb
@@ -366,7 +371,8 @@ min_peak_ratio, min_correlation, replace :
         if mask.shape != a.shape:
             raise InputError(f"mask has shape {mask.shape}: give a bool array of the frame shape {a.shape}")
     settings = {**s.as_dict(), "preset": preset, "predictor_used": False}
-    a, b, weight = _prepare(a, b, mask)
+    integers = all(np.asarray(f).dtype.kind in "iub" for f in (frame_a, frame_b))
+    a, b, weight = _prepare(a, b, mask, finite=integers)
     if s.engine != "piv":
         from .optical_flow import optical_flow
 

@@ -15,36 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .kernels import piv_fill_invalid
-
-
-def _neighbour_median(f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Median of the finite 8-neighbours, the residuals' median, and the neighbour count."""
-    ny, nx = f.shape
-    p = np.pad(f.astype(np.float64), 1, constant_values=np.nan)
-    # neighbours beyond the edge by linear extrapolation from the next two rows/columns (not from the
-    # tested vector itself), so a gradient does not fail the test at the frame edge
-    if ny > 2:
-        p[0, 1:-1], p[-1, 1:-1] = 3 * f[1] - 2 * f[2], 3 * f[-2] - 2 * f[-3]
-    if nx > 2:
-        p[1:-1, 0], p[1:-1, -1] = 3 * f[:, 1] - 2 * f[:, 2], 3 * f[:, -2] - 2 * f[:, -3]
-    nb = np.stack(
-        [p[1 + di : 1 + di + ny, 1 + dj : 1 + dj + nx] for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj], axis=-1
-    )
-    med = _nanmedian_last(nb)
-    res = _nanmedian_last(np.abs(nb - med[..., None]))
-    count = np.isfinite(nb).sum(axis=-1)
-    return med, res, count
-
-
-def _nanmedian_last(a: np.ndarray) -> np.ndarray:
-    """``nanmedian`` along the last axis without warnings (NaN where every entry is NaN)."""
-    s = np.sort(a, axis=-1)  # NaN sort last
-    k = np.isfinite(a).sum(axis=-1)
-    lo = np.take_along_axis(s, np.maximum((k - 1) // 2, 0)[..., None], -1)[..., 0]
-    hi = np.take_along_axis(s, np.maximum(k // 2, 0)[..., None], -1)[..., 0]
-    out = 0.5 * (lo + hi)
-    return np.where(k > 0, out, np.nan)
+from .kernels import piv_fill_invalid, piv_neighbour_median
 
 
 def normalized_median_outliers(
@@ -72,12 +43,12 @@ def normalized_median_outliers(
     out = np.zeros(u.shape, bool)
     for f in (u, v):
         g = np.where(valid, f, np.nan)
-        med, res, count = _neighbour_median(g)
+        med, res, count = piv_neighbour_median(g)
         with np.errstate(invalid="ignore"):
             r = np.abs(g - med) / (res + eps_px)
         out |= valid & (count > 0) & (r > threshold)
     if u.size > 1:
-        _, _, count = _neighbour_median(np.where(valid, 0.0, np.nan))
+        _, _, count = piv_neighbour_median(np.where(valid, np.float32(0), np.float32(np.nan)))
         out |= valid & (count == 0)
     return out
 

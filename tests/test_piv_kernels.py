@@ -92,13 +92,13 @@ def test_warm_up_loads_every_kernel_with_the_types_piv_uses():
     assert warm_up() >= 0.0
     for fn in (kernels._piv_warp, kernels._piv_zncc, kernels._piv_fill, kernels._synth_splat,
                kernels._piv_structure_blocks, kernels._piv_laplace_diff, kernels._piv_block_moments,
-               kernels._piv_cross_spectrum, kernels._piv_peak_neighbourhood):
+               kernels._piv_cross_spectrum, kernels._piv_peak_neighbourhood, kernels._piv_neighbour_median):
         assert fn.signatures, fn  # loaded (from the cache or compiled): a stage's first pair pays nothing
     a = np.random.default_rng(0).random((96, 96)).astype(np.float32)
     n_sigs = {fn: len(fn.signatures) for fn in (kernels._piv_warp, kernels._piv_zncc, kernels._piv_fill,
                                                 kernels._piv_structure_blocks, kernels._piv_laplace_diff,
                                                 kernels._piv_block_moments, kernels._piv_cross_spectrum,
-                                                kernels._piv_peak_neighbourhood)}
+                                                kernels._piv_peak_neighbourhood, kernels._piv_neighbour_median)}
     from gelstream.analysis import piv
 
     piv(a, np.roll(a, 1, axis=1), preset="fast")
@@ -173,3 +173,14 @@ def test_peaks_match_reference_including_wrapped_neighbourhoods_and_nan():
     for g, r in zip(got, ref, strict=True):
         np.testing.assert_array_equal(g, r)
     assert (got[0][0], got[1][0]) == (0, 15)
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 5), (2, 7), (3, 3), (9, 12)])
+def test_neighbour_median_matches_reference_with_holes_and_edges(shape):
+    rng = np.random.default_rng(10)
+    f = rng.normal(size=shape).astype(np.float32)
+    f[rng.random(shape) < 0.3] = np.nan
+    got = kernels.piv_neighbour_median(f)
+    ref = kernels.piv_neighbour_median_reference(f)
+    for g, r in zip(got, ref, strict=True):
+        np.testing.assert_allclose(g, r, rtol=1e-6, atol=1e-7, equal_nan=True)

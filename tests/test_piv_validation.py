@@ -2,7 +2,8 @@
 
 import numpy as np
 
-from gelstream.analysis.piv_validation import _nanmedian_last, normalized_median_outliers, replace_invalid
+from gelstream.analysis.kernels import nanmedian_last
+from gelstream.analysis.piv_validation import normalized_median_outliers, replace_invalid
 
 
 def linear_field(ny=12, nx=14):
@@ -34,7 +35,7 @@ def test_nanmedian_matches_numpy_without_warnings():
     a = rng.normal(size=(50, 8))
     a[rng.random(a.shape) < 0.4] = np.nan
     a[0] = np.nan
-    got = _nanmedian_last(a)
+    got = nanmedian_last(a)  # the median of the reference of the validation kernel
     assert np.isnan(got[0])
     np.testing.assert_allclose(got[1:], np.nanmedian(a[1:], axis=-1))
 
