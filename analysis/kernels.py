@@ -449,40 +449,49 @@ def piv_warp_cubic_reference(img, gu, gv, *, x0, y0, step_x, step_y, bspline=Fal
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def _piv_block_moments(img, off, r0, c0, st, out):
+def _piv_block_moments(img, off, r0, c0, st, out, centred):
     nby, nbx = out.shape[1], out.shape[2]
     for bi in numba.prange(nby):
         for bj in range(nbx):
             s1 = 0.0
             s2 = 0.0
-            for r in range(r0 + bi * st, r0 + (bi + 1) * st):
-                for c in range(c0 + bj * st, c0 + (bj + 1) * st):
-                    x = img[r, c] - off
+            for r in range(bi * st, (bi + 1) * st):
+                for c in range(bj * st, (bj + 1) * st):
+                    x = img[r0 + r, c0 + c] - off
+                    centred[r, c] = x
                     s1 += x
                     s2 += x * x
             out[0, bi, bj] = s1
             out[1, bi, bj] = s2
 
 
-def piv_block_moments(img: np.ndarray, off: float, r0: int, c0: int, nby: int, nbx: int, step: int) -> np.ndarray:
-    """Sums of ``x`` and ``x²`` (``x = img - off``) over ``step`` x ``step`` blocks, in one pass.
+def piv_block_moments(
+    img: np.ndarray, off: float, r0: int, c0: int, nby: int, nbx: int, step: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``x = img - off`` over ``nby*step`` x ``nbx*step`` pixels from ``(r0, c0)``, and its block sums of x and x².
 
-    Block ``(bi, bj)`` covers rows ``r0 + bi*step ...`` and columns ``c0 + bj*step ...``.
+    One pass: the offset frame (what the FFT transforms) and the sums of ``x`` and ``x²`` over every
+    ``step`` x ``step`` block (the windows' means and energies).
 
     Returns
     -------
-    numpy.ndarray
+    sums : numpy.ndarray
         float64 ``(2, nby, nbx)``.
+    centred : numpy.ndarray
+        float32 ``(nby*step, nbx*step)``: ``img[r0:, c0:] - off``.
     """
     out = np.empty((2, nby, nbx), np.float64)
-    _piv_block_moments(np.ascontiguousarray(img, np.float32), float(off), int(r0), int(c0), int(step), out)
-    return out
+    centred = np.empty((nby * step, nbx * step), np.float32)
+    _piv_block_moments(np.ascontiguousarray(img, np.float32), np.float32(off), int(r0), int(c0), int(step), out,
+                       centred)
+    return out, centred
 
 
 def piv_block_moments_reference(img, off, r0, c0, nby, nbx, step) -> np.ndarray:
     """Plain-numpy reference of `piv_block_moments` (reshaped sums in float64)."""
-    x = np.asarray(img, np.float64)[r0 : r0 + nby * step, c0 : c0 + nbx * step] - off
-    return np.stack([f.reshape(nby, step, nbx, step).sum(axis=(1, 3)) for f in (x, x * x)])
+    x = np.asarray(img, np.float32)[r0 : r0 + nby * step, c0 : c0 + nbx * step] - np.float32(off)
+    x64 = x.astype(np.float64)
+    return np.stack([f.reshape(nby, step, nbx, step).sum(axis=(1, 3)) for f in (x64, x64 * x64)]), x
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)

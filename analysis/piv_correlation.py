@@ -221,11 +221,10 @@ def _window_transforms(img: np.ndarray, grid: Grid, wt: np.ndarray | None, worke
     if wt is not None or grid.window % grid.step or grid.ny == 0 or grid.nx == 0:
         c, e = _centred(extract_windows(img, grid), wt)
         return scipy.fft.rfft2(c, workers=workers), e
-    off = np.float32(np.mean(img[:: max(1, img.shape[0] // 64), :: max(1, img.shape[1] // 64)], dtype=np.float64))
-    f = scipy.fft.rfft2(extract_windows(img - off, grid), workers=workers)
-    f[..., 0, 0] = 0
+    off = np.mean(img[:: max(1, img.shape[0] // 64), :: max(1, img.shape[1] // 64)], dtype=np.float64)
     k = grid.window // grid.step
-    s1, s2 = window_sums_from_blocks(
-        piv_block_moments(img, off, grid.oy, grid.ox, grid.ny + k - 1, grid.nx + k - 1, grid.step), k
-    )
+    sums, x = piv_block_moments(img, off, grid.oy, grid.ox, grid.ny + k - 1, grid.nx + k - 1, grid.step)
+    f = scipy.fft.rfft2(extract_windows(x, Grid(grid.window, grid.step, 0, 0, grid.ny, grid.nx)), workers=workers)
+    f[..., 0, 0] = 0
+    s1, s2 = window_sums_from_blocks(sums, k)
     return f, np.maximum(s2 - s1 * s1 / float(grid.window**2), 0.0).astype(np.float32)

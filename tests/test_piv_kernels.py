@@ -147,9 +147,11 @@ def test_laplace_diff_matches_reference(shape, stride):
 
 def test_block_moments_match_reference():
     img = (np.random.default_rng(7).random((45, 52), dtype=np.float32) * 300).astype(np.float32)
-    got = kernels.piv_block_moments(img, 150.0, 3, 2, 4, 5, 8)
-    ref = kernels.piv_block_moments_reference(img, 150.0, 3, 2, 4, 5, 8)
+    got, x = kernels.piv_block_moments(img, 150.0, 3, 2, 4, 5, 8)
+    ref, x_ref = kernels.piv_block_moments_reference(img, 150.0, 3, 2, 4, 5, 8)
     np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-3)
+    np.testing.assert_array_equal(x, x_ref)
+    assert x.shape == (32, 40)
 
 
 @pytest.mark.parametrize("half_shift", [False, True])
