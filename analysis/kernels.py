@@ -449,40 +449,49 @@ def piv_warp_cubic_reference(img, gu, gv, *, x0, y0, step_x, step_y, bspline=Fal
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def _piv_block_moments(img, off, r0, c0, st, out):
+def _piv_block_moments(img, off, r0, c0, st, out, centred):
     nby, nbx = out.shape[1], out.shape[2]
     for bi in numba.prange(nby):
         for bj in range(nbx):
             s1 = 0.0
             s2 = 0.0
-            for r in range(r0 + bi * st, r0 + (bi + 1) * st):
-                for c in range(c0 + bj * st, c0 + (bj + 1) * st):
-                    x = img[r, c] - off
+            for r in range(bi * st, (bi + 1) * st):
+                for c in range(bj * st, (bj + 1) * st):
+                    x = img[r0 + r, c0 + c] - off
+                    centred[r, c] = x
                     s1 += x
                     s2 += x * x
             out[0, bi, bj] = s1
             out[1, bi, bj] = s2
 
 
-def piv_block_moments(img: np.ndarray, off: float, r0: int, c0: int, nby: int, nbx: int, step: int) -> np.ndarray:
-    """Sums of ``x`` and ``x²`` (``x = img - off``) over ``step`` x ``step`` blocks, in one pass.
+def piv_block_moments(
+    img: np.ndarray, off: float, r0: int, c0: int, nby: int, nbx: int, step: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``x = img - off`` over ``nby*step`` x ``nbx*step`` pixels from ``(r0, c0)``, and its block sums of x and x².
 
-    Block ``(bi, bj)`` covers rows ``r0 + bi*step ...`` and columns ``c0 + bj*step ...``.
+    One pass: the offset frame (what the FFT transforms) and the sums of ``x`` and ``x²`` over every
+    ``step`` x ``step`` block (the windows' means and energies).
 
     Returns
     -------
-    numpy.ndarray
+    sums : numpy.ndarray
         float64 ``(2, nby, nbx)``.
+    centred : numpy.ndarray
+        float32 ``(nby*step, nbx*step)``: ``img[r0:, c0:] - off``.
     """
     out = np.empty((2, nby, nbx), np.float64)
-    _piv_block_moments(np.ascontiguousarray(img, np.float32), float(off), int(r0), int(c0), int(step), out)
-    return out
+    centred = np.empty((nby * step, nbx * step), np.float32)
+    _piv_block_moments(np.ascontiguousarray(img, np.float32), np.float32(off), int(r0), int(c0), int(step), out,
+                       centred)
+    return out, centred
 
 
 def piv_block_moments_reference(img, off, r0, c0, nby, nbx, step) -> np.ndarray:
     """Plain-numpy reference of `piv_block_moments` (reshaped sums in float64)."""
-    x = np.asarray(img, np.float64)[r0 : r0 + nby * step, c0 : c0 + nbx * step] - off
-    return np.stack([f.reshape(nby, step, nbx, step).sum(axis=(1, 3)) for f in (x, x * x)])
+    x = np.asarray(img, np.float32)[r0 : r0 + nby * step, c0 : c0 + nbx * step] - np.float32(off)
+    x64 = x.astype(np.float64)
+    return np.stack([f.reshape(nby, step, nbx, step).sum(axis=(1, 3)) for f in (x64, x64 * x64)]), x
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
@@ -586,6 +595,118 @@ def piv_peaks_reference(corr, exclude) -> tuple[np.ndarray, ...]:
     ey, ex = (iy[:, None] + e) % w, (ix[:, None] + e) % w
     corr[rows[:, :, None], ey[:, :, None], ex[:, None, :]] = -np.inf
     return iy, ix, stencil, flat.max(axis=1)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _median_of(buf, k):
+    # median of buf[:k] (sorted in place by insertion; k <= 8), NaN when k == 0
+    for i in range(1, k):
+        x = buf[i]
+        j = i - 1
+        while j >= 0 and buf[j] > x:
+            buf[j + 1] = buf[j]
+            j -= 1
+        buf[j + 1] = x
+    if k == 0:
+        return np.nan
+    return 0.5 * (buf[(k - 1) // 2] + buf[k // 2])
+
+
+@numba.njit(cache=True, nogil=True)
+def _piv_neighbour_median(f, med, res, count):
+    ny, nx = f.shape
+    p = np.full((ny + 2, nx + 2), np.nan)
+    for i in range(ny):
+        for j in range(nx):
+            p[i + 1, j + 1] = f[i, j]
+    three = np.float32(3.0)
+    two = np.float32(2.0)
+    if ny > 2:
+        for j in range(nx):
+            p[0, j + 1] = three * f[1, j] - two * f[2, j]
+            p[ny + 1, j + 1] = three * f[ny - 2, j] - two * f[ny - 3, j]
+    if nx > 2:
+        for i in range(ny):
+            p[i + 1, 0] = three * f[i, 1] - two * f[i, 2]
+            p[i + 1, nx + 1] = three * f[i, nx - 2] - two * f[i, nx - 3]
+    buf = np.empty(8)
+    for i in range(ny):
+        for j in range(nx):
+            k = 0
+            for di in range(3):
+                for dj in range(3):
+                    if di == 1 and dj == 1:
+                        continue
+                    x = p[i + di, j + dj]
+                    if math.isfinite(x):
+                        buf[k] = x
+                        k += 1
+            count[i, j] = k
+            m = _median_of(buf, k)
+            med[i, j] = m
+            kr = 0
+            for di in range(3):
+                for dj in range(3):
+                    if di == 1 and dj == 1:
+                        continue
+                    x = abs(p[i + di, j + dj] - m)
+                    if math.isfinite(x):
+                        buf[kr] = x
+                        kr += 1
+            res[i, j] = _median_of(buf, kr)
+
+
+def piv_neighbour_median(f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Median of the finite 8-neighbours of each vector, the median of their residuals, and their count.
+
+    Neighbours beyond the edge are extrapolated linearly from the next two rows/columns (not from
+    the vector itself), so a gradient does not fail the median test at the frame edge; corners have none.
+
+    Parameters
+    ----------
+    f : numpy.ndarray
+        2-D float32 field, NaN where there is no vector.
+
+    Returns
+    -------
+    med, res : numpy.ndarray
+        float64, NaN where no neighbour is finite.
+    count : numpy.ndarray
+        int64, finite neighbours.
+    """
+    f = np.ascontiguousarray(f, np.float32)
+    med = np.empty(f.shape, np.float64)
+    res = np.empty(f.shape, np.float64)
+    count = np.empty(f.shape, np.int64)
+    _piv_neighbour_median(f, med, res, count)
+    return med, res, count
+
+
+def nanmedian_last(a: np.ndarray) -> np.ndarray:
+    """``nanmedian`` along the last axis without warnings (NaN where every entry is NaN)."""
+    s = np.sort(a, axis=-1)  # NaN sort last
+    k = np.isfinite(a).sum(axis=-1)
+    lo = np.take_along_axis(s, np.maximum((k - 1) // 2, 0)[..., None], -1)[..., 0]
+    hi = np.take_along_axis(s, np.maximum(k // 2, 0)[..., None], -1)[..., 0]
+    return np.where(k > 0, 0.5 * (lo + hi), np.nan)
+
+
+def piv_neighbour_median_reference(f) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Plain-numpy reference of `piv_neighbour_median` (padded copy, stacked neighbours, sorted)."""
+    f = np.asarray(f, np.float32)
+    ny, nx = f.shape
+    p = np.pad(f.astype(np.float64), 1, constant_values=np.nan)
+    if ny > 2:
+        p[0, 1:-1], p[-1, 1:-1] = 3 * f[1] - 2 * f[2], 3 * f[-2] - 2 * f[-3]
+    if nx > 2:
+        p[1:-1, 0], p[1:-1, -1] = 3 * f[:, 1] - 2 * f[:, 2], 3 * f[:, -2] - 2 * f[:, -3]
+    nb = np.stack(
+        [p[1 + di : 1 + di + ny, 1 + dj : 1 + dj + nx] for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj], axis=-1
+    )
+    med = nanmedian_last(nb)
+    with np.errstate(invalid="ignore"):
+        res = nanmedian_last(np.abs(nb - med[..., None]))
+    return med, res, np.isfinite(nb).sum(axis=-1)
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
@@ -716,6 +837,7 @@ def warm_up() -> float:
     piv_structure_blocks(img, 0, 0, 2, 2, 2)
     piv_laplace_diff(img, 3)
     piv_peaks(np.zeros((1, 8, 8), np.float32), 2)
+    piv_neighbour_median(img[:3, :3])
     piv_block_moments(img, 0.0, 0, 0, 2, 2, 4)
     spec = np.zeros((1, 4, 3), np.complex64)
     piv_cross_spectrum(spec, spec, True)
