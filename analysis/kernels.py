@@ -448,6 +448,373 @@ def piv_warp_cubic_reference(img, gu, gv, *, x0, y0, step_x, step_y, bspline=Fal
     return out.astype(np.float32)
 
 
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _piv_block_moments(img, off, r0, c0, st, out, centred):
+    nby, nbx = out.shape[1], out.shape[2]
+    for bi in numba.prange(nby):
+        for bj in range(nbx):
+            s1 = 0.0
+            s2 = 0.0
+            for r in range(bi * st, (bi + 1) * st):
+                for c in range(bj * st, (bj + 1) * st):
+                    x = img[r0 + r, c0 + c] - off
+                    centred[r, c] = x
+                    s1 += x
+                    s2 += x * x
+            out[0, bi, bj] = s1
+            out[1, bi, bj] = s2
+
+
+def piv_block_moments(
+    img: np.ndarray, off: float, r0: int, c0: int, nby: int, nbx: int, step: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``x = img - off`` over ``nby*step`` x ``nbx*step`` pixels from ``(r0, c0)``, and its block sums of x and x².
+
+    One pass: the offset frame (what the FFT transforms) and the sums of ``x`` and ``x²`` over every
+    ``step`` x ``step`` block (the windows' means and energies).
+
+    Returns
+    -------
+    sums : numpy.ndarray
+        float64 ``(2, nby, nbx)``.
+    centred : numpy.ndarray
+        float32 ``(nby*step, nbx*step)``: ``img[r0:, c0:] - off``.
+    """
+    out = np.empty((2, nby, nbx), np.float64)
+    centred = np.empty((nby * step, nbx * step), np.float32)
+    _piv_block_moments(np.ascontiguousarray(img, np.float32), np.float32(off), int(r0), int(c0), int(step), out,
+                       centred)
+    return out, centred
+
+
+def piv_block_moments_reference(img, off, r0, c0, nby, nbx, step) -> np.ndarray:
+    """Plain-numpy reference of `piv_block_moments` (reshaped sums in float64)."""
+    x = np.asarray(img, np.float32)[r0 : r0 + nby * step, c0 : c0 + nbx * step] - np.float32(off)
+    x64 = x.astype(np.float64)
+    return np.stack([f.reshape(nby, step, nbx, step).sum(axis=(1, 3)) for f in (x64, x64 * x64)]), x
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _piv_cross_spectrum(fb, fa, half_shift):
+    n, h, w = fb.shape
+    for k in numba.prange(n):
+        for i in range(h):
+            for j in range(w):
+                p = fb[k, i, j] * fa[k, i, j].conjugate()
+                fb[k, i, j] = -p if half_shift and (i + j) % 2 else p
+
+
+def piv_cross_spectrum(fb: np.ndarray, fa: np.ndarray, half_shift: bool) -> np.ndarray:
+    """``fb * conj(fa)`` in place in ``fb``, times ``(-1)^(i+j)`` when ``half_shift`` (complex64, one pass).
+
+    The sign puts zero lag at the middle of the inverse transform (a shift by half the period).
+
+    Parameters
+    ----------
+    fb, fa : numpy.ndarray
+        C-contiguous complex64 ``(n, rows, cols)`` spectra.
+    half_shift : bool
+        Multiply entry ``(i, j)`` by ``(-1)^(i+j)``.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``fb``.
+    """
+    if not (fb.flags.c_contiguous and fb.dtype == np.complex64):
+        raise ValueError("fb must be a C-contiguous complex64 array (it is written in place)")
+    _piv_cross_spectrum(fb, np.ascontiguousarray(fa, np.complex64), bool(half_shift))
+    return fb
+
+
+def piv_cross_spectrum_reference(fb, fa, half_shift) -> np.ndarray:
+    """Plain-numpy reference of `piv_cross_spectrum` (a new array)."""
+    out = fb * np.conj(fa)
+    if half_shift:
+        i, j = np.indices(fb.shape[-2:])
+        out = out * np.where((i + j) % 2, -1, 1).astype(np.float32)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _piv_peak_neighbourhood(corr, iy, ix, exclude, stencil):
+    n, w, _ = corr.shape
+    for k in range(n):
+        py, px = iy[k], ix[k]
+        for a in range(3):
+            r = (py - 1 + a) % w
+            for b in range(3):
+                stencil[k, a, b] = corr[k, r, (px - 1 + b) % w]
+        for a in range(-exclude, exclude + 1):
+            r = (py + a) % w
+            for b in range(-exclude, exclude + 1):
+                corr[k, r, (px + b) % w] = -np.inf
+
+
+def piv_peaks(corr: np.ndarray, exclude: int) -> tuple[np.ndarray, ...]:
+    """Highest value of each correlation plane, its 3 x 3 neighbourhood and the highest value away from it.
+
+    The maxima by ``numpy.argmax`` and ``max`` (vectorised); the neighbourhoods (a few values per
+    plane, which numpy could only reach by fancy indexing) by a kernel.
+
+    Parameters
+    ----------
+    corr : numpy.ndarray
+        float32 C-contiguous ``(n, w, w)`` planes (circular: neighbourhoods wrap around); overwritten:
+        the ``(2*exclude+1)²`` neighbourhood of each peak is set to ``-inf``.
+    exclude : int
+        Half-width of the neighbourhood of the peak left out of the second peak.
+
+    Returns
+    -------
+    iy, ix : numpy.ndarray
+        int64 row and column of the first maximum (of the first NaN, as ``numpy.argmax``).
+    stencil : numpy.ndarray
+        float32 ``(n, 3, 3)``, the values around it.
+    second : numpy.ndarray
+        float32, the maximum outside the neighbourhood.
+    """
+    n, w, _ = corr.shape
+    flat = corr.reshape(n, w * w)  # a view (C-contiguous), so the kernel's writes are seen by max below
+    iy, ix = np.divmod(np.argmax(flat, axis=1), w)
+    stencil = np.empty((n, 3, 3), np.float32)
+    _piv_peak_neighbourhood(corr, iy, ix, int(exclude), stencil)
+    return iy, ix, stencil, flat.max(axis=1)
+
+
+def piv_peaks_reference(corr, exclude) -> tuple[np.ndarray, ...]:
+    """Plain-numpy reference of `piv_peaks` (argmax, fancy indexing, the neighbourhood set to -inf)."""
+    n, w, _ = corr.shape
+    flat = corr.reshape(n, w * w)
+    iy, ix = np.divmod(np.argmax(flat, axis=1), w)
+    rows = np.arange(n)[:, None]
+    offs = np.arange(-1, 2)
+    yy, xx = (iy[:, None] + offs) % w, (ix[:, None] + offs) % w
+    stencil = corr[rows[:, :, None], yy[:, :, None], xx[:, None, :]]
+    e = np.arange(-exclude, exclude + 1)
+    ey, ex = (iy[:, None] + e) % w, (ix[:, None] + e) % w
+    corr[rows[:, :, None], ey[:, :, None], ex[:, None, :]] = -np.inf
+    return iy, ix, stencil, flat.max(axis=1)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _median_of(buf, k):
+    # median of buf[:k] (sorted in place by insertion; k <= 8), NaN when k == 0
+    for i in range(1, k):
+        x = buf[i]
+        j = i - 1
+        while j >= 0 and buf[j] > x:
+            buf[j + 1] = buf[j]
+            j -= 1
+        buf[j + 1] = x
+    if k == 0:
+        return np.nan
+    return 0.5 * (buf[(k - 1) // 2] + buf[k // 2])
+
+
+@numba.njit(cache=True, nogil=True)
+def _piv_neighbour_median(f, med, res, count):
+    ny, nx = f.shape
+    p = np.full((ny + 2, nx + 2), np.nan)
+    for i in range(ny):
+        for j in range(nx):
+            p[i + 1, j + 1] = f[i, j]
+    three = np.float32(3.0)
+    two = np.float32(2.0)
+    if ny > 2:
+        for j in range(nx):
+            p[0, j + 1] = three * f[1, j] - two * f[2, j]
+            p[ny + 1, j + 1] = three * f[ny - 2, j] - two * f[ny - 3, j]
+    if nx > 2:
+        for i in range(ny):
+            p[i + 1, 0] = three * f[i, 1] - two * f[i, 2]
+            p[i + 1, nx + 1] = three * f[i, nx - 2] - two * f[i, nx - 3]
+    buf = np.empty(8)
+    for i in range(ny):
+        for j in range(nx):
+            k = 0
+            for di in range(3):
+                for dj in range(3):
+                    if di == 1 and dj == 1:
+                        continue
+                    x = p[i + di, j + dj]
+                    if math.isfinite(x):
+                        buf[k] = x
+                        k += 1
+            count[i, j] = k
+            m = _median_of(buf, k)
+            med[i, j] = m
+            kr = 0
+            for di in range(3):
+                for dj in range(3):
+                    if di == 1 and dj == 1:
+                        continue
+                    x = abs(p[i + di, j + dj] - m)
+                    if math.isfinite(x):
+                        buf[kr] = x
+                        kr += 1
+            res[i, j] = _median_of(buf, kr)
+
+
+def piv_neighbour_median(f: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Median of the finite 8-neighbours of each vector, the median of their residuals, and their count.
+
+    Neighbours beyond the edge are extrapolated linearly from the next two rows/columns (not from
+    the vector itself), so a gradient does not fail the median test at the frame edge; corners have none.
+
+    Parameters
+    ----------
+    f : numpy.ndarray
+        2-D float32 field, NaN where there is no vector.
+
+    Returns
+    -------
+    med, res : numpy.ndarray
+        float64, NaN where no neighbour is finite.
+    count : numpy.ndarray
+        int64, finite neighbours.
+    """
+    f = np.ascontiguousarray(f, np.float32)
+    med = np.empty(f.shape, np.float64)
+    res = np.empty(f.shape, np.float64)
+    count = np.empty(f.shape, np.int64)
+    _piv_neighbour_median(f, med, res, count)
+    return med, res, count
+
+
+def nanmedian_last(a: np.ndarray) -> np.ndarray:
+    """``nanmedian`` along the last axis without warnings (NaN where every entry is NaN)."""
+    s = np.sort(a, axis=-1)  # NaN sort last
+    k = np.isfinite(a).sum(axis=-1)
+    lo = np.take_along_axis(s, np.maximum((k - 1) // 2, 0)[..., None], -1)[..., 0]
+    hi = np.take_along_axis(s, np.maximum(k // 2, 0)[..., None], -1)[..., 0]
+    return np.where(k > 0, 0.5 * (lo + hi), np.nan)
+
+
+def piv_neighbour_median_reference(f) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Plain-numpy reference of `piv_neighbour_median` (padded copy, stacked neighbours, sorted)."""
+    f = np.asarray(f, np.float32)
+    ny, nx = f.shape
+    p = np.pad(f.astype(np.float64), 1, constant_values=np.nan)
+    if ny > 2:
+        p[0, 1:-1], p[-1, 1:-1] = 3 * f[1] - 2 * f[2], 3 * f[-2] - 2 * f[-3]
+    if nx > 2:
+        p[1:-1, 0], p[1:-1, -1] = 3 * f[:, 1] - 2 * f[:, 2], 3 * f[:, -2] - 2 * f[:, -3]
+    nb = np.stack(
+        [p[1 + di : 1 + di + ny, 1 + dj : 1 + dj + nx] for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj], axis=-1
+    )
+    med = nanmedian_last(nb)
+    with np.errstate(invalid="ignore"):
+        res = nanmedian_last(np.abs(nb - med[..., None]))
+    return med, res, np.isfinite(nb).sum(axis=-1)
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _piv_structure_blocks(img, r0, c0, st, out):
+    h, w = img.shape
+    nby, nbx = out.shape[1], out.shape[2]
+    for bi in numba.prange(nby):
+        for bj in range(nbx):
+            sxx = 0.0
+            syy = 0.0
+            sxy = 0.0
+            for ii in range(st):
+                r = 2 * (r0 + bi * st + ii)
+                rm = _mirror(r - 1, h)
+                rp = _mirror(r + 1, h)
+                for jj in range(st):
+                    c = 2 * (c0 + bj * st + jj)
+                    gx = 0.5 * (img[r, _mirror(c + 1, w)] - img[r, _mirror(c - 1, w)])
+                    gy = 0.5 * (img[rp, c] - img[rm, c])
+                    sxx += gx * gx
+                    syy += gy * gy
+                    sxy += gx * gy
+            out[0, bi, bj] = sxx
+            out[1, bi, bj] = syy
+            out[2, bi, bj] = sxy
+
+
+def piv_structure_blocks(img: np.ndarray, r0: int, c0: int, nby: int, nbx: int, step: int) -> np.ndarray:
+    """Block sums of the structure tensor's products, from central differences at every other pixel.
+
+    The gradient is sampled at the pixels ``(2i, 2j)`` (a quarter of them; the frame mirrored
+    reflect-101 at its edges); block ``(bi, bj)`` sums ``gx²``, ``gy²`` and ``gx gy`` over the samples
+    ``i`` in ``r0 + bi*step ... + step - 1`` and ``j`` likewise from ``c0``.
+
+    Parameters
+    ----------
+    img : numpy.ndarray
+        2-D float32 frame (finite).
+    r0, c0 : int
+        First sample row and column of the first block (in samples, i.e. half the pixel index).
+    nby, nbx : int
+        Number of blocks along rows and columns.
+    step : int
+        Block side, samples.
+
+    Returns
+    -------
+    numpy.ndarray
+        float64 ``(3, nby, nbx)``: the sums of ``gx²``, ``gy²``, ``gx gy``.
+    """
+    out = np.empty((3, nby, nbx), np.float64)
+    _piv_structure_blocks(np.ascontiguousarray(img, np.float32), int(r0), int(c0), int(step), out)
+    return out
+
+
+def piv_structure_blocks_reference(img, r0, c0, nby, nbx, step) -> np.ndarray:
+    """Plain-numpy reference of `piv_structure_blocks` (padded frame, strided differences, reshaped sums)."""
+    img = np.asarray(img, np.float64)
+    h, w = img.shape
+    p = np.pad(img, 1, mode="reflect")
+    gx = 0.5 * (p[1 : h + 1 : 2, 2 : w + 2 : 2] - p[1 : h + 1 : 2, 0:w:2])
+    gy = 0.5 * (p[2 : h + 2 : 2, 1 : w + 1 : 2] - p[0:h:2, 1 : w + 1 : 2])
+    sl = (slice(r0, r0 + nby * step), slice(c0, c0 + nbx * step))
+    return np.stack([(f[sl]).reshape(nby, step, nbx, step).sum(axis=(1, 3)) for f in (gx * gx, gy * gy, gx * gy)])
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _piv_laplace_diff(img, stride, out):
+    for i in numba.prange(out.shape[0]):
+        r = 1 + i * stride
+        for j in range(out.shape[1]):
+            c = 1 + j * stride
+            acc = (img[r - 1, c - 1] - 2.0 * img[r - 1, c] + img[r - 1, c + 1]
+                   - 2.0 * (img[r, c - 1] - 2.0 * img[r, c] + img[r, c + 1])
+                   + img[r + 1, c - 1] - 2.0 * img[r + 1, c] + img[r + 1, c + 1])
+            out[i, j] = abs(acc)
+
+
+def piv_laplace_diff(img: np.ndarray, stride: int) -> np.ndarray:
+    """``|img * L|`` (``L`` = [1, -2, 1]^T [1, -2, 1], Immerkaer's mask) at the pixels ``(1 + i*stride, 1 + j*stride)``.
+
+    Parameters
+    ----------
+    img : numpy.ndarray
+        2-D float32 frame, at least 3 x 3.
+    stride : int
+        Sample spacing, px.
+
+    Returns
+    -------
+    numpy.ndarray
+        float32 ``(ceil((rows-2)/stride), ceil((cols-2)/stride))``.
+    """
+    h, w = img.shape
+    out = np.empty((-(-(h - 2) // stride), -(-(w - 2) // stride)), np.float32)
+    _piv_laplace_diff(np.ascontiguousarray(img, np.float32), int(stride), out)
+    return out
+
+
+def piv_laplace_diff_reference(img, stride) -> np.ndarray:
+    """Plain-numpy reference of `piv_laplace_diff` (the full 2-D convolution, then every ``stride``-th pixel)."""
+    from scipy.signal import convolve2d
+
+    lap = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float64)
+    full = np.abs(convolve2d(np.asarray(img, np.float64), lap, mode="valid"))
+    return full[::stride, ::stride].astype(np.float32)
+
+
 # ----------------------------------------------------------------------------- start-up
 
 
@@ -467,4 +834,11 @@ def warm_up() -> float:
     piv_warp_cubic(img, np.zeros((2, 2)), np.zeros((2, 2)), x0=0.0, y0=0.0, step_x=4.0, step_y=4.0, bspline=True)
     piv_window_zncc(img, img, idx, idx, idx, idx, 4)
     piv_fill_invalid(img[:2, :2], img[:2, :2], np.ones((2, 2), bool), np.ones((2, 2), bool))
+    piv_structure_blocks(img, 0, 0, 2, 2, 2)
+    piv_laplace_diff(img, 3)
+    piv_peaks(np.zeros((1, 8, 8), np.float32), 2)
+    piv_neighbour_median(img[:3, :3])
+    piv_block_moments(img, 0.0, 0, 0, 2, 2, 4)
+    spec = np.zeros((1, 4, 3), np.complex64)
+    piv_cross_spectrum(spec, spec, True)
     return time.perf_counter() - t
