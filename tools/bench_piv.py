@@ -397,6 +397,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="only these real pair sets (default both)")
     ap.add_argument("--real-engines", nargs="*", default=None,
                     help=f"engines of the real-pair rows (default {' '.join(REAL_ENGINES)}; also e.g. balanced/w1)")
+    ap.add_argument("--engines", nargs="*", default=None,
+                    help=f"engines of the synthetic rows (default {' '.join(ENGINES + OPENPIV)})")
     ap.add_argument("--test5-pairs", type=int, default=None, help="pairs of the test5 sequence (default 10, quick 3)")
     args = ap.parse_args(argv)
     if args.predictor_step is not None:
@@ -417,7 +419,7 @@ def main(argv: list[str] | None = None) -> int:
     repeats = args.repeats or (2 if args.quick else 3)
     textures = {"particles": si.particle_pair, "filaments": si.filament_pair}
     textures = {k: v for k, v in textures.items() if args.textures is None or k in args.textures}
-    engines = ENGINES + ([] if args.no_openpiv else OPENPIV)
+    engines = args.engines or (ENGINES + ([] if args.no_openpiv else OPENPIV))
     results: list[dict[str, Any]] = []
     header = (
         f"{'size':>5} {'texture':9} {'field':13} {'engine':22} {'s/pair':>8} {'rms px':>8} {'bias px':>8} "
