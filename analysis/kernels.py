@@ -9,6 +9,7 @@ PIV kernels carry the prefix ``piv_``; synthetic-image kernels ``synth_``.
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numba
@@ -813,6 +814,20 @@ def piv_laplace_diff_reference(img, stride) -> np.ndarray:
     lap = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float64)
     full = np.abs(convolve2d(np.asarray(img, np.float64), lap, mode="valid"))
     return full[::stride, ::stride].astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- threads
+
+
+@contextlib.contextmanager
+def kernel_threads(n: int):
+    """Run the parallel kernels on at most ``n`` threads inside the block (numba's setting is per calling thread)."""
+    prev = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(prev)
 
 
 # ----------------------------------------------------------------------------- start-up

@@ -14,6 +14,7 @@ Convention: ``u(x, y)`` is the displacement, px, of the material at column
 from __future__ import annotations
 
 import dataclasses
+import os
 from typing import Any
 
 import cv2
@@ -21,7 +22,7 @@ import numpy as np
 
 from gelstream.errors import InputError
 
-from .kernels import piv_window_zncc
+from .kernels import kernel_threads, piv_window_zncc
 from .piv_correlation import Grid, correlate_windows, extract_windows, make_grid, offset_windows
 from .piv_deform import bspline_coefficients, resample_field, warp_frame
 from .piv_presets import PivSettings, resolve_settings
@@ -29,6 +30,30 @@ from .piv_subpixel import find_peaks
 from .piv_texture import correlatable_windows, failed_regions
 from .piv_validation import normalized_median_outliers, replace_invalid
 from .vectorfield import VectorField
+
+_BUSY_LOAD_PER_CORE = 1.5
+"""A machine whose 1-minute load average is at least this many runnable tasks per core is busy: one thread."""
+
+
+def threads_to_use(requested: int, *, load: float | None = None, cores: int | None = None) -> int:
+    """The threads a pair runs on: ``requested`` (``workers``), or one when the machine is busy.
+
+    On a loaded machine two threads that must meet at every FFT batch and kernel wait for each other:
+    measured on 2 cores at a load average of 14-17 (OpenPIV's real pairs, one process), one thread took
+    0.50 s per test5 pair against 0.68 s for two, and 1.72 s against 2.83 s on test4; on a quiet
+    machine two threads are faster. The result does not depend on the thread count.
+    """
+    if requested <= 1:
+        return 1
+    if load is None:
+        try:
+            load = os.getloadavg()[0]
+        except OSError:
+            return requested
+    if cores is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return requested if load < _BUSY_LOAD_PER_CORE * cores else 1
+
 
 _PEAK_RATIO_CAP = 1000.0
 _CONVERGING = 0.7
@@ -373,6 +398,14 @@ min_peak_ratio, min_correlation, replace :
     settings = {**s.as_dict(), "preset": preset, "predictor_used": False}
     integers = all(np.asarray(f).dtype.kind in "iub" for f in (frame_a, frame_b))
     a, b, weight = _prepare(a, b, mask, finite=integers)
+    threads = threads_to_use(s.workers)
+    s = dataclasses.replace(s, workers=threads)
+    with kernel_threads(threads):
+        return _engine(a, b, weight, predictor, s, settings)
+
+
+def _engine(a, b, weight, predictor, s: PivSettings, settings: dict) -> VectorField:
+    """`piv` on prepared frames (the threads already chosen)."""
     if s.engine != "piv":
         from .optical_flow import optical_flow
 

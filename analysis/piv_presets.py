@@ -100,7 +100,8 @@ class PivSettings:
     replace : bool
         Replace rejected vectors by their neighbours' mean (they stay ``valid=False``).
     workers : int
-        Threads for scipy.fft.
+        Threads for scipy.fft and the numba kernels; one when the machine is busy (a 1-minute load
+        average of at least 1.5 per core, `piv.threads_to_use`). The result does not depend on it.
     """
 
     engine: str = "piv"

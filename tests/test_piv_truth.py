@@ -186,3 +186,16 @@ def test_fast_places_its_windows_from_a_binned_64_px_pass_so_twenty_px_shifts_ar
     assert errors(r, p)[0] < 0.1
     single = piv(p.frame_a, p.frame_b, preset="fast", coarse_scale=1, windows=(32, 32))
     assert single.valid_fraction < 0.1  # what the 32 px first window of the old preset found
+
+
+def test_a_busy_machine_runs_one_thread_and_the_field_does_not_depend_on_it():
+    from gelstream.analysis.piv import threads_to_use
+
+    assert threads_to_use(2, load=0.8, cores=2) == 2
+    assert threads_to_use(2, load=3.0, cores=2) == 1  # 1.5 runnable tasks per core or more
+    assert threads_to_use(1, load=0.0, cores=16) == 1
+    pair = si.particle_pair((256, 256), si.uniform_field(1.3, -0.6), seed=3)
+    one = piv(pair.frame_a, pair.frame_b, workers=1)
+    two = piv(pair.frame_a, pair.frame_b, workers=2)
+    np.testing.assert_array_equal(one.u, two.u)
+    np.testing.assert_array_equal(one.valid, two.valid)
