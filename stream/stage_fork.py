@@ -42,8 +42,15 @@ COMMON = (
     "gelstream.stream.stage",
     "zmq.utils.monitor",
     "cv2",
+    # the aggregator's and the workers' (their analysis and PIV): imported once here, not in both
+    "scipy.fft",
+    "scipy.linalg",
+    "scipy.special",
+    "gelstream.analysis.piv_presets",
+    "gelstream.analysis.piv_subpixel",
 )
-"""What every stage imports (measured: the modules common to a replay's three stages)."""
+"""What the stages import in common (measured: every stage's modules of a replay; the aggregator's and the
+workers' shared part too)."""
 PRELOAD: dict[str, tuple[str, ...]] = {
     # the aggregator is forked first, after COMMON only: its own imports (h5py, the analysis, rerun) then
     # run on the other core while this process imports the source's and the workers' modules
