@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 import gelstream
+from gelstream.stream.stage_fork import START_ENV
 
 PACKAGE_DIRS = [Path(p) for p in gelstream.__path__] + [
     Path(__import__(f"gelstream.{sub}", fromlist=["x"]).__file__).parent for sub in ("analysis", "sim")
@@ -88,7 +89,8 @@ def _run_with_stages_seeing(shadow: Path, tmp_path: Path) -> subprocess.Complete
     from gelstream.tests.stream_helpers import write_scene
 
     scene = write_scene(tmp_path, n_frames=4, rerun=False)
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    # spawned stages: a forked stage runs the supervisor's own modules and cannot meet another copy
+    env = {**{k: v for k, v in os.environ.items() if k != "PYTHONPATH"}, START_ENV: "spawn"}
     return subprocess.run([sys.executable, "-P", "-c", PARENT, str(shadow), "run", str(scene), "--out",
                            str(tmp_path / "out")],
                           env=env, capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)

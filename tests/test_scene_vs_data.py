@@ -6,6 +6,7 @@ the detachment could never fire; ``uncaging_time_s = -1e300`` crashed the aggreg
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -110,8 +111,13 @@ def test_the_pipeline_gives_its_stages_the_scenes_wait(tmp_path):
     scene.write_text(f'interval_s = 1.0\n[source]\nkind = "folder_watch"\npath = "{watch}"\ntimeout_s = 400\n'
                      '[outputs]\nrerun = false\n')
     out = tmp_path / "out"
+    from gelstream.stream.stage_fork import START_ENV
+
+    # spawned stages, whose command lines /proc shows (a forked stage gets the same argv from the same code)
+    env = {**os.environ, START_ENV: "spawn"}
     proc = subprocess.Popen([sys.executable, "-m", "gelstream", "run", str(scene), "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True,
+                            env=env)
     try:
         log = out / "run.log"
         wait_for(lambda: log.exists() and "started worker-0 pid" in log.read_text(), timeout_s=60, what="stages")

@@ -4,16 +4,14 @@ from __future__ import annotations
 
 import os
 import re
-import signal
 import subprocess
 import sys
-import threading
 
 import pytest
 
 from gelstream.stream.sinks.readback import read_h5
-from gelstream.stream.stage_fork import START_ENV, can_fork, fork_stage
-from gelstream.tests.stream_helpers import pid_alive, wait_for, write_scene
+from gelstream.stream.stage_fork import START_ENV
+from gelstream.tests.stream_helpers import pid_alive, write_scene
 
 
 def _run(tmp_path, start: str | None) -> tuple[subprocess.CompletedProcess, str]:
@@ -45,37 +43,58 @@ def test_a_run_forks_its_stages_by_default_and_spawns_them_when_asked(tmp_path, 
     assert h5["frames"]["n_images"] == 6 and len(h5["frames"]["index"]) == 5
 
 
+def _in_a_fresh_interpreter(code: str, *args: str) -> None:
+    """Run ``code`` (its asserts) in a new interpreter: a test process may hold threads that forbid a fork."""
+    proc = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=180,
+                          stdin=subprocess.DEVNULL)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+
+NO_FORK_WITH_A_THREAD = """
+import threading
+from gelstream.stream.stage_fork import can_fork
+assert can_fork()
+release = threading.Event()
+th = threading.Thread(target=release.wait, daemon=True)
+th.start()
+try:
+    assert not can_fork()
+finally:
+    release.set()
+    th.join()
+"""
+
+
 def test_no_fork_while_another_thread_runs():
-    if not can_fork():
-        pytest.skip("this test process cannot fork anyway (threads or rerun loaded by earlier tests)")
-    release = threading.Event()
-    th = threading.Thread(target=release.wait, daemon=True)
-    th.start()
-    try:
-        assert not can_fork()
-    finally:
-        release.set()
-        th.join()
+    _in_a_fresh_interpreter(NO_FORK_WITH_A_THREAD)
+
+
+FORKED_STAGE = """
+import os, signal, sys
+from pathlib import Path
+from gelstream.stream.stage_fork import fork_stage
+from gelstream.tests.stream_helpers import pid_alive, wait_for
+
+log = Path(sys.argv[1])
+done = fork_stage(["scenes"], log)
+assert done.wait(timeout=60) == 0
+assert "demo" in log.read_text()  # `gelstream scenes` printed the built-in scenes into the log
+assert not pid_alive(done.pid)
+bad = fork_stage(["worker", "--credit", "0", "--endpoints", "work=ipc:///nonexistent"], log)
+assert bad.wait(timeout=60) == 2
+assert "--credit" in log.read_text().splitlines()[-1]  # the stage's one-line error, as on a terminal
+long = fork_stage(["worker", "--endpoints", "work=ipc:///nonexistent/w,collect=ipc:///nonexistent/c",
+                   "--first-contact-s", "60"], log)
+assert long.poll() is None
+# its own session: a terminal's Ctrl-C reaches the supervisor only
+wait_for(lambda: os.getsid(long.pid) == long.pid, timeout_s=10, what="the stage in its own session")
+long.kill()
+assert long.wait(timeout=10) == -signal.SIGKILL and not pid_alive(long.pid)
+"""
 
 
 def test_a_forked_stage_reports_its_status_its_output_and_a_kill(tmp_path):
-    if not can_fork():
-        pytest.skip("this test process cannot fork (threads or rerun loaded by earlier tests)")
-    log = tmp_path / "run.log"
-    done = fork_stage(["scenes"], log)
-    assert done.wait(timeout=60) == 0
-    assert "demo" in log.read_text()  # `gelstream scenes` printed the built-in scenes into the log
-    assert not pid_alive(done.pid)
-    bad = fork_stage(["worker", "--credit", "0", "--endpoints", "work=ipc:///nonexistent"], log)
-    assert bad.wait(timeout=60) == 2
-    assert "--credit" in log.read_text().splitlines()[-1]  # the stage's one-line error, as on a terminal
-    long = fork_stage(["worker", "--endpoints", "work=ipc:///nonexistent/w,collect=ipc:///nonexistent/c",
-                       "--first-contact-s", "60"], log)  # fmt: skip
-    assert long.poll() is None
-    # its own session: a terminal's Ctrl-C reaches the supervisor only
-    wait_for(lambda: os.getsid(long.pid) == long.pid, timeout_s=10, what="the stage in its own session")
-    long.kill()
-    assert long.wait(timeout=10) == -signal.SIGKILL and not pid_alive(long.pid)
+    _in_a_fresh_interpreter(FORKED_STAGE, str(tmp_path / "run.log"))
 
 
 def test_what_the_supervisor_imports_before_forking_leaves_it_forkable():
