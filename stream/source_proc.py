@@ -408,15 +408,19 @@ class _SourceStage:
     def _unsent(self, s: Send[Frame, bytes]) -> None:
         self.dispatch.unsent(s)
 
+    def _to_every_worker(self, parts: list[Any]) -> None:
+        """Send ``parts`` to every worker met, without waiting (a worker that cannot take it misses it)."""
+        for ident in list(self.names):
+            try:
+                self.router.send_multipart([ident, *parts], copy=False, flags=zmq.NOBLOCK)
+            except zmq.ZMQError:
+                pass
+
     def _heartbeats(self) -> None:
         if not self.heartbeat.due():
             return
         hb = doc_parts(Heartbeat(run_id=self.run_id, sender="source", wall_time=time.time()))
-        for ident in list(self.names):
-            try:
-                self.router.send_multipart([ident, *hb], copy=False, flags=zmq.NOBLOCK)
-            except zmq.ZMQError:
-                pass
+        self._to_every_worker(hb)
         try:
             self.push.send_multipart(hb, copy=False, flags=zmq.NOBLOCK)
         except zmq.Again:
@@ -460,11 +464,7 @@ class _SourceStage:
         bye = doc_parts(stop_doc)
         if not send_or_stop(self.push, bye, StopFlag(), timeout_s=wait_s):
             log.warning("the run-stop was not delivered: the aggregator took nothing for %.1f s", wait_s)
-        for ident in list(self.names):
-            try:
-                self.router.send_multipart([ident, *bye], copy=False, flags=zmq.NOBLOCK)
-            except zmq.ZMQError:
-                pass
+        self._to_every_worker(bye)
         try:
             self.source.close()
         except Exception as err:  # closing a source must not lose the run-stop
