@@ -98,8 +98,9 @@ def synth_splat_gaussians_reference(
 # ----------------------------------------------------------------------------- PIV
 
 
-@numba.njit(cache=True, nogil=True, parallel=True)
+@numba.njit(cache=True, nogil=True, parallel=True, fastmath={"reassoc"})
 def _piv_zncc(a, b, y0, x0, dy, dx, window, out):
+    # row slices (no 2-D index arithmetic) and reassociated sums: the loops vectorise
     h, w = a.shape
     for i in numba.prange(y0.size):
         ya, xa = y0[i], x0[i]
@@ -116,18 +117,22 @@ def _piv_zncc(a, b, y0, x0, dy, dx, window, out):
         sa = 0.0
         sb = 0.0
         for r in range(r0, r1):
-            for c in range(c0, c1):
-                sa += a[ya + r, xa + c]
-                sb += b[yb + r, xb + c]
+            ra = a[ya + r, xa + c0 : xa + c1]
+            rb = b[yb + r, xb + c0 : xb + c1]
+            for c in range(c1 - c0):
+                sa += ra[c]
+                sb += rb[c]
         ma = sa / n
         mb = sb / n
         sab = 0.0
         saa = 0.0
         sbb = 0.0
         for r in range(r0, r1):
-            for c in range(c0, c1):
-                pa = a[ya + r, xa + c] - ma
-                pb = b[yb + r, xb + c] - mb
+            ra = a[ya + r, xa + c0 : xa + c1]
+            rb = b[yb + r, xb + c0 : xb + c1]
+            for c in range(c1 - c0):
+                pa = ra[c] - ma
+                pb = rb[c] - mb
                 sab += pa * pb
                 saa += pa * pa
                 sbb += pb * pb
@@ -186,6 +191,71 @@ def piv_window_zncc_reference(a, b, y0, x0, dy, dx, window) -> np.ndarray:
         if den > 0:
             out[i] = (pa * pb).sum() / den
     return out
+
+
+@numba.njit(cache=True, nogil=True, parallel=True, fastmath={"reassoc"})
+def _piv_centred_windows(img, r0, c0, window, out, energy):
+    ny, nx = r0.shape
+    n = window * window
+    for i in numba.prange(ny):
+        for j in range(nx):
+            r, c = r0[i, j], c0[i, j]
+            s = 0.0
+            for p in range(window):
+                src = img[r + p, c : c + window]
+                for q in range(window):
+                    s += src[q]
+            m = np.float32(s / n)
+            e = 0.0
+            for p in range(window):
+                src = img[r + p, c : c + window]
+                dst = out[i, j, p]
+                for q in range(window):
+                    x = src[q] - m
+                    dst[q] = x
+                    e += x * x
+            energy[i, j] = e
+
+
+def piv_centred_windows(img: np.ndarray, r0: np.ndarray, c0: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Copies of the windows of ``img`` with top-left corners ``(r0, c0)``, each minus its mean, and their energies.
+
+    One pass over each window for its mean and one for the mean-free copy and ``sum (x - mean)²``
+    (what `numpy` does in three: the fancy-indexed copy, the mean, the centred copy).
+
+    Parameters
+    ----------
+    img : numpy.ndarray
+        2-D float32 image (finite).
+    r0, c0 : numpy.ndarray
+        int64 ``(ny, nx)`` corners; every window must lie inside ``img``.
+    window : int
+        Window side, px.
+
+    Returns
+    -------
+    windows : numpy.ndarray
+        float32 ``(ny, nx, window, window)``.
+    energy : numpy.ndarray
+        float32 ``(ny, nx)``.
+    """
+    r0 = np.ascontiguousarray(r0, np.int64)
+    c0 = np.ascontiguousarray(c0, np.int64)
+    h, w = img.shape
+    if r0.size and (r0.min() < 0 or c0.min() < 0 or r0.max() > h - window or c0.max() > w - window):
+        raise ValueError("every window must lie inside the image")
+    out = np.empty((*r0.shape, window, window), np.float32)
+    energy = np.empty(r0.shape, np.float64)
+    _piv_centred_windows(np.ascontiguousarray(img, np.float32), r0, c0, int(window), out, energy)
+    return out, energy.astype(np.float32)
+
+
+def piv_centred_windows_reference(img, r0, c0, window) -> tuple[np.ndarray, np.ndarray]:
+    """Plain-numpy reference of `piv_centred_windows` (fancy indexing of a sliding-window view)."""
+    win = np.lib.stride_tricks.sliding_window_view(np.asarray(img, np.float32), (window, window))[r0, c0]
+    mean = win.mean(axis=(-2, -1), keepdims=True, dtype=np.float64).astype(np.float32)
+    c = win - mean
+    return c, np.einsum("...ij,...ij->...", c, c, dtype=np.float64).astype(np.float32)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -449,7 +519,7 @@ def piv_warp_cubic_reference(img, gu, gv, *, x0, y0, step_x, step_y, bspline=Fal
     return out.astype(np.float32)
 
 
-@numba.njit(cache=True, nogil=True, parallel=True)
+@numba.njit(cache=True, nogil=True, parallel=True, fastmath={"reassoc"})
 def _piv_block_moments(img, off, r0, c0, st, out, centred):
     nby, nbx = out.shape[1], out.shape[2]
     for bi in numba.prange(nby):
@@ -457,9 +527,11 @@ def _piv_block_moments(img, off, r0, c0, st, out, centred):
             s1 = 0.0
             s2 = 0.0
             for r in range(bi * st, (bi + 1) * st):
-                for c in range(bj * st, (bj + 1) * st):
-                    x = img[r0 + r, c0 + c] - off
-                    centred[r, c] = x
+                src = img[r0 + r, c0 + bj * st : c0 + (bj + 1) * st]
+                dst = centred[r, bj * st : (bj + 1) * st]
+                for c in range(st):
+                    x = src[c] - off
+                    dst[c] = x
                     s1 += x
                     s2 += x * x
             out[0, bi, bj] = s1
@@ -854,6 +926,7 @@ def warm_up() -> float:
     piv_peaks(np.zeros((1, 8, 8), np.float32), 2)
     piv_neighbour_median(img[:3, :3])
     piv_block_moments(img, 0.0, 0, 0, 2, 2, 4)
+    piv_centred_windows(img, np.zeros((1, 1), np.int64), np.zeros((1, 1), np.int64), 4)
     spec = np.zeros((1, 4, 3), np.complex64)
     piv_cross_spectrum(spec, spec, True)
     return time.perf_counter() - t

@@ -23,8 +23,9 @@ import numpy as np
 from gelstream.errors import InputError
 
 from .kernels import kernel_threads, piv_window_zncc
-from .piv_correlation import Grid, correlate_windows, extract_windows, make_grid, offset_windows
+from .piv_correlation import Grid, correlate_windows, extract_windows, make_grid, offset_corners
 from .piv_deform import bspline_coefficients, resample_field, warp_frame
+from .piv_memory import keep_working_memory
 from .piv_presets import PivSettings, resolve_settings
 from .piv_subpixel import find_peaks
 from .piv_texture import correlatable_windows, failed_regions
@@ -107,7 +108,7 @@ def _empty(settings: dict[str, Any], reason: str) -> VectorField:
 def _one_pass(a, b, weight, grid, field, s: PivSettings, *, final: bool, coef=None, cache=None):
     """Correlate on ``grid`` after warping ``b`` by ``field`` (x, y, u, v) or None."""
     ny, nx = grid.ny, grid.nx
-    wb = None
+    corners_b = None
     if field is None:
         bw, pu, pv = b, np.zeros((ny, nx)), np.zeros((ny, nx))
     elif s.deform:
@@ -117,9 +118,10 @@ def _one_pass(a, b, weight, grid, field, s: PivSettings, *, final: bool, coef=No
     else:  # discrete window offset: b's windows moved by the rounded predictor, no interpolation
         fx, fy, fu, fv = field
         pu, pv = resample_field(fx, fy, fu, fv, grid.x, grid.y)
-        wb, oy, ox = offset_windows(b, grid, np.rint(pv).astype(np.int64), np.rint(pu).astype(np.int64))
+        rb, cb, oy, ox = offset_corners(b.shape, grid, np.rint(pv).astype(np.int64), np.rint(pu).astype(np.int64))
+        corners_b = (rb, cb)
         bw, pu, pv = b, ox.astype(np.float64), oy.astype(np.float64)
-    corr, norm = correlate_windows(a, bw, grid, weight=weight, workers=s.workers, cache=cache, windows_b=wb)
+    corr, norm = correlate_windows(a, bw, grid, weight=weight, workers=s.workers, cache=cache, corners_b=corners_b)
     pk = find_peaks(corr, subpixel=s.subpixel, unbias=s.overlap_correction)
     with np.errstate(invalid="ignore", divide="ignore"):
         rho = np.where(norm > 0, pk.height / norm, np.nan)
@@ -127,11 +129,15 @@ def _one_pass(a, b, weight, grid, field, s: PivSettings, *, final: bool, coef=No
     ratio = np.where(norm > 0, np.minimum(ratio, _PEAK_RATIO_CAP), np.nan)
     if (field is None or not s.deform) and final:
         # no deformation: the circular correlation cannot tell a displacement above half a window
-        # from its wrapped image, so check the match directly at the integer displacement.
+        # from its wrapped image, so check the match directly at the integer displacement. At zero lag
+        # nothing wraps: there (unweighted) the correlation's own coefficient is that direct one.
+        iy, ix = np.nan_to_num(np.rint(pk.dy), nan=0), np.nan_to_num(np.rint(pk.dx), nan=0)
+        check = np.ones(iy.shape, bool) if weight is not None else (iy != 0) | (ix != 0)
         jy, jx = np.meshgrid(grid.oy + np.arange(ny) * grid.step, grid.ox + np.arange(nx) * grid.step, indexing="ij")
-        di = (pv.ravel() + np.nan_to_num(np.rint(pk.dy), nan=0)).astype(np.int64)
-        dj = (pu.ravel() + np.nan_to_num(np.rint(pk.dx), nan=0)).astype(np.int64)
-        rho = piv_window_zncc(a, b, jy.ravel(), jx.ravel(), di, dj, grid.window)
+        di = (pv.ravel() + iy)[check].astype(np.int64)
+        dj = (pu.ravel() + ix)[check].astype(np.int64)
+        rho = rho.copy()
+        rho[check] = piv_window_zncc(a, b, jy.ravel()[check], jx.ravel()[check], di, dj, grid.window)
     u = (pu + pk.dx.reshape(ny, nx)).astype(np.float32)
     v = (pv + pk.dy.reshape(ny, nx)).astype(np.float32)
     cov = _coverage(weight, grid)
@@ -398,6 +404,7 @@ min_peak_ratio, min_correlation, replace :
     settings = {**s.as_dict(), "preset": preset, "predictor_used": False}
     integers = all(np.asarray(f).dtype.kind in "iub" for f in (frame_a, frame_b))
     a, b, weight = _prepare(a, b, mask, finite=integers)
+    keep_working_memory()
     threads = threads_to_use(s.workers)
     s = dataclasses.replace(s, workers=threads)
     with kernel_threads(threads):

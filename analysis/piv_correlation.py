@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import scipy.fft
 
-from .kernels import piv_block_moments, piv_cross_spectrum
+from .kernels import piv_block_moments, piv_centred_windows, piv_cross_spectrum
 
 
 @dataclass(frozen=True)
@@ -76,24 +76,25 @@ def make_grid(shape: tuple[int, int], window: int, step: int) -> Grid:
     return Grid(window, step, oy, ox, ny, nx)
 
 
-def offset_windows(img: np.ndarray, grid: Grid, dy: np.ndarray, dx: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Windows of ``img`` shifted by integer offsets ``(dy, dx)`` (each ``(ny, nx)``), kept inside the frame.
+def offset_corners(shape: tuple[int, int], grid: Grid, dy: np.ndarray, dx: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Top-left corners of the windows of ``grid`` shifted by integer offsets ``(dy, dx)`` (each ``(ny, nx)``).
+
+    The shifted windows are kept inside a frame of ``shape``.
 
     Returns
     -------
-    windows : numpy.ndarray
-        ``(ny, nx, window, window)`` copy.
+    r, c : numpy.ndarray
+        int64 ``(ny, nx)`` corners.
     dy, dx : numpy.ndarray
         The offsets actually applied (clipped so that every window stays inside).
     """
     w = grid.window
-    h, wd = img.shape
-    view = np.lib.stride_tricks.sliding_window_view(img, (w, w))
+    h, wd = shape
     r0 = (grid.oy + np.arange(grid.ny) * grid.step)[:, None]
     c0 = (grid.ox + np.arange(grid.nx) * grid.step)[None, :]
     r = np.clip(r0 + dy, 0, h - w)
     c = np.clip(c0 + dx, 0, wd - w)
-    return view[r, c], r - r0, c - c0
+    return r, c, r - r0, c - c0
 
 
 def extract_windows(img: np.ndarray, grid: Grid) -> np.ndarray:
@@ -153,7 +154,7 @@ def correlate_windows(
     weight: np.ndarray | None = None,
     workers: int = 2,
     cache: dict | None = None,
-    windows_b: np.ndarray | None = None,
+    corners_b: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Circular cross-correlation of every window of ``img_a`` with the same window of ``img_b``.
 
@@ -173,9 +174,9 @@ def correlate_windows(
     cache : dict, optional
         Keeps the transform of ``img_a``'s windows between calls with the same grid
         (frame ``a`` is never warped, so repeated passes on one grid reuse it).
-    windows_b : numpy.ndarray, optional
-        ``(ny, nx, window, window)`` windows to use for ``b`` instead of the grid's
-        (e.g. windows shifted by an integer offset).
+    corners_b : tuple of numpy.ndarray, optional
+        ``(r, c)``, int64 ``(ny, nx)`` top-left corners of ``b``'s windows to use instead of the grid's
+        (windows shifted by an integer offset, `offset_corners`).
 
     Returns
     -------
@@ -195,10 +196,13 @@ def correlate_windows(
         fa, ea = _window_transforms(img_a, grid, wt, workers)
         if cache is not None:
             cache.update(grid=grid, weight=weight, fa=fa, ea=ea)  # never changed in place below
-    if windows_b is None:
+    if corners_b is None:
         fb, eb = _window_transforms(img_b, grid, wt, workers)
     else:
-        cb, eb = _centred(windows_b, wt)
+        if wt is None:
+            cb, eb = piv_centred_windows(img_b, *corners_b, w)
+        else:
+            cb, eb = _centred(np.lib.stride_tricks.sliding_window_view(img_b, (w, w))[corners_b], wt)
         fb = scipy.fft.rfft2(cb, workers=workers)
         del cb
     # conj(fa) fb; for an even window times (-1)^(i+j), which puts zero lag at index w//2 (half a period)
