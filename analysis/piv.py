@@ -76,9 +76,10 @@ def _prepare(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None, *,
 
     ``finite``: the frames are known to be finite (they came as integers), so they are not checked.
     """
-    if mask is None and (finite or (np.isfinite(np.sum(a, dtype=np.float64))
-                                    and np.isfinite(np.sum(b, dtype=np.float64)))):
-        return a, b, None  # one NaN or inf makes the sum non-finite (float32 frames cannot overflow a float64 sum)
+    if mask is None and (finite or (np.isfinite(np.sum(a)) and np.isfinite(np.sum(b)))):
+        # one NaN or inf makes the (float32, pairwise) sum non-finite; so may an overflow (|values| ~1e31 and
+        # more), and then the check below finds every pixel finite
+        return a, b, None
     fa, fb = np.isfinite(a), np.isfinite(b)
     ok = fa & fb
     if mask is not None:

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from gelstream.analysis.piv_correlation import correlate_windows, make_grid
+from gelstream.analysis.kernels import piv_window_zncc_reference
+from gelstream.analysis.piv_correlation import correlate_windows, make_grid, offset_corners
 
 
 def _direct(a, b, grid):
@@ -47,3 +48,27 @@ def test_a_constant_window_has_no_energy():
     corr, norm = correlate_windows(a, a, make_grid(a.shape, 16, 16))
     assert norm[0] < 1e-3 * norm[1:].min()
     assert np.abs(corr[0]).max() < 1e-3 * np.abs(corr[1:]).max()
+
+
+def test_offset_windows_correlate_like_the_direct_computation_and_their_zero_lag_is_the_direct_zncc():
+    # the no-deformation pass: b's windows moved by integer offsets (kept inside the frame). At zero lag
+    # nothing wraps, so the plane's centre over the norm is the direct zero-normalised correlation there
+    # (what `piv` takes instead of computing it again).
+    rng = np.random.default_rng(4)
+    a = (rng.random((48, 64)) * 100 + 30000).astype(np.float32)
+    b = (np.roll(a, (2, -3), axis=(0, 1)) + rng.normal(0, 3, a.shape)).astype(np.float32)
+    grid = make_grid(a.shape, 16, 16)
+    dy = np.full((grid.ny, grid.nx), 2)
+    dx = np.full((grid.ny, grid.nx), -3)
+    dx[0, 0] = -9  # clipped at the frame's edge
+    r, c, ay, ax = offset_corners(a.shape, grid, dy, dx)
+    assert ax[0, 0] == 0 and ax[0, 1] == -3 and (ay[:-1] == 2).all() and (ay[-1] == 0).all()  # clipped
+    corr, norm = correlate_windows(a, b, grid, corners_b=(r, c))
+    w = grid.window
+    y0 = (grid.oy + np.arange(grid.ny) * grid.step)[:, None] + 0 * dx
+    x0 = (grid.ox + np.arange(grid.nx) * grid.step)[None, :] + 0 * dx
+    direct = piv_window_zncc_reference(a, b, y0.ravel(), x0.ravel(), ay.ravel(), ax.ravel(), w)
+    np.testing.assert_allclose(corr[:, w // 2, w // 2] / norm, direct, atol=2e-3)
+    exact = ((ay == 2) & (ax == -3)).ravel()
+    assert exact.sum() >= 6 and (direct[exact] > 0.95).all()  # the offset is the displacement: the match is at zero lag
+    assert (direct[~exact] < 0.5).all()  # the clipped ones are not

@@ -92,13 +92,15 @@ def test_warm_up_loads_every_kernel_with_the_types_piv_uses():
     assert warm_up() >= 0.0
     for fn in (kernels._piv_warp, kernels._piv_zncc, kernels._piv_fill, kernels._synth_splat,
                kernels._piv_structure_blocks, kernels._piv_laplace_diff, kernels._piv_block_moments,
-               kernels._piv_cross_spectrum, kernels._piv_peak_neighbourhood, kernels._piv_neighbour_median):
+               kernels._piv_cross_spectrum, kernels._piv_peak_neighbourhood, kernels._piv_neighbour_median,
+               kernels._piv_centred_windows):
         assert fn.signatures, fn  # loaded (from the cache or compiled): a stage's first pair pays nothing
     a = np.random.default_rng(0).random((96, 96)).astype(np.float32)
     n_sigs = {fn: len(fn.signatures) for fn in (kernels._piv_warp, kernels._piv_zncc, kernels._piv_fill,
                                                 kernels._piv_structure_blocks, kernels._piv_laplace_diff,
                                                 kernels._piv_block_moments, kernels._piv_cross_spectrum,
-                                                kernels._piv_peak_neighbourhood, kernels._piv_neighbour_median)}
+                                                kernels._piv_peak_neighbourhood, kernels._piv_neighbour_median,
+                                                kernels._piv_centred_windows)}
     from gelstream.analysis import piv
 
     piv(a, np.roll(a, 1, axis=1), preset="fast")
@@ -152,6 +154,26 @@ def test_block_moments_match_reference():
     np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-3)
     np.testing.assert_array_equal(x, x_ref)
     assert x.shape == (32, 40)
+
+
+def test_centred_windows_match_reference_at_shifted_corners_and_a_large_offset():
+    rng = np.random.default_rng(9)
+    img = (rng.random((50, 61)) * 200 + 30000).astype(np.float32)
+    r0 = np.array([[0, 3, 18], [10, 34, 2]])
+    c0 = np.array([[0, 45, 7], [29, 1, 45]])
+    got, e = kernels.piv_centred_windows(img, r0, c0, 16)
+    ref, e_ref = kernels.piv_centred_windows_reference(img, r0, c0, 16)
+    assert got.shape == (2, 3, 16, 16)
+    np.testing.assert_allclose(got, ref, atol=2e-3)  # float32 of values ~30000: a few ulps
+    np.testing.assert_allclose(e, e_ref, rtol=1e-4)
+    np.testing.assert_allclose(got.mean(axis=(-2, -1)), 0.0, atol=2e-3)
+    np.testing.assert_allclose(got[1, 2] + img[2:18, 45:61].mean(dtype=np.float64), img[2:18, 45:61], rtol=1e-6)
+
+
+def test_centred_windows_refuse_a_window_outside_the_image():
+    img = np.zeros((20, 20), np.float32)
+    with pytest.raises(ValueError, match="inside"):
+        kernels.piv_centred_windows(img, np.array([[5]]), np.array([[6]]), 16)
 
 
 @pytest.mark.parametrize("half_shift", [False, True])
