@@ -63,9 +63,13 @@ def roi_slices(scene: Scene, shape: tuple[int, int]) -> tuple[slice, slice]:
 
 
 def analyse_pair(
-    prev: np.ndarray, cur: np.ndarray, *, scene: Scene, predictor: VectorField | None = None
+    prev: np.ndarray, cur: np.ndarray, *, scene: Scene, predictor: VectorField | None = None,
+    threads: int | None = None,
 ) -> tuple[VectorField, int, bool]:
     """PIV of one pair inside the scene's ROI, with grid coordinates in full-frame px.
+
+    ``threads``: the PIV's threads (its ``workers`` setting: scipy.fft and the numba kernels); None keeps
+    the preset's. The field does not depend on it.
 
     Returns
     -------
@@ -82,6 +86,8 @@ def analyse_pair(
         nonfinite = int((~np.isfinite(a)).sum() + (~np.isfinite(b)).sum())
     blank = any(np.nanmin(x) == np.nanmax(x) if np.isfinite(x).any() else True for x in (a, b))
     opts = piv_options(scene)
+    if threads is not None:
+        opts["workers"] = max(1, int(threads))
     if predictor is not None and scene.piv.use_predictor:
         opts["predictor"] = predictor
     field = piv(a, b, **opts)
@@ -97,11 +103,13 @@ class PairAnalyser:
     """PIV of each pair with the run's settings, keeping the later image and the field of the pair done last.
 
     A pair that follows the last one on this worker comes without ``prev_image`` (the image kept is
-    used) and, off a block start, with ``use_predictor`` (the field kept seeds the PIV).
+    used) and, off a block start, with ``use_predictor`` (the field kept seeds the PIV). ``threads``: the
+    PIV's threads (None: the preset's, every core); a pipeline gives each local worker its share.
     """
 
-    def __init__(self, scene: Scene) -> None:
+    def __init__(self, scene: Scene, *, threads: int | None = None) -> None:
         self.scene = scene
+        self.threads = threads
         self.last_image: tuple[int, np.ndarray] | None = None
         self.last_field: tuple[int, VectorField] | None = None
 
@@ -129,7 +137,8 @@ class PairAnalyser:
         if pair.use_predictor and self.last_field is not None and self.last_field[0] == pair.seq - 1:
             predictor = self.last_field[1]
         try:
-            field, nonfinite, blank = analyse_pair(prev, pair.image, scene=self.scene, predictor=predictor)
+            field, nonfinite, blank = analyse_pair(prev, pair.image, scene=self.scene, predictor=predictor,
+                                                   threads=self.threads)
         except Exception as err:  # one bad pair must not stop the run: its frame is recorded without a field
             self.last_field = None
             return None, {"error": f"piv_error: {type(err).__name__}: {err}"}
@@ -228,7 +237,10 @@ class _WorkerStage:
                  threads: int | None = None) -> None:
         self.stop = stop if stop is not None else StopFlag()
         self.worker = worker_id or default_worker_id()
-        self.threads = threads  # applied in this (the PIV's) thread before the first pair: numba's count is per thread
+        # numba's count is per thread: applied in this (the PIV's) thread before the first pair, and given to
+        # every PIV as its ``workers`` (piv sets the kernels' threads from it, `analysis.kernels.kernel_threads`)
+        self.threads = threads
+        self._threads_set = False
         self.cfg = scene.stream if scene is not None else StreamConfig()
         self.credit = credit or self.cfg.worker_credit
         self.first_contact_s = first_contact_s if first_contact_s is not None else (
@@ -305,7 +317,7 @@ class _WorkerStage:
             self.counts["bad_run_start"] += 1
             log.error("%s: the run's scene is not valid here: %s", self.worker, err)
             return
-        self.analyser = PairAnalyser(scene)
+        self.analyser = PairAnalyser(scene, threads=self.threads)
         log.info("%s: run %s, PIV %s", self.worker, start.run_id, piv_options(scene))
 
     def _pair(self, msg: Message) -> bool:
@@ -317,9 +329,9 @@ class _WorkerStage:
             return True
         if self.warm.is_alive():  # never two PIVs at once (numba's workqueue pool is not thread-safe)
             self.warm.join()
-        if self.threads is not None:
+        if self.threads is not None and not self._threads_set:
             _limit_threads(self.worker, self.threads)
-            self.threads = None
+            self._threads_set = True
         t0 = time.perf_counter()
         if self.analyser is None:
             field, diag = None, {"error": "no_run_start: the pair came before the run's settings"}

@@ -77,3 +77,33 @@ def test_start_up_phases_are_read_from_the_run_log():
     ph = bl.startup_phases(log, t0)
     assert ph == {"aggregator_up": 1.5, "source_up": 1.2, "sinks_open": 2.25, "worker_up": 1.9,
                   "first_worker_ready": 2.0}
+
+
+def test_the_engine_reference_runs_what_a_worker_runs(tmp_path):
+    stack = bl.contraction_stack(128, 12)
+    path, scene = tmp_path / "s.tif", tmp_path / "s.toml"
+    bl.write_stack(path, stack)
+    bl.write_scene(scene, "fast", 1.0, path)
+    eng = bl.engine_alone(stack, path, scene, threads=1)
+    # blocks of 10 (the stream's default): seq 1 and 11 start a block and run without predictor
+    assert eng["block_pairs"] == 10 and eng["use_predictor"]
+    assert eng["predictor_used"] == [seq % 10 != 1 for seq in range(1, 12)]
+    assert eng["pairs"] == 10 and eng["threads"] == 1  # the first (cold) pair is left out of the mean
+    assert eng["s_per_pair"] > 0 and eng["first_pair_s"] > 0
+
+
+def test_the_real_interval_leaves_headroom():
+    assert bl.real_interval(0.03, None) == pytest.approx(0.09)  # 3x the engine
+    assert bl.real_interval(0.03, 0.08) == pytest.approx(0.12)  # 1.5x a slower pipeline's sustained time
+    assert bl.real_interval(0.001, None) == 0.05
+
+
+def test_a_cell_is_judged_against_the_single_worker_engine():
+    eng = {2: {"s_per_pair": 0.03, "cpu_s_per_pair": 0.05, "threads": 2},
+           1: {"s_per_pair": 0.04, "cpu_s_per_pair": 0.04, "threads": 1}}
+    again = {2: {"s_per_pair": 0.025, "cpu_s_per_pair": 0.045, "threads": 2},
+             1: {"s_per_pair": 0.05, "cpu_s_per_pair": 0.05, "threads": 1}}
+    cell = {"workers": 2}
+    bl.set_engine(cell, [eng, again], 2)
+    assert cell["engine_s_per_pair"] == 0.025 and cell["engine_s_per_pair_runs"] == [0.03, 0.025]
+    assert cell["engine_worker_threads"] == 1 and cell["engine_worker_threads_s_per_pair"] == 0.04

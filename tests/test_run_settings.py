@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import h5py
+import pytest
 
 from gelstream.stream.sockets import default_endpoints
 from gelstream.tests.stream_helpers import gelstream, stop, write_scene
@@ -35,3 +36,23 @@ def test_a_worker_started_with_another_scene_uses_the_runs_piv_settings(tmp_path
     assert used["preset"] == "fast" and used["window_px"] == 32  # the run's, not the worker's accurate/16
     assert recorded["preset"] == "fast"
     assert "PIV {'preset': 'fast'}" in log.read_text()
+
+
+def test_a_workers_thread_share_reaches_the_piv():
+    import numpy as np
+
+    from gelstream.contract.scene import scene_from_dict
+    from gelstream.stream.codec import Pair
+    from gelstream.stream.worker import PairAnalyser
+
+    rng = np.random.default_rng(0)
+    a = rng.integers(0, 4000, (128, 128)).astype(np.uint16)
+    b = np.roll(a, 1, axis=1)
+    scene = scene_from_dict({"name": "t", "description": "t", "interval_s": 1.0,
+                             "source": {"kind": "tiff", "path": "x.tif"}}, origin="t")
+    for threads, want in ((1, 1), (None, 2)):  # None: the preset's (workers = 2)
+        pair = Pair(seq=1, index=1, time_s=0.0, wall_time=0.0, prev_index=0, prev_time_s=0.0, image=b,
+                    prev_image=a)
+        field, _ = PairAnalyser(scene, threads=threads).analyse(pair)
+        assert field.settings["workers"] == want
+        assert np.nanmedian(field.u) == pytest.approx(1.0, abs=0.05)

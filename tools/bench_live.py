@@ -13,13 +13,15 @@ contraction, and measures:
   aggregator's PUB socket), against a fresh interpreter importing the stack
   (``python -c 'import gelstream.stream, gelstream.analysis, rerun, h5py, zmq'``) in the same run;
 - **latency** frame read -> metrics written (p50, p95) at max pacing and at a real
-  interval (``--speed 1``, an interval of ``REAL_INTERVAL_X`` times the engine's per-pair time):
-  from the run-stop document's ``timings`` when the pipeline records them, else the median
-  the CLI prints (p95 then n/a);
+  interval (``--speed 1``, an interval of ``REAL_INTERVAL_X`` times the engine's per-pair time, at least
+  ``REAL_INTERVAL_SUSTAINED_X`` times the sustained time at max pacing), over the frames read once the
+  start-up backlog is worked off (``latency_steady_s``); against the run's own per-pair PIV time (median);
 - **CPU time per stage** (user + system, from /proc, per frame) and **peak resident memory**
   (VmHWM) of every worker;
-- the **engine alone** (``analysis.piv`` in this process, same frames, same preset, the
-  scene's predictor setting) and **OpenPIV windef 64 -> 32** on pairs of the same stack.
+- the **engine alone**: exactly what a worker runs (`engine_alone`: the run's scene as the worker gets it in
+  ``run_start``, the worker's `PairAnalyser` over the same uint16 frames in blocks with the predictor chain,
+  warm, on the threads a single worker gets; also on the threads each of 2 workers gets), and **OpenPIV
+  windef 64 -> 32** on pairs of the same stack.
 
 Ratios are what count (one machine, one run). Heavy: run it under the shared lock, in
 chunks of a few minutes::
@@ -39,7 +41,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import itertools
 import json
 import os
 import re
@@ -61,10 +62,15 @@ LENGTHS = {512: (20, 60), 1024: (10, 30), 2048: (6, 18)}
 QUICK_LENGTHS = {512: (10, 30), 1024: (6, 14), 2048: (4, 8)}
 RATE = 0.004
 """Contraction per frame (isotropic, about the frame centre): the areal Hencky strain per step is ln(1 - RATE)."""
-REAL_INTERVAL_X = 2.0
-"""The real-pacing interval, in units of the engine's own per-pair time ..."""
-REAL_INTERVAL_SUSTAINED_X = 1.25
-"""... and at least this many times the sustained time per frame at max pacing (so the run keeps up)."""
+REAL_INTERVAL_X = 3.0
+"""The real-pacing interval, in units of the engine's own per-pair time ...
+
+At 2x (sessions 3-4) the interval was only ~1.5x the pipeline's capacity at 512²: the start-up backlog (the frames
+read while the stages start, ~25) was not worked off within the run, and the latency read that queue."""
+REAL_INTERVAL_SUSTAINED_X = 1.5
+"""... and at least this many times the sustained time per frame at max pacing, so the run keeps up with headroom
+and works off the start-up backlog early: the latency is that of the frames read once it has
+(``latency_steady_s``; their number is ``latency_steady_n``)."""
 IMPORT_STACK = "import gelstream.stream, gelstream.analysis, rerun, h5py, zmq"
 SAMPLE_S = 0.1
 
@@ -304,6 +310,7 @@ def run_cli(stack: Path, scene: Path, out: Path, *, workers: int, pacing: str, t
         "latency_p95_s": _stat(timings, "latency_s", "p95") or p95.get("latency"),
         "latency_steady_p50_s": _stat(timings, "latency_steady_s", "p50"),
         "latency_steady_p95_s": _stat(timings, "latency_steady_s", "p95"),
+        "latency_steady_n": _stat(timings, "latency_steady_s", "n"),
         "piv_median_s": _stat(timings, "piv_s", "p50") or med.get("piv"),
         "stage_timings": timings, "cli_medians": med, "cli_p95": p95,
         "results": (stop.get("counts") or {}).get("results"), "reason": stop.get("reason"),
@@ -314,23 +321,56 @@ def run_cli(stack: Path, scene: Path, out: Path, *, workers: int, pacing: str, t
 # ----------------------------------------------------------------------------- references in this process
 
 
-def engine_alone(stack: np.ndarray, preset: str) -> dict[str, Any]:
-    """``analysis.piv`` over the stack's pairs, as one worker runs them (the scene's predictor setting)."""
-    from gelstream.analysis import piv
-    from gelstream.stream.scene import PivConfig
+ENGINE_FRAMES = {512: 12, 1024: 12, 2048: 12}
+"""Frames of the engine reference: 11 pairs, the first (cold, at full size) left out as the in-run slope leaves
+out the run's first pair; with blocks of 10 the other 10 hold one block start, as in a run."""
 
-    use_pred = PivConfig().use_predictor
-    frames = [f.astype(np.float32) for f in stack]
-    piv(frames[0][:128, :128], frames[1][:128, :128], preset=preset)  # compiled / warm, as a running worker
-    times, prev = [], None
-    cpu0 = time.process_time()
-    for a, b in itertools.pairwise(frames):
-        t = time.perf_counter()
-        prev = piv(a, b, preset=preset, predictor=prev if use_pred else None)
+
+def worker_threads(n_workers: int) -> int:
+    """The PIV threads the pipeline gives each of ``n_workers`` local workers (`stream.pipeline`: cores // workers)."""
+    from gelstream.stream.pipeline import _cores
+
+    return max(1, _cores() // n_workers)
+
+
+def engine_alone(stack: np.ndarray, stack_path: Path, scene_path: Path, *, threads: int) -> dict[str, Any]:
+    """What one worker of the pipeline runs, on the same frames, in this process: the fair engine reference.
+
+    The scene is the replay's (``gelstream replay STACK --scene SCENE``), passed through its JSON form as a
+    worker gets it in the run's ``run_start``; the pairs go through the worker's own `PairAnalyser` as the
+    source deals them (uint16 frames as read, blocks of ``stream.block_pairs``: a block's first pair without
+    predictor, each next one seeded by the field before) on ``threads`` PIV threads, after the worker's
+    warm-up (`analysis.warm_up`). The first pair is timed but left out of the mean.
+    """
+    from gelstream.analysis import warm_up
+    from gelstream.commands.replay import replay_scene
+    from gelstream.contract.scene import scene_from_dict
+    from gelstream.stream.codec import Pair
+    from gelstream.stream.dispatch import Dispatcher
+    from gelstream.stream.worker import PairAnalyser
+
+    scene = replay_scene(stack_path, scene_path=scene_path, interval_s=None)
+    scene = scene_from_dict(scene.model_dump(mode="json"), origin="run_start")  # as the worker gets it
+    blocks = Dispatcher(block_pairs=scene.stream.block_pairs)
+    analyser = PairAnalyser(scene, threads=threads)
+    warm_up()
+    times, cpus, used = [], [], []
+    for seq in range(1, len(stack)):
+        pair = Pair(seq=seq, index=seq, time_s=0.0, wall_time=time.time(), prev_index=seq - 1, prev_time_s=0.0,
+                    image=stack[seq], prev_image=stack[seq - 1] if seq == 1 else None,
+                    use_predictor=not blocks.block_start(seq))
+        t, c = time.perf_counter(), time.process_time()
+        field, diag = analyser.analyse(pair)
         times.append(time.perf_counter() - t)
-    cpu = (time.process_time() - cpu0) / len(times)  # every thread of this process: the cores the engine keeps busy
-    return {"s_per_pair": float(np.mean(times)), "s_per_pair_median": float(np.median(times)),
-            "cpu_s_per_pair": cpu, "use_predictor": use_pred}
+        cpus.append(time.process_time() - c)  # every thread of this process: the cores the engine keeps busy
+        if field is None:
+            raise RuntimeError(f"engine reference: pair {seq} failed: {diag}")
+        used.append(bool(field.settings.get("predictor_used")))
+    steady = times[1:] or times
+    return {"s_per_pair": float(np.mean(steady)), "s_per_pair_median": float(np.median(steady)),
+            "cpu_s_per_pair": float(np.mean(cpus[1:] or cpus)), "first_pair_s": times[0], "threads": threads,
+            "pairs": len(steady), "use_predictor": scene.piv.use_predictor, "predictor_used": used,
+            "block_pairs": scene.stream.block_pairs}
 
 
 def windef_per_pair(stack: np.ndarray, n_pairs: int) -> float:
@@ -381,23 +421,25 @@ def bench(sizes, presets, workers, pacings, *, quick: bool, windef: bool, timeou
             stack = contraction_stack(n, long_)
             ref = {"windef_s_per_pair": windef_per_pair(stack, 1 if n >= 2048 else 2) if windef else None}
             log(f"{n}²: windef 64->32 {ref['windef_s_per_pair']} s/pair" if windef else f"{n}²: (no windef)")
+            paths = {}
+            for k in (short, long_):
+                paths[k] = tmpd / f"stack-{n}-{k}.tif"
+                write_stack(paths[k], stack[:k])
+            ref_threads = worker_threads(1)
+            threads = sorted({ref_threads, *(worker_threads(nw) for nw in workers)})
             for preset in presets:
-                eng = engine_alone(stack[: min(long_, {512: 12, 1024: 8}.get(n, 6))], preset)
-                paths = {}
-                for k in (short, long_):
-                    paths[k] = tmpd / f"stack-{n}-{k}.tif"
-                    if not paths[k].exists():
-                        write_stack(paths[k], stack[:k])
+                eng_scene = tmpd / f"scene-{preset}-engine.toml"
+                write_scene(eng_scene, preset, 1.0, paths[long_])
+                eng_args = (stack[:ENGINE_FRAMES[n]], paths[long_], eng_scene)
+                eng = {t: engine_alone(*eng_args, threads=t) for t in threads}
                 for nw in workers:
                     sustained = None
                     for pacing in sorted(pacings):  # max first: its sustained time sets the real interval
-                        interval = max(0.05, REAL_INTERVAL_X * eng["s_per_pair"],
-                                       REAL_INTERVAL_SUSTAINED_X * (sustained or 0.0))  # keeps up
-                        interval = round(interval, 2)
+                        interval = real_interval(eng[ref_threads]["s_per_pair"], sustained)
                         scene = tmpd / f"scene-{preset}-{interval}.toml"
                         write_scene(scene, preset, interval, paths[short])
                         cell = {"size": n, "preset": preset, "workers": nw, "pacing": pacing,
-                                "engine_s_per_pair": eng["s_per_pair"], "use_predictor": eng["use_predictor"],
+                                "use_predictor": eng[ref_threads]["use_predictor"],
                                 "interval_s": interval if pacing == "real" else None, "import_s": imp,
                                 "truth_hencky_per_step": float(np.log(1 - RATE)), **ref}
                         # real pacing: the long stack, so that frames read after the start-up backlog are many
@@ -408,21 +450,44 @@ def bench(sizes, presets, workers, pacings, *, quick: bool, windef: bool, timeou
                                            profile_dir=profile_dir / f"{tag}-{k}" if profile_dir else None)
                                 for k in ks}
                         cell["runs"] = {str(k): r for k, r in runs.items()}
+                        set_engine(cell, [eng], ref_threads)
                         summarise(cell, runs, short, long_)
                         sustained = cell.get("in_run_s_per_frame") or sustained
                         rows.append(cell)
                 # the engine again after this preset's pipelines: the less disturbed of the two is the reference
-                again = engine_alone(stack[: min(long_, {512: 12, 1024: 8}.get(n, 6))], preset)
+                again = {t: engine_alone(*eng_args, threads=t) for t in threads}
                 for cell in rows:
                     if cell["size"] == n and cell["preset"] == preset:
-                        cell["engine_s_per_pair_runs"] = [eng["s_per_pair"], again["s_per_pair"]]
-                        cell["engine_s_per_pair"] = min(eng["s_per_pair"], again["s_per_pair"])
-                        best = eng if eng["s_per_pair"] <= again["s_per_pair"] else again
-                        cell["engine_cpu_s_per_pair"] = best["cpu_s_per_pair"]
+                        set_engine(cell, [eng, again], ref_threads)
                         summarise(cell, {int(k): r for k, r in cell["runs"].items()}, short, long_)
                         log(row_line(cell))
     return {"rows": rows, "import_s": imports, "cpus": os.cpu_count(), "rate": RATE,
             "load_avg": os.getloadavg()}
+
+
+def real_interval(engine_s: float, sustained_s: float | None) -> float:
+    """The real-pacing frame interval: `REAL_INTERVAL_X` x the engine, at least `REAL_INTERVAL_SUSTAINED_X` x the
+    run's own sustained time at max pacing (headroom to work off the start-up backlog), at least 0.05 s."""
+    return round(max(0.05, REAL_INTERVAL_X * engine_s, REAL_INTERVAL_SUSTAINED_X * (sustained_s or 0.0)), 3)
+
+
+def set_engine(cell: dict[str, Any], measured: list[dict[int, dict[str, Any]]], ref_threads: int) -> None:
+    """The cell's engine reference: the least disturbed of ``measured`` (before / after the pipelines).
+
+    ``engine_s_per_pair`` is the engine on the threads a single worker gets (every core: the engine's own
+    per-pair time); ``engine_worker_threads_s_per_pair`` on the threads each of the cell's workers gets.
+    """
+    def best(t: int) -> dict[str, Any]:
+        return min((m[t] for m in measured), key=lambda e: e["s_per_pair"])
+
+    ref, own = best(ref_threads), best(worker_threads(cell["workers"]))
+    cell["engine_s_per_pair_runs"] = [m[ref_threads]["s_per_pair"] for m in measured]
+    cell["engine_s_per_pair"] = ref["s_per_pair"]
+    cell["engine_cpu_s_per_pair"] = ref["cpu_s_per_pair"]
+    cell["engine_threads"] = ref_threads
+    cell["engine_worker_threads"] = own["threads"]
+    cell["engine_worker_threads_s_per_pair"] = own["s_per_pair"]
+    cell["engine"] = {str(t): best(t) for t in measured[0]}
 
 
 def startup_ab(size: int, rounds: int, *, workers: int = 1, log=print) -> dict[str, Any]:
@@ -494,11 +559,13 @@ def summarise(cell: dict[str, Any], runs: dict[int, dict[str, Any]], short: int,
     cell["latency_p50_s"], cell["latency_p95_s"] = last["latency_p50_s"], last["latency_p95_s"]
     cell["latency_steady_p50_s"] = last["latency_steady_p50_s"]
     cell["latency_steady_p95_s"] = last["latency_steady_p95_s"]
+    cell["latency_steady_n"] = last.get("latency_steady_n")
     piv_s = last["piv_median_s"] or cell["engine_s_per_pair"]
     cell["piv_in_pipeline_s"] = last["piv_median_s"]
     p95 = cell["latency_steady_p95_s"] or cell["latency_p95_s"]
     if p95:
         cell["latency_p95_x_piv"] = p95 / piv_s
+        cell["latency_p95_x_engine"] = p95 / cell["engine_s_per_pair"]
     cell["stage_timings"] = last["stage_timings"]
     cell["worker_rss_peak_mib"] = max((v for k, v in last["rss_peak_bytes"].items() if k.startswith("worker")),
                                       default=0) / 2**20
