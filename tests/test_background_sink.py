@@ -150,3 +150,49 @@ def test_the_supervisor_waits_for_the_drain_and_for_big_files_to_close(tmp_path)
     with open(tmp_path / "run.h5", "wb") as f:  # a sparse 2 GiB run.h5: the aggregator gets 2 minutes more
         f.truncate(2 * 2**30)
     assert p.close_wait_s() == pytest.approx(base + 2 * pipeline.CLOSE_S_PER_GIB)
+
+
+def test_a_deferred_sink_opens_in_its_thread_and_loses_nothing_queued_before(tmp_path):
+    import threading
+
+    path = tmp_path / "run.rrd"
+    built = []
+    go = threading.Event()
+
+    def make():
+        built.append(threading.current_thread().name)
+        go.wait(30)  # a slow opening (rerun's import): the analysis goes on meanwhile
+        return RerunSink(path, make_scene(hdf5=False), run_id="late", overwrite=False)
+
+    sink = BackgroundSink.deferred(make, path, max_images=2, open_after_s=30.0)
+    assert sink.path == path and not hasattr(sink, "live")  # nothing of the wrapped sink before it is open
+    sink.write_frame(make_frame(0))
+    time.sleep(0.2)
+    assert not built  # not opened before it is needed
+    t0 = time.perf_counter()
+    for i in range(1, 6):  # more images than max_images wait for the opening: none is dropped for it
+        sink.write_frame(make_frame(i))
+        sink.write_result(make_result(i))
+    assert time.perf_counter() - t0 < 1.0  # no call waited for the opening
+    assert not sink.opened.is_set()
+    go.set()
+    counts = sink.run_stop_counts()
+    sink.close({"reason": "completed"})
+    assert built == ["rerun-sink"]
+    assert not any(k.endswith("_dropped") for k in counts), counts
+    rrd = read_rrd(path)
+    assert rrd["rows"]["/camera/image"] == 6 and rrd["rows"]["/camera/image/piv"] == 5
+    assert rrd["scalars"]["/metrics/q_abs"] == pytest.approx({i: 0.1 * i for i in range(1, 6)})
+
+
+def test_a_deferred_sink_that_cannot_open_counts_what_it_lost(tmp_path):
+    def make():
+        raise OSError("disk gone")
+
+    sink = BackgroundSink.deferred(make, tmp_path / "run.rrd", open_after_s=0.0)
+    sink.write_frame(make_frame(0))
+    sink.write_result(make_result(1))
+    counts = sink.run_stop_counts()
+    sink.close({"reason": "completed"})  # never hangs
+    assert counts["rerun_open_failed"] == 1 and counts["rerun_sink_errors"] == 1
+    assert sink.counts["rerun_lost_unopened"] >= 2

@@ -38,10 +38,12 @@ def run(args: argparse.Namespace) -> int:
         stop = StopFlag(parent_pid=args.parent_pid)
         stop.install()
         scene = load_any_scene(args.scene) if args.scene else None
-        if scene is not None and scene.outputs.rerun:
+        if scene is not None and scene.outputs.rerun and scene.outputs.rerun_serve:
             from gelstream.stream.stage_fork import preimport_rerun
 
-            preimport_rerun()  # the largest import, done while the sockets open and the run starts
+            # the largest import, done while the sockets open and the run starts (a live recording is opened
+            # before the run; a file-only one in its sink's thread, `stream.sinks.open_sinks`)
+            preimport_rerun()
         timeout = scene.stream.peer_timeout_s if scene is not None else None
         keys = stage_keys(args, scene, binder=True)
         wait_s = args.first_contact_s

@@ -84,14 +84,25 @@ def open_sinks(
                 )
             )
         if scene.outputs.rerun:
-            from gelstream.stream.sinks.rerun_sink import RerunSink
-
             # behind a bounded queue in its own thread: a slow recording or viewer never stalls the analysis
             delay_s = float(os.environ.get(RERUN_DELAY_ENV, "0") or 0)
-            sinks.append(BackgroundSink(RerunSink(out_dir / RERUN_NAME, scene, run_id=run_id, overwrite=overwrite,
-                                                  delay_s=delay_s), name="rerun"))  # fmt: skip
+            sinks.append(_rerun_sink(out_dir / RERUN_NAME, scene, run_id=run_id, overwrite=overwrite, delay_s=delay_s))
     except BaseException:
         for sink in sinks:
             sink.close({"reason": "error", "detail": "a sink could not be opened"})
         raise
     return sinks
+
+
+def _rerun_sink(path: Path, scene: Scene, *, run_id: str, overwrite: bool, delay_s: float) -> BackgroundSink:
+    """The rerun sink behind its queue; a file-only recording is opened in the queue's thread (rerun's import and
+    the file: ~0.5 s off the path to the run's first pair), a live one (``rerun_serve``) here, so that its server
+    is up, or its error raised, before the run starts."""
+    def make() -> Sink:
+        from gelstream.stream.sinks.rerun_sink import RerunSink
+
+        return RerunSink(path, scene, run_id=run_id, overwrite=overwrite, delay_s=delay_s)
+
+    if scene.outputs.rerun_serve:
+        return BackgroundSink(make(), name="rerun")
+    return BackgroundSink.deferred(make, path, name="rerun")

@@ -14,6 +14,14 @@ counted (`run_stop_counts`, merged into the run-stop by the aggregator).
 
 Only sinks whose records may be thinned go behind it (the rerun recording);
 ``run.h5``, the archive, is written inline and never dropped from.
+
+`BackgroundSink.deferred` builds the wrapped sink in the thread itself (the rerun sink: importing rerun
+and opening its file take ~0.5 s that would otherwise come before the run's first pair). Until it is
+open, everything waits in the queue whole (nothing is dropped for the wait: the image bounds start
+counting once the sink is open); the thread opens it at once when a result arrives, when half the bounds
+are queued, at `run_stop_counts`/`close`, or ``open_after_s`` after it was made, whichever comes first.
+A sink that cannot be opened drops what was queued for it, counted (``<name>_open_failed``,
+``<name>_sink_errors``); the run goes on without it.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ import logging
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +58,8 @@ DRAIN_S = 2.0
 """At the end of a run, how long the images still queued may take before the rest are dropped (counted)."""
 CLOSE_TIMEOUT_S = 120.0
 """Longest `close` waits for the queue to drain and the wrapped sink to close."""
+OPEN_AFTER_S = 1.0
+"""A deferred sink is opened at the latest this long after it was made (or earlier, see the module docstring)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,13 +124,21 @@ class BackgroundSink:
     """
 
     def __init__(self, inner: Any, *, max_images: int = MAX_IMAGES, max_bytes: int = MAX_BYTES, name: str = "rerun",
-                 close_timeout_s: float = CLOSE_TIMEOUT_S) -> None:  # fmt: skip
+                 close_timeout_s: float = CLOSE_TIMEOUT_S, _factory: Callable[[], Any] | None = None,
+                 _path: Path | None = None, _open_after_s: float = OPEN_AFTER_S) -> None:  # fmt: skip
         for key, value in (("max_images", max_images), ("max_bytes", max_bytes)):
             if value < 1:
                 raise bad_value(key, value, "give at least 1 (the images that may wait for the sink)")
         self.max_bytes = int(max_bytes)
         self.inner = inner
-        self.path: Path = inner.path
+        self.path: Path = inner.path if inner is not None else Path(_path)  # type: ignore[arg-type]
+        self._factory = _factory
+        self._open_after_s = float(_open_after_s)
+        self._go = threading.Event()  # a deferred sink: open it now
+        if inner is not None:
+            self._go.set()
+        self.opened = threading.Event()  # the wrapped sink is open (or failed to open)
+        self.open_s: float | None = None  # seconds the thread took to open it
         self.name = name
         self.max_images = int(max_images)
         self.close_timeout_s = float(close_timeout_s)
@@ -132,9 +151,19 @@ class BackgroundSink:
         self._thread = threading.Thread(target=self._run, name=f"{name}-sink", daemon=True)
         self._thread.start()
 
+    @classmethod
+    def deferred(cls, factory: Callable[[], Any], path: Path, *, open_after_s: float = OPEN_AFTER_S,
+                 **options: Any) -> BackgroundSink:
+        """A `BackgroundSink` whose wrapped sink ``factory()`` builds in the sink's own thread (module docstring).
+
+        ``path``: the file the sink will write (known before it is open). ``options``: as `BackgroundSink`.
+        """
+        return cls(None, _factory=factory, _path=path, _open_after_s=open_after_s, **options)
+
     def __getattr__(self, name: str) -> Any:
-        # read-only attributes of the wrapped sink (``server_uri``, ``live`` …); `__init__` sets ``inner`` first
-        if name.startswith("_") or name == "inner":
+        # read-only attributes of the wrapped sink (``server_uri``, ``live`` …); `__init__` sets ``inner`` first.
+        # A deferred sink not open yet has none (so ``hasattr`` never waits for it).
+        if name.startswith("_") or name == "inner" or self.inner is None:
             raise AttributeError(name)
         return getattr(self.inner, name)
 
@@ -152,6 +181,10 @@ class BackgroundSink:
 
     def _room(self) -> bool:
         with self._cv:
+            if not self.opened.is_set():  # a deferred sink: nothing is dropped for its opening
+                if 2 * self._heavy >= self.max_images or 2 * self._heavy_bytes >= self.max_bytes:
+                    self._go.set()
+                return True
             return self._heavy < self.max_images and self._heavy_bytes < self.max_bytes
 
     def write_frame(self, frame: Frame) -> None:
@@ -168,6 +201,7 @@ class BackgroundSink:
         """Queue the pair result, or only its metrics when `max_images` wait already (never dropped)."""
         if self._closed:
             return
+        self._go.set()  # a deferred sink opens once the run's first pair is out of the way
         if self._room():
             self._put("result", _light_result(result), heavy=_result_bytes(result))
             return
@@ -181,12 +215,12 @@ class BackgroundSink:
 
     def set_time_origin(self, offset_s: float) -> None:
         """Queue the time-origin shift, in order with the records before it."""
-        if not self._closed and hasattr(self.inner, "set_time_origin"):
+        if not self._closed and (self.inner is None or hasattr(self.inner, "set_time_origin")):
             self._put("time_origin", float(offset_s))
 
     def write_offline(self, arrays: dict[str, Any]) -> None:
         """Queue the whole-run arrays for a wrapped sink that keeps them."""
-        if not self._closed and hasattr(self.inner, "write_offline"):
+        if not self._closed and (self.inner is None or hasattr(self.inner, "write_offline")):
             self._put("offline", arrays)
 
     def run_stop_counts(self, drain_s: float | None = None) -> dict[str, int]:
@@ -196,6 +230,8 @@ class BackgroundSink:
         (default `DRAIN_S`) for the images still queued, then drops the images of what is left (their
         numbers stay queued), so the counts are final and `close` has only numbers left to write.
         """
+        self._go.set()
+        self.opened.wait(self.close_timeout_s)  # the drain time is for the images, not for the opening
         deadline = time.monotonic() + (DRAIN_S if drain_s is None else float(drain_s))
         with self._cv:
             while self._heavy and time.monotonic() < deadline and self._thread.is_alive():
@@ -227,6 +263,7 @@ class BackgroundSink:
         if self._closed:
             return
         self._put("close", run_stop)
+        self._go.set()
         self._closed = True
         self._thread.join(self.close_timeout_s)
         if self._thread.is_alive():
@@ -239,7 +276,28 @@ class BackgroundSink:
         if self.counts[f"{self.name}_sink_errors"] <= 5:
             log.error("%s sink: %s failed: %s: %s", self.name, call, type(err).__name__, err)
 
+    def _open(self) -> bool:
+        """Build a deferred wrapped sink (when told to, or `OPEN_AFTER_S` after it was made); False if it failed."""
+        if self.inner is None:
+            self._go.wait(self._open_after_s)
+            t = time.perf_counter()
+            try:
+                self.inner = self._factory()  # type: ignore[misc]
+            except Exception as err:
+                self._failed("open", err)
+                self.counts[f"{self.name}_open_failed"] += 1
+                return False
+            finally:
+                self.open_s = time.perf_counter() - t
+                self.opened.set()
+            log.info("%s sink open in %.2f s (in its thread)", self.name, self.open_s)
+        self.opened.set()
+        return True
+
     def _run(self) -> None:
+        if not self._open():
+            self._discard()
+            return
         calls = {"frame": "write_frame", "result": "write_result", "frame_scalars": "write_frame_scalars",
                  "result_scalars": "write_result_scalars", "event": "write_event",
                  "time_origin": "set_time_origin", "offline": "write_offline", "close": "close"}  # fmt: skip
@@ -249,7 +307,9 @@ class BackgroundSink:
                     self._cv.wait()
                 kind, item, heavy = self._queue.popleft()
             try:
-                getattr(self.inner, calls[kind])(item)
+                call = getattr(self.inner, calls[kind], None)
+                if call is not None or kind not in ("time_origin", "offline"):  # optional for a wrapped sink
+                    call(item)  # type: ignore[misc]
             except Exception as err:  # one bad record must not end the recording
                 self._failed(calls[kind], err)
                 if kind == "result":  # its images failed: its numbers still go in
@@ -262,5 +322,20 @@ class BackgroundSink:
                     self._heavy -= heavy > 0
                     self._heavy_bytes -= heavy
                     self._cv.notify_all()
+            if kind == "close":
+                return
+
+    def _discard(self) -> None:
+        """A wrapped sink that could not be opened: take every queued item until the close, counted."""
+        while True:
+            with self._cv:
+                while not self._queue:
+                    self._cv.wait()
+                kind, _, heavy = self._queue.popleft()
+                self._heavy -= heavy > 0
+                self._heavy_bytes -= heavy
+                if kind != "close":
+                    self.counts[f"{self.name}_lost_unopened"] += 1
+                self._cv.notify_all()
             if kind == "close":
                 return
