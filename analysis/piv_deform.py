@@ -66,8 +66,27 @@ def _pad_axis(x: np.ndarray, g: np.ndarray, axis: int) -> tuple[np.ndarray, np.n
     return np.concatenate([[x[0] - step], x, [x[-1] + step]]), np.concatenate([first, g, last], axis=axis)
 
 
+def _pad_both(g: np.ndarray) -> np.ndarray:
+    """`_pad_axis` along columns, then rows, of a grid of at least 2 x 2 nodes (the same floats, one array)."""
+    ny, nx = g.shape
+    out = np.empty((ny + 2, nx + 2))
+    out[1:-1, 1:-1] = g
+    out[1:-1, 0] = g[:, 0] * 2 - g[:, 1]
+    out[1:-1, -1] = g[:, -1] * 2 - g[:, -2]
+    out[0] = out[1] * 2 - out[2]
+    out[-1] = out[-2] * 2 - out[-3]
+    return out
+
+
 def padded_grid(x: np.ndarray, y: np.ndarray, u: np.ndarray, v: np.ndarray):
     """The grid with one extrapolated node on each side: ``(x0, y0, step_x, step_y, gu, gv)``."""
+    x = np.asarray(x, float)
+    y = np.asarray(y, float)
+    if len(x) >= 2 and len(y) >= 2:
+        sx, sy = float(x[1] - x[0]), float(y[1] - y[0])
+        x0, y0 = x[0] - sx, y[0] - sy
+        return (float(x0), float(y0), float(x[0] - x0), float(y[0] - y0),
+                _pad_both(np.asarray(u, float)), _pad_both(np.asarray(v, float)))
     xs, gu = _pad_axis(np.asarray(x, float), np.asarray(u, float), 1)
     ys, gu = _pad_axis(np.asarray(y, float), gu, 0)
     _, gv = _pad_axis(np.asarray(x, float), np.asarray(v, float), 1)
@@ -82,10 +101,10 @@ def _hat_matrix(nodes0: float, step: float, n_nodes: int, centres: np.ndarray, w
     f = (pos - nodes0) / step
     i = np.clip(np.floor(f).astype(int), 0, n_nodes - 2)
     t = f - i
-    m = np.zeros((len(c), n_nodes))
-    rows = np.broadcast_to(np.arange(len(c))[:, None], i.shape)
-    np.add.at(m, (rows, i), 1 - t)
-    np.add.at(m, (rows, i + 1), t)
+    at = (np.arange(len(c))[:, None] * n_nodes + i).ravel()
+    # one bincount adds in the order of np.add.at(m, i, 1 - t) then np.add.at(m, i + 1, t): the same sums
+    m = np.bincount(np.concatenate([at, at + 1]), weights=np.concatenate([(1 - t).ravel(), t.ravel()]),
+                    minlength=len(c) * n_nodes).reshape(len(c), n_nodes)
     return m / pos.shape[1]
 
 

@@ -5,7 +5,7 @@ See ``docs/piv.md`` for the measured cost and error of each preset.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from gelstream.errors import ConfigError, bad_value
@@ -134,7 +134,7 @@ class PivSettings:
 
     def as_dict(self) -> dict[str, Any]:
         """Plain ``dict`` (tuples as lists) for the VectorField settings and HDF5 attributes."""
-        d = asdict(self)
+        d = {f.name: getattr(self, f.name) for f in fields(self)}  # every field is a scalar, str or tuple of int
         d["windows"] = list(self.windows)
         d["predictor_windows"] = list(self.predictor_windows)
         return d
