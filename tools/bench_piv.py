@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from gelstream.analysis import piv
+from gelstream.analysis import piv, warm_up
 from gelstream.analysis import synthetic_images as si
 
 ENGINES = ["fast", "balanced", "accurate", "fast+pred", "balanced+pred", "balanced/noseed", "dis", "farneback"]
@@ -85,6 +85,13 @@ def run_ours(name: str, a: np.ndarray, b: np.ndarray, cache: dict) -> Callable[[
     if name.endswith("/w1"):  # one FFT thread (scipy workers=1)
         return lambda: _ours(piv(a, b, preset=preset, workers=1))
     return lambda: _ours(piv(a, b, preset=preset, engine=engine))
+
+
+def warm(a: np.ndarray, b: np.ndarray) -> None:
+    """Load every kernel (numba's cache, or compile it) and run each preset once on a corner, before any timing."""
+    warm_up()
+    for preset in ("fast", "balanced", "accurate"):
+        piv(a[:128, :128], b[:128, :128], preset=preset)
 
 
 def _ours(r) -> tuple:
@@ -264,7 +271,7 @@ def run_real(data_dir: str, *, n_test5: int, repeats: int, engines: list[str],
     for set_name, pairs in real_pair_sets(data_dir, n_test5).items():
         if sets and set_name not in sets:
             continue
-        piv(pairs[0][1][:128, :128], pairs[0][2][:128, :128])  # compile/warm
+        warm(pairs[0][1], pairs[0][2])
         per: dict[str, list[dict[str, Any]]] = {e: [] for e in engines}
         for label, a, b in pairs:
             ref_t, ref_out, _ = _timed(run_openpiv(REFERENCE, a, b), 1)
@@ -437,7 +444,7 @@ def main(argv: list[str] | None = None) -> int:
             for fname, field in fields.items():
                 pair = make((n, n), field, seed=7)
                 a, b = pair.frame_a, pair.frame_b
-                piv(a[:128, :128], b[:128, :128])  # compile/warm
+                warm(a, b)
                 cache: dict = {}
                 rows = []
                 for eng in engines:
