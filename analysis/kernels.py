@@ -11,6 +11,13 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
+
+# OpenMP (numba's threading layer here) keeps an idle worker thread spinning after every parallel kernel; on two
+# cores it then competes with scipy.fft's own threads, which do most of a pair's work. Measured (2048² fast, two
+# threads): 130 ms of CPU per pair with spinning, 82 ms without (one thread: 82 ms); 512² balanced 42 -> 20 ms.
+# libgomp reads this when numba first starts its pool; a value the user set is kept.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numba
 import numpy as np

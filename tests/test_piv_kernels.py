@@ -208,3 +208,20 @@ def test_neighbour_median_matches_reference_with_holes_and_edges(shape):
     ref = kernels.piv_neighbour_median_reference(f)
     for g, r in zip(got, ref, strict=True):
         np.testing.assert_allclose(g, r, rtol=1e-6, atol=1e-7, equal_nan=True)
+
+
+@pytest.mark.skipif(kernels.numba.config.NUMBA_NUM_THREADS < 2, reason="needs two kernel threads")
+def test_kernel_threads_do_not_spin_between_kernels():
+    # OpenMP's default lets the idle worker spin (~ms) after every parallel kernel: CPU burnt that scipy.fft's
+    # threads need (130 against 82 ms of CPU per 2048² fast pair). Short gaps between kernels show it.
+    import time
+
+    img = np.random.default_rng(0).random((256, 256)).astype(np.float32)
+    with kernels.kernel_threads(2):
+        kernels.piv_block_moments(img, 0.5, 0, 0, 16, 16, 16)
+        c0, t0 = time.process_time(), time.perf_counter()
+        for _ in range(50):
+            kernels.piv_block_moments(img, 0.5, 0, 0, 16, 16, 16)
+            time.sleep(0.002)
+        cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+    assert cpu < 0.15 * wall, (cpu, wall)  # spinning: 0.28 at load 8, ~1 (a whole core) on a quiet machine
