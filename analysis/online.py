@@ -109,10 +109,11 @@ class PrepareFrame:
     walls_px: tuple[float, float] | None
     smooth_px: float
     min_contrast: float
+    edge: str = "half_step"
 
     def __call__(self) -> PreparedFrame:
         seg = segment_gel(self.image, walls_px=self.walls_px, smooth_px=self.smooth_px,
-                          min_contrast=self.min_contrast) if self.segment else None
+                          min_contrast=self.min_contrast, edge=self.edge) if self.segment else None
         return PreparedFrame(frame_stats(self.image), seg, self.walls_px)
 
 
@@ -122,6 +123,7 @@ CONFIG_KEYS: dict[str, str] = {
     "history_frames": "intermittency_history_frames", "intermittency_field": "intermittency_field",
     "intermittency_snr_min": "intermittency_snr_min", "boundary_strain": "boundary_strain",
     "segmentation_smooth_px": "segmentation_smooth_px", "segmentation_min_contrast": "segmentation_min_contrast",
+    "segmentation_edge": "segmentation_edge",
     "stall_k_sd": "stall_k_sd", "stall_m_frames": "stall_m_frames", "baseline_frames": "baseline_frames",
     "G": "stress_model.G", "eta": "stress_model.eta", "zeta": "stress_model.zeta",
     "beta_per_s": "stress_model.beta_per_s", "stress_tensor": "stress_model.tensor",
@@ -195,6 +197,9 @@ class OnlineAnalysis:
     segmentation_smooth_px, segmentation_min_contrast : float
         `segmentation.segment_gel`'s ``smooth_px`` and ``min_contrast`` (a sparse network,
         such as a small rendered lattice, needs a lower contrast than a dense gel).
+    segmentation_edge : {"half_step", "threshold"}
+        `segmentation.segment_gel`'s ``edge``: the gel's edge halfway up its local step (default) or
+        the threshold's edge.
     piv_window_px : float, optional
         The PIV's last window side, px, for fields that do not say (``settings["window_px"]``, as the
         worker's do): the nodes whose window straddles the gel's edge are left out of the strain.
@@ -245,12 +250,14 @@ class OnlineAnalysis:
         baseline_frames: int = 5,
         segmentation_smooth_px: float = 8.0,
         segmentation_min_contrast: float = 1.0,
+        segmentation_edge: str = "half_step",
         piv_window_px: float | None = None,
     ) -> None:
         if not (isinstance(interval_s, (int, float)) and math.isfinite(interval_s) and interval_s > 0):
             raise bad_value("interval_s", interval_s, "give the frame interval in seconds (> 0)")
         self._seg_smooth_px = float(segmentation_smooth_px)
         self._seg_min_contrast = float(segmentation_min_contrast)
+        self._seg_edge = str(segmentation_edge)
         if piv_window_px is not None and not (math.isfinite(piv_window_px) and piv_window_px > 0):
             raise bad_value("piv_window_px", piv_window_px, "give the PIV's last window side in px (> 0) or None")
         self.piv_window_px = None if piv_window_px is None else float(piv_window_px)
@@ -355,7 +362,7 @@ class OnlineAnalysis:
         segment again, so the metrics are those of the same frame analysed inline.
         """
         walls = self._walls_now() if self._segment else None
-        return PrepareFrame(image, self._segment, walls, self._seg_smooth_px, self._seg_min_contrast)
+        return PrepareFrame(image, self._segment, walls, self._seg_smooth_px, self._seg_min_contrast, self._seg_edge)
 
     def _frame_parts(self, image: np.ndarray, prepared: PreparedFrame | None) -> tuple[Segmentation | None,
                                                                                      FrameStats | None]:
@@ -364,12 +371,12 @@ class OnlineAnalysis:
             seg = None
             if self._segment:
                 seg = segment_gel(image, walls_px=self._walls_now(), smooth_px=self._seg_smooth_px,
-                                  min_contrast=self._seg_min_contrast)
+                                  min_contrast=self._seg_min_contrast, edge=self._seg_edge)
             return seg, None
         seg = prepared.seg
         if self._segment and (seg is None or prepared.walls_px != self._walls_now()):  # the walls moved since
             seg = segment_gel(image, walls_px=self._walls_now(), smooth_px=self._seg_smooth_px,
-                              min_contrast=self._seg_min_contrast)
+                              min_contrast=self._seg_min_contrast, edge=self._seg_edge)
         return (seg if self._segment else None), prepared.stats
 
     def observe_frame(self, image: np.ndarray, *, index: int, prepared: PreparedFrame | None = None) -> None:

@@ -105,6 +105,76 @@ def _disk(r: int) -> np.ndarray:
     return morphology.disk(r).astype(np.uint8)
 
 
+_BAND, _LEV = 1.5, 3.0  # the band around the thresholded edge and the levels' scale, in sigmas
+
+
+def _clean(fg: np.ndarray, open_r: float, close_r: float) -> np.ndarray:
+    """Morphological opening then closing (uint8 0/1)."""
+    fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, _disk(max(1, round(open_r))), borderType=cv2.BORDER_REPLICATE)
+    return cv2.morphologyEx(fg, cv2.MORPH_CLOSE, _disk(max(1, round(close_r))), borderType=cv2.BORDER_REPLICATE)
+
+
+def _local_mean(a: np.ndarray, where: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian-weighted mean of ``a`` over the pixels ``where`` (normalised convolution), and the weight."""
+    w = where.astype(np.float32)
+    q = 4 if sigma > 8 and min(a.shape) >= 64 else 1  # smooth on that scale: computed at a quarter resolution
+    if q > 1:
+        size = (a.shape[1] // q, a.shape[0] // q)
+        num = _gauss(cv2.resize(a * w, size, interpolation=cv2.INTER_AREA), sigma / q)
+        den = _gauss(cv2.resize(w, size, interpolation=cv2.INTER_AREA), sigma / q)
+        num = cv2.resize(num, (a.shape[1], a.shape[0]), interpolation=cv2.INTER_LINEAR)
+        den = cv2.resize(den, (a.shape[1], a.shape[0]), interpolation=cv2.INTER_LINEAR)
+    else:
+        num, den = _gauss(a * w, sigma), _gauss(w, sigma)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return num / den, den
+
+
+def half_step_edge(sm: np.ndarray, fg: np.ndarray, sigma: float, gel_level: float, background: float, *,
+                   inside: np.ndarray | None = None) -> np.ndarray:
+    """The gel's edge placed where the smoothed frame is halfway between the gel and the background next to it.
+
+    A Gaussian-smoothed step crosses the midpoint of its two levels at the step itself, whatever the
+    sigma; a fixed threshold crosses it further out the brighter the gel (by sigma times the inverse
+    normal CDF of ``(T - b) / (g - b)``). So within ``1.5 sigma`` of the thresholded edge a pixel is gel
+    where ``sm`` exceeds ``(g + b) / 2``, with ``g`` and ``b`` the Gaussian-weighted (``3 sigma``) means
+    of ``sm`` over the gel and the background farther than ``1.5 sigma`` from that edge (the global
+    levels where one side has no such pixels nearby); the rest of the mask is kept.
+
+    Parameters
+    ----------
+    sm : numpy.ndarray
+        The smoothed frame (float32).
+    fg : numpy.ndarray
+        The thresholded gel (uint8 or bool).
+    sigma : float
+        The smoothing's sigma, px of ``sm``.
+    gel_level, background : float
+        Global gel and background levels (fallbacks).
+    inside : numpy.ndarray, optional
+        Bool, the pixels that may be gel (between the walls); the others count for neither level.
+
+    Returns
+    -------
+    numpy.ndarray
+        uint8 0/1, the gel with its edge moved.
+    """
+    fg = fg.astype(np.uint8)
+    r = max(1, round(_BAND * sigma))
+    ker = _disk(r)
+    inner = cv2.erode(fg, ker, borderType=cv2.BORDER_REPLICATE)
+    outer = cv2.dilate(fg, ker, borderType=cv2.BORDER_REPLICATE) == 0
+    if inside is not None:
+        outer &= inside
+        inner &= inside.astype(np.uint8)
+    g, wg = _local_mean(sm, inner.astype(bool), _LEV * sigma)
+    b, wb = _local_mean(sm, outer, _LEV * sigma)
+    g = np.where(wg > 0.02, g, gel_level)
+    b = np.where(wb > 0.02, b, background)
+    band = (inner == 0) & ~outer
+    return (inner.astype(bool) | (band & (sm > 0.5 * (g + b)))).astype(np.uint8)
+
+
 def segment_gel(
     image: np.ndarray,
     *,
@@ -116,6 +186,7 @@ def segment_gel(
     close_px: float = 8.0,
     min_object_frac: float = 0.002,
     min_contrast: float = 1.0,
+    edge: str = "half_step",
 ) -> Segmentation:
     """Segment the gel in one frame.
 
@@ -136,6 +207,10 @@ def segment_gel(
     min_contrast : float
         The gel/background step of the smoothed frame must exceed this many SDs of the
         unsmoothed residual (texture + noise); else the frame has no gel (pure noise).
+    edge : {"half_step", "threshold"}
+        "half_step": the thresholded gel's edge is moved to where the smoothed frame crosses
+        halfway between the local gel level and the local background (`half_step_edge`), so the
+        edge stays where it is when the gel brightens or dims; "threshold": the threshold's edge.
 
     Returns
     -------
@@ -163,6 +238,8 @@ def segment_gel(
         return Segmentation(mask, raw, factor, float(mask.sum()) * factor**2, comps,
                             float(holes.sum()) * factor**2, n_holes, pieces)
 
+    if edge not in ("half_step", "threshold"):
+        raise bad_value("edge", edge, 'use "half_step" or "threshold"')
     if not np.isfinite(sm).all() or np.ptp(sm) <= 1e-6 * max(1.0, float(np.abs(sm).max())):
         return result(empty, empty, ())
     sub = (slice(None, None, 2),) * 2 if sm.size > 65536 else (slice(None),) * 2  # statistics on a subsample
@@ -183,14 +260,15 @@ def segment_gel(
     else:
         local = _gauss(sm, sig)
     fg = ((sm > otsu) | (sm > local + 0.5 * (otsu - bg))).astype(np.uint8)
-    fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, _disk(max(1, round(s(open_px)))), borderType=cv2.BORDER_REPLICATE)
-    fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, _disk(max(1, round(s(close_px)))),
-                          borderType=cv2.BORDER_REPLICATE).astype(bool)
+    fg = _clean(fg, s(open_px), s(close_px))
+    inside = np.ones(fg.shape, bool)
     if walls_px is not None:
-        lo = int(np.floor(walls_px[0] / factor))
-        hi = int(np.ceil(walls_px[1] / factor))
-        fg[:, : max(lo, 0)] = False
-        fg[:, max(hi + 1, 0) :] = False
+        inside[:, : max(int(np.floor(walls_px[0] / factor)), 0)] = False
+        inside[:, max(int(np.ceil(walls_px[1] / factor)) + 1, 0) :] = False
+    if edge == "half_step":
+        fg = _clean(half_step_edge(sm, fg & inside, s(smooth_px), fg_level, bg, inside=inside),
+                    s(open_px), s(close_px))
+    fg = fg.astype(bool) & inside
     lab = measure.label(fg, connectivity=1)
     if lab.max() == 0:
         return result(empty, empty, ())

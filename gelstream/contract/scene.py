@@ -278,6 +278,10 @@ class MetricsConfig(_Strict):
     segmentation_min_contrast: float = Field(
         1.0, gt=0, description="Gel/background step needed, in SDs of the texture; lower it for a sparse network."
     )
+    segmentation_edge: Literal["half_step", "threshold"] = Field(
+        "half_step", description="Where the gel's edge is: halfway between the local gel and background levels "
+        "(stays put as the gel brightens) or the threshold's edge (sessions 1-4)."
+    )
     stress_model: StressModelConfig = Field(default_factory=StressModelConfig, description="Stress model.")
     stall_k_sd: float = Field(3.0, gt=0, description="Stall detection threshold in baseline SDs.")
     stall_m_frames: int = Field(3, ge=1, description="Consecutive frames above threshold to end the stall.")
