@@ -30,9 +30,15 @@ Each `Frame.truth` holds:
   network's material area (`sim.truth.ReferenceMap.material_area`), which also
   counts the torn strands to wall nodes that never let go.
 
+- ``wall_gap_px``: how far the gel's edge is off its walls (the larger over
+  the walls of the median |x - x_pinned| of the wall's nodes, px;
+  `sim.truth.wall_gap_px`; 0 for free scenes).
+
 ``truth_meta`` holds ``depin_time_s`` (the time each wall node that let go
 did so, s, sorted; grows during the run), ``detach_time_s`` (when half of
-either wall had let go, None until then; see `sim.walls.detach_time`), ``time_unit_s``, ``px_per_unit``
+either wall had let go, None until then; see `sim.walls.detach_time`),
+``detach_frame_edge`` (the first frame whose ``wall_gap_px`` reached
+`sim.truth.EDGE_DETACH_PX`: the gel has visibly left a wall; None until then), ``time_unit_s``, ``px_per_unit``
 and ``wall_columns_px`` (initial left/right wall x in px; None if free).
 """
 
@@ -53,7 +59,7 @@ from gelstream.sim.integrators import make_integrator
 from gelstream.sim.render import Renderer, mean_areal_hencky, true_displacement
 from gelstream.sim.scenes import TIME_UNIT_S, get_scene
 from gelstream.sim.simulate import simulate
-from gelstream.sim.truth import ReferenceMap, window_hencky
+from gelstream.sim.truth import EDGE_DETACH_PX, ReferenceMap, wall_gap_px, window_hencky
 from gelstream.sim.walls import detach_time
 
 _DONE = object()
@@ -106,6 +112,7 @@ class LatticeSource:
         self.truth_step_px = int(truth_step_px)
         left, right = self._system.net.wall_nodes()
         self._walls = [w[self._system.pinned[w]] for w in (left, right)] if self._system.pinned.any() else []
+        self._x0_px = self.renderer.to_px(self._x0)
         walls = None
         if self._system.pinned.any():
             px = self.renderer.to_px(self._x0)
@@ -113,6 +120,7 @@ class LatticeSource:
         self.truth_meta: dict[str, Any] = {
             "depin_time_s": [],
             "detach_time_s": None,
+            "detach_frame_edge": None,
             "time_unit_s": TIME_UNIT_S,
             "px_per_unit": self.renderer.scale,
             "wall_columns_px": walls,
@@ -201,6 +209,9 @@ class LatticeSource:
             self.truth_meta["depin_time_s"] = sorted((depin[gone] * TIME_UNIT_S).tolist())
             td = detach_time(depin, self._walls)
             self.truth_meta["detach_time_s"] = None if td is None else td * TIME_UNIT_S
+            gap = wall_gap_px(self._x0_px, self.renderer.to_px(snap.x), self._walls)
+            if gap >= EDGE_DETACH_PX and self.truth_meta["detach_frame_edge"] is None:
+                self.truth_meta["detach_frame_edge"] = index
             n_wall = sum(w.size for w in self._walls)
             truth = {
                 "u_px": u,
@@ -210,6 +221,7 @@ class LatticeSource:
                 "mean_areal_hencky": hencky,
                 "detached": td is not None,
                 "released_fraction": float(gone.sum() / n_wall) if n_wall else 0.0,
+                "wall_gap_px": gap,
                 "energy": snap.energy_stretch + snap.energy_bend,
                 "n_pinned": snap.n_pinned,
                 "hencky_window_cum": win.astype(np.float32),

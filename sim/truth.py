@@ -26,6 +26,13 @@ triangle of the reference nodes). Two measures of it:
   inside the outline), a segmentation does not. This is the truth of the
   boundary strain (docs/sim.md); it depends little on ``j_tear``
   (-0.298, -0.291, -0.287 for 1.5, 2, 3).
+- `wall_gap_px`: how far the gel's edge has left its walls, the larger over
+  the two walls of the median distance across the wall (|x - x_pinned|) of
+  the nodes pinned there at the start. The visible depinning frame
+  (``detach_frame_edge``) is the first at which it reaches `EDGE_DETACH_PX`;
+  ``detach_frame`` (half of one wall's nodes released, `sim.walls.detach_time`)
+  counts force-threshold releases, which move the edge 0.1-0.7 px each and
+  then stop (docs/detection.md "Lattice runs").
 """
 
 from __future__ import annotations
@@ -168,3 +175,28 @@ def window_hencky(
     with np.errstate(invalid="ignore", divide="ignore"):
         out = 0.5 * np.log(np.where(det > 0, det, np.nan))
     return out
+
+
+EDGE_DETACH_PX = 6.0
+"""The gel has visibly left a wall when that wall's median node is this far off it (px; the masks' wall tolerance)."""
+
+
+def wall_gap_px(ref_px: np.ndarray, cur_px: np.ndarray, walls: list[np.ndarray]) -> float:
+    """How far the gel's edge is off its walls: max over the walls of the median ``|x - x_ref|`` of its nodes, px.
+
+    Parameters
+    ----------
+    ref_px, cur_px : ndarray (n, 2)
+        Reference (pinned) and current positions of every node (x = column), px.
+    walls : list of int ndarrays
+        The node indices of each wall (the nodes pinned at the start).
+
+    Returns
+    -------
+    float
+        0.0 without walls (a free gel).
+    """
+    ref = np.asarray(ref_px, np.float64)
+    cur = np.asarray(cur_px, np.float64)
+    gaps = [float(np.median(np.abs(cur[w, 0] - ref[w, 0]))) for w in walls if len(w)]
+    return max(gaps, default=0.0)

@@ -21,8 +21,10 @@ Layout (DESIGN §7; names are a contract, changed only with `HDF5_SCHEMA_VERSION
   (lattice: 0.5 ln det of the window-averaged deformation gradient since the
   first frame, T x ny x nx on the reference PIV grid) and ``/truth/hencky_stencil_cum``
   (the same over the strain fit's square), ``/truth/<key>`` for any
-  other scalar in the frames' truth; attribute ``detach_frame``
-  (-1: none) and ``truth_meta`` (JSON). Only for simulated sources.
+  other scalar in the frames' truth; attributes ``detach_frame``
+  (-1: none), ``detach_frame_edge`` (lattice: the first frame at which the gel's
+  edge is visibly off a wall, ``/truth/wall_gap_px`` >= 6 px; -1: none) and
+  ``truth_meta`` (JSON). Only for simulated sources.
 - ``/offline/<name>``: whole-run arrays written at close: ``correlation_matrix``
   (n x n, the strain fields' C_ij over the history, oldest first),
   ``correlation_frames``, ``kurtosis_offline`` (per full row), ``correlation_mask``.
@@ -683,6 +685,9 @@ class Hdf5Sink:
                 f["truth"].attrs["detach_frame"] = (
                     int(meta["detach_frame"]) if meta.get("detach_frame") is not None else -1
                 )
+                if "detach_frame_edge" in meta:
+                    edge = meta["detach_frame_edge"]
+                    f["truth"].attrs["detach_frame_edge"] = int(edge) if edge is not None else -1
                 f["truth"].attrs["truth_meta"] = json.dumps(meta, default=str)
             unc = run_stop.get("uncaging") or {}
             if unc.get("note"):

@@ -199,6 +199,9 @@ OUTPUTS: tuple[Output, ...] = (
            "(counts the torn strands to wall nodes that never let go)", "true material-area strain (cum.)"),
     Output("truth/outline_hencky_cum", "1", "lattice: 0.5 ln(A/A0) of the area inside the gel's outline "
            "(untorn material, holes filled; truth of boundary_hencky_cum)", "true boundary strain (cum.)"),
+    Output("truth/wall_gap_px", "px", "lattice: how far the gel's edge is off its walls at the later frame (the "
+           "larger over the walls of the median |x - x_pinned| of the wall's nodes; attribute detach_frame_edge: "
+           "first frame >= 6 px)", "true wall gap"),
     Output("truth/energy", "1", "lattice: E_sim = U_stretch + U_bend at the later frame (model units; the paper's "
            "ℰ_sim)", "E_sim"),
 )
