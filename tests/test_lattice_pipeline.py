@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import h5py
 import numpy as np
 import pytest
 
@@ -60,6 +61,13 @@ def test_the_tool_runs_a_lattice_scene_and_its_replay_reproduces_the_run(tmp_pat
     assert row["bnd_replay"] == row["bnd"] and row["detach_replay"] == row["detach_measured"]
     for key in ("cum", "truth", "win", "bnd", "outline", "cum_followed", "truth_followed"):
         assert np.isfinite(row[key]), key
+    # both truths of the depinning frame are in /truth (-1: none in these 30 s)
+    assert isinstance(row["detach_true"], int) and isinstance(row["detach_true_edge"], int)
+    with h5py.File(row["run"], "r") as f:
+        gap = f["truth/wall_gap_px"][:]
+        assert gap.shape == (3,) and np.all(gap >= 0)
+        first = np.flatnonzero(gap >= 6.0)
+        assert f["truth"].attrs["detach_frame_edge"] == (int(f["frames/index"][first[0]]) if len(first) else -1)
     # --reuse evaluates the existing run again, identically
     assert lp.main(["--scene", str(scene), "--seeds", "1", "--out", str(out), "--reuse",
                     "--json", str(tmp_path / "r.json")]) == 0

@@ -171,6 +171,12 @@ def test_lattice_source_pinned_detach_reports_the_detachment():
     assert frames[-1].truth["released_fraction"] >= 0.5 * min(len(w) for w in src._walls) / sum(
         len(w) for w in src._walls
     )
+    # the visible detachment: the first frame whose wall gap (median wall node off its wall) reaches 6 px
+    gaps = [f.truth["wall_gap_px"] for f in frames]
+    assert gaps[0] == 0.0 and all(g >= 0 for g in gaps)
+    edge = src.truth_meta["detach_frame_edge"]
+    first = next((f.index for f, g in zip(frames, gaps, strict=True) if g >= 6.0), None)
+    assert edge == first
 
 
 def test_lattice_source_slow_consumer_gets_every_frame_and_close_stops_the_thread():

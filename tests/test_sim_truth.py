@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from gelstream.sim.truth import ReferenceMap, window_hencky
+from gelstream.sim.truth import ReferenceMap, wall_gap_px, window_hencky
 
 
 def _grid_nodes(n=41, span=200.0):
@@ -67,3 +67,18 @@ def test_outline_area_is_the_affine_area_and_leaves_out_torn_strands():
     block = (cur[body, 0].max() - 10) * 40
     assert rm.outline_area(cur, shape) == pytest.approx(block, rel=0.03)
     assert rm.material_area(cur) > 1.1 * rm.outline_area(cur, shape)
+
+
+def test_wall_gap_is_the_median_distance_across_the_wall_and_ignores_sliding_along_it():
+    left = np.column_stack([np.zeros(5), np.arange(5) * 10.0])
+    right = np.column_stack([np.full(5, 100.0), np.arange(5) * 10.0])
+    ref = np.vstack([left, right, [[50.0, 20.0]]])
+    walls = [np.arange(5), np.arange(5, 10)]
+    cur = ref.copy()
+    cur[:5, 1] += 20.0  # the left wall's nodes slide along the wall: not off it
+    cur[5:10, 0] -= [0.0, 0.0, 7.0, 8.0, 9.0]  # three of the right wall's five nodes leave it
+    cur[10] = [0.0, 0.0]  # an interior node counts for nothing
+    assert wall_gap_px(ref, cur, walls) == pytest.approx(7.0)
+    cur[7, 0] = 100.0  # two of five off: the median node is still at the wall
+    assert wall_gap_px(ref, cur, walls) == pytest.approx(0.0)
+    assert wall_gap_px(ref, cur, []) == 0.0

@@ -24,7 +24,9 @@ its largest difference). Columns, at the last pair:
   area inside the gel's outline ``/truth/outline_hencky_cum`` (untorn
   material, holes filled); ``area``: the network's material area
   ``/truth/area_hencky_cum`` (also counts torn strands to wall nodes);
-- detachment frame: first ``detachment`` event against ``/truth`` ``detach_frame``;
+- detachment frame: first ``detachment`` event against ``/truth`` ``detach_frame`` (``true``: half of
+  one wall's nodes released) and ``detach_frame_edge`` (``edge``: the gel's edge visibly off a wall,
+  its median node >= 6 px; -1 where the run predates it or it never happens);
 - ``unf``: the pairs flagged ``unfollowed_pair`` (the PIV did not follow the outline's motion;
   `gelstream.analysis.outline_motion`), from the replay; ``cum_f`` / ``truth_f``: the measured and
   the true accumulation over the followed pairs only (what the pipeline says it measured).
@@ -138,6 +140,7 @@ def evaluate(path: Path, metrics: dict | None = None) -> dict:
             "area": float(tr["area_hencky_cum"][last]) if "area_hencky_cum" in tr else float("nan"),
             "detach_measured": det[0] if det else None,
             "detach_true": int(tr.attrs.get("detach_frame", -1)),
+            "detach_true_edge": int(tr.attrs.get("detach_frame_edge", -1)),
             "replay_metrics": metrics or {},
             "bnd_replay": float(rp["bnd"][last]),
             "detach_replay": rp["detach"],
@@ -160,14 +163,16 @@ def _fmt(r: dict) -> str:
         f"{Path(r['run']).parent.name:>8s} {r['cum']:8.4f} {r['truth']:8.4f} {r['cum_vs_truth_pct']:+7.1f}% "
         f"{r['win']:8.4f} {r['cum_vs_win_pct']:+7.1f}% {r['bnd']:8.4f} {r['outline']:8.4f} "
         f"{r['bnd_vs_outline_pct']:+7.1f}% {r['area']:8.4f} {r['bnd_vs_area_pct']:+7.1f}% {d:>5s} "
-        f"{r['detach_true']:>5d} {r['n_points']:>4d} {r['replay_max_diff']:8.1e} {len(r['unfollowed_pairs']):>3d} "
+        f"{r['detach_true']:>5d} {r['detach_true_edge']:>5d} {r['n_points']:>4d} {r['replay_max_diff']:8.1e} "
+        f"{len(r['unfollowed_pairs']):>3d} "
         f"{r['cum_followed']:8.4f} {r['truth_followed']:8.4f} {r['cum_followed_vs_truth_followed_pct']:+7.1f}%"
     )
 
 
 HEADER = (
     f"{'run':>8s} {'cum':>8s} {'truth':>8s} {'cum-tru':>8s} {'win':>8s} {'cum-win':>8s} {'bnd':>8s} {'outline':>8s}"
-    f" {'bnd-out':>8s} {'area':>8s} {'bnd-area':>8s} {'det':>5s} {'true':>5s} {'npts':>4s} {'replay':>8s} {'unf':>3s}"
+    f" {'bnd-out':>8s} {'area':>8s} {'bnd-area':>8s} {'det':>5s} {'true':>5s} {'edge':>5s} {'npts':>4s} {'replay':>8s}"
+    f" {'unf':>3s}"
     f" {'cum_f':>8s} {'truth_f':>8s} {'f-diff':>8s}"
 )
 
