@@ -105,7 +105,7 @@ def _disk(r: int) -> np.ndarray:
     return morphology.disk(r).astype(np.uint8)
 
 
-_BAND, _LEV = 1.5, 3.0  # the band around the thresholded edge and the levels' scale, in sigmas
+_BAND, _LEV = 1.0, 2.0  # the band around the thresholded edge and the levels' scale, in sigmas
 
 
 def _clean(fg: np.ndarray, open_r: float, close_r: float) -> np.ndarray:
@@ -136,10 +136,12 @@ def half_step_edge(sm: np.ndarray, fg: np.ndarray, sigma: float, gel_level: floa
 
     A Gaussian-smoothed step crosses the midpoint of its two levels at the step itself, whatever the
     sigma; a fixed threshold crosses it further out the brighter the gel (by sigma times the inverse
-    normal CDF of ``(T - b) / (g - b)``). So within ``1.5 sigma`` of the thresholded edge a pixel is gel
-    where ``sm`` exceeds ``(g + b) / 2``, with ``g`` and ``b`` the Gaussian-weighted (``3 sigma``) means
-    of ``sm`` over the gel and the background farther than ``1.5 sigma`` from that edge (the global
-    levels where one side has no such pixels nearby); the rest of the mask is kept.
+    normal CDF of ``(T - b) / (g - b)``). So within ``sigma`` of the thresholded edge a pixel is gel
+    where ``sm`` exceeds ``(g + b) / 2``, with ``g`` and ``b`` the Gaussian-weighted (``2 sigma``) means
+    of ``sm`` over the gel and the background farther than ``sigma`` from that edge (the global levels
+    where one side has no such pixels nearby); the rest of the mask is kept. The levels are those
+    next to the edge, so a gel brighter in its middle than at its edge keeps its edge; a steep
+    brightness gradient within a few sigma of the edge still pulls it inward (docs/detection.md).
 
     Parameters
     ----------
