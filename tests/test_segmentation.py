@@ -5,7 +5,7 @@ import pytest
 
 from gelstream.analysis.boundary_strain import BoundaryStrain, cumulative, hencky_step, paper_step
 from gelstream.analysis.segmentation import block_mean, segment_gel
-from gelstream.errors import InputError
+from gelstream.errors import ConfigError, InputError
 from gelstream.tests.gel_images import WALLS, render, slab, split, with_hole
 
 
@@ -94,3 +94,49 @@ def test_boundary_strain_is_half_log_of_area_ratio():
 def test_pure_noise_frame_has_no_gel():
     seg = segment_gel(render(np.zeros_like(slab()), seed=4))
     assert seg.area_px == 0
+
+
+def _textured(mask, level, *, seed=0, bg=0.1, noise=0.02):
+    """uint16 frame: a textured gel of brightness ``level`` (scalar or per pixel) where ``mask``."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    tex = cv2.GaussianBlur(rng.random(mask.shape).astype(np.float32), (0, 0), 1.5)
+    tex = (tex - tex.min()) / np.ptp(tex)
+    img = bg + mask * level * (0.5 + 0.5 * tex) + rng.normal(0, noise, mask.shape)
+    return np.clip(img * 4000, 0, 65535).astype(np.uint16)
+
+
+def _edges(mask, x0, x1, y0, y1, inset=20):
+    """Mean left, right and top edge of a segmented box, px off the true x0, x1, y0 (rows/columns away from corners)."""
+    rows, cols = mask[y0 + inset:y1 - inset], mask[:, x0 + inset:x1 - inset].T
+    return (np.mean([np.flatnonzero(r)[0] for r in rows]) - x0, np.mean([np.flatnonzero(r)[-1] + 1 for r in rows]) - x1,
+            np.mean([np.flatnonzero(c)[0] for c in cols]) - y0)
+
+
+def test_the_half_step_edge_is_at_the_gel_edge_however_bright_the_gel():
+    y, x = np.mgrid[0:192, 0:192]
+    box = (x >= 40) & (x < 152) & (y >= 50) & (y < 142)
+    for level in (0.2, 0.6):
+        half = _edges(segment_gel(_textured(box, level)).mask, 40, 152, 50, 142)
+        thr = _edges(segment_gel(_textured(box, level), edge="threshold").mask, 40, 152, 50, 142)
+        assert np.abs(half).max() < 0.5, (level, half)  # the smoothing (8 px) does not move it
+        assert np.abs(thr).max() > 0.5  # the threshold's edge sits ~1 px out on this gel
+
+
+def test_a_gel_brighter_on_one_side_keeps_its_bright_edge_with_the_half_step():
+    # a gel 4x brighter at its right edge than at its left (denser where it contracted): a threshold set by
+    # the whole frame puts the bright edge ~4 px out; the local half step within ~1.5 px
+    y, x = np.mgrid[0:192, 0:192].astype(float)
+    box = (x >= 40) & (x < 152) & (y >= 50) & (y < 142)
+    level = 0.2 * (1 + 3 * (x - 40) / 112)
+    for seed in (0, 1):
+        img = _textured(box, level, seed=seed)
+        right_half = _edges(segment_gel(img).mask, 40, 152, 50, 142)[1]
+        right_thr = _edges(segment_gel(img, edge="threshold").mask, 40, 152, 50, 142)[1]
+        assert abs(right_half) < 2.0 and right_thr > 3.0, (right_half, right_thr)
+
+
+def test_an_unknown_edge_locator_is_refused_by_name():
+    with pytest.raises(ConfigError, match="edge"):
+        segment_gel(render(slab()), edge="midpoint")
