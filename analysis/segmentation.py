@@ -106,6 +106,7 @@ def _disk(r: int) -> np.ndarray:
 
 
 _BAND, _LEV = 1.0, 2.0  # the band around the thresholded edge and the levels' scale, in sigmas
+_MIN_WEIGHT = 0.05  # the share of a level's Gaussian weight that must lie on its side for the edge to move
 
 
 def _clean(fg: np.ndarray, open_r: float, close_r: float) -> np.ndarray:
@@ -130,16 +131,17 @@ def _local_mean(a: np.ndarray, where: np.ndarray, sigma: float) -> tuple[np.ndar
         return num / den, den
 
 
-def half_step_edge(sm: np.ndarray, fg: np.ndarray, sigma: float, gel_level: float, background: float, *,
-                   inside: np.ndarray | None = None) -> np.ndarray:
+def half_step_edge(sm: np.ndarray, fg: np.ndarray, sigma: float, *, inside: np.ndarray | None = None) -> np.ndarray:
     """The gel's edge placed where the smoothed frame is halfway between the gel and the background next to it.
 
     A Gaussian-smoothed step crosses the midpoint of its two levels at the step itself, whatever the
     sigma; a fixed threshold crosses it further out the brighter the gel (by sigma times the inverse
     normal CDF of ``(T - b) / (g - b)``). So within ``sigma`` of the thresholded edge a pixel is gel
     where ``sm`` exceeds ``(g + b) / 2``, with ``g`` and ``b`` the Gaussian-weighted (``2 sigma``) means
-    of ``sm`` over the gel and the background farther than ``sigma`` from that edge (the global levels
-    where one side has no such pixels nearby); the rest of the mask is kept. The levels are those
+    of ``sm`` over the gel and the background farther than ``sigma`` from that edge. A pixel with
+    little of either next to it (``_MIN_WEIGHT`` of the weight) keeps the threshold's verdict: a gel
+    held at its wall (no background between the walls there: the step is the wall's, not the gel's
+    edge), a gel thinner than ``2 sigma``. The rest of the mask is kept. The levels are those
     next to the edge, so a gel brighter in its middle than at its edge keeps its edge; a steep
     brightness gradient within a few sigma of the edge still pulls it inward (docs/detection.md).
 
@@ -151,8 +153,6 @@ def half_step_edge(sm: np.ndarray, fg: np.ndarray, sigma: float, gel_level: floa
         The thresholded gel (uint8 or bool).
     sigma : float
         The smoothing's sigma, px of ``sm``.
-    gel_level, background : float
-        Global gel and background levels (fallbacks).
     inside : numpy.ndarray, optional
         Bool, the pixels that may be gel (between the walls); the others count for neither level.
 
@@ -171,10 +171,13 @@ def half_step_edge(sm: np.ndarray, fg: np.ndarray, sigma: float, gel_level: floa
         inner &= inside.astype(np.uint8)
     g, wg = _local_mean(sm, inner.astype(bool), _LEV * sigma)
     b, wb = _local_mean(sm, outer, _LEV * sigma)
-    g = np.where(wg > 0.02, g, gel_level)
-    b = np.where(wb > 0.02, b, background)
+    # a pixel with no background next to it between the walls (the gel held at a wall) keeps the threshold's
+    # verdict: its step is the wall, not the gel's edge
     band = (inner == 0) & ~outer
-    return (inner.astype(bool) | (band & (sm > 0.5 * (g + b)))).astype(np.uint8)
+    movable = band & (wg > _MIN_WEIGHT) & (wb > _MIN_WEIGHT)
+    kept = fg.astype(bool) & ~movable
+    with np.errstate(invalid="ignore"):
+        return (inner.astype(bool) | kept | (movable & (sm > 0.5 * (g + b)))).astype(np.uint8)
 
 
 def segment_gel(
@@ -268,7 +271,7 @@ def segment_gel(
         inside[:, : max(int(np.floor(walls_px[0] / factor)), 0)] = False
         inside[:, max(int(np.ceil(walls_px[1] / factor)) + 1, 0) :] = False
     if edge == "half_step":
-        fg = _clean(half_step_edge(sm, fg & inside, s(smooth_px), fg_level, bg, inside=inside),
+        fg = _clean(half_step_edge(sm, fg & inside, s(smooth_px), inside=inside),
                     s(open_px), s(close_px))
     fg = fg.astype(bool) & inside
     lab = measure.label(fg, connectivity=1)
