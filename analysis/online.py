@@ -112,8 +112,10 @@ class PrepareFrame:
     edge: str = "half_step"
 
     def __call__(self) -> PreparedFrame:
-        seg = segment_gel(self.image, walls_px=self.walls_px, smooth_px=self.smooth_px,
-                          min_contrast=self.min_contrast, edge=self.edge) if self.segment else None
+        seg = None
+        if self.segment:
+            seg = segment_gel(self.image, walls_px=self.walls_px, smooth_px=self.smooth_px,
+                              min_contrast=self.min_contrast, half_step_area=self.edge == "half_step")
         return PreparedFrame(frame_stats(self.image), seg, self.walls_px)
 
 
@@ -198,8 +200,9 @@ class OnlineAnalysis:
         `segmentation.segment_gel`'s ``smooth_px`` and ``min_contrast`` (a sparse network,
         such as a small rendered lattice, needs a lower contrast than a dense gel).
     segmentation_edge : {"half_step", "threshold"}
-        `segmentation.segment_gel`'s ``edge``: the gel's edge halfway up its local step (default) or
-        the threshold's edge.
+        Where the boundary strain's area is measured: inside the gel's edge placed halfway up its
+        local step (default; `segmentation.half_step_edge`) or at the threshold's edge. The detectors
+        read the threshold's mask either way (docs/detection.md "Where the gel's edge is").
     piv_window_px : float, optional
         The PIV's last window side, px, for fields that do not say (``settings["window_px"]``, as the
         worker's do): the nodes whose window straddles the gel's edge are left out of the strain.
@@ -371,12 +374,12 @@ class OnlineAnalysis:
             seg = None
             if self._segment:
                 seg = segment_gel(image, walls_px=self._walls_now(), smooth_px=self._seg_smooth_px,
-                                  min_contrast=self._seg_min_contrast, edge=self._seg_edge)
+                                  min_contrast=self._seg_min_contrast, half_step_area=self._seg_edge == "half_step")
             return seg, None
         seg = prepared.seg
         if self._segment and (seg is None or prepared.walls_px != self._walls_now()):  # the walls moved since
             seg = segment_gel(image, walls_px=self._walls_now(), smooth_px=self._seg_smooth_px,
-                              min_contrast=self._seg_min_contrast, edge=self._seg_edge)
+                              min_contrast=self._seg_min_contrast, half_step_area=self._seg_edge == "half_step")
         return (seg if self._segment else None), prepared.stats
 
     def observe_frame(self, image: np.ndarray, *, index: int, prepared: PreparedFrame | None = None) -> None:
@@ -495,9 +498,10 @@ class OnlineAnalysis:
         shift = self._wall.shift_px if self._wall is not None else 0.0
         if seg is not None:
             if self.do_boundary:
-                m["boundary_hencky_cum"] = self._bnd.add(seg.area_px if not frame_bad else float("nan"))
+                area = seg.half_step_area_px if self._seg_edge == "half_step" else seg.area_px
+                m["boundary_hencky_cum"] = self._bnd.add(area if not frame_bad else float("nan"))
                 m["boundary_hencky_paper_cum"] = self._bnd.cum_paper
-                m["gel_area_um2"] = seg.area_px * self.pixel_size_um**2
+                m["gel_area_um2"] = area * self.pixel_size_um**2
             if self._pathways is not None:
                 events += self._pathways.update(seg, index=index, time_s=time_s, bad=frame_bad, shift_px=shift)
             if not frame_bad and seg.area_px > 0:

@@ -48,6 +48,10 @@ class Segmentation:
         Holes inside the gel larger than the small-object size.
     pieces : numpy.ndarray or None
         Bool, every component above the small-object size, holes filled (None when empty).
+    half_step_area_px : float
+        Area inside the gel's edge placed at its local half step (`half_step_edge`), frame px: the
+        gel (``mask``'s component) refined, holes filled; ``area_px`` when ``mask`` itself has that
+        edge; NaN when not asked for (``segment_gel(half_step_area=False)``).
     """
 
     mask: np.ndarray
@@ -58,6 +62,7 @@ class Segmentation:
     hole_area_px: float
     n_holes: int
     pieces: np.ndarray | None = None
+    half_step_area_px: float = float("nan")
 
     def upsampled(self, shape: tuple[int, int]) -> np.ndarray:
         """The mask on the frame grid ``shape`` as uint8 0/1 (nearest; the uncovered margin is 0)."""
@@ -191,7 +196,8 @@ def segment_gel(
     close_px: float = 8.0,
     min_object_frac: float = 0.002,
     min_contrast: float = 1.0,
-    edge: str = "half_step",
+    edge: str = "threshold",
+    half_step_area: bool = False,
 ) -> Segmentation:
     """Segment the gel in one frame.
 
@@ -212,10 +218,13 @@ def segment_gel(
     min_contrast : float
         The gel/background step of the smoothed frame must exceed this many SDs of the
         unsmoothed residual (texture + noise); else the frame has no gel (pure noise).
-    edge : {"half_step", "threshold"}
-        "half_step": the thresholded gel's edge is moved to where the smoothed frame crosses
-        halfway between the local gel level and the local background (`half_step_edge`), so the
-        edge stays where it is when the gel brightens or dims; "threshold": the threshold's edge.
+    edge : {"threshold", "half_step"}
+        The mask's edge. "threshold": where the thresholds put it (what the detectors read);
+        "half_step": moved to where the smoothed frame crosses halfway between the local gel level
+        and the local background (`half_step_edge`), so it stays where it is when the gel brightens
+        or dims.
+    half_step_area : bool
+        With ``edge="threshold"``, also measure ``half_step_area_px`` (the boundary strain's area).
 
     Returns
     -------
@@ -235,13 +244,16 @@ def segment_gel(
     min_px = max(4, int(min_object_frac * sm.size))
 
     def result(mask: np.ndarray, raw: np.ndarray, comps: tuple[float, ...],
-               pieces: np.ndarray | None = None) -> Segmentation:
+               pieces: np.ndarray | None = None, half_area: float = float("nan")) -> Segmentation:
         holes = mask & ~raw
         lab, n = ndimage.label(holes)
         sizes = np.bincount(lab.ravel())[1:] if n else np.zeros(0)
         n_holes = int((sizes >= min_px).sum())
-        return Segmentation(mask, raw, factor, float(mask.sum()) * factor**2, comps,
-                            float(holes.sum()) * factor**2, n_holes, pieces)
+        area = float(mask.sum()) * factor**2
+        if edge == "half_step" or (half_step_area and not comps):
+            half_area = area
+        return Segmentation(mask, raw, factor, area, comps, float(holes.sum()) * factor**2, n_holes, pieces,
+                            half_area)
 
     if edge not in ("half_step", "threshold"):
         raise bad_value("edge", edge, 'use "half_step" or "threshold"')
@@ -270,9 +282,12 @@ def segment_gel(
     if walls_px is not None:
         inside[:, : max(int(np.floor(walls_px[0] / factor)), 0)] = False
         inside[:, max(int(np.ceil(walls_px[1] / factor)) + 1, 0) :] = False
-    if edge == "half_step":
-        fg = _clean(half_step_edge(sm, fg & inside, s(smooth_px), inside=inside),
-                    s(open_px), s(close_px))
+    refined = None
+    if edge == "half_step" or half_step_area:
+        refined = _clean(half_step_edge(sm, fg & inside, s(smooth_px), inside=inside),
+                         s(open_px), s(close_px)).astype(bool) & inside
+        if edge == "half_step":
+            fg = refined
     fg = fg.astype(bool) & inside
     lab = measure.label(fg, connectivity=1)
     if lab.max() == 0:
@@ -286,4 +301,11 @@ def segment_gel(
     raw = lab == order[0]
     mask = _fill_holes(raw)
     pieces = _fill_holes(np.isin(lab, order[: len(comps)])) if len(comps) > 1 else mask
-    return result(mask, raw, comps, pieces)
+    half_area = float("nan")
+    if edge == "threshold" and refined is not None:
+        # the refined gel: its pieces that overlap the thresholded gel, holes filled
+        lab2 = measure.label(refined, connectivity=1)
+        ids = np.unique(lab2[raw & refined])
+        ids = ids[ids > 0]
+        half_area = float(_fill_holes(np.isin(lab2, ids)).sum()) * factor**2 if ids.size else 0.0
+    return result(mask, raw, comps, pieces, half_area)

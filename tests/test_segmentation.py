@@ -118,7 +118,7 @@ def test_the_half_step_edge_is_at_the_gel_edge_however_bright_the_gel():
     y, x = np.mgrid[0:192, 0:192]
     box = (x >= 40) & (x < 152) & (y >= 50) & (y < 142)
     for level in (0.2, 0.6):
-        half = _edges(segment_gel(_textured(box, level)).mask, 40, 152, 50, 142)
+        half = _edges(segment_gel(_textured(box, level), edge="half_step").mask, 40, 152, 50, 142)
         thr = _edges(segment_gel(_textured(box, level), edge="threshold").mask, 40, 152, 50, 142)
         assert np.abs(half).max() < 0.5, (level, half)  # the smoothing (8 px) does not move it
         assert np.abs(thr).max() > 0.5  # the threshold's edge sits ~1 px out on this gel
@@ -132,9 +132,19 @@ def test_a_gel_brighter_on_one_side_keeps_its_bright_edge_with_the_half_step():
     level = 0.2 * (1 + 3 * (x - 40) / 112)
     for seed in (0, 1):
         img = _textured(box, level, seed=seed)
-        right_half = _edges(segment_gel(img).mask, 40, 152, 50, 142)[1]
+        right_half = _edges(segment_gel(img, edge="half_step").mask, 40, 152, 50, 142)[1]
         right_thr = _edges(segment_gel(img, edge="threshold").mask, 40, 152, 50, 142)[1]
         assert abs(right_half) < 2.0 and right_thr > 3.0, (right_half, right_thr)
+
+
+def test_the_threshold_mask_can_carry_the_half_step_area():
+    y, x = np.mgrid[0:192, 0:192].astype(float)
+    box = (x >= 40) & (x < 152) & (y >= 50) & (y < 142)
+    img = _textured(box, 0.2 * (1 + 3 * (x - 40) / 112), seed=2)
+    both = segment_gel(img, half_step_area=True)
+    assert np.array_equal(both.mask, segment_gel(img).mask)  # what the detectors read is unchanged
+    assert both.half_step_area_px == segment_gel(img, edge="half_step").area_px
+    assert np.isnan(segment_gel(img).half_step_area_px)
 
 
 def test_an_unknown_edge_locator_is_refused_by_name():
