@@ -121,6 +121,22 @@ def test_pinned_run_with_images_detects_detachment_and_boundary_strain():
     assert up.metrics["gel_area_um2"] == pytest.approx(a1, rel=0.05)
 
 
+@pytest.mark.parametrize("edge", ["half_step", "threshold"])
+def test_the_boundary_strain_is_measured_at_the_chosen_edge_and_the_detectors_see_the_threshold_mask(edge):
+    from gelstream.analysis.segmentation import segment_gel
+
+    oa = OnlineAnalysis(interval_s=5.0, boundary="pinned", walls_px=WALLS, events=("detachment",),
+                        segmentation_edge=edge)
+    f = affine_field(np.eye(2), n=15, spacing=16.0)
+    frames = [render(slab(), seed=1), render(slab(y0=80, y1=176), seed=2)]
+    for i, im in enumerate(frames):  # the first pair's area is the reference
+        up = oa.update(f, im, index=i + 1, time_s=5.0 * (i + 1))
+    a0, a1 = (segment_gel(im, walls_px=WALLS, edge=edge).area_px for im in frames)
+    assert up.metrics["boundary_hencky_cum"] == pytest.approx(0.5 * np.log(a1 / a0), rel=1e-9)
+    assert np.array_equal(up.maps["gel_mask"].astype(bool), segment_gel(frames[1], walls_px=WALLS).upsampled(
+        (256, 256)).astype(bool))
+
+
 def test_free_scene_runs_no_wall_detector():
     oa = OnlineAnalysis(interval_s=1.0, boundary="free", events=("local_rupture", "global_rupture"))
     assert oa.walls_px is None and not any(e in oa._pathways.enabled for e in ("detachment", "hourglass"))
