@@ -97,10 +97,12 @@ OUTPUTS: tuple[Output, ...] = (
     Output("metrics/hencky_paper_cum", "1", "the paper's Hencky strain summed frame by frame",
            "paper's Hencky strain, accumulated"),
     Output("metrics/boundary_hencky_cum", "1", "boundary Hencky strain 0.5 ln(A_i / A_first) from the segmented "
-           "gel area", "boundary Hencky strain, accumulated"),
+           "gel area (its edge at the local half step; metrics.segmentation_edge)",
+           "boundary Hencky strain, accumulated"),
     Output("metrics/boundary_hencky_paper_cum", "1", "the paper's boundary strain (sqrt(A_i) - sqrt(A_i-1)) / "
            "sqrt(A_i-1), summed", "paper's boundary strain, accumulated"),
-    Output("metrics/gel_area_um2", "um^2", "area of the segmented gel", "gel area"),
+    Output("metrics/gel_area_um2", "um^2", "area of the segmented gel (its edge at the local half step, as the "
+           "boundary strain's; metrics.segmentation_edge)", "gel area"),
     # metrics: order
     Output("metrics/cos2theta", "1", "the paper's C(t) = <cos 2 theta>, theta = 2 theta_p - <2 theta_p> over the "
            "gel's windows with a direction; in [-1, 1]", "cos 2θ (paper's C(t))"),
