@@ -50,7 +50,7 @@ from gelstream.contract.frame import Frame
 from gelstream.contract.scene import LatticeSourceConfig, Scene
 from gelstream.errors import ConfigError
 from gelstream.sim.integrators import make_integrator
-from gelstream.sim.render import Renderer, mean_areal_hencky, true_displacement
+from gelstream.sim.render import CameraParams, Renderer, mean_areal_hencky, true_displacement
 from gelstream.sim.scenes import TIME_UNIT_S, get_scene
 from gelstream.sim.simulate import simulate
 from gelstream.sim.truth import ReferenceMap, window_hencky
@@ -101,7 +101,9 @@ class LatticeSource:
         # a snapshot every interval, and one at the end when the duration is not a multiple
         self.n_frames = n_int + 1 + int(cfg.duration_s - n_int * cfg.frames_every_s > 1e-9 * cfg.duration_s)
         self._system, self._x0, self._sched = self.sim_scene.build()
-        self.renderer = Renderer(self._system.net, shape=self.shape, seed=cfg.seed + 1)
+        self.renderer = Renderer(
+            self._system.net, shape=self.shape, camera=CameraParams(dye_per_px2=cfg.dye_per_px2), seed=cfg.seed + 1
+        )
         self._nodes = np.flatnonzero(~self._system.net.is_phantom)
         self.truth_step_px = int(truth_step_px)
         left, right = self._system.net.wall_nodes()
@@ -123,6 +125,8 @@ class LatticeSource:
         self.stencil_px = self.window_px + (scene.metrics.strain_fit_k - 1) * step
         self._outline0: float | None = None
         self._rmap = ReferenceMap(self.renderer.to_px(self._x0[self._nodes]), max_edge_px=1.5 * self.renderer.scale)
+        if cfg.dye_per_px2 > 0:  # the dye fills the truth's own material triangles: it moves with its map
+            self.renderer.fill_dye(self._nodes[self._rmap.tri.simplices[self._rmap.material]], self._x0)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None

@@ -10,6 +10,16 @@ electrons) and read noise are added, and the result is offset and quantised to
 uint16. Pixels outside [0, 65535] are clipped and counted
 (`Renderer.last_saturated`), never silently.
 
+Dense dye (optional, ``CameraParams.dye_per_px2 > 0`` and `Renderer.fill_dye`):
+the lattice is a coarse-grained gel, a few filaments per PIV window, while a
+real gel's dye fills the material far below its spacing. Dye points are placed
+uniformly in given triangles of nodes (the truth's material triangles,
+`sim.truth.ReferenceMap`) by barycentric coordinates drawn once, so they move
+with the network's piecewise-affine map, the very map the window truth
+averages: the frames become a textured continuum that carries the truth's
+deformation, with the filaments and puncta drawn on top. Conserved dye: a
+triangle that contracts gets brighter.
+
 Geometry: px = origin + scale * (x, y) in lattice units; +x along columns,
 +y along rows (no flip). The scale is fixed from the initial network so that
 it fills ``1 - 2 margin`` of the frame.
@@ -29,7 +39,11 @@ from gelstream.sim.network import Network
 
 @dataclass(frozen=True)
 class CameraParams:
-    """Camera and dye constants (electrons, px)."""
+    """Camera and dye constants (electrons, px).
+
+    ``dye_per_px2``: dense dye points per px^2 of the initial material (0: filaments and puncta only, the
+    default); ``dye_e``: electrons of a dye point (log-normal spread ``dye_sigma``).
+    """
 
     psf_sigma_px: float = 1.2
     line_e_per_px: float = 60.0
@@ -41,6 +55,9 @@ class CameraParams:
     gain_adu_per_e: float = 1.0
     brightness_sigma: float = 0.4
     margin: float = 0.08
+    dye_per_px2: float = 0.0
+    dye_e: float = 400.0
+    dye_sigma: float = 0.5
 
 
 class Renderer:
@@ -86,6 +103,50 @@ class Renderer:
         self.punctum_u = rng.random(n_p)
         self.punctum_weight = cam.punctum_e * rng.lognormal(0.0, 0.5, size=n_p)
         self.last_saturated = 0
+        # its own stream: the filaments, puncta and noise above do not change with the dye
+        self._dye_rng = np.random.default_rng(None if seed is None else [int(seed), 0xD7E])
+        self.dye_tri = np.zeros((0, 3), np.int64)
+        self.dye_bary = np.zeros((0, 3))
+        self.dye_weight = np.zeros(0)
+
+    def fill_dye(self, triangles: np.ndarray, reference: np.ndarray) -> int:
+        """Fill ``triangles`` with dye points at ``camera.dye_per_px2`` of their area in ``reference``.
+
+        Parameters
+        ----------
+        triangles : ndarray (m, 3) int
+            Node indices (into the positions given to `render`) of the triangles the dye fills.
+        reference : ndarray (n_nodes, 2)
+            Positions (lattice units) at which the dye is laid down (uniform density there).
+
+        Returns
+        -------
+        int
+            Number of dye points (each keeps its triangle and barycentric coordinates).
+        """
+        tri = np.asarray(triangles, np.int64)
+        if tri.ndim != 2 or tri.shape[1] != 3:
+            raise bad_value("triangles", getattr(tri, "shape", None), "give (m, 3) node indices")
+        density = float(self.camera.dye_per_px2)
+        if not density > 0:
+            raise bad_value("camera.dye_per_px2", density, "give a dye density > 0 points per px^2 to fill dye")
+        p = self.to_px(np.asarray(reference, np.float64))
+        u, v = p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]]
+        area = 0.5 * np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0])
+        rng = self._dye_rng
+        n = rng.poisson(density * area)
+        which = np.repeat(np.arange(tri.shape[0]), n)
+        r = np.sqrt(rng.random(which.size))
+        s = rng.random(which.size)
+        self.dye_tri = tri[which]
+        self.dye_bary = np.column_stack([1.0 - r, r * (1.0 - s), r * s])
+        self.dye_weight = self.camera.dye_e * rng.lognormal(0.0, self.camera.dye_sigma, size=which.size)
+        return int(which.size)
+
+    def dye_px(self, x: np.ndarray) -> np.ndarray:
+        """Pixel positions (x = column, y = row) of the dye points for node positions x."""
+        px = self.to_px(x)
+        return np.einsum("pi,pij->pj", self.dye_bary, px[self.dye_tri])
 
     def to_px(self, x: np.ndarray) -> np.ndarray:
         """Positions (lattice units) to pixel coordinates (x = column, y = row)."""
@@ -103,6 +164,8 @@ class Renderer:
             e = self.punctum_edge
             pts = p0[e] + self.punctum_u[:, None] * (p1[e] - p0[e])
             kernels.splat_points(np.ascontiguousarray(pts), self.punctum_weight, img)
+        if self.dye_weight.size:
+            kernels.splat_points(np.ascontiguousarray(self.dye_px(x)), self.dye_weight, img)
         img = img.astype(np.float32)
         s = self.camera.psf_sigma_px
         if s > 0:

@@ -170,6 +170,9 @@ class LatticeSourceConfig(_Strict):
     duration_s: float = Field(600.0, gt=0, description="Simulated duration (s of experiment).")
     frames_every_s: float = Field(10.0, gt=0, description="Simulated time between rendered frames.")
     render_px: int = Field(256, ge=32, le=4096, description="Rendered frame side in px.")
+    dye_per_px2: float = Field(
+        0.0, ge=0, le=4, description="Dense dye points per px^2 filling the gel (camera option; 0: filaments only)."
+    )
     seed: int = Field(0, description="Seed of lattice, motors and camera noise.")
     integrator: str = Field("backward_euler", description="Integrator name (sim registry).")
 
