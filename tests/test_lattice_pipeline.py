@@ -58,8 +58,10 @@ def test_the_tool_runs_a_lattice_scene_and_its_replay_reproduces_the_run(tmp_pat
     # the replay of the run's own PIV fields through OnlineAnalysis is the live pipeline: same cum, same flags
     assert row["replay_max_diff"] == 0.0 and row["unfollowed_stored_agrees"] is True
     assert row["bnd_replay"] == row["bnd"] and row["detach_replay"] == row["detach_measured"]
-    for key in ("cum", "truth", "win", "bnd", "outline", "cum_followed", "truth_followed"):
+    for key in ("cum", "truth", "win", "bnd", "outline", "cum_followed", "truth_followed", "cum_true_field",
+                "truth_true_field"):
         assert np.isfinite(row[key]), key
+    assert row["cum_true_field"] != row["cum"]  # the true-field replay reads /truth/u, v, not the PIV's
     # --reuse evaluates the existing run again, identically
     assert lp.main(["--scene", str(scene), "--seeds", "1", "--out", str(out), "--reuse",
                     "--json", str(tmp_path / "r.json")]) == 0

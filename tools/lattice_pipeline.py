@@ -27,7 +27,10 @@ its largest difference). Columns, at the last pair:
 - detachment frame: first ``detachment`` event against ``/truth`` ``detach_frame``;
 - ``unf``: the pairs flagged ``unfollowed_pair`` (the PIV did not follow the outline's motion;
   `gelstream.analysis.outline_motion`), from the replay; ``cum_f`` / ``truth_f``: the measured and
-  the true accumulation over the followed pairs only (what the pipeline says it measured).
+  the true accumulation over the followed pairs only (what the pipeline says it measured);
+- ``cum_tf`` / ``truth_tf``: the same analysis fed the TRUE displacement (``/truth/u``, ``/truth/v`` on the
+  PIV grid) instead of the PIV's, against the window truth on its own points: the error left once the PIV is
+  perfect (the analysis and the truth's definition), so ``cum`` - ``cum_tf`` is the PIV's share.
 """
 
 from __future__ import annotations
@@ -43,8 +46,11 @@ import h5py
 import numpy as np
 
 
-def replay_points(path: Path, metrics: dict | None = None) -> dict:
+def replay_points(path: Path, metrics: dict | None = None, *, true_field: bool = False) -> dict:
     """Replay a run's PIV fields and frames through `OnlineAnalysis` (its scene's ``[metrics]`` updated by ``metrics``).
+
+    ``true_field``: replay the TRUE displacement (``/truth/u``, ``/truth/v`` on the PIV grid; NaN and not
+    valid outside the gel) instead of the PIV's: what the analysis makes of a perfect PIV.
 
     Returns ``masks`` (each pair's point mask), the replayed ``cum``, ``unfollowed`` (each pair's
     ``unfollowed_pair``, NaN: not judged), ``bnd`` (``boundary_hencky_cum``) and ``detach`` (the first
@@ -75,8 +81,13 @@ def replay_points(path: Path, metrics: dict | None = None) -> dict:
         if len(img_index) and img_index[0] < f["frames/index"][0]:  # the first frame, as the aggregator shows it
             oa.observe_frame(f["frames/image"][0], index=int(img_index[0]))
         for t, (index, time_s) in enumerate(zip(f["frames/index"][:], f["frames/time_s"][:], strict=True)):
-            field = VectorField(x=x, y=y, u=f["piv/u"][t], v=f["piv/v"][t], valid=f["piv/valid"][t].astype(bool),
-                                quality=f["piv/quality"][t])
+            if true_field:
+                u, v = f["truth/u"][t], f["truth/v"][t]
+                ok = np.isfinite(u) & np.isfinite(v)
+                field = VectorField(x=x, y=y, u=u, v=v, valid=ok, quality=ok.astype(np.float32))
+            else:
+                field = VectorField(x=x, y=y, u=f["piv/u"][t], v=f["piv/v"][t],
+                                    valid=f["piv/valid"][t].astype(bool), quality=f["piv/quality"][t])
             image = f["frames/image"][img_index.index(index)] if index in img_index else None
             up = oa.update(field, image, index=int(index), time_s=float(time_s))
             cum.append(up.metrics["hencky_areal_cum"])
@@ -108,6 +119,7 @@ def evaluate(path: Path, metrics: dict | None = None) -> dict:
     """The table row of one run.h5 (``metrics``: `replay_points`'s; then bnd and detachment are the replay's)."""
     rp = replay_points(path, metrics)
     masks, replayed, unfollowed = rp["masks"], rp["cum"], rp["unfollowed"]
+    tf = replay_points(path, metrics, true_field=True)
     with h5py.File(path, "r") as f:
         m, tr = f["metrics"], f["truth"]
         cum = m["hencky_areal_cum"][:]
@@ -145,11 +157,13 @@ def evaluate(path: Path, metrics: dict | None = None) -> dict:
             "unfollowed_stored_agrees": None if stored is None else bool(np.array_equal(stored == 1, skip)),
             "cum_followed": float(np.nansum(steps[~skip])),
             "truth_followed": float(truth_on_points(wins, masks, skip)[last]),
+            "cum_true_field": float(tf["cum"][last]),
+            "truth_true_field": float(truth_on_points(wins, tf["masks"])[last]),
         }
     if metrics:
         row.update(bnd=float(rp["bnd"][row["pairs"] - 1]), detach_measured=rp["detach"])
     for a, b in (("cum", "truth"), ("cum", "win"), ("bnd", "outline"), ("bnd", "area"),
-                 ("cum_followed", "truth_followed")):
+                 ("cum_followed", "truth_followed"), ("cum_true_field", "truth_true_field")):
         row[f"{a}_vs_{b}_pct"] = 100 * (row[a] - row[b]) / abs(row[b]) if row[b] else float("nan")
     return row
 
@@ -161,14 +175,15 @@ def _fmt(r: dict) -> str:
         f"{r['win']:8.4f} {r['cum_vs_win_pct']:+7.1f}% {r['bnd']:8.4f} {r['outline']:8.4f} "
         f"{r['bnd_vs_outline_pct']:+7.1f}% {r['area']:8.4f} {r['bnd_vs_area_pct']:+7.1f}% {d:>5s} "
         f"{r['detach_true']:>5d} {r['n_points']:>4d} {r['replay_max_diff']:8.1e} {len(r['unfollowed_pairs']):>3d} "
-        f"{r['cum_followed']:8.4f} {r['truth_followed']:8.4f} {r['cum_followed_vs_truth_followed_pct']:+7.1f}%"
+        f"{r['cum_followed']:8.4f} {r['truth_followed']:8.4f} {r['cum_followed_vs_truth_followed_pct']:+7.1f}% "
+        f"{r['cum_true_field']:8.4f} {r['truth_true_field']:8.4f} {r['cum_true_field_vs_truth_true_field_pct']:+7.1f}%"
     )
 
 
 HEADER = (
     f"{'run':>8s} {'cum':>8s} {'truth':>8s} {'cum-tru':>8s} {'win':>8s} {'cum-win':>8s} {'bnd':>8s} {'outline':>8s}"
     f" {'bnd-out':>8s} {'area':>8s} {'bnd-area':>8s} {'det':>5s} {'true':>5s} {'npts':>4s} {'replay':>8s} {'unf':>3s}"
-    f" {'cum_f':>8s} {'truth_f':>8s} {'f-diff':>8s}"
+    f" {'cum_f':>8s} {'truth_f':>8s} {'f-diff':>8s} {'cum_tf':>8s} {'truth_tf':>8s} {'tf-diff':>8s}"
 )
 
 
