@@ -59,7 +59,8 @@ def test_the_tool_runs_a_lattice_scene_and_its_replay_reproduces_the_run(tmp_pat
     # the replay of the run's own PIV fields through OnlineAnalysis is the live pipeline: same cum, same flags
     assert row["replay_max_diff"] == 0.0 and row["unfollowed_stored_agrees"] is True
     assert row["bnd_replay"] == row["bnd"] and row["detach_replay"] == row["detach_measured"]
-    for key in ("cum", "truth", "win", "bnd", "outline", "cum_followed", "truth_followed"):
+    for key in ("cum", "truth", "win", "bnd", "outline", "cum_followed", "truth_followed", "cum_true_field",
+                "truth_true_field"):
         assert np.isfinite(row[key]), key
     # both truths of the depinning frame are in /truth (-1: none in these 30 s)
     assert isinstance(row["detach_true"], int) and isinstance(row["detach_true_edge"], int)
@@ -68,6 +69,7 @@ def test_the_tool_runs_a_lattice_scene_and_its_replay_reproduces_the_run(tmp_pat
         assert gap.shape == (3,) and np.all(gap >= 0)
         first = np.flatnonzero(gap >= 6.0)
         assert f["truth"].attrs["detach_frame_edge"] == (int(f["frames/index"][first[0]]) if len(first) else -1)
+    assert row["cum_true_field"] != row["cum"]  # the true-field replay reads /truth/u, v, not the PIV's
     # --reuse evaluates the existing run again, identically
     assert lp.main(["--scene", str(scene), "--seeds", "1", "--out", str(out), "--reuse",
                     "--json", str(tmp_path / "r.json")]) == 0
