@@ -48,6 +48,10 @@ class Segmentation:
         Holes inside the gel larger than the small-object size.
     pieces : numpy.ndarray or None
         Bool, every component above the small-object size, holes filled (None when empty).
+    half_step_area_px : float
+        Area inside the gel's edge placed at its local half step (`half_step_edge`), frame px: the
+        gel (``mask``'s component) refined, holes filled; ``area_px`` when ``mask`` itself has that
+        edge; NaN when not asked for (``segment_gel(half_step_area=False)``).
     """
 
     mask: np.ndarray
@@ -58,6 +62,7 @@ class Segmentation:
     hole_area_px: float
     n_holes: int
     pieces: np.ndarray | None = None
+    half_step_area_px: float = float("nan")
 
     def upsampled(self, shape: tuple[int, int]) -> np.ndarray:
         """The mask on the frame grid ``shape`` as uint8 0/1 (nearest; the uncovered margin is 0)."""
@@ -105,6 +110,81 @@ def _disk(r: int) -> np.ndarray:
     return morphology.disk(r).astype(np.uint8)
 
 
+_BAND, _LEV = 1.0, 2.0  # the band around the thresholded edge and the levels' scale, in sigmas
+_MIN_WEIGHT = 0.05  # the share of a level's Gaussian weight that must lie on its side for the edge to move
+
+
+def _clean(fg: np.ndarray, open_r: float, close_r: float) -> np.ndarray:
+    """Morphological opening then closing (uint8 0/1)."""
+    fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, _disk(max(1, round(open_r))), borderType=cv2.BORDER_REPLICATE)
+    return cv2.morphologyEx(fg, cv2.MORPH_CLOSE, _disk(max(1, round(close_r))), borderType=cv2.BORDER_REPLICATE)
+
+
+def _local_mean(a: np.ndarray, where: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian-weighted mean of ``a`` over the pixels ``where`` (normalised convolution), and the weight."""
+    w = where.astype(np.float32)
+    q = 4 if sigma > 8 and min(a.shape) >= 64 else 1  # smooth on that scale: computed at a quarter resolution
+    if q > 1:
+        size = (a.shape[1] // q, a.shape[0] // q)
+        num = _gauss(cv2.resize(a * w, size, interpolation=cv2.INTER_AREA), sigma / q)
+        den = _gauss(cv2.resize(w, size, interpolation=cv2.INTER_AREA), sigma / q)
+        num = cv2.resize(num, (a.shape[1], a.shape[0]), interpolation=cv2.INTER_LINEAR)
+        den = cv2.resize(den, (a.shape[1], a.shape[0]), interpolation=cv2.INTER_LINEAR)
+    else:
+        num, den = _gauss(a * w, sigma), _gauss(w, sigma)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return num / den, den
+
+
+def half_step_edge(sm: np.ndarray, fg: np.ndarray, sigma: float, *, inside: np.ndarray | None = None) -> np.ndarray:
+    """The gel's edge placed where the smoothed frame is halfway between the gel and the background next to it.
+
+    A Gaussian-smoothed step crosses the midpoint of its two levels at the step itself, whatever the
+    sigma; a fixed threshold crosses it further out the brighter the gel (by sigma times the inverse
+    normal CDF of ``(T - b) / (g - b)``). So within ``sigma`` of the thresholded edge a pixel is gel
+    where ``sm`` exceeds ``(g + b) / 2``, with ``g`` and ``b`` the Gaussian-weighted (``2 sigma``) means
+    of ``sm`` over the gel and the background farther than ``sigma`` from that edge. A pixel with
+    little of either next to it (``_MIN_WEIGHT`` of the weight) keeps the threshold's verdict: a gel
+    held at its wall (no background between the walls there: the step is the wall's, not the gel's
+    edge), a gel thinner than ``2 sigma``. The rest of the mask is kept. The levels are those
+    next to the edge, so a gel brighter in its middle than at its edge keeps its edge; a steep
+    brightness gradient within a few sigma of the edge still pulls it inward (docs/detection.md).
+
+    Parameters
+    ----------
+    sm : numpy.ndarray
+        The smoothed frame (float32).
+    fg : numpy.ndarray
+        The thresholded gel (uint8 or bool).
+    sigma : float
+        The smoothing's sigma, px of ``sm``.
+    inside : numpy.ndarray, optional
+        Bool, the pixels that may be gel (between the walls); the others count for neither level.
+
+    Returns
+    -------
+    numpy.ndarray
+        uint8 0/1, the gel with its edge moved.
+    """
+    fg = fg.astype(np.uint8)
+    r = max(1, round(_BAND * sigma))
+    ker = _disk(r)
+    inner = cv2.erode(fg, ker, borderType=cv2.BORDER_REPLICATE)
+    outer = cv2.dilate(fg, ker, borderType=cv2.BORDER_REPLICATE) == 0
+    if inside is not None:
+        outer &= inside
+        inner &= inside.astype(np.uint8)
+    g, wg = _local_mean(sm, inner.astype(bool), _LEV * sigma)
+    b, wb = _local_mean(sm, outer, _LEV * sigma)
+    # a pixel with no background next to it between the walls (the gel held at a wall) keeps the threshold's
+    # verdict: its step is the wall, not the gel's edge
+    band = (inner == 0) & ~outer
+    movable = band & (wg > _MIN_WEIGHT) & (wb > _MIN_WEIGHT)
+    kept = fg.astype(bool) & ~movable
+    with np.errstate(invalid="ignore"):
+        return (inner.astype(bool) | kept | (movable & (sm > 0.5 * (g + b)))).astype(np.uint8)
+
+
 def segment_gel(
     image: np.ndarray,
     *,
@@ -116,6 +196,8 @@ def segment_gel(
     close_px: float = 8.0,
     min_object_frac: float = 0.002,
     min_contrast: float = 1.0,
+    edge: str = "threshold",
+    half_step_area: bool = False,
 ) -> Segmentation:
     """Segment the gel in one frame.
 
@@ -136,6 +218,13 @@ def segment_gel(
     min_contrast : float
         The gel/background step of the smoothed frame must exceed this many SDs of the
         unsmoothed residual (texture + noise); else the frame has no gel (pure noise).
+    edge : {"threshold", "half_step"}
+        The mask's edge. "threshold": where the thresholds put it (what the detectors read);
+        "half_step": moved to where the smoothed frame crosses halfway between the local gel level
+        and the local background (`half_step_edge`), so it stays where it is when the gel brightens
+        or dims.
+    half_step_area : bool
+        With ``edge="threshold"``, also measure ``half_step_area_px`` (the boundary strain's area).
 
     Returns
     -------
@@ -155,14 +244,19 @@ def segment_gel(
     min_px = max(4, int(min_object_frac * sm.size))
 
     def result(mask: np.ndarray, raw: np.ndarray, comps: tuple[float, ...],
-               pieces: np.ndarray | None = None) -> Segmentation:
+               pieces: np.ndarray | None = None, half_area: float = float("nan")) -> Segmentation:
         holes = mask & ~raw
         lab, n = ndimage.label(holes)
         sizes = np.bincount(lab.ravel())[1:] if n else np.zeros(0)
         n_holes = int((sizes >= min_px).sum())
-        return Segmentation(mask, raw, factor, float(mask.sum()) * factor**2, comps,
-                            float(holes.sum()) * factor**2, n_holes, pieces)
+        area = float(mask.sum()) * factor**2
+        if edge == "half_step" or (half_step_area and not comps):
+            half_area = area
+        return Segmentation(mask, raw, factor, area, comps, float(holes.sum()) * factor**2, n_holes, pieces,
+                            half_area)
 
+    if edge not in ("half_step", "threshold"):
+        raise bad_value("edge", edge, 'use "half_step" or "threshold"')
     if not np.isfinite(sm).all() or np.ptp(sm) <= 1e-6 * max(1.0, float(np.abs(sm).max())):
         return result(empty, empty, ())
     sub = (slice(None, None, 2),) * 2 if sm.size > 65536 else (slice(None),) * 2  # statistics on a subsample
@@ -183,14 +277,18 @@ def segment_gel(
     else:
         local = _gauss(sm, sig)
     fg = ((sm > otsu) | (sm > local + 0.5 * (otsu - bg))).astype(np.uint8)
-    fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, _disk(max(1, round(s(open_px)))), borderType=cv2.BORDER_REPLICATE)
-    fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, _disk(max(1, round(s(close_px)))),
-                          borderType=cv2.BORDER_REPLICATE).astype(bool)
+    fg = _clean(fg, s(open_px), s(close_px))
+    inside = np.ones(fg.shape, bool)
     if walls_px is not None:
-        lo = int(np.floor(walls_px[0] / factor))
-        hi = int(np.ceil(walls_px[1] / factor))
-        fg[:, : max(lo, 0)] = False
-        fg[:, max(hi + 1, 0) :] = False
+        inside[:, : max(int(np.floor(walls_px[0] / factor)), 0)] = False
+        inside[:, max(int(np.ceil(walls_px[1] / factor)) + 1, 0) :] = False
+    refined = None
+    if edge == "half_step" or half_step_area:
+        refined = _clean(half_step_edge(sm, fg & inside, s(smooth_px), inside=inside),
+                         s(open_px), s(close_px)).astype(bool) & inside
+        if edge == "half_step":
+            fg = refined
+    fg = fg.astype(bool) & inside
     lab = measure.label(fg, connectivity=1)
     if lab.max() == 0:
         return result(empty, empty, ())
@@ -203,4 +301,11 @@ def segment_gel(
     raw = lab == order[0]
     mask = _fill_holes(raw)
     pieces = _fill_holes(np.isin(lab, order[: len(comps)])) if len(comps) > 1 else mask
-    return result(mask, raw, comps, pieces)
+    half_area = float("nan")
+    if edge == "threshold" and refined is not None:
+        # the refined gel: its pieces that overlap the thresholded gel, holes filled
+        lab2 = measure.label(refined, connectivity=1)
+        ids = np.unique(lab2[raw & refined])
+        ids = ids[ids > 0]
+        half_area = float(_fill_holes(np.isin(lab2, ids)).sum()) * factor**2 if ids.size else 0.0
+    return result(mask, raw, comps, pieces, half_area)

@@ -170,6 +170,9 @@ class LatticeSourceConfig(_Strict):
     duration_s: float = Field(600.0, gt=0, description="Simulated duration (s of experiment).")
     frames_every_s: float = Field(10.0, gt=0, description="Simulated time between rendered frames.")
     render_px: int = Field(256, ge=32, le=4096, description="Rendered frame side in px.")
+    dye_per_px2: float = Field(
+        0.0, ge=0, le=4, description="Dense dye points per px^2 filling the gel (camera option; 0: filaments only)."
+    )
     seed: int = Field(0, description="Seed of lattice, motors and camera noise.")
     integrator: str = Field("backward_euler", description="Integrator name (sim registry).")
 
@@ -277,6 +280,10 @@ class MetricsConfig(_Strict):
     )
     segmentation_min_contrast: float = Field(
         1.0, gt=0, description="Gel/background step needed, in SDs of the texture; lower it for a sparse network."
+    )
+    segmentation_edge: Literal["half_step", "threshold"] = Field(
+        "half_step", description="Where the gel's edge is: halfway between the local gel and background levels "
+        "(stays put as the gel brightens) or the threshold's edge (sessions 1-4)."
     )
     stress_model: StressModelConfig = Field(default_factory=StressModelConfig, description="Stress model.")
     stall_k_sd: float = Field(3.0, gt=0, description="Stall detection threshold in baseline SDs.")
