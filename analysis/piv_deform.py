@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import scipy.sparse
 
 from gelstream.errors import bad_value
 
@@ -138,9 +139,11 @@ def resample_field(
         float64 ``(u, v)`` of shape ``(len(y_new), len(x_new))``.
     """
     x0, y0, sx, sy, gu, gv = padded_grid(x, y, u, v)
-    my = _hat_matrix(y0, sy, gu.shape[0], y_new, window)
-    mx = _hat_matrix(x0, sx, gu.shape[1], x_new, window)
-    return my @ gu @ mx.T, my @ gv @ mx.T
+    my = scipy.sparse.csr_array(_hat_matrix(y0, sy, gu.shape[0], y_new, window))
+    mx = scipy.sparse.csr_array(_hat_matrix(x0, sx, gu.shape[1], x_new, window))
+    # sparse products (a few nodes per row): dense `my @ gu @ mx.T` went to OpenBLAS's threads above ~1024²,
+    # which then spin for a while and take the cores from scipy.fft's and numba's threads
+    return (mx @ (my @ gu).T).T, (mx @ (my @ gv).T).T
 
 
 def warp_frame(
