@@ -60,6 +60,11 @@ log = stage_logger("aggregator")
 
 SUMMARY_PAIRS = 1000
 """The summary's timing medians are over the last this many pairs (per-pair lists would grow with the run)."""
+HOLD_ROWS_S = 30.0
+"""Longest run.h5 keeps its pair rows back for the rerun recording to open (`Aggregator._hold_rows`) ..."""
+HOLD_LEAD_PAIRS = 16
+"""... and the most pairs analysed meanwhile (the first update does not wait for rerun; the run does not get
+ahead of it either: a recording cut short, e.g. a killed aggregator, has run.rrd beside every pair in run.h5)."""
 RELEASE_TURN_S = 0.5
 """Most seconds one loop turn spends analysing pairs (a backlog is worked off over several turns, so the
 source keeps hearing the aggregator's confirmations and heartbeats)."""
@@ -90,6 +95,8 @@ class Aggregator:
         self.start: RunStart | None = None
         self.scene: Scene | None = None
         self.sinks: list[Any] = []
+        self._opening: list[Any] = []  # `threading.Event` of each sink opening in its own thread (rerun)
+        self._hold_rows_until: float | None = None
         self.core: AnalysisCore | None = None  # t = 0 and the online metrics, one seq at a time in order
         self.buffer: ReorderBuffer[tuple[FrameHeader, Frame], FieldResult] = ReorderBuffer(max_pending=MAX_PENDING)
         self.early: list[Message] = []
@@ -238,7 +245,7 @@ class Aggregator:
         log.warning("%s (%s)", text, key)
 
     def _open(self, start: RunStart) -> None:
-        from gelstream.stream.sinks import open_sinks
+        from gelstream.stream.sinks import BLOCK_ROWS, open_sinks
 
         if self.resume:
             from .resume import resume_aggregator
@@ -249,7 +256,11 @@ class Aggregator:
         self.scene = scene_from_dict(start.scene, origin=f"run_start {start.run_id}")
         self.sinks = open_sinks(self.out_dir, self.scene, run_id=start.run_id, versions=start.versions,
                                 overwrite=self.overwrite, has_truth=start.has_truth,
-                                frame_shape=tuple(start.shape), frame_dtype=start.dtype)
+                                frame_shape=tuple(start.shape), frame_dtype=start.dtype,
+                                block_rows=BLOCK_ROWS)  # run.h5's pair rows in blocks (h5py costs per call)
+        self._opening = [s.opened for s in self.sinks if getattr(s, "opened", None) is not None]
+        if any(not e.is_set() for e in self._opening):
+            self._hold_rows(True)
         self.core = AnalysisCore(self.scene, interval_s=start.interval_s)
         log.info("run %s: %s %s frames of %s %s -> %s", start.run_id, start.n_frames, self.scene.source.kind,
                  start.dtype, tuple(start.shape), self.out_dir)
@@ -268,15 +279,28 @@ class Aggregator:
         done: list[Any] = []
         t0 = time.monotonic()
         while force or time.monotonic() - t0 < RELEASE_TURN_S:  # the loop confirms and heartbeats in between
+            if not force and self._hold_rows_until is not None and self.counts["results"] >= HOLD_LEAD_PAIRS:
+                break  # the rerun recording is still opening: the analysis gets no further ahead of it
             item = self.buffer.pairs_out(force=force, limit=1)
             if not item:
                 break
             done += item
             self._analyse(item[0].frame[0], item[0].frame[1], item[0].result)
+        if self._hold_rows_until is not None and (all(e.is_set() for e in self._opening)
+                                                  or time.monotonic() > self._hold_rows_until):
+            self._hold_rows(False)
         for sink in self.sinks:  # run.h5: frames recorded without a pair analysed after them are flushed now
             if hasattr(sink, "flush_later"):
                 sink.flush()
         return len(done)
+
+    def _hold_rows(self, hold: bool) -> None:
+        """run.h5 keeps its pair rows back while the rerun recording opens in its thread (at most `HOLD_ROWS_S`,
+        `HOLD_LEAD_PAIRS` analysed): whoever sees pairs in run.h5 finds run.rrd there too (a resume keeps it)."""
+        self._hold_rows_until = time.monotonic() + HOLD_ROWS_S if hold else None
+        for sink in self.sinks:
+            if hasattr(sink, "hold_rows"):
+                sink.hold_rows = hold
 
     def _record(self, h: FrameHeader, frame: Frame) -> None:
         """A frame, in seq order, to every sink (its time since t = 0 as known now; a later t = 0 shifts it)."""

@@ -273,7 +273,7 @@ def resume_aggregator(agg: Any, start: Any) -> Rebuilt:
     from gelstream.stream.results import PairResult
     from gelstream.stream.scene import scene_from_dict
     from gelstream.stream.sinks import HDF5_NAME, RERUN_NAME, open_sinks
-    from gelstream.stream.sinks.hdf5_sink import Hdf5Sink
+    from gelstream.stream.sinks.hdf5_sink import BLOCK_ROWS, Hdf5Sink
 
     agg.start = start
     agg.scene = scene = scene_from_dict(start.scene, origin=f"run_start {start.run_id}")
@@ -305,7 +305,7 @@ def resume_aggregator(agg: Any, start: Any) -> Rebuilt:
 
     try:
         rebuilt = rebuild(rec, scene, interval_s=start.interval_s, on_step=feed if others else None)
-        hdf5 = Hdf5Sink.reopen(h5, scene, has_truth=start.has_truth)
+        hdf5 = Hdf5Sink.reopen(h5, scene, has_truth=start.has_truth, block_rows=BLOCK_ROWS)
     except BaseException:
         for sink in others:
             sink.close({"reason": "error", "detail": "the resume failed"})

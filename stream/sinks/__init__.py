@@ -13,9 +13,9 @@ from gelstream.errors import bad_value
 from gelstream.stream.scene import Scene
 from gelstream.stream.sinks.background import BackgroundSink
 from gelstream.stream.sinks.base import Sink, claim_output
-from gelstream.stream.sinks.hdf5_sink import HDF5_SCHEMA_VERSION, Hdf5Sink
+from gelstream.stream.sinks.hdf5_sink import BLOCK_ROWS, HDF5_SCHEMA_VERSION, Hdf5Sink
 
-__all__ = ["HDF5_SCHEMA_VERSION", "BackgroundSink", "Hdf5Sink", "Sink", "claim_output", "open_sinks"]
+__all__ = ["BLOCK_ROWS", "HDF5_SCHEMA_VERSION", "BackgroundSink", "Hdf5Sink", "Sink", "claim_output", "open_sinks"]
 
 HDF5_NAME = "run.h5"
 RERUN_NAME = "run.rrd"
@@ -25,7 +25,7 @@ RERUN_DELAY_ENV = "GELSTREAM_RERUN_SINK_DELAY_S"
 
 def open_sinks(
     out_dir: Path, scene: Scene, *, run_id: str, versions: dict[str, str], overwrite: bool, has_truth: bool,
-    frame_shape: tuple[int, ...] | None = None, frame_dtype: str | None = None,
+    frame_shape: tuple[int, ...] | None = None, frame_dtype: str | None = None, block_rows: int = 1,
 ) -> list[Sink]:
     """Create the sinks of a run in ``out_dir`` per ``scene.outputs``.
 
@@ -46,6 +46,9 @@ def open_sinks(
     frame_shape, frame_dtype : optional
         The frames' shape and dtype from the run start: ``run.h5`` is then complete
         for SWMR readers from its creation.
+    block_rows : int
+        ``run.h5``'s pair rows per block write (`Hdf5Sink`; the aggregator's: `BLOCK_ROWS`, at most
+        `hdf5_sink.BLOCK_S` late); 1: each pair written in its ``write_result``.
 
     Returns
     -------
@@ -81,6 +84,7 @@ def open_sinks(
                     has_truth=has_truth,
                     frame_shape=frame_shape,
                     frame_dtype=frame_dtype,
+                    block_rows=block_rows,
                 )
             )
         if scene.outputs.rerun:
@@ -95,9 +99,10 @@ def open_sinks(
 
 
 def _rerun_sink(path: Path, scene: Scene, *, run_id: str, overwrite: bool, delay_s: float) -> BackgroundSink:
-    """The rerun sink behind its queue; a file-only recording is opened in the queue's thread (rerun's import and
-    the file: ~0.5 s off the path to the run's first pair), a live one (``rerun_serve``) here, so that its server
-    is up, or its error raised, before the run starts."""
+    """The rerun sink behind its queue; a file-only recording is opened in the queue's thread at once (rerun's
+    import and the file: ~0.5 s off the path to the run's first pair; run.rrd exists soon after, as a resume
+    after a killed aggregator expects), a live one (``rerun_serve``) here, so that its server is up, or its error
+    raised, before the run starts."""
     def make() -> Sink:
         from gelstream.stream.sinks.rerun_sink import RerunSink
 
@@ -105,4 +110,4 @@ def _rerun_sink(path: Path, scene: Scene, *, run_id: str, overwrite: bool, delay
 
     if scene.outputs.rerun_serve:
         return BackgroundSink(make(), name="rerun")
-    return BackgroundSink.deferred(make, path, name="rerun")
+    return BackgroundSink.deferred(make, path, name="rerun", open_after_s=0.0)

@@ -47,7 +47,15 @@ after the first pair is kept in memory and written at close (NaN-padded to
 length T). Data problems (a map of another shape, a frame of another shape, a
 changed PIV grid) are logged and counted in ``sink_counts``, never raised.
 
-A run whose writer was killed leaves every flushed pair readable, but the file
+Pair rows are written in blocks (``block_rows`` pairs, or every ``block_s`` seconds, whichever comes
+first; the pipeline's sink: `BLOCK_ROWS`, `BLOCK_S`): one resize and one write per dataset per block
+instead of ~50 small writes per pair. `flush` writes a block that is due, `write_rows` (and
+`write_offline`, `close`) all that wait; ``/frames/index`` still grows
+last, so a SWMR reader sees whole rows, at most ``block_s`` late. With ``block_rows=1`` (the default)
+every pair is written and flushed in its `write_result`.
+
+A run whose writer was killed leaves every flushed pair readable (the pairs of a block not yet written are
+lost with it, as a pair being written was before: a resume analyses them again), but the file
 is still flagged open for writing: open it with `readback.open_live` (SWMR
 read, as `readback.read_h5` does) or clear the flag with ``h5clear -s run.h5``.
 """
@@ -56,6 +64,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +72,7 @@ import h5py
 import numpy as np
 
 from gelstream.analysis.events import Event
+from gelstream.errors import bad_value
 from gelstream.stream.frame import Frame
 from gelstream.stream.results import PairResult
 from gelstream.stream.scene import Scene
@@ -102,6 +112,14 @@ filled (a 256-row chunk of a scalar series). HDF5 2.0's default (8 MiB and 8191 
 every chunk written until 8191 of them are there: with one chunk per pair in ~15 grid datasets, run.h5's
 writer grew by ~15 KiB per pair, linearly over the first 8 000 pairs (the soak's memory growth,
 docs/soak.md). Bounded by slots, this cache is full after 11 pairs."""
+BLOCK_ROWS = 4
+"""Pairs per block write in a pipeline's run.h5 (`stream.sinks.open_sinks`) ..."""
+HOLD_MAX_ROWS = 256
+"""Rows `Hdf5Sink.hold_rows` may keep back at most (then they are written anyway)."""
+BLOCK_S = 0.25
+"""... or at most this many seconds after the oldest pair waiting (a live reader sees rows at most this late;
+at 512² and max pacing the 4 pairs come first)."""
+_MISSING = object()
 TIME_ORIGIN = "frames/time_origin_s"
 """Scalar: the source time of t = 0 (0 until t = 0 is found from the data); what a resume adds back."""
 KNOWN_METRICS = (
@@ -229,14 +247,18 @@ class Hdf5Sink:
     frame_shape, frame_dtype : optional
         The frames' shape and dtype (the run-start document has them): ``/frames/image``
         is created with the file; without them, at the first frame.
+    block_rows, block_s : optional
+        Pair rows written per block, and the longest a pair waits for its block (module docstring);
+        default 1: every pair written at once.
     """
 
     def __init__(
         self, path: Path, scene: Scene, *, run_id: str, versions: dict[str, str], overwrite: bool, has_truth: bool,
-        frame_shape: tuple[int, ...] | None = None, frame_dtype: str | None = None,
+        frame_shape: tuple[int, ...] | None = None, frame_dtype: str | None = None, block_rows: int = 1,
+        block_s: float = BLOCK_S,
     ) -> None:
         self.path = claim_output(Path(path), overwrite=overwrite)
-        self._init_state(scene, has_truth)
+        self._init_state(scene, has_truth, block_rows=block_rows, block_s=block_s)
         f = h5py.File(self.path, "w", libver=LIBVER, **CHUNK_CACHE)
         self._f = f
         f.attrs["scene"] = scene.model_dump_json()
@@ -280,7 +302,15 @@ class Hdf5Sink:
         f.swmr_mode = True  # readers may open from now on
         f.flush()
 
-    def _init_state(self, scene: Scene, has_truth: bool) -> None:
+    def _init_state(self, scene: Scene, has_truth: bool, *, block_rows: int = 1, block_s: float = BLOCK_S) -> None:
+        if block_rows < 1 or not block_s >= 0:
+            raise bad_value("block_rows" if block_rows < 1 else "block_s", block_rows if block_rows < 1 else block_s,
+                            "give at least 1 pair per block and a wait of 0 s or more")
+        self.block_rows, self.block_s = int(block_rows), float(block_s)
+        self._rows: list[dict[str, Any]] = []  # pair rows waiting for their block: dataset name -> value
+        self._rows_since = 0.0  # monotonic time of the oldest row waiting
+        self._rows_written = 0  # pair rows in the file (/frames/index)
+        self.hold_rows = False  # keep the pair rows back (the aggregator, until the run's rerun recording exists)
         self.keep_frames = scene.outputs.keep_frames
         self.frames_compression = scene.outputs.frames_compression
         self._direct_frames: bool | None = None  # /frames/image takes chunks deflated here (known at its first frame)
@@ -307,7 +337,8 @@ class Hdf5Sink:
         self._settings_used: dict[str, Any] | None = None
 
     @classmethod
-    def reopen(cls, path: Path, scene: Scene, *, has_truth: bool) -> Hdf5Sink:
+    def reopen(cls, path: Path, scene: Scene, *, has_truth: bool, block_rows: int = 1,
+               block_s: float = BLOCK_S) -> Hdf5Sink:
         """Go on writing a ``run.h5`` that `gelstream.stream.resume.prepare_resume` made ready (append mode).
 
         Every per-pair and per-frame dataset keeps its rows; the writes that follow append after
@@ -326,7 +357,7 @@ class Hdf5Sink:
 
         self = cls.__new__(cls)
         self.path = Path(path)
-        self._init_state(scene, has_truth)
+        self._init_state(scene, has_truth, block_rows=block_rows, block_s=block_s)
         f = self._f = h5py.File(self.path, "r+", libver=LIBVER, **CHUNK_CACHE)
         self._ds = {}
         self._pair = []
@@ -342,7 +373,7 @@ class Hdf5Sink:
             f.create_dataset(TIME_ORIGIN, data=0.0)
             self._describe(f[TIME_ORIGIN])
         self.counts["frames"] = int(f["frames/image"].shape[0]) if "frames/image" in f else 0
-        self.counts["results"] = int(f["frames/index"].shape[0])
+        self.counts["results"] = self._rows_written = int(f["frames/index"].shape[0])
         self.counts["events"] = int(f["events"].shape[0])
         f.swmr_mode = True
         f.flush()
@@ -430,12 +461,15 @@ class Hdf5Sink:
         self._grid = (np.asarray(fld.x), np.asarray(fld.y))
         self._settings_used = dict(fld.settings or {})
         self._laid_out = True
+        self._f.flush()  # a SWMR reader opening now finds them (their rows come with the first block)
 
     # -- Sink API -----------------------------------------------------------------------
     def set_time_origin(self, offset_s: float) -> None:
         """The uncaging was found ``offset_s`` after the old t = 0: shift every time written so far."""
         if self._closed:
             return
+        for row in self._rows:  # the rows still waiting shift with the others
+            row["frames/time_s"] = row["frames/time_s"] - offset_s
         for name in ("frames/time_s", "frames/image_time_s"):
             if name in self._f and self._f[name].shape[0]:
                 ds = self._f[name]
@@ -516,34 +550,68 @@ class Hdf5Sink:
     """`write_frame` takes ``flush=False`` (the aggregator looks for this)."""
 
     def flush(self) -> None:
-        """Flush what was written since the last flush (nothing pending: nothing done)."""
-        if not self._closed and self._unflushed:
+        """Write the waiting pair rows when their block is due, and flush what was written since the last flush."""
+        if self._closed:
+            return
+        if self._rows and self._due():
+            self.write_rows()
+        if self._unflushed:
             self._f.flush()
             self._unflushed = False
 
+    def _due(self) -> bool:
+        if self.hold_rows and len(self._rows) < HOLD_MAX_ROWS:
+            return False
+        return len(self._rows) >= self.block_rows or time.monotonic() - self._rows_since >= self.block_s
+
+    def write_rows(self) -> None:
+        """Write every pair row waiting for its block (one resize and one write per dataset), then flush.
+
+        ``/frames/index`` grows last: a SWMR reader that sees row t finds it in every other dataset too.
+        Written whatever `hold_rows` says.
+        """
+        rows = self._rows
+        if self._closed or not rows:
+            return
+        f, index = self._f, self._d("frames/index")
+        t0, k = self._rows_written, len(rows)
+        for ds in self._pair:
+            if ds is not index:
+                ds.resize(t0 + k, axis=0)
+        names = dict.fromkeys(name for row in rows for name in row if name != "frames/index")
+        for name in names:
+            ds = self._d(name)
+            values = [row.get(name, _MISSING) for row in rows]
+            if all(v is not _MISSING for v in values):
+                ds[t0:t0 + k] = np.stack([np.asarray(v, ds.dtype) for v in values])
+            else:  # rows without it keep the fill value
+                for i, v in enumerate(values):
+                    if v is not _MISSING:
+                        ds[t0 + i] = v
+        f.flush()
+        index.resize(t0 + k, axis=0)
+        index[t0:t0 + k] = np.array([row["frames/index"] for row in rows], np.int64)
+        f.flush()
+        self._rows = []
+        self._rows_written = t0 + k
+        self._unflushed = False
+
     def write_result(self, result: PairResult) -> None:
-        """Append one pair: index, time, PIV field, metrics, maps, truth; flush."""
+        """Append one pair: index, time, PIV field, metrics, maps, truth (written in blocks, see `write_rows`)."""
         if self._closed:
             return
-        f, r = self._f, result
+        r = result
         if not self._laid_out:
             self._create_pair_datasets(r)
         elif self._settings_used is None:  # a resumed file whose first writer died before closing
             self._settings_used = dict(r.field.settings or {})
-        index = self._d("frames/index")
-        t = index.shape[0]
-        for ds in self._pair:
-            if ds is not index:
-                ds.resize(t + 1, axis=0)
-        self._d("frames/time_s")[t] = r.time_s
+        t = self._rows_written + len(self._rows)
+        row: dict[str, Any] = {"frames/time_s": r.time_s}
         fld = r.field
         gx, gy = self._grid if self._grid is not None else (self._d("piv/x")[()], self._d("piv/y")[()])
         same = fld.shape == self._d("piv/u").shape[1:] and np.allclose(fld.x, gx) and np.allclose(fld.y, gy)
         if same:
-            self._d("piv/u")[t] = fld.u
-            self._d("piv/v")[t] = fld.v
-            self._d("piv/valid")[t] = fld.valid
-            self._d("piv/quality")[t] = fld.quality
+            row["piv/u"], row["piv/v"], row["piv/valid"], row["piv/quality"] = fld.u, fld.v, fld.valid, fld.quality
         else:
             self.counts["piv_grid_changes"] += 1
             log.warning(
@@ -554,7 +622,7 @@ class Hdf5Sink:
                 self._d("piv/u").shape[1:],
             )
         for name, value in piv_deviations(fld.settings).items():
-            self._d(f"piv/{name}")[t] = value
+            row[f"piv/{name}"] = value
         for name, raw in r.metrics.items():
             key = f"metrics/{name}"
             try:
@@ -564,20 +632,20 @@ class Hdf5Sink:
                 log.warning("%s: metric %s of pair %d is %r, not a number: not stored", self.path, name, r.index, raw)
                 continue
             if key in self._ds:
-                self._ds[key][t] = value
+                row[key] = value
             else:
                 self._late_value(key, t, value)
         for name, arr in r.maps.items():
-            self._write_map(name, np.asarray(arr), t, r.index)
+            self._write_map(name, np.asarray(arr), t, r.index, row)
         if self.has_truth and r.truth:
-            self._write_truth(r, t)
+            self._write_truth(r, t, row)
         self.counts["results"] += 1
-        f.flush()
-        # /frames/index grows last: a SWMR reader that sees row t finds it in every other dataset too
-        index.resize(t + 1, axis=0)
-        index[t] = r.index
-        f.flush()
-        self._unflushed = False
+        row["frames/index"] = r.index
+        if not self._rows:
+            self._rows_since = time.monotonic()
+        self._rows.append(row)
+        if self._due():
+            self.write_rows()
 
     def _late_value(self, key: str, t: int, value: Any) -> None:
         if key not in self._late:
@@ -585,7 +653,7 @@ class Hdf5Sink:
             log.info("%s: %s first appears at row %d, after the first pair: written at close", self.path, key, t)
         self._late.setdefault(key, {})[t] = value
 
-    def _write_map(self, name: str, arr: np.ndarray, t: int, index: int) -> None:
+    def _write_map(self, name: str, arr: np.ndarray, t: int, index: int, row: dict[str, Any]) -> None:
         key = f"maps/{name}"
         if key not in self._ds:
             self._late_value(key, t, arr.copy())
@@ -602,33 +670,33 @@ class Hdf5Sink:
                 ds.shape[1:],
             )
             return
-        ds[t] = arr
+        row[key] = arr.copy()  # written with its block: the caller's array may change meanwhile
 
-    def _write_truth(self, r: PairResult, t: int) -> None:
+    def _write_truth(self, r: PairResult, t: int, row: dict[str, Any]) -> None:
         truth = r.truth
         if "u_px" in truth and "v_px" in truth:
-            self._d("truth/u")[t] = truth_on_grid(truth, "u_px", r.field.x, r.field.y)
-            self._d("truth/v")[t] = truth_on_grid(truth, "v_px", r.field.x, r.field.y)
+            row["truth/u"] = truth_on_grid(truth, "u_px", r.field.x, r.field.y)
+            row["truth/v"] = truth_on_grid(truth, "v_px", r.field.x, r.field.y)
         for name in ("hencky_window_cum", "hencky_stencil_cum"):
             if name in truth and f"truth/{name}" in self._ds:
-                self._d(f"truth/{name}")[t] = truth_on_grid(
+                row[f"truth/{name}"] = truth_on_grid(
                     truth, name, r.field.x, r.field.y, coords=("window_x_px", "window_y_px")
                 )
         if "mean_areal_hencky" in truth:
-            self._d("truth/mean_areal_hencky")[t] = float(truth["mean_areal_hencky"])
+            row["truth/mean_areal_hencky"] = float(truth["mean_areal_hencky"])
         if "detached" in truth:
-            self._d("truth/detached")[t] = int(bool(truth["detached"]))
+            row["truth/detached"] = int(bool(truth["detached"]))
         if truth.get("detach_frame") is not None:
             self._truth_meta.setdefault("detach_frame", int(truth["detach_frame"]))
         for key, value in extra_truth_scalars(truth).items():
             name = f"truth/{key}"
             if name in self._ds:
-                self._ds[name][t] = value
+                row[name] = value
             else:
                 self._late_value(name, t, value)
 
     def write_event(self, event: Event) -> None:
-        """Append one row to ``/events``; flush."""
+        """Append one row to ``/events``; flush (the pair rows waiting come with their block)."""
         if self._closed:
             return
         ds = self._f["events"]
@@ -647,6 +715,7 @@ class Hdf5Sink:
         """Store whole-run arrays under ``/offline/<name>`` (once, before `close`; a name already there is kept)."""
         if self._closed:
             return
+        self.write_rows()
         g = self._f.require_group("offline")
         for name, arr in arrays.items():
             if name in g:
@@ -661,6 +730,11 @@ class Hdf5Sink:
         """Write late metrics and maps, ``run_stop`` and counts, then close (idempotent)."""
         if self._closed:
             return
+        try:
+            self.write_rows()  # every pair waiting
+        except Exception as err:  # the file must still close, with what it holds
+            self.counts["rows_lost"] = len(self._rows)
+            log.error("%s: %d pair row(s) could not be written at close: %s", self.path, len(self._rows), err)
         self._closed = True
         f = self._f
         try:
