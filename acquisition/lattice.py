@@ -30,9 +30,15 @@ Each `Frame.truth` holds:
   network's material area (`sim.truth.ReferenceMap.material_area`), which also
   counts the torn strands to wall nodes that never let go.
 
+- ``wall_gap_px``: how far the gel's edge is off its walls (the larger over
+  the walls of the median |x - x_pinned| of the wall's nodes, px;
+  `sim.truth.wall_gap_px`; 0 for free scenes).
+
 ``truth_meta`` holds ``depin_time_s`` (the time each wall node that let go
 did so, s, sorted; grows during the run), ``detach_time_s`` (when half of
-either wall had let go, None until then; see `sim.walls.detach_time`), ``time_unit_s``, ``px_per_unit``
+either wall had let go, None until then; see `sim.walls.detach_time`),
+``detach_frame_edge`` (the first frame whose ``wall_gap_px`` reached
+`sim.truth.EDGE_DETACH_PX`: the gel has visibly left a wall; None until then), ``time_unit_s``, ``px_per_unit``
 and ``wall_columns_px`` (initial left/right wall x in px; None if free).
 """
 
@@ -50,10 +56,10 @@ from gelstream.contract.frame import Frame
 from gelstream.contract.scene import LatticeSourceConfig, Scene
 from gelstream.errors import ConfigError
 from gelstream.sim.integrators import make_integrator
-from gelstream.sim.render import Renderer, mean_areal_hencky, true_displacement
+from gelstream.sim.render import CameraParams, Renderer, mean_areal_hencky, true_displacement
 from gelstream.sim.scenes import TIME_UNIT_S, get_scene
 from gelstream.sim.simulate import simulate
-from gelstream.sim.truth import ReferenceMap, window_hencky
+from gelstream.sim.truth import EDGE_DETACH_PX, ReferenceMap, wall_gap_px, window_hencky
 from gelstream.sim.walls import detach_time
 
 _DONE = object()
@@ -101,11 +107,14 @@ class LatticeSource:
         # a snapshot every interval, and one at the end when the duration is not a multiple
         self.n_frames = n_int + 1 + int(cfg.duration_s - n_int * cfg.frames_every_s > 1e-9 * cfg.duration_s)
         self._system, self._x0, self._sched = self.sim_scene.build()
-        self.renderer = Renderer(self._system.net, shape=self.shape, seed=cfg.seed + 1)
+        self.renderer = Renderer(
+            self._system.net, shape=self.shape, camera=CameraParams(dye_per_px2=cfg.dye_per_px2), seed=cfg.seed + 1
+        )
         self._nodes = np.flatnonzero(~self._system.net.is_phantom)
         self.truth_step_px = int(truth_step_px)
         left, right = self._system.net.wall_nodes()
         self._walls = [w[self._system.pinned[w]] for w in (left, right)] if self._system.pinned.any() else []
+        self._x0_px = self.renderer.to_px(self._x0)
         walls = None
         if self._system.pinned.any():
             px = self.renderer.to_px(self._x0)
@@ -113,6 +122,7 @@ class LatticeSource:
         self.truth_meta: dict[str, Any] = {
             "depin_time_s": [],
             "detach_time_s": None,
+            "detach_frame_edge": None,
             "time_unit_s": TIME_UNIT_S,
             "px_per_unit": self.renderer.scale,
             "wall_columns_px": walls,
@@ -123,6 +133,8 @@ class LatticeSource:
         self.stencil_px = self.window_px + (scene.metrics.strain_fit_k - 1) * step
         self._outline0: float | None = None
         self._rmap = ReferenceMap(self.renderer.to_px(self._x0[self._nodes]), max_edge_px=1.5 * self.renderer.scale)
+        if cfg.dye_per_px2 > 0:  # the dye fills the truth's own material triangles: it moves with its map
+            self.renderer.fill_dye(self._nodes[self._rmap.tri.simplices[self._rmap.material]], self._x0)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._error: BaseException | None = None
@@ -201,6 +213,9 @@ class LatticeSource:
             self.truth_meta["depin_time_s"] = sorted((depin[gone] * TIME_UNIT_S).tolist())
             td = detach_time(depin, self._walls)
             self.truth_meta["detach_time_s"] = None if td is None else td * TIME_UNIT_S
+            gap = wall_gap_px(self._x0_px, self.renderer.to_px(snap.x), self._walls)
+            if gap >= EDGE_DETACH_PX and self.truth_meta["detach_frame_edge"] is None:
+                self.truth_meta["detach_frame_edge"] = index
             n_wall = sum(w.size for w in self._walls)
             truth = {
                 "u_px": u,
@@ -210,6 +225,7 @@ class LatticeSource:
                 "mean_areal_hencky": hencky,
                 "detached": td is not None,
                 "released_fraction": float(gone.sum() / n_wall) if n_wall else 0.0,
+                "wall_gap_px": gap,
                 "energy": snap.energy_stretch + snap.energy_bend,
                 "n_pinned": snap.n_pinned,
                 "hencky_window_cum": win.astype(np.float32),

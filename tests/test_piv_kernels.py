@@ -92,13 +92,15 @@ def test_warm_up_loads_every_kernel_with_the_types_piv_uses():
     assert warm_up() >= 0.0
     for fn in (kernels._piv_warp, kernels._piv_zncc, kernels._piv_fill, kernels._synth_splat,
                kernels._piv_structure_blocks, kernels._piv_laplace_diff, kernels._piv_block_moments,
-               kernels._piv_cross_spectrum, kernels._piv_peak_neighbourhood, kernels._piv_neighbour_median):
+               kernels._piv_cross_spectrum, kernels._piv_peak_neighbourhood, kernels._piv_neighbour_median,
+               kernels._piv_centred_windows):
         assert fn.signatures, fn  # loaded (from the cache or compiled): a stage's first pair pays nothing
     a = np.random.default_rng(0).random((96, 96)).astype(np.float32)
     n_sigs = {fn: len(fn.signatures) for fn in (kernels._piv_warp, kernels._piv_zncc, kernels._piv_fill,
                                                 kernels._piv_structure_blocks, kernels._piv_laplace_diff,
                                                 kernels._piv_block_moments, kernels._piv_cross_spectrum,
-                                                kernels._piv_peak_neighbourhood, kernels._piv_neighbour_median)}
+                                                kernels._piv_peak_neighbourhood, kernels._piv_neighbour_median,
+                                                kernels._piv_centred_windows)}
     from gelstream.analysis import piv
 
     piv(a, np.roll(a, 1, axis=1), preset="fast")
@@ -154,6 +156,26 @@ def test_block_moments_match_reference():
     assert x.shape == (32, 40)
 
 
+def test_centred_windows_match_reference_at_shifted_corners_and_a_large_offset():
+    rng = np.random.default_rng(9)
+    img = (rng.random((50, 61)) * 200 + 30000).astype(np.float32)
+    r0 = np.array([[0, 3, 18], [10, 34, 2]])
+    c0 = np.array([[0, 45, 7], [29, 1, 45]])
+    got, e = kernels.piv_centred_windows(img, r0, c0, 16)
+    ref, e_ref = kernels.piv_centred_windows_reference(img, r0, c0, 16)
+    assert got.shape == (2, 3, 16, 16)
+    np.testing.assert_allclose(got, ref, atol=2e-3)  # float32 of values ~30000: a few ulps
+    np.testing.assert_allclose(e, e_ref, rtol=1e-4)
+    np.testing.assert_allclose(got.mean(axis=(-2, -1)), 0.0, atol=2e-3)
+    np.testing.assert_allclose(got[1, 2] + img[2:18, 45:61].mean(dtype=np.float64), img[2:18, 45:61], rtol=1e-6)
+
+
+def test_centred_windows_refuse_a_window_outside_the_image():
+    img = np.zeros((20, 20), np.float32)
+    with pytest.raises(ValueError, match="inside"):
+        kernels.piv_centred_windows(img, np.array([[5]]), np.array([[6]]), 16)
+
+
 @pytest.mark.parametrize("half_shift", [False, True])
 def test_cross_spectrum_matches_reference(half_shift):
     rng = np.random.default_rng(8)
@@ -186,3 +208,20 @@ def test_neighbour_median_matches_reference_with_holes_and_edges(shape):
     ref = kernels.piv_neighbour_median_reference(f)
     for g, r in zip(got, ref, strict=True):
         np.testing.assert_allclose(g, r, rtol=1e-6, atol=1e-7, equal_nan=True)
+
+
+@pytest.mark.skipif(kernels.numba.config.NUMBA_NUM_THREADS < 2, reason="needs two kernel threads")
+def test_kernel_threads_do_not_spin_between_kernels():
+    # OpenMP's default lets the idle worker spin (~ms) after every parallel kernel: CPU burnt that scipy.fft's
+    # threads need (130 against 82 ms of CPU per 2048² fast pair). Short gaps between kernels show it.
+    import time
+
+    img = np.random.default_rng(0).random((256, 256)).astype(np.float32)
+    with kernels.kernel_threads(2):
+        kernels.piv_block_moments(img, 0.5, 0, 0, 16, 16, 16)
+        c0, t0 = time.process_time(), time.perf_counter()
+        for _ in range(50):
+            kernels.piv_block_moments(img, 0.5, 0, 0, 16, 16, 16)
+            time.sleep(0.002)
+        cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+    assert cpu < 0.15 * wall, (cpu, wall)  # spinning: 0.28 at load 8, ~1 (a whole core) on a quiet machine

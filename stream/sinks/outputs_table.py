@@ -97,10 +97,12 @@ OUTPUTS: tuple[Output, ...] = (
     Output("metrics/hencky_paper_cum", "1", "the paper's Hencky strain summed frame by frame",
            "paper's Hencky strain, accumulated"),
     Output("metrics/boundary_hencky_cum", "1", "boundary Hencky strain 0.5 ln(A_i / A_first) from the segmented "
-           "gel area", "boundary Hencky strain, accumulated"),
+           "gel area (its edge at the local half step; metrics.segmentation_edge)",
+           "boundary Hencky strain, accumulated"),
     Output("metrics/boundary_hencky_paper_cum", "1", "the paper's boundary strain (sqrt(A_i) - sqrt(A_i-1)) / "
            "sqrt(A_i-1), summed", "paper's boundary strain, accumulated"),
-    Output("metrics/gel_area_um2", "um^2", "area of the segmented gel", "gel area"),
+    Output("metrics/gel_area_um2", "um^2", "area of the segmented gel (its edge at the local half step, as the "
+           "boundary strain's; metrics.segmentation_edge)", "gel area"),
     # metrics: order
     Output("metrics/cos2theta", "1", "the paper's C(t) = <cos 2 theta>, theta = 2 theta_p - <2 theta_p> over the "
            "gel's windows with a direction; in [-1, 1]", "cos 2θ (paper's C(t))"),
@@ -199,6 +201,9 @@ OUTPUTS: tuple[Output, ...] = (
            "(counts the torn strands to wall nodes that never let go)", "true material-area strain (cum.)"),
     Output("truth/outline_hencky_cum", "1", "lattice: 0.5 ln(A/A0) of the area inside the gel's outline "
            "(untorn material, holes filled; truth of boundary_hencky_cum)", "true boundary strain (cum.)"),
+    Output("truth/wall_gap_px", "px", "lattice: how far the gel's edge is off its walls at the later frame (the "
+           "larger over the walls of the median |x - x_pinned| of the wall's nodes; attribute detach_frame_edge: "
+           "first frame >= 6 px)", "true wall gap"),
     Output("truth/energy", "1", "lattice: E_sim = U_stretch + U_bend at the later frame (model units; the paper's "
            "ℰ_sim)", "E_sim"),
 )
