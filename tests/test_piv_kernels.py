@@ -1,5 +1,7 @@
 """Every numba kernel of analysis/kernels.py (PIV and synthetic images) against its plain-numpy reference."""
 
+import os
+
 import numpy as np
 import pytest
 
@@ -211,6 +213,8 @@ def test_neighbour_median_matches_reference_with_holes_and_edges(shape):
 
 
 @pytest.mark.skipif(kernels.numba.config.NUMBA_NUM_THREADS < 2, reason="needs two kernel threads")
+@pytest.mark.skipif(os.environ.get("OMP_WAIT_POLICY", "").upper() != "PASSIVE",
+                    reason="the user chose another OpenMP wait policy (kept)")
 def test_kernel_threads_do_not_spin_between_kernels():
     # OpenMP's default lets the idle worker spin (~ms) after every parallel kernel: CPU burnt that scipy.fft's
     # threads need (130 against 82 ms of CPU per 2048² fast pair). Short gaps between kernels show it.
