@@ -382,6 +382,10 @@ class OnlineAnalysis:
                               min_contrast=self._seg_min_contrast, half_step_area=self._seg_edge == "half_step")
         return (seg if self._segment else None), prepared.stats
 
+    def _boundary_area(self, seg: Segmentation) -> float:
+        """The gel's area for the boundary strain: inside the edge `metrics.segmentation_edge` names."""
+        return seg.half_step_area_px if self._seg_edge == "half_step" else seg.area_px
+
     def observe_frame(self, image: np.ndarray, *, index: int, prepared: PreparedFrame | None = None) -> None:
         """Take a frame that arrives without a pair (the first frame): its quality and its mask.
 
@@ -391,7 +395,11 @@ class OnlineAnalysis:
         seg, stats = self._frame_parts(image, prepared)
         if seg is not None:
             self._prev_seg = seg
-        self._quality.add_frame(image, index=index, gel_area_px=None if seg is None else seg.area_px, stats=stats)
+        bad = self._quality.add_frame(image, index=index, gel_area_px=None if seg is None else seg.area_px,
+                                      stats=stats).bad
+        if seg is not None and self.do_boundary and not bad and self._bnd.last_area is None:
+            # the boundary strain starts at the first frame, as the field strain's first pair does
+            self._bnd.add(self._boundary_area(seg))
 
     def update(self, field: VectorField, image: np.ndarray | None, *, index: int, time_s: float,
                prepared: PreparedFrame | None = None) -> OnlineUpdate:
@@ -498,7 +506,7 @@ class OnlineAnalysis:
         shift = self._wall.shift_px if self._wall is not None else 0.0
         if seg is not None:
             if self.do_boundary:
-                area = seg.half_step_area_px if self._seg_edge == "half_step" else seg.area_px
+                area = self._boundary_area(seg)
                 m["boundary_hencky_cum"] = self._bnd.add(area if not frame_bad else float("nan"))
                 m["boundary_hencky_paper_cum"] = self._bnd.cum_paper
                 m["gel_area_um2"] = area * self.pixel_size_um**2

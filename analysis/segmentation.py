@@ -123,7 +123,8 @@ def _clean(fg: np.ndarray, open_r: float, close_r: float) -> np.ndarray:
 def _local_mean(a: np.ndarray, where: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
     """Gaussian-weighted mean of ``a`` over the pixels ``where`` (normalised convolution), and the weight."""
     w = where.astype(np.float32)
-    q = 4 if sigma > 8 and min(a.shape) >= 64 else 1  # smooth on that scale: computed at a quarter resolution
+    # smooth on that scale: computed at 1/q of the resolution (q <= sigma / 4) and interpolated back
+    q = max(1, min(4, int(sigma // 4))) if min(a.shape) >= 64 else 1
     if q > 1:
         size = (a.shape[1] // q, a.shape[0] // q)
         num = _gauss(cv2.resize(a * w, size, interpolation=cv2.INTER_AREA), sigma / q)
@@ -303,9 +304,7 @@ def segment_gel(
     pieces = _fill_holes(np.isin(lab, order[: len(comps)])) if len(comps) > 1 else mask
     half_area = float("nan")
     if edge == "threshold" and refined is not None:
-        # the refined gel: its pieces that overlap the thresholded gel, holes filled
-        lab2 = measure.label(refined, connectivity=1)
-        ids = np.unique(lab2[raw & refined])
-        ids = ids[ids > 0]
-        half_area = float(_fill_holes(np.isin(lab2, ids)).sum()) * factor**2 if ids.size else 0.0
+        # the refined gel next to the thresholded one (the edge moved by at most the band), holes filled
+        near = cv2.dilate(mask.astype(np.uint8), _disk(max(1, round(_BAND * s(smooth_px))) + 1)).astype(bool)
+        half_area = float(_fill_holes(refined & near).sum()) * factor**2
     return result(mask, raw, comps, pieces, half_area)
