@@ -110,7 +110,7 @@ def _disk(r: int) -> np.ndarray:
     return morphology.disk(r).astype(np.uint8)
 
 
-_BAND, _LEV = 1.0, 2.0  # the band around the thresholded edge and the levels' scale, in sigmas
+_BAND, _LEV = 1.0, 1.5  # the band around the thresholded edge and the levels' scale, in sigmas
 _MIN_WEIGHT = 0.05  # the share of a level's Gaussian weight that must lie on its side for the edge to move
 
 
@@ -140,11 +140,13 @@ def _local_mean(a: np.ndarray, where: np.ndarray, sigma: float) -> tuple[np.ndar
 def half_step_edge(sm: np.ndarray, fg: np.ndarray, sigma: float, *, inside: np.ndarray | None = None) -> np.ndarray:
     """The gel's edge placed where the smoothed frame is halfway between the gel and the background next to it.
 
-    A Gaussian-smoothed step crosses the midpoint of its two levels at the step itself, whatever the
-    sigma; a fixed threshold crosses it further out the brighter the gel (by sigma times the inverse
-    normal CDF of ``(T - b) / (g - b)``). So within ``sigma`` of the thresholded edge a pixel is gel
-    where ``sm`` exceeds ``(g + b) / 2``, with ``g`` and ``b`` the Gaussian-weighted (``2 sigma``) means
-    of ``sm`` over the gel and the background farther than ``sigma`` from that edge. A pixel with
+    A Gaussian-smoothed step from ``b`` to ``g`` crosses their midpoint at the step itself, whatever
+    the sigma; a threshold ``T`` set by the whole frame crosses it ``sigma * Phi^-1((g - T) / (g - b))``
+    off the step (outward where the gel is brighter than the level ``T`` suits, inward where it is
+    dimmer), and a gel that brightens as it contracts moves that edge. So within ``sigma`` of the
+    thresholded edge a pixel is gel where ``sm`` exceeds ``(g + b) / 2``, with ``g`` and ``b`` the
+    Gaussian-weighted (``1.5 sigma``) means of ``sm`` over the gel and the background farther than
+    ``sigma`` from that edge. A pixel with
     little of either next to it (``_MIN_WEIGHT`` of the weight) keeps the threshold's verdict: a gel
     held at its wall (no background between the walls there: the step is the wall's, not the gel's
     edge), a gel thinner than ``2 sigma``. The rest of the mask is kept. The levels are those
