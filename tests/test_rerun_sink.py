@@ -290,3 +290,19 @@ def test_legends_keep_the_default_lower_left_and_single_series_main_views_have_n
             assert legend.visible.as_arrow_array().to_pylist() == [False], name
         else:  # the viewer's default: visible, lower left (no corner property set)
             assert legend is None, name
+
+
+def test_downsample_is_the_rounded_block_mean_for_every_integer_dtype():
+    from gelstream.stream.sinks.rerun_sink import downsample
+
+    rng = np.random.default_rng(3)
+    for dtype in (np.uint16, np.uint8, np.int16):
+        info = np.iinfo(dtype)
+        for factor in (2, 3, 4, 15):
+            img = rng.integers(info.min, info.max, (97, 133), endpoint=True).astype(dtype)
+            img[:factor, :factor] = info.max  # the largest sums
+            h, w = 97 // factor * factor, 133 // factor * factor
+            mean = img[:h, :w].astype(np.float64).reshape(h // factor, factor, w // factor, factor).mean(axis=(1, 3))
+            got = downsample(img, factor)
+            assert got.dtype == dtype
+            np.testing.assert_array_equal(got, np.rint(mean).astype(dtype))

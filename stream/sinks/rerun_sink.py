@@ -114,6 +114,14 @@ def downsample(image: np.ndarray, factor: int) -> np.ndarray:
     h, w = (img.shape[0] // factor) * factor, (img.shape[1] // factor) * factor
     if h == 0 or w == 0:
         return img[::factor, ::factor]
+    if img.dtype.kind in "ui" and img.dtype.itemsize <= 2 and factor <= 15:
+        # the block sums are exact integers below 2**24 (float32's exact range): the same float32 mean as below,
+        # from factor**2 strided adds instead of a reduction over two strided axes (~5x faster at 512²)
+        acc = np.zeros((h // factor, w // factor), np.int32)
+        for i in range(factor):
+            for j in range(factor):
+                acc += img[i:h:factor, j:w:factor]
+        return np.rint(acc.astype(np.float32) / np.float32(factor * factor)).astype(img.dtype)
     blocks = img[:h, :w].astype(np.float32).reshape(h // factor, factor, w // factor, factor)
     mean = blocks.mean(axis=(1, 3))
     return np.rint(mean).astype(img.dtype) if img.dtype.kind in "ui" else mean
