@@ -99,10 +99,11 @@ def open_sinks(
 
 
 def _rerun_sink(path: Path, scene: Scene, *, run_id: str, overwrite: bool, delay_s: float) -> BackgroundSink:
-    """The rerun sink behind its queue; a file-only recording is opened in the queue's thread at once (rerun's
-    import and the file: ~0.5 s off the path to the run's first pair; run.rrd exists soon after, as a resume
-    after a killed aggregator expects), a live one (``rerun_serve``) here, so that its server is up, or its error
-    raised, before the run starts."""
+    """The rerun sink behind its queue; a file-only recording is opened in the queue's thread once the first pair
+    is written (or `background.OPEN_AFTER_S` after the start: rerun's import and the file, ~0.5 s, neither on the
+    path to the first pair nor competing with it for the interpreter; the aggregator holds run.h5's rows back
+    until it is open), a live one (``rerun_serve``) here, so that its server is up, or its error raised, before
+    the run starts."""
     def make() -> Sink:
         from gelstream.stream.sinks.rerun_sink import RerunSink
 
@@ -110,4 +111,4 @@ def _rerun_sink(path: Path, scene: Scene, *, run_id: str, overwrite: bool, delay
 
     if scene.outputs.rerun_serve:
         return BackgroundSink(make(), name="rerun")
-    return BackgroundSink.deferred(make, path, name="rerun", open_after_s=0.0)
+    return BackgroundSink.deferred(make, path, name="rerun")
