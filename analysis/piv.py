@@ -131,9 +131,10 @@ def _one_pass(a, b, weight, grid, field, s: PivSettings, *, final: bool, coef=No
     if (field is None or not s.deform) and final:
         # no deformation: the circular correlation cannot tell a displacement above half a window
         # from its wrapped image, so check the match directly at the integer displacement. At zero lag
-        # nothing wraps: there (unweighted) the correlation's own coefficient is that direct one.
+        # nothing wraps: there (unweighted offset windows, centred in space on both sides) the correlation's
+        # own coefficient is that direct one.
         iy, ix = np.nan_to_num(np.rint(pk.dy), nan=0), np.nan_to_num(np.rint(pk.dx), nan=0)
-        check = np.ones(iy.shape, bool) if weight is not None else (iy != 0) | (ix != 0)
+        check = (iy != 0) | (ix != 0) if weight is None and corners_b is not None else np.ones(iy.shape, bool)
         jy, jx = np.meshgrid(grid.oy + np.arange(ny) * grid.step, grid.ox + np.arange(nx) * grid.step, indexing="ij")
         di = (pv.ravel() + iy)[check].astype(np.int64)
         dj = (pu.ravel() + ix)[check].astype(np.int64)

@@ -190,12 +190,24 @@ def correlate_windows(
     w = grid.window
     n = grid.ny * grid.nx
     wt = None if weight is None else extract_windows(weight, grid)
-    if cache is not None and cache.get("grid") == grid and cache.get("weight") is weight:
+    exact = corners_b is not None and wt is None
+    cached = cache is not None and cache.get("grid") == grid and cache.get("weight") is weight
+    if cached and cache.get("exact") == exact:
         fa, ea = cache["fa"], cache["ea"]
+    elif exact:
+        # with offset windows both sides are centred in space (two-pass energies, exactly 0 for a constant
+        # window): at zero lag ``corr / norm`` is then the direct zero-normalised correlation
+        r0 = (grid.oy + np.arange(grid.ny) * grid.step)[:, None] + np.zeros((1, grid.nx), np.int64)
+        c0 = (grid.ox + np.arange(grid.nx) * grid.step)[None, :] + np.zeros((grid.ny, 1), np.int64)
+        ca, ea = piv_centred_windows(img_a, r0, c0, w)
+        fa = scipy.fft.rfft2(ca, workers=workers)
+        del ca
+        if cache is not None:
+            cache.update(grid=grid, weight=weight, fa=fa, ea=ea, exact=exact)
     else:
         fa, ea = _window_transforms(img_a, grid, wt, workers)
         if cache is not None:
-            cache.update(grid=grid, weight=weight, fa=fa, ea=ea)  # never changed in place below
+            cache.update(grid=grid, weight=weight, fa=fa, ea=ea, exact=exact)  # never changed in place below
     if corners_b is None:
         fb, eb = _window_transforms(img_b, grid, wt, workers)
     else:

@@ -72,3 +72,19 @@ def test_offset_windows_correlate_like_the_direct_computation_and_their_zero_lag
     exact = ((ay == 2) & (ax == -3)).ravel()
     assert exact.sum() >= 6 and (direct[exact] > 0.95).all()  # the offset is the displacement: the match is at zero lag
     assert (direct[~exact] < 0.5).all()  # the clipped ones are not
+
+
+def test_with_offset_windows_a_constant_window_has_exactly_no_energy():
+    # at zero lag piv takes corr / norm as the direct ZNCC (NaN for a window without contrast): a saturated
+    # window of a against a textured one of b must not get a coefficient from rounding noise
+    grid = make_grid((64, 64), 16, 16)
+    a = (np.random.default_rng(1).random((64, 64)) * 100 + 30000).astype(np.float32)
+    a[:32, :32] = 30000.5
+    b = (np.random.default_rng(2).random((64, 64)) * 100 + 30000).astype(np.float32)
+    zero = np.zeros((grid.ny, grid.nx), np.int64)
+    r, c, _, _ = offset_corners(a.shape, grid, zero, zero)
+    corr, norm = correlate_windows(a, b, grid, corners_b=(r, c))
+    constant = np.zeros((4, 4), bool)
+    constant[:2, :2] = True
+    assert (norm[constant.ravel()] == 0).all() and (norm[~constant.ravel()] > 0).all()
+    assert np.abs(corr[constant.ravel()]).max() < 1e-3 * np.abs(corr[~constant.ravel()]).max()
