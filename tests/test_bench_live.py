@@ -94,7 +94,7 @@ def test_the_engine_reference_runs_what_a_worker_runs(tmp_path):
 
 def test_the_real_interval_leaves_headroom():
     assert bl.real_interval(0.03, None) == pytest.approx(0.09)  # 3x the engine
-    assert bl.real_interval(0.03, 0.08) == pytest.approx(0.12)  # 1.5x a slower pipeline's sustained time
+    assert bl.real_interval(0.03, 0.08) == pytest.approx(0.16)  # 2x a slower pipeline's sustained time
     assert bl.real_interval(0.001, None) == 0.05
 
 

@@ -67,10 +67,11 @@ REAL_INTERVAL_X = 3.0
 
 At 2x (sessions 3-4) the interval was only ~1.5x the pipeline's capacity at 512²: the start-up backlog (the frames
 read while the stages start, ~25) was not worked off within the run, and the latency read that queue."""
-REAL_INTERVAL_SUSTAINED_X = 1.5
+REAL_INTERVAL_SUSTAINED_X = 2.0
 """... and at least this many times the sustained time per frame at max pacing, so the run keeps up with headroom
 and works off the start-up backlog early: the latency is that of the frames read once it has
-(``latency_steady_s``; their number is ``latency_steady_n``)."""
+(``latency_steady_s``; their number is ``latency_steady_n``). At 1.5x (512², load 6) the ~35 frames read during
+the start-up took most of the 60-frame run to work off (8-13 steady frames); at 2x about half the run is steady."""
 IMPORT_STACK = "import gelstream.stream, gelstream.analysis, rerun, h5py, zmq"
 SAMPLE_S = 0.1
 
@@ -583,7 +584,7 @@ COLUMNS = [
     ("engine s/pair", "engine_s_per_pair", ".3f"), ("x engine", "overhead_x_engine", ".2f"),
     ("x windef", "x_windef", ".1f"), ("start-up s", "startup_s", ".1f"), ("x import", "startup_x_import", ".1f"),
     ("lat p50 ms", "latency_p50", ".0f"), ("lat p95 ms", "latency_p95", ".0f"),
-    ("p95 x piv", "latency_p95_x_piv", ".2f"),
+    ("p95 x piv", "latency_p95_x_piv", ".2f"), ("steady n", "latency_steady_n", ".0f"),
     ("CPU src/wrk/agg/sup s per frame", "cpu", "s"), ("worker RSS MiB", "worker_rss_peak_mib", ".0f"),
     ("hencky/step (truth)", "hencky", "s"),
 ]
