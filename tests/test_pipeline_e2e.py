@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import re
 import signal
 import subprocess
@@ -51,6 +52,10 @@ def test_a_dead_workers_pairs_are_resent_to_the_other(tmp_path):
     try:
         # early, while the source still has most frames to send, so w1 holds unacknowledged pairs
         wait_for(lambda: pairs_in(out) >= 4, timeout_s=60, what="4 pairs analysed")
+        # a worker at max pacing holds a pair only while it works on it (0 or 1 at a random instant): stopped
+        # first, it keeps the pairs its credit brings (in its socket, unacknowledged) until it is killed
+        os.kill(st.workers["w1"].pid, signal.SIGSTOP)
+        time.sleep(0.5)
         st.kill("w1")
         st.wait_end(agg_s=40)
     finally:
