@@ -201,6 +201,32 @@ def piv_window_zncc_reference(a, b, y0, x0, dy, dx, window) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True, parallel=True, fastmath={"reassoc"})
+def _piv_row_sums(img, out):
+    for i in numba.prange(img.shape[0]):
+        row = img[i]
+        s = 0.0
+        for j in range(row.size):
+            s += row[j]
+        out[i] = s
+
+
+def piv_all_finite(img: np.ndarray) -> bool:
+    """True when every pixel of the 2-D float32 ``img`` is finite (one parallel pass: float64 row sums).
+
+    A NaN or an infinity makes its row's sum non-finite; finite float32 values cannot overflow a float64 sum.
+    """
+    img = np.ascontiguousarray(img, np.float32)
+    out = np.empty(img.shape[0], np.float64)
+    _piv_row_sums(img, out)
+    return bool(np.isfinite(out).all())
+
+
+def piv_all_finite_reference(img) -> bool:
+    """Plain-numpy reference of `piv_all_finite`."""
+    return bool(np.isfinite(img).all())
+
+
+@numba.njit(cache=True, nogil=True, parallel=True, fastmath={"reassoc"})
 def _piv_centred_windows(img, r0, c0, window, out, energy):
     ny, nx = r0.shape
     n = window * window
@@ -933,6 +959,7 @@ def warm_up() -> float:
     piv_peaks(np.zeros((1, 8, 8), np.float32), 2)
     piv_neighbour_median(img[:3, :3])
     piv_block_moments(img, 0.0, 0, 0, 2, 2, 4)
+    piv_all_finite(img)
     piv_centred_windows(img, np.zeros((1, 1), np.int64), np.zeros((1, 1), np.int64), 4)
     spec = np.zeros((1, 4, 3), np.complex64)
     piv_cross_spectrum(spec, spec, True)

@@ -22,7 +22,7 @@ import numpy as np
 
 from gelstream.errors import InputError
 
-from .kernels import kernel_threads, piv_window_zncc
+from .kernels import kernel_threads, piv_all_finite, piv_window_zncc
 from .piv_correlation import Grid, correlate_windows, extract_windows, make_grid, offset_corners
 from .piv_deform import bspline_coefficients, resample_field, warp_frame
 from .piv_memory import keep_working_memory
@@ -76,9 +76,7 @@ def _prepare(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None, *,
 
     ``finite``: the frames are known to be finite (they came as integers), so they are not checked.
     """
-    if mask is None and (finite or (np.isfinite(np.sum(a)) and np.isfinite(np.sum(b)))):
-        # one NaN or inf makes the (float32, pairwise) sum non-finite; so may an overflow (|values| ~1e31 and
-        # more), and then the check below finds every pixel finite
+    if mask is None and (finite or (piv_all_finite(a) and piv_all_finite(b))):
         return a, b, None
     fa, fb = np.isfinite(a), np.isfinite(b)
     ok = fa & fb
@@ -405,11 +403,11 @@ min_peak_ratio, min_correlation, replace :
             raise InputError(f"mask has shape {mask.shape}: give a bool array of the frame shape {a.shape}")
     settings = {**s.as_dict(), "preset": preset, "predictor_used": False}
     integers = all(np.asarray(f).dtype.kind in "iub" for f in (frame_a, frame_b))
-    a, b, weight = _prepare(a, b, mask, finite=integers)
     keep_working_memory()
     threads = threads_to_use(s.workers)
     s = dataclasses.replace(s, workers=threads)
     with kernel_threads(threads):
+        a, b, weight = _prepare(a, b, mask, finite=integers)
         return _engine(a, b, weight, predictor, s, settings)
 
 

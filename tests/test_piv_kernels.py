@@ -95,7 +95,7 @@ def test_warm_up_loads_every_kernel_with_the_types_piv_uses():
     for fn in (kernels._piv_warp, kernels._piv_zncc, kernels._piv_fill, kernels._synth_splat,
                kernels._piv_structure_blocks, kernels._piv_laplace_diff, kernels._piv_block_moments,
                kernels._piv_cross_spectrum, kernels._piv_peak_neighbourhood, kernels._piv_neighbour_median,
-               kernels._piv_centred_windows):
+               kernels._piv_centred_windows, kernels._piv_row_sums):
         assert fn.signatures, fn  # loaded (from the cache or compiled): a stage's first pair pays nothing
     a = np.random.default_rng(0).random((96, 96)).astype(np.float32)
     n_sigs = {fn: len(fn.signatures) for fn in (kernels._piv_warp, kernels._piv_zncc, kernels._piv_fill,
@@ -170,6 +170,14 @@ def test_centred_windows_match_reference_at_shifted_corners_and_a_large_offset()
     np.testing.assert_allclose(e, e_ref, rtol=1e-4)
     np.testing.assert_allclose(got.mean(axis=(-2, -1)), 0.0, atol=2e-3)
     np.testing.assert_allclose(got[1, 2] + img[2:18, 45:61].mean(dtype=np.float64), img[2:18, 45:61], rtol=1e-6)
+
+
+@pytest.mark.parametrize("bad", [None, np.nan, np.inf, -np.inf])
+def test_all_finite_matches_reference(bad):
+    img = (np.random.default_rng(10).random((37, 53)) * 3e38).astype(np.float32)  # a float32 sum would overflow
+    if bad is not None:
+        img[17, 41] = bad
+    assert kernels.piv_all_finite(img) == kernels.piv_all_finite_reference(img) == (bad is None)
 
 
 def test_centred_windows_refuse_a_window_outside_the_image():
