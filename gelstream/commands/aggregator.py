@@ -32,9 +32,11 @@ def run(args: argparse.Namespace) -> int:
         from gelstream.stream.out_folder import OutputLock, prepare_out_dir
         from gelstream.stream.pipeline import check_outputs
         from gelstream.stream.scene import START_UP_S
+        from gelstream.stream.sinks.provenance import prefetch
         from gelstream.stream.sockets import Endpoints
         from gelstream.stream.stage import StopFlag
 
+        prefetch()  # run.h5's git_commit, found while the stage starts
         stop = StopFlag(parent_pid=args.parent_pid)
         stop.install()
         scene = load_any_scene(args.scene) if args.scene else None

@@ -81,6 +81,7 @@ from gelstream.stream.scene import Scene
 from gelstream.stream.sinks.base import claim_output, metric_value
 from gelstream.stream.sinks.frame_chunk import deflated_chunk, direct_writable, write_chunk
 from gelstream.stream.sinks.outputs_table import OUTPUTS, attributes
+from gelstream.stream.sinks.provenance import prefetched_git_commit
 from gelstream.stream.sinks.truth_grid import extra_truth_scalars, truth_on_grid
 
 log = logging.getLogger(__name__)
@@ -148,21 +149,6 @@ EVENT_DTYPE = np.dtype(
     [("kind", "S32"), ("frame", "<i8"), ("emitted_frame", "<i8"), ("time_s", "<f8"), ("confidence", "<f8"),
      ("detail", "S256")]
 )
-
-
-def git_commit() -> str | None:
-    """The commit of the checkout this package runs from (``+dirty`` when modified), else None."""
-    import subprocess
-
-    here = Path(__file__).resolve().parent
-    try:
-        sha = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
-                             timeout=5, check=True).stdout.strip()  # fmt: skip
-        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=5, check=True).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return f"{sha}+dirty" if dirty else sha or None
 
 
 def _piv_settings(scene: Scene) -> dict[str, Any]:
@@ -279,7 +265,7 @@ class Hdf5Sink:
         }.get(method, method)
         f.attrs["piv_settings"] = json.dumps(_piv_settings(scene), sort_keys=True, default=str)
         f.attrs["hdf5_library"] = h5py.version.hdf5_version
-        commit = git_commit()
+        commit = prefetched_git_commit()
         if commit:
             f.attrs["git_commit"] = commit
         for g in ("frames", "piv", "metrics", "maps"):
