@@ -22,12 +22,15 @@ import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import zmq
-import zmq.auth
-from zmq.auth.thread import ThreadAuthenticator
 
 from gelstream.errors import ConfigError
+
+if TYPE_CHECKING:
+    from zmq.auth.thread import ThreadAuthenticator
+# zmq.auth (asyncio with it: ~50 ms) is imported where keys are used: an ipc run, the local default, never needs it
 
 
 @dataclass(frozen=True)
@@ -59,6 +62,8 @@ def create_keys(folder: str | Path, *, overwrite: bool = False) -> Path:
     for name in ("server", "client"):
         for suffix in (".key", ".key_secret"):
             (path / f"{name}{suffix}").unlink(missing_ok=True)
+        import zmq.auth
+
         zmq.auth.create_certificates(str(path), name)
         os.chmod(path / f"{name}.key_secret", 0o600)
     authorized = path / "authorized"
@@ -81,6 +86,8 @@ def load_keys(folder: str | Path, *, binder: bool) -> CurveKeys:
         if not (path / name).is_file():
             raise ConfigError(f"keys folder {path} has no {name}: make one with `gelstream keys DIR` and copy it "
                               "to every host (server.key_secret only where the source and aggregator run)")
+    import zmq.auth
+
     try:
         server_public, _ = zmq.auth.load_certificate(str(path / "server.key"))
         client_public, client_secret = zmq.auth.load_certificate(str(path / "client.key_secret"))
@@ -113,6 +120,8 @@ def start_authenticator(ctx: zmq.Context, keys: CurveKeys | None) -> ThreadAuthe
     """Start the ZAP handler of a binding stage: only the public keys in ``authorized/`` get in."""
     if keys is None:
         return None
+    from zmq.auth.thread import ThreadAuthenticator
+
     auth = ThreadAuthenticator(ctx, log=None)
     auth.start()
     auth.configure_curve(domain="*", location=str(keys.authorized))
