@@ -8,7 +8,10 @@ is gel if it is above the global Otsu level of the smoothed frame
 faster Gaussian) by half the gap between the Otsu level and the background.
 Morphological opening and closing clean the result; it is then restricted to
 the columns between the walls (pinned scenes), small objects are dropped, and
-the largest component, with its holes filled, is the gel.
+the largest component, with its holes filled, is the gel. On request the
+edge is also placed halfway up its local step (`half_step_edge`): the area
+inside that edge does not move when the gel brightens as it contracts (the
+boundary strain's area; docs/detection.md "Where the gel's edge is").
 
 The paper used SAM, which we cannot ship; this is the scikit-image route its
 Methods also name (local adaptive thresholding).
@@ -146,12 +149,12 @@ def half_step_edge(sm: np.ndarray, fg: np.ndarray, sigma: float, *, inside: np.n
     dimmer), and a gel that brightens as it contracts moves that edge. So within ``sigma`` of the
     thresholded edge a pixel is gel where ``sm`` exceeds ``(g + b) / 2``, with ``g`` and ``b`` the
     Gaussian-weighted (``1.5 sigma``) means of ``sm`` over the gel and the background farther than
-    ``sigma`` from that edge. A pixel with
-    little of either next to it (``_MIN_WEIGHT`` of the weight) keeps the threshold's verdict: a gel
-    held at its wall (no background between the walls there: the step is the wall's, not the gel's
-    edge), a gel thinner than ``2 sigma``. The rest of the mask is kept. The levels are those
-    next to the edge, so a gel brighter in its middle than at its edge keeps its edge; a steep
-    brightness gradient within a few sigma of the edge still pulls it inward (docs/detection.md).
+    ``sigma`` from that edge. A pixel with little of either next to it (``_MIN_WEIGHT`` of the
+    weight) keeps the threshold's verdict: a gel held at its wall (no background between the walls
+    there: the step is the wall's, not the gel's edge), a gel thinner than ``2 sigma``. The rest of
+    the mask is kept. The levels are those next to the edge, so a gel brighter in its middle than
+    at its edge keeps its edge; a steep brightness gradient within a few sigma of the edge still
+    pulls it inward (docs/detection.md).
 
     Parameters
     ----------
