@@ -32,13 +32,17 @@ Each `Frame.truth` holds:
 
 - ``wall_gap_px``: how far the gel's edge is off its walls (the larger over
   the walls of the median |x - x_pinned| of the wall's nodes, px;
-  `sim.truth.wall_gap_px`; 0 for free scenes).
+  `sim.truth.wall_gap_px`; 0 for free scenes); ``wall_gap_outline_px``: the
+  same seen on the outline's rows (`sim.truth.outline_wall_gaps_px`, the
+  growth since the first frame of the median row's distance from a wall, the
+  larger wall; what a segmentation's median row measures).
 
 ``truth_meta`` holds ``depin_time_s`` (the time each wall node that let go
 did so, s, sorted; grows during the run), ``detach_time_s`` (when half of
 either wall had let go, None until then; see `sim.walls.detach_time`),
 ``detach_frame_edge`` (the first frame whose ``wall_gap_px`` reached
-`sim.truth.EDGE_DETACH_PX`: the gel has visibly left a wall; None until then), ``time_unit_s``, ``px_per_unit``
+`sim.truth.EDGE_DETACH_PX`: the gel has visibly left a wall; None until then),
+``detach_frame_outline`` (the same with ``wall_gap_outline_px``), ``time_unit_s``, ``px_per_unit``
 and ``wall_columns_px`` (initial left/right wall x in px; None if free).
 """
 
@@ -59,7 +63,7 @@ from gelstream.sim.integrators import make_integrator
 from gelstream.sim.render import CameraParams, Renderer, mean_areal_hencky, true_displacement
 from gelstream.sim.scenes import TIME_UNIT_S, get_scene
 from gelstream.sim.simulate import simulate
-from gelstream.sim.truth import EDGE_DETACH_PX, ReferenceMap, wall_gap_px, window_hencky
+from gelstream.sim.truth import EDGE_DETACH_PX, ReferenceMap, outline_wall_gaps_px, wall_gap_px, window_hencky
 from gelstream.sim.walls import detach_time
 
 _DONE = object()
@@ -123,6 +127,7 @@ class LatticeSource:
             "depin_time_s": [],
             "detach_time_s": None,
             "detach_frame_edge": None,
+            "detach_frame_outline": None,
             "time_unit_s": TIME_UNIT_S,
             "px_per_unit": self.renderer.scale,
             "wall_columns_px": walls,
@@ -206,9 +211,14 @@ class LatticeSource:
             win = window_hencky(self._rmap, cur_px, self.window_x_px, self.window_y_px, self.window_px)
             sten = window_hencky(self._rmap, cur_px, self.window_x_px, self.window_y_px, self.stencil_px)
             area_ratio = self._rmap.material_area(cur_px) / self._rmap.area0
-            outline = self._rmap.outline_area(cur_px, self.shape)
+            up = 4
+            raster = self._rmap.outline_raster(cur_px, self.shape, upsample=up)
+            outline = float(raster.sum()) / up**2
+            row_gaps = (outline_wall_gaps_px(raster, tuple(self.truth_meta["wall_columns_px"]), upsample=up)
+                        if self._walls else (0.0, 0.0))
             if self._outline0 is None:
                 self._outline0 = outline
+                self._row_gaps0 = row_gaps
             gone = np.isfinite(depin)
             self.truth_meta["depin_time_s"] = sorted((depin[gone] * TIME_UNIT_S).tolist())
             td = detach_time(depin, self._walls)
@@ -216,6 +226,10 @@ class LatticeSource:
             gap = wall_gap_px(self._x0_px, self.renderer.to_px(snap.x), self._walls)
             if gap >= EDGE_DETACH_PX and self.truth_meta["detach_frame_edge"] is None:
                 self.truth_meta["detach_frame_edge"] = index
+            # the outline's median row off each wall, growth since the first frame (as the masks measure it)
+            row_gap = float(np.nanmax([0.0, *(g - g0 for g, g0 in zip(row_gaps, self._row_gaps0, strict=True))]))
+            if row_gap >= EDGE_DETACH_PX and self.truth_meta["detach_frame_outline"] is None:
+                self.truth_meta["detach_frame_outline"] = index
             n_wall = sum(w.size for w in self._walls)
             truth = {
                 "u_px": u,
@@ -226,6 +240,7 @@ class LatticeSource:
                 "detached": td is not None,
                 "released_fraction": float(gone.sum() / n_wall) if n_wall else 0.0,
                 "wall_gap_px": gap,
+                "wall_gap_outline_px": row_gap,
                 "energy": snap.energy_stretch + snap.energy_bend,
                 "n_pinned": snap.n_pinned,
                 "hencky_window_cum": win.astype(np.float32),

@@ -30,6 +30,9 @@ triangle of the reference nodes). Two measures of it:
   the two walls of the median distance across the wall (|x - x_pinned|) of
   the nodes pinned there at the start. The visible depinning frame
   (``detach_frame_edge``) is the first at which it reaches `EDGE_DETACH_PX`;
+  `outline_wall_gaps_px` measures the same on the outline's rows (how a
+  segmentation's median row sees it; ``detach_frame_outline``: its growth
+  since the first frame reaches `EDGE_DETACH_PX`);
   ``detach_frame`` (half of one wall's nodes released, `sim.walls.detach_time`)
   counts force-threshold releases, which move the edge 0.1-0.7 px each and
   then stop (docs/detection.md "Lattice runs").
@@ -101,6 +104,13 @@ class ReferenceMap:
         upsample : int
             Raster refinement (the area is quantised to ``1 / upsample**2`` px^2).
         """
+        up = int(upsample)
+        return float(self.outline_raster(cur_px, shape, j_tear=j_tear, upsample=up).sum()) / up**2
+
+    def outline_raster(
+        self, cur_px: np.ndarray, shape: tuple[int, int], *, j_tear: float = 3.0, upsample: int = 4
+    ) -> np.ndarray:
+        """Bool raster (``upsample`` times the frame's grid) of the untorn material, holes filled (`outline_area`)."""
         import cv2
         from scipy import ndimage
 
@@ -116,7 +126,24 @@ class ReferenceMap:
         pts = np.round(cur[tri[keep]] * up).astype(np.int32)
         if len(pts):
             cv2.fillPoly(img, list(pts), 1)
-        return float(ndimage.binary_fill_holes(img).sum()) / up**2
+        return ndimage.binary_fill_holes(img)
+
+
+def outline_wall_gaps_px(raster: np.ndarray, walls_px: tuple[float, float], *,
+                         upsample: int = 4) -> tuple[float, float]:
+    """Median distance over the outline's rows from each wall to the outline (px), as the masks measure it.
+
+    ``raster``: `ReferenceMap.outline_raster`; the left edge of a row is its first material pixel, the right
+    its last (`analysis.pathways.edge_gaps` on a segmentation). NaN without material.
+    """
+    m = np.asarray(raster, bool)
+    rows = np.flatnonzero(m.any(axis=1))
+    if rows.size == 0:
+        return float("nan"), float("nan")
+    sub = m[rows]
+    first = np.argmax(sub, axis=1) / upsample
+    last = (sub.shape[1] - np.argmax(sub[:, ::-1], axis=1)) / upsample
+    return float(np.median(first)) - walls_px[0], walls_px[1] - float(np.median(last))
 
 
 def _areas(p: np.ndarray, tri: np.ndarray) -> np.ndarray:

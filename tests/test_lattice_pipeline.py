@@ -69,6 +69,9 @@ def test_the_tool_runs_a_lattice_scene_and_its_replay_reproduces_the_run(tmp_pat
         assert gap.shape == (3,) and np.all(gap >= 0)
         first = np.flatnonzero(gap >= 6.0)
         assert f["truth"].attrs["detach_frame_edge"] == (int(f["frames/index"][first[0]]) if len(first) else -1)
+        rows = f["truth/wall_gap_outline_px"][:]
+        first = np.flatnonzero(rows >= 6.0)
+        assert f["truth"].attrs["detach_frame_outline"] == (int(f["frames/index"][first[0]]) if len(first) else -1)
     assert row["cum_true_field"] != row["cum"]  # the true-field replay reads /truth/u, v, not the PIV's
     # --reuse evaluates the existing run again, identically
     assert lp.main(["--scene", str(scene), "--seeds", "1", "--out", str(out), "--reuse",

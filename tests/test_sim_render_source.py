@@ -177,6 +177,10 @@ def test_lattice_source_pinned_detach_reports_the_detachment():
     edge = src.truth_meta["detach_frame_edge"]
     first = next((f.index for f, g in zip(frames, gaps, strict=True) if g >= 6.0), None)
     assert edge == first
+    rows = [f.truth["wall_gap_outline_px"] for f in frames]  # the same on the outline's median row
+    assert rows[0] == 0.0 and all(g >= 0 for g in rows)
+    assert src.truth_meta["detach_frame_outline"] == next(
+        (f.index for f, g in zip(frames, rows, strict=True) if g >= 6.0), None)
 
 
 def test_lattice_source_slow_consumer_gets_every_frame_and_close_stops_the_thread():

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from gelstream.sim.truth import ReferenceMap, wall_gap_px, window_hencky
+from gelstream.sim.truth import ReferenceMap, outline_wall_gaps_px, wall_gap_px, window_hencky
 
 
 def _grid_nodes(n=41, span=200.0):
@@ -82,3 +82,16 @@ def test_wall_gap_is_the_median_distance_across_the_wall_and_ignores_sliding_alo
     cur[7, 0] = 100.0  # two of five off: the median node is still at the wall
     assert wall_gap_px(ref, cur, walls) == pytest.approx(0.0)
     assert wall_gap_px(ref, cur, []) == 0.0
+
+
+def test_outline_wall_gaps_are_the_median_rows_distance_from_each_wall():
+    up = 4
+    raster = np.zeros((64 * up, 64 * up), bool)
+    raster[10 * up:50 * up, 5 * up:45 * up] = True  # material from x = 5 to 45 px on 40 rows
+    assert outline_wall_gaps_px(raster, (2.0, 50.0), upsample=up) == pytest.approx((3.0, 5.0))
+    raster[10 * up:35 * up, 5 * up:13 * up] = False  # 25 of 40 rows peel 8 px off the left wall: the median row
+    assert outline_wall_gaps_px(raster, (2.0, 50.0), upsample=up) == pytest.approx((11.0, 5.0))
+    raster[10 * up:35 * up, 5 * up:13 * up] = True
+    raster[10 * up:25 * up, 5 * up:13 * up] = False  # 15 of 40 rows: the median row still at its place
+    assert outline_wall_gaps_px(raster, (2.0, 50.0), upsample=up) == pytest.approx((3.0, 5.0))
+    assert np.isnan(outline_wall_gaps_px(np.zeros((8, 8), bool), (0.0, 2.0))[0])

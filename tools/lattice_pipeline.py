@@ -26,7 +26,8 @@ its largest difference). Columns, at the last pair:
   ``/truth/area_hencky_cum`` (also counts torn strands to wall nodes);
 - detachment frame: first ``detachment`` event against ``/truth`` ``detach_frame`` (``true``: half of
   one wall's nodes released) and ``detach_frame_edge`` (``edge``: the gel's edge visibly off a wall,
-  its median node >= 6 px; -1 where the run predates it or it never happens);
+  its median node >= 6 px; -1 where the run predates it or it never happens) and ``detach_frame_outline``
+  (``outl``: the outline's median row 6 px further from a wall than at the first frame);
 - ``unf``: the pairs flagged ``unfollowed_pair`` (the PIV did not follow the outline's motion;
   `gelstream.analysis.outline_motion`), from the replay; ``cum_f`` / ``truth_f``: the measured and
   the true accumulation over the followed pairs only (what the pipeline says it measured);
@@ -153,6 +154,7 @@ def evaluate(path: Path, metrics: dict | None = None) -> dict:
             "detach_measured": det[0] if det else None,
             "detach_true": int(tr.attrs.get("detach_frame", -1)),
             "detach_true_edge": int(tr.attrs.get("detach_frame_edge", -1)),
+            "detach_true_outline": int(tr.attrs.get("detach_frame_outline", -1)),
             "replay_metrics": metrics or {},
             "bnd_replay": float(rp["bnd"][last]),
             "detach_replay": rp["detach"],
@@ -177,7 +179,8 @@ def _fmt(r: dict) -> str:
         f"{Path(r['run']).parent.name:>8s} {r['cum']:8.4f} {r['truth']:8.4f} {r['cum_vs_truth_pct']:+7.1f}% "
         f"{r['win']:8.4f} {r['cum_vs_win_pct']:+7.1f}% {r['bnd']:8.4f} {r['outline']:8.4f} "
         f"{r['bnd_vs_outline_pct']:+7.1f}% {r['area']:8.4f} {r['bnd_vs_area_pct']:+7.1f}% {d:>5s} "
-        f"{r['detach_true']:>5d} {r['detach_true_edge']:>5d} {r['n_points']:>4d} {r['replay_max_diff']:8.1e} "
+        f"{r['detach_true']:>5d} {r['detach_true_edge']:>5d} {r['detach_true_outline']:>5d} {r['n_points']:>4d} "
+        f"{r['replay_max_diff']:8.1e} "
         f"{len(r['unfollowed_pairs']):>3d} "
         f"{r['cum_followed']:8.4f} {r['truth_followed']:8.4f} {r['cum_followed_vs_truth_followed_pct']:+7.1f}% "
         f"{r['cum_true_field']:8.4f} {r['truth_true_field']:8.4f} {r['cum_true_field_vs_truth_true_field_pct']:+7.1f}%"
@@ -186,7 +189,8 @@ def _fmt(r: dict) -> str:
 
 HEADER = (
     f"{'run':>8s} {'cum':>8s} {'truth':>8s} {'cum-tru':>8s} {'win':>8s} {'cum-win':>8s} {'bnd':>8s} {'outline':>8s}"
-    f" {'bnd-out':>8s} {'area':>8s} {'bnd-area':>8s} {'det':>5s} {'true':>5s} {'edge':>5s} {'npts':>4s} {'replay':>8s}"
+    f" {'bnd-out':>8s} {'area':>8s} {'bnd-area':>8s} {'det':>5s} {'true':>5s} {'edge':>5s} {'outl':>5s} {'npts':>4s}"
+    f" {'replay':>8s}"
     f" {'unf':>3s}"
     f" {'cum_f':>8s} {'truth_f':>8s} {'f-diff':>8s} {'cum_tf':>8s} {'truth_tf':>8s} {'tf-diff':>8s}"
 )

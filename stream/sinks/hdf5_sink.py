@@ -23,7 +23,8 @@ Layout (DESIGN §7; names are a contract, changed only with `HDF5_SCHEMA_VERSION
   (the same over the strain fit's square), ``/truth/<key>`` for any
   other scalar in the frames' truth; attributes ``detach_frame``
   (-1: none), ``detach_frame_edge`` (lattice: the first frame at which the gel's
-  edge is visibly off a wall, ``/truth/wall_gap_px`` >= 6 px; -1: none) and
+  edge is visibly off a wall, ``/truth/wall_gap_px`` >= 6 px; -1: none),
+  ``detach_frame_outline`` (the same on the outline's rows, ``/truth/wall_gap_outline_px``) and
   ``truth_meta`` (JSON). Only for simulated sources.
 - ``/offline/<name>``: whole-run arrays written at close: ``correlation_matrix``
   (n x n, the strain fields' C_ij over the history, oldest first),
@@ -759,9 +760,9 @@ class Hdf5Sink:
                 f["truth"].attrs["detach_frame"] = (
                     int(meta["detach_frame"]) if meta.get("detach_frame") is not None else -1
                 )
-                if "detach_frame_edge" in meta:
-                    edge = meta["detach_frame_edge"]
-                    f["truth"].attrs["detach_frame_edge"] = int(edge) if edge is not None else -1
+                for key in ("detach_frame_edge", "detach_frame_outline"):
+                    if key in meta:
+                        f["truth"].attrs[key] = int(meta[key]) if meta[key] is not None else -1
                 f["truth"].attrs["truth_meta"] = json.dumps(meta, default=str)
             unc = run_stop.get("uncaging") or {}
             if unc.get("note"):

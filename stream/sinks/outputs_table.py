@@ -204,6 +204,9 @@ OUTPUTS: tuple[Output, ...] = (
     Output("truth/wall_gap_px", "px", "lattice: how far the gel's edge is off its walls at the later frame (the "
            "larger over the walls of the median |x - x_pinned| of the wall's nodes; attribute detach_frame_edge: "
            "first frame >= 6 px)", "true wall gap"),
+    Output("truth/wall_gap_outline_px", "px", "lattice: the same seen on the gel's outline: how much further from "
+           "its wall the outline's median row is than at the first frame, the larger wall (as the masks measure "
+           "it; attribute detach_frame_outline: first frame >= 6 px)", "true wall gap (outline)"),
     Output("truth/energy", "1", "lattice: E_sim = U_stretch + U_bend at the later frame (model units; the paper's "
            "ℰ_sim)", "E_sim"),
 )
