@@ -23,7 +23,8 @@ Layout (DESIGN §7; names are a contract, changed only with `HDF5_SCHEMA_VERSION
   (the same over the strain fit's square), ``/truth/<key>`` for any
   other scalar in the frames' truth; attributes ``detach_frame``
   (-1: none), ``detach_frame_edge`` (lattice: the first frame at which the gel's
-  edge is visibly off a wall, ``/truth/wall_gap_px`` >= 6 px; -1: none) and
+  edge is visibly off a wall, ``/truth/wall_gap_px`` >= 6 px; -1: none),
+  ``detach_frame_outline`` (the same on the outline's rows, ``/truth/wall_gap_outline_px``) and
   ``truth_meta`` (JSON). Only for simulated sources.
 - ``/offline/<name>``: whole-run arrays written at close: ``correlation_matrix``
   (n x n, the strain fields' C_ij over the history, oldest first),
@@ -81,6 +82,7 @@ from gelstream.stream.scene import Scene
 from gelstream.stream.sinks.base import claim_output, metric_value
 from gelstream.stream.sinks.frame_chunk import deflated_chunk, direct_writable, write_chunk
 from gelstream.stream.sinks.outputs_table import OUTPUTS, attributes
+from gelstream.stream.sinks.provenance import prefetched_git_commit
 from gelstream.stream.sinks.truth_grid import extra_truth_scalars, truth_on_grid
 
 log = logging.getLogger(__name__)
@@ -148,21 +150,6 @@ EVENT_DTYPE = np.dtype(
     [("kind", "S32"), ("frame", "<i8"), ("emitted_frame", "<i8"), ("time_s", "<f8"), ("confidence", "<f8"),
      ("detail", "S256")]
 )
-
-
-def git_commit() -> str | None:
-    """The commit of the checkout this package runs from (``+dirty`` when modified), else None."""
-    import subprocess
-
-    here = Path(__file__).resolve().parent
-    try:
-        sha = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
-                             timeout=5, check=True).stdout.strip()  # fmt: skip
-        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=5, check=True).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return f"{sha}+dirty" if dirty else sha or None
 
 
 def _piv_settings(scene: Scene) -> dict[str, Any]:
@@ -279,7 +266,7 @@ class Hdf5Sink:
         }.get(method, method)
         f.attrs["piv_settings"] = json.dumps(_piv_settings(scene), sort_keys=True, default=str)
         f.attrs["hdf5_library"] = h5py.version.hdf5_version
-        commit = git_commit()
+        commit = prefetched_git_commit()
         if commit:
             f.attrs["git_commit"] = commit
         for g in ("frames", "piv", "metrics", "maps"):
@@ -759,9 +746,9 @@ class Hdf5Sink:
                 f["truth"].attrs["detach_frame"] = (
                     int(meta["detach_frame"]) if meta.get("detach_frame") is not None else -1
                 )
-                if "detach_frame_edge" in meta:
-                    edge = meta["detach_frame_edge"]
-                    f["truth"].attrs["detach_frame_edge"] = int(edge) if edge is not None else -1
+                for key in ("detach_frame_edge", "detach_frame_outline"):
+                    if key in meta:
+                        f["truth"].attrs[key] = int(meta[key]) if meta[key] is not None else -1
                 f["truth"].attrs["truth_meta"] = json.dumps(meta, default=str)
             unc = run_stop.get("uncaging") or {}
             if unc.get("note"):
