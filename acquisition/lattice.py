@@ -121,8 +121,7 @@ class LatticeSource:
         self._x0_px = self.renderer.to_px(self._x0)
         walls = None
         if self._system.pinned.any():
-            px = self.renderer.to_px(self._x0)
-            walls = [float(px[left, 0].mean()), float(px[right, 0].mean())]
+            walls = [float(self._x0_px[left, 0].mean()), float(self._x0_px[right, 0].mean())]
         self.truth_meta: dict[str, Any] = {
             "depin_time_s": [],
             "detach_time_s": None,
@@ -137,6 +136,7 @@ class LatticeSource:
         # the strain at a node is a plane fit over k x k nodes: it sees window + (k - 1) step px
         self.stencil_px = self.window_px + (scene.metrics.strain_fit_k - 1) * step
         self._outline0: float | None = None
+        self._row_gaps0: tuple[float, float] = (0.0, 0.0)
         self._rmap = ReferenceMap(self.renderer.to_px(self._x0[self._nodes]), max_edge_px=1.5 * self.renderer.scale)
         if cfg.dye_per_px2 > 0:  # the dye fills the truth's own material triangles: it moves with its map
             self.renderer.fill_dye(self._nodes[self._rmap.tri.simplices[self._rmap.material]], self._x0)
