@@ -111,12 +111,13 @@ class PrepareFrame:
     min_contrast: float
     edge: str = "half_step"
 
+    def mask(self) -> Segmentation:
+        """The frame's mask (and, for the ``half_step`` edge, its half-step area)."""
+        return segment_gel(self.image, walls_px=self.walls_px, smooth_px=self.smooth_px,
+                           min_contrast=self.min_contrast, half_step_area=self.edge == "half_step")
+
     def __call__(self) -> PreparedFrame:
-        seg = None
-        if self.segment:
-            seg = segment_gel(self.image, walls_px=self.walls_px, smooth_px=self.smooth_px,
-                              min_contrast=self.min_contrast, half_step_area=self.edge == "half_step")
-        return PreparedFrame(frame_stats(self.image), seg, self.walls_px)
+        return PreparedFrame(frame_stats(self.image), self.mask() if self.segment else None, self.walls_px)
 
 
 CONFIG_KEYS: dict[str, str] = {
@@ -370,17 +371,14 @@ class OnlineAnalysis:
     def _frame_parts(self, image: np.ndarray, prepared: PreparedFrame | None) -> tuple[Segmentation | None,
                                                                                      FrameStats | None]:
         """The frame's mask (None when not segmenting) and statistics (None: computed by `FrameQuality`)."""
-        if prepared is None:
-            seg = None
-            if self._segment:
-                seg = segment_gel(image, walls_px=self._walls_now(), smooth_px=self._seg_smooth_px,
-                                  min_contrast=self._seg_min_contrast, half_step_area=self._seg_edge == "half_step")
-            return seg, None
-        seg = prepared.seg
-        if self._segment and (seg is None or prepared.walls_px != self._walls_now()):  # the walls moved since
-            seg = segment_gel(image, walls_px=self._walls_now(), smooth_px=self._seg_smooth_px,
-                              min_contrast=self._seg_min_contrast, half_step_area=self._seg_edge == "half_step")
-        return (seg if self._segment else None), prepared.stats
+        if not self._segment:
+            return None, None if prepared is None else prepared.stats
+        walls = self._walls_now()
+        if prepared is not None and prepared.seg is not None and prepared.walls_px == walls:
+            return prepared.seg, prepared.stats
+        # segmented here: no frame job, or the walls moved since it ran
+        seg = PrepareFrame(image, True, walls, self._seg_smooth_px, self._seg_min_contrast, self._seg_edge).mask()
+        return seg, None if prepared is None else prepared.stats
 
     def _boundary_area(self, seg: Segmentation) -> float:
         """The gel's area for the boundary strain: inside the edge `metrics.segmentation_edge` names."""
